@@ -1,0 +1,10 @@
+"""The paper's Benchmark 2: standard MPC plus a soft output-error band over the horizon."""
+
+from mbctl.controllers import ControllerContext, register
+from mbctl.mpc import MPCController
+from mbctl.references import make_reference
+
+@register("bench2", "std plus a soft output-error band |r - y(k+i|k)| <= band (Benchmark 2)")
+def build(ctx: ControllerContext) -> MPCController:
+    ref = make_reference("std", ctx.trajectory, ctx.lm.ts, ctx.mpc.Np, ctx.n_steps)
+    return MPCController(ctx.lm, ref, ctx.mpc, band=ctx.bench2)

@@ -1,0 +1,27 @@
+"""One root error for everything a user can get wrong.
+
+Every message names the file, key or value at fault and says what is expected, so the
+CLI can print it as a single line and exit non-zero without a traceback.
+"""
+
+from __future__ import annotations
+
+
+class MbctlError(Exception):
+    """Root of all errors that mbctl reports to the user."""
+
+
+class RobotError(MbctlError):
+    """A URDF or its actuation sidecar is missing, malformed or inconsistent."""
+
+
+class ConfigError(MbctlError):
+    """A study file or an option has a missing, unknown or out-of-range value."""
+
+
+class RegistryError(MbctlError):
+    """A name (controller, reference model, trajectory) is unknown or registered twice."""
+
+
+class SimulationError(MbctlError):
+    """The closed loop diverged or produced non-finite values."""

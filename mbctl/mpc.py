@@ -1,0 +1,395 @@
+"""Stages 3-5 and 7: velocity form, prediction, cost, constraints, and the QP.
+
+    x(k) = [dx_d(k); y(k)],  x(k+1) = A x(k) + B du(k),  y(k) = C x(k)         (eq. 4-5)
+    Y = F x(k) + Phi dU,  J = (r_J - Y)' W_y (r_J - Y) + dU' W_du dU            (eq. 6-7)
+    u_min <= u(k-1) + sum_{j<=i} du(k+j) <= u_max,  i = 0 .. Nc-1                (eq. 8)
+
+The QP in dU is  min 1/2 dU' H dU + g' dU  with H = Phi' W_y Phi + W_du and
+g = -Phi' W_y (r_J - F x) = -(G_z z - G_x x), since r_J = N z (see ``references``).
+H, G_z, G_x and the constraint matrix depend only on the model, so they are built once;
+each step updates only the vectors g, l, u of one ProxSuite ``proxqp.dense`` problem,
+warm-started from the previous result.
+
+Exact fast path: when only the input box is present, the unconstrained minimiser
+dU* = K_z z - K_x x is computed first. If it satisfies the box it *is* the QP's solution
+(the problem is strictly convex), and the QP is skipped. Otherwise ProxSuite solves it.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mbctl.errors import ConfigError
+from mbctl.linear import LinearModel
+from mbctl.references import ReferenceModel
+
+BIG = 1e20  # stands for an infinite bound in ProxSuite's l <= C z <= u
+
+# Per-step outcome codes in ``MPCController.status``
+FAST_PATH, QP_SOLVED, FALLBACK = 0, 1, 2
+
+
+@dataclass(frozen=True)
+class MPCConfig:
+    """Tuning of the velocity-form MPC (paper Table 1 by default).
+
+    Np: prediction horizon [samples]. Nc: control horizon [samples], 1 <= Nc <= Np.
+    Q, R, S: weights on the tracking error [1/m^2], the input increment [1/(N m)^2] and
+        the terminal error [1/m^2]; a number, or a list with one value per output/input.
+    u_max, u_min: torque bounds [N m]; default the URDF effort limit, and -u_max.
+    fast_path: skip the QP when the unconstrained optimum already meets the input box.
+    eps_abs: ProxSuite's absolute tolerance on the scaled problem (H normalised to 1).
+    max_iter: ProxSuite's iteration limit per solve.
+    output: how the controller measures y(k): "kinematic" (forward kinematics of the
+        encoder angles) or "linear" (y0 + Cd x_d).
+    """
+
+    Np: int = 110
+    Nc: int = 1
+    Q: float | list = 1.0
+    R: float | list = 1.0
+    S: float | list = 1.0
+    u_max: float | list | None = None
+    u_min: float | list | None = None
+    fast_path: bool = True
+    eps_abs: float = 1e-10
+    max_iter: int = 1000
+    output: str = "kinematic"
+
+    def __post_init__(self):
+        for key in ("Np", "Nc", "max_iter"):
+            value = getattr(self, key)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ConfigError(f"mpc.{key} = {value!r}; expected an integer >= 1")
+        if self.Nc > self.Np:
+            raise ConfigError(f"mpc.Nc = {self.Nc} exceeds mpc.Np = {self.Np}; expected Nc <= Np")
+        for key in ("Q", "S"):
+            if np.any(np.asarray(getattr(self, key), float) < 0):
+                raise ConfigError(f"mpc.{key} = {getattr(self, key)}; expected weights >= 0")
+        if np.any(np.asarray(self.R, float) <= 0):
+            raise ConfigError(f"mpc.R = {self.R}; expected weights > 0 (the QP must be strictly convex)")
+        if self.output not in ("kinematic", "linear"):
+            raise ConfigError(f"mpc.output = {self.output!r}; expected 'kinematic' or 'linear'")
+        if not self.eps_abs > 0:
+            raise ConfigError(f"mpc.eps_abs = {self.eps_abs}; expected > 0")
+
+
+@dataclass(frozen=True)
+class BandConfig:
+    """Benchmark 2: the soft output-error band |r_J,i - y(k+i|k)| <= band.
+
+    band: half-width of the admissible error band [m] (paper: 16.88 mm).
+    first_step, last_step: horizon steps i (1-based, inclusive) that carry band rows;
+        last_step 0 means Np.
+    penalty: exact (L1) penalty on the slack, in units of the scaled cost per metre.
+    slack_weight: small quadratic weight on the slack, which keeps the QP strictly convex.
+    """
+
+    band: float = 0.01688
+    first_step: int = 1
+    last_step: int = 0
+    penalty: float = 1e4
+    slack_weight: float = 1e-6
+
+    def __post_init__(self):
+        if not self.band > 0:
+            raise ConfigError(f"bench2.band = {self.band} m; expected > 0")
+        if self.first_step < 1 or self.last_step < 0:
+            raise ConfigError("bench2.first_step must be >= 1 and bench2.last_step >= 0")
+        if self.penalty <= 0 or self.slack_weight <= 0:
+            raise ConfigError("bench2.penalty and bench2.slack_weight must be > 0")
+
+
+def _weights(value, size: int, name: str) -> np.ndarray:
+    w = np.atleast_1d(np.asarray(value, float))
+    if w.size == 1:
+        w = np.repeat(w, size)
+    if w.size != size:
+        raise ConfigError(f"mpc.{name} has {w.size} values; expected 1 or {size}")
+    return w
+
+
+class VelocityForm:
+    """eq. 4-5: the augmented model with the embedded integrator, n_aug = 2n + n_out."""
+
+    def __init__(self, lm: LinearModel):
+        Ad, Bd, Cd = lm.Ad, lm.Bd, lm.Cd
+        nx, n_out = Ad.shape[0], Cd.shape[0]
+        self.A = np.block([[Ad, np.zeros((nx, n_out))], [Cd @ Ad, np.eye(n_out)]])
+        self.B = np.vstack([Bd, Cd @ Bd])
+        self.C = np.hstack([np.zeros((n_out, nx)), np.eye(n_out)])
+
+    @property
+    def n_aug(self) -> int:
+        return self.A.shape[0]
+
+
+class Prediction:
+    """eq. 6-7: Y = F x + Phi dU over Np steps with Nc moves, and the weights."""
+
+    def __init__(self, vf: VelocityForm, config: MPCConfig):
+        A, B, C = vf.A, vf.B, vf.C
+        Np, Nc = config.Np, config.Nc
+        n_out, n_in = C.shape[0], B.shape[1]
+        F = np.zeros((n_out * Np, A.shape[0]))
+        CAB = np.zeros((Np, n_out, n_in))  # C A^i B, i = 0 .. Np-1
+        Ak = np.eye(A.shape[0])
+        for i in range(Np):
+            CAB[i] = C @ Ak @ B
+            Ak = A @ Ak
+            F[i * n_out : (i + 1) * n_out] = C @ Ak
+        Phi = np.zeros((n_out * Np, n_in * Nc))
+        for i in range(Np):
+            for j in range(min(i + 1, Nc)):
+                Phi[i * n_out : (i + 1) * n_out, j * n_in : (j + 1) * n_in] = CAB[i - j]
+        Q = _weights(config.Q, n_out, "Q")
+        S = _weights(config.S, n_out, "S")
+        R = _weights(config.R, n_in, "R")
+        self.F, self.Phi = F, Phi
+        self.Wy = np.concatenate([np.tile(Q, Np - 1), S])  # diagonal of W_y
+        self.Wdu = np.tile(R, Nc)  # diagonal of W_du
+        self.H = Phi.T @ (self.Wy[:, None] * Phi) + np.diag(self.Wdu)
+
+
+@dataclass
+class StepLog:
+    """What the controller did at each step (preallocated)."""
+
+    solve_us: np.ndarray
+    iterations: np.ndarray
+    status: np.ndarray
+    slack: np.ndarray
+    band_active: np.ndarray
+
+    @classmethod
+    def empty(cls, n: int) -> "StepLog":
+        return cls(
+            solve_us=np.zeros(n),
+            iterations=np.zeros(n, dtype=np.int32),
+            status=np.zeros(n, dtype=np.int8),
+            slack=np.zeros(n),
+            band_active=np.zeros(n, dtype=bool),
+        )
+
+
+class MPCController:
+    """The velocity-form MPC shared by every registered controller.
+
+    The reference model (std, erd, preview, ...) and the optional output band are the
+    only things that differ between controllers; the step is the same (template method).
+    """
+
+    name = "mpc"
+
+    def __init__(
+        self,
+        lm: LinearModel,
+        reference: ReferenceModel,
+        config: MPCConfig,
+        band: BandConfig | None = None,
+    ):
+        import proxsuite
+
+        self.lm, self.reference, self.config, self.band = lm, reference, config, band
+        robot = lm.robot
+        if reference.Np != config.Np or reference.n_out != lm.n_out:
+            raise ConfigError(
+                f"reference model has Np = {reference.Np}, n_out = {reference.n_out}; the "
+                f"controller expects Np = {config.Np}, n_out = {lm.n_out}"
+            )
+        self.vf = VelocityForm(lm)
+        self.pred = Prediction(self.vf, config)
+        n, n_in, n_out = lm.n, lm.n_in, lm.n_out
+        Np, Nc = config.Np, config.Nc
+        self.n, self.n_in, self.n_out = n, n_in, n_out
+        nU = n_in * Nc
+        self.nU = nU
+        u_max = _weights(robot.effort_limit if config.u_max is None else config.u_max, n_in, "u_max")
+        u_min = -u_max if config.u_min is None else _weights(config.u_min, n_in, "u_min")
+        if np.any(u_min >= u_max):
+            raise ConfigError(f"mpc.u_min = {u_min.tolist()} must be below mpc.u_max = {u_max.tolist()}")
+        self.u_max, self.u_min = u_max, u_min
+
+        # -- constant matrices (built once) ------------------------------------------
+        P = self.pred
+        PtW = P.Phi.T * P.Wy  # Phi' W_y
+        self.G_z = PtW @ reference.N  # g = -(G_z z - G_x x)
+        self.G_x = PtW @ P.F
+        Hinv = np.linalg.inv(P.H)
+        self.K_z = Hinv @ self.G_z  # unconstrained optimum dU* = K_z z - K_x x
+        self.K_x = Hinv @ self.G_x
+        self.scale = float(np.max(np.diag(P.H)))  # QP cost normalised by this
+        L = np.kron(np.tril(np.ones((Nc, Nc))), np.eye(n_in))  # cumulative sums of du
+        self._u_max_rep = np.tile(u_max, Nc)
+        self._u_min_rep = np.tile(u_min, Nc)
+
+        n_slack = 1 if band is not None else 0
+        nz = nU + n_slack
+        rows = [np.hstack([L, np.zeros((nU, n_slack))])]
+        if band is not None:
+            last = band.last_step or Np
+            if not band.first_step <= last <= Np:
+                raise ConfigError(
+                    f"bench2 band steps {band.first_step}..{last} are outside the horizon 1..{Np}"
+                )
+            sel = np.arange((band.first_step - 1) * n_out, last * n_out)
+            self._band_rows = sel
+            Phi_b = P.Phi[sel]
+            ones = np.ones((sel.size, 1))
+            rows += [np.hstack([Phi_b, ones]), np.hstack([Phi_b, -ones])]
+            rows.append(np.hstack([np.zeros((1, nU)), np.ones((1, 1))]))
+        C = np.vstack(rows)
+        H = np.zeros((nz, nz))
+        H[:nU, :nU] = P.H / self.scale
+        if band is not None:
+            H[nU, nU] = band.slack_weight
+        self._nz = nz
+        self._C = C
+        self._g = np.zeros(nz)
+        self._l = np.full(C.shape[0], -BIG)
+        self._u = np.full(C.shape[0], BIG)
+        if band is not None:
+            self._g[nU] = band.penalty
+            self._l[-1] = 0.0
+        qp = proxsuite.proxqp.dense.QP(nz, 0, C.shape[0])
+        qp.settings.eps_abs = config.eps_abs
+        qp.settings.eps_rel = 0.0
+        qp.settings.max_iter = config.max_iter
+        qp.settings.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+        qp.init(H, self._g, None, None, C, self._l, self._u)
+        self.qp = qp
+        self._solved = proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
+
+        # -- per-step buffers (no allocation inside step) ------------------------------
+        self._xd = np.zeros(2 * n)
+        self._xd_prev = np.zeros(2 * n)
+        self.x = np.zeros(self.vf.n_aug)
+        self.dU = np.zeros(nU)
+        self._tmpU = np.zeros(nU)
+        self._cum = np.zeros(nU)
+        self._e_free = np.zeros(n_out * Np)
+        self._tmp_r = np.zeros(n_out * Np)
+        self.u = np.zeros(n_in)
+        self.u_prev = np.zeros(n_in)
+        self._y = np.zeros(n_out)
+        self._q0 = lm.q0
+        self._Cq = lm.Cd[:, :n].copy()
+        self._y0 = lm.y0
+        self._data = robot.new_data()
+        self.log = StepLog.empty(0)
+        self._perf = time.perf_counter_ns
+
+    # ---------------------------------------------------------------------------- API
+    def reset(self, q_meas: np.ndarray, v_est: np.ndarray, u_prev: np.ndarray | None = None, n_steps: int = 0):
+        """Start from a measured state at rest; ``u_prev`` is u(-1) [N m]."""
+        np.subtract(q_meas, self._q0, out=self._xd_prev[: self.n])
+        self._xd_prev[self.n :] = v_est
+        self.u_prev[:] = self.lm.u0 if u_prev is None else u_prev
+        self.log = StepLog.empty(n_steps)
+        self.dU[:] = 0.0
+        self.qp.solve(np.zeros(self._nz), None, None)  # a neutral warm start
+
+    def measure_output(self, q_meas: np.ndarray) -> np.ndarray:
+        """y(k) [m] from the encoder angles."""
+        if self.config.output == "linear":
+            np.dot(self._Cq, q_meas - self._q0, out=self._y)
+            self._y += self._y0
+        else:
+            self._y[:] = self.lm.robot.outputs(q_meas, self._data)
+        return self._y
+
+    def step(self, k: int, q_meas: np.ndarray, v_est: np.ndarray) -> np.ndarray:
+        """One control period: measurements in, torque command u(k) [N m] out."""
+        n, x, dU = self.n, self.x, self.dU
+        # x(k) = [x_d(k) - x_d(k-1); y(k)]  (eq. 4-5)
+        xd = self._xd
+        np.subtract(q_meas, self._q0, out=xd[:n])
+        xd[n:] = v_est
+        np.subtract(xd, self._xd_prev, out=x[: 2 * n])
+        self._xd_prev[:] = xd
+        x[2 * n :] = self.measure_output(q_meas)
+        z = self.reference.state(k)
+
+        t0 = self._perf()
+        np.dot(self.K_z, z, out=dU)  # unconstrained optimum dU* = K_z z - K_x x
+        np.dot(self.K_x, x, out=self._tmpU)
+        dU -= self._tmpU
+        status, iters, slack, active = FAST_PATH, 0, 0.0, False
+        if self.band is not None or not (self.config.fast_path and self._box_ok(dU)):
+            status, iters, slack, active = self._solve_qp(z)
+        t1 = self._perf()
+
+        np.add(self.u_prev, dU[: self.n_in], out=self.u)
+        self.u_prev[:] = self.u
+        log = self.log
+        if k < log.status.size:
+            log.solve_us[k] = (t1 - t0) * 1e-3
+            log.iterations[k] = iters
+            log.status[k] = status
+            log.slack[k] = slack
+            log.band_active[k] = active
+        return self.u
+
+    # ---------------------------------------------------------------------- internals
+    def _box_ok(self, dU: np.ndarray) -> bool:
+        """u_min <= u(k-1) + cumsum(dU) <= u_max over the control horizon (eq. 8)."""
+        cum = self._cum
+        n_in = self.n_in
+        acc = self.u_prev
+        for j in range(self.config.Nc):
+            seg = cum[j * n_in : (j + 1) * n_in]
+            np.add(acc, dU[j * n_in : (j + 1) * n_in], out=seg)
+            acc = seg
+        return bool(np.all(cum <= self._u_max_rep) and np.all(cum >= self._u_min_rep))
+
+    def _solve_qp(self, z: np.ndarray):
+        nU, g, l, u = self.nU, self._g, self._l, self._u
+        # g = -(G_z z - G_x x) / scale
+        np.dot(self.G_z, z, out=g[:nU])
+        np.dot(self.G_x, self.x, out=self._tmpU)
+        g[:nU] -= self._tmpU
+        g[:nU] *= -1.0 / self.scale
+        # input box on the cumulative sums (eq. 8)
+        Nc, n_in = self.config.Nc, self.n_in
+        np.subtract(self._u_min_rep.reshape(Nc, n_in), self.u_prev, out=l[:nU].reshape(Nc, n_in))
+        np.subtract(self._u_max_rep.reshape(Nc, n_in), self.u_prev, out=u[:nU].reshape(Nc, n_in))
+        if self.band is not None:
+            # free error e_free = r_J - F x on the band rows: |e_free - Phi dU| <= band + s
+            np.dot(self.reference.N, z, out=self._e_free)
+            np.dot(self.pred.F, self.x, out=self._tmp_r)
+            self._e_free -= self._tmp_r
+            eb = self._e_free[self._band_rows]
+            m = eb.size
+            b = self.band.band
+            l[nU : nU + m] = eb - b
+            u[nU + m : nU + 2 * m] = eb + b
+        self.qp.update(g=g, l=l, u=u, update_preconditioner=False)
+        self.qp.solve()
+        res = self.qp.results
+        if res.info.status != self._solved or not np.all(np.isfinite(res.x)):
+            # Fallback: the unconstrained optimum (already in dU), clipped to the box.
+            self._clip_to_box()
+            return FALLBACK, int(res.info.iter), 0.0, False
+        self.dU[:] = res.x[:nU]
+        slack, active = 0.0, False
+        if self.band is not None:
+            slack = float(res.x[nU])
+            m = self._band_rows.size
+            Cz = self._C[nU : nU + 2 * m] @ res.x
+            tol = 1e-9 + 1e-6 * self.band.band
+            active = bool(
+                np.any(Cz[:m] <= l[nU : nU + m] + tol) or np.any(Cz[m:] >= u[nU + m : nU + 2 * m] - tol)
+            )
+        return QP_SOLVED, int(res.info.iter), slack, active
+
+    def _clip_to_box(self) -> None:
+        n_in = self.n_in
+        acc = self.u_prev.copy()
+        for j in range(self.config.Nc):
+            seg = slice(j * n_in, (j + 1) * n_in)
+            target = np.clip(acc + self.dU[seg], self.u_min, self.u_max)
+            self.dU[seg] = target - acc
+            acc = target

@@ -1,0 +1,254 @@
+"""Stage 8: the nonlinear plant and its sensors (paper section 5, last paragraph).
+
+Plant: Pinocchio forward dynamics (ABA) with springs, viscous damping and rotor inertia,
+integrated by fixed-step RK4 over each control period under a zero-order-hold torque
+command. A first-order actuator lag and the effort limit sit between command and joint.
+
+Sensors: incremental encoders quantised at ``encoder_ppr`` pulses per revolution, with
+optional white noise, and a speed estimate that is the backward difference of the
+quantised angles through a Butterworth low-pass filter (designed by scipy).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mbctl.errors import ConfigError, SimulationError
+from mbctl.robot import Robot
+
+DIVERGENCE_SPEED = 1e4  # rad/s: a joint faster than this means the loop has diverged
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    """The nonlinear plant.
+
+    substeps: RK4 steps per control period [-], >= 1.
+    actuator_tau: time constant of the first-order actuator lag [s]; 0 means ideal.
+    payload_delta: extra tip mass of the plant over the controller's model [kg].
+    stiffness_scale: factor on the plant's spring stiffness over the model's [-].
+    """
+
+    substeps: int = 10
+    actuator_tau: float = 0.0005
+    payload_delta: float = 0.0
+    stiffness_scale: float = 1.0
+
+    def __post_init__(self):
+        if not isinstance(self.substeps, int) or self.substeps < 1:
+            raise ConfigError(f"plant.substeps = {self.substeps!r}; expected an integer >= 1")
+        if self.actuator_tau < 0:
+            raise ConfigError(f"plant.actuator_tau = {self.actuator_tau} s; expected >= 0")
+        if self.stiffness_scale <= 0:
+            raise ConfigError(f"plant.stiffness_scale = {self.stiffness_scale}; expected > 0")
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    """Encoders and the speed estimate.
+
+    encoder_ppr: encoder pulses per revolution [1/rev]; 0 disables quantisation.
+    angle_noise: standard deviation of white noise on the angles [rad].
+    speed_filter_hz: cut-off of the low-pass filter on the numerical derivative [Hz];
+        0 disables the filter (raw backward difference).
+    speed_filter_order: order of the Butterworth low-pass filter [-].
+    seed: seed of the noise generator (reproducible runs).
+    """
+
+    encoder_ppr: int = 4000
+    angle_noise: float = 0.0
+    speed_filter_hz: float = 50.0
+    speed_filter_order: int = 1
+    seed: int = 0
+
+    def __post_init__(self):
+        if not isinstance(self.encoder_ppr, int) or self.encoder_ppr < 0:
+            raise ConfigError(f"sensors.encoder_ppr = {self.encoder_ppr!r}; expected an integer >= 0")
+        if self.angle_noise < 0:
+            raise ConfigError(f"sensors.angle_noise = {self.angle_noise} rad; expected >= 0")
+        if self.speed_filter_hz < 0:
+            raise ConfigError(f"sensors.speed_filter_hz = {self.speed_filter_hz} Hz; expected >= 0")
+        if self.speed_filter_order not in (1, 2, 3, 4):
+            raise ConfigError(
+                f"sensors.speed_filter_order = {self.speed_filter_order!r}; expected 1, 2, 3 or 4"
+            )
+
+    @property
+    def resolution(self) -> float:
+        """One encoder count [rad] (0 when quantisation is off)."""
+        return 2 * np.pi / self.encoder_ppr if self.encoder_ppr else 0.0
+
+
+def quantize(q: np.ndarray, resolution: float, out: np.ndarray | None = None) -> np.ndarray:
+    """Round each angle to the nearest encoder count (``resolution`` [rad]; 0: identity)."""
+    if out is None:
+        out = np.empty_like(q)
+    if resolution <= 0:
+        out[...] = q
+        return out
+    np.divide(q, resolution, out=out)
+    np.rint(out, out=out)
+    out *= resolution
+    return out
+
+
+class LowPass:
+    """A Butterworth low-pass filter on a vector signal, run one sample at a time.
+
+    The coefficients come from ``scipy.signal.butter``; the state is a transposed
+    direct-form II, updated in place (no allocation per sample).
+    """
+
+    def __init__(self, cutoff_hz: float, ts: float, order: int, width: int):
+        from scipy.signal import butter
+
+        self.passthrough = cutoff_hz <= 0
+        nyquist = 0.5 / ts
+        if not self.passthrough and cutoff_hz >= nyquist:
+            raise ConfigError(
+                f"sensors.speed_filter_hz = {cutoff_hz} Hz is at or above the Nyquist "
+                f"frequency {nyquist:g} Hz of ts = {ts} s"
+            )
+        if self.passthrough:
+            self.b, self.a = np.array([1.0]), np.array([1.0])
+        else:
+            b, a = butter(order, cutoff_hz, fs=1.0 / ts)
+            self.b, self.a = b / a[0], a / a[0]
+        self.z = np.zeros((max(len(self.a), len(self.b)) - 1, width))
+        self._tmp = np.zeros(width)
+
+    def reset(self, value: np.ndarray) -> None:
+        """Start at steady state on ``value``."""
+        from scipy.signal import lfilter_zi
+
+        if self.passthrough:
+            return
+        zi = lfilter_zi(self.b, self.a)
+        self.z[:] = zi[:, None] * value[None, :]
+
+    def step(self, x: np.ndarray, out: np.ndarray) -> np.ndarray:
+        if self.passthrough:
+            out[...] = x
+            return out
+        b, a, z = self.b, self.a, self.z
+        np.multiply(b[0], x, out=out)
+        out += z[0]
+        m = z.shape[0]
+        for i in range(m - 1):
+            np.multiply(b[i + 1], x, out=self._tmp)
+            self._tmp -= a[i + 1] * out
+            np.add(z[i + 1], self._tmp, out=z[i])
+        np.multiply(b[m], x, out=z[m - 1])
+        z[m - 1] -= a[m] * out
+        return out
+
+
+class Sensors:
+    """Encoders plus the filtered numerical derivative; what the controller can see."""
+
+    def __init__(self, config: SensorConfig, ts: float, n: int):
+        self.config = config
+        self.ts = ts
+        self.resolution = config.resolution
+        self.rng = np.random.default_rng(config.seed)
+        self.filter = LowPass(config.speed_filter_hz, ts, config.speed_filter_order, n)
+        self.q_meas = np.zeros(n)
+        self.v_est = np.zeros(n)
+        self._q_prev = np.zeros(n)
+        self._diff = np.zeros(n)
+        self._noisy = np.zeros(n)
+
+    def reset(self, q: np.ndarray) -> None:
+        """Start at rest at ``q``."""
+        quantize(q, self.resolution, out=self._q_prev)
+        self.q_meas[:] = self._q_prev
+        self.v_est[:] = 0.0
+        self.filter.reset(self.v_est)
+
+    def measure(self, q: np.ndarray) -> None:
+        """Sample the encoders at ``q`` and update ``q_meas`` and ``v_est`` in place."""
+        if self.config.angle_noise > 0:
+            self._noisy[:] = q
+            self._noisy += self.rng.normal(0.0, self.config.angle_noise, q.shape)
+            q = self._noisy
+        quantize(q, self.resolution, out=self.q_meas)
+        np.subtract(self.q_meas, self._q_prev, out=self._diff)
+        self._diff /= self.ts
+        self.filter.step(self._diff, self.v_est)
+        self._q_prev[:] = self.q_meas
+
+
+class Plant:
+    """The nonlinear arm: state (q, q', tau_applied), advanced one control period at a time."""
+
+    def __init__(self, robot: Robot, config: PlantConfig, ts: float):
+        import pinocchio as pin
+
+        self._aba = pin.aba
+        self.robot = robot
+        self.model = robot.model
+        self.data = robot.new_data()
+        self.config = config
+        self.ts = ts
+        self.h = ts / config.substeps
+        n = robot.n
+        self.q = np.zeros(n)
+        self.v = np.zeros(n)
+        self.tau = np.zeros(robot.n_in)  # torque the actuator applies [N m]
+        self._limit = robot.effort_limit
+        self._P = robot.P
+        self._K = robot.K
+        self._D = robot.D
+        self._q_rest = robot.q_rest
+        self._ut = np.zeros(robot.n_in)
+
+    def reset(self, q: np.ndarray, v: np.ndarray | None = None, tau: np.ndarray | None = None):
+        self.q[:] = q
+        self.v[:] = 0.0 if v is None else v
+        self.tau[:] = 0.0 if tau is None else tau
+
+    def _rhs(self, q, v, tau, u_cmd):
+        """(q', q'', tau') for the commanded torque ``u_cmd`` held over the period."""
+        gen = self._P @ tau - self._K @ (q - self._q_rest) - self._D @ v
+        acc = self._aba(self.model, self.data, q, v, gen)
+        if self.config.actuator_tau > 0:
+            dtau = (u_cmd - tau) / self.config.actuator_tau
+        else:
+            dtau = np.zeros_like(tau)
+        return v, acc.copy(), dtau
+
+    def step(self, u_cmd: np.ndarray) -> None:
+        """Advance one control period with the torque command ``u_cmd`` [N m] (ZOH)."""
+        np.clip(u_cmd, -self._limit, self._limit, out=self._ut)
+        u = self._ut
+        if self.config.actuator_tau == 0:
+            self.tau[:] = u
+        h = self.h
+        q, v, tau = self.q, self.v, self.tau
+        for _ in range(self.config.substeps):
+            k1q, k1v, k1t = self._rhs(q, v, tau, u)
+            k2q, k2v, k2t = self._rhs(q + 0.5 * h * k1q, v + 0.5 * h * k1v, tau + 0.5 * h * k1t, u)
+            k3q, k3v, k3t = self._rhs(q + 0.5 * h * k2q, v + 0.5 * h * k2v, tau + 0.5 * h * k2t, u)
+            k4q, k4v, k4t = self._rhs(q + h * k3q, v + h * k3v, tau + h * k3t, u)
+            q = q + (h / 6.0) * (k1q + 2 * k2q + 2 * k3q + k4q)
+            v = v + (h / 6.0) * (k1v + 2 * k2v + 2 * k3v + k4v)
+            tau = tau + (h / 6.0) * (k1t + 2 * k2t + 2 * k3t + k4t)
+        self.q[:] = q
+        self.v[:] = v
+        self.tau[:] = tau
+        if not (np.all(np.isfinite(v)) and np.abs(v).max() < DIVERGENCE_SPEED):
+            raise SimulationError(
+                f"simulation diverged: joint speed {np.abs(v).max():.3g} rad/s "
+                f"(limit {DIVERGENCE_SPEED:g})"
+            )
+
+    def energy(self) -> float:
+        """Kinetic + spring + gravity potential energy [J]."""
+        import pinocchio as pin
+
+        T = pin.computeKineticEnergy(self.model, self.data, self.q, self.v)
+        Vg = pin.computePotentialEnergy(self.model, self.data, self.q)
+        dq = self.q - self._q_rest
+        return float(T + Vg + 0.5 * dq @ self._K @ dq)

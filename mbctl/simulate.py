@@ -1,0 +1,159 @@
+"""Stage 8-9: the closed loop on the nonlinear plant, and its metrics.
+
+At each control period k (t = k Ts): the encoders sample the plant, the controller
+computes u(k) from what the sensors give, and the plant advances one period with u(k)
+held (ZOH). The tracking error is e(k) = r(k) - y_true(k), on the true tip.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mbctl.errors import SimulationError
+from mbctl.mpc import FALLBACK, QP_SOLVED, StepLog
+from mbctl.plant import Plant, PlantConfig, SensorConfig, Sensors
+from mbctl.robot import Robot
+
+METRIC_KEYS = (
+    "e_max_mm",
+    "e_rms_mm",
+    "tau_max_nm",
+    "tau_rms_nm",
+    "solve_us_median",
+    "solve_us_p99",
+    "fallbacks",
+    "band_violations",
+)
+
+
+@dataclass
+class RunResult:
+    """Time series of one closed-loop run; arrays have one row per control step."""
+
+    name: str
+    t: np.ndarray  # [s]
+    q: np.ndarray  # true joint angles [rad]
+    v: np.ndarray  # true joint speeds [rad/s]
+    q_meas: np.ndarray  # encoder angles [rad]
+    v_est: np.ndarray  # estimated speeds [rad/s]
+    r: np.ndarray  # reference [m]
+    y: np.ndarray  # true outputs [m]
+    y_meas: np.ndarray  # outputs from the encoder angles [m]
+    u_cmd: np.ndarray  # commanded torque [N m]
+    tau: np.ndarray  # applied torque (after the actuator) [N m]
+    log: StepLog
+    output_labels: tuple[str, ...]
+    joint_names: tuple[str, ...]
+    band: float | None = None
+    metrics: dict = field(default_factory=dict)
+
+    @property
+    def e(self) -> np.ndarray:
+        """Tracking error r - y [m]."""
+        return self.r - self.y
+
+
+def compute_metrics(res: RunResult) -> dict:
+    """The summary numbers of one run (see ``METRIC_KEYS``), in mm, N m and us."""
+    e = res.e
+    e_norm = np.linalg.norm(e, axis=1)  # Euclidean tip error for several outputs
+    tau = res.tau
+    log = res.log
+    m = {
+        "e_max_mm": float(np.max(np.abs(e_norm)) * 1e3),
+        "e_rms_mm": float(np.sqrt(np.mean(e_norm**2)) * 1e3),
+        "tau_max_nm": float(np.max(np.abs(tau))),
+        "tau_rms_nm": float(np.sqrt(np.mean(tau**2))),
+        "solve_us_median": float(np.median(log.solve_us)),
+        "solve_us_p99": float(np.percentile(log.solve_us, 99)),
+        "fallbacks": int(np.sum(log.status == FALLBACK)),
+        "band_violations": None,
+        "qp_solves": int(np.sum(log.status != 0)),
+        "qp_iterations_mean": float(np.mean(log.iterations[log.status == QP_SOLVED]))
+        if np.any(log.status == QP_SOLVED)
+        else 0.0,
+    }
+    if res.band is not None:
+        m["band_violations"] = int(np.sum(np.any(np.abs(e) > res.band, axis=1)))
+        m["band_active_steps"] = int(np.sum(log.band_active))
+        m["band_slack_steps"] = int(np.sum(log.slack > 1e-9))
+    if e.shape[1] > 1:
+        for j, label in enumerate(res.output_labels):
+            m[f"e_max_mm[{label}]"] = float(np.max(np.abs(e[:, j])) * 1e3)
+            m[f"e_rms_mm[{label}]"] = float(np.sqrt(np.mean(e[:, j] ** 2)) * 1e3)
+    return m
+
+
+def run_closed_loop(
+    ctrl,
+    plant_robot: Robot,
+    r: np.ndarray,
+    ts: float,
+    n_steps: int,
+    q_init: np.ndarray,
+    plant: PlantConfig = PlantConfig(),
+    sensors: SensorConfig = SensorConfig(),
+    progress=None,
+) -> RunResult:
+    """Run ``ctrl`` on the nonlinear plant for ``n_steps`` periods from rest at ``q_init``.
+
+    r: reference samples r(k) [m], at least n_steps rows. progress: optional callable
+    (steps_done) called every 100 steps.
+    """
+    n, n_in = plant_robot.n, plant_robot.n_in
+    sim = Plant(plant_robot, plant, ts)
+    sen = Sensors(sensors, ts, n)
+    sim.reset(q_init)
+    sen.reset(sim.q)
+    u0, _ = plant_robot.static_residual(q_init)
+    sim.tau[:] = u0
+    ctrl.reset(sen.q_meas, sen.v_est, u_prev=u0, n_steps=n_steps)
+
+    Q = np.empty((n_steps, n))
+    V = np.empty((n_steps, n))
+    Qm = np.empty((n_steps, n))
+    Ve = np.empty((n_steps, n))
+    U = np.empty((n_steps, n_in))
+    T = np.empty((n_steps, n_in))
+    for k in range(n_steps):
+        sen.measure(sim.q)
+        u = ctrl.step(k, sen.q_meas, sen.v_est)
+        Q[k] = sim.q
+        V[k] = sim.v
+        Qm[k] = sen.q_meas
+        Ve[k] = sen.v_est
+        U[k] = u
+        T[k] = sim.tau
+        try:
+            sim.step(u)
+        except SimulationError as exc:
+            raise SimulationError(
+                f"controller {getattr(ctrl, 'name', '?')}: {exc} at t = {(k + 1) * ts:.3f} s"
+            ) from None
+        if progress is not None and (k + 1) % 100 == 0:
+            progress(k + 1)
+    data = plant_robot.new_data()
+    y = np.array([plant_robot.outputs(q, data) for q in Q])
+    y_meas = np.array([plant_robot.outputs(q, data) for q in Qm])
+    band = getattr(getattr(ctrl, "band", None), "band", None)
+    res = RunResult(
+        name=getattr(ctrl, "name", "ctrl"),
+        t=np.arange(n_steps) * ts,
+        q=Q,
+        v=V,
+        q_meas=Qm,
+        v_est=Ve,
+        r=np.asarray(r[:n_steps]),
+        y=y,
+        y_meas=y_meas,
+        u_cmd=U,
+        tau=T,
+        log=ctrl.log,
+        output_labels=plant_robot.output_labels,
+        joint_names=plant_robot.joint_names,
+        band=band,
+    )
+    res.metrics = compute_metrics(res)
+    return res

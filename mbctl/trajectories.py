@@ -1,0 +1,220 @@
+"""Planned reference trajectories r(t) for the outputs, with their exact derivatives.
+
+Each kind is registered by name and built from a TOML table (``[reference]`` of a study).
+``sample(t)`` returns position, speed and acceleration, each of shape (len(t), n_out),
+in metres and seconds.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+from mbctl.errors import ConfigError, RegistryError
+
+TRAJECTORIES: dict[str, type["Trajectory"]] = {}
+
+
+def register_trajectory(name: str):
+    def deco(cls):
+        if name in TRAJECTORIES:
+            raise RegistryError(f"trajectory kind {name!r} is registered twice")
+        cls.kind = name
+        TRAJECTORIES[name] = cls
+        return cls
+
+    return deco
+
+
+def _vec(name: str, value) -> np.ndarray:
+    arr = np.atleast_1d(np.asarray(value, dtype=float))
+    if arr.ndim != 1 or not np.all(np.isfinite(arr)):
+        raise ConfigError(f"reference.{name} = {value!r}; expected a number or a list of numbers [m]")
+    return arr
+
+
+def _positive(name: str, value: float, unit: str = "s") -> None:
+    if not value > 0:
+        raise ConfigError(f"reference.{name} = {value} {unit}; expected > 0")
+
+
+def quintic_blend(tau: np.ndarray):
+    """s(tau) = 10 tau^3 - 15 tau^4 + 6 tau^5 on [0, 1], with s' and s'' (rest to rest)."""
+    t = np.clip(tau, 0.0, 1.0)
+    s = t**3 * (10 - 15 * t + 6 * t**2)
+    ds = 30 * t**2 * (1 - t) ** 2
+    dds = 60 * t * (1 - t) * (1 - 2 * t)
+    inside = (tau >= 0) & (tau <= 1)
+    return s, ds * inside, dds * inside
+
+
+class Trajectory(ABC):
+    """A planned trajectory of the n_out outputs."""
+
+    kind: str = ""
+
+    @property
+    @abstractmethod
+    def n_out(self) -> int: ...
+
+    @property
+    @abstractmethod
+    def duration(self) -> float:
+        """Length of the plan [s]; after it the reference rests at its last value."""
+
+    @abstractmethod
+    def sample(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(p [m], s [m/s], a [m/s^2]) at times ``t`` [s], each (len(t), n_out)."""
+
+    @classmethod
+    def from_table(cls, table: dict) -> "Trajectory":
+        names = {f.name for f in fields(cls)}
+        for key in table:
+            if key not in names:
+                raise ConfigError(
+                    f"unknown key reference.{key} for kind {cls.kind!r}; expected one of "
+                    f"{', '.join(sorted(names))}"
+                )
+        return cls(**table)
+
+
+@register_trajectory("quintic")
+@dataclass(frozen=True)
+class Quintic(Trajectory):
+    """The paper's pick-and-place: a 5th-degree polynomial from ``start`` to ``stop`` [m]
+    in ``move_time`` [s], after ``delay`` [s] at rest, then ``rest_time`` [s] at rest."""
+
+    start: float | list = -0.137
+    stop: float | list = 0.137
+    move_time: float = 2.0
+    rest_time: float = 0.5
+    delay: float = 0.0
+
+    def __post_init__(self):
+        _positive("move_time", self.move_time)
+        if self.rest_time < 0 or self.delay < 0:
+            raise ConfigError("reference.rest_time and reference.delay must be >= 0 s")
+        a, b = _vec("start", self.start), _vec("stop", self.stop)
+        if a.shape != b.shape:
+            raise ConfigError("reference.start and reference.stop must have the same length")
+
+    @property
+    def n_out(self) -> int:
+        return _vec("start", self.start).size
+
+    @property
+    def duration(self) -> float:
+        return self.delay + self.move_time + self.rest_time
+
+    def sample(self, t):
+        t = np.asarray(t, float)
+        a, b = _vec("start", self.start), _vec("stop", self.stop)
+        s, ds, dds = quintic_blend((t - self.delay) / self.move_time)
+        d = b - a
+        T = self.move_time
+        return a + s[:, None] * d, (ds / T)[:, None] * d, (dds / T**2)[:, None] * d
+
+
+@register_trajectory("pick_place")
+@dataclass(frozen=True)
+class PickPlace(Trajectory):
+    """Several pick-and-place moves through ``waypoints`` (a list of positions [m], or of
+    lists for several outputs), each a quintic of ``move_time`` [s] followed by
+    ``rest_time`` [s] at rest. The default goes there and back."""
+
+    waypoints: list = (-0.137, 0.137, -0.137)
+    move_time: float = 1.5
+    rest_time: float = 0.5
+
+    def __post_init__(self):
+        _positive("move_time", self.move_time)
+        if self.rest_time < 0:
+            raise ConfigError("reference.rest_time must be >= 0 s")
+        w = self._points()
+        if w.shape[0] < 2:
+            raise ConfigError("reference.waypoints needs at least two points")
+
+    def _points(self) -> np.ndarray:
+        w = np.asarray(self.waypoints, float)
+        if w.ndim == 1:
+            w = w[:, None]
+        if w.ndim != 2 or not np.all(np.isfinite(w)):
+            raise ConfigError(f"reference.waypoints = {self.waypoints!r}; expected a list of positions [m]")
+        return w
+
+    @property
+    def n_out(self) -> int:
+        return self._points().shape[1]
+
+    @property
+    def duration(self) -> float:
+        return (self._points().shape[0] - 1) * (self.move_time + self.rest_time)
+
+    def sample(self, t):
+        t = np.asarray(t, float)
+        w = self._points()
+        seg = self.move_time + self.rest_time
+        p = np.repeat(w[:1], t.size, axis=0)
+        v = np.zeros_like(p)
+        acc = np.zeros_like(p)
+        T = self.move_time
+        for i in range(w.shape[0] - 1):
+            s, ds, dds = quintic_blend((t - i * seg) / T)
+            d = w[i + 1] - w[i]
+            p += s[:, None] * d
+            v += (ds / T)[:, None] * d
+            acc += (dds / T**2)[:, None] * d
+        return p, v, acc
+
+
+@register_trajectory("sine")
+@dataclass(frozen=True)
+class Sine(Trajectory):
+    """A smooth periodic motion: p = center - amplitude cos(2 pi t / period + phase) [m]
+    for ``cycles`` periods, then ``rest_time`` [s] holding the last value. With several
+    outputs, ``phase`` [rad] may differ per output (a circle: phases 0 and pi/2)."""
+
+    center: float | list = 0.0
+    amplitude: float | list = 0.1
+    period: float = 1.0
+    cycles: float = 2.0
+    phase: float | list = 0.0
+    rest_time: float = 0.0
+
+    def __post_init__(self):
+        _positive("period", self.period)
+        _positive("cycles", self.cycles, "")
+        sizes = {_vec(k, getattr(self, k)).size for k in ("center", "amplitude", "phase")}
+        if len(sizes - {1}) > 1:
+            raise ConfigError("reference.center, amplitude and phase must have matching lengths")
+
+    @property
+    def n_out(self) -> int:
+        return max(_vec(k, getattr(self, k)).size for k in ("center", "amplitude", "phase"))
+
+    @property
+    def duration(self) -> float:
+        return self.cycles * self.period + self.rest_time
+
+    def sample(self, t):
+        t = np.asarray(t, float)
+        c, A, ph = (_vec(k, getattr(self, k)) for k in ("center", "amplitude", "phase"))
+        w = 2 * np.pi / self.period
+        tt = np.minimum(t, self.cycles * self.period)[:, None]
+        moving = (t <= self.cycles * self.period)[:, None]
+        arg = w * tt + ph
+        p = c - A * np.cos(arg)
+        return p, moving * (A * w * np.sin(arg)), moving * (A * w**2 * np.cos(arg))
+
+
+def make_trajectory(table: dict | None) -> Trajectory:
+    """Build a trajectory from a ``[reference]`` table; ``kind`` defaults to "quintic"."""
+    table = dict(table or {})
+    kind = table.pop("kind", "quintic")
+    if kind not in TRAJECTORIES:
+        raise ConfigError(
+            f"reference.kind = {kind!r} is unknown; expected one of {', '.join(sorted(TRAJECTORIES))}"
+        )
+    return TRAJECTORIES[kind].from_table(table)
