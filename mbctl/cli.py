@@ -1,0 +1,271 @@
+"""The ``mbctl`` command line: study, info, linearize.
+
+Bad input never prints a traceback: every :class:`MbctlError` becomes one line on stderr
+that names the file, key or value, and the exit status is 1.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Annotated, Optional
+
+import numpy as np
+import typer
+
+from mbctl.errors import MbctlError
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    help="Tip-tracking control of underactuated multibody chains (MPC-ERD and friends).",
+)
+
+
+def _fail(message: str) -> None:
+    typer.echo(f"mbctl: error: {message}", err=True)
+    raise typer.Exit(code=1)
+
+
+def _parse_floats(text: str, what: str) -> list[float]:
+    try:
+        return [float(v) for v in text.replace(" ", "").split(",") if v]
+    except ValueError:
+        _fail(f"{what} = {text!r}; expected comma-separated numbers, e.g. 0.1,0.0")
+
+
+class Progress:
+    """Progress of each controller's run on stderr (one line, redrawn on a terminal)."""
+
+    def __init__(self, enabled: bool = True):
+        self.enabled = enabled
+        self.tty = sys.stderr.isatty()
+
+    def progress(self, name: str, total: int):
+        if not self.enabled or not self.tty:
+            return None
+
+        def update(done: int) -> None:
+            if done % 250 == 0 or done == total:
+                pct = 100 * done // total
+                sys.stderr.write(f"\r  {name:>10s}: {pct:3d}% ({done}/{total} steps)")
+                sys.stderr.flush()
+
+        return update
+
+    def done(self, name: str) -> None:
+        if self.enabled and self.tty:
+            sys.stderr.write("\r" + " " * 60 + "\r")
+        if self.enabled:
+            sys.stderr.write(f"  {name:>10s}: done\n")
+            sys.stderr.flush()
+
+
+# ------------------------------------------------------------------------------ study
+@app.command()
+def study(
+    target: Annotated[str, typer.Argument(help="A URDF (the paper's defaults) or a study TOML file.")],
+    ctrl: Annotated[
+        Optional[list[str]],
+        typer.Option("--ctrl", "-c", help="Controller to run; repeat for several (std, erd, preview, bench2)."),
+    ] = None,
+    out: Annotated[
+        Optional[Path], typer.Option("--out", "-o", help="Run directory [default: runs/<study name>].")
+    ] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
+    record: Annotated[
+        Optional[bool], typer.Option("--record/--no-record", help="Write Rerun recordings [default: on].")
+    ] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress lines.")] = False,
+):
+    """Run a study: each controller on the same nonlinear plant and sensors."""
+    from mbctl.study import default_study, load_study, run_study
+
+    try:
+        if target.endswith(".toml"):
+            config = load_study(target)
+        else:
+            config = default_study(target)
+        result = run_study(config, ctrl, out, record=record, echo=Progress(not (quiet or as_json)))
+    except MbctlError as exc:
+        _fail(str(exc))
+    summary = result.summary()
+    if as_json:
+        typer.echo(json.dumps(summary, indent=2))
+        return
+    typer.echo(format_summary(result))
+
+
+def format_summary(result) -> str:
+    cfg = result.config
+    rows = [
+        ("controller", "max|e| mm", "RMS e mm", "max|tau| Nm", "RMS tau Nm", "solve med us",
+         "solve p99 us", "fallbacks", "band viol."),
+    ]
+    for name, res in result.results.items():
+        m = res.metrics
+        rows.append((
+            name, f"{m['e_max_mm']:.2f}", f"{m['e_rms_mm']:.2f}", f"{m['tau_max_nm']:.3f}",
+            f"{m['tau_rms_nm']:.4f}", f"{m['solve_us_median']:.1f}", f"{m['solve_us_p99']:.1f}",
+            str(m["fallbacks"]), "-" if m["band_violations"] is None else str(m["band_violations"]),
+        ))
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    lines = [f"study {cfg.name}: {Path(cfg.robot).name}, Ts = {cfg.ts * 1e3:g} ms, "
+             f"Np = {cfg.mpc.Np}, Nc = {cfg.mpc.Nc}, encoder {cfg.sensors.encoder_ppr} ppr, "
+             f"speed filter {cfg.sensors.speed_filter_hz:g} Hz"]
+    for i, r in enumerate(rows):
+        lines.append("  ".join(c.rjust(w) if j else c.ljust(w) for j, (c, w) in enumerate(zip(r, widths))))
+        if i == 0:
+            lines.append("  ".join("-" * w for w in widths))
+    if "std" in result.results and len(result.results) > 1:
+        base = result.results["std"].metrics
+        lines.append("")
+        lines.append("improvement over std (error):")
+        for name, res in result.results.items():
+            if name == "std":
+                continue
+            m = res.metrics
+            lines.append(
+                f"  {name}: max {100 * (1 - m['e_max_mm'] / base['e_max_mm']):.1f} %, "
+                f"RMS {100 * (1 - m['e_rms_mm'] / base['e_rms_mm']):.1f} %"
+            )
+    lines.append("")
+    lines.append(f"run directory: {result.out_dir}")
+    for name, path in result.recordings.items():
+        lines.append(f"  rerun {path}")
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------ info
+@app.command()
+def info(
+    urdf: Annotated[str, typer.Argument(help="URDF path, or example-robot-data:<dir>/urdf/<file>.urdf")],
+    sidecar: Annotated[Optional[Path], typer.Option(help="Actuation sidecar [default: <urdf>.toml].")] = None,
+    ts: Annotated[float, typer.Option(help="Sample time for the discrete model [s].")] = 0.001,
+    as_json: Annotated[bool, typer.Option("--json", help="Print as JSON.")] = False,
+):
+    """Joints, passive springs, modes, zeros, and whether the arm is non-minimum phase."""
+    from mbctl.linear import linearize
+    from mbctl.robot import Robot
+
+    try:
+        robot = Robot.load(urdf, sidecar)
+        lm = linearize(robot, ts=ts)
+    except MbctlError as exc:
+        _fail(str(exc))
+    modes = lm.modes()
+    zeros = lm.zeros()
+    channels = {
+        f"{robot.joint_names[robot.actuated[i]]}->{robot.output_labels[j]}": lm.channel_zeros(i, j)
+        for i in range(robot.n_in)
+        for j in range(robot.n_out)
+    }
+    if as_json:
+        typer.echo(json.dumps({
+            "robot": str(robot.urdf_path),
+            "joints": [
+                {"name": name, "actuated": bool(robot.P[i].any()), "stiffness": robot.K[i, i],
+                 "damping": robot.D[i, i], "armature": float(robot.model.armature[i])}
+                for i, name in enumerate(robot.joint_names)
+            ],
+            "outputs": list(robot.output_labels),
+            "q0": lm.q0.tolist(),
+            "modes_hz": [m.freq_hz for m in modes],
+            "damping_ratios": [m.damping_ratio for m in modes],
+            "rigid_body_poles": lm.rigid_body_modes(),
+            "zeros": [[z.real, z.imag] for z in zeros],
+            "channel_zeros": {k: [[z.real, z.imag] for z in v] for k, v in channels.items()},
+            "non_minimum_phase": lm.non_minimum_phase(),
+        }, indent=2))
+        return
+    lines = [f"{robot.urdf_path}  (sidecar {robot.sidecar.path})",
+             f"  {robot.n} DOF, {robot.n_in} actuated, {robot.n - robot.n_in} passive; "
+             f"outputs: {', '.join(robot.output_labels)}; q0 = {np.round(lm.q0, 6).tolist()} rad", ""]
+    lines.append(f"  {'joint':<16s}{'kind':<10s}{'k [Nm/rad]':>12s}{'d [Nms/rad]':>13s}"
+                 f"{'armature [kg m2]':>18s}{'effort [Nm]':>13s}")
+    for i, name in enumerate(robot.joint_names):
+        act = bool(robot.P[i].any())
+        effort = f"{robot.model.effortLimit[i]:g}" if act else "-"
+        lines.append(f"  {name:<16s}{'actuated' if act else 'passive':<10s}{robot.K[i, i]:>12.4g}"
+                     f"{robot.D[i, i]:>13.4g}{robot.model.armature[i]:>18.4g}{effort:>13s}")
+    lines.append("")
+    lines.append(f"  rigid-body poles at 0: {lm.rigid_body_modes()}")
+    for k, m in enumerate(modes, 1):
+        lines.append(f"  mode {k}: {m.freq_hz:.4f} Hz, damping ratio {m.damping_ratio:.4f}")
+    for ch, z in channels.items():
+        lines.append(f"  zeros {ch} [rad/s]: {_fmt_complex(z)}")
+    nmp = lm.non_minimum_phase()
+    lines.append(f"  non-minimum phase: {'yes' if nmp else 'no'}"
+                 + (" (right-half-plane zero)" if nmp else ""))
+    typer.echo("\n".join(lines))
+
+
+def _fmt_complex(values) -> str:
+    if len(values) == 0:
+        return "none"
+    out = []
+    for z in values:
+        out.append(f"{z.real:.4f}" if abs(z.imag) < 1e-9 else f"{z.real:.4f}{z.imag:+.4f}j")
+    return ", ".join(out)
+
+
+# ------------------------------------------------------------------------------ linearize
+@app.command()
+def linearize(
+    urdf: Annotated[str, typer.Argument(help="URDF path, or example-robot-data:<dir>/urdf/<file>.urdf")],
+    ts: Annotated[float, typer.Option(help="Sample time of the zero-order hold [s].")] = 0.001,
+    at: Annotated[
+        Optional[str], typer.Option(help="Linearisation point q0, comma-separated [rad] [default: sidecar].")
+    ] = None,
+    find_equilibrium: Annotated[
+        bool, typer.Option("--find-equilibrium", help="Solve the passive joints for balance at q0.")
+    ] = False,
+    sidecar: Annotated[Optional[Path], typer.Option(help="Actuation sidecar [default: <urdf>.toml].")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print every matrix as JSON (SI units).")] = False,
+):
+    """The linear model about an equilibrium (paper eq. 2-3): Me, De, Ke, Ac..Cd, poles, zeros."""
+    from mbctl.linear import linearize as _linearize
+    from mbctl.robot import Robot
+
+    try:
+        robot = Robot.load(urdf, sidecar)
+        q0 = None if at is None else np.array(_parse_floats(at, "--at"))
+        lm = _linearize(robot, q0, ts, find_equilibrium=find_equilibrium)
+    except MbctlError as exc:
+        _fail(str(exc))
+    poles = lm.poles()
+    zeros = lm.zeros()
+    if as_json:
+        d = {k: getattr(lm, k).tolist() for k in ("Me", "De", "Ke", "P", "Ac", "Bc", "Cc", "Ad", "Bd", "Cd")}
+        d["poles"] = [[p.real, p.imag] for p in poles]
+        d["zeros"] = [[z.real, z.imag] for z in zeros]
+        d["ts"] = lm.ts
+        d["q0"] = lm.q0.tolist()
+        d["u0"] = lm.u0.tolist()
+        d["y0"] = lm.y0.tolist()
+        d["joints"] = list(robot.joint_names)
+        d["outputs"] = list(robot.output_labels)
+        typer.echo(json.dumps(d, indent=2))
+        return
+    np.set_printoptions(precision=6, suppress=False, linewidth=110)
+    typer.echo(f"{robot.urdf_path}: linearised at q0 = {lm.q0.tolist()} rad, ZOH at Ts = {lm.ts:g} s")
+    typer.echo(f"  n = {lm.n}, n_in = {lm.n_in}, n_out = {lm.n_out}")
+    typer.echo(f"  Me [kg m^2] =\n{lm.Me}\n  De [N m s/rad] =\n{lm.De}\n  Ke [N m/rad] =\n{lm.Ke}")
+    typer.echo(f"  Cc [m/rad] = {lm.Cc[:, :lm.n].tolist()}")
+    typer.echo(f"  poles [rad/s]: {_fmt_complex(poles)}")
+    typer.echo(f"  zeros [rad/s]: {_fmt_complex(zeros)}")
+    typer.echo("  (use --json for every matrix)")
+
+
+def main() -> None:
+    try:
+        app()
+    except MbctlError as exc:  # pragma: no cover - commands catch their own
+        typer.echo(f"mbctl: error: {exc}", err=True)
+        sys.exit(1)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()
