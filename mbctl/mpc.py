@@ -26,7 +26,7 @@ from mbctl.errors import ConfigError
 from mbctl.linear import LinearModel
 from mbctl.references import ReferenceModel
 
-BIG = 1e20  # stands for an infinite bound in ProxSuite's l <= C z <= u
+BIG = np.inf  # an absent bound in ProxSuite's l <= C z <= u
 
 # Per-step outcome codes in ``MPCController.status``
 FAST_PATH, QP_SOLVED, FALLBACK = 0, 1, 2
@@ -258,6 +258,10 @@ class MPCController:
         qp.settings.eps_abs = config.eps_abs
         qp.settings.eps_rel = 0.0
         qp.settings.max_iter = config.max_iter
+        # The problem is feasible by construction (du = 0 meets the box, and the band is
+        # soft), so ProxSuite's infeasibility test can only misfire on the badly scaled
+        # band rows (entries ~1e-3 next to the slack's 1): switch it off.
+        qp.settings.eps_primal_inf = 1e-14
         qp.settings.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
         qp.init(H, self._g, None, None, C, self._l, self._u)
         self.qp = qp

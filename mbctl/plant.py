@@ -18,7 +18,7 @@ import numpy as np
 from mbctl.errors import ConfigError, SimulationError
 from mbctl.robot import Robot
 
-DIVERGENCE_SPEED = 1e4  # rad/s: a joint faster than this means the loop has diverged
+DIVERGENCE_SPEED_FACTOR = 10.0  # a joint this many times over its URDF velocity limit: diverged
 
 
 @dataclass(frozen=True)
@@ -203,6 +203,11 @@ class Plant:
         self._D = robot.D
         self._q_rest = robot.q_rest
         self._ut = np.zeros(robot.n_in)
+        model = robot.model
+        self._q_lo = np.array(model.lowerPositionLimit, float)
+        self._q_hi = np.array(model.upperPositionLimit, float)
+        self._v_max = DIVERGENCE_SPEED_FACTOR * np.array(model.velocityLimit, float)
+        self._v_max[~(self._v_max > 0)] = np.inf
 
     def reset(self, q: np.ndarray, v: np.ndarray | None = None, tau: np.ndarray | None = None):
         self.q[:] = q
@@ -238,11 +243,28 @@ class Plant:
         self.q[:] = q
         self.v[:] = v
         self.tau[:] = tau
-        if not (np.all(np.isfinite(v)) and np.abs(v).max() < DIVERGENCE_SPEED):
+        self._check()
+
+    def _check(self) -> None:
+        """The loop has diverged when the state is not finite, a joint leaves its URDF
+        position limits, or it runs at more than 10x its URDF velocity limit."""
+        q, v = self.q, self.v
+        if np.all(np.isfinite(q)) and np.all(np.isfinite(v)):
+            if np.all(q >= self._q_lo) and np.all(q <= self._q_hi) and np.all(np.abs(v) <= self._v_max):
+                return
+        names = self.robot.joint_names
+        bad = ~(np.isfinite(q) & (q >= self._q_lo) & (q <= self._q_hi))
+        if bad.any():
+            i = int(np.argmax(bad))
             raise SimulationError(
-                f"simulation diverged: joint speed {np.abs(v).max():.3g} rad/s "
-                f"(limit {DIVERGENCE_SPEED:g})"
+                f"simulation diverged: joint {names[i]!r} at {q[i]:.4g} rad left its URDF "
+                f"limits [{self._q_lo[i]:.4g}, {self._q_hi[i]:.4g}] rad"
             )
+        i = int(np.argmax(~(np.abs(v) <= self._v_max)))
+        raise SimulationError(
+            f"simulation diverged: joint {names[i]!r} at {v[i]:.4g} rad/s, over 10x its "
+            f"URDF velocity limit ({self._v_max[i] / DIVERGENCE_SPEED_FACTOR:g} rad/s)"
+        )
 
     def energy(self) -> float:
         """Kinetic + spring + gravity potential energy [J]."""

@@ -1,0 +1,110 @@
+"""Shared fixtures for the model-layer tests: the robots/ folder, loaded robots, and an
+independent hand-derived model of the two-link arm (Table 1 of the paper)."""
+
+from __future__ import annotations
+
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mbctl.robot import Robot
+
+ROBOTS = Path(__file__).resolve().parent.parent / "robots"
+G = 9.81  # Pinocchio's default gravity magnitude [m/s^2], along world -z
+
+
+@dataclass(frozen=True)
+class TwoLinkHand:
+    """The two-link arm derived by hand with Lagrange's equations (no Pinocchio).
+
+    Uniform slender rods along local +y (COM at l/2, I = m l^2 / 12 about the COM), a point
+    tip mass at the end of link 2, rotor inertia Jm on joint A only, joint axes along z,
+    the arm along world +y at q = 0. Table 1 values; joint_B damping from the sidecar.
+    """
+
+    m1: float = 0.050
+    m2: float = 0.021
+    l1: float = 0.170
+    l2: float = 0.155
+    Jm: float = 2.7e-5
+    ks: float = 0.1772
+    m_tip: float = 0.250
+    d_B: float = 2.0e-4  # sidecar assumption, N m s/rad
+
+    def M(self, q) -> np.ndarray:
+        m1, m2, l1, l2, mt = self.m1, self.m2, self.l1, self.l2, self.m_tip
+        I1, I2 = m1 * l1**2 / 12, m2 * l2**2 / 12
+        c2 = np.cos(q[1])
+        m11 = (
+            self.Jm + I1 + m1 * (l1 / 2) ** 2
+            + I2 + m2 * (l1**2 + (l2 / 2) ** 2 + 2 * l1 * (l2 / 2) * c2)
+            + mt * (l1**2 + l2**2 + 2 * l1 * l2 * c2)
+        )
+        m12 = I2 + m2 * ((l2 / 2) ** 2 + l1 * (l2 / 2) * c2) + mt * (l2**2 + l1 * l2 * c2)
+        m22 = I2 + m2 * (l2 / 2) ** 2 + mt * l2**2
+        return np.array([[m11, m12], [m12, m22]])
+
+    def tip_x(self, q) -> float:
+        """R_z(q) (0, l, 0) = (-l sin q, l cos q, 0): the arm along +y at q = 0."""
+        return -(self.l1 * np.sin(q[0]) + self.l2 * np.sin(q[0] + q[1]))
+
+    def dtip_x(self, q) -> np.ndarray:
+        c1, c12 = np.cos(q[0]), np.cos(q[0] + q[1])
+        return np.array([-(self.l1 * c1 + self.l2 * c12), -self.l2 * c12])
+
+    @property
+    def K(self) -> np.ndarray:
+        return np.diag([0.0, self.ks])
+
+    @property
+    def D(self) -> np.ndarray:
+        return np.diag([0.0, self.d_B])
+
+    @property
+    def P(self) -> np.ndarray:
+        return np.array([[1.0], [0.0]])
+
+    def state_space(self, q0):
+        """(Ac, Bc, Cc) of x = [q - q0; q'] about the equilibrium q0 (g = 0, spring at rest)."""
+        Minv = np.linalg.inv(self.M(q0))
+        Z, I = np.zeros((2, 2)), np.eye(2)
+        Ac = np.block([[Z, I], [-Minv @ self.K, -Minv @ self.D]])
+        Bc = np.vstack([np.zeros((2, 1)), Minv @ self.P])
+        Cc = np.hstack([self.dtip_x(q0), np.zeros(2)])[None, :]
+        return Ac, Bc, Cc
+
+
+@pytest.fixture
+def robots_dir() -> Path:
+    return ROBOTS
+
+
+@pytest.fixture
+def twolink() -> Robot:
+    """A fresh two-link Robot (function scope: tests may mutate K, D)."""
+    return Robot.load(ROBOTS / "twolink.urdf")
+
+
+@pytest.fixture
+def threelink() -> Robot:
+    return Robot.load(ROBOTS / "threelink.urdf")
+
+
+@pytest.fixture
+def hand() -> TwoLinkHand:
+    return TwoLinkHand()
+
+
+@pytest.fixture
+def gravity_twolink(tmp_path) -> Robot:
+    """The two-link arm turned into a vertical-plane arm: joint axes along world x, so
+    gravity (-z) acts in the plane of motion. Same masses, lengths and sidecar."""
+    text = (ROBOTS / "twolink.urdf").read_text()
+    assert text.count('<axis xyz="0 0 1"/>') == 2
+    urdf = tmp_path / "vertical.urdf"
+    urdf.write_text(text.replace('<axis xyz="0 0 1"/>', '<axis xyz="1 0 0"/>'))
+    shutil.copy(ROBOTS / "twolink.toml", tmp_path / "vertical.toml")
+    return Robot.load(urdf)

@@ -1,0 +1,181 @@
+"""The command line, run in-process with typer's CliRunner and as a real subprocess."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from mbctl.cli import app
+
+ROOT = Path(__file__).resolve().parents[1]
+TWOLINK = str(ROOT / "robots" / "twolink.urdf")
+runner = CliRunner()
+
+LINEAR_KEYS = {"Me", "De", "Ke", "P", "Ac", "Bc", "Cc", "Ad", "Bd", "Cd", "poles", "zeros", "ts"}
+SUMMARY_KEYS = {
+    "e_max_mm", "e_rms_mm", "tau_max_nm", "tau_rms_nm", "solve_us_median", "solve_us_p99",
+    "fallbacks", "band_violations",
+}
+
+
+def _short_study(tmp_path, extra: str = "", controllers='["std", "erd"]') -> Path:
+    path = tmp_path / "short.toml"
+    path.write_text(
+        f"""
+[study]
+name = "short"
+robot = "{TWOLINK}"
+controllers = {controllers}
+duration = 0.3
+
+[reference]
+kind = "quintic"
+move_time = 0.5
+rest_time = 0.0
+{extra}
+"""
+    )
+    return path
+
+
+def test_linearize_json_has_every_key_and_consistent_shapes():
+    res = runner.invoke(app, ["linearize", TWOLINK, "--ts", "0.001", "--json"])
+    assert res.exit_code == 0, res.output
+    d = json.loads(res.output)
+    assert LINEAR_KEYS <= set(d)
+    assert np.shape(d["Ad"]) == (4, 4) and np.shape(d["Bd"]) == (4, 1) and np.shape(d["Cd"]) == (1, 4)
+    assert d["ts"] == 0.001
+    assert all(len(p) == 2 for p in d["poles"])
+    # one right-half-plane zero: the arm is non-minimum phase
+    assert sum(z[0] > 0 for z in d["zeros"]) == 1
+
+
+def test_linearize_at_overrides_the_point():
+    res = runner.invoke(app, ["linearize", TWOLINK, "--json", "--at", "0.3,0"])
+    d = json.loads(res.output)
+    assert d["q0"] == [0.3, 0.0]
+    np.testing.assert_allclose(d["Cc"][0][0], -(0.170 + 0.155) * np.cos(0.3), rtol=1e-12)
+
+
+def test_info_reports_modes_zeros_and_non_minimum_phase():
+    res = runner.invoke(app, ["info", TWOLINK])
+    assert res.exit_code == 0, res.output
+    assert "passive" in res.output and "actuated" in res.output
+    assert "mode 1:" in res.output and "Hz" in res.output
+    assert "non-minimum phase: yes" in res.output
+
+
+def test_study_runs_and_prints_json_summary(tmp_path):
+    out = tmp_path / "run"
+    res = runner.invoke(app, ["study", str(_short_study(tmp_path)), "--json", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    summary = json.loads(res.stdout)
+    assert set(summary) == {"std", "erd"}
+    for m in summary.values():
+        assert SUMMARY_KEYS <= set(m)
+        assert np.isfinite(m["e_max_mm"]) and m["e_max_mm"] >= m["e_rms_mm"] > 0
+    files = sorted(p.name for p in out.iterdir())
+    assert files == ["erd.npz", "erd.rrd", "std.npz", "std.rrd", "study.toml", "summary.json"]
+    saved = json.loads((out / "summary.json").read_text())
+    assert saved["controllers"]["erd"]["e_max_mm"] == summary["erd"]["e_max_mm"]
+
+
+def test_study_table_prints_improvement_and_how_to_open(tmp_path):
+    res = runner.invoke(
+        app, ["study", str(_short_study(tmp_path)), "--out", str(tmp_path / "r"), "--no-record", "-q"]
+    )
+    assert res.exit_code == 0, res.output
+    assert "improvement over std" in res.output
+    assert "max|e| mm" in res.output
+
+
+def test_study_ctrl_option_overrides_the_file(tmp_path):
+    res = runner.invoke(
+        app,
+        ["study", str(_short_study(tmp_path)), "--ctrl", "preview", "--json", "--no-record",
+         "--out", str(tmp_path / "r")],
+    )
+    assert res.exit_code == 0, res.output
+    assert set(json.loads(res.stdout)) == {"preview"}
+
+
+def _one_line_error(res, *needles):
+    assert res.exit_code != 0
+    err = res.stderr.strip()
+    assert err.count("\n") == 0, err
+    assert err.startswith("mbctl: error: ")
+    assert "Traceback" not in res.output
+    for needle in needles:
+        assert needle in err, err
+
+
+def test_unknown_controller_lists_valid_names(tmp_path):
+    res = runner.invoke(app, ["study", TWOLINK, "--ctrl", "lqr", "--out", str(tmp_path / "x")])
+    _one_line_error(res, "'lqr'", "bench2", "erd", "preview", "std")
+    assert not (tmp_path / "x").exists()
+
+
+def test_unknown_study_key_is_named(tmp_path):
+    path = _short_study(tmp_path, extra="\n[mpc]\nNp = 50\nhorizon = 3\n")
+    res = runner.invoke(app, ["study", str(path)])
+    _one_line_error(res, str(path), "mpc.horizon")
+
+
+def test_missing_study_key_is_named(tmp_path):
+    path = tmp_path / "bad.toml"
+    path.write_text('[study]\nname = "x"\n')
+    res = runner.invoke(app, ["study", str(path)])
+    _one_line_error(res, "study.robot")
+
+
+def test_nc_greater_than_np_is_rejected(tmp_path):
+    path = _short_study(tmp_path, extra="\n[mpc]\nNp = 10\nNc = 20\n")
+    res = runner.invoke(app, ["study", str(path)])
+    _one_line_error(res, "mpc.Nc = 20", "mpc.Np = 10")
+
+
+def test_wrong_type_and_negative_values_are_named(tmp_path):
+    res = runner.invoke(app, ["study", str(_short_study(tmp_path, extra="\n[mpc]\nNp = 1.5\n"))])
+    _one_line_error(res, "mpc.Np", "integer")
+    res = runner.invoke(app, ["study", str(_short_study(tmp_path, extra="\n[plant]\nactuator_tau = -1\n"))])
+    _one_line_error(res, "plant.actuator_tau")
+
+
+def test_missing_urdf_and_bad_sidecar_are_one_line(tmp_path):
+    res = runner.invoke(app, ["info", str(tmp_path / "nothing.urdf")])
+    _one_line_error(res, "nothing.urdf", "not found")
+    urdf = tmp_path / "arm.urdf"
+    urdf.write_text((ROOT / "robots" / "twolink.urdf").read_text())
+    res = runner.invoke(app, ["info", str(urdf)])
+    _one_line_error(res, "arm.toml")  # says which sidecar to create
+    side = (ROOT / "robots" / "twolink.toml").read_text().replace("stiffness = 0.1772", "stiffness = -0.1772")
+    (tmp_path / "arm.toml").write_text(side)
+    res = runner.invoke(app, ["info", str(urdf)])
+    _one_line_error(res, "joints.joint_B.stiffness", "negative")
+
+
+def test_diverging_simulation_is_one_line_and_leaves_no_summary(tmp_path):
+    # The plant's payload nearly gone (0.01 kg of 0.25 kg) under the nominal controller:
+    # the passive link swings out past its joint limit.
+    path = _short_study(tmp_path, extra="\n[plant]\npayload_delta = -0.24\n")
+    res = runner.invoke(app, ["study", str(path), "--out", str(tmp_path / "run")])
+    _one_line_error(res, "diverged", "joint_B", "t = ")
+    assert not (tmp_path / "run" / "summary.json").exists()
+    assert not list((tmp_path / "run").glob("*.part"))
+
+
+def test_real_process_exit_status_and_stderr(tmp_path):
+    """The installed console script: non-zero exit and a single stderr line."""
+    proc = subprocess.run(
+        [sys.executable, "-m", "mbctl.cli", "study", TWOLINK, "--ctrl", "nope"],
+        capture_output=True, text=True, cwd=tmp_path,
+    )
+    assert proc.returncode == 1
+    assert proc.stderr.strip().count("\n") == 0 and "Traceback" not in proc.stderr
+    assert "valid controllers are" in proc.stderr

@@ -1,0 +1,96 @@
+"""Tests generated from the registries (every robot x every controller), the study files,
+the recordings, and the paper's study on the nonlinear plant."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mbctl.controllers import names
+from mbctl.recording import read_scalars
+from mbctl.study import load_study, run_study, study_from_dict
+
+ROOT = Path(__file__).resolve().parents[1]
+ROBOTS = sorted((ROOT / "robots").glob("*.urdf"))
+STUDIES = sorted((ROOT / "studies").glob("*.toml"))
+
+
+def _reference_for(urdf: Path) -> dict:
+    """A short pick-and-place for each output, around the arm's q0 outputs."""
+    from mbctl.robot import Robot
+
+    robot = Robot.load(urdf)
+    y0 = robot.outputs(robot.default_q0())
+    return {"kind": "quintic", "start": (y0 - 0.01).tolist(), "stop": (y0 + 0.01).tolist(),
+            "move_time": 0.3, "rest_time": 0.0}
+
+
+@pytest.mark.parametrize("ctrl", names())
+@pytest.mark.parametrize("urdf", ROBOTS, ids=lambda p: p.stem)
+def test_every_controller_on_every_robot_gives_finite_values(urdf, ctrl, tmp_path):
+    config = study_from_dict(
+        {"study": {"robot": str(urdf), "duration": 0.2, "name": f"{urdf.stem}-{ctrl}"},
+         "reference": _reference_for(urdf), "mpc": {"Np": 40}},
+        None,
+    )
+    result = run_study(config, [ctrl], tmp_path, record=False)
+    res = result.results[ctrl]
+    for arr in (res.q, res.v, res.u_cmd, res.tau, res.y):
+        assert np.all(np.isfinite(arr))
+    assert res.u_cmd.shape == (200, res.tau.shape[1])
+    m = res.metrics
+    assert np.isfinite(m["e_max_mm"]) and m["fallbacks"] == 0
+
+
+@pytest.mark.parametrize("path", STUDIES, ids=lambda p: p.stem)
+def test_study_files_load(path):
+    config = load_study(path)
+    assert config.controllers and Path(config.robot).is_file()
+
+
+def test_recording_holds_the_run_and_verifies(tmp_path):
+    config = study_from_dict(
+        {"study": {"robot": str(ROOT / "robots" / "twolink.urdf"), "duration": 0.25, "name": "rec"}},
+        None,
+    )
+    result = run_study(config, ["erd"], tmp_path, record=True)
+    path = result.recordings["erd"]
+    res = result.results["erd"]
+    data = read_scalars(path)
+    expected = {
+        "/robot/q/joint_A", "/robot/q/joint_B", "/robot/q_meas/joint_A", "/robot/v_est/joint_B",
+        "/tip/tip.x/true", "/tip/tip.x/measured", "/reference/tip.x", "/error/tip.x",
+        "/ctrl/u_cmd/0", "/ctrl/tau/0", "/qp/solve_time", "/qp/iterations",
+    }
+    assert expected <= set(data)
+    t, q_b = data["/robot/q/joint_B"]
+    np.testing.assert_allclose(t, res.t, atol=1e-9)
+    np.testing.assert_array_equal(q_b, res.q[:, 1])
+    np.testing.assert_allclose(data["/error/tip.x"][1], 1e3 * (res.r - res.y)[:, 0])
+    np.testing.assert_array_equal(data["/ctrl/tau/0"][1], res.tau[:, 0])
+    rerun = subprocess.run(["rerun", "rrd", "verify", str(path)], capture_output=True, text=True)
+    assert rerun.returncode == 0, rerun.stderr
+
+
+def test_paper_figure2_on_the_nonlinear_plant(tmp_path):
+    """The acceptance figures of the paper's study (quantised encoders, Table 1 tuning).
+
+    Paper: erd 1.20 / 0.55 mm, std 21.10 / 12.10 mm (max / RMS)."""
+    config = load_study(ROOT / "studies" / "paper_fig2.toml")
+    result = run_study(config, ["std", "erd", "preview"], tmp_path, record=False)
+    std, erd, pre = (result.results[n].metrics for n in ("std", "erd", "preview"))
+    assert erd["e_max_mm"] <= 2.5 and erd["e_rms_mm"] <= 1.0
+    assert std["e_max_mm"] >= 15 and std["e_rms_mm"] >= 8
+    assert 1 - erd["e_max_mm"] / std["e_max_mm"] >= 0.85
+    assert 1 - erd["e_rms_mm"] / std["e_rms_mm"] >= 0.85
+    # the same tuning gives torques of the same order
+    assert 0.2 < erd["tau_rms_nm"] / std["tau_rms_nm"] < 5
+    # the oracle is at least as good as the reference model, within the quantisation noise
+    assert pre["e_rms_mm"] <= erd["e_rms_mm"] * 1.02
+    assert erd["fallbacks"] == 0 and std["fallbacks"] == 0
+    saved = json.loads((tmp_path / "summary.json").read_text())
+    assert saved["controllers"]["erd"]["e_rms_mm"] == erd["e_rms_mm"]
