@@ -25,20 +25,22 @@ DIVERGENCE_SPEED_FACTOR = 10.0  # a joint this many times over its URDF velocity
 class PlantConfig:
     """The nonlinear plant.
 
-    substeps: RK4 steps per control period [-], >= 1.
+    substeps: RK4 steps per control period [-]; 0 (default) picks the fewest that keep
+        |lambda_max| h <= 0.1 for the fastest pole of the linearised arm (RK4 is then
+        accurate to ~1e-7 per step); for the paper's arm at Ts = 1 ms that is 1.
     actuator_tau: time constant of the first-order actuator lag [s]; 0 means ideal.
     payload_delta: extra tip mass of the plant over the controller's model [kg].
     stiffness_scale: factor on the plant's spring stiffness over the model's [-].
     """
 
-    substeps: int = 10
+    substeps: int = 0
     actuator_tau: float = 0.0005
     payload_delta: float = 0.0
     stiffness_scale: float = 1.0
 
     def __post_init__(self):
-        if not isinstance(self.substeps, int) or self.substeps < 1:
-            raise ConfigError(f"plant.substeps = {self.substeps!r}; expected an integer >= 1")
+        if not isinstance(self.substeps, int) or self.substeps < 0:
+            raise ConfigError(f"plant.substeps = {self.substeps!r}; expected an integer >= 0 (0: auto)")
         if self.actuator_tau < 0:
             raise ConfigError(f"plant.actuator_tau = {self.actuator_tau} s; expected >= 0")
         if self.stiffness_scale <= 0:
@@ -180,8 +182,22 @@ class Sensors:
         self._q_prev[:] = self.q_meas
 
 
+def auto_substeps(robot: Robot, ts: float, target: float = 0.1) -> int:
+    """Fewest RK4 substeps with |lambda_max| * ts / substeps <= target (linearised at q0)."""
+    from mbctl.linear import linearize
+
+    lam = np.abs(linearize(robot, robot.default_q0(), ts, find_equilibrium=True).poles()).max()
+    return max(1, int(np.ceil(lam * ts / target)))
+
+
 class Plant:
-    """The nonlinear arm: state (q, q', tau_applied), advanced one control period at a time."""
+    """The nonlinear arm, advanced one control period at a time.
+
+    State: s = [q; q'] and the applied torque tau. Over a period the command u is held
+    (ZOH); the first-order actuator lag tau' = (u - tau) / T is linear and independent of
+    the arm, so it is solved exactly, tau(t) = u + (tau0 - u) exp(-t / T), and RK4 only
+    integrates the mechanics, q'' = ABA(q, q', P tau - K (q - q_rest) - D q').
+    """
 
     def __init__(self, robot: Robot, config: PlantConfig, ts: float):
         import pinocchio as pin
@@ -192,17 +208,29 @@ class Plant:
         self.data = robot.new_data()
         self.config = config
         self.ts = ts
-        self.h = ts / config.substeps
         n = robot.n
-        self.q = np.zeros(n)
-        self.v = np.zeros(n)
+        self.n = n
+        self.substeps = config.substeps or auto_substeps(robot, ts)
+        self.h = ts / self.substeps
+        self.s = np.zeros(2 * n)
+        self.q = self.s[:n]  # views into the state
+        self.v = self.s[n:]
         self.tau = np.zeros(robot.n_in)  # torque the actuator applies [N m]
         self._limit = robot.effort_limit
-        self._P = robot.P
-        self._K = robot.K
-        self._D = robot.D
-        self._q_rest = robot.q_rest
+        self._act = robot.actuated
+        # generalised force f = c + P tau - [K D] s
+        self._KD = np.hstack([robot.K, robot.D])
+        self._c = robot.K @ robot.q_rest
+        T = config.actuator_tau
+        h = self.h
+        self._decay = (np.exp(-0.5 * h / T), np.exp(-h / T)) if T > 0 else (0.0, 0.0)
+        # RK4 work arrays (no allocation in step)
+        self._k = np.zeros((4, 2 * n))
+        self._st = np.zeros(2 * n)
+        self._f = np.zeros(n)
+        self._b = np.zeros((3, n))  # c + P tau at t, t + h/2, t + h
         self._ut = np.zeros(robot.n_in)
+        self._tau_mid = np.zeros(robot.n_in)
         model = robot.model
         self._q_lo = np.array(model.lowerPositionLimit, float)
         self._q_hi = np.array(model.upperPositionLimit, float)
@@ -214,35 +242,44 @@ class Plant:
         self.v[:] = 0.0 if v is None else v
         self.tau[:] = 0.0 if tau is None else tau
 
-    def _rhs(self, q, v, tau, u_cmd):
-        """(q', q'', tau') for the commanded torque ``u_cmd`` held over the period."""
-        gen = self._P @ tau - self._K @ (q - self._q_rest) - self._D @ v
-        acc = self._aba(self.model, self.data, q, v, gen)
-        if self.config.actuator_tau > 0:
-            dtau = (u_cmd - tau) / self.config.actuator_tau
-        else:
-            dtau = np.zeros_like(tau)
-        return v, acc.copy(), dtau
+    def _rhs(self, s: np.ndarray, b: np.ndarray, out: np.ndarray) -> None:
+        """out = d/dt [q; q'] at state s with c + P tau = b."""
+        n, f = self.n, self._f
+        np.dot(self._KD, s, out=f)
+        np.subtract(b, f, out=f)
+        out[:n] = s[n:]
+        out[n:] = self._aba(self.model, self.data, s[:n], s[n:], f)
 
     def step(self, u_cmd: np.ndarray) -> None:
         """Advance one control period with the torque command ``u_cmd`` [N m] (ZOH)."""
-        np.clip(u_cmd, -self._limit, self._limit, out=self._ut)
-        u = self._ut
-        if self.config.actuator_tau == 0:
-            self.tau[:] = u
-        h = self.h
-        q, v, tau = self.q, self.v, self.tau
-        for _ in range(self.config.substeps):
-            k1q, k1v, k1t = self._rhs(q, v, tau, u)
-            k2q, k2v, k2t = self._rhs(q + 0.5 * h * k1q, v + 0.5 * h * k1v, tau + 0.5 * h * k1t, u)
-            k3q, k3v, k3t = self._rhs(q + 0.5 * h * k2q, v + 0.5 * h * k2v, tau + 0.5 * h * k2t, u)
-            k4q, k4v, k4t = self._rhs(q + h * k3q, v + h * k3v, tau + h * k3t, u)
-            q = q + (h / 6.0) * (k1q + 2 * k2q + 2 * k3q + k4q)
-            v = v + (h / 6.0) * (k1v + 2 * k2v + 2 * k3v + k4v)
-            tau = tau + (h / 6.0) * (k1t + 2 * k2t + 2 * k3t + k4t)
-        self.q[:] = q
-        self.v[:] = v
-        self.tau[:] = tau
+        u = np.clip(u_cmd, -self._limit, self._limit, out=self._ut)
+        h, s, st, k, b = self.h, self.s, self._st, self._k, self._b
+        e_half, e_full = self._decay
+        act = self._act
+        for _ in range(self.substeps):
+            # actuator torque at t, t + h/2, t + h (exact first-order lag)
+            b[:] = self._c
+            b[0, act] += self.tau
+            np.subtract(self.tau, u, out=self._tau_mid)
+            b[1, act] += u + e_half * self._tau_mid
+            self.tau[:] = u + e_full * self._tau_mid
+            b[2, act] += self.tau
+            self._rhs(s, b[0], k[0])
+            np.multiply(k[0], 0.5 * h, out=st)
+            st += s
+            self._rhs(st, b[1], k[1])
+            np.multiply(k[1], 0.5 * h, out=st)
+            st += s
+            self._rhs(st, b[1], k[2])
+            np.multiply(k[2], h, out=st)
+            st += s
+            self._rhs(st, b[2], k[3])
+            k[1] += k[2]
+            k[1] *= 2.0
+            k[1] += k[0]
+            k[1] += k[3]
+            k[1] *= h / 6.0
+            s += k[1]
         self._check()
 
     def _check(self) -> None:
@@ -272,5 +309,5 @@ class Plant:
 
         T = pin.computeKineticEnergy(self.model, self.data, self.q, self.v)
         Vg = pin.computePotentialEnergy(self.model, self.data, self.q)
-        dq = self.q - self._q_rest
-        return float(T + Vg + 0.5 * dq @ self._K @ dq)
+        dq = self.q - self.robot.q_rest
+        return float(T + Vg + 0.5 * dq @ self.robot.K @ dq)
