@@ -175,6 +175,12 @@ class StepLog:
         )
 
 
+def _lazy_pin():
+    import pinocchio
+
+    return pinocchio
+
+
 class MPCController:
     """The velocity-form MPC shared by every registered controller.
 
@@ -221,8 +227,12 @@ class MPCController:
         Hinv = np.linalg.inv(P.H)
         self.K_z = Hinv @ self.G_z  # unconstrained optimum dU* = K_z z - K_x x
         self.K_x = Hinv @ self.G_x
+        # Stacked on w = [x; z], so each is one matrix-vector product per step.
+        self._K_w = np.ascontiguousarray(np.hstack([-self.K_x, self.K_z]))
         self.scale = float(np.max(np.diag(P.H)))  # QP cost normalised by this
+        self._G_w = np.ascontiguousarray(np.hstack([-self.G_x, self.G_z]) * (-1.0 / self.scale))
         L = np.kron(np.tril(np.ones((Nc, Nc))), np.eye(n_in))  # cumulative sums of du
+        self._L = L
         self._u_max_rep = np.tile(u_max, Nc)
         self._u_min_rep = np.tile(u_min, Nc)
 
@@ -270,7 +280,9 @@ class MPCController:
         # -- per-step buffers (no allocation inside step) ------------------------------
         self._xd = np.zeros(2 * n)
         self._xd_prev = np.zeros(2 * n)
-        self.x = np.zeros(self.vf.n_aug)
+        self._w = np.zeros(self.vf.n_aug + reference.n_z)  # w = [x; z]
+        self.x = self._w[: self.vf.n_aug]  # a view
+        self._z = self._w[self.vf.n_aug :]
         self.dU = np.zeros(nU)
         self._tmpU = np.zeros(nU)
         self._cum = np.zeros(nU)
@@ -278,11 +290,18 @@ class MPCController:
         self._tmp_r = np.zeros(n_out * Np)
         self.u = np.zeros(n_in)
         self.u_prev = np.zeros(n_in)
-        self._y = np.zeros(n_out)
         self._q0 = lm.q0
         self._Cq = lm.Cd[:, :n].copy()
         self._y0 = lm.y0
         self._data = robot.new_data()
+        self._always_qp = band is not None or not config.fast_path
+        self._y_out = self._w[2 * n : 2 * n + n_out]  # y(k) is written straight into x
+        self._frames = tuple(zip(robot.output_frame_ids, robot.output_axes))
+        self._fk = _lazy_pin().forwardKinematics
+        self._frame_placement = _lazy_pin().updateFramePlacement
+        self._model = robot.model
+        self._lo_rep = np.zeros(nU)
+        self._hi_rep = np.zeros(nU)
         self.log = StepLog.empty(0)
         self._perf = time.perf_counter_ns
 
@@ -297,13 +316,16 @@ class MPCController:
         self.qp.solve(np.zeros(self._nz), None, None)  # a neutral warm start
 
     def measure_output(self, q_meas: np.ndarray) -> np.ndarray:
-        """y(k) [m] from the encoder angles."""
+        """y(k) [m] from the encoder angles, written into the state x(k)."""
+        y = self._y_out
         if self.config.output == "linear":
-            np.dot(self._Cq, q_meas - self._q0, out=self._y)
-            self._y += self._y0
+            np.dot(self._Cq, self._xd[: self.n], out=y)
+            y += self._y0
         else:
-            self._y[:] = self.lm.robot.outputs(q_meas, self._data)
-        return self._y
+            self._fk(self._model, self._data, q_meas)
+            for i, (frame, axis) in enumerate(self._frames):
+                y[i] = self._frame_placement(self._model, self._data, frame).translation[axis]
+        return y
 
     def step(self, k: int, q_meas: np.ndarray, v_est: np.ndarray) -> np.ndarray:
         """One control period: measurements in, torque command u(k) [N m] out."""
@@ -314,16 +336,14 @@ class MPCController:
         xd[n:] = v_est
         np.subtract(xd, self._xd_prev, out=x[: 2 * n])
         self._xd_prev[:] = xd
-        x[2 * n :] = self.measure_output(q_meas)
-        z = self.reference.state(k)
+        self.measure_output(q_meas)
+        self._z[:] = self.reference.state(k)
 
         t0 = self._perf()
-        np.dot(self.K_z, z, out=dU)  # unconstrained optimum dU* = K_z z - K_x x
-        np.dot(self.K_x, x, out=self._tmpU)
-        dU -= self._tmpU
+        np.dot(self._K_w, self._w, out=dU)  # unconstrained optimum dU* = K_z z - K_x x
         status, iters, slack, active = FAST_PATH, 0, 0.0, False
-        if self.band is not None or not (self.config.fast_path and self._box_ok(dU)):
-            status, iters, slack, active = self._solve_qp(z)
+        if self._always_qp or not self._box_ok(dU):
+            status, iters, slack, active = self._solve_qp(self._z)
         t1 = self._perf()
 
         np.add(self.u_prev, dU[: self.n_in], out=self.u)
@@ -340,22 +360,23 @@ class MPCController:
     # ---------------------------------------------------------------------- internals
     def _box_ok(self, dU: np.ndarray) -> bool:
         """u_min <= u(k-1) + cumsum(dU) <= u_max over the control horizon (eq. 8)."""
+        if self.nU == 1:  # the paper's case: one scalar test
+            u = self.u_prev[0] + dU[0]
+            return self._u_min_rep[0] <= u <= self._u_max_rep[0]
         cum = self._cum
-        n_in = self.n_in
-        acc = self.u_prev
-        for j in range(self.config.Nc):
-            seg = cum[j * n_in : (j + 1) * n_in]
-            np.add(acc, dU[j * n_in : (j + 1) * n_in], out=seg)
-            acc = seg
+        np.dot(self._L, dU, out=cum)
+        cum += self._u_prev_rep()
         return bool(np.all(cum <= self._u_max_rep) and np.all(cum >= self._u_min_rep))
+
+    def _u_prev_rep(self) -> np.ndarray:
+        """u(k-1) repeated over the control horizon (a reused buffer)."""
+        rep = self._lo_rep
+        rep.reshape(self.config.Nc, self.n_in)[:] = self.u_prev
+        return rep
 
     def _solve_qp(self, z: np.ndarray):
         nU, g, l, u = self.nU, self._g, self._l, self._u
-        # g = -(G_z z - G_x x) / scale
-        np.dot(self.G_z, z, out=g[:nU])
-        np.dot(self.G_x, self.x, out=self._tmpU)
-        g[:nU] -= self._tmpU
-        g[:nU] *= -1.0 / self.scale
+        np.dot(self._G_w, self._w, out=g[:nU])  # g = -(G_z z - G_x x) / scale
         # input box on the cumulative sums (eq. 8)
         Nc, n_in = self.config.Nc, self.n_in
         np.subtract(self._u_min_rep.reshape(Nc, n_in), self.u_prev, out=l[:nU].reshape(Nc, n_in))

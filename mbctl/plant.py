@@ -86,7 +86,7 @@ class SensorConfig:
 def quantize(q: np.ndarray, resolution: float, out: np.ndarray | None = None) -> np.ndarray:
     """Round each angle to the nearest encoder count (``resolution`` [rad]; 0: identity)."""
     if out is None:
-        out = np.empty_like(q)
+        out = np.empty_like(q, dtype=float)
     if resolution <= 0:
         out[...] = q
         return out
@@ -256,6 +256,8 @@ class Plant:
         h, s, st, k, b = self.h, self.s, self._st, self._k, self._b
         e_half, e_full = self._decay
         act = self._act
+        if self.config.actuator_tau == 0:
+            self.tau[:] = u  # an ideal actuator applies the command at once (ZOH)
         for _ in range(self.substeps):
             # actuator torque at t, t + h/2, t + h (exact first-order lag)
             b[:] = self._c

@@ -305,7 +305,8 @@ class Robot:
         K = np.diag([s.stiffness * stiffness_scale for s in specs])
         D = np.diag([s.damping for s in specs])
         model.armature = np.array([s.armature for s in specs])
-        model.damping = np.array([s.damping for s in specs])
+        # Viscous damping stays in D and is applied by mbctl (Pinocchio's ABA ignores
+        # model.damping); leaving model.damping at zero keeps it from counting twice.
         effort = np.array(model.effortLimit)[actuated].astype(float)
         return cls(
             urdf_path=urdf_path,
@@ -437,13 +438,24 @@ class Robot:
         q = np.array(q, float)
         data = self.new_data()
         p = self.passive
+        _, r = self.static_residual(q, data)
         for _ in range(max_iter):
-            _, r = self.static_residual(q, data)
-            if np.max(np.abs(r[p]), initial=0.0) < tol:
+            norm = np.max(np.abs(r[p]), initial=0.0)
+            if norm < tol:
                 return q
             dg = pin.computeGeneralizedGravityDerivatives(self.model, data, q)
             J = (dg + self.K)[np.ix_(p, p)]
-            q[p] -= np.linalg.solve(J, r[p])
+            step = np.linalg.lstsq(J, r[p], rcond=None)[0]
+            # Damped Newton: halve the step until the residual decreases.
+            alpha = 1.0
+            while True:
+                trial = q.copy()
+                trial[p] -= alpha * step
+                _, r_trial = self.static_residual(trial, data)
+                if np.max(np.abs(r_trial[p])) < norm or alpha < 1e-6:
+                    break
+                alpha *= 0.5
+            q, r = trial, r_trial
         raise RobotError(
             f"no equilibrium found near q = {np.round(q, 6).tolist()}: passive residual "
             f"{np.abs(r[p]).max():.3e} N m after {max_iter} Newton steps"

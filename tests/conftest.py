@@ -77,6 +77,28 @@ class TwoLinkHand:
         return Ac, Bc, Cc
 
 
+def planar_chain_mass_matrix(q, masses, lengths, m_tip, armature):
+    """Independent M(q) of a planar chain of uniform rods (axes z, along +y at q = 0):
+    sum over bodies of m Jv^T Jv + I Jw^T Jw, written without Pinocchio."""
+    n = len(q)
+    phi = np.cumsum(q)
+    e_dot = lambda a: np.array([-np.cos(a), -np.sin(a)])  # d/dphi of (-sin, cos)
+    M = np.diag(np.asarray(armature, float))
+    for i in range(n):
+        Jv = np.zeros((2, n))
+        for k in range(i + 1):  # joint k moves every point beyond it
+            for j in range(k, i):
+                Jv[:, k] += lengths[j] * e_dot(phi[j])
+            Jv[:, k] += lengths[i] / 2 * e_dot(phi[i])
+        Jw = np.array([1.0 if k <= i else 0.0 for k in range(n)])
+        M += masses[i] * Jv.T @ Jv + masses[i] * lengths[i] ** 2 / 12 * np.outer(Jw, Jw)
+    Jt = np.zeros((2, n))
+    for k in range(n):
+        for j in range(k, n):
+            Jt[:, k] += lengths[j] * e_dot(phi[j])
+    return M + m_tip * Jt.T @ Jt
+
+
 @pytest.fixture
 def robots_dir() -> Path:
     return ROBOTS

@@ -10,7 +10,7 @@ import pytest
 from scipy.linalg import eigh, expm
 from scipy.signal import ss2tf
 
-from conftest import G
+from conftest import G, planar_chain_mass_matrix
 from mbctl.errors import RobotError
 from mbctl.linear import invariant_zeros, linearize
 
@@ -163,7 +163,9 @@ def test_hand_numerator_agrees_with_ss2tf_of_hand_state_space(hand):
     """Two derivations of the hand zeros agree (polynomial algebra vs scipy.ss2tf)."""
     Ac, Bc, Cc = hand.state_space(np.zeros(2))
     num, _ = ss2tf(Ac, Bc, Cc, np.zeros((1, 1)))
-    z_ss = np.sort(np.roots(np.trim_zeros(np.round(num[0], 300), "f")).real)
+    num = num[0]
+    num = num[np.argmax(np.abs(num) > 1e-9 * np.abs(num).max()):]  # drop round-off leads
+    z_ss = np.sort(np.roots(num).real)
     z, _ = hand_zeros(hand)
     np.testing.assert_allclose(z_ss, z, rtol=1e-6)
 
@@ -234,8 +236,6 @@ def test_threelink_linearises_with_two_modes(threelink):
 
 def test_threelink_undamped_modes_match_generalised_eigenproblem(threelink):
     """With D = 0 the eigenvalues of Ac are +-j sqrt(eig(Ke, Me)) exactly."""
-    from test_robot import planar_chain_mass_matrix
-
     threelink.D[:] = 0.0
     lm = linearize(threelink)
     M = planar_chain_mass_matrix(

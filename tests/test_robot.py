@@ -9,7 +9,7 @@ import shutil
 import numpy as np
 import pytest
 
-from conftest import G
+from conftest import G, planar_chain_mass_matrix
 from mbctl.errors import RobotError
 from mbctl.robot import Robot
 
@@ -73,28 +73,6 @@ def test_twolink_nonlinear_effects_match_hand_coriolis(twolink, hand):
 
 
 # ---------------------------------------------------------------------- three-link M(q)
-def planar_chain_mass_matrix(q, masses, lengths, m_tip, armature):
-    """Independent M(q) of a planar chain of uniform rods (axes z, along +y at q = 0):
-    sum over bodies of m Jv^T Jv + I Jw^T Jw, written without Pinocchio."""
-    n = len(q)
-    phi = np.cumsum(q)
-    e_dot = lambda a: np.array([-np.cos(a), -np.sin(a)])  # d/dphi of (-sin, cos)
-    M = np.diag(np.asarray(armature, float))
-    for i in range(n):
-        Jv = np.zeros((2, n))
-        for k in range(i + 1):  # joint k moves every point beyond it
-            for j in range(k, i):
-                Jv[:, k] += lengths[j] * e_dot(phi[j])
-            Jv[:, k] += lengths[i] / 2 * e_dot(phi[i])
-        Jw = np.array([1.0 if k <= i else 0.0 for k in range(n)])
-        M += masses[i] * Jv.T @ Jv + masses[i] * lengths[i] ** 2 / 12 * np.outer(Jw, Jw)
-    Jt = np.zeros((2, n))
-    for k in range(n):
-        for j in range(k, n):
-            Jt[:, k] += lengths[j] * e_dot(phi[j])
-    return M + m_tip * Jt.T @ Jt
-
-
 @pytest.mark.parametrize("q", [(0.0, 0.0, 0.0), (0.3, -0.5, 1.2), (-2.0, 2.5, -0.7)])
 def test_threelink_mass_matrix_matches_hand(threelink, q):
     expected = planar_chain_mass_matrix(
@@ -173,15 +151,9 @@ def test_find_equilibrium_vertical_arm_matches_hand_statics(gravity_twolink, han
     assert np.abs(res).max() < 1e-12
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=RobotError,
-    reason="mbctl bug: Robot.find_equilibrium is an undamped Newton iteration; from the "
-    "spring rest (qB = 0) with qA = 0.2 the first step overshoots to qB = -3.9 where the "
-    "Jacobian changes sign, and it diverges (qB -> 79.6 after 50 steps) although the "
-    "equilibrium qB = -1.2027 exists and is found from qB = -0.5. Needs a line search.",
-)
 def test_find_equilibrium_vertical_arm_from_spring_rest(gravity_twolink, hand):
+    """From the spring rest an undamped Newton step overshoots to qB = -3.9 where the
+    Jacobian changes sign and diverges; the equilibrium qB = -1.2027 must still be found."""
     q = gravity_twolink.find_equilibrium([0.2, 0.0])
     gB = G * (hand.m2 * hand.l2 / 2 + hand.m_tip * hand.l2)
     assert abs(hand.ks * q[1] + gB * np.cos(q[0] + q[1])) < 1e-12
