@@ -163,15 +163,23 @@ class StepLog:
     status: np.ndarray
     slack: np.ndarray
     band_active: np.ndarray
+    # Every ``horizon_every`` steps: the horizon as the controller saw it at step k.
+    horizon_every: int = 0
+    horizon_ref: np.ndarray | None = None  # r_J(k), (snapshots, Np * n_out) [m]
+    horizon_pred: np.ndarray | None = None  # Y = F x + Phi dU, (snapshots, Np * n_out) [m]
 
     @classmethod
-    def empty(cls, n: int) -> "StepLog":
+    def empty(cls, n: int, horizon_every: int = 0, horizon_size: int = 0) -> "StepLog":
+        snaps = (n + horizon_every - 1) // horizon_every if horizon_every > 0 else 0
         return cls(
             solve_us=np.zeros(n),
             iterations=np.zeros(n, dtype=np.int32),
             status=np.zeros(n, dtype=np.int8),
             slack=np.zeros(n),
             band_active=np.zeros(n, dtype=bool),
+            horizon_every=horizon_every,
+            horizon_ref=np.zeros((snaps, horizon_size)),
+            horizon_pred=np.zeros((snaps, horizon_size)),
         )
 
 
@@ -303,15 +311,28 @@ class MPCController:
         self._lo_rep = np.zeros(nU)
         self._hi_rep = np.zeros(nU)
         self.log = StepLog.empty(0)
+        self._horizon_every = 0
         self._perf = time.perf_counter_ns
 
     # ---------------------------------------------------------------------------- API
-    def reset(self, q_meas: np.ndarray, v_est: np.ndarray, u_prev: np.ndarray | None = None, n_steps: int = 0):
-        """Start from a measured state at rest; ``u_prev`` is u(-1) [N m]."""
+    def reset(
+        self,
+        q_meas: np.ndarray,
+        v_est: np.ndarray,
+        u_prev: np.ndarray | None = None,
+        n_steps: int = 0,
+        horizon_every: int = 0,
+    ):
+        """Start from a measured state at rest; ``u_prev`` is u(-1) [N m].
+
+        n_steps: steps to log. horizon_every: keep the horizon (r_J and the predicted
+        output) every this many steps, for the recording; 0 keeps none.
+        """
         np.subtract(q_meas, self._q0, out=self._xd_prev[: self.n])
         self._xd_prev[self.n :] = v_est
         self.u_prev[:] = self.lm.u0 if u_prev is None else u_prev
-        self.log = StepLog.empty(n_steps)
+        self.log = StepLog.empty(n_steps, horizon_every, self.n_out * self.config.Np)
+        self._horizon_every = horizon_every
         self.dU[:] = 0.0
         self.qp.solve(np.zeros(self._nz), None, None)  # a neutral warm start
 
@@ -355,7 +376,16 @@ class MPCController:
             log.status[k] = status
             log.slack[k] = slack
             log.band_active[k] = active
+            if self._horizon_every and k % self._horizon_every == 0:
+                self._snapshot(k // self._horizon_every)
         return self.u
+
+    def _snapshot(self, j: int) -> None:
+        """Store r_J(k) and the predicted output Y = F x + Phi dU over the horizon."""
+        log = self.log
+        np.dot(self.reference.N, self._z, out=log.horizon_ref[j])
+        np.dot(self.pred.F, self.x, out=log.horizon_pred[j])
+        log.horizon_pred[j] += self.pred.Phi @ self.dU
 
     # ---------------------------------------------------------------------- internals
     def _box_ok(self, dU: np.ndarray) -> bool:

@@ -14,6 +14,16 @@ so a recording costs little next to the simulation. Entity paths:
     ctrl/tau/<i>             applied torque [N m]
     qp/solve_time            optimisation time per step [us]
     qp/iterations            ProxSuite iterations per step (0: exact fast path)
+    arm/...                  the arm in 3D from its own URDF (rerun.urdf), animated by q
+    world/tip                the true tip (a point, with a trail in the 3D view)
+    world/reference          the reference point (the tip with its outputs replaced by r)
+    world/tip_path           the whole tip path (static)
+    horizon/<output>/reference   r_J over the horizon at step k, against time ahead [s, mm]
+    horizon/<output>/predicted   the MPC's predicted output Y = F x + Phi dU [s, mm]
+    horizon/<output>/true_future the true future reference r(k+1..k+Np) [s, mm]
+
+A default blueprint lays out the 3D view, tip vs reference, error, torque, QP time and
+the horizon view.
 """
 
 from __future__ import annotations
@@ -36,13 +46,43 @@ def _series(rec, path: str, t, values, name: str) -> None:
     )
 
 
+def blueprint(res):
+    """The default layout: 3D arm | tip & reference, error, torque, QP time | horizon."""
+    import rerun.blueprint as rrb
+
+    trail = rrb.VisibleTimeRange(
+        "time", start=rrb.TimeRangeBoundary.cursor_relative(seconds=-0.5), end=rrb.TimeRangeBoundary.cursor_relative()
+    )
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Vertical(
+                rrb.Spatial3DView(name="arm", origin="/", contents=["/arm/**", "/world/**"],
+                                  overrides={"/world/tip": rrb.VisibleTimeRanges([trail])}),
+                rrb.Spatial2DView(name="horizon (time ahead [s], position [mm])", origin="/horizon"),
+            ),
+            rrb.Vertical(
+                rrb.TimeSeriesView(name="tip vs reference [m]", contents=["/tip/**", "/reference/**"]),
+                rrb.TimeSeriesView(name="tracking error [mm]", origin="/error"),
+                rrb.TimeSeriesView(name="torque [N m]", origin="/ctrl"),
+                rrb.TimeSeriesView(name="QP solve time [us]", contents=["/qp/solve_time"]),
+            ),
+            column_shares=[1, 1],
+        ),
+        collapse_panels=True,
+    )
+
+
 def write_recording(res, path: Path, config=None, robot=None) -> Path:
-    """Write the run ``res`` (a ``RunResult``) to the ``.rrd`` file ``path``."""
+    """Write the run ``res`` (a ``RunResult``) to the ``.rrd`` file ``path``.
+
+    config (a StudyConfig) gives the study name, the reference (for the true future in
+    the horizon view) and the 3D options; robot (a Robot) gives the URDF for the 3D arm.
+    """
     import rerun as rr
 
     study = getattr(config, "name", "study")
     rec = rr.RecordingStream(APPLICATION_ID, recording_id=f"{study}-{res.name}", send_properties=False)
-    rec.save(str(path))
+    rec.save(str(path), default_blueprint=blueprint(res))
     t = res.t
     for j, joint in enumerate(res.joint_names):
         _series(rec, f"robot/q/{joint}", t, res.q[:, j], f"q {joint} [rad]")
@@ -58,9 +98,89 @@ def write_recording(res, path: Path, config=None, robot=None) -> Path:
         _series(rec, f"ctrl/tau/{i}", t, res.tau[:, i], f"tau {i} [N m]")
     _series(rec, "qp/solve_time", t, res.log.solve_us, "solve time [us]")
     _series(rec, "qp/iterations", t, res.log.iterations, "iterations")
+    record = getattr(config, "record", None)
+    if robot is not None:
+        _log_arm(rec, res, robot, getattr(record, "arm_every", 10))
+    if res.log.horizon_every:
+        _log_horizon(rec, res, config)
     rec.flush()
     rec.disconnect()
     return path
+
+
+def _log_arm(rec, res, robot, every: int) -> None:
+    """The arm from its URDF, animated by the true joint angles, plus tip and reference."""
+    import rerun as rr
+    from rerun.urdf import UrdfTree
+
+    tree = UrdfTree.from_file_path(str(robot.urdf_path), entity_path_prefix="arm")
+    tree.log_urdf_to_recording(rec)
+    idx = np.arange(0, res.t.size, every)
+    times = [rr.TimeColumn("time", duration=res.t[idx])]
+    for j, name in enumerate(res.joint_names):
+        joint = tree.get_joint_by_name(name)
+        if joint is None:
+            continue
+        rec.send_columns(f"arm/joint_state/{name}", indexes=times,
+                         columns=joint.compute_transform_columns(res.q[idx, j], clamp=False))
+    # world positions of the first output frame, true and with the reference substituted
+    import pinocchio as pin
+
+    data = robot.new_data()
+    frame = robot.output_frame_ids[0]
+    tip = np.empty((idx.size, 3))
+    for i, k in enumerate(idx):
+        pin.framesForwardKinematics(robot.model, data, res.q[k])
+        tip[i] = data.oMf[frame].translation
+    ref = tip.copy()
+    for j, axis in enumerate(robot.output_axes):
+        ref[:, axis] = res.r[idx, j]
+    root = tree.root_link().name  # express the markers in the arm's base frame
+    for entity in ("world/tip_path", "world/tip", "world/reference"):
+        rec.log(entity, rr.CoordinateFrame(root), static=True)
+    rec.log("world/tip_path", rr.LineStrips3D([tip], colors=[[120, 120, 120]], radii=0.0008), static=True)
+    rec.log("world/tip", rr.Points3D.from_fields(colors=[[230, 90, 30]], radii=0.006), static=True)
+    rec.send_columns("world/tip", indexes=times,
+                     columns=rr.Points3D.columns(positions=tip).partition(np.ones(idx.size, int)))
+    rec.log("world/reference", rr.Points3D.from_fields(colors=[[40, 160, 60]], radii=0.008), static=True)
+    rec.send_columns("world/reference", indexes=times,
+                     columns=rr.Points3D.columns(positions=ref).partition(np.ones(idx.size, int)))
+
+
+def _log_horizon(rec, res, config) -> None:
+    """Every few steps, the horizon as the controller saw it: r_J, predicted Y, true r."""
+    import rerun as rr
+
+    log = res.log
+    every = log.horizon_every
+    ks = np.arange(0, res.t.size, every)[: log.horizon_ref.shape[0]]
+    n_out = res.r.shape[1]
+    Np = log.horizon_ref.shape[1] // n_out
+    ts = res.t[1] - res.t[0]
+    ahead = np.arange(1, Np + 1) * ts
+    future = None
+    if config is not None:
+        from mbctl.trajectories import make_trajectory
+
+        traj = make_trajectory(config.reference)
+        future = traj.sample(np.arange(res.t.size + Np + 1) * ts)[0]
+    colors = {"reference": [40, 160, 60], "predicted": [230, 90, 30], "true_future": [150, 150, 150]}
+    for j, label in enumerate(res.output_labels):
+        series = {
+            "reference": log.horizon_ref[:, j::n_out],
+            "predicted": log.horizon_pred[:, j::n_out],
+        }
+        if future is not None:
+            series["true_future"] = np.stack([future[k + 1 : k + Np + 1, j] for k in ks])
+        for name, values in series.items():
+            path = f"horizon/{label}/{name}"
+            strips = np.stack([np.broadcast_to(ahead, values.shape), 1e3 * values], axis=-1)
+            rec.log(path, rr.LineStrips2D.from_fields(colors=[colors[name]], radii=0.0005), static=True)
+            rec.send_columns(
+                path,
+                indexes=[rr.TimeColumn("time", duration=res.t[ks])],
+                columns=rr.LineStrips2D.columns(strips=list(strips)),
+            )
 
 
 def read_scalars(path: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -85,3 +205,22 @@ def read_scalars(path: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         order = np.argsort(t, kind="stable")
         out[entity] = (t[order], v[order])
     return out
+
+
+def read_entities(path: Path) -> dict[str, int]:
+    """Entity path -> number of temporal rows (static rows not counted) in an ``.rrd``."""
+    from rerun.chunk import RrdReader
+
+    rows: dict[str, int] = {}
+    for chunk in RrdReader(str(path)).stream():
+        rows.setdefault(chunk.entity_path, 0)
+        if not chunk.is_static:
+            rows[chunk.entity_path] += chunk.num_rows
+    return rows
+
+
+def has_blueprint(path: Path) -> bool:
+    """True if the ``.rrd`` carries a default blueprint."""
+    from rerun.chunk import RrdReader
+
+    return bool(RrdReader(str(path)).blueprints())

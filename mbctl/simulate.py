@@ -96,11 +96,13 @@ def run_closed_loop(
     plant: PlantConfig = PlantConfig(),
     sensors: SensorConfig = SensorConfig(),
     progress=None,
+    horizon_every: int = 0,
 ) -> RunResult:
     """Run ``ctrl`` on the nonlinear plant for ``n_steps`` periods from rest at ``q_init``.
 
     r: reference samples r(k) [m], at least n_steps rows. progress: optional callable
-    (steps_done) called every 100 steps.
+    (steps_done) called every 100 steps. horizon_every: keep the controller's horizon
+    every this many steps (0: none), for the recording.
     """
     n, n_in = plant_robot.n, plant_robot.n_in
     sim = Plant(plant_robot, plant, ts)
@@ -109,7 +111,7 @@ def run_closed_loop(
     sen.reset(sim.q)
     u0, _ = plant_robot.static_residual(q_init)
     sim.tau[:] = u0
-    ctrl.reset(sen.q_meas, sen.v_est, u_prev=u0, n_steps=n_steps)
+    ctrl.reset(sen.q_meas, sen.v_est, u_prev=u0, n_steps=n_steps, horizon_every=horizon_every)
 
     Q = np.empty((n_steps, n))
     V = np.empty((n_steps, n))

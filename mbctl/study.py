@@ -11,7 +11,7 @@ value; an unknown key is an error that names it. Sections:
     [bench2]     band, first_step, last_step, penalty, slack_weight
     [plant]      substeps, actuator_tau, payload_delta, stiffness_scale
     [sensors]    encoder_ppr, angle_noise, speed_filter_hz, speed_filter_order, seed
-    [record]     enabled
+    [record]     enabled, horizon_every, arm_every
 """
 
 from __future__ import annotations
@@ -41,9 +41,23 @@ DEFAULT_CONTROLLERS = ("std", "erd")
 
 @dataclass(frozen=True)
 class RecordConfig:
-    """Rerun recording. enabled: write one ``<controller>.rrd`` per controller."""
+    """Rerun recording.
+
+    enabled: write one ``<controller>.rrd`` per controller.
+    horizon_every: log the horizon the controller sees (reference model and predicted
+        output) every this many control steps [-]; 0 logs none.
+    arm_every: log the 3D arm pose every this many control steps [-] (>= 1).
+    """
 
     enabled: bool = True
+    horizon_every: int = 50
+    arm_every: int = 10
+
+    def __post_init__(self):
+        if self.horizon_every < 0:
+            raise ConfigError(f"record.horizon_every = {self.horizon_every}; expected >= 0")
+        if self.arm_every < 1:
+            raise ConfigError(f"record.arm_every = {self.arm_every}; expected >= 1")
 
 
 @dataclass(frozen=True)
@@ -317,7 +331,7 @@ def run_study(
             progress = echo.progress(name, n_steps)
         res = run_closed_loop(
             ctrl, plant_robot, r, config.ts, n_steps, q_init, config.plant, config.sensors,
-            progress=progress,
+            progress=progress, horizon_every=config.record.horizon_every if record else 0,
         )
         if echo is not None:
             echo.done(name)
@@ -351,6 +365,9 @@ def _atomic_write(path: Path, write) -> None:
     tmp_path = Path(tmp)
     try:
         write(tmp_path)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp_path, 0o666 & ~umask)
         os.replace(tmp_path, path)
     except BaseException:
         tmp_path.unlink(missing_ok=True)

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from mbctl.controllers import names
-from mbctl.recording import read_scalars
+from mbctl.recording import has_blueprint, read_entities, read_scalars
 from mbctl.study import load_study, run_study, study_from_dict
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -74,6 +74,29 @@ def test_recording_holds_the_run_and_verifies(tmp_path):
     np.testing.assert_array_equal(data["/ctrl/tau/0"][1], res.tau[:, 0])
     rerun = subprocess.run(["rerun", "rrd", "verify", str(path)], capture_output=True, text=True)
     assert rerun.returncode == 0, rerun.stderr
+    # the 3D arm, its markers, and the horizon as the controller saw it
+    rows = read_entities(path)
+    every_arm, every_h = config.record.arm_every, config.record.horizon_every
+    n = res.t.size
+    assert rows["/arm/joint_state/joint_A"] == rows["/arm/joint_state/joint_B"] == -(-n // every_arm)
+    assert rows["/world/tip"] == rows["/world/reference"] == -(-n // every_arm)
+    assert any(p.startswith("/arm/twolink/visual_geometries/link2") for p in rows)
+    for name in ("reference", "predicted", "true_future"):
+        assert rows[f"/horizon/tip.x/{name}"] == -(-n // every_h)
+    assert has_blueprint(path)
+    # erd's horizon reference is N_erd x_r(k); the predicted output starts at y(k)
+    k = every_h
+    np.testing.assert_allclose(res.log.horizon_ref[1], res_ref_horizon(config, k), atol=1e-12)
+    assert abs(res.log.horizon_pred[1][0] - res.y_meas[k, 0]) < 2e-3
+
+
+def res_ref_horizon(config, k):
+    from mbctl.references import make_reference
+    from mbctl.trajectories import make_trajectory
+
+    ref = make_reference("erd", make_trajectory(config.reference), config.ts, config.mpc.Np, 300,
+                         config=config.erd)
+    return ref.horizon(k)
 
 
 def test_paper_figure2_on_the_nonlinear_plant(tmp_path):

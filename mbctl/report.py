@@ -1,0 +1,438 @@
+"""Figures and a Markdown summary of a finished run directory.
+
+``write_report(run_dir)`` reads what :func:`mbctl.study.run_study` wrote (``summary.json``,
+``study.toml`` and one ``<ctrl>.npz`` per controller) and writes into the same directory:
+
+    tracking.png  the paper's Figure 2: tip output(s) vs reference, and the tracking error
+    torque.png    the paper's Figure 3: applied motor torque tau of each controller
+    band.png      the paper's Figure 4, only when a controller ran with an error band
+                  (bench2): its tracking, its error with the +-band lines, and its torque
+    report.md     the metrics table, the improvement over ``std``, the figures, and the
+                  command that reproduces the run
+
+Figures are drawn with matplotlib's Agg canvas on ``matplotlib.figure.Figure`` objects (no
+pyplot, no global state, no display needed). matplotlib is imported only when a report is
+written, so ``import mbctl`` stays light. Units: time s, outputs and errors mm, torque N m.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shlex
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from mbctl.errors import ConfigError, MbctlError
+
+FIGSIZE = (10.0, 7.0)  # inches
+DPI = 120  # -> 1200 x 840 pixels
+
+# Arrays every <ctrl>.npz of a finished run holds (see mbctl.study.save_npz).
+NPZ_KEYS = (
+    "t", "q", "v", "q_meas", "v_est", "r", "y", "y_meas", "u_cmd", "tau",
+    "solve_us", "iterations", "status", "slack", "band",
+)
+
+# (summary.json key, column header, format) of the metrics table in report.md
+TABLE_COLUMNS = (
+    ("e_max_mm", "max abs e [mm]", "{:.2f}"),
+    ("e_rms_mm", "RMS e [mm]", "{:.2f}"),
+    ("tau_max_nm", "max abs tau [N m]", "{:.3f}"),
+    ("tau_rms_nm", "RMS tau [N m]", "{:.4f}"),
+    ("solve_us_median", "solve median [us]", "{:.1f}"),
+    ("solve_us_p99", "solve p99 [us]", "{:.1f}"),
+    ("fallbacks", "fallbacks", "{:d}"),
+    ("band_violations", "band violations", "{:d}"),
+)
+
+FIGURE_CAPTIONS = {
+    "tracking.png": "tip output vs reference, and the tracking error (paper Figure 2)",
+    "torque.png": "applied motor torque of each controller (paper Figure 3)",
+    "band.png": "the band-constrained controller: tracking, error with the ±band lines, "
+    "and torque (paper Figure 4)",
+}
+
+
+@dataclass
+class ControllerRun:
+    """The time series of one controller, as read back from ``<name>.npz``."""
+
+    name: str
+    t: np.ndarray  # [s], (N,)
+    r: np.ndarray  # reference [m], (N, n_out)
+    y: np.ndarray  # true outputs [m], (N, n_out)
+    tau: np.ndarray  # applied torque [N m], (N, n_in)
+    band: float | None  # half-width of the error band [m], None when the controller has none
+    metrics: dict = field(default_factory=dict)
+
+    @property
+    def e(self) -> np.ndarray:
+        """Tracking error r - y [m], (N, n_out)."""
+        return self.r - self.y
+
+
+@dataclass
+class Run:
+    """A finished run directory: its summary, resolved study and controllers' series."""
+
+    run_dir: Path
+    summary: dict
+    study: dict | None  # the parsed study.toml, None when it is missing or unreadable
+    controllers: dict  # name -> ControllerRun, in the run's order
+    output_labels: tuple[str, ...]
+
+    @property
+    def n_out(self) -> int:
+        return len(self.output_labels)
+
+
+# ------------------------------------------------------------------------------ reading
+def _not_a_run(run_dir: Path, why: str) -> ConfigError:
+    return ConfigError(f"{run_dir}: not a finished run directory ({why}); run `mbctl study` first")
+
+
+def _as_2d(a: np.ndarray) -> np.ndarray:
+    a = np.asarray(a, float)
+    return a.reshape(-1, 1) if a.ndim == 1 else a
+
+
+def _output_labels(metrics: dict, n_out: int) -> tuple[str, ...]:
+    """Output names from the per-output metric keys ``e_max_mm[<label>]``, else y1, y2..."""
+    labels = [k[len("e_max_mm["):-1] for k in metrics if k.startswith("e_max_mm[") and k.endswith("]")]
+    if len(labels) == n_out:
+        return tuple(labels)
+    return ("y",) if n_out == 1 else tuple(f"y{j + 1}" for j in range(n_out))
+
+
+def load_run(run_dir: Path) -> Run:
+    """Read a finished run directory; a :class:`ConfigError` names it if it is not one."""
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise _not_a_run(run_dir, "no such directory")
+    summary_path = run_dir / "summary.json"
+    if not summary_path.is_file():
+        raise _not_a_run(run_dir, "no summary.json")
+    try:
+        summary = json.loads(summary_path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise _not_a_run(run_dir, f"summary.json is not readable JSON: {exc}") from None
+    ctrl_metrics = summary.get("controllers") if isinstance(summary, dict) else None
+    if not isinstance(ctrl_metrics, dict) or not ctrl_metrics:
+        raise _not_a_run(run_dir, "summary.json lists no controllers")
+    controllers = {}
+    for name, metrics in ctrl_metrics.items():
+        path = run_dir / f"{name}.npz"
+        if not path.is_file():
+            raise _not_a_run(run_dir, f"{name}.npz is missing")
+        try:
+            with np.load(path) as z:
+                missing = [k for k in NPZ_KEYS if k not in z.files]
+                if missing:
+                    raise _not_a_run(run_dir, f"{name}.npz has no {', '.join(missing)}")
+                data = {k: z[k] for k in ("t", "r", "y", "tau", "band")}
+        except MbctlError:
+            raise
+        except Exception as exc:  # a truncated or foreign file: zipfile, OSError, ValueError...
+            raise _not_a_run(run_dir, f"{name}.npz is not readable: {exc}") from None
+        band = float(np.asarray(data["band"]).reshape(-1)[0]) if np.size(data["band"]) else np.nan
+        controllers[name] = ControllerRun(
+            name=name,
+            t=np.asarray(data["t"], float).reshape(-1),
+            r=_as_2d(data["r"]),
+            y=_as_2d(data["y"]),
+            tau=_as_2d(data["tau"]),
+            band=band if np.isfinite(band) else None,
+            metrics=metrics if isinstance(metrics, dict) else {},
+        )
+    first = next(iter(controllers.values()))
+    study = None
+    study_path = run_dir / "study.toml"
+    if study_path.is_file():
+        try:
+            import tomllib
+        except ModuleNotFoundError:  # pragma: no cover - Python 3.10
+            import tomli as tomllib
+        try:
+            study = tomllib.loads(study_path.read_text())
+        except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+            study = None
+    return Run(
+        run_dir=run_dir,
+        summary=summary,
+        study=study,
+        controllers=controllers,
+        output_labels=_output_labels(first.metrics, first.r.shape[1]),
+    )
+
+
+# ------------------------------------------------------------------------------ figures
+def _new_figure():
+    try:
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+    except ImportError:  # pragma: no cover - matplotlib is optional
+        raise MbctlError("writing a report needs matplotlib: pip install matplotlib") from None
+    fig = Figure(figsize=FIGSIZE, dpi=DPI)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _colours(run: Run) -> dict:
+    """One colour per controller, the same in every figure."""
+    cycle = ["C0", "C1", "C2", "C3", "C4", "C5", "C6", "C8", "C9"]
+    return {name: cycle[i % len(cycle)] for i, name in enumerate(run.controllers)}
+
+
+def _title(run: Run, what: str) -> str:
+    name = run.summary.get("study") or run.run_dir.name
+    return f"{name}: {what}"
+
+
+def _save(fig, path: Path) -> Path:
+    fig.tight_layout()
+    _atomic_write(path, lambda p: fig.savefig(p, format="png", dpi=DPI))
+    return path
+
+
+def _plot_outputs(ax, run: Run, j: int, colours: dict, names=None) -> None:
+    names = list(names or run.controllers)
+    ref = run.controllers[names[0]]
+    ax.plot(ref.t, ref.r[:, j] * 1e3, color="k", ls="--", lw=1.4, label="reference r")
+    for name in names:
+        c = run.controllers[name]
+        ax.plot(c.t, c.y[:, j] * 1e3, color=colours[name], lw=1.2, label=f"{name}: y")
+    label = run.output_labels[j]
+    ax.set_ylabel(f"{label} [mm]" if run.n_out > 1 else "tip output y [mm]")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+
+
+def plot_tracking(run: Run, path: Path) -> Path:
+    """Figure 2: each output vs the reference, and the tracking error [mm] below."""
+    fig = _new_figure()
+    colours = _colours(run)
+    n_rows = run.n_out + 1
+    axes = fig.subplots(n_rows, 1, sharex=True, squeeze=False)[:, 0]
+    for j in range(run.n_out):
+        _plot_outputs(axes[j], run, j, colours)
+    axes[0].set_title(_title(run, "tip tracking"))
+    ax = axes[-1]
+    for name, c in run.controllers.items():
+        if run.n_out == 1:
+            err = c.e[:, 0] * 1e3
+        else:
+            err = np.linalg.norm(c.e, axis=1) * 1e3
+        ax.plot(c.t, err, color=colours[name], lw=1.2, label=name)
+    ax.axhline(0.0, color="0.5", lw=0.8)
+    ax.set_ylabel("error r - y [mm]" if run.n_out == 1 else "Euclidean error |r - y| [mm]")
+    ax.set_xlabel("time t [s]")
+    ax.set_title("tracking error")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+    return _save(fig, path)
+
+
+def _plot_torque(ax, c: ControllerRun, i: int, colour, label: str) -> None:
+    ax.plot(c.t, c.tau[:, i], color=colour, lw=1.2, label=label)
+
+
+def plot_torque(run: Run, path: Path) -> Path:
+    """Figure 3: the applied motor torque of each controller, one row per motor [N m]."""
+    fig = _new_figure()
+    colours = _colours(run)
+    n_in = next(iter(run.controllers.values())).tau.shape[1]
+    axes = fig.subplots(n_in, 1, sharex=True, squeeze=False)[:, 0]
+    for i, ax in enumerate(axes):
+        for name, c in run.controllers.items():
+            _plot_torque(ax, c, i, colours[name], name)
+        ax.axhline(0.0, color="0.5", lw=0.8)
+        ax.set_ylabel("motor torque τ [N m]" if n_in == 1 else f"τ{i + 1} [N m]")
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="best", fontsize=8)
+    axes[0].set_title(_title(run, "applied motor torque"))
+    axes[-1].set_xlabel("time t [s]")
+    return _save(fig, path)
+
+
+def band_controllers(run: Run) -> list[str]:
+    """The controllers that ran with a finite error band (bench2)."""
+    return [name for name, c in run.controllers.items() if c.band is not None]
+
+
+def plot_band(run: Run, path: Path) -> Path:
+    """Figure 4: for each band controller (one column each): tracking, error with the
+    +-band lines (per output, as the band is per output), and torque."""
+    fig = _new_figure()
+    colours = _colours(run)
+    names = band_controllers(run)
+    axes = fig.subplots(3, len(names), sharex=True, squeeze=False)
+    for col, name in enumerate(names):
+        c = run.controllers[name]
+        band_mm = c.band * 1e3
+        ax = axes[0, col]
+        for j in range(run.n_out):
+            ax.plot(c.t, c.r[:, j] * 1e3, color="k", ls="--", lw=1.4,
+                    label="reference r" if run.n_out == 1 else f"r {run.output_labels[j]}")
+            ax.plot(c.t, c.y[:, j] * 1e3, color=colours[name] if run.n_out == 1 else f"C{j}",
+                    lw=1.2, label=f"{name}: y" if run.n_out == 1 else f"y {run.output_labels[j]}")
+        ax.set_ylabel("tip output y [mm]" if run.n_out == 1 else "outputs [mm]")
+        ax.set_title(_title(run, f"{name} with error band ±{band_mm:.2f} mm"))
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="best", fontsize=8)
+        ax = axes[1, col]
+        for j in range(run.n_out):
+            ax.plot(c.t, c.e[:, j] * 1e3, color=colours[name] if run.n_out == 1 else f"C{j}", lw=1.2,
+                    label=f"{name}: r - y" if run.n_out == 1 else f"r - y {run.output_labels[j]}")
+        ax.axhline(band_mm, color="C3", ls="--", lw=1.2, label=f"±band ({band_mm:.2f} mm)")
+        ax.axhline(-band_mm, color="C3", ls="--", lw=1.2)
+        ax.axhline(0.0, color="0.5", lw=0.8)
+        viol = c.metrics.get("band_violations")
+        ax.set_title("tracking error" + ("" if viol is None else f" ({viol} steps outside the band)"))
+        ax.set_ylabel("error r - y [mm]")
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="best", fontsize=8)
+        ax = axes[2, col]
+        for i in range(c.tau.shape[1]):
+            _plot_torque(ax, c, i, colours[name] if c.tau.shape[1] == 1 else f"C{i}",
+                         f"{name}: τ" if c.tau.shape[1] == 1 else f"τ{i + 1}")
+        ax.axhline(0.0, color="0.5", lw=0.8)
+        ax.set_title("applied motor torque")
+        ax.set_ylabel("motor torque τ [N m]")
+        ax.set_xlabel("time t [s]")
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="best", fontsize=8)
+    return _save(fig, path)
+
+
+# ------------------------------------------------------------------------------ markdown
+def _fmt(value, spec: str) -> str:
+    if value is None:
+        return "-"
+    try:
+        if spec == "{:d}":
+            return f"{int(value):d}"
+        v = float(value)
+        return "nan" if not np.isfinite(v) else spec.format(v)
+    except (TypeError, ValueError):
+        return str(value)
+
+
+def improvements(run: Run) -> dict:
+    """name -> (max, RMS) improvement of the error over ``std`` in %, 100 (1 - e / e_std);
+    empty when std is not in the run. None where std's error is 0 or missing."""
+    if "std" not in run.controllers:
+        return {}
+    base = run.controllers["std"].metrics
+    out = {}
+    for name, c in run.controllers.items():
+        if name == "std":
+            continue
+        pair = []
+        for key in ("e_max_mm", "e_rms_mm"):
+            b, e = base.get(key), c.metrics.get(key)
+            ok = isinstance(b, (int, float)) and isinstance(e, (int, float)) and b > 0
+            pair.append(100.0 * (1.0 - e / b) if ok else None)
+        out[name] = tuple(pair)
+    return out
+
+
+def reproduce_command(run: Run) -> str:
+    """``mbctl study <run_dir>/study.toml``, plus ``--ctrl`` options when the run's
+    controllers differ from the study file's and ``--no-record`` when it wrote no .rrd."""
+    parts = ["mbctl", "study", shlex.quote(str(run.run_dir / "study.toml"))]
+    names = list(run.controllers)
+    study = (run.study or {}).get("study", {})
+    if study.get("controllers") != names:
+        for name in names:
+            parts += ["--ctrl", shlex.quote(name)]
+    record = (run.study or {}).get("record", {}).get("enabled", True)
+    if record and not any((run.run_dir / f"{n}.rrd").is_file() for n in names):
+        parts.append("--no-record")
+    return " ".join(parts)
+
+
+def render_markdown(run: Run, figures: list[str]) -> str:
+    """The text of report.md; ``figures`` are the file names written next to it."""
+    s = run.summary
+    first = next(iter(run.controllers.values()))
+    ts = s.get("ts")
+    n_steps = s.get("n_steps", first.t.size)
+    lines = [f"# Run report: {s.get('study') or run.run_dir.name}", ""]
+    lines.append(f"- run directory: `{run.run_dir}`")
+    if s.get("robot"):
+        lines.append(f"- robot: `{s['robot']}`")
+    if isinstance(ts, (int, float)):
+        lines.append(f"- Ts = {ts * 1e3:g} ms, {n_steps} steps ({n_steps * ts:.3f} s)")
+    lines.append(f"- outputs: {', '.join(run.output_labels)}; controllers: {', '.join(run.controllers)}")
+    source = s.get("source") or ""
+    lines.append(f"- source: `{source}`" if source else
+                 "- source: none recorded (a bare URDF or a study built in code)")
+    lines += ["", "## Metrics", ""]
+    header = ["controller"] + [h for _, h, _ in TABLE_COLUMNS]
+    lines.append("| " + " | ".join(header) + " |")
+    lines.append("|" + "|".join([":---"] + ["---:"] * len(TABLE_COLUMNS)) + "|")
+    for name, c in run.controllers.items():
+        cells = [name] + [_fmt(c.metrics.get(key), spec) for key, _, spec in TABLE_COLUMNS]
+        lines.append("| " + " | ".join(cells) + " |")
+    if run.n_out > 1:
+        lines.append("")
+        lines.append("e is the Euclidean tip error over the outputs "
+                     f"({', '.join(run.output_labels)}).")
+    imp = improvements(run)
+    if imp:
+        lines += ["", "## Improvement over std", "",
+                  "100 (1 - e / e_std); positive is a smaller error than std.", "",
+                  "| controller | max abs e | RMS e |", "|:---|---:|---:|"]
+        for name, (d_max, d_rms) in imp.items():
+            lines.append(f"| {name} | {_fmt(d_max, '{:.1f}')} % | {_fmt(d_rms, '{:.1f}')} % |")
+    lines += ["", "## Figures", ""]
+    for fname in figures:
+        lines.append(f"- [{fname}]({fname}): {FIGURE_CAPTIONS.get(fname, '')}".rstrip(": "))
+    lines += ["", "## Reproduce", "",
+              "`study.toml` in this directory is the resolved study; re-running it reproduces the run:",
+              "", "```sh", reproduce_command(run), "```"]
+    if run.study is None:
+        lines += ["", "(study.toml is missing or unreadable in this run directory.)"]
+    if source:
+        lines += ["", f"The run was started from `{source}`."]
+    lines.append("")
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------ entry point
+def write_report(run_dir: Path) -> list[Path]:
+    """Write tracking.png, torque.png, band.png (when a controller has a band) and report.md
+    into ``run_dir``; return the written paths in that order.
+
+    Raises :class:`ConfigError` naming ``run_dir`` when it is not a finished run directory
+    (no summary.json, or a controller's .npz missing or unreadable).
+    """
+    run = load_run(Path(run_dir))
+    d = run.run_dir
+    written = [plot_tracking(run, d / "tracking.png"), plot_torque(run, d / "torque.png")]
+    if band_controllers(run):
+        written.append(plot_band(run, d / "band.png"))
+    else:
+        (d / "band.png").unlink(missing_ok=True)  # a stale figure from an earlier report
+    md = render_markdown(run, [p.name for p in written])
+    report = d / "report.md"
+    _atomic_write(report, lambda p: p.write_text(md))
+    written.append(report)
+    return written
+
+
+def _atomic_write(path: Path, write) -> None:
+    """Write through ``write(tmp_path)`` then rename, so no half-written file is left."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
+    os.close(fd)
+    tmp_path = Path(tmp)
+    try:
+        write(tmp_path)
+        os.replace(tmp_path, path)
+    except BaseException:
+        tmp_path.unlink(missing_ok=True)
+        raise
