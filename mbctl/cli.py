@@ -79,6 +79,9 @@ def study(
         Optional[bool], typer.Option("--record/--no-record", help="Write Rerun recordings [default: on].")
     ] = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress lines.")] = False,
+    report: Annotated[
+        bool, typer.Option("--report", help="Write the figures and report.md into the run directory.")
+    ] = False,
 ):
     """Run a study: each controller on the same nonlinear plant and sensors."""
     from mbctl.study import default_study, load_study, run_study
@@ -91,11 +94,36 @@ def study(
         result = run_study(config, ctrl, out, record=record, echo=Progress(not (quiet or as_json)))
     except MbctlError as exc:
         _fail(str(exc))
+    figures = []
+    if report:
+        from mbctl.report import write_report
+
+        try:
+            figures = write_report(result.out_dir)
+        except MbctlError as exc:
+            _fail(str(exc))
     summary = result.summary()
     if as_json:
         typer.echo(json.dumps(summary, indent=2))
         return
     typer.echo(format_summary(result))
+    for path in figures:
+        typer.echo(f"  wrote {path}")
+
+
+@app.command()
+def report(
+    run_dir: Annotated[Path, typer.Argument(help="A run directory written by `mbctl study`.")],
+):
+    """Figures (tracking, torque, output band) and report.md for a finished run."""
+    from mbctl.report import write_report
+
+    try:
+        paths = write_report(run_dir)
+    except MbctlError as exc:
+        _fail(str(exc))
+    for path in paths:
+        typer.echo(f"wrote {path}")
 
 
 def format_summary(result) -> str:
@@ -119,6 +147,16 @@ def format_summary(result) -> str:
         lines.append("  ".join(c.rjust(w) if j else c.ljust(w) for j, (c, w) in enumerate(zip(r, widths))))
         if i == 0:
             lines.append("  ".join("-" * w for w in widths))
+    labels = next(iter(result.results.values())).output_labels
+    if len(labels) > 1:
+        lines.append("")
+        lines.append("per output (max|e| / RMS e, mm):")
+        for name, res in result.results.items():
+            m = res.metrics
+            per = ", ".join(
+                f"{lab} {m[f'e_max_mm[{lab}]']:.2f} / {m[f'e_rms_mm[{lab}]']:.2f}" for lab in labels
+            )
+            lines.append(f"  {name}: {per}  (the table gives the Euclidean tip error)")
     if "std" in result.results and len(result.results) > 1:
         base = result.results["std"].metrics
         lines.append("")

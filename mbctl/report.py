@@ -426,12 +426,16 @@ def write_report(run_dir: Path) -> list[Path]:
 
 
 def _atomic_write(path: Path, write) -> None:
-    """Write through ``write(tmp_path)`` then rename, so no half-written file is left."""
+    """Write through ``write(tmp_path)`` then rename, so no half-written file is left; the
+    file gets the usual permissions (0666 less the umask), not mkstemp's 0600."""
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
     os.close(fd)
     tmp_path = Path(tmp)
     try:
         write(tmp_path)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp_path, 0o666 & ~umask)
         os.replace(tmp_path, path)
     except BaseException:
         tmp_path.unlink(missing_ok=True)

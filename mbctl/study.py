@@ -139,14 +139,17 @@ def build_section(cls, table: dict, where: str):
     """A frozen dataclass from a TOML table; unknown keys and wrong types are errors."""
     if not isinstance(table, dict):
         raise ConfigError(f"{where.rstrip('.')} must be a table")
-    defaults = {f.name: f.default for f in dataclasses.fields(cls)}
+    fields = {f.name: f for f in dataclasses.fields(cls)}
     values = {}
     for key, value in table.items():
-        if key not in defaults:
+        if key not in fields:
             raise ConfigError(
-                f"unknown key {where}{key}; expected one of {', '.join(sorted(defaults))}"
+                f"unknown key {where}{key}; expected one of {', '.join(sorted(fields))}"
             )
-        values[key] = _check_type(where, key, value, defaults[key])
+        default = fields[key].default
+        if "list" in str(fields[key].type):  # "float | list": a number or one per channel
+            default = None
+        values[key] = _check_type(where, key, value, default)
     try:
         return cls(**values)
     except ConfigError as exc:
