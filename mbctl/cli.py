@@ -230,6 +230,8 @@ def info(
                      f"{robot.D[i, i]:>13.4g}{robot.model.armature[i]:>18.4g}{effort:>13s}")
     lines.append("")
     lines.append(f"  rigid-body poles at 0: {lm.rigid_body_modes()}")
+    unstable = [p for p in lm.poles() if p.real > 1e-9]
+    lines.append(f"  open-loop unstable poles [rad/s]: {_fmt_complex(unstable) if unstable else 'none'}")
     for k, m in enumerate(modes, 1):
         lines.append(f"  mode {k}: {m.freq_hz:.4f} Hz, damping ratio {m.damping_ratio:.4f}")
     for ch, z in channels.items():

@@ -109,7 +109,10 @@ def invariant_zeros(A, B, C, D=None) -> np.ndarray:
     E = np.zeros_like(pencil)
     E[:n, :n] = np.eye(n)
     lam = eigvals(pencil, E)
-    finite = lam[np.isfinite(lam) & (np.abs(lam) < 1e12)]
+    # Infinite zeros come out of the QZ as huge finite values: drop anything far beyond
+    # the system's own time scales.
+    scale = max(1.0, np.abs(np.linalg.eigvals(A)).max(initial=0.0))
+    finite = lam[np.isfinite(lam) & (np.abs(lam) < 1e5 * scale)]
     return finite[np.lexsort((finite.imag, finite.real))]
 
 

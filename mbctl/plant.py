@@ -234,6 +234,8 @@ class Plant:
         model = robot.model
         self._q_lo = np.array(model.lowerPositionLimit, float)
         self._q_hi = np.array(model.upperPositionLimit, float)
+        unset = ~(self._q_lo < self._q_hi)  # URDFs write lower = upper = 0 for "no limit"
+        self._q_lo[unset], self._q_hi[unset] = -np.inf, np.inf
         self._v_max = DIVERGENCE_SPEED_FACTOR * np.array(model.velocityLimit, float)
         self._v_max[~(self._v_max > 0)] = np.inf
 
@@ -286,7 +288,8 @@ class Plant:
 
     def _check(self) -> None:
         """The loop has diverged when the state is not finite, a joint leaves its URDF
-        position limits, or it runs at more than 10x its URDF velocity limit."""
+        position limits, or it runs at more than 10x its URDF velocity limit (limits that
+        the URDF leaves at zero are not checked)."""
         q, v = self.q, self.v
         if np.all(np.isfinite(q)) and np.all(np.isfinite(v)):
             if np.all(q >= self._q_lo) and np.all(q <= self._q_hi) and np.all(np.abs(v) <= self._v_max):

@@ -26,8 +26,9 @@ except ModuleNotFoundError:  # pragma: no cover
     import tomli as tomllib
 
 AXES = {"x": 0, "y": 1, "z": 2}
-_JOINT_KEYS = {"actuated", "stiffness", "rest", "damping", "armature"}
-_SIDECAR_SECTIONS = {"joints", "output", "linearization"}
+_JOINT_KEYS = {"actuated", "stiffness", "rest", "damping", "armature", "effort"}
+_SIDECAR_SECTIONS = {"joints", "output", "linearization", "frames"}
+_FRAME_KEYS = {"parent", "xyz"}
 _OUTPUT_KEYS = {"frames", "axes"}
 _LINEARIZATION_KEYS = {"q0"}
 EXAMPLE_ROBOT_DATA_PREFIX = "example-robot-data:"
@@ -41,6 +42,7 @@ class JointSpec:
     rest: spring rest position [rad] (or [m]).
     damping: viscous damping [N m s/rad], >= 0.
     armature: rotor inertia reflected to the joint [kg m^2], >= 0.
+    effort: torque limit [N m] of an actuated joint; None takes the URDF's effort limit.
     """
 
     name: str
@@ -49,6 +51,7 @@ class JointSpec:
     rest: float = 0.0
     damping: float = 0.0
     armature: float = 0.0
+    effort: float | None = None
 
 
 @dataclass(frozen=True)
@@ -71,6 +74,9 @@ class Sidecar:
     joints: dict[str, JointSpec]
     outputs: tuple[OutputSpec, ...]
     q0: tuple[float, ...] | None = None
+    # Extra operational frames: name -> (parent frame, offset xyz in it [m]), e.g. a tip
+    # point that the URDF does not name.
+    frames: dict = field(default_factory=dict)
 
     @classmethod
     def load(cls, path: Path) -> "Sidecar":
@@ -101,6 +107,11 @@ class Sidecar:
                         f"{path}: joints.{name}.{key} = {value} is negative; expected >= 0"
                     )
                 values[key] = float(value)
+            if "effort" in spec:
+                effort = spec["effort"]
+                if not isinstance(effort, (int, float)) or isinstance(effort, bool) or not effort > 0:
+                    raise RobotError(f"{path}: joints.{name}.effort = {effort!r}; expected a torque limit > 0 [N m]")
+                values["effort"] = float(effort)
             joints[name] = JointSpec(name=name, actuated=spec["actuated"], **values)
         out_raw = raw.get("output")
         if not isinstance(out_raw, dict):
@@ -113,6 +124,19 @@ class Sidecar:
             if axis not in AXES:
                 raise RobotError(f"{path}: output.axes has {axis!r}; expected one of x, y, z")
         outputs = tuple(OutputSpec(str(f), str(a)) for f, a in zip(frames, axes))
+        extra = {}
+        for name, spec in raw.get("frames", {}).items():
+            if not isinstance(spec, dict):
+                raise RobotError(f"{path}: frames.{name} must be a table with parent and xyz")
+            _reject_unknown(path, f"frames.{name}", spec, _FRAME_KEYS)
+            xyz = spec.get("xyz")
+            if not isinstance(spec.get("parent"), str) or not (
+                isinstance(xyz, list) and len(xyz) == 3 and all(isinstance(v, (int, float)) for v in xyz)
+            ):
+                raise RobotError(
+                    f"{path}: frames.{name} needs parent = \"<frame>\" and xyz = [x, y, z] [m]"
+                )
+            extra[name] = (spec["parent"], tuple(float(v) for v in xyz))
         lin = raw.get("linearization", {})
         _reject_unknown(path, "linearization", lin, _LINEARIZATION_KEYS)
         q0 = lin.get("q0")
@@ -122,7 +146,7 @@ class Sidecar:
             ):
                 raise RobotError(f"{path}: linearization.q0 must be a list of numbers [rad]")
             q0 = tuple(float(v) for v in q0)
-        return cls(path=path, joints=joints, outputs=outputs, q0=q0)
+        return cls(path=path, joints=joints, outputs=outputs, q0=q0, frames=extra)
 
 
 def _reject_unknown(path: Path, where: str, table: dict, allowed: set[str]) -> None:
@@ -167,8 +191,12 @@ def resolve_urdf(spec: str | Path) -> Path:
     return path
 
 
-def default_sidecar_path(urdf: Path) -> Path:
-    """``arm.urdf`` -> ``arm.toml`` beside it."""
+def default_sidecar_path(urdf: Path, spec: str | Path | None = None) -> Path:
+    """``arm.urdf`` -> ``arm.toml`` beside it. For ``example-robot-data:...`` URDFs, which
+    live in the installed package, the sidecar is ``robots/<name>.toml`` under the
+    current directory."""
+    if spec is not None and str(spec).startswith(EXAMPLE_ROBOT_DATA_PREFIX):
+        return Path("robots") / f"{urdf.stem}.toml"
     return urdf.with_suffix(".toml")
 
 
@@ -229,7 +257,7 @@ class Robot:
 
         urdf_path = resolve_urdf(urdf)
         if sidecar is None:
-            sidecar_path = default_sidecar_path(urdf_path)
+            sidecar_path = default_sidecar_path(urdf_path, urdf)
             if not sidecar_path.is_file():
                 raise RobotError(
                     f"{urdf_path}: no actuation sidecar; create {sidecar_path} with a "
@@ -283,6 +311,16 @@ class Robot:
                 f"{side.path}: {len(side.outputs)} output(s) for {len(actuated)} actuated "
                 "joint(s); mbctl controls n_out = n_in outputs"
             )
+        for name, (parent, xyz) in side.frames.items():
+            if model.existFrame(name):
+                raise RobotError(f"{side.path}: frames.{name} already exists in {urdf_path.name}")
+            if not model.existFrame(parent):
+                raise RobotError(
+                    f"{side.path}: frames.{name}.parent = {parent!r} does not exist in {urdf_path.name}"
+                )
+            pf = model.frames[model.getFrameId(parent)]
+            placement = pf.placement * pin.SE3(np.eye(3), np.array(xyz))
+            model.addFrame(pin.Frame(name, pf.parentJoint, model.getFrameId(parent), placement, pin.FrameType.OP_FRAME))
         frame_ids = []
         for out in side.outputs:
             if not model.existFrame(out.frame):
@@ -308,6 +346,15 @@ class Robot:
         # Viscous damping stays in D and is applied by mbctl (Pinocchio's ABA ignores
         # model.damping); leaving model.damping at zero keeps it from counting twice.
         effort = np.array(model.effortLimit)[actuated].astype(float)
+        for col, i in enumerate(actuated):
+            if specs[i].effort is not None:
+                effort[col] = specs[i].effort
+                model.effortLimit[i] = specs[i].effort
+            elif not effort[col] > 0:
+                raise RobotError(
+                    f"{urdf_path}: actuated joint {names[i]!r} has effort limit {effort[col]:g} in "
+                    f"the URDF; give its torque limit as joints.{names[i]}.effort in {side.path}"
+                )
         return cls(
             urdf_path=urdf_path,
             sidecar=side,

@@ -16,24 +16,32 @@ from mbctl.study import load_study, run_study, study_from_dict
 
 ROOT = Path(__file__).resolve().parents[1]
 ROBOTS = sorted((ROOT / "robots").glob("*.urdf"))
+EXAMPLE_PENDULUM = "example-robot-data:double_pendulum_description/urdf/double_pendulum.urdf"
 STUDIES = sorted((ROOT / "studies").glob("*.toml"))
 
 
-def _reference_for(urdf: Path) -> dict:
+def _sidecar_for(urdf) -> str | None:
+    return str(ROOT / "robots" / "double_pendulum.toml") if str(urdf) == EXAMPLE_PENDULUM else None
+
+
+def _reference_for(urdf) -> dict:
     """A short pick-and-place for each output, around the arm's q0 outputs."""
     from mbctl.robot import Robot
 
-    robot = Robot.load(urdf)
+    robot = Robot.load(urdf, _sidecar_for(urdf))
     y0 = robot.outputs(robot.default_q0())
     return {"kind": "quintic", "start": (y0 - 0.01).tolist(), "stop": (y0 + 0.01).tolist(),
             "move_time": 0.3, "rest_time": 0.0}
 
 
 @pytest.mark.parametrize("ctrl", names())
-@pytest.mark.parametrize("urdf", ROBOTS, ids=lambda p: p.stem)
+@pytest.mark.parametrize("urdf", ROBOTS + [EXAMPLE_PENDULUM], ids=lambda p: Path(str(p)).stem)
 def test_every_controller_on_every_robot_gives_finite_values(urdf, ctrl, tmp_path):
+    study = {"robot": str(urdf), "duration": 0.2, "name": f"{Path(str(urdf)).stem}-{ctrl}"}
+    if _sidecar_for(urdf):
+        study["sidecar"] = _sidecar_for(urdf)
     config = study_from_dict(
-        {"study": {"robot": str(urdf), "duration": 0.2, "name": f"{urdf.stem}-{ctrl}"},
+        {"study": study,
          "reference": _reference_for(urdf), "mpc": {"Np": 40}},
         None,
     )
@@ -48,8 +56,10 @@ def test_every_controller_on_every_robot_gives_finite_values(urdf, ctrl, tmp_pat
 
 @pytest.mark.parametrize("path", STUDIES, ids=lambda p: p.stem)
 def test_study_files_load(path):
+    from mbctl.robot import resolve_urdf
+
     config = load_study(path)
-    assert config.controllers and Path(config.robot).is_file()
+    assert config.controllers and resolve_urdf(config.robot).is_file()
 
 
 def test_recording_holds_the_run_and_verifies(tmp_path):
