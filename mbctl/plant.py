@@ -30,12 +30,14 @@ class PlantConfig:
         accurate to ~1e-7 per step); for the paper's arm at Ts = 1 ms that is 1.
     actuator_tau: time constant of the first-order actuator lag [s]; 0 means ideal.
     payload_delta: extra tip mass of the plant over the controller's model [kg].
+    payload_scale: factor on the mass of the output link (the payload) of the plant [-].
     stiffness_scale: factor on the plant's spring stiffness over the model's [-].
     """
 
     substeps: int = 0
     actuator_tau: float = 0.0005
     payload_delta: float = 0.0
+    payload_scale: float = 1.0
     stiffness_scale: float = 1.0
 
     def __post_init__(self):
@@ -43,6 +45,8 @@ class PlantConfig:
             raise ConfigError(f"plant.substeps = {self.substeps!r}; expected an integer >= 0 (0: auto)")
         if self.actuator_tau < 0:
             raise ConfigError(f"plant.actuator_tau = {self.actuator_tau} s; expected >= 0")
+        if self.payload_scale < 0:
+            raise ConfigError(f"plant.payload_scale = {self.payload_scale}; expected >= 0")
         if self.stiffness_scale <= 0:
             raise ConfigError(f"plant.stiffness_scale = {self.stiffness_scale}; expected > 0")
 

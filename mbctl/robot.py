@@ -158,6 +158,22 @@ def _reject_unknown(path: Path, where: str, table: dict, allowed: set[str]) -> N
             )
 
 
+def _urdf_link_mass(urdf: Path, link: str) -> float:
+    """The <mass> of ``link`` in the URDF file [kg] (the payload of an output frame)."""
+    import xml.etree.ElementTree as ET
+
+    root = ET.parse(urdf).getroot()
+    for node in root.iter("link"):
+        if node.get("name") == link:
+            mass = node.find("inertial/mass")
+            if mass is not None:
+                return float(mass.get("value", 0.0))
+    raise RobotError(
+        f"{urdf}: payload_scale needs a URDF link named {link!r} with an <inertial><mass>; "
+        "use payload_delta [kg] instead"
+    )
+
+
 def example_robot_data_dir() -> Path:
     """Where the ``example-robot-data`` wheel installs its robots."""
     from importlib import metadata
@@ -246,11 +262,14 @@ class Robot:
         sidecar: str | Path | None = None,
         *,
         payload_delta: float = 0.0,
+        payload_scale: float = 1.0,
         stiffness_scale: float = 1.0,
     ) -> "Robot":
         """Load ``urdf`` and its sidecar (default: same name, ``.toml``).
 
         payload_delta: extra point mass [kg] on the first output frame (model mismatch).
+        payload_scale: factor on the URDF mass of the first output frame's link (the
+            payload), applied as a point mass at that frame (model mismatch).
         stiffness_scale: factor on every spring stiffness (model mismatch), > 0.
         """
         import pinocchio as pin
@@ -275,6 +294,9 @@ class Robot:
             raise RobotError(f"{urdf_path}: not a valid URDF ({first})") from None
         if stiffness_scale <= 0:
             raise RobotError(f"stiffness_scale = {stiffness_scale}; expected > 0")
+        if payload_scale != 1.0:
+            frame = side.outputs[0].frame
+            payload_delta += (payload_scale - 1.0) * _urdf_link_mass(urdf_path, frame)
         return cls._build(urdf_path, side, model, payload_delta, stiffness_scale)
 
     @classmethod

@@ -9,7 +9,7 @@ value; an unknown key is an error that names it. Sections:
     [mpc]        Np, Nc, Q, R, S, u_max, u_min, fast_path, eps_abs, max_iter, output
     [erd]        ns, window_start, rcond
     [bench2]     band, first_step, last_step, penalty, slack_weight
-    [plant]      substeps, actuator_tau, payload_delta, stiffness_scale
+    [plant]      substeps, actuator_tau, payload_delta, payload_scale, stiffness_scale
     [sensors]    encoder_ppr, angle_noise, speed_filter_hz, speed_filter_order, seed
     [record]     enabled, horizon_every, arm_every
 """
@@ -273,6 +273,7 @@ def prepare(config: StudyConfig):
         config.robot,
         config.sidecar,
         payload_delta=config.plant.payload_delta,
+        payload_scale=config.plant.payload_scale,
         stiffness_scale=config.plant.stiffness_scale,
     )
     lm = linearize(model_robot, config.q0, config.ts)
@@ -296,6 +297,50 @@ def prepare(config: StudyConfig):
     return model_robot, plant_robot, lm, traj, n_steps, r, q_init
 
 
+def check_controllers(config: StudyConfig, controllers: list[str] | None) -> list[str]:
+    from mbctl.controllers import names
+
+    controllers = list(controllers or config.controllers)
+    valid = names()
+    for name in controllers:
+        if name not in valid:
+            raise ConfigError(f"unknown controller {name!r}; valid controllers are {', '.join(valid)}")
+    return controllers
+
+
+def simulate(config: StudyConfig, controllers: list[str] | None = None, *, horizon_every: int = 0,
+             echo=None, on_result=None):
+    """Run every controller of a study on the same plant and sensors, in memory.
+
+    Returns (results, plant_robot): name -> RunResult. ``on_result(name, res, plant_robot)``
+    is called as each controller finishes (the run directory writer uses it).
+    """
+    from mbctl.controllers import ControllerContext, make_controller
+    from mbctl.simulate import run_closed_loop
+
+    controllers = check_controllers(config, controllers)
+    model_robot, plant_robot, lm, traj, n_steps, r, q_init = prepare(config)
+    ctx = ControllerContext(
+        lm=lm, trajectory=traj, n_steps=n_steps, mpc=config.mpc, erd=config.erd, bench2=config.bench2
+    )
+    results = {}
+    for name in controllers:
+        t0 = time.perf_counter()
+        ctrl = make_controller(name, ctx)
+        progress = echo.progress(name, n_steps) if echo is not None else None
+        res = run_closed_loop(
+            ctrl, plant_robot, r, config.ts, n_steps, q_init, config.plant, config.sensors,
+            progress=progress, horizon_every=horizon_every,
+        )
+        if echo is not None:
+            echo.done(name)
+        res.metrics["wall_s"] = time.perf_counter() - t0
+        results[name] = res
+        if on_result is not None:
+            on_result(name, res, plant_robot)
+    return results, plant_robot
+
+
 def run_study(
     config: StudyConfig,
     controllers: list[str] | None = None,
@@ -308,46 +353,29 @@ def run_study(
 
     The run directory holds ``summary.json``, ``study.toml`` (the resolved study),
     ``<ctrl>.npz`` (time series) and ``<ctrl>.rrd`` (Rerun). Files are written under a
-    temporary name and renamed, so nothing half-written looks complete.
+    temporary name and renamed, so nothing half-written looks complete; summary.json is
+    written last, only when every controller has finished.
     """
-    from mbctl.controllers import ControllerContext, make_controller, names
-    from mbctl.simulate import run_closed_loop
-
-    controllers = list(controllers or config.controllers)
-    valid = names()
-    for name in controllers:
-        if name not in valid:
-            raise ConfigError(f"unknown controller {name!r}; valid controllers are {', '.join(valid)}")
+    controllers = check_controllers(config, controllers)
     record = config.record.enabled if record is None else record
     out_dir = Path(out_dir) if out_dir is not None else Path("runs") / config.name
-    model_robot, plant_robot, lm, traj, n_steps, r, q_init = prepare(config)
-    ctx = ControllerContext(
-        lm=lm, trajectory=traj, n_steps=n_steps, mpc=config.mpc, erd=config.erd, bench2=config.bench2
-    )
     out_dir.mkdir(parents=True, exist_ok=True)
-    results, recordings, wall = {}, {}, {}
-    for name in controllers:
-        t0 = time.perf_counter()
-        ctrl = make_controller(name, ctx)
-        progress = None
-        if echo is not None:
-            progress = echo.progress(name, n_steps)
-        res = run_closed_loop(
-            ctrl, plant_robot, r, config.ts, n_steps, q_init, config.plant, config.sensors,
-            progress=progress, horizon_every=config.record.horizon_every if record else 0,
-        )
-        if echo is not None:
-            echo.done(name)
-        wall[name] = time.perf_counter() - t0
-        res.metrics["wall_s"] = wall[name]
-        results[name] = res
-        _atomic_write(out_dir / f"{name}.npz", lambda p, res=res: save_npz(res, p))
+    recordings = {}
+
+    def write(name, res, plant_robot):
+        _atomic_write(out_dir / f"{name}.npz", lambda p: save_npz(res, p))
         if record:
             from mbctl.recording import write_recording
 
             path = out_dir / f"{name}.rrd"
-            _atomic_write(path, lambda p, res=res: write_recording(res, p, config, plant_robot))
+            _atomic_write(path, lambda p: write_recording(res, p, config, plant_robot))
             recordings[name] = path
+
+    results, _ = simulate(
+        config, controllers, horizon_every=config.record.horizon_every if record else 0,
+        echo=echo, on_result=write,
+    )
+    n_steps = next(iter(results.values())).t.size
     summary = {
         "study": config.name,
         "source": config.source,
@@ -358,6 +386,7 @@ def run_study(
     }
     _atomic_write(out_dir / "study.toml", lambda p: p.write_text(to_toml(config.to_dict())))
     _atomic_write(out_dir / "summary.json", lambda p: p.write_text(json.dumps(summary, indent=2)))
+    wall = {name: res.metrics["wall_s"] for name, res in results.items()}
     return StudyResult(config, out_dir, results, recordings, wall)
 
 
