@@ -176,6 +176,131 @@ def format_summary(result) -> str:
     return "\n".join(lines)
 
 
+# ------------------------------------------------------------------------------ sweep
+@app.command()
+def sweep(
+    target: Annotated[str, typer.Argument(help="A study TOML file, or a URDF (the paper's defaults).")],
+    vary: Annotated[
+        Optional[list[str]],
+        typer.Option("--vary", "-v", help="section.key=V1,V2,... (a grid axis); repeat for a grid."),
+    ] = None,
+    samples: Annotated[int, typer.Option(help="Monte Carlo draws per grid point (with --perturb).")] = 0,
+    perturb: Annotated[
+        Optional[list[str]],
+        typer.Option(help="section.key=±PCT: draw uniformly in nominal*(1 ± PCT); repeat for several."),
+    ] = None,
+    ctrl: Annotated[Optional[list[str]], typer.Option("--ctrl", "-c", help="Controllers [default: the study's].")] = None,
+    scheduler: Annotated[
+        Optional[str], typer.Option(help="Address of an existing Dask scheduler, e.g. tcp://host:8786.")
+    ] = None,
+    workers: Annotated[
+        Optional[int], typer.Option(help="Workers of the embedded local cluster [default: one per core].")
+    ] = None,
+    seed: Annotated[int, typer.Option(help="Seed of the Monte Carlo draws.")] = 0,
+    out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Output directory [default: runs/<study>-sweep].")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print every row as JSON.")] = False,
+):
+    """Run a grid or a Monte Carlo of variations of a study, for every controller, on Dask.
+
+    The plant takes the varied values; the controllers keep the nominal model unless an
+    mpc.*, erd.* or bench2.* key is varied. Writes sweep.csv (one row per case and
+    controller) and sweep.png.
+    """
+    from mbctl.study import check_controllers, study_from_dict
+    from mbctl.sweep import parse_perturb, parse_vary, plan_sweep, plot_sweep, run_sweep, summarize, write_csv
+
+    try:
+        raw, source = _raw_study(target)
+        config = study_from_dict(raw, Path(source) if source else None)
+        controllers = check_controllers(config, ctrl)
+        plan = plan_sweep(
+            raw if not source else _with_source(raw, source),
+            [parse_vary(v) for v in vary or []], samples, [parse_perturb(p) for p in perturb or []], seed,
+        )
+        if not plan.keys:
+            raise MbctlError("nothing to sweep: give --vary section.key=V1,V2 or --samples N --perturb ...")
+        out_dir = out or Path("runs") / f"{config.name}-sweep"
+        out_dir.mkdir(parents=True, exist_ok=True)
+        typer.echo(f"sweep: {len(plan.cases)} cases x {len(controllers)} controllers "
+                   f"({', '.join(controllers)}) on {scheduler or 'a local cluster'}", err=True)
+        result = run_sweep(raw, source, plan, controllers, scheduler=scheduler, workers=workers,
+                           progress=_bar("cases"))
+        csv_path = write_csv(result, out_dir / "sweep.csv")
+        fig = plot_sweep(result, out_dir / "sweep.png")
+    except MbctlError as exc:
+        _fail(str(exc))
+    if as_json:
+        typer.echo(json.dumps(result.rows, indent=2, default=float))
+        return
+    lines = [f"{len(plan.cases)} cases, {len(controllers)} controllers, {result.workers} workers, "
+             f"wall {result.wall_s:.1f} s"]
+    header = ("  ".join(plan.keys), "controller", "n", "e_max_mm", "e_rms_mm", "tau_rms_nm")
+    rows = []
+    for (params, c, n_ok, *_rest) in summarize(result, "e_rms_mm"):
+        pick = lambda m: [r for r in summarize(result, m) if r[0] == params and r[1] == c][0][3]  # noqa: E731
+        rows.append(("  ".join(_fmt_param(v) for v in params), c, str(n_ok),
+                     f"{pick('e_max_mm'):.2f}", f"{pick('e_rms_mm'):.2f}", f"{pick('tau_rms_nm'):.4f}"))
+    widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header))]
+    for i, r in enumerate([header, *rows]):
+        lines.append("  ".join(x.ljust(w) for x, w in zip(r, widths)))
+        if i == 0:
+            lines.append("  ".join("-" * w for w in widths))
+    if samples:
+        lines.append("(means over the Monte Carlo draws)")
+    for row in result.failed:
+        params = ", ".join(f"{k}={_fmt_param(row.get(k))}" for k in plan.keys)
+        lines.append(f"failed case {row['case']} ({params}): {row['error']}")
+    lines.append(f"wrote {csv_path}" + (f" and {fig}" if fig else ""))
+    typer.echo("\n".join(lines))
+
+
+def _fmt_param(v) -> str:
+    return f"{v:.4g}" if isinstance(v, float) else str(v)
+
+
+def _raw_study(target: str) -> tuple[dict, str]:
+    """The raw TOML of a study file (and its path), or a bare-URDF study."""
+    from mbctl.errors import ConfigError
+    from mbctl.study import tomllib
+
+    if target.endswith(".toml"):
+        try:
+            return tomllib.loads(Path(target).read_text()), target
+        except FileNotFoundError:
+            raise ConfigError(f"{target}: study file not found") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"{target}: not valid TOML ({exc})") from None
+    return {"study": {"robot": str(Path(target).resolve()) if Path(target).exists() else target}}, ""
+
+
+def _with_source(raw: dict, source: str) -> dict:
+    """Resolve the study's relative paths against its file, for checks in this process."""
+    raw = {k: (dict(v) if isinstance(v, dict) else v) for k, v in raw.items()}
+    base = Path(source).resolve().parent
+    study = raw.setdefault("study", {})
+    for key in ("robot", "sidecar"):
+        value = study.get(key)
+        if value and not str(value).startswith("example-robot-data:") and not Path(value).is_absolute():
+            study[key] = str(base / value)
+    return raw
+
+
+def _bar(what: str):
+    tty = sys.stderr.isatty()
+
+    def update(done: int, total: int) -> None:
+        width = 30
+        filled = width * done // total
+        line = f"  [{'#' * filled}{'.' * (width - filled)}] {done}/{total} {what}"
+        if tty:
+            sys.stderr.write("\r" + line + ("\n" if done == total else ""))
+        elif done == total or done % max(1, total // 10) == 0:
+            sys.stderr.write(line + "\n")
+        sys.stderr.flush()
+
+    return update
+
+
 # ------------------------------------------------------------------------------ info
 @app.command()
 def info(
