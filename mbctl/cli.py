@@ -82,6 +82,9 @@ def study(
     report: Annotated[
         bool, typer.Option("--report", help="Write the figures and report.md into the run directory.")
     ] = False,
+    spawn: Annotated[
+        bool, typer.Option("--spawn", help="Open the recordings in the Rerun viewer (needs a display).")
+    ] = False,
 ):
     """Run a study: each controller on the same nonlinear plant and sensors."""
     from mbctl.study import default_study, load_study, run_study
@@ -109,6 +112,47 @@ def study(
     typer.echo(format_summary(result))
     for path in figures:
         typer.echo(f"  wrote {path}")
+    if spawn:
+        _open_viewer(list(result.recordings.values()))
+
+
+@app.command()
+def view(
+    run_dir: Annotated[Path, typer.Argument(help="A run directory written by `mbctl study`.")],
+    ctrl: Annotated[Optional[list[str]], typer.Option("--ctrl", "-c", help="Only these controllers.")] = None,
+):
+    """Open a past run's recordings in the Rerun viewer (needs a display)."""
+    paths = sorted(Path(run_dir).glob("*.rrd"))
+    if ctrl:
+        paths = [p for p in paths if p.stem in ctrl]
+    if not paths:
+        _fail(f"{run_dir}: no .rrd recordings" + (f" for {', '.join(ctrl)}" if ctrl else "")
+              + "; run `mbctl study` with recording on")
+    _open_viewer(paths)
+
+
+def has_display() -> bool:
+    """A viewer window can open: always on macOS and Windows, with X11/Wayland on Linux."""
+    import os
+
+    if sys.platform in ("darwin", "win32"):
+        return True
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+def _open_viewer(paths: list[Path]) -> None:
+    import shutil
+    import subprocess
+
+    files = " ".join(str(p) for p in paths)
+    if not has_display():
+        _fail(f"no display to open the Rerun viewer on; on a machine with one run `rerun {files}`, "
+              f"or here `rerun --web-viewer {files}`")
+    exe = shutil.which("rerun")
+    if exe is None:
+        _fail("the `rerun` viewer is not on PATH (it comes with rerun-sdk); pip install rerun-sdk")
+    subprocess.Popen([exe, *map(str, paths)], start_new_session=True)
+    typer.echo(f"opened the Rerun viewer on {files}")
 
 
 @app.command()

@@ -179,3 +179,26 @@ def test_real_process_exit_status_and_stderr(tmp_path):
     assert proc.returncode == 1
     assert proc.stderr.strip().count("\n") == 0 and "Traceback" not in proc.stderr
     assert "valid controllers are" in proc.stderr
+
+
+def test_view_without_display_says_how_to_open(tmp_path, monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    out = tmp_path / "run"
+    res = runner.invoke(app, ["study", str(_short_study(tmp_path)), "--ctrl", "erd", "--out", str(out), "-q"])
+    assert res.exit_code == 0, res.output
+    res = runner.invoke(app, ["view", str(out)])
+    _one_line_error(res, "no display", f"rerun {out / 'erd.rrd'}")
+    res = runner.invoke(app, ["view", str(tmp_path / "empty")])
+    _one_line_error(res, "no .rrd recordings")
+
+
+def test_study_report_writes_figures(tmp_path):
+    out = tmp_path / "run"
+    res = runner.invoke(app, ["study", str(_short_study(tmp_path)), "--out", str(out), "--report",
+                              "--no-record", "-q"])
+    assert res.exit_code == 0, res.output
+    for name in ("tracking.png", "torque.png", "report.md"):
+        assert (out / name).is_file() and f"wrote {out / name}" in res.output
+    res = runner.invoke(app, ["report", str(tmp_path)])
+    _one_line_error(res, str(tmp_path), "not a finished run directory")
