@@ -79,28 +79,45 @@ class MPCConfig:
 
 @dataclass(frozen=True)
 class BandConfig:
-    """Benchmark 2: the soft output-error band |r_J,i - y(k+i|k)| <= band.
+    """Benchmark 2: the soft output-error band |r_i - y(k+i|k)| <= band over the horizon.
 
     band: half-width of the admissible error band [m] (paper: 16.88 mm).
-    first_step, last_step: horizon steps i (1-based, inclusive) that carry band rows;
-        last_step 0 means Np.
-    penalty: exact (L1) penalty on the slack, in units of the scaled cost per metre.
-    slack_weight: small quadratic weight on the slack, which keeps the QP strictly convex.
+    first_step, last_step, stride: the horizon steps i (1-based) that carry band rows:
+        first_step, first_step + stride, ... up to last_step (0 means Np).
+    reference: what the band is around: "held" (the controller's own r_J, i.e. r(k) for
+        standard MPC: the paper's literal Benchmark 2) or "plan" (the planned trajectory
+        r(k+i): a time-varying output constraint, known in advance).
+    slack: "single" (one slack for every row) or "per_row" (one slack per band row).
+    penalty: exact (L1) penalty on each slack [scaled cost per metre]; the QP cost is
+        normalised by max diag(H), and a penalty above the largest band multiplier makes
+        the soft band exact whenever it is feasible.
+    slack_weight: small quadratic weight on the slacks, which keeps the QP strictly convex.
+
+    The defaults are the tuning that reproduces the paper's Figure 4 qualitatively (less
+    error than std at a far higher torque); the literal reading (reference = "held",
+    first_step = 1) loses stability on the nonlinear plant. See the README.
     """
 
     band: float = 0.01688
-    first_step: int = 1
+    first_step: int = 60
     last_step: int = 0
-    penalty: float = 1e4
+    stride: int = 1
+    reference: str = "plan"
+    slack: str = "single"
+    penalty: float = 100.0
     slack_weight: float = 1e-6
 
     def __post_init__(self):
         if not self.band > 0:
             raise ConfigError(f"bench2.band = {self.band} m; expected > 0")
-        if self.first_step < 1 or self.last_step < 0:
-            raise ConfigError("bench2.first_step must be >= 1 and bench2.last_step >= 0")
+        if self.first_step < 1 or self.last_step < 0 or self.stride < 1:
+            raise ConfigError("bench2.first_step and bench2.stride must be >= 1, bench2.last_step >= 0")
         if self.penalty <= 0 or self.slack_weight <= 0:
             raise ConfigError("bench2.penalty and bench2.slack_weight must be > 0")
+        if self.reference not in ("held", "plan"):
+            raise ConfigError(f"bench2.reference = {self.reference!r}; expected 'held' or 'plan'")
+        if self.slack not in ("single", "per_row"):
+            raise ConfigError(f"bench2.slack = {self.slack!r}; expected 'single' or 'per_row'")
 
 
 def _weights(value, size: int, name: str) -> np.ndarray:
@@ -204,10 +221,15 @@ class MPCController:
         reference: ReferenceModel,
         config: MPCConfig,
         band: BandConfig | None = None,
+        band_reference: ReferenceModel | None = None,
     ):
+        """band_reference: the reference model the band is drawn around (default: the
+        controller's own); it must lift to r_J like ``reference`` (n_out Np rows)."""
         import proxsuite
 
         self.lm, self.reference, self.config, self.band = lm, reference, config, band
+        self.band_reference = band_reference
+        self._k = 0
         robot = lm.robot
         if reference.Np != config.Np or reference.n_out != lm.n_out:
             raise ConfigError(
@@ -244,34 +266,43 @@ class MPCController:
         self._u_max_rep = np.tile(u_max, Nc)
         self._u_min_rep = np.tile(u_min, Nc)
 
-        n_slack = 1 if band is not None else 0
-        nz = nU + n_slack
-        rows = [np.hstack([L, np.zeros((nU, n_slack))])]
+        n_slack, rows = 0, [L]
         if band is not None:
             last = band.last_step or Np
             if not band.first_step <= last <= Np:
                 raise ConfigError(
                     f"bench2 band steps {band.first_step}..{last} are outside the horizon 1..{Np}"
                 )
-            sel = np.arange((band.first_step - 1) * n_out, last * n_out)
+            steps = np.arange(band.first_step - 1, last, band.stride)
+            sel = (steps[:, None] * n_out + np.arange(n_out)[None, :]).ravel()
             self._band_rows = sel
-            Phi_b = P.Phi[sel]
-            ones = np.ones((sel.size, 1))
-            rows += [np.hstack([Phi_b, ones]), np.hstack([Phi_b, -ones])]
-            rows.append(np.hstack([np.zeros((1, nU)), np.ones((1, 1))]))
+            m = sel.size
+            n_slack = 1 if band.slack == "single" else m
+            # Band rows in units of the band (sigma = 1/band): with Phi ~ 1e-3 m/(N m) and
+            # bounds ~ 1e-2 m in metres, ProxSuite misjudges the soft problem as infeasible.
+            sigma = 1.0 / band.band
+            self._sigma = sigma
+            S = np.ones((m, 1)) if n_slack == 1 else np.eye(m)
+            Phi_b = sigma * P.Phi[sel]
+            rows = [
+                np.hstack([L, np.zeros((nU, n_slack))]),
+                np.hstack([Phi_b, sigma * S]),  # >= sigma (e_free - band)
+                np.hstack([Phi_b, -sigma * S]),  # <= sigma (e_free + band)
+                np.hstack([np.zeros((n_slack, nU)), np.eye(n_slack)]),  # s >= 0
+            ]
+        nz = nU + n_slack
         C = np.vstack(rows)
         H = np.zeros((nz, nz))
         H[:nU, :nU] = P.H / self.scale
-        if band is not None:
-            H[nU, nU] = band.slack_weight
-        self._nz = nz
+        H[nU:, nU:] = np.eye(n_slack) * (band.slack_weight if band is not None else 0.0)
+        self._nz, self._n_slack = nz, n_slack
         self._C = C
         self._g = np.zeros(nz)
         self._l = np.full(C.shape[0], -BIG)
         self._u = np.full(C.shape[0], BIG)
         if band is not None:
-            self._g[nU] = band.penalty
-            self._l[-1] = 0.0
+            self._g[nU:] = band.penalty
+            self._l[C.shape[0] - n_slack :] = 0.0
         qp = proxsuite.proxqp.dense.QP(nz, 0, C.shape[0])
         qp.settings.eps_abs = config.eps_abs
         qp.settings.eps_rel = 0.0
@@ -280,6 +311,7 @@ class MPCController:
         # soft), so ProxSuite's infeasibility test can only misfire on the badly scaled
         # band rows (entries ~1e-3 next to the slack's 1): switch it off.
         qp.settings.eps_primal_inf = 1e-14
+        qp.settings.eps_dual_inf = 1e-14
         qp.settings.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
         qp.init(H, self._g, None, None, C, self._l, self._u)
         self.qp = qp
@@ -359,6 +391,7 @@ class MPCController:
         self._xd_prev[:] = xd
         self.measure_output(q_meas)
         self._z[:] = self.reference.state(k)
+        self._k = k
 
         t0 = self._perf()
         np.dot(self._K_w, self._w, out=dU)  # unconstrained optimum dU* = K_z z - K_x x
@@ -412,15 +445,16 @@ class MPCController:
         np.subtract(self._u_min_rep.reshape(Nc, n_in), self.u_prev, out=l[:nU].reshape(Nc, n_in))
         np.subtract(self._u_max_rep.reshape(Nc, n_in), self.u_prev, out=u[:nU].reshape(Nc, n_in))
         if self.band is not None:
-            # free error e_free = r_J - F x on the band rows: |e_free - Phi dU| <= band + s
-            np.dot(self.reference.N, z, out=self._e_free)
+            # free error e_free = r - F x on the band rows: |e_free - Phi dU| <= band + s
+            band_ref = self.band_reference or self.reference
+            np.dot(band_ref.N, band_ref.state(self._k), out=self._e_free)
             np.dot(self.pred.F, self.x, out=self._tmp_r)
             self._e_free -= self._tmp_r
             eb = self._e_free[self._band_rows]
             m = eb.size
-            b = self.band.band
-            l[nU : nU + m] = eb - b
-            u[nU + m : nU + 2 * m] = eb + b
+            b, sigma = self.band.band, self._sigma
+            l[nU : nU + m] = sigma * (eb - b)
+            u[nU + m : nU + 2 * m] = sigma * (eb + b)
         self.qp.update(g=g, l=l, u=u, update_preconditioner=False)
         self.qp.solve()
         res = self.qp.results
@@ -431,10 +465,10 @@ class MPCController:
         self.dU[:] = res.x[:nU]
         slack, active = 0.0, False
         if self.band is not None:
-            slack = float(res.x[nU])
+            slack = float(np.max(res.x[nU:]))
             m = self._band_rows.size
             Cz = self._C[nU : nU + 2 * m] @ res.x
-            tol = 1e-9 + 1e-6 * self.band.band
+            tol = 1e-9 + 1e-6
             active = bool(
                 np.any(Cz[:m] <= l[nU : nU + m] + tol) or np.any(Cz[m:] >= u[nU + m : nU + 2 * m] - tol)
             )

@@ -157,7 +157,7 @@ def test_soft_band_is_exact_when_feasible(lm):
     the interval where every band row and the box hold."""
     tr = Quintic()
     # Band rows on the last steps of the horizon, where the input has authority.
-    band = BandConfig(band=0.0025, first_step=30, penalty=1e4)
+    band = BandConfig(band=0.0025, first_step=30, penalty=1e4, reference="held")
     ctx = ControllerContext(lm, tr, 100, mpc=MPCConfig(Np=40), bench2=band)
     ctrl = make_controller("bench2", ctx)
     # At rest with the tip 4 mm off the reference r(0) = -0.137 m: the band binds.

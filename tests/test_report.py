@@ -58,7 +58,7 @@ def band_run(tmp_path_factory) -> Path:
     """std and bench2 with a wide band (50 mm), 0.1 s, Np = 40: a real band run that is fast."""
     config = study_from_dict(
         {"study": {"robot": str(TWOLINK), "duration": 0.1}, "reference": REFERENCE,
-         "mpc": {"Np": 40}, "bench2": {"band": 0.05}},
+         "mpc": {"Np": 40}, "bench2": {"band": 0.05, "first_step": 20}},
         None,
     )
     out = tmp_path_factory.mktemp("band")

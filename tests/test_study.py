@@ -42,7 +42,10 @@ def test_every_controller_on_every_robot_gives_finite_values(urdf, ctrl, tmp_pat
         study["sidecar"] = _sidecar_for(urdf)
     config = study_from_dict(
         {"study": study,
-         "reference": _reference_for(urdf), "mpc": {"Np": 40}},
+         "reference": _reference_for(urdf), "mpc": {"Np": 40},
+         # bench2: band rows inside the shorter horizon; a wide band, since its tuning is
+         # the two-link paper arm's (far higher torque) and this test checks mechanics
+         "bench2": {"first_step": 20, "band": 0.05}},
         None,
     )
     result = run_study(config, [ctrl], tmp_path, record=False)
@@ -127,3 +130,16 @@ def test_paper_figure2_on_the_nonlinear_plant(tmp_path):
     assert erd["fallbacks"] == 0 and std["fallbacks"] == 0
     saved = json.loads((tmp_path / "summary.json").read_text())
     assert saved["controllers"]["erd"]["e_rms_mm"] == erd["e_rms_mm"]
+
+
+def test_paper_figure4_benchmark2_qualitatively(tmp_path):
+    """Benchmark 2 as tuned in studies/paper_fig4.toml: less error than std (RMS; the max
+    error is within the spread of the quantisation, see README) at a far higher torque,
+    with the band's violations counted."""
+    config = load_study(ROOT / "studies" / "paper_fig4.toml")
+    result = run_study(config, ["std", "bench2"], tmp_path, record=False)
+    std, b2 = (result.results[n].metrics for n in ("std", "bench2"))
+    assert b2["e_rms_mm"] < 0.9 * std["e_rms_mm"]
+    assert b2["tau_rms_nm"] > 5 * std["tau_rms_nm"]
+    assert isinstance(b2["band_violations"], int) and b2["band_violations"] >= 0
+    assert b2["fallbacks"] < 0.01 * result.results["bench2"].t.size
