@@ -278,19 +278,21 @@ def sweep(
         return
     lines = [f"{len(plan.cases)} cases, {len(controllers)} controllers, {result.workers} workers, "
              f"wall {result.wall_s:.1f} s"]
-    header = ("  ".join(plan.keys), "controller", "n", "e_max_mm", "e_rms_mm", "tau_rms_nm")
+    header = (*plan.grid_keys, "controller", "n", "e_max_mm", "e_rms_mm", "tau_rms_nm")
+    tables = {m: {(p, c): mean for p, c, _n, mean, *_ in summarize(result, m)}
+              for m in ("e_max_mm", "e_rms_mm", "tau_rms_nm")}
     rows = []
-    for (params, c, n_ok, *_rest) in summarize(result, "e_rms_mm"):
-        pick = lambda m: [r for r in summarize(result, m) if r[0] == params and r[1] == c][0][3]  # noqa: E731
-        rows.append(("  ".join(_fmt_param(v) for v in params), c, str(n_ok),
-                     f"{pick('e_max_mm'):.2f}", f"{pick('e_rms_mm'):.2f}", f"{pick('tau_rms_nm'):.4f}"))
+    for params, c, n_ok, *_rest in summarize(result, "e_rms_mm"):
+        rows.append((*(_fmt_param(v) for v in params), c, str(n_ok),
+                     f"{tables['e_max_mm'][params, c]:.2f}", f"{tables['e_rms_mm'][params, c]:.2f}",
+                     f"{tables['tau_rms_nm'][params, c]:.4f}"))
     widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header))]
     for i, r in enumerate([header, *rows]):
         lines.append("  ".join(x.ljust(w) for x, w in zip(r, widths)))
         if i == 0:
             lines.append("  ".join("-" * w for w in widths))
     if samples:
-        lines.append("(means over the Monte Carlo draws)")
+        lines.append(f"(means over {samples} Monte Carlo draws of {', '.join(k for k in plan.keys if k not in plan.grid_keys)})")
     for row in result.failed:
         params = ", ".join(f"{k}={_fmt_param(row.get(k))}" for k in plan.keys)
         lines.append(f"failed case {row['case']} ({params}): {row['error']}")

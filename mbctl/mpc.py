@@ -222,13 +222,17 @@ class MPCController:
         config: MPCConfig,
         band: BandConfig | None = None,
         band_reference: ReferenceModel | None = None,
+        estimator=None,
     ):
         """band_reference: the reference model the band is drawn around (default: the
-        controller's own); it must lift to r_J like ``reference`` (n_out Np rows)."""
+        controller's own); it must lift to r_J like ``reference`` (n_out Np rows).
+        estimator: an object with reset(q_meas) and update(q_meas, u_prev) -> x_d, e.g. a
+        :class:`mbctl.estimators.KalmanEstimator`; None uses the sensors' estimate."""
         import proxsuite
 
         self.lm, self.reference, self.config, self.band = lm, reference, config, band
         self.band_reference = band_reference
+        self.estimator = estimator  # None: use the sensors' angles and speed estimate
         self._k = 0
         robot = lm.robot
         if reference.Np != config.Np or reference.n_out != lm.n_out:
@@ -319,6 +323,7 @@ class MPCController:
 
         # -- per-step buffers (no allocation inside step) ------------------------------
         self._xd = np.zeros(2 * n)
+        self._q_hat = np.zeros(n)
         self._xd_prev = np.zeros(2 * n)
         self._w = np.zeros(self.vf.n_aug + reference.n_z)  # w = [x; z]
         self.x = self._w[: self.vf.n_aug]  # a view
@@ -362,6 +367,8 @@ class MPCController:
         """
         np.subtract(q_meas, self._q0, out=self._xd_prev[: self.n])
         self._xd_prev[self.n :] = v_est
+        if self.estimator is not None:
+            self.estimator.reset(q_meas)
         self.u_prev[:] = self.lm.u0 if u_prev is None else u_prev
         self.log = StepLog.empty(n_steps, horizon_every, self.n_out * self.config.Np)
         self._horizon_every = horizon_every
@@ -385,11 +392,16 @@ class MPCController:
         n, x, dU = self.n, self.x, self.dU
         # x(k) = [x_d(k) - x_d(k-1); y(k)]  (eq. 4-5)
         xd = self._xd
-        np.subtract(q_meas, self._q0, out=xd[:n])
-        xd[n:] = v_est
+        if self.estimator is None:  # the sensors' angles and filtered derivative
+            np.subtract(q_meas, self._q0, out=xd[:n])
+            xd[n:] = v_est
+            q_out = q_meas
+        else:  # a model-based estimate from the angles and the last command
+            xd[:] = self.estimator.update(q_meas, self.u_prev)
+            q_out = np.add(xd[:n], self._q0, out=self._q_hat)
         np.subtract(xd, self._xd_prev, out=x[: 2 * n])
         self._xd_prev[:] = xd
-        self.measure_output(q_meas)
+        self.measure_output(q_out)
         self._z[:] = self.reference.state(k)
         self._k = k
 

@@ -8,7 +8,8 @@ value; an unknown key is an error that names it. Sections:
     [reference]  kind = "quintic" | "pick_place" | "sine", and that kind's keys
     [mpc]        Np, Nc, Q, R, S, u_max, u_min, fast_path, eps_abs, max_iter, output
     [erd]        ns, window_start, rcond
-    [bench2]     band, first_step, last_step, penalty, slack_weight
+    [bench2]     band, first_step, last_step, stride, reference, slack, penalty, slack_weight
+    [estimator]  kind = "differentiator" | "kalman", accel_noise, angle_noise
     [plant]      substeps, actuator_tau, payload_delta, payload_scale, stiffness_scale
     [sensors]    encoder_ppr, angle_noise, speed_filter_hz, speed_filter_order, seed
     [record]     enabled, horizon_every, arm_every
@@ -27,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from mbctl.errors import ConfigError, MbctlError
+from mbctl.estimators import EstimatorConfig
 from mbctl.mpc import BandConfig, MPCConfig
 from mbctl.plant import PlantConfig, SensorConfig
 from mbctl.references import ErdConfig
@@ -75,6 +77,7 @@ class StudyConfig:
     mpc: MPCConfig = field(default_factory=MPCConfig)
     erd: ErdConfig = field(default_factory=ErdConfig)
     bench2: BandConfig = field(default_factory=BandConfig)
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     plant: PlantConfig = field(default_factory=PlantConfig)
     sensors: SensorConfig = field(default_factory=SensorConfig)
     record: RecordConfig = field(default_factory=RecordConfig)
@@ -95,7 +98,7 @@ class StudyConfig:
             d["study"]["sidecar"] = self.sidecar
         if self.q0 is not None:
             d["study"]["q0"] = list(self.q0)
-        for key in ("mpc", "erd", "bench2", "plant", "sensors", "record"):
+        for key in ("mpc", "erd", "bench2", "estimator", "plant", "sensors", "record"):
             d[key] = {k: v for k, v in dataclasses.asdict(getattr(self, key)).items() if v is not None}
         return d
 
@@ -104,6 +107,7 @@ SECTIONS = {
     "mpc": MPCConfig,
     "erd": ErdConfig,
     "bench2": BandConfig,
+    "estimator": EstimatorConfig,
     "plant": PlantConfig,
     "sensors": SensorConfig,
     "record": RecordConfig,
@@ -321,7 +325,8 @@ def simulate(config: StudyConfig, controllers: list[str] | None = None, *, horiz
     controllers = check_controllers(config, controllers)
     model_robot, plant_robot, lm, traj, n_steps, r, q_init = prepare(config)
     ctx = ControllerContext(
-        lm=lm, trajectory=traj, n_steps=n_steps, mpc=config.mpc, erd=config.erd, bench2=config.bench2
+        lm=lm, trajectory=traj, n_steps=n_steps, mpc=config.mpc, erd=config.erd, bench2=config.bench2,
+        estimator=config.estimator, encoder_resolution=config.sensors.resolution,
     )
     results = {}
     for name in controllers:

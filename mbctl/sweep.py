@@ -75,8 +75,9 @@ def parse_perturb(spec: str) -> tuple[str, float]:
 class SweepPlan:
     """The cases of a sweep: a list of {key: value} overrides of the study."""
 
-    keys: list[str]
+    keys: list[str]  # every key a case sets (grid axes, then perturbed keys)
     cases: list[dict] = field(default_factory=list)
+    grid_keys: list[str] = field(default_factory=list)  # the --vary axes only
 
 
 def plan_sweep(raw_study: dict, vary: list[tuple[str, list]], samples: int = 0,
@@ -112,7 +113,7 @@ def plan_sweep(raw_study: dict, vary: list[tuple[str, list]], samples: int = 0,
     # Validate every case now: a bad key fails before any work is sent out.
     for case in cases:
         study_from_dict(raw_study, None, case)
-    return SweepPlan(keys=keys, cases=cases)
+    return SweepPlan(keys=keys, cases=cases, grid_keys=[k for k, _ in vary])
 
 
 def run_case(raw_study: dict, source: str, case_id: int, overrides: dict, controllers: list[str]) -> list[dict]:
@@ -143,6 +144,7 @@ class SweepResult:
     controllers: list[str]
     wall_s: float
     workers: int
+    grid_keys: list[str] = field(default_factory=list)
     csv_path: Path | None = None
     figure_path: Path | None = None
 
@@ -194,7 +196,7 @@ def run_sweep(raw_study: dict, source: str, plan: SweepPlan, controllers: list[s
         if cluster is not None:
             cluster.close()
     rows.sort(key=lambda r: (r["case"], controllers.index(r["controller"])))
-    return SweepResult(rows, plan.keys, controllers, time.perf_counter() - t0, n_workers)
+    return SweepResult(rows, plan.keys, controllers, time.perf_counter() - t0, n_workers, plan.grid_keys)
 
 
 def write_csv(result: SweepResult, path: Path) -> Path:
@@ -211,9 +213,10 @@ def write_csv(result: SweepResult, path: Path) -> Path:
 
 
 def summarize(result: SweepResult, metric: str = "e_rms_mm") -> list[tuple]:
-    """(parameter value(s), controller, n ok, mean, min, max) of ``metric`` per grid point."""
+    """(grid values, controller, n ok, mean, min, max) of ``metric`` per grid point (the
+    Monte Carlo draws of a grid point are pooled)."""
     groups: dict = {}
-    vary_keys = [k for k in result.keys]
+    vary_keys = list(result.grid_keys)
     for row in result.rows:
         key = (tuple(row.get(k) for k in vary_keys), row["controller"])
         groups.setdefault(key, []).append(row)

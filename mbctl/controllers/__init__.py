@@ -16,6 +16,7 @@ from typing import Callable
 from mbctl.errors import RegistryError
 from mbctl.linear import LinearModel
 from mbctl.mpc import BandConfig, MPCConfig
+from mbctl.estimators import EstimatorConfig
 from mbctl.references import ErdConfig
 from mbctl.trajectories import Trajectory
 
@@ -30,6 +31,17 @@ class ControllerContext:
     mpc: MPCConfig = field(default_factory=MPCConfig)
     erd: ErdConfig = field(default_factory=ErdConfig)
     bench2: BandConfig = field(default_factory=BandConfig)
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+    encoder_resolution: float = 0.0  # one encoder count [rad], for the Kalman filter
+
+
+def make_estimator(ctx: ControllerContext):
+    """The controller-side state estimator of ``ctx.estimator`` (None: the sensors')."""
+    if ctx.estimator.kind == "kalman":
+        from mbctl.estimators import KalmanEstimator
+
+        return KalmanEstimator(ctx.lm, ctx.estimator, ctx.encoder_resolution)
+    return None
 
 
 @dataclass(frozen=True)
