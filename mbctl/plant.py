@@ -124,6 +124,7 @@ class LowPass:
             self.b, self.a = b / a[0], a / a[0]
         self.z = np.zeros((max(len(self.a), len(self.b)) - 1, width))
         self._tmp = np.zeros(width)
+        self._tmp2 = np.zeros(width)
 
     def reset(self, value: np.ndarray) -> None:
         """Start at steady state on ``value``."""
@@ -142,12 +143,15 @@ class LowPass:
         np.multiply(b[0], x, out=out)
         out += z[0]
         m = z.shape[0]
+        tmp, tmp2 = self._tmp, self._tmp2
         for i in range(m - 1):
-            np.multiply(b[i + 1], x, out=self._tmp)
-            self._tmp -= a[i + 1] * out
-            np.add(z[i + 1], self._tmp, out=z[i])
+            np.multiply(b[i + 1], x, out=tmp)
+            np.multiply(out, a[i + 1], out=tmp2)
+            tmp -= tmp2
+            np.add(z[i + 1], tmp, out=z[i])
+        np.multiply(out, a[m], out=tmp2)
         np.multiply(b[m], x, out=z[m - 1])
-        z[m - 1] -= a[m] * out
+        z[m - 1] -= tmp2
         return out
 
 
@@ -157,6 +161,7 @@ class Sensors:
     def __init__(self, config: SensorConfig, ts: float, n: int):
         self.config = config
         self.ts = ts
+        self._inv_ts = 1.0 / ts
         self.resolution = config.resolution
         self.rng = np.random.default_rng(config.seed)
         self.filter = LowPass(config.speed_filter_hz, ts, config.speed_filter_order, n)
@@ -181,7 +186,7 @@ class Sensors:
             q = self._noisy
         quantize(q, self.resolution, out=self.q_meas)
         np.subtract(self.q_meas, self._q_prev, out=self._diff)
-        self._diff /= self.ts
+        self._diff *= self._inv_ts
         self.filter.step(self._diff, self.v_est)
         self._q_prev[:] = self.q_meas
 
@@ -242,6 +247,14 @@ class Plant:
         self._q_lo[unset], self._q_hi[unset] = -np.inf, np.inf
         self._v_max = DIVERGENCE_SPEED_FACTOR * np.array(model.velocityLimit, float)
         self._v_max[~(self._v_max > 0)] = np.inf
+        self._q_lo_list, self._q_hi_list = self._q_lo.tolist(), self._q_hi.tolist()
+        self._v_max_list = self._v_max.tolist()
+        self._P = np.ascontiguousarray(robot.P)
+        self._neg_limit = -self._limit
+        self._Pu = np.zeros(n)
+        self._Pd = np.zeros(n)
+        self._e_col = np.array([[1.0], [self._decay[0]], [self._decay[1]]])
+        self._rk4_weights = np.array([1.0, 2.0, 2.0, 1.0]) * (self.h / 6.0)
 
     def reset(self, q: np.ndarray, v: np.ndarray | None = None, tau: np.ndarray | None = None):
         self.q[:] = q
@@ -258,20 +271,23 @@ class Plant:
 
     def step(self, u_cmd: np.ndarray) -> None:
         """Advance one control period with the torque command ``u_cmd`` [N m] (ZOH)."""
-        u = np.clip(u_cmd, -self._limit, self._limit, out=self._ut)
+        u = np.minimum(u_cmd, self._limit, out=self._ut)
+        np.maximum(u, self._neg_limit, out=u)
         h, s, st, k, b = self.h, self.s, self._st, self._k, self._b
-        e_half, e_full = self._decay
-        act = self._act
         if self.config.actuator_tau == 0:
             self.tau[:] = u  # an ideal actuator applies the command at once (ZOH)
         for _ in range(self.substeps):
-            # actuator torque at t, t + h/2, t + h (exact first-order lag)
-            b[:] = self._c
-            b[0, act] += self.tau
+            # generalised force at t, t + h/2, t + h with the exact first-order lag:
+            # b_i = c + P u + e_i P (tau0 - u),  e = (1, exp(-h/2T), exp(-h/T))
             np.subtract(self.tau, u, out=self._tau_mid)
-            b[1, act] += u + e_half * self._tau_mid
-            self.tau[:] = u + e_full * self._tau_mid
-            b[2, act] += self.tau
+            np.dot(self._P, self._tau_mid, out=self._Pd)
+            np.dot(self._P, u, out=self._Pu)
+            self._Pu += self._c
+            np.multiply(self._e_col, self._Pd, out=b)
+            b += self._Pu
+            # tau(t + h) for the next substep
+            self._tau_mid *= self._decay[1]
+            np.add(u, self._tau_mid, out=self.tau)
             self._rhs(s, b[0], k[0])
             np.multiply(k[0], 0.5 * h, out=st)
             st += s
@@ -282,22 +298,24 @@ class Plant:
             np.multiply(k[2], h, out=st)
             st += s
             self._rhs(st, b[2], k[3])
-            k[1] += k[2]
-            k[1] *= 2.0
-            k[1] += k[0]
-            k[1] += k[3]
-            k[1] *= h / 6.0
-            s += k[1]
+            np.dot(self._rk4_weights, k, out=st)  # (h/6) (k1 + 2 k2 + 2 k3 + k4)
+            s += st
         self._check()
 
     def _check(self) -> None:
         """The loop has diverged when the state is not finite, a joint leaves its URDF
         position limits, or it runs at more than 10x its URDF velocity limit (limits that
         the URDF leaves at zero are not checked)."""
-        q, v = self.q, self.v
-        if np.all(np.isfinite(q)) and np.all(np.isfinite(v)):
-            if np.all(q >= self._q_lo) and np.all(q <= self._q_hi) and np.all(np.abs(v) <= self._v_max):
+        for qi, lo, hi in zip(self.q.tolist(), self._q_lo_list, self._q_hi_list):
+            if not lo <= qi <= hi:  # NaN fails this test too
+                break
+        else:
+            for vi, vmax in zip(self.v.tolist(), self._v_max_list):
+                if not -vmax <= vi <= vmax:
+                    break
+            else:
                 return
+        q, v = self.q, self.v
         names = self.robot.joint_names
         bad = ~(np.isfinite(q) & (q >= self._q_lo) & (q <= self._q_hi))
         if bad.any():

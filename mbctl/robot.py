@@ -478,6 +478,20 @@ class Robot:
             [data.oMf[f].translation[a] for f, a in zip(self.output_frame_ids, self.output_axes)]
         )
 
+    def outputs_along(self, Q: np.ndarray) -> np.ndarray:
+        """y(q) for every row of ``Q`` (steps x n) [m]."""
+        import pinocchio as pin
+
+        data = self.new_data()
+        model = self.model
+        out = np.empty((Q.shape[0], self.n_out))
+        frames = list(zip(self.output_frame_ids, self.output_axes))
+        for k, q in enumerate(Q):
+            pin.forwardKinematics(model, data, q)
+            for j, (f, a) in enumerate(frames):
+                out[k, j] = pin.updateFramePlacement(model, data, f).translation[a]
+        return out
+
     def output_jacobian(self, q, data=None) -> np.ndarray:
         """dy/dq (n_out x n), rows of the world-aligned frame Jacobians."""
         import pinocchio as pin

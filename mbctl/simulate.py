@@ -136,9 +136,8 @@ def run_closed_loop(
             ) from None
         if progress is not None and (k + 1) % 100 == 0:
             progress(k + 1)
-    data = plant_robot.new_data()
-    y = np.array([plant_robot.outputs(q, data) for q in Q])
-    y_meas = np.array([plant_robot.outputs(q, data) for q in Qm])
+    y = plant_robot.outputs_along(Q)
+    y_meas = plant_robot.outputs_along(Qm)
     band = getattr(getattr(ctrl, "band", None), "band", None)
     res = RunResult(
         name=getattr(ctrl, "name", "ctrl"),

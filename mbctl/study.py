@@ -413,7 +413,7 @@ def _atomic_write(path: Path, write) -> None:
 
 def save_npz(res, path: Path) -> None:
     with open(path, "wb") as fh:
-        np.savez_compressed(
+        np.savez(
             fh,
             t=res.t, q=res.q, v=res.v, q_meas=res.q_meas, v_est=res.v_est, r=res.r, y=res.y,
             y_meas=res.y_meas, u_cmd=res.u_cmd, tau=res.tau, solve_us=res.log.solve_us,
