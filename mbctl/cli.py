@@ -20,6 +20,7 @@ app = typer.Typer(
     add_completion=False,
     no_args_is_help=True,
     pretty_exceptions_enable=False,
+    rich_markup_mode=None,  # help texts carry units in [brackets]: keep them literal
     help="Tip-tracking control of underactuated multibody chains (MPC-ERD and friends).",
 )
 

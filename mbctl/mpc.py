@@ -41,6 +41,8 @@ class MPCConfig:
         the terminal error [1/m^2]; a number, or a list with one value per output/input.
     u_max, u_min: torque bounds [N m]; default the URDF effort limit, and -u_max.
     fast_path: skip the QP when the unconstrained optimum already meets the input box.
+    warm_start: start each ProxSuite solve from the previous step's solution
+        (WARM_START_WITH_PREVIOUS_RESULT); false solves each step from scratch.
     eps_abs: ProxSuite's absolute tolerance on the scaled problem (H normalised to 1).
     max_iter: ProxSuite's iteration limit per solve.
     output: how the controller measures y(k): "kinematic" (forward kinematics of the
@@ -55,6 +57,7 @@ class MPCConfig:
     u_max: float | list | None = None
     u_min: float | list | None = None
     fast_path: bool = True
+    warm_start: bool = True
     eps_abs: float = 1e-10
     max_iter: int = 1000
     output: str = "kinematic"
@@ -316,7 +319,11 @@ class MPCController:
         # band rows (entries ~1e-3 next to the slack's 1): switch it off.
         qp.settings.eps_primal_inf = 1e-14
         qp.settings.eps_dual_inf = 1e-14
-        qp.settings.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+        guess = proxsuite.proxqp.InitialGuess
+        self._initial_guess = (
+            guess.WARM_START_WITH_PREVIOUS_RESULT if config.warm_start else guess.NO_INITIAL_GUESS
+        )
+        qp.settings.initial_guess = self._initial_guess
         qp.init(H, self._g, None, None, C, self._l, self._u)
         self.qp = qp
         self._solved = proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
@@ -373,7 +380,10 @@ class MPCController:
         self.log = StepLog.empty(n_steps, horizon_every, self.n_out * self.config.Np)
         self._horizon_every = horizon_every
         self.dU[:] = 0.0
-        self.qp.solve(np.zeros(self._nz), None, None)  # a neutral warm start
+        # One neutral solve from zero (ProxSuite 0.8 must solve once before an update);
+        # solving with a guess switches initial_guess to WARM_START, so set it back.
+        self.qp.solve(np.zeros(self._nz), None, None)
+        self.qp.settings.initial_guess = self._initial_guess
 
     def measure_output(self, q_meas: np.ndarray) -> np.ndarray:
         """y(k) [m] from the encoder angles, written into the state x(k)."""
