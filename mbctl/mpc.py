@@ -42,7 +42,9 @@ class MPCConfig:
     u_max, u_min: torque bounds [N m]; default the URDF effort limit, and -u_max.
     fast_path: skip the QP when the unconstrained optimum already meets the input box.
     warm_start: start each ProxSuite solve from the previous step's solution
-        (WARM_START_WITH_PREVIOUS_RESULT); false solves each step from scratch.
+        (WARM_START_WITH_PREVIOUS_RESULT); false solves each step from scratch. Measured
+        on the saturating input-box QP (Nc = 3): 4.1 iterations against 9.5. The band QP
+        of bench2 has its own setting (bench2.warm_start).
     eps_abs: ProxSuite's absolute tolerance on the scaled problem (H normalised to 1).
     max_iter: ProxSuite's iteration limit per solve.
     output: how the controller measures y(k): "kinematic" (forward kinematics of the
@@ -95,6 +97,9 @@ class BandConfig:
         normalised by max diag(H), and a penalty above the largest band multiplier makes
         the soft band exact whenever it is feasible.
     slack_weight: small quadratic weight on the slacks, which keeps the QP strictly convex.
+    warm_start: start each solve from the previous result. Off by default: on this QP it
+        was measured to need more iterations (mean 57 against 19 over 1 s of the paper's
+        study) and to fail more often (26 fallbacks against 2) than a start from scratch.
 
     The defaults are the tuning that reproduces the paper's Figure 4 qualitatively (less
     error than std at a far higher torque); the literal reading (reference = "held",
@@ -109,6 +114,7 @@ class BandConfig:
     slack: str = "single"
     penalty: float = 100.0
     slack_weight: float = 1e-6
+    warm_start: bool = False
 
     def __post_init__(self):
         if not self.band > 0:
@@ -320,9 +326,8 @@ class MPCController:
         qp.settings.eps_primal_inf = 1e-14
         qp.settings.eps_dual_inf = 1e-14
         guess = proxsuite.proxqp.InitialGuess
-        self._initial_guess = (
-            guess.WARM_START_WITH_PREVIOUS_RESULT if config.warm_start else guess.NO_INITIAL_GUESS
-        )
+        warm = band.warm_start if band is not None else config.warm_start
+        self._initial_guess = guess.WARM_START_WITH_PREVIOUS_RESULT if warm else guess.NO_INITIAL_GUESS
         qp.settings.initial_guess = self._initial_guess
         qp.init(H, self._g, None, None, C, self._l, self._u)
         self.qp = qp
