@@ -313,6 +313,42 @@ class _StubQP:
         pass
 
 
+def _paired_pass(ctrl, H, C, init, S, W):
+    """(mbctl step times, bare call times) [ns], interleaved per step on mbctl's vectors."""
+    import proxsuite
+
+    qp = _bare_qp(ctrl, H, C, init, ctrl.qp.settings.initial_guess)
+    ctrl.reset(S.Qm[0], S.Ve[0], u_prev=S.u0, n_steps=W)
+    pn = time.perf_counter_ns
+    tm, tb = [], []
+    for k in range(W):
+        t0 = pn()
+        ctrl.step(k, S.Qm[k], S.Ve[k])
+        t1 = pn()
+        g, l, u = ctrl._g.copy(), ctrl._l.copy(), ctrl._u.copy()
+        t2 = pn()
+        qp.update(g=g, l=l, u=u, update_preconditioner=False)
+        qp.solve()
+        _ = qp.results.x
+        t3 = pn()
+        tm.append(t1 - t0)
+        tb.append(t3 - t2)
+    del proxsuite
+    return np.array(tm, float), np.array(tb, float)
+
+
+def _box_iterations(S: Setup, warm: bool, quick: bool) -> float:
+    """Mean ProxSuite iterations of erd with a saturating box, Nc = 3, closed loop."""
+    from mbctl.mpc import QP_SOLVED, MPCConfig
+    from mbctl.simulate import run_closed_loop
+
+    n = min(S.n_steps, 300 if quick else 1500)
+    ctrl = make_ctrl("erd", S.lm, S.traj, n, MPCConfig(Nc=3, u_max=0.03, warm_start=warm))
+    res = run_closed_loop(ctrl, S.robot, S.r, TS, n, S.q_init)
+    solved = res.log.status == QP_SOLVED
+    return float(np.mean(res.log.iterations[solved])) if solved.any() else math.nan
+
+
 def bench_band(S: Setup, quick: bool) -> dict:
     import proxsuite
 
@@ -390,6 +426,13 @@ def bench_band(S: Setup, quick: bool) -> dict:
             t_stub = replay_step(ctrl, S.Qm, S.Ve, S.u0, W)
         finally:
             ctrl.qp = real_qp
+        # Paired and interleaved: at every step mbctl's step, then the bare call (same
+        # initial-guess mode as mbctl) on exactly the vectors mbctl just built. Machine
+        # noise hits both sides of each pair alike.
+        tp_m, tp_b = _paired_pass(ctrl, H, C, init, S, W)
+        # Warm start on the input-box QP (erd, Nc = 3, a box the move needs to exceed):
+        # mean iterations with and without the previous result as the start.
+        it_box = {ws: _box_iterations(S, ws, quick) for ws in (True, False)}
     tm, tb = np.concatenate(tm), np.concatenate(tb)
     tm_last = tm[-W:]
     # mbctl's own cost around the solver: step minus the same bare call, paired per step
@@ -465,6 +508,14 @@ def bench_band(S: Setup, quick: bool) -> dict:
             med(tm_last) / med(t_as), "x",
             "mbctl ctrl.step / the same bare call started like MPCController.reset (same iterations)",
             p99=p99(tm_last) / p99(t_as), op="<=", bound=1.3),
+        "bench2.mbctl_vs_bare_paired": figure(
+            float(np.median(tp_m / tp_b)), "x",
+            "mbctl ctrl.step / bare update+solve in mbctl's own initial-guess mode, paired per step",
+            p99=float(np.percentile(tp_m / tp_b, 99)), op="<=", bound=1.3),
+        "bench2.box_warm_vs_cold_iterations": figure(
+            it_box[True] / max(it_box[False], 1e-12), "x",
+            "input-box QP (erd, Nc=3, |u| <= 0.03 N m): mean iterations, warm / no initial guess",
+            op="<", bound=1.0),
         "bench2.warm_vs_cold_iterations": figure(
             float(np.mean(it_w)) / max(float(np.mean(it_c)), 1e-12), "x",
             "mean ProxSuite iterations, WARM_START_WITH_PREVIOUS_RESULT / NO_INITIAL_GUESS",
@@ -498,6 +549,8 @@ def bench_band(S: Setup, quick: bool) -> dict:
         "mbctl_status": {"qp_solved": int(np.sum(status == QP_SOLVED)), "fallback": int(np.sum(status == 2))},
         "mbctl_iterations_mean": float(np.mean(iters_mbctl)),
         "mbctl_iterations_equal_bare_started_like_mbctl": bool(np.array_equal(iters_mbctl, it_as)),
+        "paired": {"mbctl": dist(tp_m), "bare": dist(tp_b)},
+        "box_iterations_mean": {"warm": it_box[True], "cold": it_box[False]},
         "iterations_median": {"warm": med(it_w), "cold": med(it_c), "like_mbctl": med(it_as),
                               "warm_row_scaled": med(it_sc)},
         "cvxpy_du_median_diff_Nm": float(np.median(dc[both_c])) if both_c.any() else math.nan,

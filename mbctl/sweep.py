@@ -239,13 +239,20 @@ def plot_sweep(result: SweepResult, path: Path, metrics=("e_max_mm", "e_rms_mm",
     from matplotlib.figure import Figure
 
     key = result.keys[0]
+    values = [r.get(key) for r in result.rows]
+    numeric = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values)
+    categories = list(dict.fromkeys(str(v) for v in values))  # first-seen order
+
+    def xpos(v) -> float:
+        return float(v) if numeric else float(categories.index(str(v)))
+
     fig = Figure(figsize=(10, 3.2 * len(metrics)), dpi=110)
     FigureCanvasAgg(fig)
     axes = fig.subplots(len(metrics), 1, sharex=True, squeeze=False)[:, 0]
     for ax, metric in zip(axes, metrics):
         for ctrl in result.controllers:
             rows = [r for r in result.rows if r["controller"] == ctrl and r["status"] == "ok"]
-            xs = np.array([float(r[key]) for r in rows])
+            xs = np.array([xpos(r[key]) for r in rows])
             ys = np.array([float(r[metric]) for r in rows])
             if xs.size == 0:
                 continue
@@ -259,6 +266,8 @@ def plot_sweep(result: SweepResult, path: Path, metrics=("e_max_mm", "e_rms_mm",
         ax.grid(alpha=0.3)
         ax.legend()
     axes[-1].set_xlabel(key)
+    if not numeric:
+        axes[-1].set_xticks(range(len(categories)), categories)
     axes[0].set_title(f"sweep over {key} ({len(result.rows)} rows, {result.workers} workers)")
     fig.tight_layout()
     tmp = path.with_name(f".{path.name}.part.png")

@@ -67,3 +67,12 @@ def test_sweep_cli_writes_csv_and_figure(tmp_path):
     rows = list(csv.DictReader(open(tmp_path / "o" / "sweep.csv")))
     assert [r["mpc.Np"] for r in rows] == ["30", "40"] and all(r["status"] == "ok" for r in rows)
     assert (tmp_path / "o" / "sweep.png").stat().st_size > 10_000
+
+
+def test_sweep_over_a_text_key_plots_categories(tmp_path):
+    from mbctl.sweep import plot_sweep
+
+    plan = plan_sweep(RAW, [parse_vary("mpc.output=kinematic,linear")])
+    result = run_sweep(RAW, "", plan, ["erd"], workers=1)
+    assert [r["mpc.output"] for r in result.rows] == ["kinematic", "linear"]
+    assert plot_sweep(result, tmp_path / "s.png").stat().st_size > 10_000
