@@ -18,7 +18,7 @@ dU* = K_z z - K_x x is computed first. If it satisfies the box it *is* the QP's 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 

@@ -18,14 +18,13 @@ written, so ``import mbctl`` stays light. Units: time s, outputs and errors mm, 
 from __future__ import annotations
 
 import json
-import os
 import shlex
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from mbctl._util import atomic_write
 from mbctl.errors import ConfigError, MbctlError
 
 FIGSIZE = (10.0, 7.0)  # inches
@@ -194,7 +193,7 @@ def _title(run: Run, what: str) -> str:
 
 def _save(fig, path: Path) -> Path:
     fig.tight_layout()
-    _atomic_write(path, lambda p: fig.savefig(p, format="png", dpi=DPI))
+    atomic_write(path, lambda p: fig.savefig(p, format="png", dpi=DPI))
     return path
 
 
@@ -420,23 +419,6 @@ def write_report(run_dir: Path) -> list[Path]:
         (d / "band.png").unlink(missing_ok=True)  # a stale figure from an earlier report
     md = render_markdown(run, [p.name for p in written])
     report = d / "report.md"
-    _atomic_write(report, lambda p: p.write_text(md))
+    atomic_write(report, lambda p: p.write_text(md))
     written.append(report)
     return written
-
-
-def _atomic_write(path: Path, write) -> None:
-    """Write through ``write(tmp_path)`` then rename, so no half-written file is left; the
-    file gets the usual permissions (0666 less the umask), not mkstemp's 0600."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
-    os.close(fd)
-    tmp_path = Path(tmp)
-    try:
-        write(tmp_path)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp_path, 0o666 & ~umask)
-        os.replace(tmp_path, path)
-    except BaseException:
-        tmp_path.unlink(missing_ok=True)
-        raise

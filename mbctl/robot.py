@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mbctl._util import is_number_list
 from mbctl.errors import RobotError
 
 try:  # Python >= 3.11
@@ -141,9 +142,7 @@ class Sidecar:
         _reject_unknown(path, "linearization", lin, _LINEARIZATION_KEYS)
         q0 = lin.get("q0")
         if q0 is not None:
-            if not isinstance(q0, list) or not all(
-                isinstance(v, (int, float)) and not isinstance(v, bool) for v in q0
-            ):
+            if not is_number_list(q0):
                 raise RobotError(f"{path}: linearization.q0 must be a list of numbers [rad]")
             q0 = tuple(float(v) for v in q0)
         return cls(path=path, joints=joints, outputs=outputs, q0=q0, frames=extra)

@@ -19,14 +19,13 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from mbctl._util import atomic_write, is_number_list
 from mbctl.errors import ConfigError, MbctlError
 from mbctl.estimators import EstimatorConfig
 from mbctl.mpc import BandConfig, MPCConfig
@@ -212,9 +211,7 @@ def study_from_dict(raw: dict, path: Path | None, overrides: dict | None = None)
         raise ConfigError(f"{label}study.duration = {duration} s; expected >= 0")
     q0 = study.get("q0")
     if q0 is not None:
-        if not isinstance(q0, list) or not all(
-            isinstance(v, (int, float)) and not isinstance(v, bool) for v in q0
-        ):
+        if not is_number_list(q0):
             raise ConfigError(f"{label}study.q0 = {q0!r}; expected a list of joint angles [rad]")
         q0 = tuple(float(v) for v in q0)
     reference = raw.get("reference", {})
@@ -368,12 +365,12 @@ def run_study(
     recordings = {}
 
     def write(name, res, plant_robot):
-        _atomic_write(out_dir / f"{name}.npz", lambda p: save_npz(res, p))
+        atomic_write(out_dir / f"{name}.npz", lambda p: save_npz(res, p))
         if record:
             from mbctl.recording import write_recording
 
             path = out_dir / f"{name}.rrd"
-            _atomic_write(path, lambda p: write_recording(res, p, config, plant_robot))
+            atomic_write(path, lambda p: write_recording(res, p, config, plant_robot))
             recordings[name] = path
 
     results, _ = simulate(
@@ -389,26 +386,10 @@ def run_study(
         "ts": config.ts,
         "controllers": {name: res.metrics for name, res in results.items()},
     }
-    _atomic_write(out_dir / "study.toml", lambda p: p.write_text(to_toml(config.to_dict())))
-    _atomic_write(out_dir / "summary.json", lambda p: p.write_text(json.dumps(summary, indent=2)))
+    atomic_write(out_dir / "study.toml", lambda p: p.write_text(to_toml(config.to_dict())))
+    atomic_write(out_dir / "summary.json", lambda p: p.write_text(json.dumps(summary, indent=2)))
     wall = {name: res.metrics["wall_s"] for name, res in results.items()}
     return StudyResult(config, out_dir, results, recordings, wall)
-
-
-def _atomic_write(path: Path, write) -> None:
-    """Write through ``write(tmp_path)`` then rename; remove the temporary on failure."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
-    os.close(fd)
-    tmp_path = Path(tmp)
-    try:
-        write(tmp_path)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp_path, 0o666 & ~umask)
-        os.replace(tmp_path, path)
-    except BaseException:
-        tmp_path.unlink(missing_ok=True)
-        raise
 
 
 def save_npz(res, path: Path) -> None:

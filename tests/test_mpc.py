@@ -9,7 +9,7 @@ import pytest
 
 from mbctl.controllers import ControllerContext, make_controller
 from mbctl.linear import linearize
-from mbctl.mpc import FAST_PATH, QP_SOLVED, BandConfig, MPCConfig, MPCController, Prediction, VelocityForm
+from mbctl.mpc import FAST_PATH, QP_SOLVED, BandConfig, MPCConfig, Prediction, VelocityForm
 from mbctl.plant import PlantConfig, SensorConfig
 from mbctl.references import ErdConfig, dmd, make_reference
 from mbctl.robot import Robot
