@@ -167,7 +167,7 @@ def run_sweep(raw_study: dict, source: str, plan: SweepPlan, controllers: list[s
     cluster = None
     if scheduler:
         try:
-            client = Client(scheduler, timeout="10s")
+            client = Client(scheduler, timeout="5s")
         except (OSError, TimeoutError) as exc:
             raise ConfigError(f"--scheduler {scheduler}: cannot reach a Dask scheduler ({exc})") from None
     else:

@@ -76,3 +76,19 @@ def test_sweep_over_a_text_key_plots_categories(tmp_path):
     result = run_sweep(RAW, "", plan, ["erd"], workers=1)
     assert [r["mpc.output"] for r in result.rows] == ["kinematic", "linear"]
     assert plot_sweep(result, tmp_path / "s.png").stat().st_size > 10_000
+
+
+def test_sweep_on_an_existing_scheduler_by_address():
+    """--scheduler tcp://...: the same tasks on a cluster that mbctl did not start."""
+    from dask.distributed import LocalCluster
+
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        plan = plan_sweep(RAW, [parse_vary("mpc.Np=30,40")])
+        result = run_sweep(RAW, "", plan, ["erd"], scheduler=cluster.scheduler_address)
+    assert result.workers == 1 and [r["status"] for r in result.rows] == ["ok", "ok"]
+
+
+def test_unreachable_scheduler_is_a_clear_error():
+    plan = plan_sweep(RAW, [parse_vary("mpc.Np=30")])
+    with pytest.raises(ConfigError, match="cannot reach a Dask scheduler"):
+        run_sweep(RAW, "", plan, ["erd"], scheduler="tcp://127.0.0.1:9")
