@@ -201,3 +201,22 @@ def test_study_report_writes_figures(tmp_path):
         assert (out / name).is_file() and f"wrote {out / name}" in res.output
     res = runner.invoke(app, ["report", str(tmp_path)])
     _one_line_error(res, str(tmp_path), "not a finished run directory")
+
+
+def test_linearize_json_matches_the_hand_derived_model_to_1e9(hand):
+    """`mbctl linearize robots/twolink.urdf --ts 0.001 --json` against the independent
+    Lagrangian of tests/conftest.py, with the ZOH computed here by a matrix exponential."""
+    from scipy.linalg import expm
+
+    res = runner.invoke(app, ["linearize", TWOLINK, "--ts", "0.001", "--json"])
+    d = {k: np.array(v) for k, v in json.loads(res.output).items() if k not in ("joints", "outputs")}
+    q0 = np.zeros(2)
+    Ac, Bc, Cc = hand.state_space(q0)
+    aug = np.zeros((5, 5))
+    aug[:4, :4], aug[:4, 4:] = Ac, Bc
+    E = expm(aug * 0.001)
+    expected = {"Me": hand.M(q0), "Ke": hand.K, "De": hand.D, "P": hand.P, "Ac": Ac, "Bc": Bc,
+                "Cc": Cc, "Ad": E[:4, :4], "Bd": E[:4, 4:], "Cd": Cc}
+    for key, want in expected.items():
+        scale = np.abs(want).max()
+        assert np.abs(d[key] - want).max() <= 1e-9 * scale, key
