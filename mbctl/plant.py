@@ -249,11 +249,14 @@ class Plant:
         self._v_max[~(self._v_max > 0)] = np.inf
         self._q_lo_list, self._q_hi_list = self._q_lo.tolist(), self._q_hi.tolist()
         self._v_max_list = self._v_max.tolist()
-        self._P = np.ascontiguousarray(robot.P)
-        self._neg_limit = -self._limit
-        self._Pu = np.zeros(n)
-        self._Pd = np.zeros(n)
-        self._e_col = np.array([[1.0], [self._decay[0]], [self._decay[1]]])
+        self._limit_list = [float(x) for x in self._limit]
+        self._act_list = [int(i) for i in robot.actuated]
+        self._c3 = np.repeat(self._c[None, :], 3, axis=0)
+        self._c_act = [float(self._c[i]) for i in self._act_list]
+        # fixed views into the state and work arrays (slicing costs per call otherwise)
+        self._views = (self.s[:n], self.s[n:], self._st[:n], self._st[n:])
+        self._k_views = tuple((row[:n], row[n:]) for row in self._k)
+        self._b_rows = tuple(self._b)
         self._rk4_weights = np.array([1.0, 2.0, 2.0, 1.0]) * (self.h / 6.0)
 
     def reset(self, q: np.ndarray, v: np.ndarray | None = None, tau: np.ndarray | None = None):
@@ -261,45 +264,45 @@ class Plant:
         self.v[:] = 0.0 if v is None else v
         self.tau[:] = 0.0 if tau is None else tau
 
-    def _rhs(self, s: np.ndarray, b: np.ndarray, out: np.ndarray) -> None:
-        """out = d/dt [q; q'] at state s with c + P tau = b."""
-        n, f = self.n, self._f
-        np.dot(self._KD, s, out=f)
+    def _rhs(self, x, xq, xv, b, kq, kv) -> None:
+        """(kq, kv) = d/dt [q; q'] at the state x = [xq; xv] with c + P tau = b."""
+        f = self._f
+        np.dot(self._KD, x, out=f)
         np.subtract(b, f, out=f)
-        out[:n] = s[n:]
-        out[n:] = self._aba(self.model, self.data, s[:n], s[n:], f)
+        kq[:] = xv
+        kv[:] = self._aba(self.model, self.data, xq, xv, f)
 
     def step(self, u_cmd: np.ndarray) -> None:
         """Advance one control period with the torque command ``u_cmd`` [N m] (ZOH)."""
-        u = np.minimum(u_cmd, self._limit, out=self._ut)
-        np.maximum(u, self._neg_limit, out=u)
         h, s, st, k, b = self.h, self.s, self._st, self._k, self._b
-        if self.config.actuator_tau == 0:
-            self.tau[:] = u  # an ideal actuator applies the command at once (ZOH)
+        sq, sv, tq, tv = self._views
+        (k0q, k0v), (k1q, k1v), (k2q, k2v), (k3q, k3v) = self._k_views
+        b0, b1, b2 = self._b_rows
+        e_half, e_full = self._decay
+        # The actuator side is a handful of scalars: plain floats are cheaper than numpy.
+        u = [min(max(x, -lim), lim) for x, lim in zip(u_cmd.tolist(), self._limit_list)]
+        tau = u if self.config.actuator_tau == 0 else self.tau.tolist()
         for _ in range(self.substeps):
-            # generalised force at t, t + h/2, t + h with the exact first-order lag:
-            # b_i = c + P u + e_i P (tau0 - u),  e = (1, exp(-h/2T), exp(-h/T))
-            np.subtract(self.tau, u, out=self._tau_mid)
-            np.dot(self._P, self._tau_mid, out=self._Pd)
-            np.dot(self._P, u, out=self._Pu)
-            self._Pu += self._c
-            np.multiply(self._e_col, self._Pd, out=b)
-            b += self._Pu
-            # tau(t + h) for the next substep
-            self._tau_mid *= self._decay[1]
-            np.add(u, self._tau_mid, out=self.tau)
-            self._rhs(s, b[0], k[0])
+            # generalised force at t, t + h/2, t + h with the exact first-order lag
+            # tau(t) = u + (tau0 - u) exp(-t / T):  b_i = c + P tau(t_i)
+            b[...] = self._c3
+            for i, ci, uj, tj in zip(self._act_list, self._c_act, u, tau):
+                d = tj - uj
+                b[:, i] = (ci + tj, ci + uj + e_half * d, ci + uj + e_full * d)
+            tau = [uj + e_full * (tj - uj) for uj, tj in zip(u, tau)]
+            self._rhs(s, sq, sv, b0, k0q, k0v)
             np.multiply(k[0], 0.5 * h, out=st)
             st += s
-            self._rhs(st, b[1], k[1])
+            self._rhs(st, tq, tv, b1, k1q, k1v)
             np.multiply(k[1], 0.5 * h, out=st)
             st += s
-            self._rhs(st, b[1], k[2])
+            self._rhs(st, tq, tv, b1, k2q, k2v)
             np.multiply(k[2], h, out=st)
             st += s
-            self._rhs(st, b[2], k[3])
+            self._rhs(st, tq, tv, b2, k3q, k3v)
             np.dot(self._rk4_weights, k, out=st)  # (h/6) (k1 + 2 k2 + 2 k3 + k4)
             s += st
+        self.tau[:] = tau
         self._check()
 
     def _check(self) -> None:
