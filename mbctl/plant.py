@@ -171,12 +171,25 @@ class Sensors:
         self._diff = np.zeros(n)
         self._noisy = np.zeros(n)
 
+        # First-order (or no) filter: the per-joint arithmetic runs on Python floats,
+        # several times cheaper than numpy calls on vectors of a few elements. Higher
+        # orders use the vector filter. Both give the same numbers.
+        filt = self.filter
+        self._scalar = filt.passthrough or filt.z.shape[0] == 1
+        if self._scalar and not filt.passthrough:
+            self._b0, self._b1, self._a1 = float(filt.b[0]), float(filt.b[1]), float(filt.a[1])
+        self._qp_list = [0.0] * n
+        self._z_list = [0.0] * n
+
     def reset(self, q: np.ndarray) -> None:
         """Start at rest at ``q``."""
         quantize(q, self.resolution, out=self._q_prev)
         self.q_meas[:] = self._q_prev
         self.v_est[:] = 0.0
         self.filter.reset(self.v_est)
+        self._qp_list = self._q_prev.tolist()
+        if not self.filter.passthrough:
+            self._z_list = self.filter.z[0].tolist()
 
     def measure(self, q: np.ndarray) -> None:
         """Sample the encoders at ``q`` and update ``q_meas`` and ``v_est`` in place."""
@@ -184,11 +197,29 @@ class Sensors:
             self._noisy[:] = q
             self._noisy += self.rng.normal(0.0, self.config.angle_noise, q.shape)
             q = self._noisy
+        if self._scalar:
+            self._measure_scalar(q)
+            return
         quantize(q, self.resolution, out=self.q_meas)
         np.subtract(self.q_meas, self._q_prev, out=self._diff)
         self._diff *= self._inv_ts
         self.filter.step(self._diff, self.v_est)
         self._q_prev[:] = self.q_meas
+
+    def _measure_scalar(self, q: np.ndarray) -> None:
+        res, inv_ts = self.resolution, self._inv_ts
+        qs = q.tolist()
+        qm = [round(x / res) * res for x in qs] if res > 0 else qs  # round half to even, as np.rint
+        x = [(a - b) * inv_ts for a, b in zip(qm, self._qp_list)]
+        if self.filter.passthrough:
+            v = x
+        else:
+            b0, b1, a1 = self._b0, self._b1, self._a1
+            v = [b0 * xi + zi for xi, zi in zip(x, self._z_list)]
+            self._z_list = [b1 * xi - a1 * yi for xi, yi in zip(x, v)]
+        self.q_meas[:] = qm
+        self.v_est[:] = v
+        self._qp_list = qm
 
 
 def auto_substeps(robot: Robot, ts: float, target: float = 0.1) -> int:

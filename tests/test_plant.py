@@ -317,3 +317,28 @@ def test_noise_has_the_configured_standard_deviation():
     err = m[:, :2] - np.array([0.1, -0.2])
     assert np.std(err) == pytest.approx(1e-3, rel=0.05)
     assert abs(np.mean(err)) < 1e-4
+
+
+def test_scalar_sensor_path_equals_the_vector_filter():
+    """The float fast path of Sensors (first-order filter) gives exactly what quantize +
+    backward difference + the vector LowPass give."""
+    from mbctl.plant import LowPass, SensorConfig, Sensors, quantize
+
+    ts, n = 1e-3, 3
+    sen = Sensors(SensorConfig(speed_filter_hz=40.0), ts, n)
+    res = sen.resolution
+    lp = LowPass(40.0, ts, 1, n)
+    rng = np.random.default_rng(7)
+    q = rng.normal(0, 0.3, n)
+    sen.reset(q)
+    prev = quantize(q, res)
+    lp.reset(np.zeros(n))
+    v = np.zeros(n)
+    for _ in range(500):
+        q = q + rng.normal(0, 2e-3, n)
+        sen.measure(q)
+        qm = quantize(q, res)
+        lp.step((qm - prev) / ts, v)
+        prev = qm
+        np.testing.assert_array_equal(sen.q_meas, qm)
+        np.testing.assert_allclose(sen.v_est, v, rtol=1e-13, atol=1e-12)
