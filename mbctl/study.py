@@ -196,10 +196,10 @@ def study_from_dict(raw: dict, path: Path | None, overrides: dict | None = None)
     robot = str(study["robot"])
     base = path.parent if path else Path(".")
     if not robot.startswith("example-robot-data:") and not Path(robot).is_absolute():
-        robot = str(base / robot)
+        robot = str((base / robot).resolve())  # absolute: study.toml in a run dir re-runs anywhere
     sidecar = study.get("sidecar")
     if sidecar and not Path(sidecar).is_absolute():
-        sidecar = str(base / sidecar)
+        sidecar = str((base / sidecar).resolve())
     controllers = study.get("controllers", list(DEFAULT_CONTROLLERS))
     if not isinstance(controllers, list) or not all(isinstance(c, str) for c in controllers):
         raise ConfigError(f"{label}study.controllers = {controllers!r}; expected a list of names")

@@ -220,3 +220,21 @@ def test_linearize_json_matches_the_hand_derived_model_to_1e9(hand):
     for key, want in expected.items():
         scale = np.abs(want).max()
         assert np.abs(d[key] - want).max() <= 1e-9 * scale, key
+
+
+def test_resolved_study_in_the_run_directory_runs_again(tmp_path, monkeypatch):
+    """`mbctl study <run>/study.toml` reproduces the run, from any working directory."""
+    monkeypatch.chdir(ROOT)
+    out = tmp_path / "run"
+    import os
+
+    study = tmp_path / "rel.toml"  # the robot given relative to the study file
+    rel = os.path.relpath(TWOLINK, tmp_path)
+    study.write_text(_short_study(tmp_path).read_text().replace(f'"{TWOLINK}"', f'"{rel}"'))
+    assert rel in study.read_text()
+    res = runner.invoke(app, ["study", str(study), "--json", "--no-record", "--out", str(out)])
+    first = json.loads(res.stdout)
+    monkeypatch.chdir(tmp_path)
+    res = runner.invoke(app, ["study", str(out / "study.toml"), "--json", "--no-record", "--out", str(tmp_path / "again")])
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.stdout)["erd"]["e_rms_mm"] == first["erd"]["e_rms_mm"]
