@@ -239,7 +239,8 @@ def sweep(
         Optional[str], typer.Option(help="Address of an existing Dask scheduler, e.g. tcp://host:8786.")
     ] = None,
     workers: Annotated[
-        Optional[int], typer.Option(help="Workers of the embedded local cluster [default: one per core].")
+        Optional[int],
+        typer.Option(min=1, help="Workers of the embedded local cluster [default: one per core]."),
     ] = None,
     seed: Annotated[int, typer.Option(help="Seed of the Monte Carlo draws.")] = 0,
     out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Output directory [default: runs/<study>-sweep].")] = None,
@@ -247,8 +248,9 @@ def sweep(
 ):
     """Run a grid or a Monte Carlo of variations of a study, for every controller, on Dask.
 
-    The plant takes the varied values; the controllers keep the nominal model unless an
-    mpc.*, erd.* or bench2.* key is varied. Writes sweep.csv (one row per case and
+    plant.* keys change only the simulated arm: the controllers keep the nominal model.
+    Keys of the controller side (mpc, erd, bench2, estimator, reference, study.q0, and
+    sensors.encoder_ppr, which sets the Kalman filter's noise) change the controllers too. Writes sweep.csv (one row per case and
     controller) and sweep.png.
     """
     from mbctl.study import check_controllers, study_from_dict
@@ -307,16 +309,10 @@ def _fmt_param(v) -> str:
 
 def _raw_study(target: str) -> tuple[dict, str]:
     """The raw TOML of a study file (and its path), or a bare-URDF study."""
-    from mbctl.errors import ConfigError
-    from mbctl.study import tomllib
+    from mbctl.study import read_study_toml
 
     if target.endswith(".toml"):
-        try:
-            return tomllib.loads(Path(target).read_text()), target
-        except FileNotFoundError:
-            raise ConfigError(f"{target}: study file not found") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"{target}: not valid TOML ({exc})") from None
+        return read_study_toml(target), target
     return {"study": {"robot": str(Path(target).resolve()) if Path(target).exists() else target}}, ""
 
 

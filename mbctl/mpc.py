@@ -134,7 +134,8 @@ def _weights(value, size: int, name: str) -> np.ndarray:
     if w.size == 1:
         w = np.repeat(w, size)
     if w.size != size:
-        raise ConfigError(f"mpc.{name} has {w.size} values; expected 1 or {size}")
+        expected = "1" if size == 1 else f"1 or {size}"
+        raise ConfigError(f"mpc.{name} has {w.size} values; expected {expected} (one per channel)")
     return w
 
 
@@ -330,6 +331,7 @@ class MPCController:
         self._initial_guess = guess.WARM_START_WITH_PREVIOUS_RESULT if warm else guess.NO_INITIAL_GUESS
         qp.settings.initial_guess = self._initial_guess
         qp.init(H, self._g, None, None, C, self._l, self._u)
+        self._qp_init_vectors = (self._g.copy(), self._l.copy(), self._u.copy())
         self.qp = qp
         self._solved = proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
 
@@ -341,7 +343,6 @@ class MPCController:
         self.x = self._w[: self.vf.n_aug]  # a view
         self._z = self._w[self.vf.n_aug :]
         self.dU = np.zeros(nU)
-        self._tmpU = np.zeros(nU)
         self._cum = np.zeros(nU)
         self._e_free = np.zeros(n_out * Np)
         self._tmp_r = np.zeros(n_out * Np)
@@ -358,7 +359,6 @@ class MPCController:
         self._frame_placement = _lazy_pin().updateFramePlacement
         self._model = robot.model
         self._lo_rep = np.zeros(nU)
-        self._hi_rep = np.zeros(nU)
         self.log = StepLog.empty(0)
         self._horizon_every = 0
         self._perf = time.perf_counter_ns
@@ -387,6 +387,8 @@ class MPCController:
         self.dU[:] = 0.0
         # One neutral solve from zero (ProxSuite 0.8 must solve once before an update);
         # solving with a guess switches initial_guess to WARM_START, so set it back.
+        g0, l0, u0 = self._qp_init_vectors  # forget the previous run's problem
+        self.qp.update(g=g0, l=l0, u=u0, update_preconditioner=False)
         self.qp.solve(np.zeros(self._nz), None, None)
         self.qp.settings.initial_guess = self._initial_guess
 

@@ -74,6 +74,8 @@ class SensorConfig:
             raise ConfigError(f"sensors.encoder_ppr = {self.encoder_ppr!r}; expected an integer >= 0")
         if self.angle_noise < 0:
             raise ConfigError(f"sensors.angle_noise = {self.angle_noise} rad; expected >= 0")
+        if not isinstance(self.seed, int) or self.seed < 0:
+            raise ConfigError(f"sensors.seed = {self.seed!r}; expected an integer >= 0")
         if self.speed_filter_hz < 0:
             raise ConfigError(f"sensors.speed_filter_hz = {self.speed_filter_hz} Hz; expected >= 0")
         if self.speed_filter_order not in (1, 2, 3, 4):
@@ -269,8 +271,6 @@ class Plant:
         self._st = np.zeros(2 * n)
         self._f = np.zeros(n)
         self._b = np.zeros((3, n))  # c + P tau at t, t + h/2, t + h
-        self._ut = np.zeros(robot.n_in)
-        self._tau_mid = np.zeros(robot.n_in)
         model = robot.model
         self._q_lo = np.array(model.lowerPositionLimit, float)
         self._q_hi = np.array(model.upperPositionLimit, float)

@@ -85,8 +85,13 @@ class Sidecar:
             raw = tomllib.loads(path.read_text())
         except FileNotFoundError:
             raise RobotError(f"{path}: sidecar file not found") from None
-        except tomllib.TOMLDecodeError as exc:
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
             raise RobotError(f"{path}: not valid TOML ({exc})") from None
+        except OSError as exc:
+            raise RobotError(f"{path}: cannot read the sidecar ({exc.strerror or exc})") from None
+        for section in ("frames", "linearization"):
+            if section in raw and not isinstance(raw[section], dict):
+                raise RobotError(f"{path}: {section} must be a table ([{section}...])")
         _reject_unknown(path, "", raw, _SIDECAR_SECTIONS)
         joints_raw = raw.get("joints")
         if not isinstance(joints_raw, dict) or not joints_raw:

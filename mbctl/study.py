@@ -8,7 +8,9 @@ value; an unknown key is an error that names it. Sections:
     [reference]  kind = "quintic" | "pick_place" | "sine", and that kind's keys
     [mpc]        Np, Nc, Q, R, S, u_max, u_min, fast_path, eps_abs, max_iter, output
     [erd]        ns, window_start, rcond
-    [bench2]     band, first_step, last_step, stride, reference, slack, penalty, slack_weight
+    [mpc]        (also) warm_start
+    [bench2]     band, first_step, last_step, stride, reference, slack, penalty, slack_weight,
+                 warm_start
     [estimator]  kind = "differentiator" | "kalman", accel_noise, angle_noise
     [plant]      substeps, actuator_tau, payload_delta, payload_scale, stiffness_scale
     [sensors]    encoder_ppr, angle_noise, speed_filter_hz, speed_filter_order, seed
@@ -91,7 +93,7 @@ class StudyConfig:
                 "ts": self.ts,
                 "duration": self.duration,
             },
-            "reference": dict(self.reference),
+            "reference": resolved_reference(self.reference),
         }
         if self.sidecar:
             d["study"]["sidecar"] = self.sidecar
@@ -100,6 +102,18 @@ class StudyConfig:
         for key in ("mpc", "erd", "bench2", "estimator", "plant", "sensors", "record"):
             d[key] = {k: v for k, v in dataclasses.asdict(getattr(self, key)).items() if v is not None}
         return d
+
+
+def resolved_reference(table: dict) -> dict:
+    """The [reference] table with every key, defaults filled in."""
+    from mbctl.trajectories import make_trajectory
+
+    traj = make_trajectory(table)
+    out = {"kind": traj.kind}
+    for f in dataclasses.fields(traj):
+        value = getattr(traj, f.name)
+        out[f.name] = list(value) if isinstance(value, tuple) else value
+    return out
 
 
 SECTIONS = {
@@ -162,13 +176,20 @@ def build_section(cls, table: dict, where: str):
 def load_study(path: str | Path, overrides: dict | None = None) -> StudyConfig:
     """Load a study file; ``overrides`` maps "section.key" to a value (for sweeps)."""
     path = Path(path)
+    return study_from_dict(read_study_toml(path), path, overrides)
+
+
+def read_study_toml(path: str | Path) -> dict:
+    """The raw table of a study file, with one-line errors for unreadable files."""
+    path = Path(path)
     try:
-        raw = tomllib.loads(path.read_text())
+        return tomllib.loads(path.read_text())
     except FileNotFoundError:
         raise ConfigError(f"{path}: study file not found") from None
-    except tomllib.TOMLDecodeError as exc:
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{path}: not valid TOML ({exc})") from None
-    return study_from_dict(raw, path, overrides)
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read the study file ({exc.strerror or exc})") from None
 
 
 def study_from_dict(raw: dict, path: Path | None, overrides: dict | None = None) -> StudyConfig:
@@ -201,8 +222,8 @@ def study_from_dict(raw: dict, path: Path | None, overrides: dict | None = None)
     if sidecar and not Path(sidecar).is_absolute():
         sidecar = str((base / sidecar).resolve())
     controllers = study.get("controllers", list(DEFAULT_CONTROLLERS))
-    if not isinstance(controllers, list) or not all(isinstance(c, str) for c in controllers):
-        raise ConfigError(f"{label}study.controllers = {controllers!r}; expected a list of names")
+    if not isinstance(controllers, list) or not controllers or not all(isinstance(c, str) for c in controllers):
+        raise ConfigError(f"{label}study.controllers = {controllers!r}; expected a non-empty list of names")
     ts = _check_type(f"{label}study.", "ts", study.get("ts", 0.001), 0.001)
     if not ts > 0:
         raise ConfigError(f"{label}study.ts = {ts} s; expected > 0")
@@ -277,6 +298,17 @@ def prepare(config: StudyConfig):
         payload_scale=config.plant.payload_scale,
         stiffness_scale=config.plant.stiffness_scale,
     )
+    label = f"{config.source}: " if config.source else ""
+    sizes = {"Q": model_robot.n_out, "S": model_robot.n_out, "R": model_robot.n_in,
+             "u_max": model_robot.n_in, "u_min": model_robot.n_in}
+    for key, size in sizes.items():
+        value = getattr(config.mpc, key)
+        count = np.atleast_1d(value).size if value is not None else 1
+        if count not in (1, size):
+            raise ConfigError(
+                f"{label}mpc.{key} has {count} values; {Path(config.robot).name} has {size} "
+                f"{'outputs' if key in ('Q', 'S') else 'inputs'}: give 1 or {size}"
+            )
     lm = linearize(model_robot, config.q0, config.ts)
     traj = make_trajectory(config.reference)
     if traj.n_out != model_robot.n_out:
@@ -306,6 +338,15 @@ def check_controllers(config: StudyConfig, controllers: list[str] | None) -> lis
     for name in controllers:
         if name not in valid:
             raise ConfigError(f"unknown controller {name!r}; valid controllers are {', '.join(valid)}")
+    if "bench2" in controllers:  # checked before any controller runs
+        band, Np = config.bench2, config.mpc.Np
+        last = band.last_step or Np
+        if not band.first_step <= last <= Np:
+            label = f"{config.source}: " if config.source else ""
+            raise ConfigError(
+                f"{label}bench2 band steps {band.first_step}..{last} lie outside the horizon "
+                f"1..{Np} (mpc.Np); set bench2.first_step and bench2.last_step within it"
+            )
     return controllers
 
 
@@ -362,6 +403,9 @@ def run_study(
     record = config.record.enabled if record is None else record
     out_dir = Path(out_dir) if out_dir is not None else Path("runs") / config.name
     out_dir.mkdir(parents=True, exist_ok=True)
+    # A summary from an earlier run must not vouch for the files this run rewrites.
+    (out_dir / "summary.json").unlink(missing_ok=True)
+    config = dataclasses.replace(config, controllers=tuple(controllers))
     recordings = {}
 
     def write(name, res, plant_robot):

@@ -2,8 +2,9 @@
 
 A sweep varies study keys ("section.key", as in study files) over a grid, or draws them
 at random around their nominal value, and runs every chosen controller for every case.
-The plant takes the varied values; the controller keeps the nominal model unless a
-controller-side key (mpc.*, erd.*, bench2.*) is varied. Each case is one Dask task:
+plant.* keys change only the simulated arm, so the controller keeps the nominal model;
+keys of the controller side (mpc, erd, bench2, estimator, reference, study.q0, and
+sensors.encoder_ppr through the Kalman filter) change the controllers too. Each case is one Dask task:
 
 - by default an embedded ``LocalCluster`` with one single-threaded worker process per core;
 - ``scheduler="tcp://host:port"`` sends the same tasks to an existing cluster.

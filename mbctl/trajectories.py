@@ -77,7 +77,18 @@ class Trajectory(ABC):
                     f"unknown key reference.{key} for kind {cls.kind!r}; expected one of "
                     f"{', '.join(sorted(names))}"
                 )
-        return cls(**table)
+        try:
+            traj = cls(**table)
+            traj.sample(np.zeros(1))  # shapes and types are checked by one evaluation
+        except ConfigError:
+            raise
+        except (TypeError, ValueError) as exc:
+            values = ", ".join(f"{k} = {v!r}" for k, v in table.items())
+            raise ConfigError(
+                f"[reference] kind {cls.kind!r} with {values or 'its defaults'}: {exc}; "
+                "expected numbers [m, s] or lists of them, one per output"
+            ) from None
+        return traj
 
 
 @register_trajectory("quintic")

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 from typer.testing import CliRunner
 
 from mbctl.cli import app
@@ -238,3 +239,38 @@ def test_resolved_study_in_the_run_directory_runs_again(tmp_path, monkeypatch):
     res = runner.invoke(app, ["study", str(out / "study.toml"), "--json", "--no-record", "--out", str(tmp_path / "again")])
     assert res.exit_code == 0, res.output
     assert json.loads(res.stdout)["erd"]["e_rms_mm"] == first["erd"]["e_rms_mm"]
+
+
+@pytest.mark.parametrize(
+    "extra, needle",
+    [
+        ('\n[reference]\nkind = "quintic"\nmove_time = "a"\n', "move_time"),
+        ('\n[mpc]\nu_max = [1.0, 2.0]\n', "mpc.u_max has 2 values"),
+        ('\n[sensors]\nseed = -1\n', "sensors.seed"),
+        ('\n[study]\ncontrollers = []\n', "study.controllers"),
+    ],
+)
+def test_more_bad_study_values_are_one_line(tmp_path, extra, needle):
+    path = tmp_path / "bad.toml"
+    base = f'[study]\nrobot = "{TWOLINK}"\nduration = 0.1\n'
+    if extra.startswith("\n[study]"):
+        base = f'[study]\nrobot = "{TWOLINK}"\nduration = 0.1\ncontrollers = []\n'
+        extra = ""
+    path.write_text(base + extra)
+    res = runner.invoke(app, ["study", str(path), "--out", str(tmp_path / "o")])
+    _one_line_error(res, needle)
+
+
+def test_a_directory_as_study_file_is_one_line(tmp_path):
+    d = tmp_path / "dir.toml"
+    d.mkdir()
+    _one_line_error(runner.invoke(app, ["study", str(d)]), "cannot read")
+
+
+def test_rerun_into_the_same_directory_drops_the_old_summary(tmp_path):
+    out = tmp_path / "run"
+    runner.invoke(app, ["study", str(_short_study(tmp_path)), "--out", str(out), "--no-record", "-q"])
+    assert (out / "summary.json").is_file()
+    bad = _short_study(tmp_path, extra="\n[plant]\npayload_delta = -0.24\n")
+    res = runner.invoke(app, ["study", str(bad), "--out", str(out), "--no-record", "-q"])
+    assert res.exit_code == 1 and not (out / "summary.json").exists()

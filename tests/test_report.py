@@ -121,8 +121,8 @@ def test_band_figure_for_bench2(band_run):
     row = next(line for line in md.splitlines() if line.startswith("| bench2 |"))
     assert row.rstrip(" |").endswith(str(m["band_violations"]))
     assert "[band.png](band.png)" in md
-    # the run's controllers differ from study.toml's (std, erd): the command names them
-    assert f"mbctl study {band_run / 'study.toml'} --ctrl std --ctrl bench2 --no-record" in md
+    # study.toml holds the controllers that ran, so no --ctrl is needed to reproduce it
+    assert f"mbctl study {band_run / 'study.toml'} --no-record" in md
 
 
 def test_several_outputs(tmp_path):
