@@ -272,9 +272,14 @@ class MPCController:
         self.K_z = Hinv @ self.G_z  # unconstrained optimum dU* = K_z z - K_x x
         self.K_x = Hinv @ self.G_x
         # Stacked on w = [x; z], so each is one matrix-vector product per step.
-        self._K_w = np.ascontiguousarray(np.hstack([-self.K_x, self.K_z]))
+        # The reference state z(k) of every step is known before the run, so its part of
+        # the optimum and of the gradient is tabulated once: per step only x changes.
+        #   dU*(k) = K_z z(k) - K_x x(k);   g(k) = (G_x x(k) - G_z z(k)) / scale
+        self._neg_K_x = np.ascontiguousarray(-self.K_x)
+        self._KzZ = np.ascontiguousarray(reference.Z @ self.K_z.T)
         self.scale = float(np.max(np.diag(P.H)))  # QP cost normalised by this
-        self._G_w = np.ascontiguousarray(np.hstack([-self.G_x, self.G_z]) * (-1.0 / self.scale))
+        self._G_x_s = np.ascontiguousarray(self.G_x / self.scale)
+        self._GzZ = np.ascontiguousarray(reference.Z @ self.G_z.T * (-1.0 / self.scale))
         L = np.kron(np.tril(np.ones((Nc, Nc))), np.eye(n_in))  # cumulative sums of du
         self._L = L
         self._u_max_rep = np.tile(u_max, Nc)
@@ -290,6 +295,12 @@ class MPCController:
             steps = np.arange(band.first_step - 1, last, band.stride)
             sel = (steps[:, None] * n_out + np.arange(n_out)[None, :]).ravel()
             self._band_rows = sel
+            band_ref = band_reference or reference
+            sigma_ = 1.0 / band.band
+            self._NZ_band_s = np.ascontiguousarray(sigma_ * (band_ref.Z @ band_ref.N[sel].T))
+            self._F_band_s = np.ascontiguousarray(sigma_ * P.F[sel])
+            self._sigma_band = sigma_ * band.band  # = 1: the band in its own units
+            self._eb = np.zeros(sel.size)
             m = sel.size
             n_slack = 1 if band.slack == "single" else m
             # Band rows in units of the band (sigma = 1/band): with Phi ~ 1e-3 m/(N m) and
@@ -339,13 +350,9 @@ class MPCController:
         self._xd = np.zeros(2 * n)
         self._q_hat = np.zeros(n)
         self._xd_prev = np.zeros(2 * n)
-        self._w = np.zeros(self.vf.n_aug + reference.n_z)  # w = [x; z]
-        self.x = self._w[: self.vf.n_aug]  # a view
-        self._z = self._w[self.vf.n_aug :]
+        self.x = np.zeros(self.vf.n_aug)
         self.dU = np.zeros(nU)
         self._cum = np.zeros(nU)
-        self._e_free = np.zeros(n_out * Np)
-        self._tmp_r = np.zeros(n_out * Np)
         self.u = np.zeros(n_in)
         self.u_prev = np.zeros(n_in)
         self._q0 = lm.q0
@@ -353,7 +360,7 @@ class MPCController:
         self._y0 = lm.y0
         self._data = robot.new_data()
         self._always_qp = band is not None or not config.fast_path
-        self._y_out = self._w[2 * n : 2 * n + n_out]  # y(k) is written straight into x
+        self._y_out = self.x[2 * n : 2 * n + n_out]  # y(k) is written straight into x
         self._frames = tuple(zip(robot.output_frame_ids, robot.output_axes))
         self._fk = _lazy_pin().forwardKinematics
         self._frame_placement = _lazy_pin().updateFramePlacement
@@ -419,14 +426,14 @@ class MPCController:
         np.subtract(xd, self._xd_prev, out=x[: 2 * n])
         self._xd_prev[:] = xd
         self.measure_output(q_out)
-        self._z[:] = self.reference.state(k)
         self._k = k
 
         t0 = self._perf()
-        np.dot(self._K_w, self._w, out=dU)  # unconstrained optimum dU* = K_z z - K_x x
+        np.dot(self._neg_K_x, x, out=dU)  # unconstrained optimum dU* = K_z z - K_x x
+        dU += self._KzZ[k]
         status, iters, slack, active = FAST_PATH, 0, 0.0, False
         if self._always_qp or not self._box_ok(dU):
-            status, iters, slack, active = self._solve_qp(self._z)
+            status, iters, slack, active = self._solve_qp(k)
         t1 = self._perf()
 
         np.add(self.u_prev, dU[: self.n_in], out=self.u)
@@ -445,7 +452,7 @@ class MPCController:
     def _snapshot(self, j: int) -> None:
         """Store r_J(k) and the predicted output Y = F x + Phi dU over the horizon."""
         log = self.log
-        np.dot(self.reference.N, self._z, out=log.horizon_ref[j])
+        np.dot(self.reference.N, self.reference.state(self._k), out=log.horizon_ref[j])
         np.dot(self.pred.F, self.x, out=log.horizon_pred[j])
         log.horizon_pred[j] += self.pred.Phi @ self.dU
 
@@ -466,24 +473,23 @@ class MPCController:
         rep.reshape(self.config.Nc, self.n_in)[:] = self.u_prev
         return rep
 
-    def _solve_qp(self, z: np.ndarray):
+    def _solve_qp(self, k: int):
         nU, g, l, u = self.nU, self._g, self._l, self._u
-        np.dot(self._G_w, self._w, out=g[:nU])  # g = -(G_z z - G_x x) / scale
+        gU = g[:nU]
+        np.dot(self._G_x_s, self.x, out=gU)  # g = (G_x x - G_z z) / scale
+        gU += self._GzZ[k]
         # input box on the cumulative sums (eq. 8)
         Nc, n_in = self.config.Nc, self.n_in
         np.subtract(self._u_min_rep.reshape(Nc, n_in), self.u_prev, out=l[:nU].reshape(Nc, n_in))
         np.subtract(self._u_max_rep.reshape(Nc, n_in), self.u_prev, out=u[:nU].reshape(Nc, n_in))
         if self.band is not None:
             # free error e_free = r - F x on the band rows: |e_free - Phi dU| <= band + s
-            band_ref = self.band_reference or self.reference
-            np.dot(band_ref.N, band_ref.state(self._k), out=self._e_free)
-            np.dot(self.pred.F, self.x, out=self._tmp_r)
-            self._e_free -= self._tmp_r
-            eb = self._e_free[self._band_rows]
-            m = eb.size
-            b, sigma = self.band.band, self._sigma
-            l[nU : nU + m] = sigma * (eb - b)
-            u[nU + m : nU + 2 * m] = sigma * (eb + b)
+            # sigma e_free on the band rows: sigma (N z(k))[rows] tabulated, minus sigma F[rows] x
+            eb, m = self._eb, self._eb.size
+            np.dot(self._F_band_s, self.x, out=eb)
+            np.subtract(self._NZ_band_s[k], eb, out=eb)
+            np.subtract(eb, self._sigma_band, out=l[nU : nU + m])
+            np.add(eb, self._sigma_band, out=u[nU + m : nU + 2 * m])
         self.qp.update(g=g, l=l, u=u, update_preconditioner=False)
         self.qp.solve()
         res = self.qp.results
