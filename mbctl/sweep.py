@@ -28,10 +28,9 @@ import numpy as np
 
 from mbctl.errors import ConfigError, MbctlError
 
-METRICS = (
-    "e_max_mm", "e_rms_mm", "tau_max_nm", "tau_rms_nm", "solve_us_median", "solve_us_p99",
-    "fallbacks", "band_violations", "wall_s",
-)
+from mbctl.simulate import METRIC_KEYS
+
+METRICS = (*METRIC_KEYS, "wall_s")
 
 
 def parse_value(text: str):

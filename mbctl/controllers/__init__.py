@@ -66,6 +66,15 @@ def register(name: str, summary: str = ""):
     return deco
 
 
+def mpc_with_reference(ctx: ControllerContext, reference: str, **options):
+    """The shared velocity-form MPC with the named reference model (see references.py)."""
+    from mbctl.mpc import MPCController
+    from mbctl.references import make_reference
+
+    ref = make_reference(reference, ctx.trajectory, ctx.lm.ts, ctx.mpc.Np, ctx.n_steps, **options)
+    return MPCController(ctx.lm, ref, ctx.mpc, estimator=make_estimator(ctx))
+
+
 def _discover() -> None:
     for info in pkgutil.iter_modules(__path__):
         importlib.import_module(f"{__name__}.{info.name}")
