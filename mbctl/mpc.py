@@ -48,7 +48,8 @@ class MPCConfig:
     eps_abs: ProxSuite's absolute tolerance on the scaled problem (H normalised to 1).
     max_iter: ProxSuite's iteration limit per solve.
     output: how the controller measures y(k): "kinematic" (forward kinematics of the
-        encoder angles) or "linear" (y0 + Cd x_d).
+        encoder angles, or of the estimated angles when a state estimator is used) or
+        "linear" (y0 + Cd x_d).
     """
 
     Np: int = 110
