@@ -300,11 +300,14 @@ def _bare_pass(qp, G, L, U, nU, W):
 
 
 class _StubQP:
-    """Stands in for a solved ProxSuite QP: update() and solve() do nothing."""
+    """Stands in for a solved ProxSuite QP: init(), update() and solve() do nothing."""
 
     def __init__(self, qp):
         self.results = qp.results
         self.settings = qp.settings
+
+    def init(self, *args, **kwargs):
+        pass
 
     def update(self, *args, **kwargs):
         pass

@@ -344,6 +344,7 @@ class MPCController:
         qp.settings.initial_guess = self._initial_guess
         qp.init(H, self._g, None, None, C, self._l, self._u)
         self._qp_init_vectors = (self._g.copy(), self._l.copy(), self._u.copy())
+        self._qp_H = H
         self.qp = qp
         self._solved = proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
 
@@ -395,8 +396,10 @@ class MPCController:
         self.dU[:] = 0.0
         # One neutral solve from zero (ProxSuite 0.8 must solve once before an update);
         # solving with a guess switches initial_guess to WARM_START, so set it back.
-        g0, l0, u0 = self._qp_init_vectors  # forget the previous run's problem
-        self.qp.update(g=g0, l=l0, u=u0, update_preconditioner=False)
+        # Forget the previous run's problem: a fresh init (once per run), then the neutral
+        # solve. (An update to the initial, unbounded vectors instead hangs ProxSuite 0.8
+        # on the next warm-started solve.)
+        self.qp.init(self._qp_H, *self._qp_init_vectors[:1], None, None, self._C, *self._qp_init_vectors[1:])
         self.qp.solve(np.zeros(self._nz), None, None)
         self.qp.settings.initial_guess = self._initial_guess
 

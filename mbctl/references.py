@@ -20,21 +20,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mbctl._util import registrar
 from mbctl.errors import ConfigError, RegistryError
 from mbctl.trajectories import Trajectory
 
 REFERENCE_MODELS: dict[str, type["ReferenceModel"]] = {}
 
 
-def register_reference(name: str):
-    def deco(cls):
-        if name in REFERENCE_MODELS:
-            raise RegistryError(f"reference model {name!r} is registered twice")
-        cls.name = name
-        REFERENCE_MODELS[name] = cls
-        return cls
-
-    return deco
+register_reference = registrar(REFERENCE_MODELS, "reference model", "name")
 
 
 @dataclass(frozen=True)

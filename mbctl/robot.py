@@ -18,13 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-from mbctl._util import is_number_list
+from mbctl._util import is_number_list, read_toml
 from mbctl.errors import RobotError
 
-try:  # Python >= 3.11
-    import tomllib
-except ModuleNotFoundError:  # pragma: no cover
-    import tomli as tomllib
 
 AXES = {"x": 0, "y": 1, "z": 2}
 _JOINT_KEYS = {"actuated", "stiffness", "rest", "damping", "armature", "effort"}
@@ -81,14 +77,7 @@ class Sidecar:
 
     @classmethod
     def load(cls, path: Path) -> "Sidecar":
-        try:
-            raw = tomllib.loads(path.read_text())
-        except FileNotFoundError:
-            raise RobotError(f"{path}: sidecar file not found") from None
-        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-            raise RobotError(f"{path}: not valid TOML ({exc})") from None
-        except OSError as exc:
-            raise RobotError(f"{path}: cannot read the sidecar ({exc.strerror or exc})") from None
+        raw = read_toml(path, RobotError, "sidecar file")
         for section in ("frames", "linearization"):
             if section in raw and not isinstance(raw[section], dict):
                 raise RobotError(f"{path}: {section} must be a table ([{section}...])")

@@ -27,17 +27,13 @@ from pathlib import Path
 
 import numpy as np
 
-from mbctl._util import atomic_write, is_number_list
+from mbctl._util import atomic_write, is_number_list, read_toml
 from mbctl.errors import ConfigError, MbctlError
 from mbctl.estimators import EstimatorConfig
 from mbctl.mpc import BandConfig, MPCConfig
 from mbctl.plant import PlantConfig, SensorConfig
 from mbctl.references import ErdConfig
 
-try:
-    import tomllib
-except ModuleNotFoundError:  # pragma: no cover
-    import tomli as tomllib
 
 DEFAULT_CONTROLLERS = ("std", "erd")
 
@@ -181,15 +177,7 @@ def load_study(path: str | Path, overrides: dict | None = None) -> StudyConfig:
 
 def read_study_toml(path: str | Path) -> dict:
     """The raw table of a study file, with one-line errors for unreadable files."""
-    path = Path(path)
-    try:
-        return tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: study file not found") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read the study file ({exc.strerror or exc})") from None
+    return read_toml(Path(path), ConfigError, "study file")
 
 
 def study_from_dict(raw: dict, path: Path | None, overrides: dict | None = None) -> StudyConfig:

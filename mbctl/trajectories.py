@@ -12,20 +12,13 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from mbctl.errors import ConfigError, RegistryError
+from mbctl._util import registrar
+from mbctl.errors import ConfigError
 
 TRAJECTORIES: dict[str, type["Trajectory"]] = {}
 
 
-def register_trajectory(name: str):
-    def deco(cls):
-        if name in TRAJECTORIES:
-            raise RegistryError(f"trajectory kind {name!r} is registered twice")
-        cls.kind = name
-        TRAJECTORIES[name] = cls
-        return cls
-
-    return deco
+register_trajectory = registrar(TRAJECTORIES, "trajectory kind", "kind")
 
 
 def _vec(name: str, value) -> np.ndarray:

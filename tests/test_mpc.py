@@ -208,3 +208,20 @@ def test_duplicate_registration_is_an_error():
 
     with pytest.raises(RegistryError, match="registered twice"):
         register("std")(lambda ctx: None)
+
+
+def test_a_reset_controller_runs_again_with_the_same_result(lm):
+    """reset() starts a fresh problem: a second closed loop on the same controller (with a
+    saturating box, so ProxSuite works every step) completes and repeats the first."""
+    robot = lm.robot
+    tr = Quintic()
+    ts, n = 0.001, 400
+    ctx = ControllerContext(lm, tr, n, mpc=MPCConfig(u_max=0.03, Nc=3))
+    ctrl = make_controller("erd", ctx)
+    r = tr.sample(np.arange(n) * ts)[0]
+    q0 = robot.pose_for_output(r[0])
+    sensors = SensorConfig(encoder_ppr=0, speed_filter_hz=0)
+    first = run_closed_loop(ctrl, robot, r, ts, n, q0, PlantConfig(), sensors)
+    second = run_closed_loop(ctrl, robot, r, ts, n, q0, PlantConfig(), sensors)
+    assert np.sum(second.log.status == QP_SOLVED) > 50
+    np.testing.assert_allclose(second.u_cmd, first.u_cmd, atol=1e-8)
