@@ -35,13 +35,14 @@ import numpy as np
 APPLICATION_ID = "mbctl"
 
 
-def _series(rec, path: str, t, values, name: str) -> None:
+def _series(rec, path: str, times, values, name: str) -> None:
+    """One scalar series; ``times`` is the shared [TimeColumn] of the run."""
     import rerun as rr
 
     rec.log(path, rr.SeriesLines(names=name), static=True)
     rec.send_columns(
         path,
-        indexes=[rr.TimeColumn("time", duration=t)],
+        indexes=times,
         columns=rr.Scalars.columns(scalars=np.ascontiguousarray(values, dtype=float)),
     )
 
@@ -83,7 +84,7 @@ def write_recording(res, path: Path, config=None, robot=None) -> Path:
     study = getattr(config, "name", "study")
     rec = rr.RecordingStream(APPLICATION_ID, recording_id=f"{study}-{res.name}", send_properties=False)
     rec.save(str(path), default_blueprint=blueprint(res))
-    t = res.t
+    t = [rr.TimeColumn("time", duration=res.t)]  # built once, shared by every series
     for j, joint in enumerate(res.joint_names):
         _series(rec, f"robot/q/{joint}", t, res.q[:, j], f"q {joint} [rad]")
         _series(rec, f"robot/q_meas/{joint}", t, res.q_meas[:, j], f"q_meas {joint} [rad]")
