@@ -18,9 +18,11 @@ so a recording costs little next to the simulation. Entity paths:
     world/tip                the true tip (a point, with a trail in the 3D view)
     world/reference          the reference point (the tip with its outputs replaced by r)
     world/tip_path           the whole tip path (static)
-    horizon/<output>/reference   r_J over the horizon at step k, against time ahead [s, mm]
-    horizon/<output>/predicted   the MPC's predicted output Y = F x + Phi dU [s, mm]
-    horizon/<output>/true_future the true future reference r(k+1..k+Np) [s, mm]
+    horizon/<output>/reference   r_J over the horizon at step k
+    horizon/<output>/predicted   the MPC's predicted output Y = F x + Phi dU
+    horizon/<output>/true_future the true future reference r(k+1..k+Np)
+                                 (2D strips: x = time ahead [ms], y = value - r(k) [mm],
+                                 drawn with up positive)
 
 A default blueprint lays out the 3D view, tip vs reference, error, torque, QP time and
 the horizon view.
@@ -59,7 +61,7 @@ def blueprint(res):
             rrb.Vertical(
                 rrb.Spatial3DView(name="arm", origin="/", contents=["/arm/**", "/world/**"],
                                   overrides={"/world/tip": rrb.VisibleTimeRanges([trail])}),
-                rrb.Spatial2DView(name="horizon (time ahead [s], position [mm])", origin="/horizon"),
+                rrb.Spatial2DView(name="horizon: x time ahead [ms], up: value - r(k) [mm]", origin="/horizon"),
             ),
             rrb.Vertical(
                 rrb.TimeSeriesView(name="tip vs reference [m]", contents=["/tip/**", "/reference/**"]),
@@ -158,7 +160,7 @@ def _log_horizon(rec, res, config) -> None:
     n_out = res.r.shape[1]
     Np = log.horizon_ref.shape[1] // n_out
     ts = res.t[1] - res.t[0]
-    ahead = np.arange(1, Np + 1) * ts
+    ahead_ms = np.arange(1, Np + 1) * ts * 1e3
     future = None
     if config is not None:
         from mbctl.trajectories import make_trajectory
@@ -175,8 +177,10 @@ def _log_horizon(rec, res, config) -> None:
             series["true_future"] = np.stack([future[k + 1 : k + Np + 1, j] for k in ks])
         for name, values in series.items():
             path = f"horizon/{label}/{name}"
-            strips = np.stack([np.broadcast_to(ahead, values.shape), 1e3 * values], axis=-1)
-            rec.log(path, rr.LineStrips2D.from_fields(colors=[colors[name]], radii=0.0005), static=True)
+            # relative to the reference now, in mm, and negated: 2D views point y down
+            rel = -1e3 * (values - res.r[ks, j][:, None])
+            strips = np.stack([np.broadcast_to(ahead_ms, values.shape), rel], axis=-1)
+            rec.log(path, rr.LineStrips2D.from_fields(colors=[colors[name]], radii=0.4), static=True)
             rec.send_columns(
                 path,
                 indexes=[rr.TimeColumn("time", duration=res.t[ks])],
