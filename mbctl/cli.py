@@ -86,15 +86,26 @@ def study(
     spawn: Annotated[
         bool, typer.Option("--spawn", help="Open the recordings in the Rerun viewer (needs a display).")
     ] = False,
+    set_: Annotated[
+        Optional[list[str]],
+        typer.Option("--set", "-s", help="Override a study key, section.key=VALUE (e.g. sensors.speed_filter_hz=30); repeatable."),
+    ] = None,
 ):
     """Run a study: each controller on the same nonlinear plant and sensors."""
-    from mbctl.study import default_study, load_study, run_study
+    from mbctl.study import load_study, run_study, study_from_dict
+    from mbctl.sweep import parse_value
 
     try:
+        overrides = {}
+        for item in set_ or []:
+            key, sep, value = item.partition("=")
+            if not sep or "." not in key or not value:
+                raise MbctlError(f"--set {item!r}; expected section.key=VALUE, e.g. mpc.Np=60")
+            overrides[key.strip()] = parse_value(value)
         if target.endswith(".toml"):
-            config = load_study(target)
+            config = load_study(target, overrides)
         else:
-            config = default_study(target)
+            config = study_from_dict({"study": {"robot": target}}, None, overrides)
         result = run_study(config, ctrl, out, record=record, echo=Progress(not (quiet or as_json)))
     except MbctlError as exc:
         _fail(str(exc))

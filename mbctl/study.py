@@ -254,11 +254,6 @@ def study_from_dict(raw: dict, path: Path | None, overrides: dict | None = None)
     )
 
 
-def default_study(urdf: str) -> StudyConfig:
-    """The paper's study for a bare URDF: all defaults."""
-    return study_from_dict({"study": {"robot": urdf}}, None)
-
-
 # ------------------------------------------------------------------------------ running
 @dataclass
 class StudyResult:

@@ -274,3 +274,16 @@ def test_rerun_into_the_same_directory_drops_the_old_summary(tmp_path):
     bad = _short_study(tmp_path, extra="\n[plant]\npayload_delta = -0.24\n")
     res = runner.invoke(app, ["study", str(bad), "--out", str(out), "--no-record", "-q"])
     assert res.exit_code == 1 and not (out / "summary.json").exists()
+
+
+def test_set_overrides_a_study_key(tmp_path):
+    base = runner.invoke(app, ["study", str(_short_study(tmp_path)), "--ctrl", "erd", "--json", "--no-record",
+                               "--out", str(tmp_path / "a")])
+    changed = runner.invoke(app, ["study", str(_short_study(tmp_path)), "--ctrl", "erd", "--json", "--no-record",
+                                  "--set", "sensors.speed_filter_hz=20", "--out", str(tmp_path / "b")])
+    assert changed.exit_code == 0, changed.output
+    a, b = json.loads(base.stdout)["erd"], json.loads(changed.stdout)["erd"]
+    assert a["tau_rms_nm"] != b["tau_rms_nm"]
+    saved = (tmp_path / "b" / "study.toml").read_text()
+    assert "speed_filter_hz = 20" in saved
+    _one_line_error(runner.invoke(app, ["study", TWOLINK, "--set", "mpc.horizon=3"]), "mpc.horizon")
