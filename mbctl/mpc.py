@@ -296,18 +296,17 @@ class MPCController:
             steps = np.arange(band.first_step - 1, last, band.stride)
             sel = (steps[:, None] * n_out + np.arange(n_out)[None, :]).ravel()
             self._band_rows = sel
-            band_ref = band_reference or reference
-            sigma_ = 1.0 / band.band
-            self._NZ_band_s = np.ascontiguousarray(sigma_ * (band_ref.Z @ band_ref.N[sel].T))
-            self._F_band_s = np.ascontiguousarray(sigma_ * P.F[sel])
-            self._sigma_band = sigma_ * band.band  # = 1: the band in its own units
-            self._eb = np.zeros(sel.size)
             m = sel.size
             n_slack = 1 if band.slack == "single" else m
             # Band rows in units of the band (sigma = 1/band): with Phi ~ 1e-3 m/(N m) and
             # bounds ~ 1e-2 m in metres, ProxSuite misjudges the soft problem as infeasible.
             sigma = 1.0 / band.band
-            self._sigma = sigma
+            band_ref = band_reference or reference
+            # sigma (N z(k)) on the band rows, for every step: tabulated once
+            self._NZ_band_s = np.ascontiguousarray(sigma * (band_ref.Z @ band_ref.N[sel].T))
+            self._F_band_s = np.ascontiguousarray(sigma * P.F[sel])
+            self._sigma_band = sigma * band.band  # the band in its own units (= 1)
+            self._eb = np.zeros(m)
             S = np.ones((m, 1)) if n_slack == 1 else np.eye(m)
             Phi_b = sigma * P.Phi[sel]
             rows = [
@@ -321,7 +320,7 @@ class MPCController:
         H = np.zeros((nz, nz))
         H[:nU, :nU] = P.H / self.scale
         H[nU:, nU:] = np.eye(n_slack) * (band.slack_weight if band is not None else 0.0)
-        self._nz, self._n_slack = nz, n_slack
+        self._nz = nz
         self._C = C
         self._g = np.zeros(nz)
         self._l = np.full(C.shape[0], -BIG)
