@@ -203,6 +203,14 @@ def format_summary(result) -> str:
         lines.append("  ".join(c.rjust(w) if j else c.ljust(w) for j, (c, w) in enumerate(zip(r, widths))))
         if i == 0:
             lines.append("  ".join("-" * w for w in widths))
+    for name, res in result.results.items():
+        m = res.metrics
+        if m.get("band_violations") is not None:
+            lines.append(
+                f"{name}: output band +-{1e3 * res.band:.2f} mm active (binding in the QP) on "
+                f"{m['band_active_steps']} steps, relaxed (slack > 0) on {m['band_slack_steps']}, "
+                f"violated (|e| > band) on {m['band_violations']} of {res.t.size}"
+            )
     labels = next(iter(result.results.values())).output_labels
     if len(labels) > 1:
         lines.append("")
