@@ -287,3 +287,11 @@ def test_set_overrides_a_study_key(tmp_path):
     saved = (tmp_path / "b" / "study.toml").read_text()
     assert "speed_filter_hz = 20" in saved
     _one_line_error(runner.invoke(app, ["study", TWOLINK, "--set", "mpc.horizon=3"]), "mpc.horizon")
+
+
+def test_band_controller_reports_active_relaxed_and_violated(tmp_path):
+    res = runner.invoke(app, ["study", str(_short_study(tmp_path, controllers='["bench2"]')),
+                              "--no-record", "-q", "--out", str(tmp_path / "o")])
+    assert res.exit_code == 0, res.output
+    line = next(x for x in res.stdout.splitlines() if x.startswith("bench2: output band"))
+    assert "active" in line and "relaxed" in line and "violated" in line and "of 300" in line
