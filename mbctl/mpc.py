@@ -211,12 +211,6 @@ class StepLog:
         )
 
 
-def _lazy_pin():
-    import pinocchio
-
-    return pinocchio
-
-
 class MPCController:
     """The velocity-form MPC shared by every registered controller.
 
@@ -362,10 +356,7 @@ class MPCController:
         self._data = robot.new_data()
         self._always_qp = band is not None or not config.fast_path
         self._y_out = self.x[2 * n : 2 * n + n_out]  # y(k) is written straight into x
-        self._frames = tuple(zip(robot.output_frame_ids, robot.output_axes))
-        self._fk = _lazy_pin().forwardKinematics
-        self._frame_placement = _lazy_pin().updateFramePlacement
-        self._model = robot.model
+        self._robot = robot
         self._lo_rep = np.zeros(nU)
         self.log = StepLog.empty(0)
         self._horizon_every = 0
@@ -393,11 +384,10 @@ class MPCController:
         self.log = StepLog.empty(n_steps, horizon_every, self.n_out * self.config.Np)
         self._horizon_every = horizon_every
         self.dU[:] = 0.0
-        # One neutral solve from zero (ProxSuite 0.8 must solve once before an update);
-        # solving with a guess switches initial_guess to WARM_START, so set it back.
-        # Forget the previous run's problem: a fresh init (once per run), then the neutral
-        # solve. (An update to the initial, unbounded vectors instead hangs ProxSuite 0.8
-        # on the next warm-started solve.)
+        # Forget the previous run's problem: a fresh init (once per run; an update to the
+        # initial, unbounded vectors instead hangs ProxSuite 0.8 on the next warm-started
+        # solve), then one neutral solve from zero, since ProxSuite must solve once before
+        # an update. Solving with a guess switches initial_guess to WARM_START: set it back.
         self.qp.init(self._qp_H, *self._qp_init_vectors[:1], None, None, self._C, *self._qp_init_vectors[1:])
         self.qp.solve(np.zeros(self._nz), None, None)
         self.qp.settings.initial_guess = self._initial_guess
@@ -409,9 +399,7 @@ class MPCController:
             np.dot(self._Cq, self._xd[: self.n], out=y)
             y += self._y0
         else:
-            self._fk(self._model, self._data, q_meas)
-            for i, (frame, axis) in enumerate(self._frames):
-                y[i] = self._frame_placement(self._model, self._data, frame).translation[axis]
+            self._robot.outputs(q_meas, self._data, y)
         return y
 
     def step(self, k: int, q_meas: np.ndarray, v_est: np.ndarray) -> np.ndarray:

@@ -127,14 +127,7 @@ def _log_arm(rec, res, robot, every: int) -> None:
         rec.send_columns(f"arm/joint_state/{name}", indexes=times,
                          columns=joint.compute_transform_columns(res.q[idx, j], clamp=False))
     # world positions of the first output frame, true and with the reference substituted
-    import pinocchio as pin
-
-    data = robot.new_data()
-    frame = robot.output_frame_ids[0]
-    tip = np.empty((idx.size, 3))
-    for i, k in enumerate(idx):
-        pin.framesForwardKinematics(robot.model, data, res.q[k])
-        tip[i] = data.oMf[frame].translation
+    tip = robot.frame_positions(res.q[idx], robot.output_frame_ids[0])
     ref = tip.copy()
     for j, axis in enumerate(robot.output_axes):
         ref[:, axis] = res.r[idx, j]

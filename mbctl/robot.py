@@ -461,28 +461,37 @@ class Robot:
         return pin.aba(self.model, data, np.asarray(q, float), np.asarray(v, float), tau).copy()
 
     # ------------------------------------------------------------------ kinematics
-    def outputs(self, q, data=None) -> np.ndarray:
-        """The controlled outputs y(q) [m]: world coordinates of the output frames."""
+    def outputs(self, q, data=None, out: np.ndarray | None = None) -> np.ndarray:
+        """The controlled outputs y(q) [m]: world coordinates of the output frames.
+
+        Only the output frames are placed (not every frame); ``out`` receives the result
+        without allocation, as the control loop needs."""
         import pinocchio as pin
 
         data = data or self.new_data()
-        pin.framesForwardKinematics(self.model, data, np.asarray(q, float))
-        return np.array(
-            [data.oMf[f].translation[a] for f, a in zip(self.output_frame_ids, self.output_axes)]
-        )
+        out = np.empty(self.n_out) if out is None else out
+        pin.forwardKinematics(self.model, data, np.asarray(q, float))
+        for j, (f, a) in enumerate(zip(self.output_frame_ids, self.output_axes)):
+            out[j] = pin.updateFramePlacement(self.model, data, f).translation[a]
+        return out
 
     def outputs_along(self, Q: np.ndarray) -> np.ndarray:
         """y(q) for every row of ``Q`` (steps x n) [m]."""
+        data = self.new_data()
+        out = np.empty((Q.shape[0], self.n_out))
+        for k, q in enumerate(Q):
+            self.outputs(q, data, out[k])
+        return out
+
+    def frame_positions(self, Q: np.ndarray, frame_id: int) -> np.ndarray:
+        """World position [m] of one frame for every row of ``Q`` (steps x 3)."""
         import pinocchio as pin
 
         data = self.new_data()
-        model = self.model
-        out = np.empty((Q.shape[0], self.n_out))
-        frames = list(zip(self.output_frame_ids, self.output_axes))
+        out = np.empty((Q.shape[0], 3))
         for k, q in enumerate(Q):
-            pin.forwardKinematics(model, data, q)
-            for j, (f, a) in enumerate(frames):
-                out[k, j] = pin.updateFramePlacement(model, data, f).translation[a]
+            pin.forwardKinematics(self.model, data, q)
+            out[k] = pin.updateFramePlacement(self.model, data, frame_id).translation
         return out
 
     def output_jacobian(self, q, data=None) -> np.ndarray:

@@ -343,8 +343,14 @@ def simulate(config: StudyConfig, controllers: list[str] | None = None, *, horiz
     from mbctl.controllers import ControllerContext, make_controller
     from mbctl.simulate import run_closed_loop
 
+    from mbctl.plant import auto_substeps
+
     controllers = check_controllers(config, controllers)
     model_robot, plant_robot, lm, traj, n_steps, r, q_init = prepare(config)
+    # the plant's substeps are a property of the arm: resolved once, not per controller
+    plant_config = config.plant
+    if not plant_config.substeps:
+        plant_config = dataclasses.replace(plant_config, substeps=auto_substeps(plant_robot, config.ts))
     ctx = ControllerContext(
         lm=lm, trajectory=traj, n_steps=n_steps, mpc=config.mpc, erd=config.erd, bench2=config.bench2,
         estimator=config.estimator, encoder_resolution=config.sensors.resolution,
@@ -355,7 +361,7 @@ def simulate(config: StudyConfig, controllers: list[str] | None = None, *, horiz
         ctrl = make_controller(name, ctx)
         progress = echo.progress(name, n_steps) if echo is not None else None
         res = run_closed_loop(
-            ctrl, plant_robot, r, config.ts, n_steps, q_init, config.plant, config.sensors,
+            ctrl, plant_robot, r, config.ts, n_steps, q_init, plant_config, config.sensors,
             progress=progress, horizon_every=horizon_every,
         )
         if echo is not None:
