@@ -385,6 +385,12 @@ class Robot:
         )
 
     # ------------------------------------------------------------------ sizes
+    def __post_init__(self):
+        # (j, frame id, axis) of each output, for the per-step forward kinematics
+        self._output_triples = tuple(
+            (j, f, a) for j, (f, a) in enumerate(zip(self.output_frame_ids, self.output_axes))
+        )
+
     @property
     def n(self) -> int:
         return self.model.nv
@@ -468,11 +474,15 @@ class Robot:
         without allocation, as the control loop needs."""
         import pinocchio as pin
 
-        data = data or self.new_data()
-        out = np.empty(self.n_out) if out is None else out
-        pin.forwardKinematics(self.model, data, np.asarray(q, float))
-        for j, (f, a) in enumerate(zip(self.output_frame_ids, self.output_axes)):
-            out[j] = pin.updateFramePlacement(self.model, data, f).translation[a]
+        if data is None:
+            data = self.new_data()
+        if out is None:
+            out = np.empty(self.n_out)
+        model = self.model
+        pin.forwardKinematics(model, data, q if isinstance(q, np.ndarray) else np.asarray(q, float))
+        place = pin.updateFramePlacement
+        for j, f, a in self._output_triples:
+            out[j] = place(model, data, f).translation[a]
         return out
 
     def outputs_along(self, Q: np.ndarray) -> np.ndarray:
