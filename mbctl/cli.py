@@ -120,12 +120,20 @@ def study(
     summary = result.summary()
     if as_json:
         typer.echo(json.dumps(summary, indent=2))
-        return
-    typer.echo(format_summary(result))
-    for path in figures:
-        typer.echo(f"  wrote {path}")
-    if spawn:
-        _open_viewer(list(result.recordings.values()))
+    else:
+        typer.echo(format_summary(result))
+        for path in figures:
+            typer.echo(f"  wrote {path}")
+        if spawn:
+            _open_viewer(list(result.recordings.values()))
+    from mbctl.simulate import any_diverged
+
+    if any_diverged(result.results):
+        bad = [f"{n} ({r.metrics['message']})" for n, r in result.results.items()
+               if r.metrics.get("status") != "ok"]
+        typer.echo(f"mbctl: error: diverged: {'; '.join(bad)}; every controller's outcome is in "
+                   f"{result.out_dir / 'summary.json'}", err=True)
+        raise typer.Exit(code=1)
 
 
 @app.command()
@@ -185,13 +193,13 @@ def report(
 def format_summary(result) -> str:
     cfg = result.config
     rows = [
-        ("controller", "max|e| mm", "RMS e mm", "max|tau| Nm", "RMS tau Nm", "solve med us",
+        ("controller", "status", "max|e| mm", "RMS e mm", "max|tau| Nm", "RMS tau Nm", "solve med us",
          "solve p99 us", "fallbacks", "band viol."),
     ]
     for name, res in result.results.items():
         m = res.metrics
         rows.append((
-            name, f"{m['e_max_mm']:.2f}", f"{m['e_rms_mm']:.2f}", f"{m['tau_max_nm']:.3f}",
+            name, m.get("status", "ok"), f"{m['e_max_mm']:.2f}", f"{m['e_rms_mm']:.2f}", f"{m['tau_max_nm']:.3f}",
             f"{m['tau_rms_nm']:.4f}", f"{m['solve_us_median']:.1f}", f"{m['solve_us_p99']:.1f}",
             str(m["fallbacks"]), "-" if m["band_violations"] is None else str(m["band_violations"]),
         ))
@@ -211,6 +219,9 @@ def format_summary(result) -> str:
                 f"{m['band_active_steps']} steps, relaxed (slack > 0) on {m['band_slack_steps']}, "
                 f"violated (|e| > band) on {m['band_violations']} of {res.t.size}"
             )
+    for name, res in result.results.items():
+        if res.metrics.get("status", "ok") != "ok":
+            lines.append(f"{name}: {res.metrics['message']} (metrics cover the run up to there)")
     labels = next(iter(result.results.values())).output_labels
     if len(labels) > 1:
         lines.append("")
@@ -221,12 +232,13 @@ def format_summary(result) -> str:
                 f"{lab} {m[f'e_max_mm[{lab}]']:.2f} / {m[f'e_rms_mm[{lab}]']:.2f}" for lab in labels
             )
             lines.append(f"  {name}: {per}  (the table gives the Euclidean tip error)")
-    if "std" in result.results and len(result.results) > 1:
+    ok = {n for n, r in result.results.items() if r.metrics.get("status", "ok") == "ok"}
+    if "std" in ok and len(ok) > 1:
         base = result.results["std"].metrics
         lines.append("")
         lines.append("improvement over std (error):")
         for name, res in result.results.items():
-            if name == "std":
+            if name == "std" or name not in ok:
                 continue
             m = res.metrics
             lines.append(

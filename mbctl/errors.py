@@ -24,4 +24,12 @@ class RegistryError(MbctlError):
 
 
 class SimulationError(MbctlError):
-    """The closed loop diverged or produced non-finite values."""
+    """The closed loop diverged or produced non-finite values.
+
+    joint: the joint that left its bounds, when known; t: the time [s] it did.
+    """
+
+    def __init__(self, message: str, *, joint: str | None = None, t: float | None = None):
+        super().__init__(message)
+        self.joint = joint
+        self.t = t

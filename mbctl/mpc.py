@@ -196,6 +196,16 @@ class StepLog:
     horizon_ref: np.ndarray | None = None  # r_J(k), (snapshots, Np * n_out) [m]
     horizon_pred: np.ndarray | None = None  # Y = F x + Phi dU, (snapshots, Np * n_out) [m]
 
+    def truncated(self, n: int) -> "StepLog":
+        """The first ``n`` steps (a run that ended early)."""
+        snaps = (n + self.horizon_every - 1) // self.horizon_every if self.horizon_every > 0 else 0
+        return StepLog(
+            solve_us=self.solve_us[:n], iterations=self.iterations[:n], status=self.status[:n],
+            slack=self.slack[:n], band_active=self.band_active[:n], horizon_every=self.horizon_every,
+            horizon_ref=None if self.horizon_ref is None else self.horizon_ref[:snaps],
+            horizon_pred=None if self.horizon_pred is None else self.horizon_pred[:snaps],
+        )
+
     @classmethod
     def empty(cls, n: int, horizon_every: int = 0, horizon_size: int = 0) -> "StepLog":
         snaps = (n + horizon_every - 1) // horizon_every if horizon_every > 0 else 0

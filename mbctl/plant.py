@@ -19,6 +19,10 @@ from mbctl.errors import ConfigError, SimulationError
 from mbctl.robot import Robot
 
 DIVERGENCE_SPEED_FACTOR = 10.0  # a joint this many times over its URDF velocity limit: diverged
+# Where the URDF gives no limit (or zero limits), a joint has diverged when it is more than
+# this far from its rest position [rad or m] or runs faster than this [rad/s or m/s].
+UNLIMITED_TRAVEL = 4 * np.pi
+UNLIMITED_SPEED = 1e3
 
 
 @dataclass(frozen=True)
@@ -274,10 +278,13 @@ class Plant:
         model = robot.model
         self._q_lo = np.array(model.lowerPositionLimit, float)
         self._q_hi = np.array(model.upperPositionLimit, float)
-        unset = ~(self._q_lo < self._q_hi)  # URDFs write lower = upper = 0 for "no limit"
-        self._q_lo[unset], self._q_hi[unset] = -np.inf, np.inf
+        # URDFs write lower = upper = 0 (or nothing) for "no limit": bound those joints'
+        # travel about the spring rest instead, so a diverging loop is still caught.
+        unset = ~(self._q_lo < self._q_hi) | ~np.isfinite(self._q_lo) | ~np.isfinite(self._q_hi)
+        self._q_lo[unset] = robot.q_rest[unset] - UNLIMITED_TRAVEL
+        self._q_hi[unset] = robot.q_rest[unset] + UNLIMITED_TRAVEL
         self._v_max = DIVERGENCE_SPEED_FACTOR * np.array(model.velocityLimit, float)
-        self._v_max[~(self._v_max > 0)] = np.inf
+        self._v_max[~((self._v_max > 0) & np.isfinite(self._v_max))] = UNLIMITED_SPEED
         self._q_lo_list, self._q_hi_list = self._q_lo.tolist(), self._q_hi.tolist()
         self._v_max_list = self._v_max.tolist()
         self._limit_list = [float(x) for x in self._limit]
@@ -338,8 +345,9 @@ class Plant:
 
     def _check(self) -> None:
         """The loop has diverged when the state is not finite, a joint leaves its URDF
-        position limits, or it runs at more than 10x its URDF velocity limit (limits that
-        the URDF leaves at zero are not checked)."""
+        position limits, or it runs at more than 10x its URDF velocity limit. Where the URDF
+        leaves a limit at zero, the bounds are UNLIMITED_TRAVEL about the spring rest and
+        UNLIMITED_SPEED."""
         for qi, lo, hi in zip(self.q.tolist(), self._q_lo_list, self._q_hi_list):
             if not lo <= qi <= hi:  # NaN fails this test too
                 break
@@ -355,13 +363,13 @@ class Plant:
         if bad.any():
             i = int(np.argmax(bad))
             raise SimulationError(
-                f"simulation diverged: joint {names[i]!r} at {q[i]:.4g} rad left its URDF "
-                f"limits [{self._q_lo[i]:.4g}, {self._q_hi[i]:.4g}] rad"
+                f"simulation diverged: joint {names[i]!r} at {q[i]:.4g} rad left its "
+                f"limits [{self._q_lo[i]:.4g}, {self._q_hi[i]:.4g}] rad", joint=names[i]
             )
         i = int(np.argmax(~(np.abs(v) <= self._v_max)))
         raise SimulationError(
-            f"simulation diverged: joint {names[i]!r} at {v[i]:.4g} rad/s, over 10x its "
-            f"URDF velocity limit ({self._v_max[i] / DIVERGENCE_SPEED_FACTOR:g} rad/s)"
+            f"simulation diverged: joint {names[i]!r} at {v[i]:.4g} rad/s, over its "
+            f"speed bound ({self._v_max[i]:g} rad/s)", joint=names[i]
         )
 
     def energy(self) -> float:

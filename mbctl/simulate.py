@@ -131,11 +131,17 @@ def run_closed_loop(
         try:
             sim.step(u)
         except SimulationError as exc:
-            raise SimulationError(
-                f"controller {getattr(ctrl, 'name', '?')}: {exc} at t = {(k + 1) * ts:.3f} s"
-            ) from None
+            # The run ends here: keep what was simulated, and say how it ended.
+            diverged = {"status": "diverged", "diverged_at_s": (k + 1) * ts, "diverged_joint": exc.joint,
+                        "message": f"{exc} at t = {(k + 1) * ts:.3f} s"}
+            n_steps = k + 1
+            Q, V, Qm, Ve, U, T = (a[:n_steps] for a in (Q, V, Qm, Ve, U, T))
+            ctrl.log = ctrl.log.truncated(n_steps)
+            break
         if progress is not None and (k + 1) % 100 == 0:
             progress(k + 1)
+    else:
+        diverged = None
     y = plant_robot.outputs_along(Q)
     y_meas = plant_robot.outputs_along(Qm)
     band = getattr(getattr(ctrl, "band", None), "band", None)
@@ -156,5 +162,12 @@ def run_closed_loop(
         joint_names=plant_robot.joint_names,
         band=band,
     )
-    res.metrics = compute_metrics(res)
+    res.metrics = {"status": "ok", "message": "", **compute_metrics(res)}
+    if diverged is not None:
+        res.metrics.update(diverged)
     return res
+
+
+def any_diverged(results: dict) -> bool:
+    """True if any run of ``results`` (name -> RunResult) ended in divergence."""
+    return any(res.metrics.get("status") != "ok" for res in results.values())

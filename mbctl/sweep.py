@@ -131,7 +131,8 @@ def run_case(raw_study: dict, source: str, case_id: int, overrides: dict, contro
                 for c in controllers]
     rows = []
     for name, res in results.items():
-        row = {**base, "controller": name, "status": "ok", "error": ""}
+        row = {**base, "controller": name, "status": res.metrics.get("status", "ok"),
+               "error": res.metrics.get("message", "")}
         row.update({m: res.metrics.get(m) for m in METRICS})
         rows.append(row)
     return rows

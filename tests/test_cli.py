@@ -160,13 +160,16 @@ def test_missing_urdf_and_bad_sidecar_are_one_line(tmp_path):
     _one_line_error(res, "joints.joint_B.stiffness", "negative")
 
 
-def test_diverging_simulation_is_one_line_and_leaves_no_summary(tmp_path):
+def test_diverging_simulation_is_one_line_and_keeps_every_outcome(tmp_path):
     # The plant's payload nearly gone (0.01 kg of 0.25 kg) under the nominal controller:
     # the passive link swings out past its joint limit.
     path = _short_study(tmp_path, extra="\n[plant]\npayload_delta = -0.24\n")
-    res = runner.invoke(app, ["study", str(path), "--out", str(tmp_path / "run")])
+    res = runner.invoke(app, ["study", str(path), "--out", str(tmp_path / "run"), "-q"])
     _one_line_error(res, "diverged", "joint_B", "t = ")
-    assert not (tmp_path / "run" / "summary.json").exists()
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    for m in summary["controllers"].values():
+        assert m["status"] == "diverged" and m["diverged_joint"] == "joint_B"
+        assert m["diverged_at_s"] > 0 and "joint_B" in m["message"]
     assert not list((tmp_path / "run").glob("*.part"))
 
 
@@ -267,13 +270,15 @@ def test_a_directory_as_study_file_is_one_line(tmp_path):
     _one_line_error(runner.invoke(app, ["study", str(d)]), "cannot read")
 
 
-def test_rerun_into_the_same_directory_drops_the_old_summary(tmp_path):
+def test_rerun_into_the_same_directory_replaces_the_summary_with_the_new_outcome(tmp_path):
     out = tmp_path / "run"
     runner.invoke(app, ["study", str(_short_study(tmp_path)), "--out", str(out), "--no-record", "-q"])
-    assert (out / "summary.json").is_file()
+    assert {m["status"] for m in json.loads((out / "summary.json").read_text())["controllers"].values()} == {"ok"}
     bad = _short_study(tmp_path, extra="\n[plant]\npayload_delta = -0.24\n")
     res = runner.invoke(app, ["study", str(bad), "--out", str(out), "--no-record", "-q"])
-    assert res.exit_code == 1 and not (out / "summary.json").exists()
+    assert res.exit_code == 1
+    summary = json.loads((out / "summary.json").read_text())
+    assert {m["status"] for m in summary["controllers"].values()} == {"diverged"}
 
 
 def test_set_overrides_a_study_key(tmp_path):

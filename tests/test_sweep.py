@@ -30,8 +30,9 @@ def test_sweep_reports_every_case_and_survives_a_failing_one():
     assert {(r["case"], r["controller"]) for r in result.rows} == {
         (c, k) for c in range(3) for k in ("std", "erd")
     }
-    failed = [r for r in result.rows if r["status"] == "failed"]
+    failed = [r for r in result.rows if r["status"] != "ok"]
     assert {r["case"] for r in failed} == {0}
+    assert all(r["status"] == "diverged" for r in failed)
     assert all("diverged" in r["error"] and r["plant.payload_delta"] == -0.24 for r in failed)
     ok = [r for r in result.rows if r["status"] == "ok"]
     assert len(ok) == 4 and all(r["e_rms_mm"] > 0 for r in ok)
