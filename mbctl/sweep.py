@@ -34,18 +34,22 @@ METRICS = (*METRIC_KEYS, "wall_s")
 
 
 def parse_value(text: str):
-    """'3' -> 3, '0.5' -> 0.5, 'true' -> True, anything else stays a string."""
-    low = text.strip().lower()
-    if low in ("true", "false"):
+    """A TOML value: '3' -> 3, '0.5' -> 0.5, 'true' -> True, '[0.04, 0.32]' -> [0.04, 0.32],
+    '"kalman"' -> 'kalman'; text that is no TOML value stays a string ('kalman')."""
+    from mbctl._util import tomllib
+
+    stripped = text.strip()
+    low = stripped.lower()
+    if low in ("true", "false"):  # TOML is case-sensitive; accept True/False from shells too
         return low == "true"
     try:
-        return int(text)
-    except ValueError:
+        return tomllib.loads(f"v = {stripped}")["v"]
+    except tomllib.TOMLDecodeError:
         pass
     try:
-        return float(text)
+        return float(stripped)  # 1E-3, .5, 5. and other spellings TOML does not take
     except ValueError:
-        return text.strip()
+        return stripped
 
 
 def parse_vary(spec: str) -> tuple[str, list]:
