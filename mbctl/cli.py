@@ -1,4 +1,4 @@
-"""The ``mbctl`` command line: study, info, linearize.
+"""The ``mbctl`` command line: study, analyze, sweep, report, view, info, linearize.
 
 Bad input never prints a traceback: every :class:`MbctlError` becomes one line on stderr
 that names the file, key or value, and the exit status is 1.
@@ -56,6 +56,11 @@ class Progress:
 
         return update
 
+    def warn(self, line: str) -> None:
+        """A warning: always shown, one line on stderr."""
+        sys.stderr.write(f"mbctl: warning: {line}\n")
+        sys.stderr.flush()
+
     def done(self, name: str) -> None:
         if self.enabled and self.tty:
             sys.stderr.write("\r" + " " * 60 + "\r")
@@ -65,6 +70,36 @@ class Progress:
 
 
 # ------------------------------------------------------------------------------ study
+SetOption = Annotated[
+    Optional[list[str]],
+    typer.Option("--set", "-s", help="Override a study key, section.key=VALUE with a TOML value "
+                 "(e.g. sensors.speed_filter_hz=30, 'reference.start=[0.04, 0.32]'); repeatable."),
+]
+FindEquilibriumOption = Annotated[
+    bool, typer.Option("--find-equilibrium", help="Solve the passive joints of q0 for static balance "
+                       "(the study key study.find_equilibrium).")
+]
+
+
+def load_target(target: str, set_: list[str] | None, find_equilibrium: bool = False):
+    """The study of ``target``: a study TOML file, or a URDF with the arm's defaults
+    (see :func:`mbctl.study.study_for_urdf`), with the --set overrides applied."""
+    from mbctl.study import load_study, study_for_urdf
+    from mbctl.sweep import parse_value
+
+    overrides = {}
+    for item in set_ or []:
+        key, sep, value = item.partition("=")
+        if not sep or "." not in key or not value:
+            raise MbctlError(f"--set {item!r}; expected section.key=VALUE, e.g. mpc.Np=60")
+        overrides[key.strip()] = parse_value(value)
+    if find_equilibrium:
+        overrides["study.find_equilibrium"] = True
+    if target.lower().endswith(".toml"):
+        return load_study(target, overrides)
+    return study_for_urdf(target, overrides)
+
+
 @app.command()
 def study(
     target: Annotated[str, typer.Argument(help="A URDF (the paper's defaults) or a study TOML file.")],
@@ -86,26 +121,17 @@ def study(
     spawn: Annotated[
         bool, typer.Option("--spawn", help="Open the recordings in the Rerun viewer (needs a display).")
     ] = False,
-    set_: Annotated[
-        Optional[list[str]],
-        typer.Option("--set", "-s", help="Override a study key, section.key=VALUE (e.g. sensors.speed_filter_hz=30); repeatable."),
-    ] = None,
+    set_: SetOption = None,
+    find_equilibrium: FindEquilibriumOption = False,
 ):
-    """Run a study: each controller on the same nonlinear plant and sensors."""
-    from mbctl.study import load_study, run_study, study_from_dict
-    from mbctl.sweep import parse_value
+    """Run a study: each controller on the same nonlinear plant and sensors.
+
+    The closed-loop analysis runs first (see `mbctl analyze`) and warns of an unstable or
+    marginal loop, or of a large quantisation torque; the run goes on regardless."""
+    from mbctl.study import run_study
 
     try:
-        overrides = {}
-        for item in set_ or []:
-            key, sep, value = item.partition("=")
-            if not sep or "." not in key or not value:
-                raise MbctlError(f"--set {item!r}; expected section.key=VALUE, e.g. mpc.Np=60")
-            overrides[key.strip()] = parse_value(value)
-        if target.endswith(".toml"):
-            config = load_study(target, overrides)
-        else:
-            config = study_from_dict({"study": {"robot": target}}, None, overrides)
+        config = load_target(target, set_, find_equilibrium)
         result = run_study(config, ctrl, out, record=record, echo=Progress(not (quiet or as_json)))
     except MbctlError as exc:
         _fail(str(exc))
@@ -134,6 +160,65 @@ def study(
         typer.echo(f"mbctl: error: diverged: {'; '.join(bad)}; every controller's outcome is in "
                    f"{result.out_dir / 'summary.json'}", err=True)
         raise typer.Exit(code=1)
+
+
+@app.command()
+def analyze(
+    target: Annotated[str, typer.Argument(help="A URDF (the arm's defaults) or a study TOML file, as for `mbctl study`.")],
+    ctrl: Annotated[
+        Optional[str], typer.Option("--ctrl", "-c", help="Controller [default: the study's first MPC controller].")
+    ] = None,
+    set_: SetOption = None,
+    find_equilibrium: FindEquilibriumOption = False,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the analysis as JSON.")] = False,
+):
+    """The closed loop on the linear model: poles, dominant mode, quantisation torque.
+
+    Built from the study's own controller, sensors and actuator lag. std, erd and preview
+    share their poles (only the feedforward differs). Active constraints (a saturated
+    input box, bench2's output band) are outside this linear analysis."""
+    from mbctl.analysis import analyze_study
+    from mbctl.study import check_controllers
+
+    try:
+        config = load_target(target, set_, find_equilibrium)
+        if ctrl is not None:
+            check_controllers(config, [ctrl])
+        res = analyze_study(config, ctrl)
+    except MbctlError as exc:
+        _fail(str(exc))
+    if as_json:
+        typer.echo(json.dumps(res.to_dict(), indent=2))
+        return
+    typer.echo(format_analysis(res, config))
+
+
+def format_analysis(res, config) -> str:
+    verdict = "stable" if res.stable else "UNSTABLE"
+    if res.stable and res.marginal:
+        verdict = "marginal"
+    lines = [
+        f"closed loop of {res.controller} on {Path(config.robot).name}: Ts = {config.ts * 1e3:g} ms, "
+        f"Np = {config.mpc.Np}, Nc = {config.mpc.Nc}, R = {config.mpc.R}, "
+        + speed_estimate_label(config) + f", actuator lag {config.plant.actuator_tau * 1e3:g} ms",
+        f"  {verdict}: spectral radius {res.spectral_radius:.6f}",
+        f"  dominant pole: {res.dominant_hz:.3f} Hz, growth rate {res.growth_rate_per_s:+.3f} /s",
+        "  dominant mode (relative joint amplitude): "
+        + ", ".join(f"{j} {a:.2f}" for j, a in res.mode_shape.items())
+        + f"; passive joints' share {100 * res.passive_share:.0f} %",
+    ]
+    for i, (t, pct) in enumerate(zip(res.quantization_torque_rms_nm, res.quantization_torque_pct)):
+        if np.isfinite(t):
+            lines.append(f"  quantisation torque, input {i}: {t:.4f} N m RMS ({pct:.1f} % of the effort limit)")
+        else:
+            lines.append(f"  quantisation torque, input {i}: unbounded (the loop is unstable)")
+    lines.append(f"  horizon Np Ts = {1e3 * res.horizon_s:.0f} ms; the tip step response's horizon sum "
+                 f"takes its final sign at {1e3 * res.final_sign_s:.0f} ms")
+    for h in res.hints:
+        lines.append(f"  hint: {h}")
+    for note in res.notes:
+        lines.append(f"  note: {note}")
+    return "\n".join(lines)
 
 
 @app.command()
@@ -190,6 +275,12 @@ def report(
         typer.echo(f"wrote {path}")
 
 
+def speed_estimate_label(cfg) -> str:
+    if cfg.estimator.kind == "kalman":
+        return f"Kalman estimator (accel_noise {cfg.estimator.accel_noise:g} rad/s^2)"
+    return f"speed filter {cfg.sensors.speed_filter_hz:g} Hz (order {cfg.sensors.speed_filter_order})"
+
+
 def format_summary(result) -> str:
     cfg = result.config
     rows = [
@@ -205,8 +296,8 @@ def format_summary(result) -> str:
         ))
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     lines = [f"study {cfg.name}: {Path(cfg.robot).name}, Ts = {cfg.ts * 1e3:g} ms, "
-             f"Np = {cfg.mpc.Np}, Nc = {cfg.mpc.Nc}, encoder {cfg.sensors.encoder_ppr} ppr, "
-             f"speed filter {cfg.sensors.speed_filter_hz:g} Hz"]
+             f"Np = {cfg.mpc.Np}, Nc = {cfg.mpc.Nc}, R = {cfg.mpc.R}, encoder {cfg.sensors.encoder_ppr} ppr, "
+             + speed_estimate_label(cfg)]
     for i, r in enumerate(rows):
         lines.append("  ".join(c.rjust(w) if j else c.ljust(w) for j, (c, w) in enumerate(zip(r, widths))))
         if i == 0:

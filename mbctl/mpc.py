@@ -50,6 +50,11 @@ class MPCConfig:
     output: how the controller measures y(k): "kinematic" (forward kinematics of the
         encoder angles, or of the estimated angles when a state estimator is used) or
         "linear" (y0 + Cd x_d).
+    passive_weight: weight on the passive joints' predicted speeds over the horizon
+        [1/(rad/s)^2] (beyond the paper; 0 keeps the paper's tip-only cost): a number, or
+        one value per passive joint. The speed is dq_p(k+i) / Ts, the passive rows of the
+        velocity-form state, with a zero reference: a damping term for the modes that the
+        tip hardly sees.
     """
 
     Np: int = 110
@@ -64,6 +69,7 @@ class MPCConfig:
     eps_abs: float = 1e-10
     max_iter: int = 1000
     output: str = "kinematic"
+    passive_weight: float | list = 0.0
 
     def __post_init__(self):
         for key in ("Np", "Nc", "max_iter"):
@@ -72,7 +78,7 @@ class MPCConfig:
                 raise ConfigError(f"mpc.{key} = {value!r}; expected an integer >= 1")
         if self.Nc > self.Np:
             raise ConfigError(f"mpc.Nc = {self.Nc} exceeds mpc.Np = {self.Np}; expected Nc <= Np")
-        for key in ("Q", "S"):
+        for key in ("Q", "S", "passive_weight"):
             if np.any(np.asarray(getattr(self, key), float) < 0):
                 raise ConfigError(f"mpc.{key} = {getattr(self, key)}; expected weights >= 0")
         if np.any(np.asarray(self.R, float) <= 0):
@@ -146,6 +152,8 @@ class VelocityForm:
     def __init__(self, lm: LinearModel):
         Ad, Bd, Cd = lm.Ad, lm.Bd, lm.Cd
         nx, n_out = Ad.shape[0], Cd.shape[0]
+        self.ts = lm.ts
+        self.passive = lm.robot.passive  # indices of the passive joints in q
         self.A = np.block([[Ad, np.zeros((nx, n_out))], [Cd @ Ad, np.eye(n_out)]])
         self.B = np.vstack([Bd, Cd @ Bd])
         self.C = np.hstack([np.zeros((n_out, nx)), np.eye(n_out)])
@@ -155,24 +163,37 @@ class VelocityForm:
         return self.A.shape[0]
 
 
+def predict_rows(A: np.ndarray, B: np.ndarray, C: np.ndarray, Np: int, Nc: int):
+    """(F, Phi) with z(k+i) = C x(k+i) = F_i x(k) + Phi_i dU for i = 1 .. Np, stacked by
+    time: rows (i-1) p .. i p - 1 hold step i (p = rows of C); Nc moves, then held."""
+    p, n_in = C.shape[0], B.shape[1]
+    F = np.zeros((p * Np, A.shape[0]))
+    CAB = np.zeros((Np, p, n_in))  # C A^i B, i = 0 .. Np-1
+    Ak = np.eye(A.shape[0])
+    for i in range(Np):
+        CAB[i] = C @ Ak @ B
+        Ak = A @ Ak
+        F[i * p : (i + 1) * p] = C @ Ak
+    Phi = np.zeros((p * Np, n_in * Nc))
+    for i in range(Np):
+        for j in range(min(i + 1, Nc)):
+            Phi[i * p : (i + 1) * p, j * n_in : (j + 1) * n_in] = CAB[i - j]
+    return F, Phi
+
+
 class Prediction:
-    """eq. 6-7: Y = F x + Phi dU over Np steps with Nc moves, and the weights."""
+    """eq. 6-7: Y = F x + Phi dU over Np steps with Nc moves, and the weights.
+
+    Beyond the paper, ``passive_weight`` adds performance outputs with a zero reference:
+    the passive joints' speeds dq_p(k+i) / Ts = F_p x + Phi_p dU, weighted by W_p. Then
+    H = Phi' W_y Phi + Phi_p' W_p Phi_p + W_du, and the state gain gets Phi_p' W_p F_p.
+    """
 
     def __init__(self, vf: VelocityForm, config: MPCConfig):
         A, B, C = vf.A, vf.B, vf.C
         Np, Nc = config.Np, config.Nc
         n_out, n_in = C.shape[0], B.shape[1]
-        F = np.zeros((n_out * Np, A.shape[0]))
-        CAB = np.zeros((Np, n_out, n_in))  # C A^i B, i = 0 .. Np-1
-        Ak = np.eye(A.shape[0])
-        for i in range(Np):
-            CAB[i] = C @ Ak @ B
-            Ak = A @ Ak
-            F[i * n_out : (i + 1) * n_out] = C @ Ak
-        Phi = np.zeros((n_out * Np, n_in * Nc))
-        for i in range(Np):
-            for j in range(min(i + 1, Nc)):
-                Phi[i * n_out : (i + 1) * n_out, j * n_in : (j + 1) * n_in] = CAB[i - j]
+        F, Phi = predict_rows(A, B, C, Np, Nc)
         Q = _weights(config.Q, n_out, "Q")
         S = _weights(config.S, n_out, "S")
         R = _weights(config.R, n_in, "R")
@@ -180,6 +201,21 @@ class Prediction:
         self.Wy = np.concatenate([np.tile(Q, Np - 1), S])  # diagonal of W_y
         self.Wdu = np.tile(R, Nc)  # diagonal of W_du
         self.H = Phi.T @ (self.Wy[:, None] * Phi) + np.diag(self.Wdu)
+        # the state's part of the gradient: g = -(Phi' W_y (r_J - F x)) + Phi_p' W_p F_p x
+        self.HxF = Phi.T @ (self.Wy[:, None] * F)
+        n_p = len(vf.passive)
+        wp = np.atleast_1d(np.asarray(config.passive_weight, float))
+        self.F_p = self.Phi_p = self.Wp = None
+        if np.any(wp > 0):
+            if n_p == 0:
+                raise ConfigError(f"mpc.passive_weight = {config.passive_weight}; the arm has no passive joint")
+            wp = _weights(config.passive_weight, n_p, "passive_weight")
+            E = np.zeros((n_p, A.shape[0]))
+            E[np.arange(n_p), vf.passive] = 1.0 / vf.ts  # dq_p / Ts: the passive speeds
+            self.F_p, self.Phi_p = predict_rows(A, B, E, Np, Nc)
+            self.Wp = np.tile(wp, Np)
+            self.H += self.Phi_p.T @ (self.Wp[:, None] * self.Phi_p)
+            self.HxF += self.Phi_p.T @ (self.Wp[:, None] * self.F_p)
 
 
 @dataclass
@@ -272,7 +308,7 @@ class MPCController:
         P = self.pred
         PtW = P.Phi.T * P.Wy  # Phi' W_y
         self.G_z = PtW @ reference.N  # g = -(G_z z - G_x x)
-        self.G_x = PtW @ P.F
+        self.G_x = P.HxF  # Phi' W_y F (+ Phi_p' W_p F_p with the passive damping term)
         Hinv = np.linalg.inv(P.H)
         self.K_z = Hinv @ self.G_z  # unconstrained optimum dU* = K_z z - K_x x
         self.K_x = Hinv @ self.G_x

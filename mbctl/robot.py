@@ -24,7 +24,8 @@ from mbctl.errors import RobotError
 
 AXES = {"x": 0, "y": 1, "z": 2}
 _JOINT_KEYS = {"actuated", "stiffness", "rest", "damping", "armature", "effort"}
-_SIDECAR_SECTIONS = {"joints", "output", "linearization", "frames"}
+_SIDECAR_SECTIONS = {"joints", "output", "linearization", "frames", "defaults"}
+_DEFAULTS_KEYS = {"study"}
 _FRAME_KEYS = {"parent", "xyz"}
 _OUTPUT_KEYS = {"frames", "axes"}
 _LINEARIZATION_KEYS = {"q0"}
@@ -74,6 +75,9 @@ class Sidecar:
     # Extra operational frames: name -> (parent frame, offset xyz in it [m]), e.g. a tip
     # point that the URDF does not name.
     frames: dict = field(default_factory=dict)
+    # The study `mbctl study <urdf>` runs when given no study file (absolute path), or None
+    # for one derived from the arm (mbctl.defaults).
+    default_study: Path | None = None
 
     @classmethod
     def load(cls, path: Path) -> "Sidecar":
@@ -139,7 +143,17 @@ class Sidecar:
             if not is_number_list(q0):
                 raise RobotError(f"{path}: linearization.q0 must be a list of numbers [rad]")
             q0 = tuple(float(v) for v in q0)
-        return cls(path=path, joints=joints, outputs=outputs, q0=q0, frames=extra)
+        defaults = raw.get("defaults", {})
+        if not isinstance(defaults, dict):
+            raise RobotError(f"{path}: defaults must be a table ([defaults])")
+        _reject_unknown(path, "defaults", defaults, _DEFAULTS_KEYS)
+        default_study = defaults.get("study")
+        if default_study is not None:
+            if not isinstance(default_study, str) or not default_study:
+                raise RobotError(f"{path}: defaults.study must be the path of a study file")
+            default_study = (Path(path).parent / default_study).resolve()  # checked when used
+        return cls(path=path, joints=joints, outputs=outputs, q0=q0, frames=extra,
+                   default_study=default_study)
 
 
 def _reject_unknown(path: Path, where: str, table: dict, allowed: set[str]) -> None:

@@ -4,7 +4,8 @@ Study files are TOML (``studies/*.toml``). Every key has a default equal to the 
 value; an unknown key is an error that names it. Sections:
 
     [study]      robot (required in a file), sidecar, name, controllers, ts [s],
-                 duration [s] (0: the reference's length), q0 [rad] (linearisation point)
+                 duration [s] (0: the reference's length), q0 [rad] (linearisation point),
+                 find_equilibrium (solve the passive joints of q0 for balance)
     [reference]  kind = "quintic" | "pick_place" | "sine", and that kind's keys
     [mpc]        Np, Nc, Q, R, S, u_max, u_min, fast_path, eps_abs, max_iter, output
     [erd]        ns, window_start, rcond
@@ -70,6 +71,7 @@ class StudyConfig:
     ts: float = 0.001
     duration: float = 0.0
     q0: tuple[float, ...] | None = None
+    find_equilibrium: bool = False
     reference: dict = field(default_factory=dict)
     mpc: MPCConfig = field(default_factory=MPCConfig)
     erd: ErdConfig = field(default_factory=ErdConfig)
@@ -95,6 +97,8 @@ class StudyConfig:
             d["study"]["sidecar"] = self.sidecar
         if self.q0 is not None:
             d["study"]["q0"] = list(self.q0)
+        if self.find_equilibrium:
+            d["study"]["find_equilibrium"] = True
         for key in ("mpc", "erd", "bench2", "estimator", "plant", "sensors", "record"):
             d[key] = {k: v for k, v in dataclasses.asdict(getattr(self, key)).items() if v is not None}
         return d
@@ -121,7 +125,7 @@ SECTIONS = {
     "sensors": SensorConfig,
     "record": RecordConfig,
 }
-_STUDY_KEYS = {"robot", "sidecar", "name", "controllers", "ts", "duration", "q0"}
+_STUDY_KEYS = {"robot", "sidecar", "name", "controllers", "ts", "duration", "q0", "find_equilibrium"}
 
 
 def _check_type(where: str, key: str, value, default):
@@ -175,6 +179,40 @@ def load_study(path: str | Path, overrides: dict | None = None) -> StudyConfig:
     return study_from_dict(read_study_toml(path), path, overrides)
 
 
+def study_for_urdf(robot: str, overrides: dict | None = None) -> StudyConfig:
+    """The study `mbctl study <urdf>` runs: the one the arm's sidecar names in
+    ``[defaults] study``, or else one derived from the arm (:mod:`mbctl.defaults`).
+    ``overrides`` (section.key -> value) win over both."""
+    from mbctl.robot import Sidecar, default_sidecar_path, resolve_urdf
+
+    overrides = dict(overrides or {})
+    spec = robot if robot.startswith("example-robot-data:") else str(Path(robot).resolve())
+    sidecar = overrides.pop("study.sidecar", None)
+    sidecar_path = Path(sidecar) if sidecar else default_sidecar_path(resolve_urdf(robot), robot)
+    side = Sidecar.load(sidecar_path) if sidecar_path.is_file() else None
+    name = Path(robot).stem
+    if side is not None and side.default_study is not None:
+        if not side.default_study.is_file():
+            raise ConfigError(f"{side.path}: defaults.study names {side.default_study}, which does not exist; "
+                              "fix the path or remove [defaults] to derive a study from the arm")
+        raw = read_study_toml(side.default_study)
+        raw = {k: (dict(v) if isinstance(v, dict) else v) for k, v in raw.items()}
+        raw["study"] = {**raw.get("study", {}), "robot": spec, "name": name}
+        if sidecar:
+            raw["study"]["sidecar"] = str(Path(sidecar).resolve())
+        raw["study"].pop("sidecar", None) if not sidecar else None
+        return study_from_dict(raw, side.default_study, overrides)
+    if side is None:  # Robot.load gives the one-line error that says what to create
+        from mbctl.robot import Robot
+
+        Robot.load(robot, sidecar)
+    from mbctl.defaults import derive_study
+
+    raw = derive_study(spec, str(Path(sidecar).resolve()) if sidecar else None, overrides)
+    raw["study"]["name"] = name
+    return study_from_dict(raw, None, overrides)
+
+
 def read_study_toml(path: str | Path) -> dict:
     """The raw table of a study file, with one-line errors for unreadable files."""
     return read_toml(Path(path), ConfigError, "study file")
@@ -223,6 +261,9 @@ def study_from_dict(raw: dict, path: Path | None, overrides: dict | None = None)
         if not is_number_list(q0):
             raise ConfigError(f"{label}study.q0 = {q0!r}; expected a list of joint angles [rad]")
         q0 = tuple(float(v) for v in q0)
+    find_eq = study.get("find_equilibrium", False)
+    if not isinstance(find_eq, bool):
+        raise ConfigError(f"{label}study.find_equilibrium = {find_eq!r}; expected true or false")
     reference = raw.get("reference", {})
     if not isinstance(reference, dict):
         raise ConfigError(f"{label}[reference] must be a table")
@@ -248,6 +289,7 @@ def study_from_dict(raw: dict, path: Path | None, overrides: dict | None = None)
         ts=ts,
         duration=duration,
         q0=q0,
+        find_equilibrium=find_eq,
         reference=reference,
         source=str(path) if path else "",
         **sections,
@@ -262,6 +304,7 @@ class StudyResult:
     results: dict  # name -> RunResult
     recordings: dict  # name -> Path
     wall_s: dict  # name -> seconds
+    analysis: object = None  # the pre-flight mbctl.analysis.Analysis, or None
 
     def summary(self) -> dict:
         return {name: res.metrics for name, res in self.results.items()}
@@ -292,7 +335,7 @@ def prepare(config: StudyConfig):
                 f"{label}mpc.{key} has {count} values; {Path(config.robot).name} has {size} "
                 f"{'outputs' if key in ('Q', 'S') else 'inputs'}: give 1 or {size}"
             )
-    lm = linearize(model_robot, config.q0, config.ts)
+    lm = linearize(model_robot, config.q0, config.ts, find_equilibrium=config.find_equilibrium)
     traj = make_trajectory(config.reference)
     if traj.n_out != model_robot.n_out:
         if traj.n_out == 1:
@@ -311,6 +354,31 @@ def prepare(config: StudyConfig):
     r = traj.sample(np.arange(n_steps) * config.ts)[0]
     q_init = plant_robot.pose_for_output(r[0], lm.q0)
     return model_robot, plant_robot, lm, traj, n_steps, r, q_init
+
+
+def controller_context(config: StudyConfig, prepared):
+    """The :class:`ControllerContext` of a prepared study (see ``prepare``)."""
+    from mbctl.controllers import ControllerContext
+
+    _model_robot, _plant_robot, lm, traj, n_steps, _r, _q_init = prepared
+    return ControllerContext(
+        lm=lm, trajectory=traj, n_steps=n_steps, mpc=config.mpc, erd=config.erd, bench2=config.bench2,
+        estimator=config.estimator, encoder_resolution=config.sensors.resolution,
+    )
+
+
+def preflight(config: StudyConfig, controllers: list[str], prepared):
+    """The closed-loop analysis of the study's first linear MPC controller (std, erd and
+    preview share their poles), or None when no controller of the study is one."""
+    from mbctl.analysis import analyze_study
+    from mbctl.errors import MbctlError
+
+    for name in controllers:
+        try:
+            return analyze_study(config, name, prepared)
+        except MbctlError:
+            continue
+    return None
 
 
 def check_controllers(config: StudyConfig, controllers: list[str] | None) -> list[str]:
@@ -334,27 +402,36 @@ def check_controllers(config: StudyConfig, controllers: list[str] | None) -> lis
 
 
 def simulate(config: StudyConfig, controllers: list[str] | None = None, *, horizon_every: int = 0,
-             echo=None, on_result=None):
+             echo=None, on_result=None, on_analysis=None):
     """Run every controller of a study on the same plant and sensors, in memory.
 
     Returns (results, plant_robot): name -> RunResult. ``on_result(name, res, plant_robot)``
     is called as each controller finishes (the run directory writer uses it).
+    ``on_analysis(analysis)`` is called with the pre-flight closed-loop analysis
+    (:func:`mbctl.analysis.analyze_study`, or None for a controller it cannot model) before
+    any simulation; ``echo.warn`` gets one line per warning of it.
     """
-    from mbctl.controllers import ControllerContext, make_controller
+    from mbctl.controllers import make_controller
     from mbctl.simulate import run_closed_loop
 
     from mbctl.plant import auto_substeps
 
     controllers = check_controllers(config, controllers)
-    model_robot, plant_robot, lm, traj, n_steps, r, q_init = prepare(config)
+    prepared = prepare(config)
+    model_robot, plant_robot, lm, traj, n_steps, r, q_init = prepared
     # the plant's substeps are a property of the arm: resolved once, not per controller
     plant_config = config.plant
     if not plant_config.substeps:
         plant_config = dataclasses.replace(plant_config, substeps=auto_substeps(plant_robot, config.ts))
-    ctx = ControllerContext(
-        lm=lm, trajectory=traj, n_steps=n_steps, mpc=config.mpc, erd=config.erd, bench2=config.bench2,
-        estimator=config.estimator, encoder_resolution=config.sensors.resolution,
-    )
+    ctx = controller_context(config, prepared)
+    if on_analysis is not None or echo is not None:
+        analysis = preflight(config, controllers, prepared)
+        if echo is not None and analysis is not None:
+            for line in analysis.warnings():
+                hint = "; ".join(analysis.hints)
+                echo.warn(f"pre-flight: {line}" + (f" ({hint})" if hint else ""))
+        if on_analysis is not None:
+            on_analysis(analysis)
     results = {}
     for name in controllers:
         t0 = time.perf_counter()
@@ -406,9 +483,10 @@ def run_study(
             atomic_write(path, lambda p: write_recording(res, p, config, plant_robot))
             recordings[name] = path
 
+    analysis = []
     results, _ = simulate(
         config, controllers, horizon_every=config.record.horizon_every if record else 0,
-        echo=echo, on_result=write,
+        echo=echo, on_result=write, on_analysis=analysis.append,
     )
     n_steps = next(iter(results.values())).t.size
     summary = {
@@ -418,11 +496,12 @@ def run_study(
         "n_steps": n_steps,
         "ts": config.ts,
         "controllers": {name: res.metrics for name, res in results.items()},
+        "analysis": analysis[0].to_dict() if analysis and analysis[0] is not None else None,
     }
     atomic_write(out_dir / "study.toml", lambda p: p.write_text(to_toml(config.to_dict())))
     atomic_write(out_dir / "summary.json", lambda p: p.write_text(json.dumps(summary, indent=2)))
     wall = {name: res.metrics["wall_s"] for name, res in results.items()}
-    return StudyResult(config, out_dir, results, recordings, wall)
+    return StudyResult(config, out_dir, results, recordings, wall, analysis[0] if analysis else None)
 
 
 def save_npz(res, path: Path) -> None:

@@ -106,8 +106,9 @@ def test_study_ctrl_option_overrides_the_file(tmp_path):
 
 
 def _one_line_error(res, *needles):
+    """One error line (pre-flight warnings, on their own lines, may come before it)."""
     assert res.exit_code != 0
-    err = res.stderr.strip()
+    err = "\n".join(l for l in res.stderr.strip().splitlines() if not l.startswith("mbctl: warning: "))
     assert err.count("\n") == 0, err
     assert err.startswith("mbctl: error: ")
     assert "Traceback" not in res.output

@@ -1,0 +1,342 @@
+"""The closed loop on the linear model: poles, the dominant mode, and quantisation torque.
+
+With the input box inactive (and no output band), every MPC controller of mbctl is linear:
+dU*(k) = K_z z(k) - K_x x(k), and only its first move is applied, u(k) = u(k-1) + dU*_0.
+K_x does not depend on the reference model, so std, erd and preview share their
+closed-loop poles; only the feedforward K_z z differs. The loop is
+
+    plant       x_d(k+1) = Ad x_d(k) + Bd (tau - u0), with the first-order actuator lag
+                tau' = (u - tau) / T solved exactly over the period (ZOH on u)
+    encoders    q_m(k) = q(k) + w(k)                       (w: angle noise, see below)
+    speeds      the sensors' backward difference through their Butterworth filter, or the
+                controller's steady-state Kalman filter
+    controller  x(k) = [x_d(k) - x_d(k-1); y(k)],  u(k) = u(k-1) - K_x[0] x(k)
+
+and is built from the very objects a study runs: the controller's K_x, Kalman gain and
+model, the sensors' filter coefficients, and the plant's actuator time constant. Its one-step
+map is linear, so its matrix is read off column by column from one step function.
+
+Encoder quantisation is modelled as white angle noise of variance res^2 / 12 on every
+encoder; the torque it causes follows from the discrete Lyapunov equation of the loop.
+
+Outside this analysis: an active input box (saturation), bench2's output band, and the
+nonlinearity of the arm away from q0.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+MARGINAL = 1e-4  # |z| >= 1 - MARGINAL counts as marginal (a warning)
+QUANT_WARN_PCT = 10.0  # quantisation torque above this % of the effort limit: a warning
+
+
+@dataclass
+class ClosedLoop:
+    """s(k+1) = A s(k) + Bw w(k);  u(k) - u0 = Cu s(k) + Du w(k) (the command);
+    tau(k) - u0 = Ct s(k) + Dt w(k) (the applied torque, after the actuator lag)."""
+
+    A: np.ndarray
+    Bw: np.ndarray
+    Cu: np.ndarray
+    Du: np.ndarray
+    Ct: np.ndarray
+    Dt: np.ndarray
+    q_rows: slice  # the plant's joint angles in s
+    ts: float
+
+
+def _zoh(Ac: np.ndarray, Bc: np.ndarray, ts: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact zero-order hold of (Ac, Bc) by one block matrix exponential."""
+    from scipy.linalg import expm
+
+    n, m = Bc.shape
+    M = np.zeros((n + m, n + m))
+    M[:n, :n], M[:n, n:] = Ac, Bc
+    E = expm(M * ts)
+    return E[:n, :n], E[:n, n:]
+
+
+def closed_loop(ctrl, sensors, actuator_tau: float) -> ClosedLoop:
+    """The linear closed loop of ``ctrl`` (an :class:`mbctl.mpc.MPCController`) with the
+    speed estimate of ``sensors`` (a :class:`mbctl.plant.Sensors`) and the actuator lag."""
+    lm = ctrl.lm
+    n, m, ts = lm.n, lm.n_in, lm.ts
+    K = np.asarray(ctrl.K_x)[:m]  # the first move's gains on x(k)
+    Cy = lm.Cd[:, :n]  # y - y0 = Cy (q - q0): the controller's output, linearised
+    kalman = ctrl.estimator
+    filt = sensors.filter
+    lag = actuator_tau > 0
+    if lag:  # plant state [x_d; tau - u0], input u - u0
+        Ap = np.block([[lm.Ac, lm.Bc], [np.zeros((m, 2 * n)), -np.eye(m) / actuator_tau]])
+        Bp = np.vstack([np.zeros((2 * n, m)), np.eye(m) / actuator_tau])
+        Phi, Gam = _zoh(Ap, Bp, ts)
+    else:
+        Phi, Gam = lm.Ad, lm.Bd
+    nf = 0 if (kalman is not None or filt.passthrough) else filt.z.shape[0]
+    sizes = [("x_d", 2 * n), ("tau", m if lag else 0),
+             ("q_prev", n if kalman is None else 0), ("filter", nf * n),
+             ("x_hat", 2 * n if kalman is not None else 0), ("xd_prev", 2 * n), ("u_prev", m)]
+    idx, start = {}, 0
+    for name, size in sizes:
+        idx[name] = slice(start, start + size)
+        start += size
+    ns = start
+    b, a = filt.b, filt.a
+    inv_ts = 1.0 / ts
+
+    def step(s: np.ndarray, w: np.ndarray):
+        """One control period of the loop (deviations from q0, u0, y0)."""
+        xd_plant = s[idx["x_d"]]
+        qm = xd_plant[:n] + w
+        nxt = np.zeros(ns)
+        if kalman is None:
+            diff = (qm - s[idx["q_prev"]]) * inv_ts
+            if nf:
+                z = s[idx["filter"]].reshape(nf, n)
+                v = b[0] * diff + z[0]
+                zn = np.zeros_like(z)
+                for i in range(nf - 1):
+                    zn[i] = b[i + 1] * diff - a[i + 1] * v + z[i + 1]
+                zn[nf - 1] = b[nf] * diff - a[nf] * v
+                nxt[idx["filter"]] = zn.ravel()
+            else:
+                v = diff
+            xd = np.concatenate([qm, v])
+            nxt[idx["q_prev"]] = qm
+        else:  # x(k|k) = pred + L (q_m - Cq pred), pred = Ad x(k-1) + Bd (u(k-1) - u0)
+            pred = kalman.Ad @ s[idx["x_hat"]] + kalman.Bd @ s[idx["u_prev"]]
+            xd = pred + kalman.L @ (qm - kalman.Cq @ pred)
+            nxt[idx["x_hat"]] = xd
+        x = np.concatenate([xd - s[idx["xd_prev"]], Cy @ xd[:n]])
+        u = s[idx["u_prev"]] - K @ x
+        plant = np.concatenate([xd_plant, s[idx["tau"]]]) if lag else xd_plant
+        plant_next = Phi @ plant + Gam @ u
+        nxt[idx["x_d"]] = plant_next[: 2 * n]
+        if lag:
+            nxt[idx["tau"]] = plant_next[2 * n :]
+        nxt[idx["xd_prev"]] = xd
+        nxt[idx["u_prev"]] = u
+        return nxt, u
+
+    A = np.zeros((ns, ns))
+    Cu = np.zeros((m, ns))
+    zero_w, zero_s = np.zeros(n), np.zeros(ns)
+    for j in range(ns):
+        e = np.zeros(ns)
+        e[j] = 1.0
+        A[:, j], Cu[:, j] = step(e, zero_w)
+    Bw = np.zeros((ns, n))
+    Du = np.zeros((m, n))
+    for j in range(n):
+        e = np.zeros(n)
+        e[j] = 1.0
+        Bw[:, j], Du[:, j] = step(zero_s, e)
+    # The applied torque is the lagged state (sampled at k), or the command itself.
+    Ct, Dt = (np.eye(ns)[idx["tau"]], np.zeros((m, n))) if lag else (Cu, Du)
+    return ClosedLoop(A=A, Bw=Bw, Cu=Cu, Du=Du, Ct=Ct, Dt=Dt, q_rows=slice(0, n), ts=ts)
+
+
+def horizon_sum(vf, n_max: int) -> np.ndarray:
+    """H(N) = sum_{i=1..N} s(i) for N = 1 .. n_max: the horizon sum of the output's
+    response to a unit input step, (n_max, n_out, n_in). With Nc = 1 the MPC gain is
+    proportional to it, so a horizon that ends before H takes its final sign gives a
+    wrong-signed gain."""
+    A, B, C = vf.A, vf.B, vf.C
+    out = np.zeros((n_max, C.shape[0], B.shape[1]))
+    x = B.copy()
+    s = np.zeros((C.shape[0], B.shape[1]))
+    for i in range(n_max):  # in the velocity form, s(i+1) = C A^i B: one increment held
+        s = s + C @ x
+        out[i] = s
+        x = A @ x
+    return out
+
+
+def final_sign_step(H: np.ndarray) -> int:
+    """The first horizon length N (1-based) from which sign det H(N) stays at its final sign."""
+    d = np.array([np.linalg.det(h) for h in H])
+    final = np.sign(d[-1])
+    wrong = np.flatnonzero(np.sign(d) != final)
+    return int(wrong[-1] + 2) if wrong.size else 1
+
+
+@dataclass
+class Analysis:
+    """What ``analyze`` finds; ``to_dict`` gives the JSON of ``mbctl analyze --json``."""
+
+    controller: str
+    stable: bool
+    spectral_radius: float
+    growth_rate_per_s: float
+    dominant_hz: float
+    poles: np.ndarray
+    mode_shape: dict  # joint -> relative amplitude of the dominant mode (max 1)
+    passive_share: float  # share of the dominant mode's joint motion in passive joints
+    quantization_torque_rms_nm: list  # of the command u [N m]
+    quantization_torque_pct: list  # % of each input's effort limit
+    quantization_torque_applied_rms_nm: list  # of the torque after the actuator lag [N m]
+    quantization_angle_rms_rad: dict  # joint -> RMS angle that quantisation alone causes [rad]
+    final_sign_s: float  # when the horizon sum takes its final sign [s]
+    horizon_s: float  # Np Ts [s]
+    hints: list = field(default_factory=list)
+    notes: list = field(default_factory=list)
+
+    @property
+    def marginal(self) -> bool:
+        return self.spectral_radius >= 1.0 - MARGINAL
+
+    def to_dict(self) -> dict:
+        def num(x):
+            return float(x) if np.isfinite(x) else None
+
+        return {
+            "controller": self.controller,
+            "stable": bool(self.stable),
+            "marginal": bool(self.marginal),
+            "spectral_radius": num(self.spectral_radius),
+            "growth_rate_per_s": num(self.growth_rate_per_s),
+            "dominant_hz": num(self.dominant_hz),
+            "dominant_mode": {k: float(v) for k, v in self.mode_shape.items()},
+            "passive_share": float(self.passive_share),
+            "poles": [[float(p.real), float(p.imag)] for p in self.poles],
+            "quantization_torque_rms_nm": [num(v) for v in self.quantization_torque_rms_nm],
+            "quantization_torque_pct_effort": [num(v) for v in self.quantization_torque_pct],
+            "quantization_torque_applied_rms_nm": [num(v) for v in self.quantization_torque_applied_rms_nm],
+            "quantization_angle_rms_rad": {k: num(v) for k, v in self.quantization_angle_rms_rad.items()},
+            "horizon_final_sign_s": float(self.final_sign_s),
+            "horizon_s": float(self.horizon_s),
+            "hints": list(self.hints),
+            "notes": list(self.notes),
+        }
+
+    def warnings(self) -> list[str]:
+        """One line per reason to worry: unstable or marginal loop, quantisation torque."""
+        out = []
+        if not self.stable or self.marginal:
+            what = "unstable" if not self.stable else "marginal"
+            out.append(
+                f"the linear closed loop is {what}: dominant pole |z| = {self.spectral_radius:.5f}, "
+                f"{self.growth_rate_per_s:+.2f} /s at {self.dominant_hz:.2f} Hz"
+                + (f" ({100 * self.passive_share:.0f} % passive-joint motion)" if self.passive_share > 0.5 else "")
+            )
+        for i, pct in enumerate(self.quantization_torque_pct):
+            if np.isfinite(pct) and pct > QUANT_WARN_PCT:
+                out.append(
+                    f"encoder quantisation alone causes {self.quantization_torque_rms_nm[i]:.3g} N m RMS "
+                    f"on input {i} ({pct:.0f} % of its effort limit)"
+                )
+        return out
+
+
+def analyze_loop(name: str, ctrl, sensors, actuator_tau: float, resolution: float) -> Analysis:
+    """Poles, dominant mode, quantisation torque and hints of one controller's loop."""
+    from scipy.linalg import solve_discrete_lyapunov
+
+    lm = ctrl.lm
+    robot = lm.robot
+    loop = closed_loop(ctrl, sensors, actuator_tau)
+    lam, vec = np.linalg.eig(loop.A)
+    order = np.argsort(-np.abs(lam))
+    lam, vec = lam[order], vec[:, order]
+    rho = float(np.abs(lam[0]))
+    ts = lm.ts
+    growth = float(np.log(max(rho, 1e-300)) / ts)
+    dom_hz = float(abs(np.angle(lam[0])) / (2 * np.pi * ts))
+    shape = np.abs(vec[loop.q_rows, 0])
+    shape = shape / shape.max() if shape.max() > 0 else shape
+    energy = shape**2
+    passive_share = float(energy[robot.passive].sum() / energy.sum()) if energy.sum() > 0 else 0.0
+    stable = rho < 1.0
+
+    sigma2 = resolution**2 / 12.0
+    if stable and sigma2 > 0:
+        W = sigma2 * np.eye(lm.n)
+        P = solve_discrete_lyapunov(loop.A, loop.Bw @ W @ loop.Bw.T)
+        tq = np.sqrt(np.maximum(np.diag(loop.Cu @ P @ loop.Cu.T + loop.Du @ W @ loop.Du.T), 0.0))
+        tq_applied = np.sqrt(np.maximum(np.diag(loop.Ct @ P @ loop.Ct.T + loop.Dt @ W @ loop.Dt.T), 0.0))
+        q_noise = np.sqrt(np.maximum(np.diag(P)[loop.q_rows], 0.0))
+    else:
+        tq = np.full(lm.n_in, np.inf if sigma2 > 0 else 0.0)
+        tq_applied = tq
+        q_noise = np.full(lm.n, np.inf if sigma2 > 0 else 0.0)
+    effort = np.asarray(ctrl.u_max, float)
+    pct = 100.0 * tq / effort
+
+    Np = ctrl.config.Np
+    n_max = max(4 * Np, int(round(2.0 / ts)))
+    H = horizon_sum(ctrl.vf, n_max)
+    n_sign = final_sign_step(H)
+    result = Analysis(
+        controller=name, stable=stable, spectral_radius=rho, growth_rate_per_s=growth,
+        dominant_hz=dom_hz, poles=lam,
+        mode_shape=dict(zip(robot.joint_names, shape.tolist())), passive_share=passive_share,
+        quantization_torque_rms_nm=tq.tolist(), quantization_torque_pct=pct.tolist(),
+        quantization_torque_applied_rms_nm=tq_applied.tolist(),
+        quantization_angle_rms_rad=dict(zip(robot.joint_names, q_noise.tolist())),
+        final_sign_s=n_sign * ts, horizon_s=Np * ts,
+    )
+    result.hints = _hints(result, ctrl, n_sign)
+    result.notes = [
+        "linear analysis about q0 with the input box inactive; saturation, bench2's output "
+        "band and the arm's nonlinearity are outside it"
+    ]
+    return result
+
+
+def _hints(res: Analysis, ctrl, n_sign: int) -> list[str]:
+    cfg = ctrl.config
+    hints = []
+    ts = ctrl.lm.ts
+    if cfg.Np < n_sign:
+        hints.append(
+            f"Np·Ts = {1e3 * cfg.Np * ts:.0f} ms ends before the tip step response's horizon sum "
+            f"takes its final sign ({1e3 * n_sign * ts:.0f} ms); try Np >= {int(np.ceil(1.5 * n_sign))}"
+        )
+    if not res.stable or res.marginal:
+        modes = ctrl.lm.modes()
+        near_mode = any(abs(res.dominant_hz - mm.freq_hz) < 0.35 * mm.freq_hz for mm in modes)
+        if res.dominant_hz > 30.0 and not near_mode:
+            hints.append(
+                f"the loop oscillates at {res.dominant_hz:.0f} Hz, faster than the arm's modes: it is "
+                "too stiff for the speed estimate and the actuator lag; raise mpc.R (x10) or use "
+                'estimator.kind = "kalman"'
+            )
+        elif res.passive_share > 0.5 and res.dominant_hz > 0.5 and cfg.Np >= n_sign:
+            hints.append(
+                f"the dominant mode ({res.dominant_hz:.2f} Hz) is mostly passive-joint motion, which a "
+                "tip-only cost barely sees: set mpc.passive_weight > 0 to damp it, or lengthen Np with a "
+                "larger R"
+            )
+    for i, pct in enumerate(res.quantization_torque_pct):
+        if np.isfinite(pct) and pct > QUANT_WARN_PCT:
+            hints.append(
+                f"input {i}: quantisation torque is {pct:.0f} % of the effort limit; lower "
+                'sensors.speed_filter_hz, raise mpc.R, or use estimator.kind = "kalman"'
+            )
+    return hints
+
+
+def analyze_study(config, controller: str | None = None, prepared=None) -> Analysis:
+    """The analysis of ``controller`` (default: the study's first MPC controller) in the
+    study ``config``, built exactly as ``mbctl study`` builds it."""
+    from mbctl.errors import ConfigError
+    from mbctl.plant import Sensors
+    from mbctl.study import controller_context, prepare
+
+    prepared = prepared or prepare(config)
+    ctx = controller_context(config, prepared)
+    names = [controller] if controller else list(config.controllers)
+    name = next((c for c in names if c != "bench2"), names[0])
+    from mbctl.controllers import make_controller
+
+    ctrl = make_controller(name, ctx)
+    if not hasattr(ctrl, "K_x"):
+        raise ConfigError(f"controller {name!r} is not a velocity-form MPC; mbctl analyze cannot model it")
+    sensors = Sensors(config.sensors, config.ts, ctx.lm.n)
+    res = analyze_loop(name, ctrl, sensors, config.plant.actuator_tau, config.sensors.resolution)
+    if name == "bench2":
+        res.notes.append("bench2: the poles are those of std; its output band, when active, is outside this analysis")
+    return res
