@@ -284,13 +284,14 @@ def speed_estimate_label(cfg) -> str:
 def format_summary(result) -> str:
     cfg = result.config
     rows = [
-        ("controller", "status", "max|e| mm", "RMS e mm", "max|tau| Nm", "RMS tau Nm", "solve med us",
-         "solve p99 us", "fallbacks", "band viol."),
+        ("controller", "status", "max|e| mm", "RMS e mm", "swing rad", "vib. mm", "max|tau| Nm", "RMS tau Nm",
+         "solve med us", "solve p99 us", "fallbacks", "band viol."),
     ]
     for name, res in result.results.items():
         m = res.metrics
         rows.append((
-            name, m.get("status", "ok"), f"{m['e_max_mm']:.2f}", f"{m['e_rms_mm']:.2f}", f"{m['tau_max_nm']:.3f}",
+            name, m.get("status", "ok"), f"{m['e_max_mm']:.2f}", f"{m['e_rms_mm']:.2f}",
+            f"{m['passive_swing_rad']:.3f}", f"{m['tip_vibration_mm']:.2f}", f"{m['tau_max_nm']:.3f}",
             f"{m['tau_rms_nm']:.4f}", f"{m['solve_us_median']:.1f}", f"{m['solve_us_p99']:.1f}",
             str(m["fallbacks"]), "-" if m["band_violations"] is None else str(m["band_violations"]),
         ))
@@ -310,6 +311,9 @@ def format_summary(result) -> str:
                 f"{m['band_active_steps']} steps, relaxed (slack > 0) on {m['band_slack_steps']}, "
                 f"violated (|e| > band) on {m['band_violations']} of {res.t.size}"
             )
+    rest_s = next(iter(result.results.values())).metrics.get("rest_s", 0.0)
+    lines.append(f"(swing: largest peak-to-peak passive-joint angle, vib.: half the peak-to-peak tip "
+                 f"error, both over the final {rest_s:.2f} s of rest)")
     for name, res in result.results.items():
         if res.metrics.get("status", "ok") != "ok":
             lines.append(f"{name}: {res.metrics['message']} (metrics cover the run up to there)")

@@ -25,7 +25,10 @@ METRIC_KEYS = (
     "solve_us_p99",
     "fallbacks",
     "band_violations",
+    "passive_swing_rad",
+    "tip_vibration_mm",
 )
+NO_REST_WINDOW = 0.5  # [s]: the window of the rest metrics when the reference never rests
 
 
 @dataclass
@@ -48,6 +51,18 @@ class RunResult:
     joint_names: tuple[str, ...]
     band: float | None = None
     metrics: dict = field(default_factory=dict)
+    passive: tuple[int, ...] = ()  # indices of the passive joints in q
+
+    def rest_window(self) -> slice:
+        """The final rest: from the last change of the reference to the end, or the last
+        NO_REST_WINDOW s when the reference never rests."""
+        r = self.r
+        moving = np.flatnonzero(np.any(np.abs(r - r[-1]) > 1e-12, axis=1))
+        start = int(moving[-1]) + 1 if moving.size else 0
+        if start >= r.shape[0] - 1:
+            dt = self.t[1] - self.t[0] if self.t.size > 1 else 1.0
+            start = max(0, r.shape[0] - int(round(NO_REST_WINDOW / dt)))
+        return slice(start, r.shape[0])
 
     @property
     def e(self) -> np.ndarray:
@@ -75,6 +90,11 @@ def compute_metrics(res: RunResult) -> dict:
         if np.any(log.status == QP_SOLVED)
         else 0.0,
     }
+    rest = res.rest_window()
+    q_rest = res.q[rest][:, list(res.passive)]
+    m["passive_swing_rad"] = float(np.max(np.ptp(q_rest, axis=0))) if q_rest.size else 0.0
+    m["tip_vibration_mm"] = float(0.5 * np.max(np.ptp(e[rest], axis=0)) * 1e3) if e[rest].size else 0.0
+    m["rest_s"] = float(res.t[-1] - res.t[rest][0]) if e[rest].size else 0.0
     if res.band is not None:
         m["band_violations"] = int(np.sum(np.any(np.abs(e) > res.band, axis=1)))
         m["band_active_steps"] = int(np.sum(log.band_active))
@@ -161,6 +181,7 @@ def run_closed_loop(
         output_labels=plant_robot.output_labels,
         joint_names=plant_robot.joint_names,
         band=band,
+        passive=tuple(int(i) for i in plant_robot.passive),
     )
     res.metrics = {"status": "ok", "message": "", **compute_metrics(res)}
     if diverged is not None:
