@@ -32,9 +32,24 @@ def _fail(message: str) -> None:
 
 def _parse_floats(text: str, what: str) -> list[float]:
     try:
-        return [float(v) for v in text.replace(" ", "").split(",") if v]
+        values = [float(v) for v in text.replace(" ", "").split(",") if v]
     except ValueError:
-        _fail(f"{what} = {text!r}; expected comma-separated numbers, e.g. 0.1,0.0")
+        values = []
+    if not values or not all(np.isfinite(values)):
+        _fail(f"{what} = {text!r}; expected comma-separated finite numbers, e.g. 0.1,0.0")
+    return values
+
+
+def _positive_option(value: float, what: str, unit: str = "s") -> float:
+    """A numeric option that must be a finite number > 0 (click accepts nan and inf)."""
+    if not (np.isfinite(value) and value > 0):
+        _fail(f"{what} = {value:g} {unit}; expected a finite number > 0")
+    return value
+
+
+def is_study_file(target: str) -> bool:
+    """A study file ends in .toml, in any case (x.TOML too); anything else is a URDF."""
+    return target.lower().endswith(".toml")
 
 
 class Progress:
@@ -102,7 +117,7 @@ def study(
             if not sep or "." not in key or not value:
                 raise MbctlError(f"--set {item!r}; expected section.key=VALUE, e.g. mpc.Np=60")
             overrides[key.strip()] = parse_value(value)
-        if target.endswith(".toml"):
+        if is_study_file(target):
             config = load_study(target, overrides)
         else:
             config = study_from_dict({"study": {"robot": target}}, None, overrides)
@@ -342,7 +357,7 @@ def _raw_study(target: str) -> tuple[dict, str]:
     """The raw TOML of a study file (and its path), or a bare-URDF study."""
     from mbctl.study import read_study_toml
 
-    if target.endswith(".toml"):
+    if is_study_file(target):
         return read_study_toml(target), target
     return {"study": {"robot": str(Path(target).resolve()) if Path(target).exists() else target}}, ""
 
@@ -387,6 +402,7 @@ def info(
     from mbctl.linear import linearize
     from mbctl.robot import Robot
 
+    _positive_option(ts, "--ts")
     try:
         robot = Robot.load(urdf, sidecar)
         lm = linearize(robot, ts=ts)
@@ -468,6 +484,7 @@ def linearize(
     from mbctl.linear import linearize as _linearize
     from mbctl.robot import Robot
 
+    _positive_option(ts, "--ts")
     try:
         robot = Robot.load(urdf, sidecar)
         q0 = None if at is None else np.array(_parse_floats(at, "--at"))

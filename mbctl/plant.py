@@ -233,6 +233,11 @@ def auto_substeps(robot: Robot, ts: float, target: float = 0.1) -> int:
     from mbctl.linear import linearize
 
     lam = np.abs(linearize(robot, robot.default_q0(), ts, find_equilibrium=True).poles()).max()
+    if not np.isfinite(lam) or lam * ts / target > 1e300:
+        raise ConfigError(
+            f"{robot.urdf_path.name}: the fastest pole of the linearised arm is {lam:g} rad/s, so no "
+            "RK4 substep is small enough; check the stiffness, damping, armature and masses"
+        )
     return max(1, int(np.ceil(lam * ts / target)))
 
 

@@ -18,16 +18,12 @@ from pathlib import Path
 
 import numpy as np
 
-from mbctl._util import is_number_list, read_toml
+from mbctl import schema
+from mbctl._util import read_toml
 from mbctl.errors import RobotError
 
 
 AXES = {"x": 0, "y": 1, "z": 2}
-_JOINT_KEYS = {"actuated", "stiffness", "rest", "damping", "armature", "effort"}
-_SIDECAR_SECTIONS = {"joints", "output", "linearization", "frames"}
-_FRAME_KEYS = {"parent", "xyz"}
-_OUTPUT_KEYS = {"frames", "axes"}
-_LINEARIZATION_KEYS = {"q0"}
 EXAMPLE_ROBOT_DATA_PREFIX = "example-robot-data:"
 
 
@@ -78,93 +74,160 @@ class Sidecar:
     @classmethod
     def load(cls, path: Path) -> "Sidecar":
         raw = read_toml(path, RobotError, "sidecar file")
-        for section in ("frames", "linearization"):
-            if section in raw and not isinstance(raw[section], dict):
-                raise RobotError(f"{path}: {section} must be a table ([{section}...])")
-        _reject_unknown(path, "", raw, _SIDECAR_SECTIONS)
+        try:
+            return cls._from_table(path, raw)
+        except RobotError as exc:
+            raise RobotError(f"{path}: {exc}") from None
+
+    @classmethod
+    def _from_table(cls, path: Path, raw: dict) -> "Sidecar":
+        raw = schema.check_table(raw, SIDECAR_SCHEMA, "", error=RobotError)
         joints_raw = raw.get("joints")
-        if not isinstance(joints_raw, dict) or not joints_raw:
-            raise RobotError(f"{path}: missing [joints.<name>] tables (one per URDF joint)")
+        if not joints_raw:
+            raise RobotError("missing [joints.<name>] tables (one per URDF joint)")
         joints: dict[str, JointSpec] = {}
         for name, spec in joints_raw.items():
-            if not isinstance(spec, dict):
-                raise RobotError(f"{path}: joints.{name} must be a table")
-            _reject_unknown(path, f"joints.{name}", spec, _JOINT_KEYS)
-            if "actuated" not in spec or not isinstance(spec["actuated"], bool):
-                raise RobotError(f"{path}: joints.{name}.actuated must be true or false")
-            values = {}
-            for key in ("stiffness", "rest", "damping", "armature"):
-                value = spec.get(key, 0.0)
-                if not isinstance(value, (int, float)) or isinstance(value, bool):
-                    raise RobotError(f"{path}: joints.{name}.{key} = {value!r} is not a number")
-                if key != "rest" and value < 0:
-                    raise RobotError(
-                        f"{path}: joints.{name}.{key} = {value} is negative; expected >= 0"
-                    )
-                values[key] = float(value)
-            if "effort" in spec:
-                effort = spec["effort"]
-                if not isinstance(effort, (int, float)) or isinstance(effort, bool) or not effort > 0:
-                    raise RobotError(f"{path}: joints.{name}.effort = {effort!r}; expected a torque limit > 0 [N m]")
-                values["effort"] = float(effort)
-            joints[name] = JointSpec(name=name, actuated=spec["actuated"], **values)
-        out_raw = raw.get("output")
-        if not isinstance(out_raw, dict):
-            raise RobotError(f"{path}: missing [output] table with frames = [...] and axes = [...]")
-        _reject_unknown(path, "output", out_raw, _OUTPUT_KEYS)
-        frames, axes = out_raw.get("frames"), out_raw.get("axes")
-        if not isinstance(frames, list) or not isinstance(axes, list) or len(frames) != len(axes):
-            raise RobotError(f"{path}: output.frames and output.axes must be lists of equal length")
+            values = schema.check_table(spec, JOINT_SCHEMA, f"joints.{name}.", error=RobotError,
+                                        required=("actuated",), hints={"actuated": "true or false"})
+            for key in ("stiffness", "damping", "armature"):
+                if values.get(key, 0.0) < 0:
+                    raise RobotError(f"joints.{name}.{key} = {values[key]} is negative; expected >= 0")
+            if "effort" in values and not values["effort"] > 0:
+                raise RobotError(f"joints.{name}.effort = {values['effort']}; expected a torque limit > 0 [N m]")
+            joints[name] = JointSpec(name=name, **values)
+        if "output" not in raw:
+            raise RobotError("missing [output] table with frames = [...] and axes = [...]")
+        out = schema.check_table(raw["output"], OUTPUT_SCHEMA, "output.", error=RobotError,
+                                 required=("frames", "axes"))
+        frames, axes = out["frames"], out["axes"]
+        if len(frames) != len(axes):
+            raise RobotError("output.frames and output.axes must be lists of equal length")
         for axis in axes:
             if axis not in AXES:
-                raise RobotError(f"{path}: output.axes has {axis!r}; expected one of x, y, z")
-        outputs = tuple(OutputSpec(str(f), str(a)) for f, a in zip(frames, axes))
+                raise RobotError(f"output.axes has {axis!r}; expected one of x, y, z")
+        outputs = tuple(OutputSpec(f, a) for f, a in zip(frames, axes))
         extra = {}
         for name, spec in raw.get("frames", {}).items():
-            if not isinstance(spec, dict):
-                raise RobotError(f"{path}: frames.{name} must be a table with parent and xyz")
-            _reject_unknown(path, f"frames.{name}", spec, _FRAME_KEYS)
-            xyz = spec.get("xyz")
-            if not isinstance(spec.get("parent"), str) or not (
-                isinstance(xyz, list) and len(xyz) == 3 and all(isinstance(v, (int, float)) for v in xyz)
-            ):
-                raise RobotError(
-                    f"{path}: frames.{name} needs parent = \"<frame>\" and xyz = [x, y, z] [m]"
-                )
-            extra[name] = (spec["parent"], tuple(float(v) for v in xyz))
-        lin = raw.get("linearization", {})
-        _reject_unknown(path, "linearization", lin, _LINEARIZATION_KEYS)
-        q0 = lin.get("q0")
-        if q0 is not None:
-            if not is_number_list(q0):
-                raise RobotError(f"{path}: linearization.q0 must be a list of numbers [rad]")
-            q0 = tuple(float(v) for v in q0)
+            values = schema.check_table(spec, FRAME_SCHEMA, f"frames.{name}.", error=RobotError,
+                                        required=("parent", "xyz"))
+            extra[name] = (values["parent"], tuple(values["xyz"]))
+        lin = schema.check_table(raw.get("linearization", {}), LINEARIZATION_SCHEMA, "linearization.",
+                                 error=RobotError)
+        q0 = tuple(lin["q0"]) if "q0" in lin else None
         return cls(path=path, joints=joints, outputs=outputs, q0=q0, frames=extra)
 
 
-def _reject_unknown(path: Path, where: str, table: dict, allowed: set[str]) -> None:
-    for key in table:
-        if key not in allowed:
-            prefix = f"{where}." if where else ""
+# The sidecar's schema (see mbctl.schema): unknown keys, types and finiteness.
+SIDECAR_SCHEMA = {
+    "joints": schema.Table(),
+    "output": schema.Table(),
+    "linearization": schema.Table(),
+    "frames": schema.Table(),
+}
+JOINT_SCHEMA = schema.schema_of(JointSpec, exclude=("name",))
+OUTPUT_SCHEMA = {"frames": schema.StrList(), "axes": schema.StrList()}
+FRAME_SCHEMA = {"parent": schema.Str(), "xyz": schema.NumberList(3)}
+LINEARIZATION_SCHEMA = {"q0": schema.NumberList()}
+
+
+def _link_mass(model, frame_id: int) -> tuple[str, float]:
+    """(name, mass [kg]) of the URDF link that is the frame ``frame_id`` (0 for a frame
+    that is not a link: a joint, or an operational frame of the sidecar).
+
+    Pinocchio merges a link hung on a fixed joint into the body of its moving parent joint
+    (``model.inertias[joint]``), and keeps that link's own inertia on the FIXED_JOINT frame
+    in front of it. So a link's own mass is that frame's inertia when the link hangs on a
+    fixed joint, and otherwise the joint body's mass less every fixed child merged into it.
+    """
+    import pinocchio as pin
+
+    frames = model.frames
+    body = frames[frame_id]
+    if body.type != pin.FrameType.BODY:  # a joint or an operational frame: no link of its own
+        return body.name, 0.0
+    parent = frames[body.parentFrame]
+    if parent.type == pin.FrameType.FIXED_JOINT:
+        return body.name, float(parent.inertia.mass)
+    joint = body.parentJoint
+    merged = sum(float(fr.inertia.mass) for fr in frames
+                 if fr.type == pin.FrameType.FIXED_JOINT and fr.parentJoint == joint)
+    return body.name, float(model.inertias[joint].mass) - merged
+
+
+def _moving_link(model, joint: int) -> str:
+    """The URDF link a moving joint carries (its BODY frame)."""
+    import pinocchio as pin
+
+    for fr in model.frames:
+        if fr.type == pin.FrameType.BODY and fr.parentJoint == joint and \
+                model.frames[fr.parentFrame].type == pin.FrameType.JOINT:
+            return fr.name
+    return model.names[joint]
+
+
+def _check_links(urdf_path: Path, model) -> None:
+    """Every URDF link has a mass >= 0 (checked before any payload change)."""
+    import pinocchio as pin
+
+    for j in range(1, model.njoints):
+        link = _moving_link(model, j)
+        if model.existFrame(link):
+            _, own = _link_mass(model, model.getFrameId(link))
+            if not own >= -1e-12:
+                raise RobotError(f"{urdf_path}: link {link!r} has mass {own:g} kg; expected >= 0")
+    for fr in model.frames:  # links hung on fixed joints keep their own inertia here
+        if fr.type == pin.FrameType.FIXED_JOINT and not float(fr.inertia.mass) >= 0:
+            child = next((c.name for c in model.frames if c.parentFrame == model.getFrameId(fr.name)
+                          and c.type == pin.FrameType.BODY), fr.name)
+            raise RobotError(f"{urdf_path}: link {child!r} has mass {fr.inertia.mass:g} kg; expected >= 0")
+
+
+def _check_physical(urdf_path: Path, model, names, q) -> None:
+    """A robot mbctl can simulate: every moving body (a link with the links fixed to it,
+    and any payload) has a mass > 0 and a positive semi-definite rotational inertia, and
+    the mass matrix (armature included) is positive definite at ``q``."""
+    import pinocchio as pin
+
+    for j in range(1, model.njoints):
+        inertia = model.inertias[j]
+        link = _moving_link(model, j)
+        mass = float(inertia.mass)
+        rot = np.asarray(inertia.inertia, float)
+        if not (np.isfinite(mass) and mass > 0):
             raise RobotError(
-                f"{path}: unknown key {prefix}{key}; expected one of {', '.join(sorted(allowed))}"
+                f"{urdf_path}: link {link!r}, moved by joint {names[j - 1]!r}, has mass {mass:g} kg "
+                "(with the links fixed to it); expected > 0: give it an <inertial> with a <mass>"
             )
-
-
-def _urdf_link_mass(urdf: Path, link: str) -> float:
-    """The <mass> of ``link`` in the URDF file [kg] (the payload of an output frame)."""
-    import xml.etree.ElementTree as ET
-
-    root = ET.parse(urdf).getroot()
-    for node in root.iter("link"):
-        if node.get("name") == link:
-            mass = node.find("inertial/mass")
-            if mass is not None:
-                return float(mass.get("value", 0.0))
-    raise RobotError(
-        f"{urdf}: payload_scale needs a URDF link named {link!r} with an <inertial><mass>; "
-        "use payload_delta [kg] instead"
-    )
+        eig = np.linalg.eigvalsh(0.5 * (rot + rot.T)) if np.all(np.isfinite(rot)) else np.array([np.nan])
+        if not np.all(eig >= -1e-12 * max(1.0, float(np.nanmax(np.abs(eig), initial=1.0)))):
+            raise RobotError(
+                f"{urdf_path}: link {link!r} has a rotational inertia with eigenvalues "
+                f"{np.round(eig, 9).tolist()} kg m^2; expected >= 0 (check its <inertia>)"
+            )
+    armature = np.asarray(model.armature, float)
+    bad = np.flatnonzero(~np.isfinite(armature) | (armature < 0))
+    if bad.size:
+        i = int(bad[0])
+        raise RobotError(f"joint {names[i]!r} has armature {armature[i]:g} kg m^2; expected a finite number >= 0")
+    data = model.createData()
+    M = pin.crba(model, data, np.asarray(q, float))
+    M = np.triu(M) + np.triu(M, 1).T
+    if not np.all(np.isfinite(M)):
+        raise RobotError(f"{urdf_path}: the mass matrix at q = {np.round(q, 6).tolist()} is not finite")
+    for k in range(1, M.shape[0] + 1):  # the first leading block that is not definite names the joint
+        lead = M[:k, :k]
+        try:
+            np.linalg.cholesky(lead)
+            ok = np.linalg.cond(lead) < 1e12
+        except np.linalg.LinAlgError:
+            ok = False
+        if not ok:
+            raise RobotError(
+                f"{urdf_path}: the mass matrix is singular or not positive definite at q = "
+                f"{np.round(q, 6).tolist()} (from joint {names[k - 1]!r}: its diagonal is "
+                f"{M[k - 1, k - 1]:.4g} kg m^2); give the links it moves mass and inertia off its "
+                "axis, or the joint an armature"
+            )
 
 
 def example_robot_data_dir() -> Path:
@@ -211,20 +274,27 @@ def default_sidecar_path(urdf: Path, spec: str | Path | None = None) -> Path:
 
 @contextlib.contextmanager
 def _quiet_stderr():
-    """urdfdom prints parse errors on the C stderr; we report them ourselves, in one line."""
+    """urdfdom prints parse errors on the C stderr; we report them ourselves, in one line.
+    Yields a list that receives the captured text when the block ends."""
+    import tempfile
+
+    captured: list[str] = []
     try:
         fd = sys.stderr.fileno()
     except (AttributeError, ValueError, OSError):  # pragma: no cover - no real stderr
-        yield
+        yield captured
         return
+    sys.stderr.flush()
     saved = os.dup(fd)
-    with open(os.devnull, "w") as devnull:
-        os.dup2(devnull.fileno(), fd)
+    with tempfile.TemporaryFile(mode="w+b") as sink:
+        os.dup2(sink.fileno(), fd)
         try:
-            yield
+            yield captured
         finally:
             os.dup2(saved, fd)
             os.close(saved)
+            sink.seek(0)
+            captured.append(sink.read(65536).decode("utf-8", "replace"))
 
 
 @dataclass
@@ -280,20 +350,27 @@ class Robot:
             sidecar_path = Path(sidecar)
         side = Sidecar.load(sidecar_path)
         try:
-            with _quiet_stderr():
+            with _quiet_stderr() as stderr:
                 model = pin.buildModelFromUrdf(str(urdf_path))
         except Exception as exc:  # Pinocchio raises ValueError/RuntimeError by version
             first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
             raise RobotError(f"{urdf_path}: not a valid URDF ({first})") from None
-        if stiffness_scale <= 0:
-            raise RobotError(f"stiffness_scale = {stiffness_scale}; expected > 0")
-        if payload_scale != 1.0:
-            frame = side.outputs[0].frame
-            payload_delta += (payload_scale - 1.0) * _urdf_link_mass(urdf_path, frame)
-        return cls._build(urdf_path, side, model, payload_delta, stiffness_scale)
+        # urdfdom reports some errors (a mass that is not a number) only on stderr, and
+        # Pinocchio then builds the link without it: refuse that URDF too.
+        errors = [line.split("Error:", 1)[1].strip() for line in "".join(stderr).splitlines()
+                  if "Error:" in line]
+        if errors:
+            raise RobotError(f"{urdf_path}: not a valid URDF ({errors[0]})")
+        if not stiffness_scale > 0 or not np.isfinite(stiffness_scale):
+            raise RobotError(f"stiffness_scale = {stiffness_scale}; expected a finite number > 0")
+        for key, value in (("payload_delta", payload_delta), ("payload_scale", payload_scale)):
+            if not np.isfinite(value):
+                raise RobotError(f"{key} = {value}; expected a finite number")
+        return cls._build(urdf_path, side, model, payload_delta, stiffness_scale, payload_scale)
 
     @classmethod
-    def _build(cls, urdf_path, side: Sidecar, model, payload_delta, stiffness_scale) -> "Robot":
+    def _build(cls, urdf_path, side: Sidecar, model, payload_delta, stiffness_scale,
+               payload_scale: float = 1.0) -> "Robot":
         import pinocchio as pin
 
         names = tuple(model.names[1:])
@@ -345,6 +422,15 @@ class Robot:
                     f"{urdf_path.name}; its frames are {', '.join(frames)}"
                 )
             frame_ids.append(model.getFrameId(out.frame))
+        _check_links(urdf_path, model)
+        if payload_scale != 1.0:  # the URDF mass of the output link, scaled
+            link, mass = _link_mass(model, frame_ids[0])
+            if not mass > 0:
+                raise RobotError(
+                    f"{urdf_path}: payload_scale needs the output frame {link!r} to be a URDF link "
+                    f"with an <inertial><mass> (it has {mass:g} kg); use payload_delta [kg] instead"
+                )
+            payload_delta += (payload_scale - 1.0) * mass
         if payload_delta != 0.0:
             frame = model.frames[frame_ids[0]]
             total = model.inertias[frame.parentJoint].mass + payload_delta
@@ -370,6 +456,9 @@ class Robot:
                     f"{urdf_path}: actuated joint {names[i]!r} has effort limit {effort[col]:g} in "
                     f"the URDF; give its torque limit as joints.{names[i]}.effort in {side.path}"
                 )
+        q_check = np.array(side.q0) if side.q0 is not None and len(side.q0) == n else np.array(
+            [s.rest for s in specs])
+        _check_physical(urdf_path, model, names, q_check)
         return cls(
             urdf_path=urdf_path,
             sidecar=side,

@@ -27,7 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mbctl._util import atomic_write, is_number_list, read_toml
+from mbctl import limits, schema
+from mbctl._util import atomic_write, read_toml
 from mbctl.errors import ConfigError, MbctlError
 from mbctl.estimators import EstimatorConfig
 from mbctl.mpc import BandConfig, MPCConfig
@@ -121,52 +122,33 @@ SECTIONS = {
     "sensors": SensorConfig,
     "record": RecordConfig,
 }
-_STUDY_KEYS = {"robot", "sidecar", "name", "controllers", "ts", "duration", "q0"}
-
-
-def _check_type(where: str, key: str, value, default):
-    """Values must have the type of their default (an int is accepted for a float)."""
-    if isinstance(default, bool):
-        ok = isinstance(value, bool)
-        expected = "true or false"
-    elif isinstance(default, int):
-        ok = isinstance(value, int) and not isinstance(value, bool)
-        expected = "an integer"
-    elif isinstance(default, float):
-        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
-        expected = "a number"
-    elif isinstance(default, str):
-        ok = isinstance(value, str)
-        expected = "a string"
-    else:  # None or list defaults: a number or a list of numbers
-        ok = (isinstance(value, (int, float)) and not isinstance(value, bool)) or (
-            isinstance(value, list) and all(isinstance(v, (int, float)) for v in value)
-        )
-        expected = "a number or a list of numbers"
-    if not ok:
-        raise ConfigError(f"{where}{key} = {value!r}; expected {expected}")
-    return float(value) if isinstance(default, float) else value
+# The [study] table (the sections above derive theirs from their dataclasses).
+STUDY_SCHEMA = {
+    "robot": schema.Str(),
+    "sidecar": schema.Str(),
+    "name": schema.Str(),
+    "controllers": schema.StrList(),
+    "ts": schema.Float(),
+    "duration": schema.Float(),
+    "q0": schema.NumberList(),
+}
 
 
 def build_section(cls, table: dict, where: str):
-    """A frozen dataclass from a TOML table; unknown keys and wrong types are errors."""
-    if not isinstance(table, dict):
-        raise ConfigError(f"{where.rstrip('.')} must be a table")
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    values = {}
-    for key, value in table.items():
-        if key not in fields:
-            raise ConfigError(
-                f"unknown key {where}{key}; expected one of {', '.join(sorted(fields))}"
-            )
-        default = fields[key].default
-        if "list" in str(fields[key].type):  # "float | list": a number or one per channel
-            default = None
-        values[key] = _check_type(where, key, value, default)
-    try:
-        return cls(**values)
-    except ConfigError as exc:
-        raise ConfigError(f"{where.split(':')[0]}: {exc}" if ":" in where else str(exc)) from None
+    """A frozen dataclass from a TOML table: unknown keys, wrong types and non-finite
+    numbers are errors (the shared schema), ranges are checked by the dataclass."""
+    return schema.build(cls, table, where)
+
+
+def check_run_name(name: str, what: str = "study.name") -> str:
+    """A run directory's name must be a plain name: it is created under runs/."""
+    if (not name or name in (".", "..") or "/" in name or "\\" in name or "\0" in name
+            or len(name) > 200):
+        raise ConfigError(
+            f"{what} = {name!r}; expected a plain name (no '/', not '.' or '..', at most 200 "
+            "characters): the run directory is runs/<name> (use --out for another place)"
+        )
+    return name
 
 
 def load_study(path: str | Path, overrides: dict | None = None) -> StudyConfig:
@@ -186,7 +168,10 @@ def study_from_dict(raw: dict, path: Path | None, overrides: dict | None = None)
         section, _, key = dotted.partition(".")
         if not key:
             raise ConfigError(f"override {dotted!r}; expected section.key, e.g. mpc.Np")
-        raw.setdefault(section, {})[key] = value
+        table = raw.setdefault(section, {})
+        if not isinstance(table, dict):
+            raise ConfigError(f"override {dotted!r}: {section} is not a table in the study file")
+        table[key] = value
     label = f"{path}: " if path else ""
     allowed = set(SECTIONS) | {"study", "reference"}
     for section in raw:
@@ -195,14 +180,12 @@ def study_from_dict(raw: dict, path: Path | None, overrides: dict | None = None)
                 f"{label}unknown section [{section}]; expected one of {', '.join(sorted(allowed))}"
             )
     study = raw.get("study", {})
-    for key in study:
-        if key not in _STUDY_KEYS:
-            raise ConfigError(
-                f"{label}unknown key study.{key}; expected one of {', '.join(sorted(_STUDY_KEYS))}"
-            )
-    if "robot" not in study:
-        raise ConfigError(f"{label}missing key study.robot (the URDF of the arm)")
-    robot = str(study["robot"])
+    try:
+        study = schema.check_table(study, STUDY_SCHEMA, "study.", required=("robot",),
+                                   hints={"robot": "the URDF of the arm"})
+    except ConfigError as exc:
+        raise ConfigError(f"{label}{exc}") from None
+    robot = study["robot"]
     base = path.parent if path else Path(".")
     if not robot.startswith("example-robot-data:") and not Path(robot).is_absolute():
         robot = str((base / robot).resolve())  # absolute: study.toml in a run dir re-runs anywhere
@@ -210,19 +193,15 @@ def study_from_dict(raw: dict, path: Path | None, overrides: dict | None = None)
     if sidecar and not Path(sidecar).is_absolute():
         sidecar = str((base / sidecar).resolve())
     controllers = study.get("controllers", list(DEFAULT_CONTROLLERS))
-    if not isinstance(controllers, list) or not controllers or not all(isinstance(c, str) for c in controllers):
-        raise ConfigError(f"{label}study.controllers = {controllers!r}; expected a non-empty list of names")
-    ts = _check_type(f"{label}study.", "ts", study.get("ts", 0.001), 0.001)
+    ts = study.get("ts", 0.001)
     if not ts > 0:
         raise ConfigError(f"{label}study.ts = {ts} s; expected > 0")
-    duration = _check_type(f"{label}study.", "duration", study.get("duration", 0.0), 0.0)
+    duration = study.get("duration", 0.0)
     if duration < 0:
         raise ConfigError(f"{label}study.duration = {duration} s; expected >= 0")
     q0 = study.get("q0")
     if q0 is not None:
-        if not is_number_list(q0):
-            raise ConfigError(f"{label}study.q0 = {q0!r}; expected a list of joint angles [rad]")
-        q0 = tuple(float(v) for v in q0)
+        q0 = tuple(q0)
     reference = raw.get("reference", {})
     if not isinstance(reference, dict):
         raise ConfigError(f"{label}[reference] must be a table")
@@ -230,7 +209,7 @@ def study_from_dict(raw: dict, path: Path | None, overrides: dict | None = None)
     from mbctl.trajectories import make_trajectory
 
     try:
-        make_trajectory(reference)
+        traj = make_trajectory(reference)
     except ConfigError as exc:
         raise ConfigError(f"{label}{exc}") from None
     sections = {}
@@ -239,7 +218,18 @@ def study_from_dict(raw: dict, path: Path | None, overrides: dict | None = None)
             sections[key] = build_section(cls, raw.get(key, {}), f"{key}.")
         except ConfigError as exc:
             raise ConfigError(f"{label}{exc}") from None
-    name = study.get("name") or (path.stem if path else Path(robot).stem)
+    if study.get("name"):
+        name = check_run_name(study["name"], f"{label}study.name")
+    else:
+        name = path.stem if path else Path(robot).stem
+    # Bounded work, before anything is built: the number of control and RK4 steps.
+    from mbctl.limits import check_steps
+
+    try:
+        check_steps(duration or traj.duration, ts, sections["plant"].substeps,
+                    len(controllers), "study.duration" if duration else "the reference's length")
+    except ConfigError as exc:
+        raise ConfigError(f"{label}{exc}") from None
     return StudyConfig(
         robot=robot,
         sidecar=sidecar,
@@ -333,12 +323,26 @@ def check_controllers(config: StudyConfig, controllers: list[str] | None) -> lis
     return controllers
 
 
+def check_work(config: StudyConfig, controllers, robot, n_steps: int, horizon_every: int = 0) -> None:
+    """Refuse up front a study whose dense matrices or time series would not fit in memory
+    (see :mod:`mbctl.limits`)."""
+    label = f"{config.source}: " if config.source else ""
+    try:
+        limits.check_memory(
+            controllers, n=robot.n, n_in=robot.n_in, n_out=robot.n_out, Np=config.mpc.Np,
+            Nc=config.mpc.Nc, n_steps=n_steps, band=config.bench2, horizon_every=horizon_every,
+        )
+    except ConfigError as exc:
+        raise ConfigError(f"{label}{exc}") from None
+
+
 def simulate(config: StudyConfig, controllers: list[str] | None = None, *, horizon_every: int = 0,
-             echo=None, on_result=None):
+             echo=None, on_result=None, on_prepared=None):
     """Run every controller of a study on the same plant and sensors, in memory.
 
     Returns (results, plant_robot): name -> RunResult. ``on_result(name, res, plant_robot)``
-    is called as each controller finishes (the run directory writer uses it).
+    is called as each controller finishes (the run directory writer uses it);
+    ``on_prepared()`` once every input is validated, before the first controller runs.
     """
     from mbctl.controllers import ControllerContext, make_controller
     from mbctl.simulate import run_closed_loop
@@ -347,10 +351,15 @@ def simulate(config: StudyConfig, controllers: list[str] | None = None, *, horiz
 
     controllers = check_controllers(config, controllers)
     model_robot, plant_robot, lm, traj, n_steps, r, q_init = prepare(config)
+    check_work(config, controllers, model_robot, n_steps, horizon_every)
     # the plant's substeps are a property of the arm: resolved once, not per controller
     plant_config = config.plant
     if not plant_config.substeps:
-        plant_config = dataclasses.replace(plant_config, substeps=auto_substeps(plant_robot, config.ts))
+        substeps = auto_substeps(plant_robot, config.ts)
+        limits.check_substeps(substeps, config.ts, n_steps, len(controllers))
+        plant_config = dataclasses.replace(plant_config, substeps=substeps)
+    if on_prepared is not None:
+        on_prepared()
     ctx = ControllerContext(
         lm=lm, trajectory=traj, n_steps=n_steps, mpc=config.mpc, erd=config.erd, bench2=config.bench2,
         estimator=config.estimator, encoder_resolution=config.sensors.resolution,

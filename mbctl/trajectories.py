@@ -63,15 +63,18 @@ class Trajectory(ABC):
 
     @classmethod
     def from_table(cls, table: dict) -> "Trajectory":
-        names = {f.name for f in fields(cls)}
-        for key in table:
-            if key not in names:
-                raise ConfigError(
-                    f"unknown key reference.{key} for kind {cls.kind!r}; expected one of "
-                    f"{', '.join(sorted(names))}"
-                )
+        from mbctl import schema
+
+        spec = schema.schema_of(cls)
+        unknown = [key for key in table if key not in spec]
+        if unknown:
+            raise ConfigError(
+                f"unknown key reference.{unknown[0]} for kind {cls.kind!r}; expected one of "
+                f"{', '.join(sorted(spec))}"
+            )
+        values = schema.check_table(table, spec, "reference.")
         try:
-            traj = cls(**table)
+            traj = cls(**values)
             traj.sample(np.zeros(1))  # shapes and types are checked by one evaluation
         except ConfigError:
             raise
@@ -217,7 +220,7 @@ def make_trajectory(table: dict | None) -> Trajectory:
     """Build a trajectory from a ``[reference]`` table; ``kind`` defaults to "quintic"."""
     table = dict(table or {})
     kind = table.pop("kind", "quintic")
-    if kind not in TRAJECTORIES:
+    if not isinstance(kind, str) or kind not in TRAJECTORIES:
         raise ConfigError(
             f"reference.kind = {kind!r} is unknown; expected one of {', '.join(sorted(TRAJECTORIES))}"
         )
