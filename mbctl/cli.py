@@ -30,6 +30,13 @@ def _fail(message: str) -> None:
     raise typer.Exit(code=1)
 
 
+def _interrupted(what: str = "") -> None:
+    """Ctrl-C: one line, exit status 130 (128 + SIGINT), as shells report it."""
+    sys.stderr.write("\n" if sys.stderr.isatty() else "")
+    typer.echo(f"mbctl: interrupted{'; ' + what if what else ''}", err=True)
+    raise typer.Exit(code=130)
+
+
 def _parse_floats(text: str, what: str) -> list[float]:
     try:
         values = [float(v) for v in text.replace(" ", "").split(",") if v]
@@ -107,9 +114,15 @@ def study(
     ] = None,
 ):
     """Run a study: each controller on the same nonlinear plant and sensors."""
-    from mbctl.study import load_study, run_study, study_from_dict
+    from mbctl.study import default_out_dir, load_study, run_study, study_from_dict
     from mbctl.sweep import parse_value
 
+    import os
+
+    # rerun's file writer logs its own failures (a full disk) on stderr; mbctl reports them
+    # in one line, so the Rust log is off unless the user asks for it.
+    os.environ.setdefault("RUST_LOG", "off")
+    config = None
     try:
         overrides = {}
         for item in set_ or []:
@@ -124,6 +137,9 @@ def study(
         result = run_study(config, ctrl, out, record=record, echo=Progress(not (quiet or as_json)))
     except MbctlError as exc:
         _fail(str(exc))
+    except KeyboardInterrupt:
+        where = out if out is not None else (default_out_dir(config) if config is not None else None)
+        _interrupted(f"{where} is unfinished; nothing in it was changed" if where else "")
     figures = []
     if report:
         from mbctl.report import write_report
@@ -521,6 +537,9 @@ def main() -> None:
     except MbctlError as exc:  # pragma: no cover - commands catch their own
         typer.echo(f"mbctl: error: {exc}", err=True)
         sys.exit(1)
+    except KeyboardInterrupt:  # pragma: no cover - an interrupt outside a command's handler
+        typer.echo("mbctl: interrupted", err=True)
+        sys.exit(130)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -382,6 +382,26 @@ def simulate(config: StudyConfig, controllers: list[str] | None = None, *, horiz
     return results, plant_robot
 
 
+def default_out_dir(config: StudyConfig) -> Path:
+    """runs/<study name>, under the current directory."""
+    return Path("runs") / check_run_name(config.name)
+
+
+def _write_failure(exc: Exception, where: Path) -> str:
+    """Why a write failed, in a few words (a full disk is named even when the writer only
+    says that its thread stopped)."""
+    import shutil
+
+    if isinstance(exc, OSError) and exc.strerror:
+        return exc.strerror
+    try:
+        if shutil.disk_usage(where).free < 1 << 20:
+            return "No space left on device"
+    except OSError:
+        pass
+    return str(exc) or type(exc).__name__
+
+
 def run_study(
     config: StudyConfig,
     controllers: list[str] | None = None,
@@ -393,43 +413,57 @@ def run_study(
     """Run every controller on the same plant and sensors; write the run directory.
 
     The run directory holds ``summary.json``, ``study.toml`` (the resolved study),
-    ``<ctrl>.npz`` (time series) and ``<ctrl>.rrd`` (Rerun). Files are written under a
-    temporary name and renamed, so nothing half-written looks complete; summary.json is
-    written last, only when every controller has finished.
+    ``<ctrl>.npz`` (time series) and ``<ctrl>.rrd`` (Rerun). Everything is written into a
+    sibling temporary directory that replaces the run directory only when the run is
+    complete (see :mod:`mbctl.rundir`): a failing or interrupted run leaves an earlier
+    run there untouched, and a second run into the same directory at once is refused.
     """
+    from mbctl.rundir import RunDirectory, RunDirectoryError
+
     controllers = check_controllers(config, controllers)
+    for name in controllers:  # each names files in the run directory
+        check_run_name(name, "controller name")
     record = config.record.enabled if record is None else record
-    out_dir = Path(out_dir) if out_dir is not None else Path("runs") / config.name
-    out_dir.mkdir(parents=True, exist_ok=True)
-    # A summary from an earlier run must not vouch for the files this run rewrites.
-    (out_dir / "summary.json").unlink(missing_ok=True)
+    out_dir = Path(out_dir) if out_dir is not None else default_out_dir(config)
+    rundir = RunDirectory(out_dir)
+    rundir.check()  # nothing is written before every input is validated
     config = dataclasses.replace(config, controllers=tuple(controllers))
     recordings = {}
 
+    def _write(path: Path, write) -> None:
+        try:
+            atomic_write(path, write)
+        except (OSError, RuntimeError) as exc:  # rerun's file writer raises RuntimeError
+            raise RunDirectoryError(
+                f"{out_dir}: cannot write {path.name} ({_write_failure(exc, path.parent)}); "
+                "the directory is unchanged"
+            ) from None
+
     def write(name, res, plant_robot):
-        atomic_write(out_dir / f"{name}.npz", lambda p: save_npz(res, p))
+        _write(rundir.staging / f"{name}.npz", lambda p: save_npz(res, p))
         if record:
             from mbctl.recording import write_recording
 
-            path = out_dir / f"{name}.rrd"
-            atomic_write(path, lambda p: write_recording(res, p, config, plant_robot))
-            recordings[name] = path
+            _write(rundir.staging / f"{name}.rrd", lambda p: write_recording(res, p, config, plant_robot))
+            recordings[name] = out_dir / f"{name}.rrd"
 
-    results, _ = simulate(
-        config, controllers, horizon_every=config.record.horizon_every if record else 0,
-        echo=echo, on_result=write,
-    )
-    n_steps = next(iter(results.values())).t.size
-    summary = {
-        "study": config.name,
-        "source": config.source,
-        "robot": config.robot,
-        "n_steps": n_steps,
-        "ts": config.ts,
-        "controllers": {name: res.metrics for name, res in results.items()},
-    }
-    atomic_write(out_dir / "study.toml", lambda p: p.write_text(to_toml(config.to_dict())))
-    atomic_write(out_dir / "summary.json", lambda p: p.write_text(json.dumps(summary, indent=2)))
+    with rundir:
+        results, _ = simulate(
+            config, controllers, horizon_every=config.record.horizon_every if record else 0,
+            echo=echo, on_result=write, on_prepared=rundir.open,
+        )
+        n_steps = next(iter(results.values())).t.size
+        summary = {
+            "study": config.name,
+            "source": config.source,
+            "robot": config.robot,
+            "n_steps": n_steps,
+            "ts": config.ts,
+            "controllers": {name: res.metrics for name, res in results.items()},
+        }
+        _write(rundir.staging / "study.toml", lambda p: p.write_text(to_toml(config.to_dict())))
+        _write(rundir.staging / "summary.json", lambda p: p.write_text(json.dumps(summary, indent=2)))
+        rundir.commit()
     wall = {name: res.metrics["wall_s"] for name, res in results.items()}
     return StudyResult(config, out_dir, results, recordings, wall)
 
