@@ -173,7 +173,10 @@ def view(
     ctrl: Annotated[Optional[list[str]], typer.Option("--ctrl", "-c", help="Only these controllers.")] = None,
 ):
     """Open a past run's recordings in the Rerun viewer (needs a display)."""
-    paths = sorted(Path(run_dir).glob("*.rrd"))
+    from mbctl.rundir import is_inside
+
+    # only recordings inside the run directory (a link to a file elsewhere is not opened)
+    paths = sorted(p for p in Path(run_dir).glob("*.rrd") if p.is_file() and is_inside(p, Path(run_dir)))
     if ctrl:
         paths = [p for p in paths if p.stem in ctrl]
     if not paths:

@@ -122,11 +122,19 @@ def load_run(run_dir: Path) -> Run:
     ctrl_metrics = summary.get("controllers") if isinstance(summary, dict) else None
     if not isinstance(ctrl_metrics, dict) or not ctrl_metrics:
         raise _not_a_run(run_dir, "summary.json lists no controllers")
+    from mbctl.rundir import is_inside
+
     controllers = {}
     for name, metrics in ctrl_metrics.items():
+        # summary.json names files: only plain names, and only files inside run_dir
+        if not isinstance(name, str) or not name or name in (".", "..") or "/" in name \
+                or "\\" in name or "\0" in name:
+            raise _not_a_run(run_dir, f"summary.json names a controller {name!r}, not a plain name")
         path = run_dir / f"{name}.npz"
         if not path.is_file():
             raise _not_a_run(run_dir, f"{name}.npz is missing")
+        if not is_inside(path, run_dir):
+            raise _not_a_run(run_dir, f"{name}.npz links outside the run directory")
         try:
             with np.load(path) as z:
                 missing = [k for k in NPZ_KEYS if k not in z.files]
@@ -150,7 +158,7 @@ def load_run(run_dir: Path) -> Run:
     first = next(iter(controllers.values()))
     study = None
     study_path = run_dir / "study.toml"
-    if study_path.is_file():
+    if study_path.is_file() and is_inside(study_path, run_dir):
         try:
             import tomllib
         except ModuleNotFoundError:  # pragma: no cover - Python 3.10

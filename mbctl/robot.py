@@ -279,13 +279,13 @@ def _quiet_stderr():
     import tempfile
 
     captured: list[str] = []
+    fd = 2  # urdfdom writes to the C library's stderr, whatever sys.stderr is
     try:
-        fd = sys.stderr.fileno()
-    except (AttributeError, ValueError, OSError):  # pragma: no cover - no real stderr
+        sys.stderr.flush()
+        saved = os.dup(fd)
+    except (AttributeError, ValueError, OSError):  # pragma: no cover - no fd 2
         yield captured
         return
-    sys.stderr.flush()
-    saved = os.dup(fd)
     with tempfile.TemporaryFile(mode="w+b") as sink:
         os.dup2(sink.fileno(), fd)
         try:

@@ -282,7 +282,12 @@ def prepare(config: StudyConfig):
                 f"{label}mpc.{key} has {count} values; {Path(config.robot).name} has {size} "
                 f"{'outputs' if key in ('Q', 'S') else 'inputs'}: give 1 or {size}"
             )
-    lm = linearize(model_robot, config.q0, config.ts)
+    try:
+        lm = linearize(model_robot, config.q0, config.ts)
+    except MbctlError as exc:
+        if config.q0 is not None and "not an equilibrium" in str(exc):
+            raise ConfigError(f"{label}study.q0: {exc}") from None
+        raise
     traj = make_trajectory(config.reference)
     if traj.n_out != model_robot.n_out:
         if traj.n_out == 1:
