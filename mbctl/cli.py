@@ -30,11 +30,33 @@ def _fail(message: str) -> None:
     raise typer.Exit(code=1)
 
 
+def _interrupted(what: str = "") -> None:
+    """Ctrl-C: one line, exit status 130 (128 + SIGINT), as shells report it."""
+    sys.stderr.write("\n" if sys.stderr.isatty() else "")
+    typer.echo(f"mbctl: interrupted{'; ' + what if what else ''}", err=True)
+    raise typer.Exit(code=130)
+
+
 def _parse_floats(text: str, what: str) -> list[float]:
     try:
-        return [float(v) for v in text.replace(" ", "").split(",") if v]
+        values = [float(v) for v in text.replace(" ", "").split(",") if v]
     except ValueError:
-        _fail(f"{what} = {text!r}; expected comma-separated numbers, e.g. 0.1,0.0")
+        values = []
+    if not values or not all(np.isfinite(values)):
+        _fail(f"{what} = {text!r}; expected comma-separated finite numbers, e.g. 0.1,0.0")
+    return values
+
+
+def _positive_option(value: float, what: str, unit: str = "s") -> float:
+    """A numeric option that must be a finite number > 0 (click accepts nan and inf)."""
+    if not (np.isfinite(value) and value > 0):
+        _fail(f"{what} = {value:g} {unit}; expected a finite number > 0")
+    return value
+
+
+def is_study_file(target: str) -> bool:
+    """A study file ends in .toml, in any case (x.TOML too); anything else is a URDF."""
+    return target.lower().endswith(".toml")
 
 
 class Progress:
@@ -95,7 +117,7 @@ def load_target(target: str, set_: list[str] | None, find_equilibrium: bool = Fa
         overrides[key.strip()] = parse_value(value)
     if find_equilibrium:
         overrides["study.find_equilibrium"] = True
-    if target.lower().endswith(".toml"):
+    if is_study_file(target):
         return load_study(target, overrides)
     return study_for_urdf(target, overrides)
 
@@ -128,13 +150,22 @@ def study(
 
     The closed-loop analysis runs first (see `mbctl analyze`) and warns of an unstable or
     marginal loop, or of a large quantisation torque; the run goes on regardless."""
-    from mbctl.study import run_study
+    from mbctl.study import default_out_dir, run_study
 
+    import os
+
+    # rerun's file writer logs its own failures (a full disk) on stderr; mbctl reports them
+    # in one line, so the Rust log is off unless the user asks for it.
+    os.environ.setdefault("RUST_LOG", "off")
+    config = None
     try:
         config = load_target(target, set_, find_equilibrium)
         result = run_study(config, ctrl, out, record=record, echo=Progress(not (quiet or as_json)))
     except MbctlError as exc:
         _fail(str(exc))
+    except KeyboardInterrupt:
+        where = out if out is not None else (default_out_dir(config) if config is not None else None)
+        _interrupted(f"{where} is unfinished; nothing in it was changed" if where else "")
     figures = []
     if report:
         from mbctl.report import write_report
@@ -227,7 +258,10 @@ def view(
     ctrl: Annotated[Optional[list[str]], typer.Option("--ctrl", "-c", help="Only these controllers.")] = None,
 ):
     """Open a past run's recordings in the Rerun viewer (needs a display)."""
-    paths = sorted(Path(run_dir).glob("*.rrd"))
+    from mbctl.rundir import is_inside
+
+    # only recordings inside the run directory (a link to a file elsewhere is not opened)
+    paths = sorted(p for p in Path(run_dir).glob("*.rrd") if p.is_file() and is_inside(p, Path(run_dir)))
     if ctrl:
         paths = [p for p in paths if p.stem in ctrl]
     if not paths:
@@ -437,7 +471,7 @@ def _raw_study(target: str) -> tuple[dict, str]:
     """The raw TOML of a study file (and its path), or a bare-URDF study."""
     from mbctl.study import read_study_toml
 
-    if target.endswith(".toml"):
+    if is_study_file(target):
         return read_study_toml(target), target
     return {"study": {"robot": str(Path(target).resolve()) if Path(target).exists() else target}}, ""
 
@@ -482,6 +516,7 @@ def info(
     from mbctl.linear import linearize
     from mbctl.robot import Robot
 
+    _positive_option(ts, "--ts")
     try:
         robot = Robot.load(urdf, sidecar)
         lm = linearize(robot, ts=ts)
@@ -563,6 +598,7 @@ def linearize(
     from mbctl.linear import linearize as _linearize
     from mbctl.robot import Robot
 
+    _positive_option(ts, "--ts")
     try:
         robot = Robot.load(urdf, sidecar)
         q0 = None if at is None else np.array(_parse_floats(at, "--at"))
@@ -599,6 +635,9 @@ def main() -> None:
     except MbctlError as exc:  # pragma: no cover - commands catch their own
         typer.echo(f"mbctl: error: {exc}", err=True)
         sys.exit(1)
+    except KeyboardInterrupt:  # pragma: no cover - an interrupt outside a command's handler
+        typer.echo("mbctl: interrupted", err=True)
+        sys.exit(130)
 
 
 if __name__ == "__main__":  # pragma: no cover

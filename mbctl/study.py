@@ -28,7 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mbctl._util import atomic_write, is_number_list, read_toml
+from mbctl import limits, schema
+from mbctl._util import atomic_write, read_toml
 from mbctl.errors import ConfigError, MbctlError
 from mbctl.estimators import EstimatorConfig
 from mbctl.mpc import BandConfig, MPCConfig
@@ -125,52 +126,34 @@ SECTIONS = {
     "sensors": SensorConfig,
     "record": RecordConfig,
 }
-_STUDY_KEYS = {"robot", "sidecar", "name", "controllers", "ts", "duration", "q0", "find_equilibrium"}
-
-
-def _check_type(where: str, key: str, value, default):
-    """Values must have the type of their default (an int is accepted for a float)."""
-    if isinstance(default, bool):
-        ok = isinstance(value, bool)
-        expected = "true or false"
-    elif isinstance(default, int):
-        ok = isinstance(value, int) and not isinstance(value, bool)
-        expected = "an integer"
-    elif isinstance(default, float):
-        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
-        expected = "a number"
-    elif isinstance(default, str):
-        ok = isinstance(value, str)
-        expected = "a string"
-    else:  # None or list defaults: a number or a list of numbers
-        ok = (isinstance(value, (int, float)) and not isinstance(value, bool)) or (
-            isinstance(value, list) and all(isinstance(v, (int, float)) for v in value)
-        )
-        expected = "a number or a list of numbers"
-    if not ok:
-        raise ConfigError(f"{where}{key} = {value!r}; expected {expected}")
-    return float(value) if isinstance(default, float) else value
+# The [study] table (the sections above derive theirs from their dataclasses).
+STUDY_SCHEMA = {
+    "robot": schema.Str(),
+    "sidecar": schema.Str(),
+    "name": schema.Str(),
+    "controllers": schema.StrList(),
+    "ts": schema.Float(),
+    "duration": schema.Float(),
+    "q0": schema.NumberList(),
+    "find_equilibrium": schema.Bool(),
+}
 
 
 def build_section(cls, table: dict, where: str):
-    """A frozen dataclass from a TOML table; unknown keys and wrong types are errors."""
-    if not isinstance(table, dict):
-        raise ConfigError(f"{where.rstrip('.')} must be a table")
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    values = {}
-    for key, value in table.items():
-        if key not in fields:
-            raise ConfigError(
-                f"unknown key {where}{key}; expected one of {', '.join(sorted(fields))}"
-            )
-        default = fields[key].default
-        if "list" in str(fields[key].type):  # "float | list": a number or one per channel
-            default = None
-        values[key] = _check_type(where, key, value, default)
-    try:
-        return cls(**values)
-    except ConfigError as exc:
-        raise ConfigError(f"{where.split(':')[0]}: {exc}" if ":" in where else str(exc)) from None
+    """A frozen dataclass from a TOML table: unknown keys, wrong types and non-finite
+    numbers are errors (the shared schema), ranges are checked by the dataclass."""
+    return schema.build(cls, table, where)
+
+
+def check_run_name(name: str, what: str = "study.name") -> str:
+    """A run directory's name must be a plain name: it is created under runs/."""
+    if (not name or name in (".", "..") or "/" in name or "\\" in name or "\0" in name
+            or len(name) > 200):
+        raise ConfigError(
+            f"{what} = {name!r}; expected a plain name (no '/', not '.' or '..', at most 200 "
+            "characters): the run directory is runs/<name> (use --out for another place)"
+        )
+    return name
 
 
 def load_study(path: str | Path, overrides: dict | None = None) -> StudyConfig:
@@ -224,7 +207,10 @@ def study_from_dict(raw: dict, path: Path | None, overrides: dict | None = None)
         section, _, key = dotted.partition(".")
         if not key:
             raise ConfigError(f"override {dotted!r}; expected section.key, e.g. mpc.Np")
-        raw.setdefault(section, {})[key] = value
+        table = raw.setdefault(section, {})
+        if not isinstance(table, dict):
+            raise ConfigError(f"override {dotted!r}: {section} is not a table in the study file")
+        table[key] = value
     label = f"{path}: " if path else ""
     allowed = set(SECTIONS) | {"study", "reference"}
     for section in raw:
@@ -233,14 +219,12 @@ def study_from_dict(raw: dict, path: Path | None, overrides: dict | None = None)
                 f"{label}unknown section [{section}]; expected one of {', '.join(sorted(allowed))}"
             )
     study = raw.get("study", {})
-    for key in study:
-        if key not in _STUDY_KEYS:
-            raise ConfigError(
-                f"{label}unknown key study.{key}; expected one of {', '.join(sorted(_STUDY_KEYS))}"
-            )
-    if "robot" not in study:
-        raise ConfigError(f"{label}missing key study.robot (the URDF of the arm)")
-    robot = str(study["robot"])
+    try:
+        study = schema.check_table(study, STUDY_SCHEMA, "study.", required=("robot",),
+                                   hints={"robot": "the URDF of the arm"})
+    except ConfigError as exc:
+        raise ConfigError(f"{label}{exc}") from None
+    robot = study["robot"]
     base = path.parent if path else Path(".")
     if not robot.startswith("example-robot-data:") and not Path(robot).is_absolute():
         robot = str((base / robot).resolve())  # absolute: study.toml in a run dir re-runs anywhere
@@ -248,22 +232,16 @@ def study_from_dict(raw: dict, path: Path | None, overrides: dict | None = None)
     if sidecar and not Path(sidecar).is_absolute():
         sidecar = str((base / sidecar).resolve())
     controllers = study.get("controllers", list(DEFAULT_CONTROLLERS))
-    if not isinstance(controllers, list) or not controllers or not all(isinstance(c, str) for c in controllers):
-        raise ConfigError(f"{label}study.controllers = {controllers!r}; expected a non-empty list of names")
-    ts = _check_type(f"{label}study.", "ts", study.get("ts", 0.001), 0.001)
+    ts = study.get("ts", 0.001)
     if not ts > 0:
         raise ConfigError(f"{label}study.ts = {ts} s; expected > 0")
-    duration = _check_type(f"{label}study.", "duration", study.get("duration", 0.0), 0.0)
+    duration = study.get("duration", 0.0)
     if duration < 0:
         raise ConfigError(f"{label}study.duration = {duration} s; expected >= 0")
     q0 = study.get("q0")
     if q0 is not None:
-        if not is_number_list(q0):
-            raise ConfigError(f"{label}study.q0 = {q0!r}; expected a list of joint angles [rad]")
-        q0 = tuple(float(v) for v in q0)
+        q0 = tuple(q0)
     find_eq = study.get("find_equilibrium", False)
-    if not isinstance(find_eq, bool):
-        raise ConfigError(f"{label}study.find_equilibrium = {find_eq!r}; expected true or false")
     reference = raw.get("reference", {})
     if not isinstance(reference, dict):
         raise ConfigError(f"{label}[reference] must be a table")
@@ -271,7 +249,7 @@ def study_from_dict(raw: dict, path: Path | None, overrides: dict | None = None)
     from mbctl.trajectories import make_trajectory
 
     try:
-        make_trajectory(reference)
+        traj = make_trajectory(reference)
     except ConfigError as exc:
         raise ConfigError(f"{label}{exc}") from None
     sections = {}
@@ -280,7 +258,18 @@ def study_from_dict(raw: dict, path: Path | None, overrides: dict | None = None)
             sections[key] = build_section(cls, raw.get(key, {}), f"{key}.")
         except ConfigError as exc:
             raise ConfigError(f"{label}{exc}") from None
-    name = study.get("name") or (path.stem if path else Path(robot).stem)
+    if study.get("name"):
+        name = check_run_name(study["name"], f"{label}study.name")
+    else:
+        name = path.stem if path else Path(robot).stem
+    # Bounded work, before anything is built: the number of control and RK4 steps.
+    from mbctl.limits import check_steps
+
+    try:
+        check_steps(duration or traj.duration, ts, sections["plant"].substeps,
+                    len(controllers), "study.duration" if duration else "the reference's length")
+    except ConfigError as exc:
+        raise ConfigError(f"{label}{exc}") from None
     return StudyConfig(
         robot=robot,
         sidecar=sidecar,
@@ -335,7 +324,12 @@ def prepare(config: StudyConfig):
                 f"{label}mpc.{key} has {count} values; {Path(config.robot).name} has {size} "
                 f"{'outputs' if key in ('Q', 'S') else 'inputs'}: give 1 or {size}"
             )
-    lm = linearize(model_robot, config.q0, config.ts, find_equilibrium=config.find_equilibrium)
+    try:
+        lm = linearize(model_robot, config.q0, config.ts, find_equilibrium=config.find_equilibrium)
+    except MbctlError as exc:
+        if config.q0 is not None and "not an equilibrium" in str(exc):
+            raise ConfigError(f"{label}study.q0: {exc}") from None
+        raise
     traj = make_trajectory(config.reference)
     if traj.n_out != model_robot.n_out:
         if traj.n_out == 1:
@@ -401,12 +395,26 @@ def check_controllers(config: StudyConfig, controllers: list[str] | None) -> lis
     return controllers
 
 
+def check_work(config: StudyConfig, controllers, robot, n_steps: int, horizon_every: int = 0) -> None:
+    """Refuse up front a study whose dense matrices or time series would not fit in memory
+    (see :mod:`mbctl.limits`)."""
+    label = f"{config.source}: " if config.source else ""
+    try:
+        limits.check_memory(
+            controllers, n=robot.n, n_in=robot.n_in, n_out=robot.n_out, Np=config.mpc.Np,
+            Nc=config.mpc.Nc, n_steps=n_steps, band=config.bench2, horizon_every=horizon_every,
+        )
+    except ConfigError as exc:
+        raise ConfigError(f"{label}{exc}") from None
+
+
 def simulate(config: StudyConfig, controllers: list[str] | None = None, *, horizon_every: int = 0,
-             echo=None, on_result=None, on_analysis=None):
+             echo=None, on_result=None, on_prepared=None, on_analysis=None):
     """Run every controller of a study on the same plant and sensors, in memory.
 
     Returns (results, plant_robot): name -> RunResult. ``on_result(name, res, plant_robot)``
-    is called as each controller finishes (the run directory writer uses it).
+    is called as each controller finishes (the run directory writer uses it);
+    ``on_prepared()`` once every input is validated, before the first controller runs.
     ``on_analysis(analysis)`` is called with the pre-flight closed-loop analysis
     (:func:`mbctl.analysis.analyze_study`, or None for a controller it cannot model) before
     any simulation; ``echo.warn`` gets one line per warning of it.
@@ -419,10 +427,13 @@ def simulate(config: StudyConfig, controllers: list[str] | None = None, *, horiz
     controllers = check_controllers(config, controllers)
     prepared = prepare(config)
     model_robot, plant_robot, lm, traj, n_steps, r, q_init = prepared
+    check_work(config, controllers, model_robot, n_steps, horizon_every)
     # the plant's substeps are a property of the arm: resolved once, not per controller
     plant_config = config.plant
     if not plant_config.substeps:
-        plant_config = dataclasses.replace(plant_config, substeps=auto_substeps(plant_robot, config.ts))
+        substeps = auto_substeps(plant_robot, config.ts)
+        limits.check_substeps(substeps, config.ts, n_steps, len(controllers))
+        plant_config = dataclasses.replace(plant_config, substeps=substeps)
     ctx = controller_context(config, prepared)
     if on_analysis is not None or echo is not None:
         analysis = preflight(config, controllers, prepared)
@@ -432,6 +443,8 @@ def simulate(config: StudyConfig, controllers: list[str] | None = None, *, horiz
                 echo.warn(f"pre-flight: {line}" + (f" ({hint})" if hint else ""))
         if on_analysis is not None:
             on_analysis(analysis)
+    if on_prepared is not None:
+        on_prepared()
     results = {}
     for name in controllers:
         t0 = time.perf_counter()
@@ -450,6 +463,26 @@ def simulate(config: StudyConfig, controllers: list[str] | None = None, *, horiz
     return results, plant_robot
 
 
+def default_out_dir(config: StudyConfig) -> Path:
+    """runs/<study name>, under the current directory."""
+    return Path("runs") / check_run_name(config.name)
+
+
+def _write_failure(exc: Exception, where: Path) -> str:
+    """Why a write failed, in a few words (a full disk is named even when the writer only
+    says that its thread stopped)."""
+    import shutil
+
+    if isinstance(exc, OSError) and exc.strerror:
+        return exc.strerror
+    try:
+        if shutil.disk_usage(where).free < 1 << 20:
+            return "No space left on device"
+    except OSError:
+        pass
+    return str(exc) or type(exc).__name__
+
+
 def run_study(
     config: StudyConfig,
     controllers: list[str] | None = None,
@@ -461,45 +494,59 @@ def run_study(
     """Run every controller on the same plant and sensors; write the run directory.
 
     The run directory holds ``summary.json``, ``study.toml`` (the resolved study),
-    ``<ctrl>.npz`` (time series) and ``<ctrl>.rrd`` (Rerun). Files are written under a
-    temporary name and renamed, so nothing half-written looks complete; summary.json is
-    written last, only when every controller has finished.
+    ``<ctrl>.npz`` (time series) and ``<ctrl>.rrd`` (Rerun). Everything is written into a
+    sibling temporary directory that replaces the run directory only when the run is
+    complete (see :mod:`mbctl.rundir`): a failing or interrupted run leaves an earlier
+    run there untouched, and a second run into the same directory at once is refused.
     """
+    from mbctl.rundir import RunDirectory, RunDirectoryError
+
     controllers = check_controllers(config, controllers)
+    for name in controllers:  # each names files in the run directory
+        check_run_name(name, "controller name")
     record = config.record.enabled if record is None else record
-    out_dir = Path(out_dir) if out_dir is not None else Path("runs") / config.name
-    out_dir.mkdir(parents=True, exist_ok=True)
-    # A summary from an earlier run must not vouch for the files this run rewrites.
-    (out_dir / "summary.json").unlink(missing_ok=True)
+    out_dir = Path(out_dir) if out_dir is not None else default_out_dir(config)
+    rundir = RunDirectory(out_dir)
+    rundir.check()  # nothing is written before every input is validated
     config = dataclasses.replace(config, controllers=tuple(controllers))
     recordings = {}
 
+    def _write(path: Path, write) -> None:
+        try:
+            atomic_write(path, write)
+        except (OSError, RuntimeError) as exc:  # rerun's file writer raises RuntimeError
+            raise RunDirectoryError(
+                f"{out_dir}: cannot write {path.name} ({_write_failure(exc, path.parent)}); "
+                "the directory is unchanged"
+            ) from None
+
     def write(name, res, plant_robot):
-        atomic_write(out_dir / f"{name}.npz", lambda p: save_npz(res, p))
+        _write(rundir.staging / f"{name}.npz", lambda p: save_npz(res, p))
         if record:
             from mbctl.recording import write_recording
 
-            path = out_dir / f"{name}.rrd"
-            atomic_write(path, lambda p: write_recording(res, p, config, plant_robot))
-            recordings[name] = path
+            _write(rundir.staging / f"{name}.rrd", lambda p: write_recording(res, p, config, plant_robot))
+            recordings[name] = out_dir / f"{name}.rrd"
 
     analysis = []
-    results, _ = simulate(
-        config, controllers, horizon_every=config.record.horizon_every if record else 0,
-        echo=echo, on_result=write, on_analysis=analysis.append,
-    )
-    n_steps = next(iter(results.values())).t.size
-    summary = {
-        "study": config.name,
-        "source": config.source,
-        "robot": config.robot,
-        "n_steps": n_steps,
-        "ts": config.ts,
-        "controllers": {name: res.metrics for name, res in results.items()},
-        "analysis": analysis[0].to_dict() if analysis and analysis[0] is not None else None,
-    }
-    atomic_write(out_dir / "study.toml", lambda p: p.write_text(to_toml(config.to_dict())))
-    atomic_write(out_dir / "summary.json", lambda p: p.write_text(json.dumps(summary, indent=2)))
+    with rundir:
+        results, _ = simulate(
+            config, controllers, horizon_every=config.record.horizon_every if record else 0,
+            echo=echo, on_result=write, on_prepared=rundir.open, on_analysis=analysis.append,
+        )
+        n_steps = next(iter(results.values())).t.size
+        summary = {
+            "study": config.name,
+            "source": config.source,
+            "robot": config.robot,
+            "n_steps": n_steps,
+            "ts": config.ts,
+            "controllers": {name: res.metrics for name, res in results.items()},
+            "analysis": analysis[0].to_dict() if analysis and analysis[0] is not None else None,
+        }
+        _write(rundir.staging / "study.toml", lambda p: p.write_text(to_toml(config.to_dict())))
+        _write(rundir.staging / "summary.json", lambda p: p.write_text(json.dumps(summary, indent=2)))
+        rundir.commit()
     wall = {name: res.metrics["wall_s"] for name, res in results.items()}
     return StudyResult(config, out_dir, results, recordings, wall, analysis[0] if analysis else None)
 

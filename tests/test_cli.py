@@ -156,6 +156,7 @@ def test_missing_urdf_and_bad_sidecar_are_one_line(tmp_path):
     res = runner.invoke(app, ["info", str(urdf)])
     _one_line_error(res, "arm.toml")  # says which sidecar to create
     side = (ROOT / "robots" / "twolink.toml").read_text().replace("stiffness = 0.1772", "stiffness = -0.1772")
+    side = side.replace('"../studies/', f'"{ROOT}/studies/')
     (tmp_path / "arm.toml").write_text(side)
     res = runner.invoke(app, ["info", str(urdf)])
     _one_line_error(res, "joints.joint_B.stiffness", "negative")
