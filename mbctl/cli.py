@@ -511,6 +511,7 @@ def info(
     sidecar: Annotated[Optional[Path], typer.Option(help="Actuation sidecar [default: <urdf>.toml].")] = None,
     ts: Annotated[float, typer.Option(help="Sample time for the discrete model [s].")] = 0.001,
     as_json: Annotated[bool, typer.Option("--json", help="Print as JSON.")] = False,
+    find_equilibrium: FindEquilibriumOption = False,
 ):
     """Joints, passive springs, modes, zeros, and whether the arm is non-minimum phase."""
     from mbctl.linear import linearize
@@ -519,7 +520,7 @@ def info(
     _positive_option(ts, "--ts")
     try:
         robot = Robot.load(urdf, sidecar)
-        lm = linearize(robot, ts=ts)
+        lm = linearize(robot, ts=ts, find_equilibrium=find_equilibrium)
     except MbctlError as exc:
         _fail(str(exc))
     modes = lm.modes()
@@ -534,7 +535,8 @@ def info(
             "robot": str(robot.urdf_path),
             "joints": [
                 {"name": name, "actuated": bool(robot.P[i].any()), "stiffness": robot.K[i, i],
-                 "damping": robot.D[i, i], "armature": float(robot.model.armature[i])}
+                 "damping": robot.D[i, i], "armature": float(robot.model.armature[i]),
+                 "sources": robot.sources.get(name, {})}
                 for i, name in enumerate(robot.joint_names)
             ],
             "outputs": list(robot.output_labels),
@@ -550,13 +552,19 @@ def info(
     lines = [f"{robot.urdf_path}  (sidecar {robot.sidecar.path})",
              f"  {robot.n} DOF, {robot.n_in} actuated, {robot.n - robot.n_in} passive; "
              f"outputs: {', '.join(robot.output_labels)}; q0 = {np.round(lm.q0, 6).tolist()} rad", ""]
-    lines.append(f"  {'joint':<16s}{'kind':<10s}{'k [Nm/rad]':>12s}{'d [Nms/rad]':>13s}"
-                 f"{'armature [kg m2]':>18s}{'effort [Nm]':>13s}")
+    lines.append(f"  {'joint':<16s}{'kind':<10s}{'k [Nm/rad]':>12s}{'d [Nms/rad]':>22s}"
+                 f"{'armature [kg m2]':>18s}{'effort [Nm]':>19s}")
     for i, name in enumerate(robot.joint_names):
         act = bool(robot.P[i].any())
         effort = f"{robot.model.effortLimit[i]:g}" if act else "-"
+        src = robot.sources.get(name, {})
+        damping = f"{robot.D[i, i]:.4g} ({src.get('damping', 'sidecar')})"
+        if act:
+            effort += f" ({src.get('effort', 'urdf')})"
         lines.append(f"  {name:<16s}{'actuated' if act else 'passive':<10s}{robot.K[i, i]:>12.4g}"
-                     f"{robot.D[i, i]:>13.4g}{robot.model.armature[i]:>18.4g}{effort:>13s}")
+                     f"{damping:>22s}{robot.model.armature[i]:>18.4g}{effort:>19s}")
+    lines.append("  (stiffness and armature come from the sidecar; damping and effort from the URDF unless "
+                 "the sidecar gives them)")
     lines.append("")
     lines.append(f"  rigid-body poles at 0: {lm.rigid_body_modes()}")
     unstable = [p for p in lm.poles() if p.real > 1e-9]

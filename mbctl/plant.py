@@ -286,6 +286,7 @@ class Plant:
         # URDFs write lower = upper = 0 (or nothing) for "no limit": bound those joints'
         # travel about the spring rest instead, so a diverging loop is still caught.
         unset = ~(self._q_lo < self._q_hi) | ~np.isfinite(self._q_lo) | ~np.isfinite(self._q_hi)
+        self._q_unset = unset
         self._q_lo[unset] = robot.q_rest[unset] - UNLIMITED_TRAVEL
         self._q_hi[unset] = robot.q_rest[unset] + UNLIMITED_TRAVEL
         self._v_max = DIVERGENCE_SPEED_FACTOR * np.array(model.velocityLimit, float)
@@ -368,8 +369,9 @@ class Plant:
         if bad.any():
             i = int(np.argmax(bad))
             raise SimulationError(
-                f"simulation diverged: joint {names[i]!r} at {q[i]:.4g} rad left its "
-                f"limits [{self._q_lo[i]:.4g}, {self._q_hi[i]:.4g}] rad", joint=names[i]
+                f"simulation diverged: joint {names[i]!r} at {q[i]:.4g} rad left "
+                + ("mbctl's travel bound (the URDF gives no limits) " if self._q_unset[i] else "its limits ")
+                + f"[{self._q_lo[i]:.4g}, {self._q_hi[i]:.4g}] rad", joint=names[i]
             )
         i = int(np.argmax(~(np.abs(v) <= self._v_max)))
         raise SimulationError(

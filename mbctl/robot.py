@@ -33,7 +33,8 @@ class JointSpec:
 
     stiffness: spring constant [N m/rad] (or [N/m] for a prismatic joint), >= 0.
     rest: spring rest position [rad] (or [m]).
-    damping: viscous damping [N m s/rad], >= 0.
+    damping: viscous damping [N m s/rad], >= 0; None takes the URDF's <dynamics damping>
+        (0 when the URDF gives none).
     armature: rotor inertia reflected to the joint [kg m^2], >= 0.
     effort: torque limit [N m] of an actuated joint; None takes the URDF's effort limit.
     """
@@ -42,7 +43,7 @@ class JointSpec:
     actuated: bool
     stiffness: float = 0.0
     rest: float = 0.0
-    damping: float = 0.0
+    damping: float | None = None
     armature: float = 0.0
     effort: float | None = None
 
@@ -93,7 +94,7 @@ class Sidecar:
             values = schema.check_table(spec, JOINT_SCHEMA, f"joints.{name}.", error=RobotError,
                                         required=("actuated",), hints={"actuated": "true or false"})
             for key in ("stiffness", "damping", "armature"):
-                if values.get(key, 0.0) < 0:
+                if (values.get(key) or 0.0) < 0:
                     raise RobotError(f"joints.{name}.{key} = {values[key]} is negative; expected >= 0")
             if "effort" in values and not values["effort"] > 0:
                 raise RobotError(f"joints.{name}.effort = {values['effort']}; expected a torque limit > 0 [N m]")
@@ -326,6 +327,8 @@ class Robot:
     effort_limit: np.ndarray
     output_frame_ids: tuple[int, ...]
     output_axes: tuple[int, ...]
+    # joint -> {value: "urdf" | "sidecar"}: where the damping and effort limit came from
+    sources: dict = field(default_factory=dict)
 
     # ------------------------------------------------------------------ loading
     @classmethod
@@ -452,12 +455,17 @@ class Robot:
         for col, i in enumerate(actuated):
             P[i, col] = 1.0
         K = np.diag([s.stiffness * stiffness_scale for s in specs])
-        D = np.diag([s.damping for s in specs])
+        # The URDF's <dynamics damping> is each joint's default; the sidecar overrides it.
+        urdf_damping = np.array(model.damping, float)
+        D = np.diag([urdf_damping[i] if s.damping is None else s.damping for i, s in enumerate(specs)])
+        sources = {names[i]: {"damping": "urdf" if s.damping is None else "sidecar"} for i, s in enumerate(specs)}
         model.armature = np.array([s.armature for s in specs])
         # Viscous damping stays in D and is applied by mbctl (Pinocchio's ABA ignores
-        # model.damping); leaving model.damping at zero keeps it from counting twice.
+        # model.damping); zeroing model.damping keeps it from counting twice.
+        model.damping = np.zeros(n)
         effort = np.array(model.effortLimit)[actuated].astype(float)
         for col, i in enumerate(actuated):
+            sources[names[i]]["effort"] = "urdf" if specs[i].effort is None else "sidecar"
             if specs[i].effort is not None:
                 effort[col] = specs[i].effort
                 model.effortLimit[i] = specs[i].effort
@@ -481,6 +489,7 @@ class Robot:
             effort_limit=effort,
             output_frame_ids=tuple(frame_ids),
             output_axes=tuple(AXES[o.axis] for o in side.outputs),
+            sources=sources,
         )
 
     # ------------------------------------------------------------------ sizes
