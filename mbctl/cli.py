@@ -11,7 +11,6 @@ import sys
 from pathlib import Path
 from typing import Annotated, Optional
 
-import numpy as np
 import typer
 
 from mbctl.errors import MbctlError
@@ -384,6 +383,8 @@ def info(
     as_json: Annotated[bool, typer.Option("--json", help="Print as JSON.")] = False,
 ):
     """Joints, passive springs, modes, zeros, and whether the arm is non-minimum phase."""
+    import numpy as np
+
     from mbctl.linear import linearize
     from mbctl.robot import Robot
 
@@ -465,6 +466,8 @@ def linearize(
     as_json: Annotated[bool, typer.Option("--json", help="Print every matrix as JSON (SI units).")] = False,
 ):
     """The linear model about an equilibrium (paper eq. 2-3): Me, De, Ke, Ac..Cd, poles, zeros."""
+    import numpy as np
+
     from mbctl.linear import linearize as _linearize
     from mbctl.robot import Robot
 

@@ -4,8 +4,8 @@
     x_d(k+1) = Ad x_d(k) + Bd u(k),   y(k) = Cd x_d(k),   x_d = [q - q0; q']   (eq. 3)
 
 Me, De, Ke come from ``pin.computeRNEADerivatives`` (dtau/dq, dtau/dv, M) plus the springs
-and viscous damping of the sidecar; Ad, Bd are the zero-order hold of (Ac, Bc) at Ts by
-``scipy.signal.cont2discrete``. Cd is the frame-Jacobian row of each output axis.
+and viscous damping of the sidecar; Ad, Bd are the zero-order hold of (Ac, Bc) at Ts, a
+block matrix exponential (:func:`zoh`, checked against ``scipy.signal.cont2discrete``). Cd is the frame-Jacobian row of each output axis.
 """
 
 from __future__ import annotations
@@ -116,6 +116,20 @@ def invariant_zeros(A, B, C, D=None) -> np.ndarray:
     return finite[np.lexsort((finite.imag, finite.real))]
 
 
+def zoh(Ac: np.ndarray, Bc: np.ndarray, ts: float) -> tuple[np.ndarray, np.ndarray]:
+    """Zero-order-hold discretisation: expm([[Ac, Bc], [0, 0]] ts) = [[Ad, Bd], [0, I]]
+    (what ``scipy.signal.cont2discrete(..., method="zoh")`` computes, without importing
+    scipy.signal, which costs about a second of start-up)."""
+    from scipy.linalg import expm
+
+    n, m = Bc.shape
+    block = np.zeros((n + m, n + m))
+    block[:n, :n] = Ac
+    block[:n, n:] = Bc
+    E = expm(block * ts)
+    return E[:n, :n].copy(), E[:n, n:].copy()
+
+
 def linearize(
     robot: Robot, q0=None, ts: float = 0.001, *, find_equilibrium: bool = False
 ) -> LinearModel:
@@ -126,7 +140,6 @@ def linearize(
     with the actuated joints held at ``q0``.
     """
     import pinocchio as pin
-    from scipy.signal import cont2discrete
 
     if not ts > 0:
         raise RobotError(f"ts = {ts} s; expected a positive sample time")
@@ -160,7 +173,8 @@ def linearize(
     Bc = np.vstack([np.zeros((n, robot.n_in)), Minv @ P])
     J = robot.output_jacobian(q0)
     Cc = np.hstack([J, np.zeros_like(J)])
-    Ad, Bd, Cd, _, _ = cont2discrete((Ac, Bc, Cc, np.zeros((robot.n_out, robot.n_in))), ts, method="zoh")
+    Ad, Bd = zoh(Ac, Bc, ts)
+    Cd = Cc
     return LinearModel(
         robot=robot,
         q0=q0,

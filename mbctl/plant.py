@@ -6,7 +6,8 @@ command. A first-order actuator lag and the effort limit sit between command and
 
 Sensors: incremental encoders quantised at ``encoder_ppr`` pulses per revolution, with
 optional white noise, and a speed estimate that is the backward difference of the
-quantised angles through a Butterworth low-pass filter (designed by scipy).
+quantised angles through a Butterworth low-pass filter (closed-form design, as
+``scipy.signal.butter``).
 """
 
 from __future__ import annotations
@@ -106,16 +107,42 @@ def quantize(q: np.ndarray, resolution: float, out: np.ndarray | None = None) ->
     return out
 
 
+def butter_lowpass(order: int, cutoff_hz: float, ts: float) -> tuple[np.ndarray, np.ndarray]:
+    """(b, a) of the digital Butterworth low-pass of ``order`` with its -3 dB point at
+    ``cutoff_hz`` for the sample time ``ts``, a[0] = 1: the analog prototype's poles,
+    prewarped and mapped by the bilinear transform, as ``scipy.signal.butter(order,
+    cutoff_hz, fs=1/ts)`` designs it (importing scipy.signal costs about a second)."""
+    fs2 = 4.0  # bilinear transform at the normalised sample rate 2 (Nyquist = 1)
+    warped = fs2 * np.tan(np.pi * cutoff_hz * ts)
+    m = np.arange(-order + 1, order, 2)
+    p_analog = -warped * np.exp(1j * np.pi * m / (2 * order))
+    p_digital = (fs2 + p_analog) / (fs2 - p_analog)
+    gain = warped**order * np.real(1.0 / np.prod(fs2 - p_analog))
+    b = gain * np.poly(-np.ones(order))  # every zero at z = -1
+    a = np.real(np.poly(p_digital))
+    return b / a[0], a / a[0]
+
+
+def lfilter_steady_state(b: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """The transposed direct-form II state of a filter at rest on a unit input (what
+    ``scipy.signal.lfilter_zi`` gives); a[0] = 1 and len(a) == len(b)."""
+    n = len(a)
+    if n < 2:
+        return np.zeros(0)
+    companion = np.zeros((n - 1, n - 1))
+    companion[0] = -a[1:]
+    companion[np.arange(1, n - 1), np.arange(n - 2)] = 1.0
+    return np.linalg.solve(np.eye(n - 1) - companion.T, b[1:] - a[1:] * b[0])
+
+
 class LowPass:
     """A Butterworth low-pass filter on a vector signal, run one sample at a time.
 
-    The coefficients come from ``scipy.signal.butter``; the state is a transposed
-    direct-form II, updated in place (no allocation per sample).
+    The coefficients are those of ``scipy.signal.butter`` (:func:`butter_lowpass`); the
+    state is a transposed direct-form II, updated in place (no allocation per sample).
     """
 
     def __init__(self, cutoff_hz: float, ts: float, order: int, width: int):
-        from scipy.signal import butter
-
         self.passthrough = cutoff_hz <= 0
         nyquist = 0.5 / ts
         if not self.passthrough and cutoff_hz >= nyquist:
@@ -126,19 +153,16 @@ class LowPass:
         if self.passthrough:
             self.b, self.a = np.array([1.0]), np.array([1.0])
         else:
-            b, a = butter(order, cutoff_hz, fs=1.0 / ts)
-            self.b, self.a = b / a[0], a / a[0]
+            self.b, self.a = butter_lowpass(order, cutoff_hz, ts)
         self.z = np.zeros((max(len(self.a), len(self.b)) - 1, width))
         self._tmp = np.zeros(width)
         self._tmp2 = np.zeros(width)
 
     def reset(self, value: np.ndarray) -> None:
         """Start at steady state on ``value``."""
-        from scipy.signal import lfilter_zi
-
         if self.passthrough:
             return
-        zi = lfilter_zi(self.b, self.a)
+        zi = lfilter_steady_state(self.b, self.a)
         self.z[:] = zi[:, None] * value[None, :]
 
     def step(self, x: np.ndarray, out: np.ndarray) -> np.ndarray:

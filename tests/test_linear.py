@@ -8,7 +8,7 @@ import re
 import numpy as np
 import pytest
 from scipy.linalg import eigh, expm
-from scipy.signal import ss2tf
+from scipy.signal import cont2discrete, ss2tf
 
 from conftest import G, planar_chain_mass_matrix
 from mbctl.errors import RobotError
@@ -60,6 +60,17 @@ def test_zoh_matches_augmented_matrix_exponential(twolink, ts):
     rel_close(lm.Ad, E[:n2, :n2], 1e-9)
     rel_close(lm.Bd, E[:n2, n2:], 1e-9)
     np.testing.assert_array_equal(lm.Cd, lm.Cc)
+
+
+@pytest.mark.parametrize("ts", [0.001, 0.004, 0.05])
+def test_zoh_matches_scipy_cont2discrete(request, ts):
+    for which in ("twolink", "threelink"):
+        lm = linearize(request.getfixturevalue(which), ts=ts)
+        D = np.zeros((lm.Cc.shape[0], lm.Bc.shape[1]))
+        Ad, Bd, Cd, _, _ = cont2discrete((lm.Ac, lm.Bc, lm.Cc, D), ts, method="zoh")
+        np.testing.assert_allclose(lm.Ad, Ad, rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(lm.Bd, Bd, rtol=1e-12, atol=1e-16)
+        np.testing.assert_array_equal(lm.Cd, Cd)
 
 
 def test_zoh_of_hand_model(twolink, hand):

@@ -5,11 +5,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from scipy.signal import freqz
+from scipy.signal import butter, freqz, lfilter_zi
 
 from mbctl.errors import ConfigError
 from mbctl.linear import linearize
-from mbctl.plant import LowPass, Plant, PlantConfig, SensorConfig, Sensors, quantize
+from mbctl.plant import (
+    LowPass, Plant, PlantConfig, SensorConfig, Sensors, butter_lowpass, lfilter_steady_state, quantize,
+)
 
 Q_START = np.array([0.3, -0.4])
 V_START = np.array([2.0, -3.0])
@@ -244,6 +246,18 @@ def test_speed_estimate_of_ramp_settles_to_slope_with_encoder(order):
     # Mean of quantised backward differences: error <= 2 counts / window duration.
     bound = 2 * RES / (window * ts)
     np.testing.assert_allclose(mean, [2.0, -1.0], atol=bound)
+
+
+@pytest.mark.parametrize("order", [1, 2, 3, 4])
+@pytest.mark.parametrize("cutoff_hz, ts", [(20.0, 0.001), (30.0, 0.001), (5.0, 0.004), (240.0, 0.001)])
+def test_closed_form_butterworth_equals_scipy_butter(order, cutoff_hz, ts):
+    b, a = butter_lowpass(order, cutoff_hz, ts)
+    b_ref, a_ref = butter(order, cutoff_hz, fs=1.0 / ts)
+    np.testing.assert_allclose(b, b_ref / a_ref[0], rtol=1e-10, atol=1e-15)
+    np.testing.assert_allclose(a, a_ref / a_ref[0], rtol=1e-10, atol=1e-14)
+    np.testing.assert_allclose(lfilter_steady_state(b, a), lfilter_zi(b_ref, a_ref), rtol=1e-9, atol=1e-14)
+    f = LowPass(cutoff_hz, ts, order, width=1)
+    np.testing.assert_allclose(f.b, b_ref / a_ref[0], rtol=1e-10, atol=1e-15)
 
 
 @pytest.mark.parametrize("order", [1, 2, 3, 4])

@@ -1,0 +1,42 @@
+"""Start-up: what a process imports on the study path and for --help (issue 12).
+
+Timing lives in benchmarks/run.py (startup.*); these tests check the imports that decide
+it: heavy packages the command does not need stay out of the process."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+HEAVY = ("scipy.signal", "rerun", "dask", "distributed", "matplotlib", "pandas")
+
+
+def modules_after(args: list[str], cwd: Path) -> tuple[set[str], subprocess.CompletedProcess]:
+    code = (
+        "import atexit, sys\n"
+        "atexit.register(lambda: sys.stderr.write('\\nMODULES ' + ' '.join(sorted(sys.modules)) + '\\n'))\n"
+        "from mbctl.cli import main\n"
+        f"sys.argv = ['mbctl', *{args!r}]\n"
+        "main()\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], cwd=cwd, capture_output=True, text=True, timeout=120)
+    line = [ln for ln in proc.stderr.splitlines() if ln.startswith("MODULES ")]
+    assert line, proc.stderr
+    return set(line[-1].split()[1:]), proc
+
+
+def test_study_without_recording_imports_no_heavy_package(tmp_path):
+    mods, proc = modules_after(
+        ["study", str(ROOT / "robots" / "twolink.urdf"), "--ctrl", "erd", "--no-record", "-q",
+         "--set", "study.duration=0.05", "--out", str(tmp_path / "run")], tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert "pinocchio" in mods and "proxsuite" in mods  # it did run a study
+    assert not [m for m in mods if m.split(".")[0] in HEAVY or m.startswith("scipy.signal")]
+
+
+def test_help_imports_neither_numpy_nor_the_model_stack(tmp_path):
+    mods, proc = modules_after(["--help"], tmp_path)
+    assert proc.returncode == 0 and "study" in proc.stdout
+    assert not {"numpy", "pinocchio", "proxsuite", "scipy"} & mods
