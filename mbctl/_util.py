@@ -40,10 +40,11 @@ def is_number_list(value) -> bool:
     return isinstance(value, list) and all(is_number(v) for v in value)
 
 
-def read_toml(path: Path, error: type[Exception], what: str) -> dict:
-    """Parse the TOML file ``path``; any failure is one ``error`` that names the file."""
+def read_toml(path: Path, error: type[Exception], what: str, text: str | None = None) -> dict:
+    """Parse the TOML file ``path`` (or ``text``, its contents read elsewhere); any failure
+    is one ``error`` that names the file."""
     try:
-        return tomllib.loads(Path(path).read_text())
+        return tomllib.loads(Path(path).read_text() if text is None else text)
     except FileNotFoundError:
         raise error(f"{path}: {what} not found") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:

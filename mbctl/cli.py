@@ -270,23 +270,29 @@ def sweep(
     ] = None,
     workers: Annotated[
         Optional[int],
-        typer.Option(min=1, help="Workers of the embedded local cluster [default: one per core]."),
+        typer.Option(help="Workers of the embedded local cluster [default: one per core]."),
     ] = None,
     seed: Annotated[int, typer.Option(help="Seed of the Monte Carlo draws.")] = 0,
     out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Output directory [default: runs/<study>-sweep].")] = None,
-    as_json: Annotated[bool, typer.Option("--json", help="Print every row as JSON.")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="Print every row as JSON (strict: null for missing values).")] = False,
 ):
     """Run a grid or a Monte Carlo of variations of a study, for every controller, on Dask.
 
     plant.* keys change only the simulated arm: the controllers keep the nominal model.
     Keys of the controller side (mpc, erd, bench2, estimator, reference, study.q0, and
     sensors.encoder_ppr, which sets the Kalman filter's noise) change the controllers too. Writes sweep.csv (one row per case and
-    controller) and sweep.png.
+    controller) and sweep.png. Each task carries its study and the robot's URDF and
+    sidecar text, so workers need no shared file system. The exit status is 1 when any
+    (case, controller) failed or diverged; the CSV and the figure are written anyway.
     """
-    from mbctl.study import check_controllers, study_from_dict
-    from mbctl.sweep import parse_perturb, parse_vary, plan_sweep, plot_sweep, run_sweep, summarize, write_csv
-
+    out_dir = None
     try:
+        from mbctl.study import check_controllers, study_from_dict
+        from mbctl.sweep import (case_configs, parse_perturb, parse_vary, plan_sweep, plot_sweep,
+                                 run_sweep, strict_json, write_csv)
+
+        if workers is not None and workers < 1:
+            raise MbctlError(f"--workers {workers}; expected >= 1 (or leave it out: one per core)")
         raw, source = _raw_study(target)
         config = study_from_dict(raw, Path(source) if source else None)
         controllers = check_controllers(config, ctrl)
@@ -296,19 +302,37 @@ def sweep(
         )
         if not plan.keys:
             raise MbctlError("nothing to sweep: give --vary section.key=V1,V2 or --samples N --perturb ...")
+        configs = case_configs(raw, source, plan)
         out_dir = out or Path("runs") / f"{config.name}-sweep"
         out_dir.mkdir(parents=True, exist_ok=True)
         typer.echo(f"sweep: {len(plan.cases)} cases x {len(controllers)} controllers "
                    f"({', '.join(controllers)}) on {scheduler or 'a local cluster'}", err=True)
         result = run_sweep(raw, source, plan, controllers, scheduler=scheduler, workers=workers,
-                           progress=_bar("cases"))
+                           progress=_bar("cases"), configs=configs)
         csv_path = write_csv(result, out_dir / "sweep.csv")
         fig = plot_sweep(result, out_dir / "sweep.png")
     except MbctlError as exc:
         _fail(str(exc))
+    except KeyboardInterrupt:
+        sys.stderr.write("\n" if sys.stderr.isatty() else "")
+        typer.echo(f"mbctl: interrupted; {out_dir or 'the sweep'} is unfinished", err=True)
+        raise typer.Exit(code=130) from None
+    except OSError as exc:  # the output directory cannot be written
+        _fail(f"{out_dir}: cannot write the sweep ({exc.strerror or exc})")
     if as_json:
-        typer.echo(json.dumps(result.rows, indent=2, default=float))
-        return
+        typer.echo(strict_json(result.rows))
+    else:
+        typer.echo(format_sweep(result, plan, controllers, samples, csv_path, fig))
+    if result.failed:
+        bad = result.failed
+        typer.echo(f"mbctl: error: {len(bad)} of {len(result.rows)} (case, controller) runs did not end ok "
+                   f"({', '.join(sorted({r['status'] for r in bad}))}); every outcome is in {csv_path}", err=True)
+        raise typer.Exit(code=1)
+
+
+def format_sweep(result, plan, controllers, samples, csv_path, fig) -> str:
+    from mbctl.sweep import summarize
+
     lines = [f"{len(plan.cases)} cases, {len(controllers)} controllers, {result.workers} workers, "
              f"wall {result.wall_s:.1f} s"]
     header = (*plan.grid_keys, "controller", "n", "e_max_mm", "e_rms_mm", "tau_rms_nm")
@@ -316,9 +340,11 @@ def sweep(
               for m in ("e_max_mm", "e_rms_mm", "tau_rms_nm")}
     rows = []
     for params, c, n_ok, *_rest in summarize(result, "e_rms_mm"):
+        def cell(metric: str, fmt: str) -> str:
+            return format(tables[metric][params, c], fmt) if n_ok else "-"
+
         rows.append((*(_fmt_param(v) for v in params), c, str(n_ok),
-                     f"{tables['e_max_mm'][params, c]:.2f}", f"{tables['e_rms_mm'][params, c]:.2f}",
-                     f"{tables['tau_rms_nm'][params, c]:.4f}"))
+                     cell("e_max_mm", ".2f"), cell("e_rms_mm", ".2f"), cell("tau_rms_nm", ".4f")))
     widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header))]
     for i, r in enumerate([header, *rows]):
         lines.append("  ".join(x.ljust(w) for x, w in zip(r, widths)))
@@ -328,9 +354,9 @@ def sweep(
         lines.append(f"(means over {samples} Monte Carlo draws of {', '.join(k for k in plan.keys if k not in plan.grid_keys)})")
     for row in result.failed:
         params = ", ".join(f"{k}={_fmt_param(row.get(k))}" for k in plan.keys)
-        lines.append(f"failed case {row['case']} ({params}): {row['error']}")
+        lines.append(f"{row['status']}: case {row['case']} ({params}) {row['controller']}: {row['error']}")
     lines.append(f"wrote {csv_path}" + (f" and {fig}" if fig else ""))
-    typer.echo("\n".join(lines))
+    return "\n".join(lines)
 
 
 def _fmt_param(v) -> str:

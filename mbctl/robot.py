@@ -76,8 +76,9 @@ class Sidecar:
     frames: dict = field(default_factory=dict)
 
     @classmethod
-    def load(cls, path: Path) -> "Sidecar":
-        raw = read_toml(path, RobotError, "sidecar file")
+    def load(cls, path: Path, text: str | None = None) -> "Sidecar":
+        """Parse the sidecar at ``path``, or its contents ``text`` (``path`` then names it)."""
+        raw = read_toml(path, RobotError, "sidecar file", text)
         for section in ("frames", "linearization"):
             if section in raw and not isinstance(raw[section], dict):
                 raise RobotError(f"{path}: {section} must be a table ([{section}...])")
@@ -151,11 +152,12 @@ def _reject_unknown(path: Path, where: str, table: dict, allowed: set[str]) -> N
             )
 
 
-def _urdf_link_mass(urdf: Path, link: str) -> float:
-    """The <mass> of ``link`` in the URDF file [kg] (the payload of an output frame)."""
+def _urdf_link_mass(urdf: Path, link: str, text: str | None = None) -> float:
+    """The <mass> of ``link`` in the URDF file (or its contents ``text``) [kg] (the
+    payload of an output frame)."""
     import xml.etree.ElementTree as ET
 
-    root = ET.parse(urdf).getroot()
+    root = ET.parse(urdf).getroot() if text is None else ET.fromstring(text)
     for node in root.iter("link"):
         if node.get("name") == link:
             mass = node.find("inertial/mass")
@@ -257,8 +259,14 @@ class Robot:
         payload_delta: float = 0.0,
         payload_scale: float = 1.0,
         stiffness_scale: float = 1.0,
+        urdf_text: str | None = None,
+        sidecar_text: str | None = None,
     ) -> "Robot":
         """Load ``urdf`` and its sidecar (default: same name, ``.toml``).
+
+        urdf_text, sidecar_text: the contents of the files, read elsewhere (a sweep ships
+            them to workers that do not share the file system); ``urdf`` and ``sidecar``
+            then only name them in messages and nothing is read from disk.
 
         payload_delta: extra point mass [kg] on the first output frame (model mismatch).
         payload_scale: factor on the URDF mass of the first output frame's link (the
@@ -267,10 +275,10 @@ class Robot:
         """
         import pinocchio as pin
 
-        urdf_path = resolve_urdf(urdf)
+        urdf_path = resolve_urdf(urdf) if urdf_text is None else Path(str(urdf))
         if sidecar is None:
             sidecar_path = default_sidecar_path(urdf_path, urdf)
-            if not sidecar_path.is_file():
+            if sidecar_text is None and not sidecar_path.is_file():
                 raise RobotError(
                     f"{urdf_path}: no actuation sidecar; create {sidecar_path} with a "
                     "[joints.<name>] table per joint (actuated = true|false, stiffness, "
@@ -278,10 +286,13 @@ class Robot:
                 )
         else:
             sidecar_path = Path(sidecar)
-        side = Sidecar.load(sidecar_path)
+        side = Sidecar.load(sidecar_path, sidecar_text)
         try:
             with _quiet_stderr():
-                model = pin.buildModelFromUrdf(str(urdf_path))
+                if urdf_text is None:
+                    model = pin.buildModelFromUrdf(str(urdf_path))
+                else:
+                    model = pin.buildModelFromXML(urdf_text)
         except Exception as exc:  # Pinocchio raises ValueError/RuntimeError by version
             first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
             raise RobotError(f"{urdf_path}: not a valid URDF ({first})") from None
@@ -289,7 +300,7 @@ class Robot:
             raise RobotError(f"stiffness_scale = {stiffness_scale}; expected > 0")
         if payload_scale != 1.0:
             frame = side.outputs[0].frame
-            payload_delta += (payload_scale - 1.0) * _urdf_link_mass(urdf_path, frame)
+            payload_delta += (payload_scale - 1.0) * _urdf_link_mass(urdf_path, frame, urdf_text)
         return cls._build(urdf_path, side, model, payload_delta, stiffness_scale)
 
     @classmethod

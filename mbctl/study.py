@@ -79,6 +79,10 @@ class StudyConfig:
     sensors: SensorConfig = field(default_factory=SensorConfig)
     record: RecordConfig = field(default_factory=RecordConfig)
     source: str = ""  # the study file, or "" for a bare URDF
+    # The URDF and sidecar contents, when they travel with the study (a sweep ships them to
+    # workers that share no file system); None reads the files named by robot and sidecar.
+    robot_text: str | None = field(default=None, repr=False, compare=False)
+    sidecar_text: str | None = field(default=None, repr=False, compare=False)
 
     def to_dict(self) -> dict:
         d = {
@@ -273,10 +277,12 @@ def prepare(config: StudyConfig):
     from mbctl.robot import Robot
     from mbctl.trajectories import make_trajectory
 
-    model_robot = Robot.load(config.robot, config.sidecar)
+    texts = {"urdf_text": config.robot_text, "sidecar_text": config.sidecar_text}
+    model_robot = Robot.load(config.robot, config.sidecar, **texts)
     plant_robot = Robot.load(
         config.robot,
         config.sidecar,
+        **texts,
         payload_delta=config.plant.payload_delta,
         payload_scale=config.plant.payload_scale,
         stiffness_scale=config.plant.stiffness_scale,

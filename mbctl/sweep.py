@@ -9,17 +9,23 @@ sensors.encoder_ppr through the Kalman filter) change the controllers too. Each 
 - by default an embedded ``LocalCluster`` with one single-threaded worker process per core;
 - ``scheduler="tcp://host:port"`` sends the same tasks to an existing cluster.
 
-A failing case (a diverging loop, a bad value) is caught inside its task and comes back
-as rows with ``status = "failed"`` and the error, so the other cases complete. Results are
-a tidy table: one row per case and controller, with the parameters and every metric.
+Each task carries the case's resolved study and the URDF and sidecar text, so workers on
+other machines, with no shared file system, run it. Outcomes are per (case, controller):
+a diverging loop comes back as ``status = "diverged"``, a controller that cannot be built
+or run as ``"failed"`` with the error, and the other controllers of the case and the
+other cases complete. Results are a tidy table: one row per case and controller, with the
+parameters and every metric (NaN and infinities as empty values).
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import itertools
 import math
 import os
+import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -120,26 +126,139 @@ def plan_sweep(raw_study: dict, vary: list[tuple[str, list]], samples: int = 0,
     return SweepPlan(keys=keys, cases=cases, grid_keys=[k for k, _ in vary])
 
 
-def run_case(raw_study: dict, source: str, case_id: int, overrides: dict, controllers: list[str]) -> list[dict]:
-    """One case on a worker: a row per controller. Never raises for a failing case."""
-    from mbctl.study import simulate, study_from_dict
+def case_configs(raw_study: dict, source: str, plan: SweepPlan):
+    """The resolved study of every case, each carrying its URDF and sidecar text, so a
+    worker needs no file of this machine. Robots are checked (and read) once each."""
+    import dataclasses
 
-    base = {"case": case_id, **overrides}
+    from mbctl.robot import Robot
+    from mbctl.study import study_from_dict
+
+    path = Path(source) if source else None
+    texts: dict = {}
+    configs = []
+    for case in plan.cases:
+        config = study_from_dict(raw_study, path, case)
+        key = (config.robot, config.sidecar)
+        if key not in texts:
+            robot = Robot.load(config.robot, config.sidecar)  # one-line errors, before any work
+            texts[key] = (robot.urdf_path.read_text(), robot.sidecar.path.read_text())
+        urdf_text, sidecar_text = texts[key]
+        configs.append(dataclasses.replace(config, robot_text=urdf_text, sidecar_text=sidecar_text))
+    return configs
+
+
+def _error_text(exc: BaseException) -> str:
+    return str(exc) if isinstance(exc, MbctlError) else f"{type(exc).__name__}: {exc}"
+
+
+def run_case(config, case_id: int, overrides: dict, controllers: list[str]) -> list[dict]:
+    """One case on a worker: a row per controller, each with its own outcome. Never raises.
+
+    ``config`` is the case's resolved :class:`~mbctl.study.StudyConfig` with its robot text.
+    A controller that cannot be built or run fails alone: the others keep their metrics.
+    Output that C libraries print on the process's stdout (LAPACK's "On entry to ...")
+    goes to stderr, so the client's stdout stays clean when workers share it."""
+    with _c_stdout_to_stderr():
+        return _run_case(config, case_id, overrides, controllers)
+
+
+def _run_case(config, case_id, overrides, controllers):
+    from mbctl.study import simulate
+
+    results: dict = {}
+    errors: dict = {}
+
+    def keep(name, res, _plant):
+        results[name] = res
+
     try:
-        config = study_from_dict(raw_study, Path(source) if source else None, overrides)
-        results, _ = simulate(config, controllers)
-    except MbctlError as exc:
-        return [{**base, "controller": c, "status": "failed", "error": str(exc)} for c in controllers]
-    except Exception as exc:  # a bug must not take the sweep down either; report it
-        return [{**base, "controller": c, "status": "failed", "error": f"{type(exc).__name__}: {exc}"}
-                for c in controllers]
+        simulate(config, controllers, on_result=keep)
+    except BaseException as exc:  # noqa: BLE001 - a failing case must not take the sweep down
+        if isinstance(exc, KeyboardInterrupt):
+            raise
+        rest = [c for c in controllers if c not in results]
+        if len(rest) == 1:
+            errors[rest[0]] = _error_text(exc)
+        else:  # which controller failed? run the rest one by one, each with its own outcome
+            for name in rest:
+                try:
+                    simulate(config, [name], on_result=keep)
+                except Exception as exc_one:  # noqa: BLE001
+                    errors[name] = _error_text(exc_one)
+    base = {"case": case_id, **overrides}
     rows = []
-    for name, res in results.items():
-        row = {**base, "controller": name, "status": res.metrics.get("status", "ok"),
-               "error": res.metrics.get("message", "")}
-        row.update({m: res.metrics.get(m) for m in METRICS})
+    for name in controllers:
+        if name in results:
+            m = results[name].metrics
+            row = {**base, "controller": name, "status": m.get("status", "ok"), "error": m.get("message", "")}
+            row.update({k: _finite_or_none(m.get(k)) for k in METRICS})
+        else:
+            row = {**base, "controller": name, "status": "failed", "error": errors.get(name, "no result")}
         rows.append(row)
     return rows
+
+
+def strict_json(rows) -> str:
+    """JSON that any parser reads: NaN and infinities (anywhere) become null."""
+    import json
+
+    def clean(v):
+        if isinstance(v, dict):
+            return {k: clean(x) for k, x in v.items()}
+        if isinstance(v, (list, tuple)):
+            return [clean(x) for x in v]
+        return _finite_or_none(v)
+
+    return json.dumps(clean(rows), indent=2, allow_nan=False)
+
+
+def _finite_or_none(value):
+    """Metrics as plain numbers; NaN and infinities become None (null in JSON, empty in CSV)."""
+    if isinstance(value, (np.floating, float)):
+        return float(value) if math.isfinite(value) else None
+    if isinstance(value, np.integer):
+        return int(value)
+    return value
+
+
+_redirect_lock = threading.Lock()
+_redirect_depth = 0
+_redirect_saved: int | None = None
+
+
+def _flush_c_stdio() -> None:
+    with contextlib.suppress(Exception):
+        import ctypes
+
+        ctypes.CDLL(None).fflush(None)
+
+
+@contextlib.contextmanager
+def _c_stdout_to_stderr():
+    """Point file descriptor 1 at 2 while a case runs (thread-safe, nestable)."""
+    global _redirect_depth, _redirect_saved
+    with _redirect_lock:
+        if _redirect_depth == 0:
+            try:
+                sys.stdout.flush()
+                _redirect_saved = os.dup(1)
+                os.dup2(2, 1)
+            except (OSError, ValueError, AttributeError):  # no real fds: nothing to guard
+                _redirect_saved = None
+        _redirect_depth += 1
+    try:
+        yield
+    finally:
+        with _redirect_lock:
+            _redirect_depth -= 1
+            if _redirect_depth == 0 and _redirect_saved is not None:
+                with contextlib.suppress(OSError, ValueError, AttributeError):
+                    sys.stdout.flush()
+                _flush_c_stdio()  # C's buffered printf output leaves while fd 1 is still fd 2
+                os.dup2(_redirect_saved, 1)
+                os.close(_redirect_saved)
+                _redirect_saved = None
 
 
 @dataclass
@@ -155,51 +274,125 @@ class SweepResult:
 
     @property
     def failed(self) -> list[dict]:
-        seen, out = set(), []
-        for row in self.rows:
-            if row["status"] != "ok" and row["case"] not in seen:
-                seen.add(row["case"])
-                out.append(row)
-        return out
+        """The (case, controller) rows that did not end "ok" (failed or diverged)."""
+        return [row for row in self.rows if row["status"] != "ok"]
+
+
+SCHEDULER_SCHEMES = ("tcp", "tls", "ws", "wss", "ucx", "inproc")
+
+
+def check_scheduler(address: str, timeout: float = 5.0) -> str:
+    """A one-line error, within about ``timeout`` seconds, for an address that is no Dask
+    scheduler: an unknown scheme, nothing listening, or a server that does not speak
+    Dask's protocol (an HTTP port, a proxy). Returns the address with its scheme."""
+    import socket
+    import struct
+
+    scheme, sep, rest = address.partition("://")
+    if not sep:
+        scheme, rest = "tcp", address
+    if scheme not in SCHEDULER_SCHEMES:
+        raise ConfigError(f"--scheduler {address}: unknown scheme {scheme!r}; expected "
+                          f"tcp://HOST:PORT (or {', '.join(s + '://' for s in SCHEDULER_SCHEMES[1:])})")
+    if scheme != "tcp":
+        return f"{scheme}://{rest}"
+    host, colon, port = rest.rpartition(":")
+    host = host.strip("[]")
+    if not colon or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ConfigError(f"--scheduler {address}: expected tcp://HOST:PORT, e.g. tcp://127.0.0.1:8786")
+    try:
+        with socket.create_connection((host, int(port)), timeout=timeout) as sock:
+            # A Dask scheduler speaks first: its handshake starts with the 8-byte length
+            # of a small message. An HTTP server waits for a request; a proxy sends text.
+            sock.settimeout(timeout)
+            head = b""
+            while len(head) < 8:
+                chunk = sock.recv(8 - len(head))
+                if not chunk:
+                    break
+                head += chunk
+    except socket.timeout:
+        raise ConfigError(f"--scheduler {address}: no Dask scheduler answered within {timeout:g} s "
+                          "(nothing there, or not a Dask scheduler)") from None
+    except OSError as exc:
+        raise ConfigError(f"--scheduler {address}: cannot reach a Dask scheduler "
+                          f"({exc.strerror or exc})") from None
+    if len(head) < 8 or not 0 < struct.unpack("<Q", head)[0] < 1 << 24:
+        raise ConfigError(f"--scheduler {address}: the server there is not a Dask scheduler "
+                          "(start one with `dask scheduler`)")
+    return f"tcp://{rest}"
+
+
+def _close_quietly(client) -> None:
+    with contextlib.suppress(Exception):
+        client.close(timeout=5)
+
+
+def _quiet_dask_logs() -> None:
+    """Dask logs connection trouble and shutdown races with tracebacks; mbctl reports the
+    errors itself, in one line."""
+    import logging
+
+    for name in ("distributed", "tornado", "asyncio"):
+        logging.getLogger(name).setLevel(logging.CRITICAL)
 
 
 def run_sweep(raw_study: dict, source: str, plan: SweepPlan, controllers: list[str], *,
-              scheduler: str | None = None, workers: int | None = None, progress=None) -> SweepResult:
-    """Run every case of ``plan`` for every controller on Dask; see the module docstring."""
-    from dask.distributed import Client, LocalCluster, as_completed
+              scheduler: str | None = None, workers: int | None = None, progress=None,
+              configs: list | None = None) -> SweepResult:
+    """Run every case of ``plan`` for every controller on Dask; see the module docstring.
 
+    ``configs`` are the cases' resolved studies (:func:`case_configs`), built here if not
+    given; each task carries its study and robot text, nothing is read on the workers."""
+    if workers is not None and workers < 1:
+        raise ConfigError(f"--workers {workers}; expected >= 1")
+    if configs is None:
+        configs = case_configs(raw_study, source, plan)
     t0 = time.perf_counter()
-    cluster = None
     if scheduler:
+        scheduler = check_scheduler(scheduler)
+    _quiet_dask_logs()
+    from dask.distributed import Client, as_completed
+
+    with contextlib.ExitStack() as stack:
+        if scheduler:
+            address = scheduler
+        else:
+            from mbctl._localcluster import local_cluster
+
+            address = stack.enter_context(local_cluster(workers or os.cpu_count() or 1))
         try:
-            client = Client(scheduler, timeout="5s")
-        except (OSError, TimeoutError) as exc:
-            raise ConfigError(f"--scheduler {scheduler}: cannot reach a Dask scheduler ({exc})") from None
-    else:
-        workers = workers or os.cpu_count() or 1
-        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                               dashboard_address=None, silence_logs=40)
-        client = Client(cluster)
-    try:
+            client = Client(address, timeout="10s")
+        except Exception as exc:  # noqa: BLE001 - OSError, TimeoutError, a bad handshake, ...
+            where = f"--scheduler {address}" if scheduler else f"the local Dask cluster at {address}"
+            raise ConfigError(f"{where}: cannot reach a Dask scheduler ({_error_text(exc)})") from None
+        stack.callback(_close_quietly, client)
+        if not scheduler:
+            client.wait_for_workers(workers or os.cpu_count() or 1, timeout=60)
         n_workers = len(client.scheduler_info()["workers"])
-        futures = [
-            client.submit(run_case, raw_study, source, i, case, controllers, pure=False)
-            for i, case in enumerate(plan.cases)
-        ]
+        futures = {
+            client.submit(run_case, cfg, i, case, controllers, pure=False): i
+            for i, (cfg, case) in enumerate(zip(configs, plan.cases))
+        }
         rows = []
-        for done, fut in enumerate(as_completed(futures), 1):
-            try:
-                rows.extend(fut.result())
-            except Exception as exc:  # the task itself died (a worker lost, ...)
-                i = futures.index(fut)
-                rows.extend({"case": i, **plan.cases[i], "controller": c, "status": "failed",
-                             "error": f"{type(exc).__name__}: {exc}"} for c in controllers)
-            if progress is not None:
-                progress(done, len(futures))
-    finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
+        done = 0
+        pending = as_completed(futures)
+        while not pending.is_empty():
+            # polled, so that a Ctrl-C stops the wait at once (a blocking wait defers it)
+            batch = pending.next_batch(block=False)
+            if not batch:
+                time.sleep(0.05)
+                continue
+            for fut in batch:
+                try:
+                    rows.extend(fut.result())
+                except Exception as exc:  # noqa: BLE001 - the task itself died (a worker lost, ...)
+                    i = futures[fut]
+                    rows.extend({"case": i, **plan.cases[i], "controller": c, "status": "failed",
+                                 "error": _error_text(exc)} for c in controllers)
+                done += 1
+                if progress is not None:
+                    progress(done, len(futures))
     rows.sort(key=lambda r: (r["case"], controllers.index(r["controller"])))
     return SweepResult(rows, plan.keys, controllers, time.perf_counter() - t0, n_workers, plan.grid_keys)
 

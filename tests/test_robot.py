@@ -285,3 +285,23 @@ def test_gravity_residual_value_in_not_equilibrium_message(gravity_twolink, hand
     value = float(re.search(r"residual torque of (\S+) N m", msg).group(1))
     expected = G * (hand.m2 * hand.l2 / 2 + hand.m_tip * hand.l2)
     assert value == pytest.approx(expected, rel=5e-4)  # printed with 4 digits
+
+
+def test_robot_from_text_equals_robot_from_files_without_touching_disk(robots_dir, tmp_path, monkeypatch):
+    """A sweep worker builds the robot from the shipped URDF and sidecar text."""
+    urdf_text = (robots_dir / "twolink.urdf").read_text()
+    sidecar_text = (robots_dir / "twolink.toml").read_text()
+    monkeypatch.chdir(tmp_path)  # the names below exist nowhere on this machine
+    for kw in ({}, {"payload_scale": 1.3, "stiffness_scale": 0.8}):
+        ref = Robot.load(robots_dir / "twolink.urdf", **kw)
+        txt = Robot.load("/nowhere/twolink.urdf", urdf_text=urdf_text, sidecar_text=sidecar_text, **kw)
+        assert txt.joint_names == ref.joint_names and txt.output_labels == ref.output_labels
+        q = np.array([0.3, -0.2])
+        np.testing.assert_array_equal(txt.mass_matrix(q), ref.mass_matrix(q))
+        np.testing.assert_array_equal(txt.K, ref.K)
+        np.testing.assert_array_equal(txt.outputs(q), ref.outputs(q))
+    assert str(txt.urdf_path) == "/nowhere/twolink.urdf"
+    with pytest.raises(RobotError, match="nowhere/twolink.toml: not valid TOML"):
+        Robot.load("/nowhere/twolink.urdf", urdf_text=urdf_text, sidecar_text="[joints\n")
+    with pytest.raises(RobotError, match="nowhere/twolink.urdf: not a valid URDF"):
+        Robot.load("/nowhere/twolink.urdf", urdf_text="<robot", sidecar_text=sidecar_text)
