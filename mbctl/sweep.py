@@ -194,7 +194,8 @@ def _run_case(config, case_id, overrides, controllers):
             row = {**base, "controller": name, "status": m.get("status", "ok"), "error": m.get("message", "")}
             row.update({k: _finite_or_none(m.get(k)) for k in METRICS})
         else:
-            row = {**base, "controller": name, "status": "failed", "error": errors.get(name, "no result")}
+            row = {**base, "controller": name, "status": "failed", "error": errors.get(name, "no result"),
+                   **dict.fromkeys(METRICS)}
         rows.append(row)
     return rows
 

@@ -1,8 +1,17 @@
-"""A small real sweep on a local Dask cluster with two workers."""
+"""Small real sweeps: on the embedded local cluster, and on a `dask scheduler` and
+`dask worker` started in another directory (one pair shared by the tests of this module)."""
 
 from __future__ import annotations
 
 import csv
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -79,17 +88,183 @@ def test_sweep_over_a_text_key_plots_categories(tmp_path):
     assert plot_sweep(result, tmp_path / "s.png").stat().st_size > 10_000
 
 
-def test_sweep_on_an_existing_scheduler_by_address():
-    """--scheduler tcp://...: the same tasks on a cluster that mbctl did not start."""
-    from dask.distributed import LocalCluster
-
-    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
-        plan = plan_sweep(RAW, [parse_vary("mpc.Np=30,40")])
-        result = run_sweep(RAW, "", plan, ["erd"], scheduler=cluster.scheduler_address)
-    assert result.workers == 1 and [r["status"] for r in result.rows] == ["ok", "ok"]
 
 
-def test_unreachable_scheduler_is_a_clear_error():
-    plan = plan_sweep(RAW, [parse_vary("mpc.Np=30")])
-    with pytest.raises(ConfigError, match="cannot reach a Dask scheduler"):
-        run_sweep(RAW, "", plan, ["erd"], scheduler="tcp://127.0.0.1:9")
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def external_scheduler(tmp_path_factory):
+    """`dask scheduler` and one `dask worker`, started from an empty directory elsewhere,
+    with this checkout on PYTHONPATH (the worker imports mbctl, nothing else of ours)."""
+    where = tmp_path_factory.mktemp("elsewhere")
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    port = _free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    dask = [sys.executable, "-m", "distributed.cli.dask_scheduler"]
+    procs = [subprocess.Popen([*dask, "--host", "127.0.0.1", "--port", str(port), "--dashboard-address", ":0"],
+                              cwd=where, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                              start_new_session=True)]
+    procs.append(subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_worker", address, "--nworkers", "1",
+                                   "--nthreads", "1", "--no-dashboard"], cwd=where, env=env,
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True))
+    from dask.distributed import Client
+
+    deadline = time.monotonic() + 90
+    while True:
+        try:
+            with Client(address, timeout="2s") as client:
+                client.wait_for_workers(1, timeout=5)
+            break
+        except Exception:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.5)
+    yield address, where
+    for proc in procs:
+        os.killpg(proc.pid, signal.SIGTERM)
+    for proc in procs:
+        proc.wait(timeout=30)
+
+
+def _project(tmp_path: Path) -> Path:
+    """A project with a study that names its robot relatively (as studies/*.toml do)."""
+    proj = tmp_path / "proj"
+    (proj / "studies").mkdir(parents=True)
+    shutil.copytree(ROOT / "robots", proj / "robots")
+    study = proj / "studies" / "s.toml"
+    study.write_text('[study]\nrobot = "../robots/twolink.urdf"\nduration = 0.15\ncontrollers = ["std", "erd"]\n'
+                     '[reference]\nmove_time = 0.5\nrest_time = 0.0\n[mpc]\nNp = 40\n'
+                     '[bench2]\nfirst_step = 1\nlast_step = 40\n')
+    return study
+
+
+def test_sweep_on_a_worker_that_shares_no_files(external_scheduler, tmp_path):
+    """The worker runs in another directory and the robot files are gone before any task
+    runs: each task carries its study and the URDF and sidecar text."""
+    from mbctl._util import tomllib
+    from mbctl.sweep import case_configs
+
+    address, where = external_scheduler
+    study = _project(tmp_path)
+    raw = tomllib.loads(study.read_text())
+    plan = plan_sweep({**raw, "study": {**raw["study"], "robot": str(study.parent / raw["study"]["robot"])}},
+                      [parse_vary("plant.payload_scale=0.9,1.1")])
+    configs = case_configs(raw, str(study), plan)
+    shutil.rmtree(study.parent.parent / "robots")
+    result = run_sweep(raw, str(study), plan, ["std", "erd"], scheduler=address, configs=configs)
+    assert result.workers == 1
+    assert [(r["case"], r["controller"], r["status"]) for r in result.rows] == [
+        (0, "std", "ok"), (0, "erd", "ok"), (1, "std", "ok"), (1, "erd", "ok")]
+    assert result.rows[0]["e_rms_mm"] != result.rows[2]["e_rms_mm"]  # the payload did change
+    assert not any(where.iterdir())  # the worker wrote nothing where it runs
+
+
+def test_a_failing_controller_keeps_the_others_and_the_sweep_exits_1(external_scheduler, tmp_path):
+    """bench2's band outside the horizon in case 1 fails bench2 alone: std keeps its metrics,
+    equal to its metrics in case 0 (bench2 settings do not touch std). CSV and figure are
+    written, the JSON is strict, and the exit status is 1."""
+    address, _ = external_scheduler
+    study = _project(tmp_path)
+    out = tmp_path / "o"
+    res = CliRunner().invoke(app, ["sweep", str(study), "--vary", "bench2.first_step=1,60", "-c", "std", "-c", "bench2",
+                                   "--scheduler", address, "--out", str(out), "--json"])
+    assert res.exit_code == 1, res.output
+    def no_constants(name):
+        raise AssertionError(f"{name} is not JSON")
+
+    rows = json.loads(res.stdout, parse_constant=no_constants)
+    by = {(r["case"], r["controller"]): r for r in rows}
+    assert by[1, "bench2"]["status"] == "failed" and "bench2 band steps 60..40" in by[1, "bench2"]["error"]
+    assert by[1, "std"]["status"] == "ok" and by[0, "std"]["status"] == "ok"
+    assert by[1, "std"]["e_rms_mm"] == by[0, "std"]["e_rms_mm"] and by[1, "std"]["e_rms_mm"] > 0
+    assert by[1, "bench2"]["e_rms_mm"] is None
+    assert "did not end ok" in res.stderr and "Traceback" not in res.stderr
+    assert (out / "sweep.csv").is_file() and (out / "sweep.png").is_file()
+    csv_rows = list(csv.DictReader(open(out / "sweep.csv")))
+    assert [r["status"] for r in csv_rows if r["controller"] == "std"] == ["ok", "ok"]
+
+
+def test_c_output_on_stdout_goes_to_stderr_during_a_case(tmp_path):
+    """LAPACK reports bad input by printing on the C stdout; in a case it goes to stderr."""
+    code = (
+        "import numpy as np\n"
+        "from mbctl.sweep import _c_stdout_to_stderr\n"
+        "with _c_stdout_to_stderr():\n"
+        "    try:\n"
+        "        np.linalg.lstsq(np.full((3, 3), np.nan), np.ones(3), rcond=None)\n"
+        "    except np.linalg.LinAlgError:\n"
+        "        pass\n"
+        "print('clean')\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path,
+                          env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert proc.stdout == "clean\n"
+    assert "On entry to DLASCL" in proc.stderr  # it was printed, just not on stdout
+
+
+@pytest.mark.parametrize("address, message", [
+    ("http://127.0.0.1:8786", "unknown scheme 'http'"),
+    ("tcp://127.0.0.1", "expected tcp://HOST:PORT"),
+    ("tcp://127.0.0.1:{closed}", "cannot reach a Dask scheduler"),
+    ("tcp://127.0.0.1:{http}", "no Dask scheduler answered"),
+    ("tcp://127.0.0.1:{chatty}", "not a Dask scheduler"),
+])
+def test_bad_scheduler_address_is_one_line_within_seconds(address, message, tmp_path):
+    import threading
+
+    http = socket.socket()  # accepts and waits for a request, as an HTTP server does
+    http.bind(("127.0.0.1", 0))
+    http.listen()
+    chatty = socket.socket()  # speaks first, but not Dask (a proxy's banner)
+    chatty.bind(("127.0.0.1", 0))
+    chatty.listen()
+
+    def banner():
+        with contextlib.suppress(OSError):
+            conn, _ = chatty.accept()
+            conn.sendall(b"HTTP/1.1 400 Bad Request\r\n\r\n")
+            conn.close()
+
+    import contextlib
+
+    threading.Thread(target=banner, daemon=True).start()
+    address = address.format(closed=_free_port(), http=http.getsockname()[1], chatty=chatty.getsockname()[1])
+    study = _project(tmp_path)
+    t0 = time.monotonic()
+    res = CliRunner().invoke(app, ["sweep", str(study), "--vary", "mpc.Np=30", "--scheduler", address,
+                                   "--out", str(tmp_path / "o")])
+    elapsed = time.monotonic() - t0
+    http.close()
+    chatty.close()
+    assert res.exit_code == 1
+    lines = [ln for ln in res.stderr.splitlines() if ln.startswith("mbctl:")]
+    assert len(lines) == 1 and message in lines[0] and "Traceback" not in res.stderr, res.stderr
+    assert elapsed < 30  # "within seconds"; a generous bound for a loaded machine, not a benchmark
+
+
+def test_workers_zero_is_an_mbctl_error(tmp_path):
+    res = CliRunner().invoke(app, ["sweep", str(_project(tmp_path)), "--vary", "mpc.Np=30", "--workers", "0"])
+    assert res.exit_code == 1 and res.stderr.startswith("mbctl: error: --workers 0; expected >= 1")
+
+
+def test_ctrl_c_while_the_local_cluster_starts_is_one_line_and_130(tmp_path):
+    """SIGINT to the whole process group, as a terminal's Ctrl-C: one line, no traceback,
+    no Dask process left behind."""
+    study = _project(tmp_path)
+    proc = subprocess.Popen([sys.executable, "-m", "mbctl.cli", "sweep", str(study), "--vary",
+                             "plant.payload_scale=0.9,1.0,1.1", "--workers", "1", "--out", str(tmp_path / "o")],
+                            cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONPATH": str(ROOT)}, start_new_session=True)
+    time.sleep(1.5)  # mbctl is planning or the cluster is starting
+    os.killpg(proc.pid, signal.SIGINT)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert err.splitlines()[-1] == f"mbctl: interrupted; {tmp_path / 'o'} is unfinished"
+    assert "Traceback" not in err and out == ""
+    time.sleep(1)
+    left = subprocess.run(["pgrep", "-f", "mbctl._localcluster 1"], capture_output=True, text=True).stdout
+    assert left == ""
