@@ -941,7 +941,7 @@ def bench_sweep(quick: bool) -> dict:
     if importlib.util.find_spec("mbctl.sweep") is None:
         return {"_sweep_details": {"available": False, "note": "not available (no mbctl.sweep)"}}
     try:
-        from mbctl.sweep import plan_sweep, run_case, run_sweep
+        from mbctl.sweep import case_configs, plan_sweep, run_case, run_sweep
     except ImportError as exc:  # pragma: no cover
         return {"_sweep_details": {"available": False, "note": f"not available ({exc})"}}
     raw = {
@@ -955,8 +955,8 @@ def bench_sweep(quick: bool) -> dict:
     log(f"  sweep: {len(plan.cases)} cases in process, then Dask with 1 and 2 workers")
     t0 = time.perf_counter()
     rows = []
-    for i, case in enumerate(plan.cases):
-        rows.extend(run_case(raw, "", i, case, ["erd"]))
+    for i, (cfg, case) in enumerate(zip(case_configs(raw, "", plan), plan.cases)):
+        rows.extend(run_case(cfg, i, case, ["erd"]))
     serial = time.perf_counter() - t0
     walls, oks = {}, {}
     for w in (1, 2):
@@ -965,21 +965,51 @@ def bench_sweep(quick: bool) -> dict:
         walls[w] = time.perf_counter() - t0
         oks[w] = sum(1 for r in res.rows if r["status"] == "ok")
         log(f"  sweep: {w} worker(s) {walls[w]:.2f} s")
+    mc = bench_monte_carlo(quick, raw)
     return {
+        **mc.pop("figures"),
         "sweep.wall_2_vs_1_workers": figure(walls[2] / walls[1], "x",
                                             "run_sweep wall time, 2 workers / 1 worker (incl. cluster start)"),
         "sweep.wall_1_worker_vs_in_process": figure(walls[1] / serial, "x",
                                                     "run_sweep with 1 worker / the same cases run_case in process"),
         "_sweep_details": {"available": True, "cases": len(plan.cases), "in_process_s": serial,
+                           "monte_carlo": mc,
                            "wall_s": {str(k): v for k, v in walls.items()},
                            "ok_rows": {str(k): v for k, v in oks.items()},
                            "in_process_ok_rows": sum(1 for r in rows if r["status"] == "ok")},
     }
 
 
+def bench_monte_carlo(quick: bool, raw: dict) -> dict:
+    """sweep.2w_vs_1w: a Monte Carlo of seeds x payload (20 sensor seeds, 10 payload draws
+    within +-20 % each: 200 cases of the 2.5 s study, erd) on the embedded cluster with 2
+    workers against 1, cluster start included, alternated (1, 2, 1, 2), medians."""
+    from mbctl.sweep import plan_sweep, run_sweep
+
+    seeds, draws, reps = (2, 2, 1) if quick else (20, 10, 2)
+    plan = plan_sweep(raw, [("sensors.seed", list(range(seeds)))], samples=draws,
+                      perturb=[("plant.payload_scale", 0.2)], seed=1)
+    walls, oks = {1: [], 2: []}, {1: [], 2: []}
+    for rep in range(reps):
+        for w in (1, 2):
+            t0 = time.perf_counter()
+            res = run_sweep(raw, "", plan, ["erd"], workers=w)
+            walls[w].append(time.perf_counter() - t0)
+            oks[w].append(sum(1 for r in res.rows if r["status"] == "ok"))
+            log(f"  Monte Carlo: {len(plan.cases)} cases, {w} worker(s): {walls[w][-1]:.2f} s")
+    ratio = med(walls[2]) / med(walls[1])
+    return {
+        "figures": {"sweep.2w_vs_1w": figure(
+            ratio, "x", f"Monte Carlo of {len(plan.cases)} cases (seeds x payload), run_sweep wall time with "
+            "2 local workers / 1 worker (cluster start included)", op="<=", bound=0.6)},
+        "cases": len(plan.cases), "reps": reps, "wall_s": {str(k): v for k, v in walls.items()},
+        "ok_rows": {str(k): v for k, v in oks.items()},
+    }
+
+
 # ------------------------------------------------------------------------------ 5. start-up
 def bench_startup(quick: bool, tmp: Path) -> dict:
-    reps = 1 if quick else 5
+    reps = 1 if quick else 9
     py = sys.executable
     script = Path(py).parent / "mbctl"
     mbctl_cmd = [str(script)] if script.exists() else [py, "-m", "mbctl.cli"]
@@ -987,22 +1017,37 @@ def bench_startup(quick: bool, tmp: Path) -> dict:
         "python -c pass": [py, "-c", "pass"],
         "import mbctl": [py, "-c", "import mbctl"],
         "import pinocchio, proxsuite, rerun": [py, "-c", "import pinocchio, proxsuite, rerun"],
+        "import pinocchio, proxsuite, scipy.linalg": [py, "-c", "import pinocchio, proxsuite, scipy.linalg"],
+        "import typer": [py, "-c", "import typer"],
         "mbctl --help": mbctl_cmd + ["--help"],
         "mbctl study --ctrl erd --no-record": mbctl_cmd
         + ["study", "robots/twolink.urdf", "--ctrl", "erd", "--no-record", "--out", str(tmp / "startup")],
     }
+    # Bytecode caching on, as in an installed package (pip compiles it): a
+    # PYTHONDONTWRITEBYTECODE in the environment would recompile mbctl on every start.
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+    for cmd in (cmds["mbctl --help"], cmds["mbctl study --ctrl erd --no-record"]):  # warm-up, writes bytecode
+        subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, env=env)
     walls = {k: [] for k in cmds}
     for rep in range(reps):
         for name, cmd in cmds.items():
             t0 = time.perf_counter()
-            proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+            proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, env=env)
             walls[name].append(time.perf_counter() - t0)
             if proc.returncode != 0:
                 raise RuntimeError(f"{' '.join(cmd)} failed ({proc.returncode}): {proc.stderr.strip()[-500:]}")
         log(f"  start-up rep {rep + 1}/{reps}")
     m = {k: med(v) for k, v in walls.items()}
     stack = m["import pinocchio, proxsuite, rerun"]
+    floor = m["import pinocchio, proxsuite, scipy.linalg"]
     figs = {
+        "startup.study_vs_imports": figure(
+            m["mbctl study --ctrl erd --no-record"] / floor, "x",
+            "mbctl study twolink --ctrl erd --no-record (whole process) / "
+            "python -c 'import pinocchio, proxsuite, scipy.linalg'", op="<=", bound=1.5),
+        "startup.help_vs_typer": figure(
+            m["mbctl --help"] / m["import typer"], "x", "mbctl --help / python -c 'import typer'",
+            op="<=", bound=2.0),
         "startup.study_vs_import_stack": figure(
             m["mbctl study --ctrl erd --no-record"] / stack, "x",
             "mbctl study twolink --ctrl erd --no-record (whole process) / python -c 'import pinocchio, proxsuite, rerun'"),

@@ -43,12 +43,14 @@ FIGURES = [
     "scaling.plant_vs_links_exponent",
     "scaling.plant_substep_vs_links_exponent",
     # 5. start-up
+    "startup.study_vs_imports",
+    "startup.help_vs_typer",
     "startup.study_vs_import_stack",
     "startup.import_mbctl_vs_import_stack",
     "startup.import_mbctl_vs_python",
     "startup.cli_help_vs_python",
 ]
-SWEEP_FIGURES = ["sweep.wall_2_vs_1_workers", "sweep.wall_1_worker_vs_in_process"]
+SWEEP_FIGURES = ["sweep.wall_2_vs_1_workers", "sweep.wall_1_worker_vs_in_process", "sweep.2w_vs_1w"]
 
 
 @pytest.fixture(scope="module")
