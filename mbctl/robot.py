@@ -76,8 +76,9 @@ class Sidecar:
     default_study: Path | None = None
 
     @classmethod
-    def load(cls, path: Path) -> "Sidecar":
-        raw = read_toml(path, RobotError, "sidecar file")
+    def load(cls, path: Path, text: str | None = None) -> "Sidecar":
+        """Parse the sidecar at ``path``, or its contents ``text`` (``path`` then names it)."""
+        raw = read_toml(path, RobotError, "sidecar file", text)
         try:
             return cls._from_table(path, raw)
         except RobotError as exc:
@@ -340,8 +341,14 @@ class Robot:
         payload_delta: float = 0.0,
         payload_scale: float = 1.0,
         stiffness_scale: float = 1.0,
+        urdf_text: str | None = None,
+        sidecar_text: str | None = None,
     ) -> "Robot":
         """Load ``urdf`` and its sidecar (default: same name, ``.toml``).
+
+        urdf_text, sidecar_text: the contents of the files, read elsewhere (a sweep ships
+            them to workers that do not share the file system); ``urdf`` and ``sidecar``
+            then only name them in messages and nothing is read from disk.
 
         payload_delta: extra point mass [kg] on the first output frame (model mismatch).
         payload_scale: factor on the URDF mass of the first output frame's link (the
@@ -350,10 +357,10 @@ class Robot:
         """
         import pinocchio as pin
 
-        urdf_path = resolve_urdf(urdf)
+        urdf_path = resolve_urdf(urdf) if urdf_text is None else Path(str(urdf))
         if sidecar is None:
             sidecar_path = default_sidecar_path(urdf_path, urdf)
-            if not sidecar_path.is_file():
+            if sidecar_text is None and not sidecar_path.is_file():
                 raise RobotError(
                     f"{urdf_path}: no actuation sidecar; create {sidecar_path} with a "
                     "[joints.<name>] table per joint (actuated = true|false, stiffness, "
@@ -361,10 +368,13 @@ class Robot:
                 )
         else:
             sidecar_path = Path(sidecar)
-        side = Sidecar.load(sidecar_path)
+        side = Sidecar.load(sidecar_path, sidecar_text)
         try:
             with _quiet_stderr() as stderr:
-                model = pin.buildModelFromUrdf(str(urdf_path))
+                if urdf_text is None:
+                    model = pin.buildModelFromUrdf(str(urdf_path))
+                else:
+                    model = pin.buildModelFromXML(urdf_text)
         except Exception as exc:  # Pinocchio raises ValueError/RuntimeError by version
             first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
             raise RobotError(f"{urdf_path}: not a valid URDF ({first})") from None
