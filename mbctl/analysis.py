@@ -59,10 +59,14 @@ def _zoh(Ac: np.ndarray, Bc: np.ndarray, ts: float) -> tuple[np.ndarray, np.ndar
     return E[:n, :n], E[:n, n:]
 
 
-def closed_loop(ctrl, sensors, actuator_tau: float) -> ClosedLoop:
+def closed_loop(ctrl, sensors, actuator_tau: float, plant_lm=None) -> ClosedLoop:
     """The linear closed loop of ``ctrl`` (an :class:`mbctl.mpc.MPCController`) with the
-    speed estimate of ``sensors`` (a :class:`mbctl.plant.Sensors`) and the actuator lag."""
+    speed estimate of ``sensors`` (a :class:`mbctl.plant.Sensors`) and the actuator lag.
+
+    plant_lm: the linear model of the simulated arm when it differs from the controller's
+    (plant.payload_scale, payload_delta, stiffness_scale); default the controller's own."""
     lm = ctrl.lm
+    plm = lm if plant_lm is None else plant_lm
     n, m, ts = lm.n, lm.n_in, lm.ts
     K = np.asarray(ctrl.K_x)[:m]  # the first move's gains on x(k)
     Cy = lm.Cd[:, :n]  # y - y0 = Cy (q - q0): the controller's output, linearised
@@ -70,11 +74,11 @@ def closed_loop(ctrl, sensors, actuator_tau: float) -> ClosedLoop:
     filt = sensors.filter
     lag = actuator_tau > 0
     if lag:  # plant state [x_d; tau - u0], input u - u0
-        Ap = np.block([[lm.Ac, lm.Bc], [np.zeros((m, 2 * n)), -np.eye(m) / actuator_tau]])
+        Ap = np.block([[plm.Ac, plm.Bc], [np.zeros((m, 2 * n)), -np.eye(m) / actuator_tau]])
         Bp = np.vstack([np.zeros((2 * n, m)), np.eye(m) / actuator_tau])
         Phi, Gam = _zoh(Ap, Bp, ts)
     else:
-        Phi, Gam = lm.Ad, lm.Bd
+        Phi, Gam = plm.Ad, plm.Bd
     nf = 0 if (kalman is not None or filt.passthrough) else filt.z.shape[0]
     sizes = [("x_d", 2 * n), ("tau", m if lag else 0),
              ("q_prev", n if kalman is None else 0), ("filter", nf * n),
@@ -231,13 +235,13 @@ class Analysis:
         return out
 
 
-def analyze_loop(name: str, ctrl, sensors, actuator_tau: float, resolution: float) -> Analysis:
+def analyze_loop(name: str, ctrl, sensors, actuator_tau: float, resolution: float, plant_lm=None) -> Analysis:
     """Poles, dominant mode, quantisation torque and hints of one controller's loop."""
     from scipy.linalg import solve_discrete_lyapunov
 
     lm = ctrl.lm
     robot = lm.robot
-    loop = closed_loop(ctrl, sensors, actuator_tau)
+    loop = closed_loop(ctrl, sensors, actuator_tau, plant_lm)
     lam, vec = np.linalg.eig(loop.A)
     order = np.argsort(-np.abs(lam))
     lam, vec = lam[order], vec[:, order]
@@ -336,7 +340,16 @@ def analyze_study(config, controller: str | None = None, prepared=None) -> Analy
     if not hasattr(ctrl, "K_x"):
         raise ConfigError(f"controller {name!r} is not a velocity-form MPC; mbctl analyze cannot model it")
     sensors = Sensors(config.sensors, config.ts, ctx.lm.n)
-    res = analyze_loop(name, ctrl, sensors, config.plant.actuator_tau, config.sensors.resolution)
+    plant_lm = None
+    p = config.plant
+    if p.payload_scale != 1.0 or p.payload_delta != 0.0 or p.stiffness_scale != 1.0:
+        from mbctl.linear import linearize
+
+        # the simulated arm differs from the controller's model: linearise it where it rests
+        plant_lm = linearize(prepared[1], ctx.lm.q0, config.ts, find_equilibrium=True)
+    res = analyze_loop(name, ctrl, sensors, config.plant.actuator_tau, config.sensors.resolution, plant_lm)
+    if plant_lm is not None:
+        res.notes.append("the plant part is the simulated arm (plant.* mismatch), the controller the nominal model")
     if name == "bench2":
         res.notes.append("bench2: the poles are those of std; its output band, when active, is outside this analysis")
     return res

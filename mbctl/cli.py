@@ -433,6 +433,11 @@ def sweep(
         if not plan.keys:
             raise MbctlError("nothing to sweep: give --vary section.key=V1,V2 or --samples N --perturb ...")
         configs = case_configs(raw, source, plan)
+        from mbctl.study import prepare, preflight
+
+        nominal = preflight(config, controllers, prepare(config))  # of the nominal study
+        for line in nominal.warnings() if nominal is not None else []:
+            typer.echo(f"mbctl: warning: pre-flight (nominal study): {line}", err=True)
         out_dir = out or Path("runs") / f"{config.name}-sweep"
         out_dir.mkdir(parents=True, exist_ok=True)
         typer.echo(f"sweep: {len(plan.cases)} cases x {len(controllers)} controllers "
@@ -499,7 +504,10 @@ def _raw_study(target: str) -> tuple[dict, str]:
 
     if is_study_file(target):
         return read_study_toml(target), target
-    return {"study": {"robot": str(Path(target).resolve()) if Path(target).exists() else target}}, ""
+    from mbctl.study import study_for_urdf
+
+    # the same study `mbctl study <urdf>` runs: the sidecar's default, or one derived from the arm
+    return study_for_urdf(target).to_dict(), ""
 
 
 def _with_source(raw: dict, source: str) -> dict:

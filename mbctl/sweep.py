@@ -168,12 +168,13 @@ def _run_case(config, case_id, overrides, controllers):
 
     results: dict = {}
     errors: dict = {}
+    analysis: list = []
 
     def keep(name, res, _plant):
         results[name] = res
 
     try:
-        simulate(config, controllers, on_result=keep)
+        simulate(config, controllers, on_result=keep, on_analysis=analysis.append)
     except BaseException as exc:  # noqa: BLE001 - a failing case must not take the sweep down
         if isinstance(exc, KeyboardInterrupt):
             raise
@@ -187,6 +188,9 @@ def _run_case(config, case_id, overrides, controllers):
                 except Exception as exc_one:  # noqa: BLE001
                     errors[name] = _error_text(exc_one)
     base = {"case": case_id, **overrides}
+    a = analysis[0] if analysis else None  # the case's pre-flight closed-loop analysis
+    base["stable"] = None if a is None else bool(a.stable)
+    base["growth_rate_per_s"] = None if a is None else _finite_or_none(a.growth_rate_per_s)
     rows = []
     for name in controllers:
         if name in results:
@@ -399,7 +403,7 @@ def run_sweep(raw_study: dict, source: str, plan: SweepPlan, controllers: list[s
 
 
 def write_csv(result: SweepResult, path: Path) -> Path:
-    columns = ["case", *result.keys, "controller", "status", *METRICS, "error"]
+    columns = ["case", *result.keys, "controller", "status", "stable", "growth_rate_per_s", *METRICS, "error"]
     tmp = path.with_name(f".{path.name}.part")
     with open(tmp, "w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=columns, extrasaction="ignore")

@@ -269,3 +269,20 @@ def test_find_equilibrium_is_an_option_of_info_study_and_analyze():
     for cmd in (["info"], ["analyze"]):
         res = runner.invoke(app, [*cmd, str(ROOT / "robots" / "twolink.urdf"), "--find-equilibrium"])
         assert res.exit_code == 0, res.output
+
+
+def test_a_lighter_payload_in_the_plant_makes_the_loop_grow_faster():
+    light = analyze_study(load_study(PAPER, {"plant.payload_scale": 0.8}))
+    nominal = analyze_study(load_study(PAPER))
+    assert light.growth_rate_per_s == pytest.approx(8.0, abs=1.0)  # independent model: about +8 /s
+    assert light.growth_rate_per_s > nominal.growth_rate_per_s + 3
+    assert any("plant.* mismatch" in n for n in light.notes)
+
+
+def test_sweep_rows_carry_each_case_analysis(tmp_path):
+    res = runner.invoke(app, ["sweep", str(PAPER), "--vary", "plant.payload_scale=0.8,1.2", "--ctrl", "std",
+                              "--workers", "1", "--json", "--out", str(tmp_path / "s")])
+    rows = json.loads(res.stdout)
+    by_case = {r["plant.payload_scale"]: r for r in rows}
+    assert by_case[0.8]["stable"] is False and by_case[1.2]["stable"] is True
+    assert by_case[0.8]["growth_rate_per_s"] > 5
