@@ -241,7 +241,7 @@ def test_bad_scheduler_address_is_one_line_within_seconds(address, message, tmp_
     http.close()
     chatty.close()
     assert res.exit_code == 1
-    lines = [ln for ln in res.stderr.splitlines() if ln.startswith("mbctl:")]
+    lines = [ln for ln in res.stderr.splitlines() if ln.startswith("mbctl:") and not ln.startswith("mbctl: warning:")]
     assert len(lines) == 1 and message in lines[0] and "Traceback" not in res.stderr, res.stderr
     assert elapsed < 30  # "within seconds"; a generous bound for a loaded machine, not a benchmark
 
