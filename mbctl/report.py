@@ -46,11 +46,14 @@ TABLE_COLUMNS = (
     ("solve_us_p99", "solve p99 [us]", "{:.1f}"),
     ("fallbacks", "fallbacks", "{:d}"),
     ("band_violations", "band violations", "{:d}"),
+    ("passive_swing_rad", "passive swing at rest [rad]", "{:.3f}"),
+    ("tip_vibration_mm", "tip vibration at rest [mm]", "{:.2f}"),
 )
 
 FIGURE_CAPTIONS = {
     "tracking.png": "tip output vs reference, and the tracking error (paper Figure 2)",
     "torque.png": "applied motor torque of each controller (paper Figure 3)",
+    "passive.png": "the passive joints' angles, which the tip hardly shows, with the final rest shaded",
     "band.png": "the band-constrained controller: tracking, error with the ±band lines, "
     "and torque (paper Figure 4)",
 }
@@ -67,6 +70,9 @@ class ControllerRun:
     tau: np.ndarray  # applied torque [N m], (N, n_in)
     band: float | None  # half-width of the error band [m], None when the controller has none
     metrics: dict = field(default_factory=dict)
+    q: np.ndarray | None = None  # true joint angles [rad], (N, n)
+    joint_names: tuple = ()
+    passive: tuple = ()  # indices of the passive joints in q
 
     @property
     def e(self) -> np.ndarray:
@@ -141,6 +147,7 @@ def load_run(run_dir: Path) -> Run:
                 if missing:
                     raise _not_a_run(run_dir, f"{name}.npz has no {', '.join(missing)}")
                 data = {k: z[k] for k in ("t", "r", "y", "tau", "band")}
+                extra = {k: z[k] for k in ("q", "joint_names", "passive") if k in z.files}  # newer runs
         except MbctlError:
             raise
         except Exception as exc:  # a truncated or foreign file: zipfile, OSError, ValueError...
@@ -154,6 +161,9 @@ def load_run(run_dir: Path) -> Run:
             tau=_as_2d(data["tau"]),
             band=band if np.isfinite(band) else None,
             metrics=metrics if isinstance(metrics, dict) else {},
+            q=_as_2d(extra["q"]) if "q" in extra else None,
+            joint_names=tuple(str(v) for v in extra.get("joint_names", ())),
+            passive=tuple(int(i) for i in extra.get("passive", ())),
         )
     first = next(iter(controllers.values()))
     study = None
@@ -261,6 +271,35 @@ def plot_torque(run: Run, path: Path) -> Path:
         ax.grid(True, alpha=0.3)
         ax.legend(loc="best", fontsize=8)
     axes[0].set_title(_title(run, "applied motor torque"))
+    axes[-1].set_xlabel("time t [s]")
+    return _save(fig, path)
+
+
+def has_passive_joints(run: Run) -> bool:
+    first = next(iter(run.controllers.values()))
+    return first.q is not None and len(first.passive) > 0
+
+
+def plot_passive(run: Run, path: Path) -> Path:
+    """The passive joints' angles [rad], one row per passive joint, with the final rest
+    (where passive_swing_rad is measured) shaded: the motion a tip-only metric hides."""
+    fig = _new_figure()
+    colours = _colours(run)
+    first = next(iter(run.controllers.values()))
+    axes = fig.subplots(len(first.passive), 1, sharex=True, squeeze=False)[:, 0]
+    rest_s = first.metrics.get("rest_s")
+    for row, (ax, i) in enumerate(zip(axes, first.passive)):
+        for name, c in run.controllers.items():
+            swing = c.metrics.get("passive_swing_rad")
+            label = name + (f" (swing {swing:.3f} rad)" if isinstance(swing, (int, float)) and row == 0 else "")
+            ax.plot(c.t, c.q[:, i], color=colours[name], lw=1.0, label=label)
+        if isinstance(rest_s, (int, float)) and rest_s > 0:
+            ax.axvspan(first.t[-1] - rest_s, first.t[-1], color="0.9", zorder=0)
+        joint = first.joint_names[i] if i < len(first.joint_names) else f"q{i}"
+        ax.set_ylabel(f"{joint} [rad]")
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="best", fontsize=8)
+    axes[0].set_title(_title(run, "passive joints (final rest shaded)"))
     axes[-1].set_xlabel("time t [s]")
     return _save(fig, path)
 
@@ -389,6 +428,16 @@ def render_markdown(run: Run, figures: list[str]) -> str:
         lines.append("")
         lines.append("e is the Euclidean tip error over the outputs "
                      f"({', '.join(run.output_labels)}).")
+    a = s.get("analysis")
+    if isinstance(a, dict):
+        verdict = "stable" if a.get("stable") else "UNSTABLE"
+        lines += ["", "## Closed-loop analysis (pre-flight)", "",
+                  f"The linear closed loop of {a.get('controller')} is {verdict}: spectral radius "
+                  f"{_fmt(a.get('spectral_radius'), '{:.5f}')}, dominant pole at "
+                  f"{_fmt(a.get('dominant_hz'), '{:.2f}')} Hz growing at "
+                  f"{_fmt(a.get('growth_rate_per_s'), '{:+.2f}')} /s (`mbctl analyze` on the same study)."]
+        for hint in a.get("hints") or []:
+            lines.append(f"- hint: {hint}")
     imp = improvements(run)
     if imp:
         lines += ["", "## Improvement over std", "",
@@ -421,6 +470,8 @@ def write_report(run_dir: Path) -> list[Path]:
     run = load_run(Path(run_dir))
     d = run.run_dir
     written = [plot_tracking(run, d / "tracking.png"), plot_torque(run, d / "torque.png")]
+    if has_passive_joints(run):
+        written.append(plot_passive(run, d / "passive.png"))
     if band_controllers(run):
         written.append(plot_band(run, d / "band.png"))
     else:

@@ -565,6 +565,7 @@ def save_npz(res, path: Path) -> None:
             y_meas=res.y_meas, u_cmd=res.u_cmd, tau=res.tau, solve_us=res.log.solve_us,
             iterations=res.log.iterations, status=res.log.status, slack=res.log.slack,
             band=np.array(np.nan if res.band is None else res.band),
+            joint_names=np.array(res.joint_names), passive=np.array(res.passive, dtype=np.int64),
         )
 
 

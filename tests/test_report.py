@@ -71,9 +71,10 @@ def band_run(tmp_path_factory) -> Path:
 
 def test_report_of_std_and_erd(paper_run):
     written = write_report(paper_run)
-    assert written == [paper_run / "tracking.png", paper_run / "torque.png", paper_run / "report.md"]
+    assert written == [paper_run / "tracking.png", paper_run / "torque.png", paper_run / "passive.png",
+                       paper_run / "report.md"]
     assert not (paper_run / "band.png").exists()  # no controller with a band
-    for png in written[:2]:
+    for png in written[:3]:
         _assert_png(png)
     md = (paper_run / "report.md").read_text()
     summary = json.loads((paper_run / "summary.json").read_text())["controllers"]
@@ -85,12 +86,14 @@ def test_report_of_std_and_erd(paper_run):
         assert cells[1] == f"{m['e_max_mm']:.2f}" and cells[2] == f"{m['e_rms_mm']:.2f}"
         assert cells[3] == f"{m['tau_max_nm']:.3f}" and cells[7] == str(m["fallbacks"])
         assert cells[8] == "-"  # no band
+        assert cells[9] == f"{m['passive_swing_rad']:.3f}" and cells[10] == f"{m['tip_vibration_mm']:.2f}"
     # improvement of erd over std, 100 (1 - e / e_std)
     d_max = 100 * (1 - summary["erd"]["e_max_mm"] / summary["std"]["e_max_mm"])
     d_rms = 100 * (1 - summary["erd"]["e_rms_mm"] / summary["std"]["e_rms_mm"])
     assert f"| erd | {d_max:.1f} % | {d_rms:.1f} % |" in md
     # figures and the command; study.toml lists std and erd, so no --ctrl is needed
     assert "[tracking.png](tracking.png)" in md and "[torque.png](torque.png)" in md
+    assert "[passive.png](passive.png)" in md and "## Closed-loop analysis (pre-flight)" in md
     assert "band.png" not in md
     assert f"mbctl study {paper_run / 'study.toml'} --no-record" in md
     assert "source: none recorded" in md
@@ -113,7 +116,7 @@ def test_band_figure_for_bench2(band_run):
         assert float(z["band"]) == pytest.approx(0.05)  # a real band, from the run
     written = write_report(band_run)
     names = [p.name for p in written]
-    assert names == ["tracking.png", "torque.png", "band.png", "report.md"]
+    assert names == ["tracking.png", "torque.png", "passive.png", "band.png", "report.md"]
     for png in written[:3]:
         _assert_png(png)
     md = (band_run / "report.md").read_text()
