@@ -122,7 +122,7 @@ def test_band_figure_for_bench2(band_run):
     md = (band_run / "report.md").read_text()
     m = json.loads((band_run / "summary.json").read_text())["controllers"]["bench2"]
     row = next(line for line in md.splitlines() if line.startswith("| bench2 |"))
-    assert row.rstrip(" |").endswith(str(m["band_violations"]))
+    assert [c.strip() for c in row.strip("|").split("|")][8] == str(m["band_violations"])
     assert "[band.png](band.png)" in md
     # study.toml holds the controllers that ran, so no --ctrl is needed to reproduce it
     assert f"mbctl study {band_run / 'study.toml'} --no-record" in md
