@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 MARGINAL = 1e-4  # |z| >= 1 - MARGINAL counts as marginal (a warning)
+MAX_FROZEN = 8  # frozen-time loops analysed for a relinearised controller
 QUANT_WARN_PCT = 10.0  # quantisation torque above this % of the effort limit: a warning
 
 
@@ -59,16 +60,18 @@ def _zoh(Ac: np.ndarray, Bc: np.ndarray, ts: float) -> tuple[np.ndarray, np.ndar
     return E[:n, :n], E[:n, n:]
 
 
-def closed_loop(ctrl, sensors, actuator_tau: float, plant_lm=None) -> ClosedLoop:
+def closed_loop(ctrl, sensors, actuator_tau: float, plant_lm=None, frozen=None) -> ClosedLoop:
     """The linear closed loop of ``ctrl`` (an :class:`mbctl.mpc.MPCController`) with the
     speed estimate of ``sensors`` (a :class:`mbctl.plant.Sensors`) and the actuator lag.
 
     plant_lm: the linear model of the simulated arm when it differs from the controller's
-    (plant.payload_scale, payload_delta, stiffness_scale); default the controller's own."""
-    lm = ctrl.lm
+    (plant.payload_scale, payload_delta, stiffness_scale); default the controller's own.
+    frozen: (linear model, K_x) of one segment of a relinearised controller: the loop
+    frozen at that segment's operating point (see ``MPCController.frozen_models``)."""
+    lm = ctrl.lm if frozen is None else frozen[0]
     plm = lm if plant_lm is None else plant_lm
     n, m, ts = lm.n, lm.n_in, lm.ts
-    K = np.asarray(ctrl.K_x)[:m]  # the first move's gains on x(k)
+    K = np.asarray(ctrl.K_x if frozen is None else frozen[1])[:m]  # the first move's gains on x(k)
     Cy = lm.Cd[:, :n]  # y - y0 = Cy (q - q0): the controller's output, linearised
     kalman = ctrl.estimator
     filt = sensors.filter
@@ -235,13 +238,14 @@ class Analysis:
         return out
 
 
-def analyze_loop(name: str, ctrl, sensors, actuator_tau: float, resolution: float, plant_lm=None) -> Analysis:
+def analyze_loop(name: str, ctrl, sensors, actuator_tau: float, resolution: float, plant_lm=None,
+                 frozen=None) -> Analysis:
     """Poles, dominant mode, quantisation torque and hints of one controller's loop."""
     from scipy.linalg import solve_discrete_lyapunov
 
-    lm = ctrl.lm
+    lm = ctrl.lm if frozen is None else frozen[0]
     robot = lm.robot
-    loop = closed_loop(ctrl, sensors, actuator_tau, plant_lm)
+    loop = closed_loop(ctrl, sensors, actuator_tau, plant_lm, frozen)
     lam, vec = np.linalg.eig(loop.A)
     order = np.argsort(-np.abs(lam))
     lam, vec = lam[order], vec[:, order]
@@ -348,6 +352,15 @@ def analyze_study(config, controller: str | None = None, prepared=None) -> Analy
         # the simulated arm differs from the controller's model: linearise it where it rests
         plant_lm = linearize(prepared[1], ctx.lm.q0, config.ts, find_equilibrium=True)
     res = analyze_loop(name, ctrl, sensors, config.plant.actuator_tau, config.sensors.resolution, plant_lm)
+    frozen = ctrl.frozen_models() if hasattr(ctrl, "frozen_models") else []
+    if len(frozen) > 1:  # a relinearised controller: the worst of its frozen-time loops
+        picks = [frozen[i] for i in np.unique(np.linspace(0, len(frozen) - 1, MAX_FROZEN).round().astype(int))]
+        worst = max((analyze_loop(name, ctrl, sensors, config.plant.actuator_tau, config.sensors.resolution,
+                                  None, f) for f in picks), key=lambda a: a.spectral_radius)
+        worst.notes.append(
+            f"relinearised controller: the worst of {len(picks)} frozen-time loops along the plan "
+            f"(of {len(frozen)} models); at q0 the spectral radius is {res.spectral_radius:.6f}")
+        res = worst
     if plant_lm is not None:
         res.notes.append("the plant part is the simulated arm (plant.* mismatch), the controller the nominal model")
     if name == "bench2":

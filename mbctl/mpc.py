@@ -55,6 +55,13 @@ class MPCConfig:
         one value per passive joint. The speed is dq_p(k+i) / Ts, the passive rows of the
         velocity-form state, with a zero reference: a damping term for the modes that the
         tip hardly sees.
+    relinearize_every: steps between relinearisations of the prediction model along the
+        planned trajectory [-] (beyond the paper; 0 keeps the paper's fixed model at q0).
+        Segment j uses the arm linearised (Pinocchio RNEA derivatives) at the planned pose
+        of step j * relinearize_every + Np // 2, the passive joints in static balance; its
+        gains and QP matrices are tabulated before the run, so a step only looks them up.
+        The velocity-form state (increments and the measured output) needs no change of
+        operating point.
     """
 
     Np: int = 110
@@ -70,8 +77,13 @@ class MPCConfig:
     max_iter: int = 1000
     output: str = "kinematic"
     passive_weight: float | list = 0.0
+    relinearize_every: int = 0
 
     def __post_init__(self):
+        if not isinstance(self.relinearize_every, int) or isinstance(self.relinearize_every, bool) \
+                or self.relinearize_every < 0:
+            raise ConfigError(f"mpc.relinearize_every = {self.relinearize_every!r}; expected an integer >= 0 "
+                              "(0: the fixed model at q0)")
         for key in ("Np", "Nc", "max_iter"):
             value = getattr(self, key)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
@@ -321,6 +333,14 @@ class MPCController:
         self.scale = float(np.max(np.diag(P.H)))  # QP cost normalised by this
         self._G_x_s = np.ascontiguousarray(self.G_x / self.scale)
         self._GzZ = np.ascontiguousarray(reference.Z @ self.G_z.T * (-1.0 / self.scale))
+        # Beyond the paper: a prediction model relinearised along the plan, as tables of
+        # gains per segment (the per-step tables above then hold each step's segment).
+        self._every = config.relinearize_every
+        self.schedule = []  # (linear model, K_x) of each distinct segment
+        if self._every:
+            if band is not None:
+                raise ConfigError("mpc.relinearize_every is not supported with bench2's output band; set it to 0")
+            self._tabulate_schedule(reference, config)
         L = np.kron(np.tril(np.ones((Nc, Nc))), np.eye(n_in))  # cumulative sums of du
         self._L = L
         self._u_max_rep = np.tile(u_max, Nc)
@@ -408,6 +428,46 @@ class MPCController:
         self._horizon_every = 0
         self._perf = time.perf_counter_ns
 
+    def _tabulate_schedule(self, reference: ReferenceModel, config: MPCConfig) -> None:
+        """Gains and QP matrices of every segment of relinearize_every steps (see MPCConfig)."""
+        from mbctl.linear import linearize
+
+        every, Np, lm = self._every, config.Np, self.lm
+        robot = lm.robot
+        n_seg = reference.n_steps // every + 1
+        by_target: dict = {}
+        seg_of: list = []
+        q = lm.q0
+        for j in range(n_seg):
+            target = reference.r[min(j * every + Np // 2, reference.r.shape[0] - 1)]
+            key = tuple(np.round(np.atleast_1d(target), 12))
+            if key not in by_target:
+                q = robot.pose_for_output(target, q)
+                lm_j = linearize(robot, q, lm.ts)
+                P_j = Prediction(VelocityForm(lm_j), config)
+                G_z = (P_j.Phi.T * P_j.Wy) @ reference.N
+                Hinv = np.linalg.inv(P_j.H)
+                by_target[key] = len(self.schedule)
+                self.schedule.append((lm_j, Hinv @ P_j.HxF, Hinv @ G_z, P_j.H, P_j.HxF, G_z))
+            seg_of.append(by_target[key])
+        self._seg_of = np.array(seg_of)
+        self._neg_K_x_tab = np.ascontiguousarray(np.stack([-s[1] for s in self.schedule]))
+        self._G_x_s_tab = np.ascontiguousarray(np.stack([s[4] / self.scale for s in self.schedule]))
+        self._H_tab = [s[3] / self.scale for s in self.schedule]
+        for j, i in enumerate(seg_of):  # the reference's part, per step, with its segment's gains
+            rows = slice(j * every, min((j + 1) * every, reference.Z.shape[0]))
+            _, _, K_z, _, _, G_z = self.schedule[i]
+            self._KzZ[rows] = reference.Z[rows] @ K_z.T
+            self._GzZ[rows] = reference.Z[rows] @ G_z.T * (-1.0 / self.scale)
+        self._qp_seg = -1
+
+    def frozen_models(self) -> list:
+        """(linear model, K_x) of each segment: the fixed model at q0, or every distinct
+        relinearised one (for the closed-loop analysis)."""
+        if not self.schedule:
+            return [(self.lm, self.K_x)]
+        return [(s[0], s[1]) for s in self.schedule]
+
     # ---------------------------------------------------------------------------- API
     def reset(
         self,
@@ -437,6 +497,7 @@ class MPCController:
         self.qp.init(self._qp_H, *self._qp_init_vectors[:1], None, None, self._C, *self._qp_init_vectors[1:])
         self.qp.solve(np.zeros(self._nz), None, None)
         self.qp.settings.initial_guess = self._initial_guess
+        self._qp_seg = -1  # the QP holds the nominal H again
 
     def measure_output(self, q_meas: np.ndarray) -> np.ndarray:
         """y(k) [m] from the encoder angles, written into the state x(k)."""
@@ -466,7 +527,8 @@ class MPCController:
         self._k = k
 
         t0 = self._perf()
-        np.dot(self._neg_K_x, x, out=dU)  # unconstrained optimum dU* = K_z z - K_x x
+        neg_K_x = self._neg_K_x if not self._every else self._neg_K_x_tab[self._seg_of[k // self._every]]
+        np.dot(neg_K_x, x, out=dU)  # unconstrained optimum dU* = K_z z - K_x x
         dU += self._KzZ[k]
         status, iters, slack, active = FAST_PATH, 0, 0.0, False
         if self._always_qp or not self._box_ok(dU):
@@ -513,7 +575,14 @@ class MPCController:
     def _solve_qp(self, k: int):
         nU, g, l, u = self.nU, self._g, self._l, self._u
         gU = g[:nU]
-        np.dot(self._G_x_s, self.x, out=gU)  # g = (G_x x - G_z z) / scale
+        G_x_s = self._G_x_s
+        if self._every:  # the segment's model: its H is loaded when the segment changes
+            seg = int(self._seg_of[k // self._every])
+            G_x_s = self._G_x_s_tab[seg]
+            if seg != self._qp_seg:  # no band with a schedule: the QP's H is the tracking H
+                self.qp.update(H=self._H_tab[seg], update_preconditioner=True)
+                self._qp_seg = seg
+        np.dot(G_x_s, self.x, out=gU)  # g = (G_x x - G_z z) / scale
         gU += self._GzZ[k]
         # input box on the cumulative sums (eq. 8)
         Nc, n_in = self.config.Nc, self.n_in
