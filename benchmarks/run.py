@@ -260,7 +260,7 @@ def _bare_qp(ctrl, H, C, init, initial_guess, *, like_mbctl_reset=False):
 
     nz = H.shape[0]
     qp = proxsuite.proxqp.dense.QP(nz, 0, C.shape[0])
-    src = ctrl.qp.settings
+    src = ctrl.qp.solver.settings  # ProxSuite's settings object
     for key in dir(src):  # every setting as mbctl has it (tolerances, limits, tests)
         if key.startswith("_") or key == "initial_guess":
             continue
@@ -299,28 +299,27 @@ def _bare_pass(qp, G, L, U, nU, W):
     return t, it, ok, x
 
 
-class _StubQP:
-    """Stands in for a solved ProxSuite QP: init(), update() and solve() do nothing."""
+class _StubSolver:
+    """Stands in for the QP's solver (mbctl.qp): reset() and solve() do nothing, and the
+    last solution stays."""
 
-    def __init__(self, qp):
-        self.results = qp.results
-        self.settings = qp.settings
+    def __init__(self, solver):
+        self.x = np.array(solver.x)
+        self.iterations = solver.iterations
+        self.settings = solver.settings
 
-    def init(self, *args, **kwargs):
+    def reset(self):
         pass
 
-    def update(self, *args, **kwargs):
-        pass
-
-    def solve(self, *args, **kwargs):
-        pass
+    def solve(self, g, l, u):
+        return True
 
 
 def _paired_pass(ctrl, H, C, init, S, W):
     """(mbctl step times, bare call times) [ns], interleaved per step on mbctl's vectors."""
     import proxsuite
 
-    qp = _bare_qp(ctrl, H, C, init, ctrl.qp.settings.initial_guess)
+    qp = _bare_qp(ctrl, H, C, init, ctrl.qp.solver.settings.initial_guess)
     ctrl.reset(S.Qm[0], S.Ve[0], u_prev=S.u0, n_steps=W)
     pn = time.perf_counter_ns
     tm, tb = [], []
@@ -328,7 +327,7 @@ def _paired_pass(ctrl, H, C, init, S, W):
         t0 = pn()
         ctrl.step(k, S.Qm[k], S.Ve[k])
         t1 = pn()
-        g, l, u = ctrl._g.copy(), ctrl._l.copy(), ctrl._u.copy()
+        g, l, u = ctrl.qp.g.copy(), ctrl.qp.l.copy(), ctrl.qp.u.copy()
         t2 = pn()
         qp.update(g=g, l=l, u=u, update_preconditioner=False)
         qp.solve()
@@ -371,14 +370,11 @@ def bench_band(S: Setup, quick: bool) -> dict:
     band_cfg = dataclasses.replace(BandConfig(), **every)
     ctrl = make_ctrl("bench2", S.lm, S.traj, n, MPCConfig(Nc=10), bench2=band_cfg)
     # The QP as the controller built it: z = [dU; slack(s)], rows [box; band lo; band hi; s >= 0]
-    init = (np.array(ctrl._g), np.array(ctrl._l), np.array(ctrl._u))
-    C = np.array(ctrl._C)
+    init = (np.array(ctrl.qp.g), np.array(ctrl.qp.l), np.array(ctrl.qp.u))
+    C, H = np.array(ctrl.qp.C), np.array(ctrl.qp.H)  # the QP's public, read-only view
     nU, nz = ctrl.nU, C.shape[1]
     n_slack = nz - nU
     m = (C.shape[0] - nU - n_slack) // 2  # band rows per side
-    H = np.zeros((nz, nz))
-    H[:nU, :nU] = ctrl.pred.H / ctrl.scale
-    H[nU:, nU:] = np.eye(n_slack) * ctrl.band.slack_weight
 
     # Recording pass: mbctl's QP vectors at each step (and its own result).
     ctrl.reset(S.Qm[0], S.Ve[0], u_prev=S.u0, n_steps=n)
@@ -389,9 +385,9 @@ def bench_band(S: Setup, quick: bool) -> dict:
         t0 = pn()
         ctrl.step(k, S.Qm[k], S.Ve[k])
         t_rec.append(pn() - t0)
-        G.append(np.array(ctrl._g))
-        L.append(np.array(ctrl._l))
-        U.append(np.array(ctrl._u))
+        G.append(np.array(ctrl.qp.g))
+        L.append(np.array(ctrl.qp.l))
+        U.append(np.array(ctrl.qp.u))
         DU.append(np.array(ctrl.dU))
         if time.perf_counter() - t_begin > budget:
             break
@@ -402,7 +398,7 @@ def bench_band(S: Setup, quick: bool) -> dict:
 
     warm = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
     cold = proxsuite.proxqp.InitialGuess.NO_INITIAL_GUESS
-    effective = str(ctrl.qp.settings.initial_guess).split(".")[-1]  # after reset + steps
+    effective = str(ctrl.qp.solver.settings.initial_guess).split(".")[-1]  # after reset + steps
     tm, tb = [], []
     with no_gc():
         for rep in range(reps):
@@ -423,12 +419,12 @@ def bench_band(S: Setup, quick: bool) -> dict:
         t_sc, it_sc, ok_sc, x_sc = _bare_pass(qp, G, [l * d for l in L], [u * d for u in U], nU, W)
         # mbctl's step with the solver stubbed out (update/solve do nothing, the last
         # results stay): what mbctl itself costs around ProxSuite
-        real_qp = ctrl.qp
-        ctrl.qp = _StubQP(real_qp)
+        real_solver = ctrl.qp.solver
+        ctrl.qp.solver = _StubSolver(real_solver)
         try:
             t_stub = replay_step(ctrl, S.Qm, S.Ve, S.u0, W)
         finally:
-            ctrl.qp = real_qp
+            ctrl.qp.solver = real_solver
         # Paired and interleaved: at every step mbctl's step, then the bare call (same
         # initial-guess mode as mbctl) on exactly the vectors mbctl just built. Machine
         # noise hits both sides of each pair alike.

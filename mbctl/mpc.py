@@ -1,4 +1,4 @@
-"""Stages 3-5 and 7: velocity form, prediction, cost, constraints, and the QP.
+"""Stages 3-5: velocity form, prediction, cost and constraints; the controller's step.
 
     x(k) = [dx_d(k); y(k)],  x(k+1) = A x(k) + B du(k),  y(k) = C x(k)         (eq. 4-5)
     Y = F x(k) + Phi dU,  J = (r_J - Y)' W_y (r_J - Y) + dU' W_du dU            (eq. 6-7)
@@ -7,12 +7,13 @@
 The QP in dU is  min 1/2 dU' H dU + g' dU  with H = Phi' W_y Phi + W_du and
 g = -Phi' W_y (r_J - F x) = -(G_z z - G_x x), since r_J = N z (see ``references``).
 H, G_z, G_x and the constraint matrix depend only on the model, so they are built once;
-each step updates only the vectors g, l, u of one ProxSuite ``proxqp.dense`` problem,
-warm-started from the previous result.
+each step updates only the vectors g, l, u of the QP (:class:`mbctl.qp.MPCQP`, which owns
+the box and band rows, the scaling and the solver), warm-started from the previous result.
 
 Exact fast path: when only the input box is present, the unconstrained minimiser
 dU* = K_z z - K_x x is computed first. If it satisfies the box it *is* the QP's solution
-(the problem is strictly convex), and the QP is skipped. Otherwise ProxSuite solves it.
+(the problem is strictly convex), and the QP is skipped. Otherwise the QP solver solves it;
+a failed solve falls back to the unconstrained optimum clipped to the box.
 """
 
 from __future__ import annotations
@@ -24,9 +25,8 @@ import numpy as np
 
 from mbctl.errors import ConfigError
 from mbctl.linear import LinearModel
+from mbctl.qp import SOLVERS, BandRows, MPCQP, SolverSettings
 from mbctl.references import ReferenceModel
-
-BIG = np.inf  # an absent bound in ProxSuite's l <= C z <= u
 
 # Per-step outcome codes in ``MPCController.status``
 FAST_PATH, QP_SOLVED, FALLBACK = 0, 1, 2
@@ -45,8 +45,13 @@ class MPCConfig:
         (WARM_START_WITH_PREVIOUS_RESULT); false solves each step from scratch. Measured
         on the saturating input-box QP (Nc = 3): 4.1 iterations against 9.5. The band QP
         of bench2 has its own setting (bench2.warm_start).
-    eps_abs: ProxSuite's absolute tolerance on the scaled problem (H normalised to 1).
-    max_iter: ProxSuite's iteration limit per solve.
+    eps_abs: the QP solver's absolute tolerance on the scaled problem (H normalised to 1).
+    max_iter: the QP solver's iteration limit per solve.
+    solver: the QP solver (see :mod:`mbctl.qp`): "proxsuite" (the default), or, with the
+        optional extra ``mbctl[solvers]``, "piqp" or "daqp". Measured on bench2's soft-band
+        QP (Nc = 10, 220 band rows) and on the saturating box QP, PIQP and DAQP are several
+        times faster than ProxSuite (``benchmarks/run.py``: bench2.mbctl_vs_fastest,
+        box.mbctl_vs_daqp).
     output: how the controller measures y(k): "kinematic" (forward kinematics of the
         encoder angles, or of the estimated angles when a state estimator is used) or
         "linear" (y0 + Cd x_d).
@@ -70,6 +75,7 @@ class MPCConfig:
     max_iter: int = 1000
     output: str = "kinematic"
     passive_weight: float | list = 0.0
+    solver: str = "proxsuite"
 
     def __post_init__(self):
         for key in ("Np", "Nc", "max_iter"):
@@ -87,6 +93,8 @@ class MPCConfig:
             raise ConfigError(f"mpc.output = {self.output!r}; expected 'kinematic' or 'linear'")
         if not self.eps_abs > 0:
             raise ConfigError(f"mpc.eps_abs = {self.eps_abs}; expected > 0")
+        if self.solver not in SOLVERS:
+            raise ConfigError(f"mpc.solver = {self.solver!r}; expected one of {', '.join(sorted(SOLVERS))}")
 
 
 @dataclass(frozen=True)
@@ -258,10 +266,15 @@ class StepLog:
 
 
 class MPCController:
-    """The velocity-form MPC shared by every registered controller.
+    """The velocity-form MPC shared by every registered MPC controller.
 
     The reference model (std, erd, preview, ...) and the optional output band are the
     only things that differ between controllers; the step is the same (template method).
+    The controller turns the measurement into x(k), runs the fast path, the QP
+    (``self.qp``, an :class:`mbctl.qp.MPCQP`) and the fallback, and accumulates u.
+
+    For the closed-loop analysis (:mod:`mbctl.analysis`) it exposes ``K_x`` (the gain of
+    dU* = K_z z - K_x x), ``lm``, ``vf``, ``pred``, ``estimator``, ``config`` and ``u_max``.
     """
 
     name = "mpc"
@@ -279,8 +292,6 @@ class MPCController:
         controller's own); it must lift to r_J like ``reference`` (n_out Np rows).
         estimator: an object with reset(q_meas) and update(q_meas, u_prev) -> x_d, e.g. a
         :class:`mbctl.estimators.KalmanEstimator`; None uses the sensors' estimate."""
-        import proxsuite
-
         self.lm, self.reference, self.config, self.band = lm, reference, config, band
         self.band_reference = band_reference
         self.estimator = estimator  # None: use the sensors' angles and speed estimate
@@ -305,28 +316,23 @@ class MPCController:
         self.u_max, self.u_min = u_max, u_min
 
         # -- constant matrices (built once) ------------------------------------------
-        P = self.pred
-        PtW = P.Phi.T * P.Wy  # Phi' W_y
-        self.G_z = PtW @ reference.N  # g = -(G_z z - G_x x)
-        self.G_x = P.HxF  # Phi' W_y F (+ Phi_p' W_p F_p with the passive damping term)
-        Hinv = np.linalg.inv(P.H)
+        pred = self.pred
+        PhiT_Wy = pred.Phi.T * pred.Wy  # Phi' W_y
+        self.G_z = PhiT_Wy @ reference.N  # g = -(G_z z - G_x x)
+        self.G_x = pred.HxF  # Phi' W_y F (+ Phi_p' W_p F_p with the passive damping term)
+        Hinv = np.linalg.inv(pred.H)
         self.K_z = Hinv @ self.G_z  # unconstrained optimum dU* = K_z z - K_x x
         self.K_x = Hinv @ self.G_x
-        # Stacked on w = [x; z], so each is one matrix-vector product per step.
         # The reference state z(k) of every step is known before the run, so its part of
         # the optimum and of the gradient is tabulated once: per step only x changes.
         #   dU*(k) = K_z z(k) - K_x x(k);   g(k) = (G_x x(k) - G_z z(k)) / scale
         self._neg_K_x = np.ascontiguousarray(-self.K_x)
         self._KzZ = np.ascontiguousarray(reference.Z @ self.K_z.T)
-        self.scale = float(np.max(np.diag(P.H)))  # QP cost normalised by this
-        self._G_x_s = np.ascontiguousarray(self.G_x / self.scale)
-        self._GzZ = np.ascontiguousarray(reference.Z @ self.G_z.T * (-1.0 / self.scale))
-        L = np.kron(np.tril(np.ones((Nc, Nc))), np.eye(n_in))  # cumulative sums of du
-        self._L = L
         self._u_max_rep = np.tile(u_max, Nc)
         self._u_min_rep = np.tile(u_min, Nc)
+        self._L = np.kron(np.tril(np.ones((Nc, Nc))), np.eye(n_in))  # cumulative sums of du
 
-        n_slack, rows = 0, [L]
+        band_rows = None
         if band is not None:
             last = band.last_step or Np
             if not band.first_step <= last <= Np:
@@ -335,57 +341,15 @@ class MPCController:
                 )
             steps = np.arange(band.first_step - 1, last, band.stride)
             sel = (steps[:, None] * n_out + np.arange(n_out)[None, :]).ravel()
-            self._band_rows = sel
-            m = sel.size
-            n_slack = 1 if band.slack == "single" else m
-            # Band rows in units of the band (sigma = 1/band): with Phi ~ 1e-3 m/(N m) and
-            # bounds ~ 1e-2 m in metres, ProxSuite misjudges the soft problem as infeasible.
-            sigma = 1.0 / band.band
             band_ref = band_reference or reference
-            # sigma (N z(k)) on the band rows, for every step: tabulated once
-            self._NZ_band_s = np.ascontiguousarray(sigma * (band_ref.Z @ band_ref.N[sel].T))
-            self._F_band_s = np.ascontiguousarray(sigma * P.F[sel])
-            self._sigma_band = sigma * band.band  # the band in its own units (= 1)
-            self._eb = np.zeros(m)
-            S = np.ones((m, 1)) if n_slack == 1 else np.eye(m)
-            Phi_b = sigma * P.Phi[sel]
-            rows = [
-                np.hstack([L, np.zeros((nU, n_slack))]),
-                np.hstack([Phi_b, sigma * S]),  # >= sigma (e_free - band)
-                np.hstack([Phi_b, -sigma * S]),  # <= sigma (e_free + band)
-                np.hstack([np.zeros((n_slack, nU)), np.eye(n_slack)]),  # s >= 0
-            ]
-        nz = nU + n_slack
-        C = np.vstack(rows)
-        H = np.zeros((nz, nz))
-        H[:nU, :nU] = P.H / self.scale
-        H[nU:, nU:] = np.eye(n_slack) * (band.slack_weight if band is not None else 0.0)
-        self._nz = nz
-        self._C = C
-        self._g = np.zeros(nz)
-        self._l = np.full(C.shape[0], -BIG)
-        self._u = np.full(C.shape[0], BIG)
-        if band is not None:
-            self._g[nU:] = band.penalty
-            self._l[C.shape[0] - n_slack :] = 0.0
-        qp = proxsuite.proxqp.dense.QP(nz, 0, C.shape[0])
-        qp.settings.eps_abs = config.eps_abs
-        qp.settings.eps_rel = 0.0
-        qp.settings.max_iter = config.max_iter
-        # The problem is feasible by construction (du = 0 meets the box, and the band is
-        # soft), so ProxSuite's infeasibility test can only misfire on the badly scaled
-        # band rows (entries ~1e-3 next to the slack's 1): switch it off.
-        qp.settings.eps_primal_inf = 1e-14
-        qp.settings.eps_dual_inf = 1e-14
-        guess = proxsuite.proxqp.InitialGuess
+            band_rows = BandRows(
+                rows=sel, Phi=pred.Phi[sel], F=pred.F[sel], NZ=band_ref.Z @ band_ref.N[sel].T,
+                band=band.band, slack=band.slack, penalty=band.penalty, slack_weight=band.slack_weight,
+            )
         warm = band.warm_start if band is not None else config.warm_start
-        self._initial_guess = guess.WARM_START_WITH_PREVIOUS_RESULT if warm else guess.NO_INITIAL_GUESS
-        qp.settings.initial_guess = self._initial_guess
-        qp.init(H, self._g, None, None, C, self._l, self._u)
-        self._qp_init_vectors = (self._g.copy(), self._l.copy(), self._u.copy())
-        self._qp_H = H
-        self.qp = qp
-        self._solved = proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
+        solver = SolverSettings(config.solver, config.eps_abs, config.max_iter, warm)
+        self.qp = MPCQP(pred.H, self.G_x, -(reference.Z @ self.G_z.T), u_min, u_max, Nc, band_rows, solver)
+        self.scale = self.qp.scale
 
         # -- per-step buffers (no allocation inside step) ------------------------------
         self._xd = np.zeros(2 * n)
@@ -430,13 +394,7 @@ class MPCController:
         self.log = StepLog.empty(n_steps, horizon_every, self.n_out * self.config.Np)
         self._horizon_every = horizon_every
         self.dU[:] = 0.0
-        # Forget the previous run's problem: a fresh init (once per run; an update to the
-        # initial, unbounded vectors instead hangs ProxSuite 0.8 on the next warm-started
-        # solve), then one neutral solve from zero, since ProxSuite must solve once before
-        # an update. Solving with a guess switches initial_guess to WARM_START: set it back.
-        self.qp.init(self._qp_H, *self._qp_init_vectors[:1], None, None, self._C, *self._qp_init_vectors[1:])
-        self.qp.solve(np.zeros(self._nz), None, None)
-        self.qp.settings.initial_guess = self._initial_guess
+        self.qp.reset()  # a fresh problem and warm start for every run
 
     def measure_output(self, q_meas: np.ndarray) -> np.ndarray:
         """y(k) [m] from the encoder angles, written into the state x(k)."""
@@ -511,40 +469,14 @@ class MPCController:
         return rep
 
     def _solve_qp(self, k: int):
-        nU, g, l, u = self.nU, self._g, self._l, self._u
-        gU = g[:nU]
-        np.dot(self._G_x_s, self.x, out=gU)  # g = (G_x x - G_z z) / scale
-        gU += self._GzZ[k]
-        # input box on the cumulative sums (eq. 8)
-        Nc, n_in = self.config.Nc, self.n_in
-        np.subtract(self._u_min_rep.reshape(Nc, n_in), self.u_prev, out=l[:nU].reshape(Nc, n_in))
-        np.subtract(self._u_max_rep.reshape(Nc, n_in), self.u_prev, out=u[:nU].reshape(Nc, n_in))
-        if self.band is not None:
-            # free error e_free = r - F x on the band rows: |e_free - Phi dU| <= band + s
-            # sigma e_free on the band rows: sigma (N z(k))[rows] tabulated, minus sigma F[rows] x
-            eb, m = self._eb, self._eb.size
-            np.dot(self._F_band_s, self.x, out=eb)
-            np.subtract(self._NZ_band_s[k], eb, out=eb)
-            np.subtract(eb, self._sigma_band, out=l[nU : nU + m])
-            np.add(eb, self._sigma_band, out=u[nU + m : nU + 2 * m])
-        self.qp.update(g=g, l=l, u=u, update_preconditioner=False)
-        self.qp.solve()
-        res = self.qp.results
-        if res.info.status != self._solved or not np.all(np.isfinite(res.x)):
+        qp = self.qp
+        qp.update(k, self.x, self.u_prev)
+        if not qp.solve():
             # Fallback: the unconstrained optimum (already in dU), clipped to the box.
             self._clip_to_box()
-            return FALLBACK, int(res.info.iter), 0.0, False
-        self.dU[:] = res.x[:nU]
-        slack, active = 0.0, False
-        if self.band is not None:
-            slack = float(np.max(res.x[nU:]))
-            m = self._band_rows.size
-            Cz = self._C[nU : nU + 2 * m] @ res.x
-            tol = 1e-9 + 1e-6
-            active = bool(
-                np.any(Cz[:m] <= l[nU : nU + m] + tol) or np.any(Cz[m:] >= u[nU + m : nU + 2 * m] - tol)
-            )
-        return QP_SOLVED, int(res.info.iter), slack, active
+            return FALLBACK, qp.iterations, 0.0, False
+        self.dU[:] = qp.dU
+        return QP_SOLVED, qp.iterations, qp.slack(), qp.band_active()
 
     def _clip_to_box(self) -> None:
         n_in = self.n_in

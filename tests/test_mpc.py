@@ -127,9 +127,9 @@ def test_qp_equals_closed_form_when_constraints_inactive(lm, Nc):
         # independent closed form from the prediction matrices
         x = slow.x
         rJ = slow.reference.horizon(k)
-        P = slow.pred
-        g = -P.Phi.T @ (P.Wy * (rJ - P.F @ x))
-        dU = np.linalg.solve(P.H, -g)
+        pred = slow.pred
+        g = -pred.Phi.T @ (pred.Wy * (rJ - pred.F @ x))
+        dU = np.linalg.solve(pred.H, -g)
         np.testing.assert_allclose(slow.dU, dU, rtol=1e-6, atol=1e-12)
         np.testing.assert_allclose(u_fast, u_slow, rtol=1e-6, atol=1e-12)
         assert fast.log.status[k] == FAST_PATH and slow.log.status[k] == QP_SOLVED
@@ -165,10 +165,10 @@ def test_soft_band_is_exact_when_feasible(lm):
     ctrl.reset(q_off, np.zeros(2), u_prev=np.zeros(1), n_steps=100)
     ctrl.step(0, q_off, np.zeros(2))
     k = 0
-    P, x = ctrl.pred, ctrl.x
-    rows = ctrl._band_rows
-    e_free = (ctrl.reference.horizon(k) - P.F @ x)
-    phi = P.Phi[:, 0]
+    pred, x = ctrl.pred, ctrl.x
+    rows = ctrl.qp.band.rows
+    e_free = (ctrl.reference.horizon(k) - pred.F @ x)
+    phi = pred.Phi[:, 0]
     # |e_free - phi du| <= band  <=>  du in [(e_free - band)/phi, (e_free + band)/phi] (phi sign)
     a = (e_free[rows] - band.band) / phi[rows]
     b = (e_free[rows] + band.band) / phi[rows]
@@ -177,8 +177,8 @@ def test_soft_band_is_exact_when_feasible(lm):
     lo = max(lo, ctrl.u_min[0] - ctrl.u_prev[0] + ctrl.dU[0])  # u_prev already updated
     hi = min(hi, ctrl.u_max[0] - ctrl.u_prev[0] + ctrl.dU[0])
     assert lo < hi, "test state must have a feasible band"
-    g = -P.Phi.T @ (P.Wy * e_free)
-    du_free = -g[0] / P.H[0, 0]
+    g = -pred.Phi.T @ (pred.Wy * e_free)
+    du_free = -g[0] / pred.H[0, 0]
     du_hard = np.clip(du_free, lo, hi)
     assert ctrl.log.slack[k] < 1e-9
     assert abs(ctrl.dU[0] - du_hard) <= 1e-6 * max(abs(du_hard), 1e-6)

@@ -1,0 +1,350 @@
+"""Stage 7: the velocity-form MPC's QP as public data, and the solvers behind it.
+
+    min_z  1/2 z' H z + g' z   s.t.   l <= C z <= u,      z = [dU; s]                 (eq. 7-8)
+
+- dU: the Nc input moves [N m]; s: the slack(s) of the soft output band (Benchmark 2),
+  absent without a band.
+- H = diag(H_dU / scale, slack_weight I), with H_dU = Phi' W_y Phi + W_du (+ the passive
+  terms of :class:`mbctl.mpc.Prediction`) and ``scale`` = max diag(H_dU): the cost is
+  normalised so that solver tolerances mean the same on every arm.
+- g = [(G_x x(k) - G_z z(k)) / scale; penalty]: only x(k) and the tabulated z(k) change.
+- Rows of C, in this order:
+    box (eq. 8)   u_min - u(k-1) <= L dU <= u_max - u(k-1),  L the cumulative sums;
+    band, lower   sigma (Phi_b dU + slack_map s) >= sigma (e_free - band);
+    band, upper   sigma (Phi_b dU - slack_map s) <= sigma (e_free + band);
+    slack         s >= 0.
+  e_free = (N z(k) - F x(k)) on the band rows; sigma = 1 / band puts the band rows in
+  units of the band (in metres, ProxSuite misjudges the soft problem as infeasible).
+  ``slack_map`` maps the slack(s) to the band rows: one column of ones ("single") or I
+  ("per_row").
+
+H and C are built once; :meth:`MPCQP.update` writes g, l and u in place (no allocation)
+and :meth:`MPCQP.solve` hands them to the solver. The views ``H, g, C, l, u`` are
+read-only: benchmarks and tests read the problem from there.
+
+Solvers (``[mpc] solver``): "proxsuite" (the default, ``proxqp.dense``), and, with the
+optional extra ``pip install mbctl[solvers]``, "piqp" (PIQP's dense interior-point
+solver) and "daqp" (DAQP's dual active-set solver). A solve that does not report success
+(or returns a non-finite point) is a failure: the controller falls back to the clipped
+unconstrained optimum and counts the step (status FALLBACK).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mbctl._util import registrar
+from mbctl.errors import ConfigError
+
+SOLVERS: dict[str, type] = {}
+register_solver = registrar(SOLVERS, "QP solver", "name")
+EXTRA_HINT = "pip install 'mbctl[solvers]' (or pip install piqp daqp)"
+
+
+@dataclass(frozen=True)
+class SolverSettings:
+    """What the controller asks of its QP solver.
+
+    name: one of :data:`SOLVERS`. eps_abs: absolute tolerance on the scaled problem
+    (ProxSuite, PIQP; DAQP works to its own primal tolerance, 1e-6 in the box's N m and the
+    band's units). max_iter: iteration limit per solve. warm_start: start from the previous
+    solution (ProxSuite: WARM_START_WITH_PREVIOUS_RESULT; DAQP: the previous active set;
+    PIQP, an interior-point method, always starts afresh).
+    """
+
+    name: str = "proxsuite"
+    eps_abs: float = 1e-10
+    max_iter: int = 1000
+    warm_start: bool = True
+
+
+def _read_only(a: np.ndarray) -> np.ndarray:
+    view = a.view()
+    view.flags.writeable = False
+    return view
+
+
+@dataclass(frozen=True)
+class BandRows:
+    """The soft output band |e_free_i - Phi_i dU| <= band + s on some horizon rows.
+
+    rows: indices into the stacked horizon Y (n_out Np). Phi, F: those rows of Phi and F.
+    NZ: (N z(k))[rows] of the band's reference model for every step k [m].
+    band [m], slack ("single" | "per_row"), penalty, slack_weight: see BandConfig.
+    """
+
+    rows: np.ndarray
+    Phi: np.ndarray
+    F: np.ndarray
+    NZ: np.ndarray
+    band: float
+    slack: str = "single"
+    penalty: float = 100.0
+    slack_weight: float = 1e-6
+
+
+class MPCQP:
+    """The QP of one velocity-form MPC controller: matrices once, vectors per step."""
+
+    def __init__(
+        self,
+        H_dU: np.ndarray,
+        G_x: np.ndarray,
+        GzZ: np.ndarray,
+        u_min: np.ndarray,
+        u_max: np.ndarray,
+        Nc: int,
+        band: BandRows | None = None,
+        solver: SolverSettings = SolverSettings(),
+    ):
+        """H_dU: the unscaled Hessian in dU; G_x: the state's gradient gain; GzZ: the
+        reference's part of the gradient, -G_z z(k), one row per step (unscaled)."""
+        n_in = u_min.size
+        nU = n_in * Nc
+        self.nU, self.n_in, self.Nc = nU, n_in, Nc
+        self.scale = float(np.max(np.diag(H_dU)))
+        self._G_x_s = np.ascontiguousarray(G_x / self.scale)
+        self._GzZ_s = np.ascontiguousarray(GzZ * (1.0 / self.scale))
+        L = np.kron(np.tril(np.ones((Nc, Nc))), np.eye(n_in))  # cumulative sums of du
+        self._u_min_rep = np.tile(u_min, Nc).reshape(Nc, n_in)
+        self._u_max_rep = np.tile(u_max, Nc).reshape(Nc, n_in)
+        self.band = band
+        n_slack, rows = 0, [L]
+        if band is not None:
+            m = band.rows.size
+            n_slack = 1 if band.slack == "single" else m
+            sigma = 1.0 / band.band
+            self._NZ_s = np.ascontiguousarray(sigma * band.NZ)
+            self._F_s = np.ascontiguousarray(sigma * band.F)
+            self._band_s = sigma * band.band  # the band in its own units (= 1)
+            self._eb = np.zeros(m)
+            slack_map = np.ones((m, 1)) if n_slack == 1 else np.eye(m)
+            Phi_s = sigma * band.Phi
+            rows = [
+                np.hstack([L, np.zeros((nU, n_slack))]),
+                np.hstack([Phi_s, sigma * slack_map]),  # >= sigma (e_free - band)
+                np.hstack([Phi_s, -sigma * slack_map]),  # <= sigma (e_free + band)
+                np.hstack([np.zeros((n_slack, nU)), np.eye(n_slack)]),  # s >= 0
+            ]
+        self.n_slack = n_slack
+        nz = nU + n_slack
+        self.nz = nz
+        C = np.vstack(rows)
+        H = np.zeros((nz, nz))
+        H[:nU, :nU] = H_dU / self.scale
+        if band is not None:
+            H[nU:, nU:] = np.eye(n_slack) * band.slack_weight
+        self._H, self._C = H, C
+        self._g = np.zeros(nz)
+        self._l = np.full(C.shape[0], -np.inf)
+        self._u = np.full(C.shape[0], np.inf)
+        if band is not None:
+            self._g[nU:] = band.penalty
+            self._l[C.shape[0] - n_slack :] = 0.0
+        self.H, self.C, self.g, self.l, self.u = (_read_only(a) for a in (H, C, self._g, self._l, self._u))
+        self.A = self.C  # the name qpsolvers and OSQP give the constraint matrix
+        if solver.name not in SOLVERS:
+            raise ConfigError(f"mpc.solver = {solver.name!r}; expected one of {', '.join(sorted(SOLVERS))}")
+        self.settings = solver
+        self.solver = SOLVERS[solver.name](nz, C.shape[0], solver)
+        self.solver.init(H, self._g, C, self._l, self._u)
+        # views of the box rows, shaped (Nc, n_in): the bounds are written in place
+        self._l_box = self._l[:nU].reshape(Nc, n_in)
+        self._u_box = self._u[:nU].reshape(Nc, n_in)
+        self.iterations = 0
+        self.solved = False
+        self.failures = 0  # solves that did not succeed since reset()
+
+    # -------------------------------------------------------------------------- per run
+    def reset(self) -> None:
+        """Forget the previous run's problem and warm start."""
+        self.solver.reset()
+        self.failures = 0
+
+    # ------------------------------------------------------------------------- per step
+    def update(self, k: int, x: np.ndarray, u_prev: np.ndarray) -> None:
+        """Write g, l and u for step k, state x(k) and the previous input u(k-1)."""
+        nU, g, l, u = self.nU, self._g, self._l, self._u
+        gU = g[:nU]
+        np.dot(self._G_x_s, x, out=gU)  # g = (G_x x - G_z z) / scale
+        gU += self._GzZ_s[k]
+        np.subtract(self._u_min_rep, u_prev, out=self._l_box)  # eq. 8
+        np.subtract(self._u_max_rep, u_prev, out=self._u_box)
+        if self.band is not None:
+            eb, m = self._eb, self._eb.size
+            np.dot(self._F_s, x, out=eb)
+            np.subtract(self._NZ_s[k], eb, out=eb)  # sigma e_free on the band rows
+            np.subtract(eb, self._band_s, out=l[nU : nU + m])
+            np.add(eb, self._band_s, out=u[nU + m : nU + 2 * m])
+
+    def solve(self) -> bool:
+        """Solve the problem as last updated; True when the solver reports success."""
+        ok = self.solver.solve(self._g, self._l, self._u)
+        self.iterations = self.solver.iterations
+        self.solved = ok
+        if not ok:
+            self.failures += 1
+        return ok
+
+    @property
+    def z(self) -> np.ndarray:
+        """The last solution [dU; s]."""
+        return self.solver.x
+
+    @property
+    def dU(self) -> np.ndarray:
+        return self.solver.x[: self.nU]
+
+    def slack(self) -> float:
+        """The largest slack of the last solution (0 without a band)."""
+        return float(np.max(self.solver.x[self.nU :])) if self.n_slack else 0.0
+
+    def band_active(self, tol: float = 1e-9 + 1e-6) -> bool:
+        """Whether a band row binds at the last solution (within ``tol`` band units)."""
+        if self.band is None:
+            return False
+        nU, m = self.nU, self._eb.size
+        Cz = self._C[nU : nU + 2 * m] @ self.solver.x
+        return bool(np.any(Cz[:m] <= self._l[nU : nU + m] + tol) or np.any(Cz[m:] >= self._u[nU + m : nU + 2 * m] - tol))
+
+    def problem(self) -> dict:
+        """A copy of the problem as last updated: H, g, C, l, u (for replays and tests)."""
+        return {"H": self._H.copy(), "g": self._g.copy(), "C": self._C.copy(), "l": self._l.copy(),
+                "u": self._u.copy()}
+
+
+# ---------------------------------------------------------------------------- solvers
+@register_solver("proxsuite")
+class ProxSuiteSolver:
+    """ProxSuite's ``proxqp.dense``, created once, warm-started from the previous result.
+
+    Workarounds (ProxSuite 0.8): reset() re-initialises the problem (an update back to the
+    initial, unbounded vectors hangs the next warm-started solve), then solves once from
+    zero (ProxSuite must solve before an update), which switches initial_guess to
+    WARM_START, so it is set back. The infeasibility tests are off: the problem is
+    feasible by construction (dU = 0 meets the box, the band is soft), and they misfire on
+    the band rows.
+    """
+
+    def __init__(self, nz: int, n_rows: int, settings: SolverSettings):
+        import proxsuite
+
+        qp = proxsuite.proxqp.dense.QP(nz, 0, n_rows)
+        qp.settings.eps_abs = settings.eps_abs
+        qp.settings.eps_rel = 0.0
+        qp.settings.max_iter = settings.max_iter
+        qp.settings.eps_primal_inf = 1e-14
+        qp.settings.eps_dual_inf = 1e-14
+        guess = proxsuite.proxqp.InitialGuess
+        self._initial_guess = guess.WARM_START_WITH_PREVIOUS_RESULT if settings.warm_start else guess.NO_INITIAL_GUESS
+        qp.settings.initial_guess = self._initial_guess
+        self.qp = qp
+        self.settings = qp.settings
+        self._solved = proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
+        self._zero = np.zeros(nz)
+        self.x = np.zeros(nz)
+        self.iterations = 0
+
+    def init(self, H, g, C, l, u) -> None:
+        self._init = (H, g.copy(), C, l.copy(), u.copy())
+        self.qp.init(H, g, None, None, C, l, u)
+
+    def reset(self) -> None:
+        H, g, C, l, u = self._init
+        self.qp.init(H, g, None, None, C, l, u)
+        self.qp.solve(self._zero, None, None)
+        self.qp.settings.initial_guess = self._initial_guess
+
+    def solve(self, g, l, u) -> bool:
+        self.qp.update(g=g, l=l, u=u, update_preconditioner=False)
+        self.qp.solve()
+        res = self.qp.results
+        self.x = res.x
+        self.iterations = int(res.info.iter)
+        return res.info.status == self._solved and bool(np.all(np.isfinite(self.x)))
+
+
+def _import(module: str):
+    import importlib
+
+    try:
+        return importlib.import_module(module)
+    except ImportError:
+        raise ConfigError(f"mpc.solver = {module!r} needs the package {module}: {EXTRA_HINT}") from None
+
+
+@register_solver("piqp")
+class PiqpSolver:
+    """PIQP's dense proximal interior-point solver (``piqp.DenseSolver``), set up once;
+    each step updates c, h_l and h_u. No warm start (an interior-point method)."""
+
+    def __init__(self, nz: int, n_rows: int, settings: SolverSettings):
+        piqp = _import("piqp")
+        s = piqp.DenseSolver()
+        s.settings.verbose = False
+        s.settings.eps_abs = settings.eps_abs
+        s.settings.eps_rel = 0.0
+        s.settings.max_iter = settings.max_iter
+        self._piqp, self.s, self.settings = piqp, s, s.settings
+        self._solved = piqp.PIQP_SOLVED
+        self.x = np.zeros(nz)
+        self.iterations = 0
+
+    def init(self, H, g, C, l, u) -> None:
+        self._init = (np.asfortranarray(H), g.copy(), np.asfortranarray(C), l.copy(), u.copy())
+        self.reset()
+
+    def reset(self) -> None:
+        H, g, C, l, u = self._init
+        self.s.setup(H, g, None, None, C, l, u)
+
+    def solve(self, g, l, u) -> bool:
+        self.s.update(c=g, h_l=l, h_u=u)
+        status = self.s.solve()
+        res = self.s.result
+        self.x = res.x
+        self.iterations = int(res.info.iter)
+        return status == self._solved and bool(np.all(np.isfinite(self.x)))
+
+
+@register_solver("daqp")
+class DaqpSolver:
+    """DAQP's dual active-set solver (``daqp.Model``), set up once; each step updates f and
+    the bounds. Warm start keeps the previous active set. DAQP can cycle on the soft-band
+    QP (a few % of its steps, measured): such a step fails and falls back."""
+
+    def __init__(self, nz: int, n_rows: int, settings: SolverSettings):
+        daqp = _import("daqp")
+        self._daqp = daqp
+        self._max_iter = settings.max_iter
+        self._warm = settings.warm_start
+        self._sense = np.zeros(n_rows, dtype=np.int32)
+        self.m = None
+        self.settings = None
+        self.x = np.zeros(nz)
+        self.iterations = 0
+
+    def init(self, H, g, C, l, u) -> None:
+        self._init = (np.ascontiguousarray(H), g.copy(), np.ascontiguousarray(C), u.copy(), l.copy())
+        self.reset()
+
+    def reset(self) -> None:
+        H, g, C, u, l = self._init
+        self.m = self._daqp.Model()
+        flag, _ = self.m.setup(H, g.copy(), C, u.copy(), l.copy(), self._sense.copy())
+        if flag < 0:
+            raise ConfigError(f"mpc.solver = 'daqp': the QP cannot be set up (DAQP exit flag {flag})")
+        self.m.settings = {"iter_limit": self._max_iter}
+        self.settings = self.m.settings
+
+    def solve(self, g, l, u) -> bool:
+        if self._warm:
+            self.m.update(f=g, bupper=u, blower=l)
+        else:
+            self.m.update(f=g, bupper=u, blower=l, sense=self._sense)
+        x, _fval, flag, info = self.m.solve()
+        self.x = x
+        self.iterations = int(info["iterations"])
+        return flag > 0 and bool(np.all(np.isfinite(x)))
