@@ -52,19 +52,106 @@ def read_toml(path: Path, error: type[Exception], what: str) -> dict:
         raise error(f"{path}: cannot read the {what} ({exc.strerror or exc})") from None
 
 
-def registrar(table: dict, what: str, attribute: str):
-    """A decorator factory that files a class under a name in ``table`` and sets
-    ``cls.<attribute> = name``; a name registered twice is an error."""
-    from mbctl.errors import RegistryError
+_ENTRY_POINTS: dict | None = None
 
-    def register(name: str):
-        def deco(cls):
-            if name in table:
-                raise RegistryError(f"{what} {name!r} is registered twice")
-            setattr(cls, attribute, name)
-            table[name] = cls
-            return cls
+
+def entry_points(group: str) -> list:
+    """The installed entry points of ``group`` (importlib.metadata), read once per process
+    for every group at once: a plugin is found in any process of the same environment,
+    a Dask worker included."""
+    global _ENTRY_POINTS
+    if _ENTRY_POINTS is None:
+        from importlib.metadata import distributions
+
+        found: dict = {}
+        seen = set()
+        for dist in distributions():
+            name = dist.metadata["Name"]
+            if name in seen:  # the first of a distribution on sys.path wins, as for imports
+                continue
+            seen.add(name)
+            for ep in dist.entry_points:
+                if ep.group.startswith("mbctl."):
+                    found.setdefault(ep.group, []).append(ep)
+        _ENTRY_POINTS = found
+    return list(_ENTRY_POINTS.get(group, []))
+
+
+class Registry:
+    """Named parts of one kind (controllers, reference models, trajectory kinds): the
+    built-in ones, and those of installed plugins, found through the entry-point group
+    ``group``.
+
+    A plugin's distribution declares, in its pyproject.toml::
+
+        [project.entry-points."mbctl.controllers"]
+        lqr = "mbctl_lqr"            # a module whose import registers "lqr", or
+        lqr = "mbctl_lqr:build"      # the object itself, registered under the entry's name
+
+    ``register(name)`` is the decorator; a name registered twice is an error, and so is
+    an entry point that fails to load (the error names it). ``wrap(name, obj)`` turns a
+    bare loaded object into the table's value (e.g. a factory into a controller entry).
+    """
+
+    def __init__(self, what: str, group: str, *, attribute: str | None = None, builtins=None, wrap=None):
+        self.what, self.group, self.attribute = what, group, attribute
+        self.table: dict = {}
+        self._builtins = builtins  # a callable that imports the built-in parts
+        self._wrap = wrap
+        self._discovered = False
+
+    def add(self, name: str, value) -> None:
+        from mbctl.errors import RegistryError
+
+        if name in self.table:
+            raise RegistryError(f"{self.what} {name!r} is registered twice")
+        self.table[name] = value
+
+    def register(self, name: str):
+        def deco(obj):
+            if self.attribute is not None:
+                setattr(obj, self.attribute, name)
+            self.add(name, obj)
+            return obj
 
         return deco
 
-    return register
+    def discover(self) -> None:
+        """Import the built-in parts and load every plugin entry point (once)."""
+        if self._discovered:
+            return
+        self._discovered = True
+        if self._builtins is not None:
+            self._builtins()
+        from mbctl.errors import RegistryError
+
+        for ep in entry_points(self.group):
+            try:
+                obj = ep.load()
+            except Exception as exc:  # a broken plugin names itself
+                raise RegistryError(
+                    f"plugin entry point {ep.name} = {ep.value!r} (group {self.group}) failed to load: "
+                    f"{type(exc).__name__}: {exc}"
+                ) from None
+            if ep.name in self.table or not ep.attr:
+                continue  # the module registered it on import
+            value = self._wrap(ep.name, obj) if self._wrap is not None else obj
+            if self.attribute is not None and not self._wrap:
+                setattr(value, self.attribute, ep.name)
+            self.add(ep.name, value)
+
+    def names(self) -> list[str]:
+        self.discover()
+        return sorted(self.table)
+
+    def __contains__(self, name) -> bool:
+        self.discover()
+        return name in self.table
+
+    def __getitem__(self, name: str):
+        self.discover()
+        return self.table[name]
+
+    def items(self):
+        self.discover()
+        return self.table.items()

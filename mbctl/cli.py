@@ -127,7 +127,7 @@ def study(
     target: Annotated[str, typer.Argument(help="A URDF (the paper's defaults) or a study TOML file.")],
     ctrl: Annotated[
         Optional[list[str]],
-        typer.Option("--ctrl", "-c", help="Controller to run; repeat for several (std, erd, preview, bench2)."),
+        typer.Option("--ctrl", "-c", help="Controller to run, by its registered name (built in or a plugin's; an unknown name lists them); repeat for several."),
     ] = None,
     out: Annotated[
         Optional[Path], typer.Option("--out", "-o", help="Run directory [default: runs/<study name>].")
@@ -362,12 +362,15 @@ def format_summary(result) -> str:
             )
             lines.append(f"  {name}: {per}  (the table gives the Euclidean tip error)")
     ok = {n for n, r in result.results.items() if r.metrics.get("status", "ok") == "ok"}
-    if "std" in ok and len(ok) > 1:
-        base = result.results["std"].metrics
+    from mbctl.controllers import baseline
+
+    base_name = baseline()  # the registry's baseline controller (std)
+    if base_name in ok and len(ok) > 1:
+        base = result.results[base_name].metrics
         lines.append("")
-        lines.append("improvement over std (error):")
+        lines.append(f"improvement over {base_name} (error):")
         for name, res in result.results.items():
-            if name == "std" or name not in ok:
+            if name == base_name or name not in ok:
                 continue
             m = res.metrics
             lines.append(

@@ -94,7 +94,7 @@ class MPCConfig:
         if not self.eps_abs > 0:
             raise ConfigError(f"mpc.eps_abs = {self.eps_abs}; expected > 0")
         if self.solver not in SOLVERS:
-            raise ConfigError(f"mpc.solver = {self.solver!r}; expected one of {', '.join(sorted(SOLVERS))}")
+            raise ConfigError(f"mpc.solver = {self.solver!r}; expected one of {', '.join(SOLVERS.names())}")
 
 
 @dataclass(frozen=True)

@@ -35,11 +35,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mbctl._util import registrar
+from mbctl._util import Registry
 from mbctl.errors import ConfigError
 
-SOLVERS: dict[str, type] = {}
-register_solver = registrar(SOLVERS, "QP solver", "name")
+SOLVERS = Registry("QP solver", "mbctl.solvers", attribute="name")
+register_solver = SOLVERS.register
 EXTRA_HINT = "pip install 'mbctl[solvers]' (or pip install piqp daqp)"
 
 
@@ -146,7 +146,7 @@ class MPCQP:
         self.H, self.C, self.g, self.l, self.u = (_read_only(a) for a in (H, C, self._g, self._l, self._u))
         self.A = self.C  # the name qpsolvers and OSQP give the constraint matrix
         if solver.name not in SOLVERS:
-            raise ConfigError(f"mpc.solver = {solver.name!r}; expected one of {', '.join(sorted(SOLVERS))}")
+            raise ConfigError(f"mpc.solver = {solver.name!r}; expected one of {', '.join(SOLVERS.names())}")
         self.settings = solver
         self.solver = SOLVERS[solver.name](nz, C.shape[0], solver)
         self.solver.init(H, self._g, C, self._l, self._u)

@@ -20,14 +20,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mbctl._util import registrar
+from mbctl._util import Registry
 from mbctl.errors import ConfigError, RegistryError
 from mbctl.trajectories import Trajectory
 
-REFERENCE_MODELS: dict[str, type["ReferenceModel"]] = {}
-
-
-register_reference = registrar(REFERENCE_MODELS, "reference model", "name")
+# Built in below; plugins through the entry-point group "mbctl.references" (a
+# ReferenceModel subclass, or a module that registers one on import).
+REFERENCE_MODELS = Registry("reference model", "mbctl.references", attribute="name")
+register_reference = REFERENCE_MODELS.register
 
 
 @dataclass(frozen=True)
@@ -158,6 +158,6 @@ class EmbeddedReference(ReferenceModel):
 def make_reference(name: str, trajectory: Trajectory, ts: float, Np: int, n_steps: int, **options):
     if name not in REFERENCE_MODELS:
         raise RegistryError(
-            f"reference model {name!r} is unknown; expected one of {', '.join(sorted(REFERENCE_MODELS))}"
+            f"reference model {name!r} is unknown; expected one of {', '.join(REFERENCE_MODELS.names())}"
         )
     return REFERENCE_MODELS[name](trajectory, ts, Np, n_steps, **options)

@@ -329,14 +329,18 @@ def _fmt(value, spec: str) -> str:
 
 
 def improvements(run: Run) -> dict:
-    """name -> (max, RMS) improvement of the error over ``std`` in %, 100 (1 - e / e_std);
-    empty when std is not in the run. None where std's error is 0 or missing."""
-    if "std" not in run.controllers:
+    """name -> (max, RMS) improvement of the error over the baseline controller (the
+    registry's, std) in %, 100 (1 - e / e_std); empty when the baseline is not in the run.
+    None where the baseline's error is 0 or missing."""
+    from mbctl.controllers import baseline
+
+    base_name = baseline()
+    if base_name not in run.controllers:
         return {}
-    base = run.controllers["std"].metrics
+    base = run.controllers[base_name].metrics
     out = {}
     for name, c in run.controllers.items():
-        if name == "std":
+        if name == base_name:
             continue
         pair = []
         for key in ("e_max_mm", "e_rms_mm"):
@@ -391,8 +395,11 @@ def render_markdown(run: Run, figures: list[str]) -> str:
                      f"({', '.join(run.output_labels)}).")
     imp = improvements(run)
     if imp:
-        lines += ["", "## Improvement over std", "",
-                  "100 (1 - e / e_std); positive is a smaller error than std.", "",
+        from mbctl.controllers import baseline
+
+        base = baseline()
+        lines += ["", f"## Improvement over {base}", "",
+                  f"100 (1 - e / e_{base}); positive is a smaller error than {base}.", "",
                   "| controller | max abs e | RMS e |", "|:---|---:|---:|"]
         for name, (d_max, d_rms) in imp.items():
             lines.append(f"| {name} | {_fmt(d_max, '{:.1f}')} % | {_fmt(d_rms, '{:.1f}')} % |")

@@ -7,15 +7,19 @@ value; an unknown key is an error that names it. Sections:
                  duration [s] (0: the reference's length), q0 [rad] (linearisation point),
                  find_equilibrium (solve the passive joints of q0 for balance)
     [reference]  kind = "quintic" | "pick_place" | "sine", and that kind's keys
-    [mpc]        Np, Nc, Q, R, S, u_max, u_min, fast_path, eps_abs, max_iter, output
-    [erd]        ns, window_start, rcond
-    [mpc]        (also) warm_start
-    [bench2]     band, first_step, last_step, stride, reference, slack, penalty, slack_weight,
-                 warm_start
+    [mpc]        Np, Nc, Q, R, S, u_max, u_min, fast_path, warm_start, eps_abs, max_iter,
+                 output, passive_weight, solver
     [estimator]  kind = "differentiator" | "kalman", accel_noise, angle_noise
     [plant]      substeps, actuator_tau, payload_delta, payload_scale, stiffness_scale
     [sensors]    encoder_ppr, angle_noise, speed_filter_hz, speed_filter_order, seed
     [record]     enabled, horizon_every, arm_every
+
+and one section per controller that owns one (the registry, :mod:`mbctl.controllers`):
+
+    [erd]        ns, window_start, rcond
+    [bench2]     band, first_step, last_step, stride, reference, slack, penalty, slack_weight,
+                 warm_start
+    [<plugin>]   the keys of the plugin's config dataclass
 """
 
 from __future__ import annotations
@@ -32,9 +36,8 @@ from mbctl import limits, schema
 from mbctl._util import atomic_write, read_toml
 from mbctl.errors import ConfigError, MbctlError
 from mbctl.estimators import EstimatorConfig
-from mbctl.mpc import BandConfig, MPCConfig
+from mbctl.mpc import MPCConfig
 from mbctl.plant import PlantConfig, SensorConfig
-from mbctl.references import ErdConfig
 
 
 DEFAULT_CONTROLLERS = ("std", "erd")
@@ -75,13 +78,35 @@ class StudyConfig:
     find_equilibrium: bool = False
     reference: dict = field(default_factory=dict)
     mpc: MPCConfig = field(default_factory=MPCConfig)
-    erd: ErdConfig = field(default_factory=ErdConfig)
-    bench2: BandConfig = field(default_factory=BandConfig)
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     plant: PlantConfig = field(default_factory=PlantConfig)
     sensors: SensorConfig = field(default_factory=SensorConfig)
     record: RecordConfig = field(default_factory=RecordConfig)
     source: str = ""  # the study file, or "" for a bare URDF
+    # the sections owned by controllers (erd, bench2, plugins'): name -> config dataclass
+    controller_sections: dict = field(default_factory=dict)
+
+    def section(self, name: str):
+        """The resolved config of a core or controller section (defaults when not given)."""
+        if name in CORE_SECTIONS:
+            return getattr(self, name)
+        if name in self.controller_sections:
+            return self.controller_sections[name]
+        from mbctl.controllers import controller_sections
+
+        owned = controller_sections()
+        if name not in owned:
+            raise ConfigError(f"no section [{name}]; sections are {', '.join(sorted(all_sections()))}")
+        return owned[name]()
+
+    def __getattr__(self, name: str):  # config.bench2, config.erd: controller sections
+        if name.startswith("_") or name == "controller_sections":
+            raise AttributeError(name)
+        from mbctl.controllers import controller_sections
+
+        if name in controller_sections():
+            return self.section(name)
+        raise AttributeError(f"StudyConfig has no attribute {name!r}")
 
     def to_dict(self) -> dict:
         d = {
@@ -100,8 +125,8 @@ class StudyConfig:
             d["study"]["q0"] = list(self.q0)
         if self.find_equilibrium:
             d["study"]["find_equilibrium"] = True
-        for key in ("mpc", "erd", "bench2", "estimator", "plant", "sensors", "record"):
-            d[key] = {k: v for k, v in dataclasses.asdict(getattr(self, key)).items() if v is not None}
+        for key in all_sections():
+            d[key] = {k: v for k, v in dataclasses.asdict(self.section(key)).items() if v is not None}
         return d
 
 
@@ -117,15 +142,23 @@ def resolved_reference(table: dict) -> dict:
     return out
 
 
-SECTIONS = {
+CORE_SECTIONS = {
     "mpc": MPCConfig,
-    "erd": ErdConfig,
-    "bench2": BandConfig,
     "estimator": EstimatorConfig,
     "plant": PlantConfig,
     "sensors": SensorConfig,
     "record": RecordConfig,
 }
+
+
+def all_sections() -> dict:
+    """Every section of a study file but [study] and [reference]: the core ones, then
+    those the registered controllers own (built in and plugins), name -> dataclass."""
+    from mbctl.controllers import controller_sections
+
+    return {**CORE_SECTIONS, **controller_sections()}
+
+
 # The [study] table (the sections above derive theirs from their dataclasses).
 STUDY_SCHEMA = {
     "robot": schema.Str(),
@@ -212,7 +245,8 @@ def study_from_dict(raw: dict, path: Path | None, overrides: dict | None = None)
             raise ConfigError(f"override {dotted!r}: {section} is not a table in the study file")
         table[key] = value
     label = f"{path}: " if path else ""
-    allowed = set(SECTIONS) | {"study", "reference"}
+    section_classes = all_sections()
+    allowed = set(section_classes) | {"study", "reference"}
     for section in raw:
         if section not in allowed:
             raise ConfigError(
@@ -253,11 +287,12 @@ def study_from_dict(raw: dict, path: Path | None, overrides: dict | None = None)
     except ConfigError as exc:
         raise ConfigError(f"{label}{exc}") from None
     sections = {}
-    for key, cls in SECTIONS.items():
+    for key, cls in section_classes.items():
         try:
             sections[key] = build_section(cls, raw.get(key, {}), f"{key}.")
         except ConfigError as exc:
             raise ConfigError(f"{label}{exc}") from None
+    owned = {key: sections.pop(key) for key in list(sections) if key not in CORE_SECTIONS}
     if study.get("name"):
         name = check_run_name(study["name"], f"{label}study.name")
     else:
@@ -281,6 +316,7 @@ def study_from_dict(raw: dict, path: Path | None, overrides: dict | None = None)
         find_equilibrium=find_eq,
         reference=reference,
         source=str(path) if path else "",
+        controller_sections=owned,
         **sections,
     )
 
@@ -356,8 +392,8 @@ def controller_context(config: StudyConfig, prepared):
 
     _model_robot, _plant_robot, lm, traj, n_steps, _r, _q_init = prepared
     return ControllerContext(
-        lm=lm, trajectory=traj, n_steps=n_steps, mpc=config.mpc, erd=config.erd, bench2=config.bench2,
-        estimator=config.estimator, encoder_resolution=config.sensors.resolution,
+        lm=lm, trajectory=traj, n_steps=n_steps, mpc=config.mpc, estimator=config.estimator,
+        encoder_resolution=config.sensors.resolution, sections=dict(config.controller_sections),
     )
 
 
@@ -376,22 +412,16 @@ def preflight(config: StudyConfig, controllers: list[str], prepared):
 
 
 def check_controllers(config: StudyConfig, controllers: list[str] | None) -> list[str]:
-    from mbctl.controllers import names
+    from mbctl.controllers import entries, unknown_controller
 
     controllers = list(controllers or config.controllers)
-    valid = names()
+    registered = entries()
     for name in controllers:
-        if name not in valid:
-            raise ConfigError(f"unknown controller {name!r}; valid controllers are {', '.join(valid)}")
-    if "bench2" in controllers:  # checked before any controller runs
-        band, Np = config.bench2, config.mpc.Np
-        last = band.last_step or Np
-        if not band.first_step <= last <= Np:
-            label = f"{config.source}: " if config.source else ""
-            raise ConfigError(
-                f"{label}bench2 band steps {band.first_step}..{last} lie outside the horizon "
-                f"1..{Np} (mpc.Np); set bench2.first_step and bench2.last_step within it"
-            )
+        if name not in registered:
+            raise ConfigError(unknown_controller(name))
+    for name in controllers:  # each controller's own check of the study, before any runs
+        if registered[name].check is not None:
+            registered[name].check(config)
     return controllers
 
 

@@ -12,13 +12,13 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from mbctl._util import registrar
+from mbctl._util import Registry
 from mbctl.errors import ConfigError
 
-TRAJECTORIES: dict[str, type["Trajectory"]] = {}
-
-
-register_trajectory = registrar(TRAJECTORIES, "trajectory kind", "kind")
+# Built in below; plugins through the entry-point group "mbctl.trajectories" (a
+# Trajectory subclass, a frozen dataclass, or a module that registers one on import).
+TRAJECTORIES = Registry("trajectory kind", "mbctl.trajectories", attribute="kind")
+register_trajectory = TRAJECTORIES.register
 
 
 def _vec(name: str, value) -> np.ndarray:
@@ -222,6 +222,6 @@ def make_trajectory(table: dict | None) -> Trajectory:
     kind = table.pop("kind", "quintic")
     if not isinstance(kind, str) or kind not in TRAJECTORIES:
         raise ConfigError(
-            f"reference.kind = {kind!r} is unknown; expected one of {', '.join(sorted(TRAJECTORIES))}"
+            f"reference.kind = {kind!r} is unknown; expected one of {', '.join(TRAJECTORIES.names())}"
         )
     return TRAJECTORIES[kind].from_table(table)
