@@ -1,0 +1,107 @@
+"""The controller plugin contract from outside the package: examples/lqr_plugin is
+pip-installed into the test environment, found through the entry-point group
+``mbctl.controllers``, and run by ``mbctl study`` and a two-case ``mbctl sweep`` (whose
+Dask workers are other processes: they find the plugin the same way)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PLUGIN = ROOT / "examples" / "lqr_plugin"
+
+
+def _pip_install(*extra: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", *extra, "-e", str(PLUGIN)],
+                          capture_output=True, text=True, timeout=600)
+
+
+@pytest.fixture(scope="session")
+def lqr_plugin():
+    """Install the example plugin (editable) unless this very checkout's copy already is."""
+    from importlib.metadata import PackageNotFoundError, distribution
+
+    try:
+        dist = distribution("mbctl-lqr")
+        installed = any(str(PLUGIN) in line for line in (dist.read_text("direct_url.json") or "").splitlines())
+    except PackageNotFoundError:
+        installed = False
+    if not installed:
+        proc = _pip_install("--no-build-isolation")
+        if proc.returncode != 0:  # an old setuptools without bdist_wheel: build it isolated
+            proc = _pip_install()
+        assert proc.returncode == 0, proc.stderr[-2000:]
+    return PLUGIN
+
+
+def _mbctl(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
+    return subprocess.run([sys.executable, "-m", "mbctl.cli", *args], cwd=cwd, env=env, capture_output=True,
+                          text=True, timeout=600)
+
+
+def test_lqr_plugin_runs_a_study(lqr_plugin, tmp_path):
+    out = tmp_path / "run"
+    proc = _mbctl("study", str(ROOT / "robots" / "twolink.urdf"), "--ctrl", "lqr", "--no-record", "--json",
+                  "--set", "reference.rest_time=0.2", "--out", str(out), cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    m = json.loads(proc.stdout)["lqr"]
+    assert m["status"] == "ok" and 0 < m["e_rms_mm"] < 100  # it tracks (std: 14 mm)
+    # the plugin's own section is part of the resolved study
+    assert "[lqr]" in (out / "study.toml").read_text()
+
+
+def test_lqr_plugin_section_is_validated_by_the_shared_schema(lqr_plugin, tmp_path):
+    proc = _mbctl("study", str(ROOT / "robots" / "twolink.urdf"), "--ctrl", "lqr", "--no-record",
+                  "--set", "lqr.nope=1", cwd=tmp_path)
+    assert proc.returncode != 0
+    last = proc.stderr.strip().splitlines()[-1]
+    assert last.startswith("mbctl: error: ") and "unknown key lqr.nope; expected one of Q, R, u_max" in last
+    proc = _mbctl("study", str(ROOT / "robots" / "twolink.urdf"), "--ctrl", "nope", "--no-record", cwd=tmp_path)
+    assert "valid controllers are bench2, erd, lqr, preview, std" in proc.stderr
+
+
+def test_lqr_plugin_runs_a_two_case_sweep(lqr_plugin, tmp_path):
+    study = tmp_path / "s.toml"
+    study.write_text(
+        f'[study]\nrobot = "{ROOT / "robots" / "twolink.urdf"}"\nduration = 0.3\ncontrollers = ["lqr"]\n'
+        '[reference]\nmove_time = 0.3\nrest_time = 0.0\n'
+    )
+    proc = _mbctl("sweep", str(study), "--ctrl", "lqr", "--vary", "plant.payload_scale=0.9,1.1",
+                  "--workers", "2", "--out", str(tmp_path / "o"), cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    rows = list(csv.DictReader(open(tmp_path / "o" / "sweep.csv")))
+    assert [(r["controller"], r["status"]) for r in rows] == [("lqr", "ok"), ("lqr", "ok")]
+    assert rows[0]["e_rms_mm"] != rows[1]["e_rms_mm"]  # the payload reached the plant
+
+
+def test_lqr_gain_is_the_riccati_gain(lqr_plugin):
+    """Independent check of the plugin's DARE gain: iterate the Riccati difference equation
+    to its fixed point and compare."""
+    import importlib
+
+    from mbctl.linear import linearize
+    from mbctl.robot import Robot
+
+    mod = importlib.import_module("mbctl_lqr")
+    lm = linearize(Robot.load(ROOT / "robots" / "twolink.urdf"), ts=0.001)
+    ctrl = mod.LQRController(lm, np.zeros((10, 1)), mod.LQRConfig(Q=1.0, R=1.0))
+    A, B, C = ctrl.vf.A, ctrl.vf.B, ctrl.vf.C
+    Qx, R = C.T @ C, np.eye(1)
+    P = Qx.copy()
+    for _ in range(200_000):
+        K = np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
+        P_next = Qx + A.T @ P @ (A - B @ K)
+        if np.max(np.abs(P_next - P)) <= 1e-14 * np.max(np.abs(P)):
+            break
+        P = P_next
+    np.testing.assert_allclose(ctrl.K, K, rtol=1e-6)
+    assert np.max(np.abs(np.linalg.eigvals(A - B @ ctrl.K))) < 1.0  # stabilising
