@@ -130,3 +130,45 @@ def gravity_twolink(tmp_path) -> Robot:
     urdf.write_text(text.replace('<axis xyz="0 0 1"/>', '<axis xyz="1 0 0"/>'))
     shutil.copy(ROBOTS / "twolink.toml", tmp_path / "vertical.toml")
     return Robot.load(urdf)
+
+
+PLUGIN = ROBOTS.parent / "examples" / "lqr_plugin"
+
+
+def _pip_install(*extra: str):
+    import subprocess
+    import sys
+
+    return subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", *extra, "-e", str(PLUGIN)],
+                          capture_output=True, text=True, timeout=600)
+
+
+@pytest.fixture(scope="session")
+def lqr_plugin() -> Path:
+    """examples/lqr_plugin, pip-installed (editable) into the test environment unless this
+    checkout's copy already is: the controller plugin contract from outside the package."""
+    from importlib.metadata import PackageNotFoundError, distribution
+
+    try:
+        installed = str(PLUGIN) in (distribution("mbctl-lqr").read_text("direct_url.json") or "")
+    except PackageNotFoundError:
+        installed = False
+    if not installed:
+        proc = _pip_install("--no-build-isolation")
+        if proc.returncode != 0:  # an old setuptools without bdist_wheel: build it isolated
+            proc = _pip_install()
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        import importlib
+        import sys
+
+        # the editable install's .pth runs at interpreter start-up: this process imports
+        # the plugin from its source folder (subprocesses and Dask workers through the .pth)
+        sys.path.insert(0, str(PLUGIN))
+        importlib.invalidate_caches()
+        import mbctl._util as util
+
+        util._ENTRY_POINTS = None  # read the entry points again
+        from mbctl.controllers import CONTROLLERS
+
+        CONTROLLERS._discovered = False
+    return PLUGIN

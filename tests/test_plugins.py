@@ -16,36 +16,15 @@ import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-PLUGIN = ROOT / "examples" / "lqr_plugin"
-
-
-def _pip_install(*extra: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", *extra, "-e", str(PLUGIN)],
-                          capture_output=True, text=True, timeout=600)
-
-
-@pytest.fixture(scope="session")
-def lqr_plugin():
-    """Install the example plugin (editable) unless this very checkout's copy already is."""
-    from importlib.metadata import PackageNotFoundError, distribution
-
-    try:
-        dist = distribution("mbctl-lqr")
-        installed = any(str(PLUGIN) in line for line in (dist.read_text("direct_url.json") or "").splitlines())
-    except PackageNotFoundError:
-        installed = False
-    if not installed:
-        proc = _pip_install("--no-build-isolation")
-        if proc.returncode != 0:  # an old setuptools without bdist_wheel: build it isolated
-            proc = _pip_install()
-        assert proc.returncode == 0, proc.stderr[-2000:]
-    return PLUGIN
 
 
 def _mbctl(*args: str, cwd: Path) -> subprocess.CompletedProcess:
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
     return subprocess.run([sys.executable, "-m", "mbctl.cli", *args], cwd=cwd, env=env, capture_output=True,
                           text=True, timeout=600)
+
+
+# the lqr_plugin fixture (conftest.py) pip-installs examples/lqr_plugin once per session
 
 
 def test_lqr_plugin_runs_a_study(lqr_plugin, tmp_path):
