@@ -293,7 +293,7 @@ class PiqpSolver:
         self.iterations = 0
 
     def init(self, H, g, C, l, u) -> None:
-        self._init = (np.asfortranarray(H), g.copy(), np.asfortranarray(C), l.copy(), u.copy())
+        self._init = (np.array(H, order="F"), g.copy(), np.array(C, order="F"), l.copy(), u.copy())
         self.reset()
 
     def reset(self) -> None:
@@ -327,7 +327,7 @@ class DaqpSolver:
         self.iterations = 0
 
     def init(self, H, g, C, l, u) -> None:
-        self._init = (np.ascontiguousarray(H), g.copy(), np.ascontiguousarray(C), u.copy(), l.copy())
+        self._init = (np.array(H, order="C"), g.copy(), np.array(C, order="C"), u.copy(), l.copy())
         self.reset()
 
     def reset(self) -> None:
