@@ -277,8 +277,9 @@ def _import(module: str):
 
 @register_solver("piqp")
 class PiqpSolver:
-    """PIQP's dense proximal interior-point solver (``piqp.DenseSolver``), set up once;
-    each step updates c, h_l and h_u. No warm start (an interior-point method)."""
+    """PIQP's dense proximal interior-point solver (``piqp.DenseSolver``), set up on the
+    first solve of a run; each later step updates c, h_l and h_u. No warm start (an
+    interior-point method)."""
 
     def __init__(self, nz: int, n_rows: int, settings: SolverSettings):
         piqp = _import("piqp")
@@ -293,15 +294,20 @@ class PiqpSolver:
         self.iterations = 0
 
     def init(self, H, g, C, l, u) -> None:
-        self._init = (np.array(H, order="F"), g.copy(), np.array(C, order="F"), l.copy(), u.copy())
+        self._H, self._C = np.array(H, order="F"), np.array(C, order="F")
         self.reset()
 
     def reset(self) -> None:
-        H, g, C, l, u = self._init
-        self.s.setup(H, g, None, None, C, l, u)
+        self._set_up = False  # set up on the first solve, with that step's vectors
 
     def solve(self, g, l, u) -> bool:
-        self.s.update(c=g, h_l=l, h_u=u)
+        if self._set_up:
+            self.s.update(c=g, h_l=l, h_u=u)
+        else:
+            # Not at init: PIQP zeroes (for good) the rows whose two bounds are infinite,
+            # which the box rows are before the first update.
+            self.s.setup(self._H, g, None, None, self._C, l, u)
+            self._set_up = True
         status = self.s.solve()
         res = self.s.result
         self.x = res.x

@@ -49,6 +49,9 @@ FIGURES = [
     "startup.cli_help_vs_python",
 ]
 SWEEP_FIGURES = ["sweep.wall_2_vs_1_workers", "sweep.wall_1_worker_vs_in_process"]
+# with the optional solvers (mbctl[solvers], in the test extra)
+SOLVER_FIGURES = ["bench2.mbctl_vs_fastest", "bench2.mbctl_default_vs_fastest", "box.mbctl_vs_daqp",
+                  "box.mbctl_default_vs_daqp"]
 
 
 @pytest.fixture(scope="module")
@@ -74,6 +77,10 @@ def test_quick_run_reports_every_figure_finite(report):
     expected = list(FIGURES)
     if importlib.util.find_spec("mbctl.sweep") is not None:
         expected += SWEEP_FIGURES
+    if all(importlib.util.find_spec(m) is not None for m in ("piqp", "daqp")):
+        expected += SOLVER_FIGURES
+    else:
+        assert report["details"]["solvers"]["available"] is False
     else:
         assert report["details"]["scaling"]["sweep"]["available"] is False
     missing = [k for k in expected if k not in figures]
