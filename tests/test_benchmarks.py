@@ -77,12 +77,12 @@ def test_quick_run_reports_every_figure_finite(report):
     expected = list(FIGURES)
     if importlib.util.find_spec("mbctl.sweep") is not None:
         expected += SWEEP_FIGURES
+    else:
+        assert report["details"]["scaling"]["sweep"]["available"] is False
     if all(importlib.util.find_spec(m) is not None for m in ("piqp", "daqp")):
         expected += SOLVER_FIGURES
     else:
         assert report["details"]["solvers"]["available"] is False
-    else:
-        assert report["details"]["scaling"]["sweep"]["available"] is False
     missing = [k for k in expected if k not in figures]
     assert not missing, f"figures missing from the JSON: {missing}"
     for key, fig in figures.items():

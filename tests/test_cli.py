@@ -117,8 +117,8 @@ def _one_line_error(res, *needles):
 
 
 def test_unknown_controller_lists_valid_names(tmp_path):
-    res = runner.invoke(app, ["study", TWOLINK, "--ctrl", "lqr", "--out", str(tmp_path / "x")])
-    _one_line_error(res, "'lqr'", "bench2", "erd", "preview", "std")
+    res = runner.invoke(app, ["study", TWOLINK, "--ctrl", "mystery", "--out", str(tmp_path / "x")])
+    _one_line_error(res, "'mystery'", "bench2", "erd", "preview", "std")
     assert not (tmp_path / "x").exists()
 
 
