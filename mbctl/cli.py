@@ -127,7 +127,7 @@ def study(
     target: Annotated[str, typer.Argument(help="A URDF (the paper's defaults) or a study TOML file.")],
     ctrl: Annotated[
         Optional[list[str]],
-        typer.Option("--ctrl", "-c", help="Controller to run; repeat for several (std, erd, preview, bench2)."),
+        typer.Option("--ctrl", "-c", help="Controller to run, by its registered name (built in or a plugin's; an unknown name lists them); repeat for several."),
     ] = None,
     out: Annotated[
         Optional[Path], typer.Option("--out", "-o", help="Run directory [default: runs/<study name>].")
@@ -362,12 +362,15 @@ def format_summary(result) -> str:
             )
             lines.append(f"  {name}: {per}  (the table gives the Euclidean tip error)")
     ok = {n for n, r in result.results.items() if r.metrics.get("status", "ok") == "ok"}
-    if "std" in ok and len(ok) > 1:
-        base = result.results["std"].metrics
+    from mbctl.controllers import baseline
+
+    base_name = baseline()  # the registry's baseline controller (std)
+    if base_name in ok and len(ok) > 1:
+        base = result.results[base_name].metrics
         lines.append("")
-        lines.append("improvement over std (error):")
+        lines.append(f"improvement over {base_name} (error):")
         for name, res in result.results.items():
-            if name == "std" or name not in ok:
+            if name == base_name or name not in ok:
                 continue
             m = res.metrics
             lines.append(
@@ -425,6 +428,7 @@ def sweep(
             raise MbctlError(f"--workers {workers}; expected >= 1 (or leave it out: one per core)")
         raw, source = _raw_study(target)
         config = study_from_dict(raw, Path(source) if source else None)
+        out_dir = out or Path("runs") / f"{config.name}-sweep"
         controllers = check_controllers(config, ctrl)
         plan = plan_sweep(
             raw if not source else _with_source(raw, source),
@@ -438,7 +442,6 @@ def sweep(
         nominal = preflight(config, controllers, prepare(config))  # of the nominal study
         for line in nominal.warnings() if nominal is not None else []:
             typer.echo(f"mbctl: warning: pre-flight (nominal study): {line}", err=True)
-        out_dir = out or Path("runs") / f"{config.name}-sweep"
         out_dir.mkdir(parents=True, exist_ok=True)
         typer.echo(f"sweep: {len(plan.cases)} cases x {len(controllers)} controllers "
                    f"({', '.join(controllers)}) on {scheduler or 'a local cluster'}", err=True)

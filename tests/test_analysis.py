@@ -286,3 +286,40 @@ def test_sweep_rows_carry_each_case_analysis(tmp_path):
     by_case = {r["plant.payload_scale"]: r for r in rows}
     assert by_case[0.8]["stable"] is False and by_case[1.2]["stable"] is True
     assert by_case[0.8]["growth_rate_per_s"] > 5
+
+
+# --------------------------------------------------- the model relinearised along the plan
+def test_relinearised_gains_follow_the_planned_pose():
+    config = load_study(PAPER, {"mpc.Np": 200, "mpc.R": 30.0, "mpc.relinearize_every": 50})
+    ctx = controller_context(config, prepare(config))
+    ctrl = make_controller("erd", ctx)
+    models = ctrl.frozen_models()
+    assert len(models) > 3
+    # the output row moves with the arm (tip x = -(l1 sin qA + l2 sin(qA + qB))): cos qA
+    c0 = [abs(lm_j.Cd[0, 0]) for lm_j, _ in models]
+    assert max(c0) / min(c0) > 1.05
+    gains = np.array([K[0] for _, K in models])
+    assert np.ptp(gains, axis=0).max() > 0  # the gains are not all the same
+    # a model is the arm linearised at its planned pose: its tip x is the planned reference
+    lm_mid = models[len(models) // 2][0]
+    assert lm_mid.robot.outputs(lm_mid.q0)[0] == pytest.approx(lm_mid.y0[0])
+
+
+def test_relinearised_qp_path_matches_the_fast_path(tmp_path):
+    common = ["--ctrl", "erd", "--json", "--no-record", "--set", "mpc.Np=200", "--set", "mpc.R=30",
+              "--set", "mpc.relinearize_every=10", "--set", "study.duration=0.6"]
+    fast = runner.invoke(app, ["study", str(PAPER), *common, "--out", str(tmp_path / "a")])
+    qp = runner.invoke(app, ["study", str(PAPER), *common, "--set", "mpc.fast_path=false", "--out", str(tmp_path / "b")])
+    a, b = (json.loads(r.stdout)["erd"] for r in (fast, qp))
+    assert b["qp_solves"] == 600 and a["qp_solves"] == 0
+    assert b["e_rms_mm"] == pytest.approx(a["e_rms_mm"], rel=1e-6)
+    assert b["tau_rms_nm"] == pytest.approx(a["tau_rms_nm"], rel=1e-6)
+
+
+def test_relinearised_model_cuts_the_error_of_the_large_move():
+    fixed = load_study(PAPER, {"mpc.Np": 200, "mpc.R": 30.0})
+    moving = load_study(PAPER, {"mpc.Np": 200, "mpc.R": 30.0, "mpc.relinearize_every": 10})
+    from mbctl.study import simulate
+
+    e = [simulate(c, ["preview"])[0]["preview"].metrics["e_rms_mm"] for c in (fixed, moving)]
+    assert e[1] < 0.6 * e[0]

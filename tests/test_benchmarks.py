@@ -51,6 +51,9 @@ FIGURES = [
     "startup.cli_help_vs_python",
 ]
 SWEEP_FIGURES = ["sweep.wall_2_vs_1_workers", "sweep.wall_1_worker_vs_in_process", "sweep.2w_vs_1w"]
+# with the optional solvers (mbctl[solvers], in the test extra)
+SOLVER_FIGURES = ["bench2.mbctl_vs_fastest", "bench2.mbctl_default_vs_fastest", "box.mbctl_vs_daqp",
+                  "box.mbctl_default_vs_daqp"]
 
 
 @pytest.fixture(scope="module")
@@ -78,6 +81,10 @@ def test_quick_run_reports_every_figure_finite(report):
         expected += SWEEP_FIGURES
     else:
         assert report["details"]["scaling"]["sweep"]["available"] is False
+    if all(importlib.util.find_spec(m) is not None for m in ("piqp", "daqp")):
+        expected += SOLVER_FIGURES
+    else:
+        assert report["details"]["solvers"]["available"] is False
     missing = [k for k in expected if k not in figures]
     assert not missing, f"figures missing from the JSON: {missing}"
     for key, fig in figures.items():
