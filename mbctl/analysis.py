@@ -355,8 +355,16 @@ def analyze_study(config, controller: str | None = None, prepared=None) -> Analy
     frozen = ctrl.frozen_models() if hasattr(ctrl, "frozen_models") else []
     if len(frozen) > 1:  # a relinearised controller: the worst of its frozen-time loops
         picks = [frozen[i] for i in np.unique(np.linspace(0, len(frozen) - 1, MAX_FROZEN).round().astype(int))]
+
+        def plant_at(lm_j):  # the simulated arm at the segment's pose, when it differs
+            if plant_lm is None:
+                return None
+            from mbctl.linear import linearize
+
+            return linearize(prepared[1], lm_j.q0, config.ts, find_equilibrium=True)
+
         worst = max((analyze_loop(name, ctrl, sensors, config.plant.actuator_tau, config.sensors.resolution,
-                                  None, f) for f in picks), key=lambda a: a.spectral_radius)
+                                  plant_at(f[0]), f) for f in picks), key=lambda a: a.spectral_radius)
         worst.notes.append(
             f"relinearised controller: the worst of {len(picks)} frozen-time loops along the plan "
             f"(of {len(frozen)} models); at q0 the spectral radius is {res.spectral_radius:.6f}")
