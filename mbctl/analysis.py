@@ -161,7 +161,7 @@ def horizon_sum(vf, n_max: int) -> np.ndarray:
 
 def final_sign_step(H: np.ndarray) -> int:
     """The first horizon length N (1-based) from which sign det H(N) stays at its final sign."""
-    d = np.array([np.linalg.det(h) for h in H])
+    d = np.linalg.det(H)  # one stacked call (the tune's first pass calls this per candidate)
     final = np.sign(d[-1])
     wrong = np.flatnonzero(np.sign(d) != final)
     return int(wrong[-1] + 2) if wrong.size else 1

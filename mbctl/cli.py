@@ -1,4 +1,4 @@
-"""The ``mbctl`` command line: study, analyze, sweep, report, view, info, linearize.
+"""The ``mbctl`` command line: study, analyze, sweep, tune, report, view, info, linearize.
 
 Bad input never prints a traceback: every :class:`MbctlError` becomes one line on stderr
 that names the file, key or value, and the exit status is 1.
@@ -536,6 +536,101 @@ def _bar(what: str):
         sys.stderr.flush()
 
     return update
+
+
+# ------------------------------------------------------------------------------ tune
+@app.command()
+def tune(
+    target: Annotated[str, typer.Argument(help="A study TOML file, or a URDF (the arm's defaults), as for `mbctl study`.")],
+    ctrl: Annotated[str, typer.Option("--ctrl", "-c", help="The controller to tune (std, erd or preview).")] = "erd",
+    out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Output directory [default: runs/<study>-tune].")] = None,
+    budget: Annotated[int, typer.Option(help="Candidates run on the nonlinear plant (besides the study's own tuning).")] = 12,
+    seeds: Annotated[int, typer.Option(help="Noise seeds per candidate on the plant (seed 0: the study's own sensors).")] = 3,
+    swing_bound: Annotated[float, typer.Option(help="Largest passive swing at rest [rad].")] = 0.05,
+    scheduler: Annotated[
+        Optional[str], typer.Option(help="Address of an existing Dask scheduler, e.g. tcp://host:8786.")
+    ] = None,
+    workers: Annotated[
+        Optional[int], typer.Option(help="Workers of the embedded local cluster [default: one per core].")
+    ] = None,
+    set_: SetOption = None,
+    find_equilibrium: FindEquilibriumOption = False,
+):
+    """Tune Np, R, Nc, the passive-joint damping weight and the speed estimate.
+
+    First pass on the linear closed-loop analysis (stable with a margin, small quantisation
+    torque and angle), ranked by decay rate; second pass of the best --budget candidates on
+    the nonlinear plant through the sweep machinery, with --seeds noise seeds. Objective:
+    the mean over seeds of RMS + 0.25 max tip error [mm], subject to status ok on every
+    seed, the passive swing bound and the torque limit (see mbctl/tune.py). Writes
+    tuned.toml (run it with `mbctl study DIR/tuned.toml`), pareto.png and candidates.csv.
+    Exit status 1 when no candidate meets every constraint."""
+    from mbctl import tune as tn
+
+    out_dir = None
+    try:
+        if workers is not None and workers < 1:
+            raise MbctlError(f"--workers {workers}; expected >= 1 (or leave it out: one per core)")
+        config = load_target(target, set_, find_equilibrium)
+        fixed = {item.partition("=")[0].strip() for item in set_ or []}
+        out_dir = out or Path("runs") / f"{config.name}-tune"
+        out_dir.mkdir(parents=True, exist_ok=True)
+        result = tn.tune(config, ctrl, budget=budget, seeds=seeds, swing_bound=swing_bound, fixed=fixed,
+                         scheduler=scheduler, workers=workers, progress_linear=_bar("candidates (linear)"),
+                         progress_plant=_bar("runs (plant)"), echo=lambda s: typer.echo(s, err=True))
+        csv_path = tn.write_candidates(result, out_dir / "candidates.csv")
+        fig = tn.plot_pareto(result, out_dir / "pareto.png") if result.kept else None
+        tuned = tn.write_tuned(result, out_dir / "tuned.toml") if result.chosen is not None else None
+    except MbctlError as exc:
+        _fail(str(exc))
+    except KeyboardInterrupt:
+        _interrupted(f"{out_dir or 'the tune'} is unfinished")
+    except OSError as exc:
+        _fail(f"{out_dir}: cannot write the tune's results ({exc.strerror or exc})")
+    typer.echo(format_tune(result, csv_path, fig, tuned))
+    if result.chosen is None:
+        _fail(tn.failure_message(result) + f"; every candidate is in {csv_path}")
+
+
+def format_tune(result, csv_path, fig, tuned) -> str:
+    from mbctl.tune import MAX_WEIGHT, candidate_row
+
+    n = len(result.candidates)
+    n_pass = sum(1 for c in result.candidates if not c.screen)
+    lines = [f"tune {result.config.name}: {result.controller}, {n} candidates, {n_pass} passed the linear pass, "
+             f"{len(result.kept)} x {result.seeds} seeds on the plant ({result.workers} workers), "
+             f"wall {result.wall_s:.1f} s"]
+    header = ("id", "Np", "Nc", "R", "pw", "speed estimate", "growth /s", "e_rms mm", "e_max mm", "tau_rms Nm",
+              "swing rad", "J", "verdict")
+    rows = []
+    ranked = sorted(result.kept, key=lambda c: (bool(c.verdict), c.objective if c.objective == c.objective else 1e300))
+    for c in ranked:
+        r = candidate_row(c, result.config)
+        p = c.plant or {}
+        est = f"kalman {r['accel_noise']:g}" if r["estimator"] == "kalman" else f"filter {r['speed_filter_hz']:g} Hz"
+
+        def num(v, fmt):
+            return "-" if v is None else format(v, fmt)
+
+        rows.append(("*" + str(c.id) if c.chosen else str(c.id), str(r["Np"]), str(r["Nc"]), _fmt_param(r["R"]),
+                     _fmt_param(r["passive_weight"]), est, f"{c.linear['growth_rate_per_s']:+.2f}",
+                     num(p.get("e_rms_mm"), ".3f"), num(p.get("e_max_mm"), ".3f"), num(p.get("tau_rms_nm"), ".4f"),
+                     num(p.get("passive_swing_rad"), ".3f"), num(c.objective if p.get("e_rms_mm") is not None else None, ".3f"),
+                     c.verdict or "ok"))
+    widths = [max(len(x[i]) for x in [header, *rows]) for i in range(len(header))]
+    for i, r in enumerate([header, *rows]):
+        lines.append("  ".join(x.ljust(w) for x, w in zip(r, widths)))
+        if i == 0:
+            lines.append("  ".join("-" * w for w in widths))
+    lines.append(f"(J = RMS + {MAX_WEIGHT:g} max [mm], means over seeds; swing: the largest over seeds; "
+                 f"* the chosen candidate)")
+    if result.chosen is not None:
+        keys = ", ".join(f"{k}={_fmt_param(v)}" for k, v in result.chosen.keys.items()) or "the study's own tuning"
+        lines.append(f"chosen: candidate {result.chosen.id}: {keys}")
+    lines.append("wrote " + ", ".join(str(p) for p in (tuned, fig, csv_path) if p is not None))
+    if tuned is not None:
+        lines.append(f"run it: mbctl study {tuned} --ctrl std --ctrl {result.controller}")
+    return "\n".join(lines)
 
 
 # ------------------------------------------------------------------------------ info

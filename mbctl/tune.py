@@ -1,0 +1,554 @@
+"""`mbctl tune`: search Np, R, the passive-joint damping weight and the speed estimate.
+
+The search runs in two passes over an arm-derived grid of candidates.
+
+**The grid** (every axis a key of the study; a key the user fixes with ``--set`` is taken
+out of its axis):
+
+- ``mpc.Np``: ``NP_MARGINS`` (those of :mod:`mbctl.defaults`) times the step at which the
+  horizon sum of the tip's step response takes its final sign (at least ``NP_MIN``), plus
+  the study's own Np;
+- ``mpc.R``: dimensionless as in :mod:`mbctl.defaults`, R = rho * sum_i s(i)^2 per input
+  over the candidate's horizon, with rho in ``RHO_GRID`` (one a decade);
+- ``mpc.passive_weight``: ``PW_FACTORS`` times, per passive joint p,
+  w0_p = sum_o Q_o c_op^2 / w1^2, where c_op = dy_o/dq_p is the tip sensitivity of the
+  passive joint at q0 [m/rad] and w1 the slowest vibration mode [rad/s]. A passive speed
+  of v costs w0_p v^2, the same as the tip error that a swing of that joint of amplitude
+  v / w1 would cause: the weight is measured against the tip cost it competes with;
+- the speed estimate: the ``SPEED_ESTIMATES`` of :mod:`mbctl.defaults` (the
+  differentiator's filter cut-off ``sensors.speed_filter_hz``, or ``estimator.kind =
+  "kalman"`` with ``estimator.accel_noise``);
+- ``mpc.Nc`` in ``NC_GRID``.
+
+The study's own tuning is one more candidate (``source = "study"``).
+
+**First pass, on the linear analysis** (:func:`mbctl.analysis.analyze_study`, the loop of
+the study's own controller, sensors and actuator lag; std, erd and preview share it).
+A candidate survives when its closed loop decays at ``MIN_DECAY`` /s or faster, the
+encoder quantisation torque is at most ``QUANT_PCT`` % of every effort limit, and the
+RMS joint angle that quantisation alone causes is at most ``QUANT_ANGLE_FRACTION`` of the
+swing bound (a loose filter: the plant pass measures the swing itself). Of each
+(Np, Nc, R, passive_weight) only the speed estimate whose loop decays fastest stays. The
+decay rate (the slowest pole's) ranks how well a candidate damps, rho how tightly it
+tracks; so the ``budget`` candidates that go on are taken round-robin over the (Np, R)
+groups, from the smallest rho (the most aggressive weight) to the largest, the
+fastest-decaying candidate of each group first. The study's own tuning goes on too when
+it survives.
+
+**Second pass, on the nonlinear plant** (the sweep machinery, :func:`mbctl.sweep.run_sweep`:
+each (candidate, seed) is a sweep case). Seed 0 runs the study's own sensors, so that
+``tuned.toml`` reproduces it exactly; seeds 1 .. K-1 add white angle noise of
+``SEED_ANGLE_NOISE`` rad (or keep the study's, when it has some) with ``sensors.seed = k``.
+
+**Objective** (smaller is better), of the tuned controller (``--ctrl``, default erd):
+
+    J = mean over seeds of e_rms_mm + MAX_WEIGHT * mean over seeds of e_max_mm
+
+subject to: status "ok" on every seed; the stability margin of the first pass;
+``passive_swing_rad`` <= the swing bound (default ``SWING_BOUND``) on every seed; and
+``tau_max_nm`` <= ``TAU_MARGIN`` times the smallest effort limit on every seed (a run that
+reaches the input box has left the linear design the first pass checked).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from mbctl.defaults import NP_MARGINS, NP_MIN, QUANT_PCT, SPEED_ESTIMATES
+from mbctl.errors import ConfigError
+
+RHO_GRID = (1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0, 1000.0)  # R / sum s(i)^2 [-]
+PW_FACTORS = (0.0, 1e-2, 3e-2, 0.1, 0.3, 1.0, 3.0)  # passive_weight / w0 [-]
+NC_GRID = (1, 4)
+MIN_DECAY = 0.5  # the slowest closed-loop pole must decay at least this fast [1/s]
+SWING_BOUND = 0.05  # passive swing at rest [rad]
+QUANT_ANGLE_FRACTION = 0.5  # quantisation RMS angle / swing bound [-]
+TAU_MARGIN = 0.99  # tau_max / effort limit [-]
+MAX_WEIGHT = 0.25  # weight of the max error in the objective [-]
+SEED_ANGLE_NOISE = 1e-5  # [rad]
+DEFAULT_BUDGET = 12
+DEFAULT_SEEDS = 3
+
+SEARCH_KEYS = ("mpc.Np", "mpc.Nc", "mpc.R", "mpc.passive_weight", "estimator.kind",
+               "sensors.speed_filter_hz", "estimator.accel_noise")
+
+
+@dataclass
+class Candidate:
+    id: int
+    keys: dict  # section.key -> value: the overrides of the study
+    source: str = "grid"  # "grid", or "study" (the study's own tuning)
+    rho: float | None = None  # R / sum s(i)^2 of a grid candidate
+    pw_factor: float | None = None  # passive_weight / w0 of a grid candidate
+    linear: dict = field(default_factory=dict)
+    screen: str = ""  # "" when it passed the first pass, else the reason
+    plant: dict | None = None  # aggregated over seeds, when run on the plant
+    verdict: str = ""  # "" when it met every constraint on the plant, else the reason
+    objective: float = math.nan
+    chosen: bool = False
+
+
+@dataclass
+class TuneResult:
+    config: object  # the target's StudyConfig
+    controller: str
+    candidates: list
+    kept: list  # the candidates run on the plant
+    chosen: Candidate | None
+    tuned: object | None  # the chosen candidate's StudyConfig
+    seeds: int
+    swing_bound: float
+    effort: float
+    wall_s: float = 0.0
+    workers: int = 0
+
+
+def _round(v: float, digits: int = 4) -> float:
+    return float(f"{v:.{digits}g}")
+
+
+def _scalar_or_list(values):
+    values = [_round(v) for v in values]
+    return values if len(values) > 1 else values[0]
+
+
+def effort_limit(config, robot) -> float:
+    """The smallest torque limit of the study's inputs [N m]."""
+    n_in = robot.n_in
+    u_max = np.broadcast_to(np.asarray(robot.effort_limit if config.mpc.u_max is None else config.mpc.u_max,
+                                       float), (n_in,))
+    u_min = -u_max if config.mpc.u_min is None else np.broadcast_to(np.asarray(config.mpc.u_min, float), (n_in,))
+    return float(min(np.min(u_max), np.min(-u_min)))
+
+
+def passive_weight_scale(config, lm) -> np.ndarray:
+    """w0_p = sum_o Q_o (dy_o/dq_p)^2 / w1^2 per passive joint (see the module docstring)."""
+    robot = lm.robot
+    passive = list(robot.passive)
+    if not passive:
+        return np.zeros(0)
+    Cy = lm.Cd[:, : lm.n]
+    Q = np.broadcast_to(np.asarray(config.mpc.Q, float), (lm.n_out,))
+    c2 = (Q[:, None] * Cy**2).sum(axis=0)
+    c2 = np.maximum(c2, 1e-6 * max(c2.max(), 1e-30))  # a joint the tip cannot see at q0
+    modes = lm.modes()
+    w1 = 2 * np.pi * (modes[0].freq_hz if modes else 1.0)
+    return c2[passive] / w1**2
+
+
+def candidate_grid(config, prepared, fixed: set) -> list[Candidate]:
+    """The study's own tuning, then the grid of the module docstring."""
+    from mbctl.analysis import final_sign_step, horizon_sum
+    from mbctl.mpc import VelocityForm
+
+    lm = prepared[2]
+    vf = VelocityForm(lm)
+    ts = config.ts
+    n_sign = final_sign_step(horizon_sum(vf, int(round(2.0 / ts))))
+    horizons = ([config.mpc.Np] if "mpc.Np" in fixed
+                else sorted({max(NP_MIN, int(np.ceil(f * n_sign))) for f in NP_MARGINS} | {config.mpc.Np}))
+    rhos = [None] if "mpc.R" in fixed else list(RHO_GRID)
+    w0 = passive_weight_scale(config, lm)
+    factors = [None] if ("mpc.passive_weight" in fixed or w0.size == 0) else list(PW_FACTORS)
+    user_estimate = any(k.startswith("estimator.") or k.startswith("sensors.speed_filter") for k in fixed)
+    estimates = [None] if user_estimate else list(SPEED_ESTIMATES)
+    ncs = [None] if "mpc.Nc" in fixed else list(NC_GRID)
+    out = [Candidate(0, {}, source="study")]
+    for Np in horizons:
+        H = horizon_sum(vf, Np)
+        steps = np.diff(np.concatenate([np.zeros((1, *H.shape[1:])), H]), axis=0)  # s(i)
+        sq = np.einsum("ioj,ioj->j", steps, steps)  # per input: sum_i |s(i)|^2
+        for Nc in ncs:
+            if Nc is not None and Nc > Np:
+                continue
+            for rho in rhos:
+                for factor in factors:
+                    for est in estimates:
+                        keys = {"mpc.Np": int(Np)}
+                        if Nc is not None:
+                            keys["mpc.Nc"] = int(Nc)
+                        if rho is not None:
+                            keys["mpc.R"] = _scalar_or_list(rho * sq)
+                        if factor is not None:
+                            keys["mpc.passive_weight"] = _scalar_or_list(factor * w0) if factor else 0.0
+                        if est is not None:
+                            kind, value = est
+                            keys["estimator.kind"] = kind
+                            if kind == "differentiator":
+                                keys["sensors.speed_filter_hz"] = float(value)
+                            else:
+                                keys["estimator.accel_noise"] = float(value)
+                        out.append(Candidate(len(out), keys, rho=rho, pw_factor=factor))
+    return out
+
+
+def screen(res, swing_bound: float) -> str:
+    """Why a candidate fails the first pass ("" when it passes)."""
+    if not res.stable:
+        return "unstable"
+    if res.growth_rate_per_s > -MIN_DECAY:
+        return "decay"
+    if max(res.quantization_torque_pct) > QUANT_PCT:
+        return "quant_torque"
+    if max(res.quantization_angle_rms_rad.values()) > QUANT_ANGLE_FRACTION * swing_bound:
+        return "quant_angle"
+    return ""
+
+
+SCREEN_TEXT = {
+    "unstable": "an unstable linear closed loop",
+    "decay": f"a closed loop decaying slower than {MIN_DECAY} /s",
+    "quant_torque": f"quantisation torque above {QUANT_PCT:g} % of the effort limit",
+    "quant_angle": "quantisation-driven joint angle above {:.3g} rad RMS",
+    "failed": "a controller that cannot be built",
+}
+
+
+def linear_pass(raw: dict, config, candidates, prepared, swing_bound: float, progress=None) -> None:
+    """Fill ``linear`` and ``screen`` of every candidate."""
+    from mbctl.analysis import analyze_study
+    from mbctl.errors import MbctlError
+    from mbctl.study import study_from_dict
+
+    for i, cand in enumerate(candidates):
+        try:
+            cfg = study_from_dict(raw, None, cand.keys)
+            res = analyze_study(cfg, "std", prepared)
+        except MbctlError as exc:
+            cand.screen = "failed"
+            cand.linear = {"error": str(exc)}
+        else:
+            cand.linear = {
+                "stable": bool(res.stable),
+                "growth_rate_per_s": float(res.growth_rate_per_s),
+                "dominant_hz": float(res.dominant_hz),
+                "quant_torque_pct": float(max(res.quantization_torque_pct)),
+                "quant_angle_rms_rad": float(max(res.quantization_angle_rms_rad.values())),
+            }
+            cand.screen = screen(res, swing_bound)
+        if progress is not None:
+            progress(i + 1, len(candidates))
+
+
+def select(candidates, budget: int) -> list[Candidate]:
+    """The study's own tuning if it survived, then ``budget`` survivors round-robin over
+    the (Np, R) groups, smallest rho first, fastest decay first within a group (see the
+    module docstring)."""
+    survivors = sorted((c for c in candidates if not c.screen), key=lambda c: c.linear["growth_rate_per_s"])
+    study = [c for c in survivors if c.source == "study"]
+    seen, groups = set(), {}
+    for c in survivors:
+        if c.source == "study":
+            continue
+        sig = tuple(str(c.keys.get(k)) for k in ("mpc.Np", "mpc.Nc", "mpc.R", "mpc.passive_weight"))
+        if sig in seen:  # another speed estimate of the same weights: the faster-decaying one stays
+            continue
+        seen.add(sig)
+        groups.setdefault((c.keys.get("mpc.Np"), c.rho), []).append(c)
+    order = sorted(groups, key=lambda g: (g[1] if g[1] is not None else 0.0, g[0] or 0))
+    kept = []
+    depth = 0
+    while len(kept) < budget and any(len(groups[g]) > depth for g in order):
+        for g in order:
+            if len(groups[g]) > depth and len(kept) < budget:
+                kept.append(groups[g][depth])
+        depth += 1
+    return study + kept
+
+
+def seed_keys(config, seeds: int) -> list[dict]:
+    """Seed 0: the study's own sensors; seed k >= 1: angle noise with sensors.seed."""
+    noise = config.sensors.angle_noise or SEED_ANGLE_NOISE
+    return [{}] + [{"sensors.seed": config.sensors.seed + k, "sensors.angle_noise": noise}
+                   for k in range(1, seeds)]
+
+
+def objective(e_rms: float, e_max: float) -> float:
+    return e_rms + MAX_WEIGHT * e_max
+
+
+def plant_pass(raw: dict, kept, controller: str, seeds: int, swing_bound: float, effort: float, *,
+               scheduler=None, workers=None, progress=None):
+    """Run every kept candidate with every seed through the sweep machinery; fill
+    ``plant``, ``verdict`` and ``objective``. Returns the sweep's result."""
+    from mbctl.sweep import SweepPlan, case_configs, run_sweep
+
+    seed_sets = seed_keys(_config_of(raw), seeds)
+    cases, owner = [], []
+    for cand in kept:
+        for s, extra in enumerate(seed_sets):
+            cases.append({**cand.keys, **extra})
+            owner.append((cand, s))
+    keys = list(dict.fromkeys(k for case in cases for k in case))
+    plan = SweepPlan(keys=keys, cases=cases)
+    configs = case_configs(raw, "", plan)
+    result = run_sweep(raw, "", plan, [controller], scheduler=scheduler, workers=workers,
+                       progress=progress, configs=configs)
+    rows = {r["case"]: r for r in result.rows if r["controller"] == controller}
+    per: dict = {}
+    for i, (cand, _s) in enumerate(owner):
+        per.setdefault(cand.id, []).append(rows.get(i, {"status": "failed", "error": "no result"}))
+    for cand in kept:
+        runs = per[cand.id]
+        ok = [r for r in runs if r["status"] == "ok"]
+
+        def vals(key, rs=ok):
+            return [float(r[key]) for r in rs if r.get(key) is not None]
+
+        plant = {"seeds_ok": len(ok), "seeds": len(runs)}
+        if ok:
+            plant.update({
+                "e_rms_mm": float(np.mean(vals("e_rms_mm"))),
+                "e_max_mm": float(np.mean(vals("e_max_mm"))),
+                "e_max_worst_mm": float(np.max(vals("e_max_mm"))),
+                "e_rms_worst_mm": float(np.max(vals("e_rms_mm"))),
+                "tau_rms_nm": float(np.mean(vals("tau_rms_nm"))),
+                "tau_max_nm": float(np.max(vals("tau_max_nm"))),
+                "passive_swing_rad": float(np.max(vals("passive_swing_rad"))),
+                "tip_vibration_mm": float(np.max(vals("tip_vibration_mm"))),
+            })
+            cand.objective = objective(plant["e_rms_mm"], plant["e_max_mm"])
+        bad = [r for r in runs if r["status"] != "ok"]
+        if bad:
+            cand.verdict = f"{bad[0]['status']} on {len(bad)} of {len(runs)} seeds ({bad[0].get('error', '')})"
+        elif plant["passive_swing_rad"] > swing_bound:
+            cand.verdict = f"passive swing {plant['passive_swing_rad']:.3g} rad > {swing_bound:g}"
+        elif plant["tau_max_nm"] > TAU_MARGIN * effort:
+            cand.verdict = f"tau_max {plant['tau_max_nm']:.3g} N m reaches the effort limit {effort:g}"
+        cand.plant = plant
+    return result
+
+
+def _config_of(raw: dict):
+    from mbctl.study import study_from_dict
+
+    return study_from_dict(raw, None)
+
+
+def tune(config, controller: str = "erd", *, budget: int = DEFAULT_BUDGET, seeds: int = DEFAULT_SEEDS,
+         swing_bound: float = SWING_BOUND, fixed: set | None = None, scheduler=None, workers=None,
+         progress_linear=None, progress_plant=None, echo=None) -> TuneResult:
+    """The two passes of the module docstring on the study ``config`` (resolved)."""
+    import time
+
+    from mbctl.study import check_controllers, prepare
+
+    if budget < 1:
+        raise ConfigError(f"--budget {budget}; expected >= 1")
+    if seeds < 1:
+        raise ConfigError(f"--seeds {seeds}; expected >= 1")
+    if not swing_bound > 0:
+        raise ConfigError(f"--swing-bound {swing_bound}; expected > 0 rad")
+    check_controllers(config, [controller])
+    if controller == "bench2":
+        raise ConfigError("mbctl tune tunes std, erd or preview; bench2's band is outside the linear first pass")
+    t0 = time.perf_counter()
+    raw = study_table(config)
+    base = _config_of(raw)
+    prepared = prepare(base)
+    robot = prepared[0]
+    effort = effort_limit(base, robot)
+    candidates = candidate_grid(base, prepared, set(fixed or ()))
+    if echo:
+        echo(f"tune: first pass, {len(candidates)} candidates on the linear analysis")
+    linear_pass(raw, base, candidates, prepared, swing_bound, progress_linear)
+    kept = select(candidates, budget)
+    result = TuneResult(base, controller, candidates, kept, None, None, seeds, swing_bound, effort)
+    if not kept:
+        result.wall_s = time.perf_counter() - t0
+        return result
+    if echo:
+        n_pass = sum(1 for c in candidates if not c.screen)
+        echo(f"tune: {n_pass} passed; plant pass, {len(kept)} candidates x {seeds} seeds of {controller} "
+             f"on {scheduler or 'a local cluster'}")
+    sweep = plant_pass(raw, kept, controller, seeds, swing_bound, effort, scheduler=scheduler,
+                       workers=workers, progress=progress_plant)
+    result.workers = sweep.workers
+    feasible = [c for c in kept if not c.verdict and math.isfinite(c.objective)]
+    if feasible:
+        best = min(feasible, key=lambda c: c.objective)
+        best.chosen = True
+        result.chosen = best
+        from mbctl.study import study_from_dict
+
+        result.tuned = study_from_dict(raw, None, best.keys)
+    result.wall_s = time.perf_counter() - t0
+    return result
+
+
+def study_table(config) -> dict:
+    """The raw table of a resolved study, with the sidecar's absolute path, so that the
+    study (and tuned.toml) runs from any directory."""
+    from mbctl.robot import Robot
+
+    raw = config.to_dict()
+    robot = Robot.load(config.robot, config.sidecar, urdf_text=config.robot_text, sidecar_text=config.sidecar_text)
+    if robot.sidecar.path is not None:
+        raw["study"]["sidecar"] = str(Path(robot.sidecar.path).resolve())
+    return raw
+
+
+# ------------------------------------------------------------------------------ outputs
+def failure_message(result: TuneResult) -> str:
+    """Which constraint eliminated every candidate."""
+    from collections import Counter
+
+    if not result.kept:
+        counts = Counter(c.screen for c in result.candidates)
+        parts = []
+        for reason, n in counts.most_common():
+            text = SCREEN_TEXT.get(reason, reason)
+            if reason == "quant_angle":
+                text = text.format(QUANT_ANGLE_FRACTION * result.swing_bound)
+            parts.append(f"{n} {text}")
+        best = [c for c in result.candidates if c.linear.get("stable")]
+        tail = ""
+        if best:
+            b = min(best, key=lambda c: c.linear["growth_rate_per_s"])
+            tail = (f"; the fastest-decaying stable one decays at {b.linear['growth_rate_per_s']:+.2f} /s with "
+                    f"{b.linear['quant_torque_pct']:.1f} % quantisation torque")
+        return (f"no candidate passed the linear first pass ({len(result.candidates)} tried): "
+                + ", ".join(parts) + tail)
+    from collections import Counter as C2
+
+    kinds = C2(c.verdict.split(" ")[0] if not c.verdict.startswith("passive") else "swing" for c in result.kept)
+    swings = [c.plant.get("passive_swing_rad") for c in result.kept if c.plant and "passive_swing_rad" in c.plant]
+    detail = ", ".join(f"{n} {k}" for k, n in kinds.most_common())
+    tail = f"; the smallest passive swing was {min(swings):.3g} rad (bound {result.swing_bound:g})" if swings else ""
+    return (f"none of the {len(result.kept)} candidates run on the plant met every constraint ({detail})" + tail)
+
+
+def _fmt(v) -> str:
+    if v is None:
+        return ""
+    if isinstance(v, bool):
+        return "1" if v else "0"
+    if isinstance(v, float):
+        return "" if not math.isfinite(v) else f"{v:.6g}"
+    if isinstance(v, list):
+        return "[" + ", ".join(_fmt(x) for x in v) + "]"
+    return str(v)
+
+
+CSV_COLUMNS = ("id", "source", "Np", "Nc", "rho", "R", "pw_factor", "passive_weight", "estimator", "speed_filter_hz", "accel_noise",
+               "stable", "growth_rate_per_s", "dominant_hz", "quant_torque_pct", "quant_angle_rms_rad",
+               "screen", "plant_run", "seeds_ok", "e_rms_mm", "e_max_mm", "e_rms_worst_mm", "e_max_worst_mm",
+               "tau_rms_nm", "tau_max_nm", "passive_swing_rad", "tip_vibration_mm", "objective", "verdict",
+               "chosen")
+
+
+def candidate_row(cand: Candidate, config) -> dict:
+    """The resolved values of a candidate's keys (the study's where it sets none)."""
+    k = cand.keys
+    kind = k.get("estimator.kind", config.estimator.kind)
+    row = {
+        "id": cand.id, "source": cand.source, "rho": cand.rho, "pw_factor": cand.pw_factor,
+        "Np": k.get("mpc.Np", config.mpc.Np), "Nc": k.get("mpc.Nc", config.mpc.Nc),
+        "R": k.get("mpc.R", config.mpc.R), "passive_weight": k.get("mpc.passive_weight", config.mpc.passive_weight),
+        "estimator": kind,
+        "speed_filter_hz": k.get("sensors.speed_filter_hz", config.sensors.speed_filter_hz)
+        if kind == "differentiator" else None,
+        "accel_noise": k.get("estimator.accel_noise", config.estimator.accel_noise) if kind == "kalman" else None,
+        **{key: cand.linear.get(key) for key in ("stable", "growth_rate_per_s", "dominant_hz",
+                                                  "quant_torque_pct", "quant_angle_rms_rad")},
+        "screen": cand.screen or "pass",
+        "plant_run": cand.plant is not None,
+        "verdict": ("ok" if not cand.verdict else cand.verdict) if cand.plant is not None else "",
+        "objective": cand.objective if cand.plant is not None else None,
+        "chosen": cand.chosen,
+    }
+    for key in ("seeds_ok", "e_rms_mm", "e_max_mm", "e_rms_worst_mm", "e_max_worst_mm", "tau_rms_nm",
+                "tau_max_nm", "passive_swing_rad", "tip_vibration_mm"):
+        row[key] = (cand.plant or {}).get(key)
+    return row
+
+
+def write_candidates(result: TuneResult, path: Path) -> Path:
+    tmp = path.with_name(f".{path.name}.part")
+    with open(tmp, "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=CSV_COLUMNS)
+        writer.writeheader()
+        for cand in result.candidates:
+            row = candidate_row(cand, result.config)
+            writer.writerow({c: _fmt(row[c]) for c in CSV_COLUMNS})
+    os.replace(tmp, path)
+    return path
+
+
+def plot_pareto(result: TuneResult, path: Path) -> Path:
+    """Tip error (RMS and max) against RMS torque for every candidate run on the plant."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(9, 7), dpi=110)
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(2, 1, sharex=True)
+    run = [c for c in result.kept if c.plant and "e_rms_mm" in c.plant]
+    for ax, key, label in ((axes[0], "e_rms_mm", "RMS tip error [mm]"), (axes[1], "e_max_mm", "max tip error [mm]")):
+        ok = [c for c in run if not c.verdict]
+        bad = [c for c in run if c.verdict]
+        if bad:
+            ax.scatter([c.plant["tau_rms_nm"] for c in bad], [c.plant[key] for c in bad], marker="x",
+                       color="0.6", label="violates a constraint")
+        if ok:
+            ax.scatter([c.plant["tau_rms_nm"] for c in ok], [c.plant[key] for c in ok], marker="o",
+                       color="tab:blue", label="meets every constraint")
+            pts = sorted((c.plant["tau_rms_nm"], c.plant[key]) for c in ok)
+            front, best = [], math.inf
+            for x, y in pts:  # non-dominated: less torque or less error
+                if y < best:
+                    front.append((x, y))
+                    best = y
+            ax.plot(*zip(*front), color="tab:blue", alpha=0.5, drawstyle="steps-post", label="Pareto front")
+        if result.chosen is not None:
+            c = result.chosen
+            ax.scatter([c.plant["tau_rms_nm"]], [c.plant[key]], marker="*", s=250, color="tab:red",
+                       zorder=5, label=f"chosen (candidate {c.id})")
+        for c in run:
+            ax.annotate(str(c.id), (c.plant["tau_rms_nm"], c.plant[key]), fontsize=7, alpha=0.7,
+                        xytext=(3, 3), textcoords="offset points")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    axes[1].set_xlabel("RMS torque [N m]")
+    axes[0].set_title(f"mbctl tune {result.config.name}: {result.controller}, {len(run)} candidates x "
+                      f"{result.seeds} seeds (means over seeds)")
+    fig.tight_layout()
+    tmp = path.with_name(f".{path.name}.part.png")
+    fig.savefig(tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def write_tuned(result: TuneResult, path: Path) -> Path:
+    """The chosen candidate's complete study (study.to_toml of its resolved StudyConfig)."""
+    from mbctl.study import to_toml
+
+    tuned = result.tuned
+    d = study_table(tuned)
+    d["study"]["name"] = f"{result.config.name}-tuned"
+    controllers = list(d["study"]["controllers"])
+    if result.controller not in controllers:
+        controllers.append(result.controller)
+    d["study"]["controllers"] = controllers
+    c = result.chosen
+    head = [
+        f"# Written by mbctl tune (candidate {c.id} of {len(result.candidates)}, objective "
+        f"{c.objective:.4g} = RMS + {MAX_WEIGHT:g} max [mm] of {result.controller}, means over {result.seeds} seeds).",
+        f"# Plant pass: {result.controller} e_rms {c.plant['e_rms_mm']:.4g} mm, e_max {c.plant['e_max_mm']:.4g} mm, "
+        f"passive swing <= {c.plant['passive_swing_rad']:.3g} rad; linear: {c.linear['growth_rate_per_s']:+.3g} /s.",
+        f"# Tuned keys: {', '.join(f'{k} = {_fmt(v)}' for k, v in c.keys.items()) or 'the study’s own'}.",
+        "",
+    ]
+    text = "\n".join(head) + to_toml(d)
+    tmp = path.with_name(f".{path.name}.part")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+    return path
