@@ -547,6 +547,8 @@ def tune(
     budget: Annotated[int, typer.Option(help="Candidates run on the nonlinear plant (besides the study's own tuning).")] = 12,
     seeds: Annotated[int, typer.Option(help="Noise seeds per candidate on the plant (seed 0: the study's own sensors).")] = 3,
     swing_bound: Annotated[float, typer.Option(help="Largest passive swing at rest [rad].")] = 0.05,
+    std_ratio: Annotated[float, typer.Option(help="Largest RMS error of --ctrl relative to std's on the same "
+                                             "tuning (std runs alongside); 0 drops the check.")] = 0.1,
     scheduler: Annotated[
         Optional[str], typer.Option(help="Address of an existing Dask scheduler, e.g. tcp://host:8786.")
     ] = None,
@@ -575,7 +577,8 @@ def tune(
         fixed = {item.partition("=")[0].strip() for item in set_ or []}
         out_dir = out or Path("runs") / f"{config.name}-tune"
         out_dir.mkdir(parents=True, exist_ok=True)
-        result = tn.tune(config, ctrl, budget=budget, seeds=seeds, swing_bound=swing_bound, fixed=fixed,
+        result = tn.tune(config, ctrl, budget=budget, seeds=seeds, swing_bound=swing_bound, std_ratio=std_ratio,
+                         fixed=fixed,
                          scheduler=scheduler, workers=workers, progress_linear=_bar("candidates (linear)"),
                          progress_plant=_bar("runs (plant)"), echo=lambda s: typer.echo(s, err=True))
         csv_path = tn.write_candidates(result, out_dir / "candidates.csv")
@@ -601,7 +604,7 @@ def format_tune(result, csv_path, fig, tuned) -> str:
              f"{len(result.kept)} x {result.seeds} seeds on the plant ({result.workers} workers), "
              f"wall {result.wall_s:.1f} s"]
     header = ("id", "Np", "Nc", "R", "pw", "speed estimate", "growth /s", "e_rms mm", "e_max mm", "tau_rms Nm",
-              "swing rad", "J", "verdict")
+              "swing rad", "/std", "J", "verdict")
     rows = []
     ranked = sorted(result.kept, key=lambda c: (bool(c.verdict), c.objective if c.objective == c.objective else 1e300))
     for c in ranked:
@@ -615,7 +618,7 @@ def format_tune(result, csv_path, fig, tuned) -> str:
         rows.append(("*" + str(c.id) if c.chosen else str(c.id), str(r["Np"]), str(r["Nc"]), _fmt_param(r["R"]),
                      _fmt_param(r["passive_weight"]), est, f"{c.linear['growth_rate_per_s']:+.2f}",
                      num(p.get("e_rms_mm"), ".3f"), num(p.get("e_max_mm"), ".3f"), num(p.get("tau_rms_nm"), ".4f"),
-                     num(p.get("passive_swing_rad"), ".3f"), num(c.objective if p.get("e_rms_mm") is not None else None, ".3f"),
+                     num(p.get("passive_swing_rad"), ".3f"), num(p.get("std_ratio"), ".3f"), num(c.objective if p.get("e_rms_mm") is not None else None, ".3f"),
                      c.verdict or "ok"))
     widths = [max(len(x[i]) for x in [header, *rows]) for i in range(len(header))]
     for i, r in enumerate([header, *rows]):
@@ -623,7 +626,7 @@ def format_tune(result, csv_path, fig, tuned) -> str:
         if i == 0:
             lines.append("  ".join("-" * w for w in widths))
     lines.append(f"(J = RMS + {MAX_WEIGHT:g} max [mm], means over seeds; swing: the largest over seeds; "
-                 f"* the chosen candidate)")
+                 f"/std: RMS error over std's on the same tuning; * the chosen candidate)")
     if result.chosen is not None:
         keys = ", ".join(f"{k}={_fmt_param(v)}" for k, v in result.chosen.keys.items()) or "the study's own tuning"
         lines.append(f"chosen: candidate {result.chosen.id}: {keys}")

@@ -47,7 +47,10 @@ each (candidate, seed) is a sweep case). Seed 0 runs the study's own sensors, so
 subject to: status "ok" on every seed; the stability margin of the first pass;
 ``passive_swing_rad`` <= the swing bound (default ``SWING_BOUND``) on every seed; and
 ``tau_max_nm`` <= ``TAU_MARGIN`` times the smallest effort limit on every seed (a run that
-reaches the input box has left the linear design the first pass checked).
+reaches the input box has left the linear design the first pass checked); and, when the
+tuned controller is not std, its mean RMS error at most ``STD_RATIO`` times std's on the
+same candidate and seeds (issue 9's criterion for new arms; std runs alongside in the
+plant pass, ``--std-ratio 0`` drops it and std's runs).
 """
 
 from __future__ import annotations
@@ -73,6 +76,7 @@ QUANT_ANGLE_FRACTION = 0.5  # quantisation RMS angle / swing bound [-]
 TAU_MARGIN = 0.99  # tau_max / effort limit [-]
 MAX_WEIGHT = 0.25  # weight of the max error in the objective [-]
 SEED_ANGLE_NOISE = 1e-5  # [rad]
+STD_RATIO = 0.1  # the tuned controller's RMS error / std's, on the same tuning (0: no check) [-]
 DEFAULT_BUDGET = 12
 DEFAULT_SEEDS = 3
 
@@ -275,7 +279,7 @@ def objective(e_rms: float, e_max: float) -> float:
 
 
 def plant_pass(raw: dict, kept, controller: str, seeds: int, swing_bound: float, effort: float, *,
-               scheduler=None, workers=None, progress=None):
+               std_ratio: float = 0.0, scheduler=None, workers=None, progress=None):
     """Run every kept candidate with every seed through the sweep machinery; fill
     ``plant``, ``verdict`` and ``objective``. Returns the sweep's result."""
     from mbctl.sweep import SweepPlan, case_configs, run_sweep
@@ -289,12 +293,18 @@ def plant_pass(raw: dict, kept, controller: str, seeds: int, swing_bound: float,
     keys = list(dict.fromkeys(k for case in cases for k in case))
     plan = SweepPlan(keys=keys, cases=cases)
     configs = case_configs(raw, "", plan)
-    result = run_sweep(raw, "", plan, [controller], scheduler=scheduler, workers=workers,
+    with_std = std_ratio > 0 and controller != "std"
+    controllers = [controller, "std"] if with_std else [controller]
+    result = run_sweep(raw, "", plan, controllers, scheduler=scheduler, workers=workers,
                        progress=progress, configs=configs)
     rows = {r["case"]: r for r in result.rows if r["controller"] == controller}
+    std_rows = {r["case"]: r for r in result.rows if r["controller"] == "std"}
     per: dict = {}
+    per_std: dict = {}
     for i, (cand, _s) in enumerate(owner):
         per.setdefault(cand.id, []).append(rows.get(i, {"status": "failed", "error": "no result"}))
+        if i in std_rows:
+            per_std.setdefault(cand.id, []).append(std_rows[i])
     for cand in kept:
         runs = per[cand.id]
         ok = [r for r in runs if r["status"] == "ok"]
@@ -315,6 +325,11 @@ def plant_pass(raw: dict, kept, controller: str, seeds: int, swing_bound: float,
                 "tip_vibration_mm": float(np.max(vals("tip_vibration_mm"))),
             })
             cand.objective = objective(plant["e_rms_mm"], plant["e_max_mm"])
+            std_ok = [float(r["e_rms_mm"]) for r in per_std.get(cand.id, [])
+                      if r["status"] == "ok" and r.get("e_rms_mm") is not None]
+            if std_ok:
+                plant["std_e_rms_mm"] = float(np.mean(std_ok))
+                plant["std_ratio"] = plant["e_rms_mm"] / plant["std_e_rms_mm"]
         bad = [r for r in runs if r["status"] != "ok"]
         if bad:
             cand.verdict = f"{bad[0]['status']} on {len(bad)} of {len(runs)} seeds ({bad[0].get('error', '')})"
@@ -322,6 +337,8 @@ def plant_pass(raw: dict, kept, controller: str, seeds: int, swing_bound: float,
             cand.verdict = f"passive swing {plant['passive_swing_rad']:.3g} rad > {swing_bound:g}"
         elif plant["tau_max_nm"] > TAU_MARGIN * effort:
             cand.verdict = f"tau_max {plant['tau_max_nm']:.3g} N m reaches the effort limit {effort:g}"
+        elif with_std and plant.get("std_ratio", 0.0) > std_ratio:
+            cand.verdict = f"{controller}/std RMS ratio {plant['std_ratio']:.3g} > {std_ratio:g}"
         cand.plant = plant
     return result
 
@@ -333,7 +350,8 @@ def _config_of(raw: dict):
 
 
 def tune(config, controller: str = "erd", *, budget: int = DEFAULT_BUDGET, seeds: int = DEFAULT_SEEDS,
-         swing_bound: float = SWING_BOUND, fixed: set | None = None, scheduler=None, workers=None,
+         swing_bound: float = SWING_BOUND, std_ratio: float = STD_RATIO, fixed: set | None = None,
+         scheduler=None, workers=None,
          progress_linear=None, progress_plant=None, echo=None) -> TuneResult:
     """The two passes of the module docstring on the study ``config`` (resolved)."""
     import time
@@ -346,6 +364,8 @@ def tune(config, controller: str = "erd", *, budget: int = DEFAULT_BUDGET, seeds
         raise ConfigError(f"--seeds {seeds}; expected >= 1")
     if not swing_bound > 0:
         raise ConfigError(f"--swing-bound {swing_bound}; expected > 0 rad")
+    if not std_ratio >= 0:
+        raise ConfigError(f"--std-ratio {std_ratio}; expected >= 0 (0 drops the check)")
     check_controllers(config, [controller])
     if controller == "bench2":
         raise ConfigError("mbctl tune tunes std, erd or preview; bench2's band is outside the linear first pass")
@@ -366,9 +386,10 @@ def tune(config, controller: str = "erd", *, budget: int = DEFAULT_BUDGET, seeds
         return result
     if echo:
         n_pass = sum(1 for c in candidates if not c.screen)
-        echo(f"tune: {n_pass} passed; plant pass, {len(kept)} candidates x {seeds} seeds of {controller} "
+        with_std = " (and std)" if std_ratio > 0 and controller != "std" else ""
+        echo(f"tune: {n_pass} passed; plant pass, {len(kept)} candidates x {seeds} seeds of {controller}{with_std} "
              f"on {scheduler or 'a local cluster'}")
-    sweep = plant_pass(raw, kept, controller, seeds, swing_bound, effort, scheduler=scheduler,
+    sweep = plant_pass(raw, kept, controller, seeds, swing_bound, effort, std_ratio=std_ratio, scheduler=scheduler,
                        workers=workers, progress=progress_plant)
     result.workers = sweep.workers
     feasible = [c for c in kept if not c.verdict and math.isfinite(c.objective)]
@@ -418,10 +439,20 @@ def failure_message(result: TuneResult) -> str:
                 + ", ".join(parts) + tail)
     from collections import Counter as C2
 
-    kinds = C2(c.verdict.split(" ")[0] if not c.verdict.startswith("passive") else "swing" for c in result.kept)
+    def kind(v: str) -> str:
+        for word, label in (("passive swing", "passive swing over the bound"), ("tau_max", "reaching the effort limit"),
+                            ("RMS ratio", "RMS error over the std ratio"), ("diverged", "diverged"), ("failed", "failed")):
+            if word in v:
+                return label
+        return v
+
+    kinds = C2(kind(c.verdict) for c in result.kept)
     swings = [c.plant.get("passive_swing_rad") for c in result.kept if c.plant and "passive_swing_rad" in c.plant]
     detail = ", ".join(f"{n} {k}" for k, n in kinds.most_common())
     tail = f"; the smallest passive swing was {min(swings):.3g} rad (bound {result.swing_bound:g})" if swings else ""
+    ratios = [c.plant["std_ratio"] for c in result.kept if c.plant and "std_ratio" in c.plant]
+    if ratios:
+        tail += f"; the smallest {result.controller}/std RMS ratio was {min(ratios):.3g}"
     return (f"none of the {len(result.kept)} candidates run on the plant met every constraint ({detail})" + tail)
 
 
@@ -440,7 +471,8 @@ def _fmt(v) -> str:
 CSV_COLUMNS = ("id", "source", "Np", "Nc", "rho", "R", "pw_factor", "passive_weight", "estimator", "speed_filter_hz", "accel_noise",
                "stable", "growth_rate_per_s", "dominant_hz", "quant_torque_pct", "quant_angle_rms_rad",
                "screen", "plant_run", "seeds_ok", "e_rms_mm", "e_max_mm", "e_rms_worst_mm", "e_max_worst_mm",
-               "tau_rms_nm", "tau_max_nm", "passive_swing_rad", "tip_vibration_mm", "objective", "verdict",
+               "tau_rms_nm", "tau_max_nm", "passive_swing_rad", "tip_vibration_mm", "std_e_rms_mm", "std_ratio",
+               "objective", "verdict",
                "chosen")
 
 
@@ -465,7 +497,7 @@ def candidate_row(cand: Candidate, config) -> dict:
         "chosen": cand.chosen,
     }
     for key in ("seeds_ok", "e_rms_mm", "e_max_mm", "e_rms_worst_mm", "e_max_worst_mm", "tau_rms_nm",
-                "tau_max_nm", "passive_swing_rad", "tip_vibration_mm"):
+                "tau_max_nm", "passive_swing_rad", "tip_vibration_mm", "std_e_rms_mm", "std_ratio"):
         row[key] = (cand.plant or {}).get(key)
     return row
 
