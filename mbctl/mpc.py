@@ -130,7 +130,7 @@ class BandConfig:
 
     The defaults are the tuning that reproduces the paper's Figure 4 qualitatively (less
     error than std at a far higher torque); the literal reading (reference = "held",
-    first_step = 1) loses stability on the nonlinear plant. See the README.
+    first_step = 1) loses stability on the nonlinear plant. See docs/results.md.
     """
 
     band: float = 0.01688
