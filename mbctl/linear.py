@@ -156,8 +156,8 @@ def linearize(
         raise RobotError(
             f"q0 = {np.round(q0, 6).tolist()} is not an equilibrium: joint "
             f"{robot.joint_names[worst]!r} has a residual torque of {residual[worst]:.4g} N m "
-            "that no actuator can hold; give an equilibrium (`mbctl linearize --find-equilibrium` "
-            "finds one near this point)"
+            "that no actuator can hold; give an equilibrium, or solve the passive joints for balance "
+            "with --find-equilibrium (study key study.find_equilibrium = true)"
         )
     model = robot.model
     data = model.createData()

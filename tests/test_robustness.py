@@ -277,9 +277,11 @@ def test_not_an_equilibrium_advises_an_option_that_exists(tmp_path):
     urdf.write_text(urdf.read_text().replace('<axis xyz="0 0 1"/>', '<axis xyz="1 0 0"/>'))
     res = runner.invoke(app, ["study", str(urdf), "--set", "study.q0=[0.0, 0.0]", "--no-record",
                               "--out", str(tmp_path / "r")])
-    _one_line_error(res, "study.q0", "mbctl linearize --find-equilibrium")
+    _one_line_error(res, "study.q0", "--find-equilibrium", "study.find_equilibrium = true")
     # and the advice works where it points
     ok = runner.invoke(app, ["linearize", str(urdf), "--at", "0,0", "--find-equilibrium"])
+    assert ok.exit_code == 0, ok.output
+    ok = runner.invoke(app, ["info", str(urdf), "--find-equilibrium"])
     assert ok.exit_code == 0, ok.output
 
 
