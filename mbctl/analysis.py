@@ -327,9 +327,40 @@ def _hints(res: Analysis, ctrl, n_sign: int) -> list[str]:
     return hints
 
 
-def analyze_study(config, controller: str | None = None, prepared=None) -> Analysis:
+SUGGEST_NP = (1.0, 1.5, 2.0)  # factors on Np tried for a concrete hint
+SUGGEST_R = (1.0, 10.0, 100.0)  # factors on R
+SUGGEST_DECAY = 0.5  # a suggested loop decays at least this fast [1/s]
+
+
+def suggest(config, prepared, name: str) -> str | None:
+    """A concrete change of (Np, R) that makes an unstable or marginal loop decay at
+    SUGGEST_DECAY /s or faster with a quantisation torque under QUANT_WARN_PCT % (the
+    smallest change first), as --set options; None when none of the few tried does."""
+    import dataclasses
+
+    mpc = config.mpc
+    for f_np in SUGGEST_NP:
+        for f_r in SUGGEST_R:
+            if f_np == 1.0 and f_r == 1.0:
+                continue
+            R = [f_r * v for v in mpc.R] if isinstance(mpc.R, list) else f_r * mpc.R
+            Np = int(round(f_np * mpc.Np))
+            trial = dataclasses.replace(config, mpc=dataclasses.replace(mpc, Np=Np, R=R, Nc=min(mpc.Nc, Np)))
+            try:
+                a = analyze_study(trial, name, prepared, hint=False)
+            except Exception:  # noqa: BLE001 - a candidate that cannot be built is no hint
+                continue
+            if a.stable and a.growth_rate_per_s <= -SUGGEST_DECAY and max(a.quantization_torque_pct) <= QUANT_WARN_PCT:
+                r_text = f"[{', '.join(f'{v:g}' for v in R)}]" if isinstance(R, list) else f"{R:g}"
+                return (f"try --set mpc.Np={Np} --set mpc.R={r_text}: the analysis then decays at "
+                        f"{a.growth_rate_per_s:.2f} /s")
+    return None
+
+
+def analyze_study(config, controller: str | None = None, prepared=None, hint: bool = True) -> Analysis:
     """The analysis of ``controller`` (default: the study's first MPC controller) in the
-    study ``config``, built exactly as ``mbctl study`` builds it."""
+    study ``config``, built exactly as ``mbctl study`` builds it. ``hint``: for an unstable
+    or marginal loop, search a few (Np, R) for a concrete suggestion (see ``suggest``)."""
     from mbctl.errors import ConfigError
     from mbctl.plant import Sensors
     from mbctl.study import controller_context, prepare
@@ -373,4 +404,8 @@ def analyze_study(config, controller: str | None = None, prepared=None) -> Analy
         res.notes.append("the plant part is the simulated arm (plant.* mismatch), the controller the nominal model")
     if name == "bench2":
         res.notes.append("bench2: the poles are those of std; its output band, when active, is outside this analysis")
+    if hint and (not res.stable or res.marginal):
+        concrete = suggest(config, prepared, name)
+        if concrete:
+            res.hints.append(concrete)
     return res

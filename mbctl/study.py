@@ -403,15 +403,16 @@ def controller_context(config: StudyConfig, prepared):
     )
 
 
-def preflight(config: StudyConfig, controllers: list[str], prepared):
+def preflight(config: StudyConfig, controllers: list[str], prepared, hint: bool = True):
     """The closed-loop analysis of the study's first linear MPC controller (std, erd and
-    preview share their poles), or None when no controller of the study is one."""
+    preview share their poles), or None when no controller of the study is one. ``hint``:
+    search a concrete (Np, R) for an unstable loop (for a person; sweeps skip it)."""
     from mbctl.analysis import analyze_study
     from mbctl.errors import MbctlError
 
     for name in controllers:
         try:
-            return analyze_study(config, name, prepared)
+            return analyze_study(config, name, prepared, hint=hint)
         except MbctlError:
             continue
     return None
@@ -472,7 +473,7 @@ def simulate(config: StudyConfig, controllers: list[str] | None = None, *, horiz
         plant_config = dataclasses.replace(plant_config, substeps=substeps)
     ctx = controller_context(config, prepared)
     if on_analysis is not None or echo is not None:
-        analysis = preflight(config, controllers, prepared)
+        analysis = preflight(config, controllers, prepared, hint=echo is not None)
         if echo is not None and analysis is not None:
             for line in analysis.warnings():
                 hint = "; ".join(analysis.hints)
