@@ -6,140 +6,40 @@ Pinocchio gives M (with the rotor inertia as ``model.armature``), d and g for an
 chain. The URDF cannot say which joints are driven, what springs and viscous damping act
 on them, or which frame axis is the controlled output; a TOML *sidecar* next to the URDF
 (``arm.urdf`` -> ``arm.toml``) says that. See ``robots/twolink.toml`` for the format.
+
+The sidecar (:mod:`mbctl.sidecar`), the file lookup (:mod:`mbctl.sources`) and the statics
+(:mod:`mbctl.statics`) live in their own modules; their names are re-exported here, so
+``from mbctl.robot import Robot, Sidecar, resolve_urdf`` keeps working.
 """
 
 from __future__ import annotations
 
-import contextlib
-import os
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from mbctl import schema
-from mbctl._util import read_toml
+from mbctl import statics
 from mbctl.errors import RobotError
-
-
-AXES = {"x": 0, "y": 1, "z": 2}
-EXAMPLE_ROBOT_DATA_PREFIX = "example-robot-data:"
-
-
-@dataclass(frozen=True)
-class JointSpec:
-    """What the sidecar says about one joint.
-
-    stiffness: spring constant [N m/rad] (or [N/m] for a prismatic joint), >= 0.
-    rest: spring rest position [rad] (or [m]).
-    damping: viscous damping [N m s/rad], >= 0; None takes the URDF's <dynamics damping>
-        (0 when the URDF gives none).
-    armature: rotor inertia reflected to the joint [kg m^2], >= 0.
-    effort: torque limit [N m] of an actuated joint; None takes the URDF's effort limit.
-    """
-
-    name: str
-    actuated: bool
-    stiffness: float = 0.0
-    rest: float = 0.0
-    damping: float | None = None
-    armature: float = 0.0
-    effort: float | None = None
-
-
-@dataclass(frozen=True)
-class OutputSpec:
-    """One controlled output: the world-frame ``axis`` coordinate of ``frame``'s origin [m]."""
-
-    frame: str
-    axis: str
-
-    @property
-    def label(self) -> str:
-        return f"{self.frame}.{self.axis}"
-
-
-@dataclass(frozen=True)
-class Sidecar:
-    """The actuation facts of one robot, loaded from its TOML sidecar."""
-
-    path: Path
-    joints: dict[str, JointSpec]
-    outputs: tuple[OutputSpec, ...]
-    q0: tuple[float, ...] | None = None
-    # Extra operational frames: name -> (parent frame, offset xyz in it [m]), e.g. a tip
-    # point that the URDF does not name.
-    frames: dict = field(default_factory=dict)
-    # The study `mbctl study <urdf>` runs when given no study file (absolute path), or None
-    # for one derived from the arm (mbctl.defaults).
-    default_study: Path | None = None
-
-    @classmethod
-    def load(cls, path: Path, text: str | None = None) -> "Sidecar":
-        """Parse the sidecar at ``path``, or its contents ``text`` (``path`` then names it)."""
-        raw = read_toml(path, RobotError, "sidecar file", text)
-        try:
-            return cls._from_table(path, raw)
-        except RobotError as exc:
-            raise RobotError(f"{path}: {exc}") from None
-
-    @classmethod
-    def _from_table(cls, path: Path, raw: dict) -> "Sidecar":
-        raw = schema.check_table(raw, SIDECAR_SCHEMA, "", error=RobotError)
-        joints_raw = raw.get("joints")
-        if not joints_raw:
-            raise RobotError("missing [joints.<name>] tables (one per URDF joint)")
-        joints: dict[str, JointSpec] = {}
-        for name, spec in joints_raw.items():
-            values = schema.check_table(spec, JOINT_SCHEMA, f"joints.{name}.", error=RobotError,
-                                        required=("actuated",), hints={"actuated": "true or false"})
-            for key in ("stiffness", "damping", "armature"):
-                if (values.get(key) or 0.0) < 0:
-                    raise RobotError(f"joints.{name}.{key} = {values[key]} is negative; expected >= 0")
-            if "effort" in values and not values["effort"] > 0:
-                raise RobotError(f"joints.{name}.effort = {values['effort']}; expected a torque limit > 0 [N m]")
-            joints[name] = JointSpec(name=name, **values)
-        if "output" not in raw:
-            raise RobotError("missing [output] table with frames = [...] and axes = [...]")
-        out = schema.check_table(raw["output"], OUTPUT_SCHEMA, "output.", error=RobotError,
-                                 required=("frames", "axes"))
-        frames, axes = out["frames"], out["axes"]
-        if len(frames) != len(axes):
-            raise RobotError("output.frames and output.axes must be lists of equal length")
-        for axis in axes:
-            if axis not in AXES:
-                raise RobotError(f"output.axes has {axis!r}; expected one of x, y, z")
-        outputs = tuple(OutputSpec(f, a) for f, a in zip(frames, axes))
-        extra = {}
-        for name, spec in raw.get("frames", {}).items():
-            values = schema.check_table(spec, FRAME_SCHEMA, f"frames.{name}.", error=RobotError,
-                                        required=("parent", "xyz"))
-            extra[name] = (values["parent"], tuple(values["xyz"]))
-        lin = schema.check_table(raw.get("linearization", {}), LINEARIZATION_SCHEMA, "linearization.",
-                                 error=RobotError)
-        q0 = tuple(lin["q0"]) if "q0" in lin else None
-        defaults = schema.check_table(raw.get("defaults", {}), DEFAULTS_SCHEMA, "defaults.", error=RobotError)
-        default_study = None
-        if defaults.get("study"):  # relative to the sidecar; checked when used
-            default_study = (Path(path).parent / defaults["study"]).resolve()
-        return cls(path=path, joints=joints, outputs=outputs, q0=q0, frames=extra,
-                   default_study=default_study)
-
-
-# The sidecar's schema (see mbctl.schema): unknown keys, types and finiteness.
-SIDECAR_SCHEMA = {
-    "joints": schema.Table(),
-    "output": schema.Table(),
-    "linearization": schema.Table(),
-    "frames": schema.Table(),
-    "defaults": schema.Table(),
-}
-DEFAULTS_SCHEMA = {"study": schema.Str()}
-JOINT_SCHEMA = schema.schema_of(JointSpec, exclude=("name",))
-OUTPUT_SCHEMA = {"frames": schema.StrList(), "axes": schema.StrList()}
-FRAME_SCHEMA = {"parent": schema.Str(), "xyz": schema.NumberList(3)}
-LINEARIZATION_SCHEMA = {"q0": schema.NumberList()}
+from mbctl.sidecar import (  # noqa: F401  (re-exported)
+    AXES,
+    DEFAULTS_SCHEMA,
+    FRAME_SCHEMA,
+    JOINT_SCHEMA,
+    LINEARIZATION_SCHEMA,
+    OUTPUT_SCHEMA,
+    SIDECAR_SCHEMA,
+    JointSpec,
+    OutputSpec,
+    Sidecar,
+)
+from mbctl.sources import (  # noqa: F401  (re-exported)
+    EXAMPLE_ROBOT_DATA_PREFIX,
+    _quiet_stderr,
+    default_sidecar_path,
+    example_robot_data_dir,
+    resolve_urdf,
+)
 
 
 def _link_mass(model, frame_id: int) -> tuple[str, float]:
@@ -240,73 +140,6 @@ def _check_physical(urdf_path: Path, model, names, q) -> None:
                 f"{M[k - 1, k - 1]:.4g} kg m^2); give the links it moves mass and inertia off its "
                 "axis, or the joint an armature"
             )
-
-
-def example_robot_data_dir() -> Path:
-    """Where the ``example-robot-data`` wheel installs its robots."""
-    from importlib import metadata
-
-    try:
-        dist = metadata.distribution("example-robot-data")
-    except metadata.PackageNotFoundError:  # pragma: no cover
-        raise RobotError("example-robot-data is not installed") from None
-    root = Path(str(dist.locate_file("cmeel.prefix/share/example-robot-data/robots")))
-    if not root.is_dir():  # pragma: no cover
-        raise RobotError(f"example-robot-data has no robots folder at {root}")
-    return root
-
-
-def resolve_urdf(spec: str | Path) -> Path:
-    """A URDF path, or ``example-robot-data:<dir>/urdf/<file>.urdf`` for the shipped robots."""
-    text = str(spec)
-    if text.startswith(EXAMPLE_ROBOT_DATA_PREFIX):
-        rel = text[len(EXAMPLE_ROBOT_DATA_PREFIX):]
-        path = example_robot_data_dir() / rel
-        if not path.is_file():
-            raise RobotError(
-                f"{text}: no such file in example-robot-data (looked at {path}); "
-                "give the path relative to its robots/ folder, e.g. "
-                "example-robot-data:double_pendulum_description/urdf/double_pendulum.urdf"
-            )
-        return path
-    path = Path(text)
-    if not path.is_file():
-        raise RobotError(f"{path}: URDF file not found")
-    return path
-
-
-def default_sidecar_path(urdf: Path, spec: str | Path | None = None) -> Path:
-    """``arm.urdf`` -> ``arm.toml`` beside it. For ``example-robot-data:...`` URDFs, which
-    live in the installed package, the sidecar is ``robots/<name>.toml`` under the
-    current directory."""
-    if spec is not None and str(spec).startswith(EXAMPLE_ROBOT_DATA_PREFIX):
-        return Path("robots") / f"{urdf.stem}.toml"
-    return urdf.with_suffix(".toml")
-
-
-@contextlib.contextmanager
-def _quiet_stderr():
-    """urdfdom prints parse errors on the C stderr; we report them ourselves, in one line.
-    Yields a list that receives the captured text when the block ends."""
-    import tempfile
-
-    captured: list[str] = []
-    fd = 2  # urdfdom writes to the C library's stderr, whatever sys.stderr is
-    try:
-        sys.stderr.flush()
-        saved = os.dup(fd)
-    except (AttributeError, ValueError, OSError):  # pragma: no cover - no fd 2
-        yield captured
-        return
-    with tempfile.TemporaryFile(mode="w+b") as sink:
-        os.dup2(sink.fileno(), fd)
-        try:
-            yield captured
-        finally:
-            os.dup2(saved, fd)
-            os.close(saved)
-            sink.seek(0)
-            captured.append(sink.read(65536).decode("utf-8", "replace"))
 
 
 @dataclass
@@ -636,62 +469,15 @@ class Robot:
             rows.append(J[a])
         return np.array(rows)
 
-    # ------------------------------------------------------------------ statics
+    # ------------------------------------------------------------------ statics (mbctl.statics)
     def static_residual(self, q, data=None) -> tuple[np.ndarray, np.ndarray]:
-        """(u0, r): the actuator torque that best holds q at rest, and the residual
-        generalised force [N m] that no actuator can supply (zero at an equilibrium)."""
-        tau = self.gravity(q, data) + self.K @ (np.asarray(q) - self.q_rest)
-        u0, *_ = np.linalg.lstsq(self.P, tau, rcond=None)
-        return u0, tau - self.P @ u0
+        """(u0, r): see :func:`mbctl.statics.static_residual`."""
+        return statics.static_residual(self, q, data)
 
     def find_equilibrium(self, q, *, tol: float = 1e-12, max_iter: int = 50) -> np.ndarray:
-        """Solve the passive coordinates for static balance, actuated ones held at ``q``."""
-        import pinocchio as pin
-
-        q = np.array(q, float)
-        data = self.new_data()
-        p = self.passive
-        _, r = self.static_residual(q, data)
-        for _ in range(max_iter):
-            norm = np.max(np.abs(r[p]), initial=0.0)
-            if norm < tol:
-                return q
-            dg = pin.computeGeneralizedGravityDerivatives(self.model, data, q)
-            J = (dg + self.K)[np.ix_(p, p)]
-            step = np.linalg.lstsq(J, r[p], rcond=None)[0]
-            # Damped Newton: halve the step until the residual decreases.
-            alpha = 1.0
-            while True:
-                trial = q.copy()
-                trial[p] -= alpha * step
-                _, r_trial = self.static_residual(trial, data)
-                if np.max(np.abs(r_trial[p])) < norm or alpha < 1e-6:
-                    break
-                alpha *= 0.5
-            q, r = trial, r_trial
-        raise RobotError(
-            f"no equilibrium found near q = {np.round(q, 6).tolist()}: passive residual "
-            f"{np.abs(r[p]).max():.3e} N m after {max_iter} Newton steps"
-        )
+        """Passive coordinates in static balance: see :func:`mbctl.statics.find_equilibrium`."""
+        return statics.find_equilibrium(self, q, tol=tol, max_iter=max_iter)
 
     def pose_for_output(self, y, q_guess=None, *, tol: float = 1e-12, max_iter: int = 100):
-        """A static pose whose outputs equal ``y`` [m], passive joints in balance."""
-        q = np.array(self.default_q0() if q_guess is None else q_guess, float)
-        y = np.atleast_1d(np.asarray(y, float))
-        data = self.new_data()
-        a, p = self.actuated, self.passive
-        for _ in range(max_iter):
-            q = self.find_equilibrium(q)
-            err = self.outputs(q, data) - y
-            if np.max(np.abs(err)) < tol:
-                return q
-            # Passive joints follow the actuated ones at equilibrium: dq_p = -Kpp^-1 Kpa dq_a.
-            import pinocchio as pin
-
-            Ks = pin.computeGeneralizedGravityDerivatives(self.model, data, q) + self.K
-            S = np.eye(self.n)[:, a]
-            if p.size:
-                S[p] = -np.linalg.solve(Ks[np.ix_(p, p)], Ks[np.ix_(p, a)])
-            J = self.output_jacobian(q, data) @ S
-            q[a] -= np.linalg.lstsq(J, err, rcond=None)[0]
-        raise RobotError(f"output {y.tolist()} m is out of reach of {self.urdf_path.name}")
+        """A static pose with outputs ``y`` [m]: see :func:`mbctl.statics.pose_for_output`."""
+        return statics.pose_for_output(self, y, q_guess, tol=tol, max_iter=max_iter)

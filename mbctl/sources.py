@@ -1,0 +1,83 @@
+"""Where a robot's files come from: a URDF path, or a robot shipped by the
+``example-robot-data`` wheel (``example-robot-data:<dir>/urdf/<file>.urdf``), its default
+sidecar path, and the capture of urdfdom's C-level error output while parsing.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import sys
+from pathlib import Path
+
+from mbctl.errors import RobotError
+
+
+EXAMPLE_ROBOT_DATA_PREFIX = "example-robot-data:"
+
+
+def example_robot_data_dir() -> Path:
+    """Where the ``example-robot-data`` wheel installs its robots."""
+    from importlib import metadata
+
+    try:
+        dist = metadata.distribution("example-robot-data")
+    except metadata.PackageNotFoundError:  # pragma: no cover
+        raise RobotError("example-robot-data is not installed") from None
+    root = Path(str(dist.locate_file("cmeel.prefix/share/example-robot-data/robots")))
+    if not root.is_dir():  # pragma: no cover
+        raise RobotError(f"example-robot-data has no robots folder at {root}")
+    return root
+
+
+def resolve_urdf(spec: str | Path) -> Path:
+    """A URDF path, or ``example-robot-data:<dir>/urdf/<file>.urdf`` for the shipped robots."""
+    text = str(spec)
+    if text.startswith(EXAMPLE_ROBOT_DATA_PREFIX):
+        rel = text[len(EXAMPLE_ROBOT_DATA_PREFIX):]
+        path = example_robot_data_dir() / rel
+        if not path.is_file():
+            raise RobotError(
+                f"{text}: no such file in example-robot-data (looked at {path}); "
+                "give the path relative to its robots/ folder, e.g. "
+                "example-robot-data:double_pendulum_description/urdf/double_pendulum.urdf"
+            )
+        return path
+    path = Path(text)
+    if not path.is_file():
+        raise RobotError(f"{path}: URDF file not found")
+    return path
+
+
+def default_sidecar_path(urdf: Path, spec: str | Path | None = None) -> Path:
+    """``arm.urdf`` -> ``arm.toml`` beside it. For ``example-robot-data:...`` URDFs, which
+    live in the installed package, the sidecar is ``robots/<name>.toml`` under the
+    current directory."""
+    if spec is not None and str(spec).startswith(EXAMPLE_ROBOT_DATA_PREFIX):
+        return Path("robots") / f"{urdf.stem}.toml"
+    return urdf.with_suffix(".toml")
+
+
+@contextlib.contextmanager
+def _quiet_stderr():
+    """urdfdom prints parse errors on the C stderr; we report them ourselves, in one line.
+    Yields a list that receives the captured text when the block ends."""
+    import tempfile
+
+    captured: list[str] = []
+    fd = 2  # urdfdom writes to the C library's stderr, whatever sys.stderr is
+    try:
+        sys.stderr.flush()
+        saved = os.dup(fd)
+    except (AttributeError, ValueError, OSError):  # pragma: no cover - no fd 2
+        yield captured
+        return
+    with tempfile.TemporaryFile(mode="w+b") as sink:
+        os.dup2(sink.fileno(), fd)
+        try:
+            yield captured
+        finally:
+            os.dup2(saved, fd)
+            os.close(saved)
+            sink.seek(0)
+            captured.append(sink.read(65536).decode("utf-8", "replace"))
