@@ -6,6 +6,7 @@ that names the file, key or value, and the exit status is 1.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import sys
@@ -34,7 +35,31 @@ def _interrupted(what: str = "") -> None:
     """Ctrl-C: one line, exit status 130 (128 + SIGINT), as shells report it."""
     sys.stderr.write("\n" if sys.stderr.isatty() else "")
     typer.echo(f"mbctl: interrupted{'; ' + what if what else ''}", err=True)
-    raise typer.Exit(code=130)
+    raise typer.Exit(code=130) from None
+
+
+@contextlib.contextmanager
+def reported(interrupted=None, os_error=None):
+    """The one error wrapper of every command: an :class:`MbctlError` becomes the line
+    ``mbctl: error: <message>`` and exit status 1, Ctrl-C the line ``mbctl: interrupted[; ...]``
+    and exit status 130.
+
+    interrupted: a callable giving what the interrupt line adds (what is left unfinished),
+        called only when an interrupt comes, so it can look at what the block got done.
+    os_error: a callable turning an OSError into the error message, for commands whose
+        OSErrors are the user's (an output directory that cannot be written); without it
+        an OSError propagates.
+    """
+    try:
+        yield
+    except MbctlError as exc:
+        _fail(str(exc))
+    except KeyboardInterrupt:
+        _interrupted(interrupted() if interrupted is not None else "")
+    except OSError as exc:
+        if os_error is None:
+            raise
+        _fail(os_error(exc))
 
 
 def _parse_floats(text: str, what: str) -> list[float]:
@@ -102,6 +127,15 @@ FindEquilibriumOption = Annotated[
                        "(the study key study.find_equilibrium).")
 ]
 
+# Options and arguments that several commands share.
+UrdfArgument = Annotated[str, typer.Argument(help="URDF path, or example-robot-data:<dir>/urdf/<file>.urdf")]
+SidecarOption = Annotated[Optional[Path], typer.Option(help="Actuation sidecar [default: <urdf>.toml].")]
+RunDirArgument = Annotated[Path, typer.Argument(help="A run directory written by `mbctl study`.")]
+
+
+def TsOption(what: str):  # noqa: N802 - an Annotated type, named like one
+    return Annotated[float, typer.Option(help=f"Sample time {what} [s].")]
+
 
 def load_target(target: str, set_: list[str] | None, find_equilibrium: bool = False):
     """The study of ``target``: a study TOML file, or a URDF with the arm's defaults
@@ -158,22 +192,20 @@ def study(
     # in one line, so the Rust log is off unless the user asks for it.
     os.environ.setdefault("RUST_LOG", "off")
     config = None
-    try:
+
+    def unfinished() -> str:
+        where = out if out is not None else (default_out_dir(config) if config is not None else None)
+        return f"{where} is unfinished; nothing in it was changed" if where else ""
+
+    with reported(interrupted=unfinished):
         config = load_target(target, set_, find_equilibrium)
         result = run_study(config, ctrl, out, record=record, echo=Progress(not (quiet or as_json)))
-    except MbctlError as exc:
-        _fail(str(exc))
-    except KeyboardInterrupt:
-        where = out if out is not None else (default_out_dir(config) if config is not None else None)
-        _interrupted(f"{where} is unfinished; nothing in it was changed" if where else "")
     figures = []
     if report:
         from mbctl.report import write_report
 
-        try:
+        with reported():
             figures = write_report(result.out_dir)
-        except MbctlError as exc:
-            _fail(str(exc))
     summary = result.summary()
     if as_json:
         typer.echo(json.dumps(summary, indent=2))
@@ -211,13 +243,11 @@ def analyze(
     from mbctl.analysis import analyze_study
     from mbctl.study import check_controllers
 
-    try:
+    with reported():
         config = load_target(target, set_, find_equilibrium)
         if ctrl is not None:
             check_controllers(config, [ctrl])
         res = analyze_study(config, ctrl)
-    except MbctlError as exc:
-        _fail(str(exc))
     if as_json:
         typer.echo(json.dumps(res.to_dict(), indent=2))
         return
@@ -254,7 +284,7 @@ def format_analysis(res, config) -> str:
 
 @app.command()
 def view(
-    run_dir: Annotated[Path, typer.Argument(help="A run directory written by `mbctl study`.")],
+    run_dir: RunDirArgument,
     ctrl: Annotated[Optional[list[str]], typer.Option("--ctrl", "-c", help="Only these controllers.")] = None,
 ):
     """Open a past run's recordings in the Rerun viewer (needs a display)."""
@@ -296,15 +326,13 @@ def _open_viewer(paths: list[Path]) -> None:
 
 @app.command()
 def report(
-    run_dir: Annotated[Path, typer.Argument(help="A run directory written by `mbctl study`.")],
+    run_dir: RunDirArgument,
 ):
     """Figures (tracking, torque, output band) and report.md for a finished run."""
     from mbctl.report import write_report
 
-    try:
+    with reported():
         paths = write_report(run_dir)
-    except MbctlError as exc:
-        _fail(str(exc))
     for path in paths:
         typer.echo(f"wrote {path}")
 
@@ -419,7 +447,8 @@ def sweep(
     (case, controller) failed or diverged; the CSV and the figure are written anyway.
     """
     out_dir = None
-    try:
+    with reported(interrupted=lambda: f"{out_dir or 'the sweep'} is unfinished",
+                  os_error=lambda exc: f"{out_dir}: cannot write the sweep ({exc.strerror or exc})"):
         from mbctl.study import check_controllers, study_from_dict
         from mbctl.sweep import (case_configs, parse_perturb, parse_vary, plan_sweep, plot_sweep,
                                  run_sweep, strict_json, write_csv)
@@ -449,14 +478,6 @@ def sweep(
                            progress=_bar("cases"), configs=configs)
         csv_path = write_csv(result, out_dir / "sweep.csv")
         fig = plot_sweep(result, out_dir / "sweep.png")
-    except MbctlError as exc:
-        _fail(str(exc))
-    except KeyboardInterrupt:
-        sys.stderr.write("\n" if sys.stderr.isatty() else "")
-        typer.echo(f"mbctl: interrupted; {out_dir or 'the sweep'} is unfinished", err=True)
-        raise typer.Exit(code=130) from None
-    except OSError as exc:  # the output directory cannot be written
-        _fail(f"{out_dir}: cannot write the sweep ({exc.strerror or exc})")
     if as_json:
         typer.echo(strict_json(result.rows))
     else:
@@ -544,9 +565,9 @@ def _bar(what: str):
 # ------------------------------------------------------------------------------ info
 @app.command()
 def info(
-    urdf: Annotated[str, typer.Argument(help="URDF path, or example-robot-data:<dir>/urdf/<file>.urdf")],
-    sidecar: Annotated[Optional[Path], typer.Option(help="Actuation sidecar [default: <urdf>.toml].")] = None,
-    ts: Annotated[float, typer.Option(help="Sample time for the discrete model [s].")] = 0.001,
+    urdf: UrdfArgument,
+    sidecar: SidecarOption = None,
+    ts: TsOption("for the discrete model") = 0.001,
     as_json: Annotated[bool, typer.Option("--json", help="Print as JSON.")] = False,
     find_equilibrium: FindEquilibriumOption = False,
 ):
@@ -557,11 +578,9 @@ def info(
     from mbctl.robot import Robot
 
     _positive_option(ts, "--ts")
-    try:
+    with reported():
         robot = Robot.load(urdf, sidecar)
         lm = linearize(robot, ts=ts, find_equilibrium=find_equilibrium)
-    except MbctlError as exc:
-        _fail(str(exc))
     modes = lm.modes()
     zeros = lm.zeros()
     channels = {
@@ -630,15 +649,15 @@ def _fmt_complex(values) -> str:
 # ------------------------------------------------------------------------------ linearize
 @app.command()
 def linearize(
-    urdf: Annotated[str, typer.Argument(help="URDF path, or example-robot-data:<dir>/urdf/<file>.urdf")],
-    ts: Annotated[float, typer.Option(help="Sample time of the zero-order hold [s].")] = 0.001,
+    urdf: UrdfArgument,
+    ts: TsOption("of the zero-order hold") = 0.001,
     at: Annotated[
         Optional[str], typer.Option(help="Linearisation point q0, comma-separated [rad] [default: sidecar].")
     ] = None,
     find_equilibrium: Annotated[
         bool, typer.Option("--find-equilibrium", help="Solve the passive joints for balance at q0.")
     ] = False,
-    sidecar: Annotated[Optional[Path], typer.Option(help="Actuation sidecar [default: <urdf>.toml].")] = None,
+    sidecar: SidecarOption = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print every matrix as JSON (SI units).")] = False,
 ):
     """The linear model about an equilibrium (paper eq. 2-3): Me, De, Ke, Ac..Cd, poles, zeros."""
@@ -648,12 +667,10 @@ def linearize(
     from mbctl.robot import Robot
 
     _positive_option(ts, "--ts")
-    try:
+    with reported():
         robot = Robot.load(urdf, sidecar)
         q0 = None if at is None else np.array(_parse_floats(at, "--at"))
         lm = _linearize(robot, q0, ts, find_equilibrium=find_equilibrium)
-    except MbctlError as exc:
-        _fail(str(exc))
     poles = lm.poles()
     zeros = lm.zeros()
     if as_json:
