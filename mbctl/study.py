@@ -66,7 +66,22 @@ class RecordConfig:
 
 @dataclass(frozen=True)
 class StudyConfig:
-    """A whole study, fully resolved."""
+    """A whole study, fully resolved. The keys of its ``[study]`` table:
+
+    robot: the URDF of the arm, relative to the study file, or
+        ``example-robot-data:<dir>/urdf/<file>.urdf`` (required).
+    sidecar: the actuation sidecar, relative to the study file [default: the URDF's name
+        with .toml].
+    name: the run's name; the run directory is runs/<name> [default: the study file's
+        name].
+    controllers: the controllers to run, by registered name.
+    ts: the control period Ts [s], > 0.
+    duration: the simulated time [s]; 0 means the reference's length (plan and rest).
+    q0: the linearisation pose [rad] (or [m] for a prismatic joint), one value per joint
+        [default: the sidecar's linearization.q0, else the springs' rest positions].
+    find_equilibrium: solve the passive joints of q0 for static balance under gravity
+        and the springs.
+    """
 
     robot: str
     sidecar: str | None = None

@@ -91,7 +91,14 @@ class Trajectory(ABC):
 @dataclass(frozen=True)
 class Quintic(Trajectory):
     """The paper's pick-and-place: a 5th-degree polynomial from ``start`` to ``stop`` [m]
-    in ``move_time`` [s], after ``delay`` [s] at rest, then ``rest_time`` [s] at rest."""
+    in ``move_time`` [s], after ``delay`` [s] at rest, then ``rest_time`` [s] at rest.
+
+    start, stop: the outputs at the start and the end of the move [m]; a number, or a
+        list with one value per output.
+    move_time: duration of the move [s], > 0.
+    rest_time: rest at ``stop`` after the move [s], >= 0.
+    delay: rest at ``start`` before the move [s], >= 0.
+    """
 
     start: float | list = -0.137
     stop: float | list = 0.137
@@ -129,7 +136,13 @@ class Quintic(Trajectory):
 class PickPlace(Trajectory):
     """Several pick-and-place moves through ``waypoints`` (a list of positions [m], or of
     lists for several outputs), each a quintic of ``move_time`` [s] followed by
-    ``rest_time`` [s] at rest. The default goes there and back."""
+    ``rest_time`` [s] at rest. The default goes there and back.
+
+    waypoints: the positions visited in turn [m], at least two; numbers for one output,
+        or lists of equal length (one value per output).
+    move_time: duration of each move [s], > 0.
+    rest_time: rest after each move [s], >= 0.
+    """
 
     waypoints: list = (-0.137, 0.137, -0.137)
     move_time: float = 1.5
@@ -181,7 +194,15 @@ class PickPlace(Trajectory):
 class Sine(Trajectory):
     """A smooth periodic motion: p = center - amplitude cos(2 pi t / period + phase) [m]
     for ``cycles`` periods, then ``rest_time`` [s] holding the last value. With several
-    outputs, ``phase`` [rad] may differ per output (a circle: phases 0 and pi/2)."""
+    outputs, ``phase`` [rad] may differ per output (a circle: phases 0 and pi/2).
+
+    center: mid-point of the motion [m]; a number or one per output.
+    amplitude: half the peak-to-peak motion [m]; a number or one per output.
+    period: duration of one cycle [s], > 0.
+    cycles: number of cycles [-], > 0 (need not be whole).
+    phase: phase offset [rad]; a number or one per output.
+    rest_time: rest after the last cycle, holding the last value [s], >= 0.
+    """
 
     center: float | list = 0.0
     amplitude: float | list = 0.1

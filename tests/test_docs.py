@@ -1,0 +1,59 @@
+"""docs/study-reference.md is generated from the schema and the config dataclasses
+(mbctl.docs): it must be the generator's output, and every key must be described."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from mbctl import docs
+from mbctl.study import CORE_SECTIONS, STUDY_SCHEMA
+
+ROOT = Path(__file__).resolve().parents[1]
+REFERENCE = ROOT / "docs" / "study-reference.md"
+
+
+def test_committed_study_reference_is_not_stale():
+    assert REFERENCE.read_text() == docs.study_reference(), (
+        "docs/study-reference.md is stale: regenerate it with "
+        "`python -m mbctl.docs > docs/study-reference.md`")
+
+
+@pytest.mark.parametrize("title,cls,kinds,defaults", docs.sections(), ids=lambda v: v if isinstance(v, str) else "")
+def test_every_key_has_a_type_a_default_and_a_description(title, cls, kinds, defaults):
+    rows = docs.section_rows(cls, kinds, defaults)
+    assert [r[0] for r in rows] == list(kinds)
+    missing = [key for key, _kind, _default, text in rows if not text]
+    assert not missing, f"{title}: no `key: description` entry in {cls.__name__}'s docstring for {missing}"
+    for key, kind, default, _text in rows:
+        assert kind and default, (title, key)
+
+
+def test_every_section_a_study_file_accepts_is_documented():
+    from mbctl.controllers import entries
+
+    text = REFERENCE.read_text()
+    titles = [t for t, *_ in docs.sections()]
+    builtin = {e.section for e in entries().values() if e.section and e.config.__module__.startswith("mbctl.")}
+    for name in ["study", *CORE_SECTIONS, *builtin]:
+        assert any(t.startswith(f"[{name}]") for t in titles), name
+    for key in STUDY_SCHEMA:
+        assert f"| `{key}` |" in text
+
+
+def test_doc_entries_parser_splits_sentences_and_shared_keys():
+    class Example:
+        """Summary line.
+
+        a: first [m]. b: second
+            continued [s].
+        c, d: shared [-].
+
+        A note that names a: but is no entry.
+        """
+
+    summary, entries, notes = docs.doc_entries(Example, ["a", "b", "c", "d"])
+    assert summary == "Summary line."
+    assert entries == {"a": "First [m].", "b": "Second continued [s].", "c": "Shared [-].", "d": "Shared [-]."}
+    assert notes == ["A note that names a: but is no entry."]
