@@ -1,11 +1,70 @@
 """mbctl: tip-tracking control of underactuated multibody chains.
 
 Imports are lazy: ``import mbctl`` is cheap, and the heavy stack (Pinocchio, ProxSuite,
-Rerun) is loaded by the module that needs it.
+scipy, Rerun) is loaded by the module that needs it. The public API below is re-exported
+on first use (PEP 562 ``__getattr__``): ``mbctl.Robot`` imports :mod:`mbctl.robot` then.
 """
 
 from __future__ import annotations
 
+import importlib
+
 __version__ = "0.1.0"
 
-__all__ = ["__version__"]
+# public name -> the module that defines it
+_EXPORTS = {
+    # errors
+    "MbctlError": "mbctl.errors",
+    "ConfigError": "mbctl.errors",
+    "RobotError": "mbctl.errors",
+    # stage 1: the robot
+    "Robot": "mbctl.robot",
+    "Sidecar": "mbctl.sidecar",
+    "JointSpec": "mbctl.sidecar",
+    "OutputSpec": "mbctl.sidecar",
+    "resolve_urdf": "mbctl.sources",
+    "find_equilibrium": "mbctl.statics",
+    # stages 2-5: the linear model, the velocity form, prediction, the QP
+    "LinearModel": "mbctl.linear",
+    "linearize": "mbctl.linear",
+    "VelocityForm": "mbctl.mpc",
+    "Prediction": "mbctl.mpc",
+    "MPCConfig": "mbctl.mpc",
+    "BandConfig": "mbctl.mpc",
+    "MPCController": "mbctl.mpc",
+    "MPCQP": "mbctl.qp",
+    # stage 6: reference models and trajectories
+    "ErdConfig": "mbctl.references",
+    "ReferenceModel": "mbctl.references",
+    "make_reference": "mbctl.references",
+    "Trajectory": "mbctl.trajectories",
+    "make_trajectory": "mbctl.trajectories",
+    # controllers and the plant
+    "register": "mbctl.controllers",
+    "PlantConfig": "mbctl.plant",
+    "SensorConfig": "mbctl.plant",
+    "EstimatorConfig": "mbctl.estimators",
+    # studies
+    "StudyConfig": "mbctl.study",
+    "load_study": "mbctl.study",
+    "study_from_dict": "mbctl.study",
+    "run_study": "mbctl.study",
+    "simulate": "mbctl.study",
+    "analyze_study": "mbctl.analysis",
+    "run_sweep": "mbctl.sweep",
+}
+
+__all__ = ["__version__", *_EXPORTS]
+
+
+def __getattr__(name: str):
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'mbctl' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value  # later look-ups skip __getattr__
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_EXPORTS))

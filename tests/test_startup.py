@@ -40,3 +40,18 @@ def test_help_imports_neither_numpy_nor_the_model_stack(tmp_path):
     mods, proc = modules_after(["--help"], tmp_path)
     assert proc.returncode == 0 and "study" in proc.stdout
     assert not {"numpy", "pinocchio", "proxsuite", "scipy"} & mods
+
+
+def test_import_mbctl_is_lazy_and_every_export_resolves(tmp_path):
+    code = ("import sys, mbctl\n"
+            "heavy = sorted(m for m in ('numpy', 'pinocchio', 'proxsuite', 'scipy', 'rerun', 'dask')"
+            " if m in sys.modules)\n"
+            "print('HEAVY', heavy)\n"
+            "import importlib\n"
+            "for name in mbctl.__all__[1:]:\n"
+            "    assert getattr(mbctl, name) is getattr(importlib.import_module(mbctl._EXPORTS[name]), name)\n"
+            "print('OK', 'numpy' in sys.modules)\n")
+    proc = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert "HEAVY []" in proc.stdout  # import mbctl loads none of the heavy stack
+    assert "OK True" in proc.stdout  # and every export is the defining module's object
