@@ -434,6 +434,9 @@ def sweep(
         typer.Option(help="Workers of the embedded local cluster [default: one per core]."),
     ] = None,
     seed: Annotated[int, typer.Option(help="Seed of the Monte Carlo draws.")] = 0,
+    timeout: Annotated[
+        float, typer.Option(help="How long to wait for the Dask scheduler to answer [s].")
+    ] = 10.0,
     out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Output directory [default: runs/<study>-sweep].")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print every row as JSON (strict: null for missing values).")] = False,
 ):
@@ -475,7 +478,7 @@ def sweep(
         typer.echo(f"sweep: {len(plan.cases)} cases x {len(controllers)} controllers "
                    f"({', '.join(controllers)}) on {scheduler or 'a local cluster'}", err=True)
         result = run_sweep(raw, source, plan, controllers, scheduler=scheduler, workers=workers,
-                           progress=_bar("cases"), configs=configs)
+                           progress=_bar("cases"), configs=configs, timeout=timeout)
         csv_path = write_csv(result, out_dir / "sweep.csv")
         fig = plot_sweep(result, out_dir / "sweep.png")
     if as_json:

@@ -344,18 +344,24 @@ def _quiet_dask_logs() -> None:
 
 def run_sweep(raw_study: dict, source: str, plan: SweepPlan, controllers: list[str], *,
               scheduler: str | None = None, workers: int | None = None, progress=None,
-              configs: list | None = None) -> SweepResult:
+              configs: list | None = None, timeout: float = 10.0) -> SweepResult:
     """Run every case of ``plan`` for every controller on Dask; see the module docstring.
+
+    timeout: how long to wait for the scheduler [s]: the Dask client's connection
+        timeout; the handshake probe of an external ``scheduler`` (:func:`check_scheduler`)
+        gets half of it.
 
     ``configs`` are the cases' resolved studies (:func:`case_configs`), built here if not
     given; each task carries its study and robot text, nothing is read on the workers."""
     if workers is not None and workers < 1:
         raise ConfigError(f"--workers {workers}; expected >= 1")
+    if not (math.isfinite(timeout) and timeout > 0):
+        raise ConfigError(f"--timeout {timeout:g} s; expected a finite number > 0")
     if configs is None:
         configs = case_configs(raw_study, source, plan)
     t0 = time.perf_counter()
     if scheduler:
-        scheduler = check_scheduler(scheduler)
+        scheduler = check_scheduler(scheduler, timeout / 2)
     _quiet_dask_logs()
     from dask.distributed import Client, as_completed
 
@@ -367,7 +373,7 @@ def run_sweep(raw_study: dict, source: str, plan: SweepPlan, controllers: list[s
 
             address = stack.enter_context(local_cluster(workers or os.cpu_count() or 1))
         try:
-            client = Client(address, timeout="10s")
+            client = Client(address, timeout=f"{timeout:g}s")
         except Exception as exc:  # noqa: BLE001 - OSError, TimeoutError, a bad handshake, ...
             where = f"--scheduler {address}" if scheduler else f"the local Dask cluster at {address}"
             raise ConfigError(f"{where}: cannot reach a Dask scheduler ({_error_text(exc)})") from None

@@ -172,3 +172,14 @@ def lqr_plugin() -> Path:
 
         CONTROLLERS._discovered = False
     return PLUGIN
+
+
+@pytest.fixture(scope="session")
+def dask_cluster() -> str:
+    """One embedded local Dask cluster of two single-threaded workers (mbctl._localcluster,
+    the one `mbctl sweep` starts), shared by the sweep tests of the whole session: its
+    address, for run_sweep(scheduler=...) and `mbctl sweep --scheduler`."""
+    from mbctl._localcluster import local_cluster
+
+    with local_cluster(2) as address:
+        yield address

@@ -279,9 +279,10 @@ def test_a_lighter_payload_in_the_plant_makes_the_loop_grow_faster():
     assert any("plant.* mismatch" in n for n in light.notes)
 
 
-def test_sweep_rows_carry_each_case_analysis(tmp_path):
+@pytest.mark.slow
+def test_sweep_rows_carry_each_case_analysis(tmp_path, dask_cluster):
     res = runner.invoke(app, ["sweep", str(PAPER), "--vary", "plant.payload_scale=0.8,1.2", "--ctrl", "std",
-                              "--workers", "1", "--json", "--out", str(tmp_path / "s")])
+                              "--scheduler", dask_cluster, "--json", "--out", str(tmp_path / "s")])
     rows = json.loads(res.stdout)
     by_case = {r["plant.payload_scale"]: r for r in rows}
     assert by_case[0.8]["stable"] is False and by_case[1.2]["stable"] is True

@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.slow  # see pyproject: deselected by -m "not slow"
 
 FIGURES = [
     # 1. control step

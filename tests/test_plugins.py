@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.slow  # see pyproject: deselected by -m "not slow"
 
 
 def _mbctl(*args: str, cwd: Path) -> subprocess.CompletedProcess:

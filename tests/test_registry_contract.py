@@ -36,7 +36,8 @@ def _run(ctrl, setup):
     return run_closed_loop(ctrl, robot, r, 0.001, N, q0, PlantConfig(), SensorConfig(seed=1))
 
 
-@pytest.mark.parametrize("name", sorted(set(names()) | {"lqr"}))  # lqr: the example plugin
+# lqr: the example plugin, pip-installed by the lqr_plugin fixture (slow)
+@pytest.mark.parametrize("name", [*sorted(set(names()) - {"lqr"}), pytest.param("lqr", marks=pytest.mark.slow)])
 def test_controller_contract(name, setup, request):
     if name == "lqr":
         request.getfixturevalue("lqr_plugin")

@@ -113,6 +113,7 @@ def res_ref_horizon(config, k):
     return ref.horizon(k)
 
 
+@pytest.mark.slow
 def test_paper_figure2_on_the_nonlinear_plant(tmp_path):
     """The acceptance figures of the paper's study (quantised encoders, Table 1 tuning).
 
@@ -133,6 +134,7 @@ def test_paper_figure2_on_the_nonlinear_plant(tmp_path):
     assert saved["controllers"]["erd"]["e_rms_mm"] == erd["e_rms_mm"]
 
 
+@pytest.mark.slow
 def test_paper_figure4_benchmark2_qualitatively(tmp_path):
     """Benchmark 2 as tuned in studies/paper_fig4.toml, over three imperceptible encoder
     perturbations (bench2 saturates and chatters, so single runs scatter widely): on

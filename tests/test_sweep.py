@@ -29,11 +29,12 @@ RAW = {
 }
 
 
-def test_sweep_reports_every_case_and_survives_a_failing_one():
+@pytest.mark.slow
+def test_sweep_reports_every_case_and_survives_a_failing_one(dask_cluster):
     # payload_delta = -0.24 kg leaves the plant almost without payload: it diverges.
     raw = {**RAW, "study": {**RAW["study"], "duration": 0.4}}
     plan = plan_sweep(raw, [parse_vary("plant.payload_delta=-0.24,0.0,0.02")])
-    result = run_sweep(raw, "", plan, ["std", "erd"], workers=2)
+    result = run_sweep(raw, "", plan, ["std", "erd"], scheduler=dask_cluster)
     assert result.workers == 2
     assert len(result.rows) == 6
     assert {(r["case"], r["controller"]) for r in result.rows} == {
@@ -64,7 +65,9 @@ def test_bad_sweep_keys_fail_before_any_work():
         plan_sweep(RAW, [], perturb=[parse_perturb("plant.payload_scale=±20%")])
 
 
+@pytest.mark.slow
 def test_sweep_cli_writes_csv_and_figure(tmp_path):
+    """On the embedded local cluster that `mbctl sweep --workers` starts itself."""
     study = tmp_path / "s.toml"
     study.write_text(
         f'[study]\nrobot = "{ROOT / "robots" / "twolink.urdf"}"\nduration = 0.15\ncontrollers = ["erd"]\n'
@@ -79,11 +82,12 @@ def test_sweep_cli_writes_csv_and_figure(tmp_path):
     assert (tmp_path / "o" / "sweep.png").stat().st_size > 10_000
 
 
-def test_sweep_over_a_text_key_plots_categories(tmp_path):
+@pytest.mark.slow
+def test_sweep_over_a_text_key_plots_categories(tmp_path, dask_cluster):
     from mbctl.sweep import plot_sweep
 
     plan = plan_sweep(RAW, [parse_vary("mpc.output=kinematic,linear")])
-    result = run_sweep(RAW, "", plan, ["erd"], workers=1)
+    result = run_sweep(RAW, "", plan, ["erd"], scheduler=dask_cluster)
     assert [r["mpc.output"] for r in result.rows] == ["kinematic", "linear"]
     assert plot_sweep(result, tmp_path / "s.png").stat().st_size > 10_000
 
@@ -142,6 +146,7 @@ def _project(tmp_path: Path) -> Path:
     return study
 
 
+@pytest.mark.slow
 def test_sweep_on_a_worker_that_shares_no_files(external_scheduler, tmp_path):
     """The worker runs in another directory and the robot files are gone before any task
     runs: each task carries its study and the URDF and sidecar text."""
@@ -163,6 +168,7 @@ def test_sweep_on_a_worker_that_shares_no_files(external_scheduler, tmp_path):
     assert not any(where.iterdir())  # the worker wrote nothing where it runs
 
 
+@pytest.mark.slow
 def test_a_failing_controller_keeps_the_others_and_the_sweep_exits_1(external_scheduler, tmp_path):
     """bench2's band outside the horizon in case 1 fails bench2 alone: std keeps its metrics,
     equal to its metrics in case 0 (bench2 settings do not touch std). CSV and figure are
@@ -236,7 +242,7 @@ def test_bad_scheduler_address_is_one_line_within_seconds(address, message, tmp_
     study = _project(tmp_path)
     t0 = time.monotonic()
     res = CliRunner().invoke(app, ["sweep", str(study), "--vary", "mpc.Np=30", "--scheduler", address,
-                                   "--out", str(tmp_path / "o")])
+                                   "--out", str(tmp_path / "o"), "--timeout", "2"])
     elapsed = time.monotonic() - t0
     http.close()
     chatty.close()
@@ -251,6 +257,7 @@ def test_workers_zero_is_an_mbctl_error(tmp_path):
     assert res.exit_code == 1 and res.stderr.startswith("mbctl: error: --workers 0; expected >= 1")
 
 
+@pytest.mark.slow
 def test_ctrl_c_while_the_local_cluster_starts_is_one_line_and_130(tmp_path):
     """SIGINT to the whole process group, as a terminal's Ctrl-C: one line, no traceback,
     no Dask process left behind."""
