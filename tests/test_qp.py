@@ -76,14 +76,20 @@ def _exact_box_solution(H, g, C, l, u):
     raise AssertionError("no active set meets the KKT conditions")
 
 
+def _require(solver: str) -> None:
+    """The test extra (mbctl[test]) carries every solver: a missing one is a broken test
+    environment, not a reason to skip (issue 11: no test may skip a regression)."""
+    if importlib.util.find_spec(solver) is None:
+        pytest.fail(f"{solver} is not installed; install the test extra: pip install -e '.[test]'")
+
+
 @pytest.mark.parametrize("solver", ["proxsuite", "piqp", "daqp"])
 def test_box_qp_solvers_agree_with_the_exact_solution(lm, solver):
     """On the saturating input-box QP (Nc = 3) of a closed loop, every solver's du equals
     the exact active-set solution to 1e-6 N m, at eps_abs = 1e-14. (At the default
     eps_abs = 1e-10, ProxSuite and PIQP stop up to 6.6e-5 N m off on these steps: the
     gradient is of the order of the tolerance; DAQP is exact.)"""
-    if importlib.util.find_spec(solver) is None:
-        pytest.skip(f"{solver} is not installed (the optional extra mbctl[solvers])")
+    _require(solver)
     ctrl, seen = _problems(lm, "erd", 600, MPCConfig(Nc=3, u_max=0.03, warm_start=False))
     assert len(seen) > 50
     H, C = np.array(ctrl.qp.H), np.array(ctrl.qp.C)
@@ -102,8 +108,7 @@ def test_box_qp_solvers_agree_with_the_exact_solution(lm, solver):
 def test_band_qp_solvers_agree_with_proxsuite(lm, solver):
     """bench2's soft-band QP: where both solve, du agrees with ProxSuite to 1e-6 N m. PIQP
     solves every step; DAQP cycles on some (those steps fall back in a run)."""
-    if importlib.util.find_spec(solver) is None:
-        pytest.skip(f"{solver} is not installed (the optional extra mbctl[solvers])")
+    _require(solver)
     ctrl, seen = _problems(lm, "bench2", 150, MPCConfig(), bench2=BandConfig())
     assert len(seen) > 50
     other = SOLVERS[solver](ctrl.qp.nz, ctrl.qp.C.shape[0], SolverSettings(solver, warm_start=False))
@@ -122,8 +127,7 @@ def test_band_qp_solvers_agree_with_proxsuite(lm, solver):
 def test_a_failing_solver_hands_the_step_to_the_fallback(lm, solver):
     """max_iter = 1 makes every solve fail: each step falls back to the unconstrained
     optimum clipped to the box, and is counted."""
-    if importlib.util.find_spec(solver) is None:
-        pytest.skip(f"{solver} is not installed (the optional extra mbctl[solvers])")
+    _require(solver)
     limit = 0.03
     tr = Quintic()
     n = 400

@@ -13,10 +13,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-pytest.importorskip("matplotlib")
+import matplotlib  # noqa: F401, E402  (a dependency of mbctl: a missing one fails, not skips)
 from PIL import Image  # noqa: E402  (installed with matplotlib)
 
-from mbctl.errors import ConfigError, SimulationError  # noqa: E402
+from mbctl.errors import ConfigError  # noqa: E402
 from mbctl.report import DPI, FIGSIZE, load_run, write_report  # noqa: E402
 from mbctl.study import run_study, study_from_dict  # noqa: E402
 
@@ -62,10 +62,9 @@ def band_run(tmp_path_factory) -> Path:
         None,
     )
     out = tmp_path_factory.mktemp("band")
-    try:
-        run_study(config, ["std", "bench2"], out, record=False)
-    except SimulationError as exc:  # bench2's tuning is work in progress
-        pytest.skip(f"bench2 diverged, no band run to report on: {exc}")
+    # bench2 must not diverge here: a regression fails every band test (issue 11: no
+    # test may skip a regression)
+    run_study(config, ["std", "bench2"], out, record=False)
     return out
 
 
