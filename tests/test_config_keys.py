@@ -176,10 +176,22 @@ def fingerprint(overrides: dict) -> list[np.ndarray]:
     for name in sorted(results):
         res = results[name]
         parts += [res.q, res.v, res.q_meas, res.v_est, res.y_meas, res.u_cmd, res.tau, res.r]
-        parts.append(np.array([v for _k, v in sorted(res.metrics.items())
-                               if isinstance(v, (int, float)) and not isinstance(v, bool)
-                               and math.isfinite(v)], float))
+        parts.append(np.array([v for k, v in sorted(res.metrics.items())
+                               if k not in WALL_CLOCK and isinstance(v, (int, float))
+                               and not isinstance(v, bool) and math.isfinite(v)], float))
+        parts += [res.log.status.astype(float), res.log.iterations.astype(float), res.log.slack]
     return parts
+
+
+# metrics measured on the wall clock: they differ from run to run, whatever the keys
+WALL_CLOCK = {"solve_us_median", "solve_us_p99", "wall_s"}
+
+
+def test_the_fingerprint_is_deterministic():
+    """The premise of the key tests: two runs of the same study give the same fingerprint
+    bit for bit (a fingerprint that held a timing would make every key test pass)."""
+    assert _differ(fingerprint({}), fingerprint({})) == 0.0
+    assert _differ(fingerprint(CONTEXT["sensors.seed"][0]), fingerprint(CONTEXT["sensors.seed"][0])) == 0.0
 
 
 def _differ(a: list[np.ndarray], b: list[np.ndarray]) -> float:
@@ -260,3 +272,4 @@ def test_every_numeric_sidecar_key_changes_the_model(key):
     assert old in SIDECAR, f"robots/twolink.toml changed: {old!r} not found"
     changed = SIDECAR.replace(old, new, 1)
     assert _differ(_model_numbers(SIDECAR), _model_numbers(changed)) > 1e-12, f"{key} changed nothing"
+
