@@ -29,6 +29,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mbctl.linear import zoh
+
 MARGINAL = 1e-4  # |z| >= 1 - MARGINAL counts as marginal (a warning)
 MAX_FROZEN = 8  # frozen-time loops analysed for a relinearised controller
 QUANT_WARN_PCT = 10.0  # quantisation torque above this % of the effort limit: a warning
@@ -47,17 +49,6 @@ class ClosedLoop:
     Dt: np.ndarray
     q_rows: slice  # the plant's joint angles in s
     ts: float
-
-
-def _zoh(Ac: np.ndarray, Bc: np.ndarray, ts: float) -> tuple[np.ndarray, np.ndarray]:
-    """Exact zero-order hold of (Ac, Bc) by one block matrix exponential."""
-    from scipy.linalg import expm
-
-    n, m = Bc.shape
-    M = np.zeros((n + m, n + m))
-    M[:n, :n], M[:n, n:] = Ac, Bc
-    E = expm(M * ts)
-    return E[:n, :n], E[:n, n:]
 
 
 def closed_loop(ctrl, sensors, actuator_tau: float, plant_lm=None, frozen=None) -> ClosedLoop:
@@ -79,7 +70,7 @@ def closed_loop(ctrl, sensors, actuator_tau: float, plant_lm=None, frozen=None) 
     if lag:  # plant state [x_d; tau - u0], input u - u0
         Ap = np.block([[plm.Ac, plm.Bc], [np.zeros((m, 2 * n)), -np.eye(m) / actuator_tau]])
         Bp = np.vstack([np.zeros((2 * n, m)), np.eye(m) / actuator_tau])
-        Phi, Gam = _zoh(Ap, Bp, ts)
+        Phi, Gam = zoh(Ap, Bp, ts)
     else:
         Phi, Gam = plm.Ad, plm.Bd
     nf = 0 if (kalman is not None or filt.passthrough) else filt.z.shape[0]

@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from mbctl.analysis import _zoh, analyze_study
+from mbctl.analysis import analyze_study
+from mbctl.linear import zoh
 from mbctl.cli import app
 from mbctl.controllers import make_controller
 from mbctl.mpc import VelocityForm
@@ -69,7 +70,7 @@ def _linear_loop(config, n_steps: int, *, noise: bool, x0=None):
     n, m, T = lm.n, lm.n_in, config.plant.actuator_tau
     Ap = np.block([[lm.Ac, lm.Bc], [np.zeros((m, 2 * n)), -np.eye(m) / T]])
     Bp = np.vstack([np.zeros((2 * n, m)), np.eye(m) / T])
-    Phi, Gam = _zoh(Ap, Bp, config.ts)
+    Phi, Gam = zoh(Ap, Bp, config.ts)
     s = np.zeros(2 * n + m)
     if x0 is not None:
         s[:n] = x0
