@@ -1,0 +1,1 @@
+"""One module per benchmark section; each ``bench_*`` returns {"figures": ..., "details": ...}."""

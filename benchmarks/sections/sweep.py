@@ -1,0 +1,82 @@
+"""Section 4 (sweep part): sweep wall time against Dask workers, and the 200-case Monte
+Carlo of issue 12 (sweep.2w_vs_1w).
+"""
+
+from __future__ import annotations
+
+import time
+
+from harness import TWOLINK, figure, log, med
+
+
+def bench_sweep(quick: bool) -> dict:
+    """Sweep wall time against the number of Dask workers (1, 2), and in-process serial."""
+    import importlib.util
+
+    if importlib.util.find_spec("mbctl.sweep") is None:
+        return {"_sweep_details": {"available": False, "note": "not available (no mbctl.sweep)"}}
+    try:
+        from mbctl.sweep import case_configs, plan_sweep, run_case, run_sweep
+    except ImportError as exc:  # pragma: no cover
+        return {"_sweep_details": {"available": False, "note": f"not available ({exc})"}}
+    raw = {
+        "study": {"robot": str(TWOLINK), "controllers": ["erd"], "name": "bench_sweep"},
+        "reference": {"kind": "quintic", "move_time": 2.0, "rest_time": 0.5},
+    }
+    if quick:
+        raw["study"]["duration"] = 0.1
+    values = [0.95, 1.05] if quick else [0.9, 0.95, 1.0, 1.05, 1.1, 1.15]
+    plan = plan_sweep(raw, [("plant.payload_scale", values)])
+    log(f"  sweep: {len(plan.cases)} cases in process, then Dask with 1 and 2 workers")
+    t0 = time.perf_counter()
+    rows = []
+    for i, (cfg, case) in enumerate(zip(case_configs(raw, "", plan), plan.cases)):
+        rows.extend(run_case(cfg, i, case, ["erd"]))
+    serial = time.perf_counter() - t0
+    walls, oks = {}, {}
+    for w in (1, 2):
+        t0 = time.perf_counter()
+        res = run_sweep(raw, "", plan, ["erd"], workers=w)
+        walls[w] = time.perf_counter() - t0
+        oks[w] = sum(1 for r in res.rows if r["status"] == "ok")
+        log(f"  sweep: {w} worker(s) {walls[w]:.2f} s")
+    mc = bench_monte_carlo(quick, raw)
+    return {
+        **mc.pop("figures"),
+        "sweep.wall_2_vs_1_workers": figure(walls[2] / walls[1], "x",
+                                            "run_sweep wall time, 2 workers / 1 worker (incl. cluster start)"),
+        "sweep.wall_1_worker_vs_in_process": figure(walls[1] / serial, "x",
+                                                    "run_sweep with 1 worker / the same cases run_case in process"),
+        "_sweep_details": {"available": True, "cases": len(plan.cases), "in_process_s": serial,
+                           "monte_carlo": mc,
+                           "wall_s": {str(k): v for k, v in walls.items()},
+                           "ok_rows": {str(k): v for k, v in oks.items()},
+                           "in_process_ok_rows": sum(1 for r in rows if r["status"] == "ok")},
+    }
+
+
+def bench_monte_carlo(quick: bool, raw: dict) -> dict:
+    """sweep.2w_vs_1w: a Monte Carlo of seeds x payload (20 sensor seeds, 10 payload draws
+    within +-20 % each: 200 cases of the 2.5 s study, erd) on the embedded cluster with 2
+    workers against 1, cluster start included, alternated (1, 2, 1, 2), medians."""
+    from mbctl.sweep import plan_sweep, run_sweep
+
+    seeds, draws, reps = (2, 2, 1) if quick else (20, 10, 2)
+    plan = plan_sweep(raw, [("sensors.seed", list(range(seeds)))], samples=draws,
+                      perturb=[("plant.payload_scale", 0.2)], seed=1)
+    walls, oks = {1: [], 2: []}, {1: [], 2: []}
+    for rep in range(reps):
+        for w in (1, 2):
+            t0 = time.perf_counter()
+            res = run_sweep(raw, "", plan, ["erd"], workers=w)
+            walls[w].append(time.perf_counter() - t0)
+            oks[w].append(sum(1 for r in res.rows if r["status"] == "ok"))
+            log(f"  Monte Carlo: {len(plan.cases)} cases, {w} worker(s): {walls[w][-1]:.2f} s")
+    ratio = med(walls[2]) / med(walls[1])
+    return {
+        "figures": {"sweep.2w_vs_1w": figure(
+            ratio, "x", f"Monte Carlo of {len(plan.cases)} cases (seeds x payload), run_sweep wall time with "
+            "2 local workers / 1 worker (cluster start included)", op="<=", bound=0.6)},
+        "cases": len(plan.cases), "reps": reps, "wall_s": {str(k): v for k, v in walls.items()},
+        "ok_rows": {str(k): v for k, v in oks.items()},
+    }
