@@ -67,7 +67,9 @@ def entry_points(group: str) -> list:
         found: dict = {}
         seen = set()
         for dist in distributions():
-            name = dist.metadata["Name"]
+            # The name from the .dist-info directory, as importlib.metadata.entry_points()
+            # dedups: parsing every METADATA file for its Name costs ~0.1 s a process.
+            name = getattr(dist, "_normalized_name", None) or dist.metadata["Name"]
             if name in seen:  # the first of a distribution on sys.path wins, as for imports
                 continue
             seen.add(name)

@@ -153,18 +153,21 @@ def horizon_sum(vf, n_max: int) -> np.ndarray:
     wrong-signed gain."""
     A, B, C = vf.A, vf.B, vf.C
     out = np.zeros((n_max, C.shape[0], B.shape[1]))
-    x = B.copy()
+    x, x_next = B.copy(), np.empty_like(B, dtype=float)
+    cx = np.empty((C.shape[0], B.shape[1]))
     s = np.zeros((C.shape[0], B.shape[1]))
+    matmul, add = np.matmul, np.add
     for i in range(n_max):  # in the velocity form, s(i+1) = C A^i B: one increment held
-        s = s + C @ x
-        out[i] = s
-        x = A @ x
+        matmul(C, x, out=cx)  # the same operations as s = s + C @ x; x = A @ x, in place
+        s = add(s, cx, out=out[i])
+        matmul(A, x, out=x_next)
+        x, x_next = x_next, x
     return out
 
 
 def final_sign_step(H: np.ndarray) -> int:
     """The first horizon length N (1-based) from which sign det H(N) stays at its final sign."""
-    d = np.array([np.linalg.det(h) for h in H])
+    d = np.linalg.det(H) if len(H) else np.zeros(0)  # one stacked call, the same values as one by one
     final = np.sign(d[-1])
     wrong = np.flatnonzero(np.sign(d) != final)
     return int(wrong[-1] + 2) if wrong.size else 1
@@ -327,9 +330,10 @@ def _hints(res: Analysis, ctrl, n_sign: int) -> list[str]:
     return hints
 
 
-def analyze_study(config, controller: str | None = None, prepared=None) -> Analysis:
+def analyze_study(config, controller: str | None = None, prepared=None, ctrl=None) -> Analysis:
     """The analysis of ``controller`` (default: the study's first MPC controller) in the
-    study ``config``, built exactly as ``mbctl study`` builds it."""
+    study ``config``, built exactly as ``mbctl study`` builds it. ``ctrl``: that controller
+    already built from ``prepared`` (``mbctl study`` then runs the same object)."""
     from mbctl.errors import ConfigError
     from mbctl.plant import Sensors
     from mbctl.study import controller_context, prepare
@@ -340,7 +344,8 @@ def analyze_study(config, controller: str | None = None, prepared=None) -> Analy
     name = next((c for c in names if c != "bench2"), names[0])
     from mbctl.controllers import make_controller
 
-    ctrl = make_controller(name, ctx)
+    if ctrl is None:
+        ctrl = make_controller(name, ctx)
     if not hasattr(ctrl, "K_x"):
         raise ConfigError(f"controller {name!r} is not a velocity-form MPC; mbctl analyze cannot model it")
     sensors = Sensors(config.sensors, config.ts, ctx.lm.n)

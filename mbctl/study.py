@@ -403,15 +403,24 @@ def controller_context(config: StudyConfig, prepared):
     )
 
 
-def preflight(config: StudyConfig, controllers: list[str], prepared):
+def preflight(config: StudyConfig, controllers: list[str], prepared, built: dict | None = None):
     """The closed-loop analysis of the study's first linear MPC controller (std, erd and
-    preview share their poles), or None when no controller of the study is one."""
+    preview share their poles), or None when no controller of the study is one.
+
+    built: name -> controller built from ``prepared``; a controller the analysis builds is
+    added to it, so the run that follows uses that object rather than building it again."""
     from mbctl.analysis import analyze_study
     from mbctl.errors import MbctlError
 
     for name in controllers:
         try:
-            return analyze_study(config, name, prepared)
+            ctrl = None
+            if built is not None:
+                from mbctl.controllers import make_controller
+
+                ctrl = built.get(name) or built.setdefault(
+                    name, make_controller(name, controller_context(config, prepared)))
+            return analyze_study(config, name, prepared, ctrl=ctrl)
         except MbctlError:
             continue
     return None
@@ -471,8 +480,9 @@ def simulate(config: StudyConfig, controllers: list[str] | None = None, *, horiz
         limits.check_substeps(substeps, config.ts, n_steps, len(controllers))
         plant_config = dataclasses.replace(plant_config, substeps=substeps)
     ctx = controller_context(config, prepared)
+    built: dict = {}  # controllers the pre-flight built, run as they are (reset at the start of a run)
     if on_analysis is not None or echo is not None:
-        analysis = preflight(config, controllers, prepared)
+        analysis = preflight(config, controllers, prepared, built)
         if echo is not None and analysis is not None:
             for line in analysis.warnings():
                 hint = "; ".join(analysis.hints)
@@ -484,7 +494,7 @@ def simulate(config: StudyConfig, controllers: list[str] | None = None, *, horiz
     results = {}
     for name in controllers:
         t0 = time.perf_counter()
-        ctrl = make_controller(name, ctx)
+        ctrl = built.pop(name, None) or make_controller(name, ctx)
         progress = echo.progress(name, n_steps) if echo is not None else None
         res = run_closed_loop(
             ctrl, plant_robot, r, config.ts, n_steps, q_init, plant_config, config.sensors,
