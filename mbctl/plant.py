@@ -195,8 +195,9 @@ class Sensors:
         self.resolution = config.resolution
         self.rng = np.random.default_rng(config.seed)
         self.filter = LowPass(config.speed_filter_hz, ts, config.speed_filter_order, n)
-        self.q_meas = np.zeros(n)
-        self.v_est = np.zeros(n)
+        self.meas = np.zeros(2 * n)  # [q_meas; v_est]: one buffer, one write per sample
+        self.q_meas = self.meas[:n]
+        self.v_est = self.meas[n:]
         self._q_prev = np.zeros(n)
         self._diff = np.zeros(n)
         self._noisy = np.zeros(n)
@@ -247,8 +248,7 @@ class Sensors:
             b0, b1, a1 = self._b0, self._b1, self._a1
             v = [b0 * xi + zi for xi, zi in zip(x, self._z_list)]
             self._z_list = [b1 * xi - a1 * yi for xi, yi in zip(x, v)]
-        self.q_meas[:] = qm
-        self.v_est[:] = v
+        self.meas[:] = qm + v
         self._qp_list = qm
 
 
@@ -287,7 +287,11 @@ class Plant:
         self.n = n
         self.substeps = config.substeps or auto_substeps(robot, ts)
         self.h = ts / self.substeps
-        self.s = np.zeros(2 * n)
+        # RK4 work array: row i = [q_i | v_i | a_i] of stage i, so the stage derivative
+        # k_i = [v_i; a_i] is one contiguous view and no stage copies its velocity. The
+        # state s = [q; q'] is row 0's [q_0 | v_0] (stage 0 is the state itself).
+        self._W = np.zeros((4, 3 * n))
+        self.s = self._W[0, : 2 * n]
         self.q = self.s[:n]  # views into the state
         self.v = self.s[n:]
         self.tau = np.zeros(robot.n_in)  # torque the actuator applies [N m]
@@ -300,7 +304,6 @@ class Plant:
         h = self.h
         self._decay = (np.exp(-0.5 * h / T), np.exp(-h / T)) if T > 0 else (0.0, 0.0)
         # RK4 work arrays (no allocation in step)
-        self._k = np.zeros((4, 2 * n))
         self._st = np.zeros(2 * n)
         self._f = np.zeros(n)
         self._b = np.zeros((3, n))  # c + P tau at t, t + h/2, t + h
@@ -322,53 +325,59 @@ class Plant:
         self._c3 = np.repeat(self._c[None, :], 3, axis=0)
         self._c_act = [float(self._c[i]) for i in self._act_list]
         # fixed views into the state and work arrays (slicing costs per call otherwise)
-        self._views = (self.s[:n], self.s[n:], self._st[:n], self._st[n:])
-        self._k_views = tuple((row[:n], row[n:]) for row in self._k)
         self._b_rows = tuple(self._b)
         self._rk4_weights = np.array([1.0, 2.0, 2.0, 1.0]) * (self.h / 6.0)
+        W = self._W
+        # per stage: (state x_i, q_i, v_i, a_i, k_i = [v_i; a_i]); all views of W
+        self._stages = tuple((W[i, : 2 * n], W[i, :n], W[i, n : 2 * n], W[i, 2 * n :], W[i, n:]) for i in range(4))
+        self._k_all = W[:, n:]  # (4, 2n): k_0 .. k_3
 
     def reset(self, q: np.ndarray, v: np.ndarray | None = None, tau: np.ndarray | None = None):
         self.q[:] = q
         self.v[:] = 0.0 if v is None else v
         self.tau[:] = 0.0 if tau is None else tau
 
-    def _rhs(self, x, xq, xv, b, kq, kv) -> None:
-        """(kq, kv) = d/dt [q; q'] at the state x = [xq; xv] with c + P tau = b."""
-        f = self._f
-        np.dot(self._KD, x, out=f)
-        np.subtract(b, f, out=f)
-        kq[:] = xv
-        kv[:] = self._aba(self.model, self.data, xq, xv, f)
-
     def step(self, u_cmd: np.ndarray) -> None:
         """Advance one control period with the torque command ``u_cmd`` [N m] (ZOH)."""
-        h, s, st, k, b = self.h, self.s, self._st, self._k, self._b
-        sq, sv, tq, tv = self._views
-        (k0q, k0v), (k1q, k1v), (k2q, k2v), (k3q, k3v) = self._k_views
+        h, s, st, b = self.h, self.s, self._st, self._b
         b0, b1, b2 = self._b_rows
         e_half, e_full = self._decay
         # The actuator side is a handful of scalars: plain floats are cheaper than numpy.
         u = [min(max(x, -lim), lim) for x, lim in zip(u_cmd.tolist(), self._limit_list)]
         tau = u if self.config.actuator_tau == 0 else self.tau.tolist()
+        aba, model, data, KD, f = self._aba, self.model, self.data, self._KD, self._f
+        dot, multiply, subtract = np.dot, np.multiply, np.subtract
+        (x0, q0, v0, a0, kk0), (x1, q1, v1, a1, kk1), (x2, q2, v2, a2, kk2), (x3, q3, v3, a3, kk3) = self._stages
+        half, k_all, weights, c3 = 0.5 * h, self._k_all, self._rk4_weights, self._c3
+        act = tuple(zip(self._act_list, self._c_act))
         for _ in range(self.substeps):
             # generalised force at t, t + h/2, t + h with the exact first-order lag
             # tau(t) = u + (tau0 - u) exp(-t / T):  b_i = c + P tau(t_i)
-            b[...] = self._c3
-            for i, ci, uj, tj in zip(self._act_list, self._c_act, u, tau):
+            b[...] = c3
+            for (i, ci), uj, tj in zip(act, u, tau):
                 d = tj - uj
                 b[:, i] = (ci + tj, ci + uj + e_half * d, ci + uj + e_full * d)
             tau = [uj + e_full * (tj - uj) for uj, tj in zip(u, tau)]
-            self._rhs(s, sq, sv, b0, k0q, k0v)
-            np.multiply(k[0], 0.5 * h, out=st)
-            st += s
-            self._rhs(st, tq, tv, b1, k1q, k1v)
-            np.multiply(k[1], 0.5 * h, out=st)
-            st += s
-            self._rhs(st, tq, tv, b1, k2q, k2v)
-            np.multiply(k[2], h, out=st)
-            st += s
-            self._rhs(st, tq, tv, b2, k3q, k3v)
-            np.dot(self._rk4_weights, k, out=st)  # (h/6) (k1 + 2 k2 + 2 k3 + k4)
+            # stage i: x_i = s + c_i k_{i-1};  f = b_i - [K D] x_i;  a_i = ABA(q_i, v_i, f)
+            dot(KD, s, out=f)
+            subtract(b0, f, out=f)
+            a0[:] = aba(model, data, q0, v0, f)
+            multiply(kk0, half, out=x1)
+            x1 += s
+            dot(KD, x1, out=f)
+            subtract(b1, f, out=f)
+            a1[:] = aba(model, data, q1, v1, f)
+            multiply(kk1, half, out=x2)
+            x2 += s
+            dot(KD, x2, out=f)
+            subtract(b1, f, out=f)
+            a2[:] = aba(model, data, q2, v2, f)
+            multiply(kk2, h, out=x3)
+            x3 += s
+            dot(KD, x3, out=f)
+            subtract(b2, f, out=f)
+            a3[:] = aba(model, data, q3, v3, f)
+            dot(weights, k_all, out=st)  # (h/6) (k1 + 2 k2 + 2 k3 + k4)
             s += st
         self.tau[:] = tau
         self._check()

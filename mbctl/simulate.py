@@ -133,35 +133,21 @@ def run_closed_loop(
     sim.tau[:] = u0
     ctrl.reset(sen.q_meas, sen.v_est, u_prev=u0, n_steps=n_steps, horizon_every=horizon_every)
 
-    Q = np.empty((n_steps, n))
-    V = np.empty((n_steps, n))
-    Qm = np.empty((n_steps, n))
-    Ve = np.empty((n_steps, n))
+    X = np.empty((n_steps, 2 * n))  # true [q; v] per step
+    M = np.empty((n_steps, 2 * n))  # measured [q_meas; v_est]
     U = np.empty((n_steps, n_in))
     T = np.empty((n_steps, n_in))
-    for k in range(n_steps):
-        sen.measure(sim.q)
-        u = ctrl.step(k, sen.q_meas, sen.v_est)
-        Q[k] = sim.q
-        V[k] = sim.v
-        Qm[k] = sen.q_meas
-        Ve[k] = sen.v_est
-        U[k] = u
-        T[k] = sim.tau
-        try:
-            sim.step(u)
-        except SimulationError as exc:
-            # The run ends here: keep what was simulated, and say how it ended.
-            diverged = {"status": "diverged", "diverged_at_s": (k + 1) * ts, "diverged_joint": exc.joint,
-                        "message": f"{exc} at t = {(k + 1) * ts:.3f} s"}
-            n_steps = k + 1
-            Q, V, Qm, Ve, U, T = (a[:n_steps] for a in (Q, V, Qm, Ve, U, T))
-            ctrl.log = ctrl.log.truncated(n_steps)
-            break
-        if progress is not None and (k + 1) % 100 == 0:
-            progress(k + 1)
-    else:
-        diverged = None
+    done, exc = run_steps(ctrl, sim, sen, n_steps, X, M, U, T, progress)
+    diverged = None
+    if exc is not None:
+        # The run ends here: keep what was simulated, and say how it ended.
+        diverged = {"status": "diverged", "diverged_at_s": done * ts, "diverged_joint": exc.joint,
+                    "message": f"{exc} at t = {done * ts:.3f} s"}
+        n_steps = done
+        X, M, U, T = (a[:n_steps] for a in (X, M, U, T))
+        ctrl.log = ctrl.log.truncated(n_steps)
+    Q, V = np.ascontiguousarray(X[:, :n]), np.ascontiguousarray(X[:, n:])
+    Qm, Ve = np.ascontiguousarray(M[:, :n]), np.ascontiguousarray(M[:, n:])
     y = plant_robot.outputs_along(Q)
     y_meas = plant_robot.outputs_along(Qm)
     band = getattr(getattr(ctrl, "band", None), "band", None)
@@ -187,6 +173,36 @@ def run_closed_loop(
     if diverged is not None:
         res.metrics.update(diverged)
     return res
+
+
+def run_steps(ctrl, sim: Plant, sen: Sensors, n_steps: int, X, M, U, T, progress=None, every: int = 100):
+    """The closed loop itself, steps k = 0 .. n_steps - 1: sample the sensors, step the
+    controller, record, advance the plant. Row k of X gets the plant's [q; v] at k, of M
+    the sensors' [q_meas; v_est], of U the command and of T the applied torque.
+
+    Returns (steps done, None), or (k + 1, the SimulationError) when the plant diverged in
+    step k. ``progress(steps_done)`` is called every ``every`` steps. Nothing is allocated
+    per step here (the work is in the three calls, on preallocated buffers)."""
+    measure, step, advance = sen.measure, ctrl.step, sim.step
+    q, s, tau, q_meas, v_est, meas = sim.q, sim.s, sim.tau, sen.q_meas, sen.v_est, sen.meas
+    k = 0
+    try:
+        while k < n_steps:  # chunks of ``every`` steps: the progress test is out of the inner loop
+            stop = min(n_steps, k + every)
+            for k in range(k, stop):
+                measure(q)
+                u = step(k, q_meas, v_est)
+                X[k] = s
+                M[k] = meas
+                U[k] = u
+                T[k] = tau
+                advance(u)
+            k = stop
+            if progress is not None and k % every == 0:
+                progress(k)
+    except SimulationError as exc:
+        return k + 1, exc
+    return n_steps, None
 
 
 def any_diverged(results: dict) -> bool:

@@ -104,7 +104,6 @@ def micro_breakdown(S: Setup) -> dict:
         out["    the same with a basic slice b[0, a:a+1] += tau"] = tm(sliced)
         s = np.array(plant.s)
         kk = np.zeros((4, 2 * n))
-        out["  _rhs(s, b, out) (x4 per substep)"] = tm(lambda: plant._rhs(s, b[0], kk[0]))
         f = np.zeros(n)
         out["    pin.aba alone"] = tm(lambda: pin.aba(plant.model, plant.data, s[:n], s[n:], f))
         out["    np.dot(KD, s, out=f)"] = tm(lambda: np.dot(plant._KD, s, out=f))

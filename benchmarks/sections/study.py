@@ -42,7 +42,6 @@ def profile_study(cfg, out_dir: Path, S: Setup) -> dict:
 
     cats = [
         ("plant step (Plant.step)", Plant.step),
-        ("  RK4 right-hand side (Plant._rhs, incl. pin.aba)", Plant._rhs),
         ("  divergence check (Plant._check)", Plant._check),
         ("controller step (MPCController.step)", MPCController.step),
         ("  output forward kinematics (measure_output)", MPCController.measure_output),
@@ -109,7 +108,7 @@ def profile_study(cfg, out_dir: Path, S: Setup) -> dict:
                 totals[label] += ct
     n_steps = int(result.results["erd"].t.size)
     # pin.aba is a Boost.Python function, invisible to both profilers: it is inside
-    # Plant._rhs. Time it on recorded states, side by side, and count the calls.
+    # Plant.step. Time it on recorded states, side by side, and count the calls.
     import pinocchio as pin
 
     from mbctl.plant import PlantConfig
@@ -137,7 +136,7 @@ def profile_study(cfg, out_dir: Path, S: Setup) -> dict:
     rows.insert(labels.index("closed loop, total (run_closed_loop)") + 1,
                 {"entry": "  loop bookkeeping (arrays, outputs, metrics)", "s": loop - inner,
                  "share": (loop - inner) / wall, "us_per_step": (loop - inner) / n_steps * 1e6})
-    rows.insert(labels.index("  RK4 right-hand side (Plant._rhs, incl. pin.aba)") + 1,
+    rows.insert(labels.index("plant step (Plant.step)") + 1,
                 {"entry": "    of which pin.aba (timed apart, x calls)", "s": aba_s, "share": aba_s / wall,
                  "us_per_step": aba_s / n_steps * 1e6})
     return {"tool": tool, "wall_s": wall, "n_steps": n_steps, "aba_calls": calls,
