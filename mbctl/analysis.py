@@ -278,8 +278,12 @@ def analyze_loop(name: str, ctrl, sensors, actuator_tau: float, resolution: floa
 
     Np = ctrl.config.Np
     n_max = max(4 * Np, int(round(2.0 / ts)))
-    H = horizon_sum(ctrl.vf, n_max)
-    n_sign = final_sign_step(H)
+    # a property of the controller's model alone: kept on it for the next analysis of
+    # the same controller (a sweep's cases that change only the plant or the sensors)
+    signs = ctrl.vf.__dict__.setdefault("_final_sign_steps", {})
+    if n_max not in signs:
+        signs[n_max] = final_sign_step(horizon_sum(ctrl.vf, n_max))
+    n_sign = signs[n_max]
     result = Analysis(
         controller=name, stable=stable, spectral_radius=rho, growth_rate_per_s=growth,
         dominant_hz=dom_hz, poles=lam,

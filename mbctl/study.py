@@ -339,13 +339,41 @@ class StudyResult:
         return {name: res.metrics for name, res in self.results.items()}
 
 
-def prepare(config: StudyConfig):
-    """Build what every controller of a study shares: robots, linear model, reference."""
+def controller_side_key(config: StudyConfig) -> str:
+    """What the controllers of a study are built from, as a string: every key but the
+    plant's and the sensors' (except sensors.encoder_ppr, which the Kalman filter and the
+    controller context see), and the robot text. Two studies with the same key have the
+    same model robot, linear model, reference and controllers (see ``simulate(reuse=)``)."""
+    d = config.to_dict()
+    d.pop("plant", None)
+    d.pop("record", None)
+    d["sensors"] = {"encoder_ppr": config.sensors.encoder_ppr}
+    d["study"].pop("name", None)
+    return repr((d, config.robot_text, config.sidecar_text))
+
+
+def prepare(config: StudyConfig, model=None):
+    """Build what every controller of a study shares: robots, linear model, reference.
+
+    model: (model_robot, lm, traj, n_steps, r) of a study with the same
+    :func:`controller_side_key`, already built and checked: only the plant side is built."""
     from mbctl.linear import linearize
     from mbctl.robot import Robot
     from mbctl.trajectories import make_trajectory
 
     texts = {"urdf_text": config.robot_text, "sidecar_text": config.sidecar_text}
+    if model is not None:
+        model_robot, lm, traj, n_steps, r = model
+        plant_robot = Robot.load(
+            config.robot,
+            config.sidecar,
+            **texts,
+            payload_delta=config.plant.payload_delta,
+            payload_scale=config.plant.payload_scale,
+            stiffness_scale=config.plant.stiffness_scale,
+        )
+        q_init = plant_robot.pose_for_output(r[0], lm.q0)
+        return model_robot, plant_robot, lm, traj, n_steps, r, q_init
     model_robot = Robot.load(config.robot, config.sidecar, **texts)
     plant_robot = Robot.load(
         config.robot,
@@ -454,7 +482,7 @@ def check_work(config: StudyConfig, controllers, robot, n_steps: int, horizon_ev
 
 
 def simulate(config: StudyConfig, controllers: list[str] | None = None, *, horizon_every: int = 0,
-             echo=None, on_result=None, on_prepared=None, on_analysis=None):
+             echo=None, on_result=None, on_prepared=None, on_analysis=None, reuse: dict | None = None):
     """Run every controller of a study on the same plant and sensors, in memory.
 
     Returns (results, plant_robot): name -> RunResult. ``on_result(name, res, plant_robot)``
@@ -463,6 +491,12 @@ def simulate(config: StudyConfig, controllers: list[str] | None = None, *, horiz
     ``on_analysis(analysis)`` is called with the pre-flight closed-loop analysis
     (:func:`mbctl.analysis.analyze_study`, or None for a controller it cannot model) before
     any simulation; ``echo.warn`` gets one line per warning of it.
+
+    reuse: a dict that keeps, per :func:`controller_side_key`, the model side of
+    ``prepare`` and the controllers built, for the next study with the same key (a sweep's
+    worker: cases that change only plant.* or sensors.* keys). A controller is reset at the
+    start of every run, so a reused one runs exactly as a new one. Not thread-safe: one
+    dict per thread.
     """
     from mbctl.controllers import make_controller
     from mbctl.simulate import run_closed_loop
@@ -470,8 +504,14 @@ def simulate(config: StudyConfig, controllers: list[str] | None = None, *, horiz
     from mbctl.plant import auto_substeps
 
     controllers = check_controllers(config, controllers)
-    prepared = prepare(config)
+    entry = None
+    if reuse is not None:
+        key = controller_side_key(config)
+        entry = reuse.get(key)
+    prepared = prepare(config, entry["model"] if entry is not None else None)
     model_robot, plant_robot, lm, traj, n_steps, r, q_init = prepared
+    if reuse is not None and entry is None:
+        entry = reuse[key] = {"model": (model_robot, lm, traj, n_steps, r), "ctrls": {}, "ctx": None}
     check_work(config, controllers, model_robot, n_steps, horizon_every)
     # the plant's substeps are a property of the arm: resolved once, not per controller
     plant_config = config.plant
@@ -479,8 +519,13 @@ def simulate(config: StudyConfig, controllers: list[str] | None = None, *, horiz
         substeps = auto_substeps(plant_robot, config.ts)
         limits.check_substeps(substeps, config.ts, n_steps, len(controllers))
         plant_config = dataclasses.replace(plant_config, substeps=substeps)
-    ctx = controller_context(config, prepared)
-    built: dict = {}  # controllers the pre-flight built, run as they are (reset at the start of a run)
+    if entry is not None:
+        ctx = entry["ctx"] = entry["ctx"] or controller_context(config, prepared)
+    else:
+        ctx = controller_context(config, prepared)
+    # controllers already built (by the pre-flight, or for an earlier study of the same
+    # controller side), run as they are: a run starts with ctrl.reset
+    built: dict = entry["ctrls"] if entry is not None else {}
     if on_analysis is not None or echo is not None:
         analysis = preflight(config, controllers, prepared, built)
         if echo is not None and analysis is not None:
@@ -494,7 +539,11 @@ def simulate(config: StudyConfig, controllers: list[str] | None = None, *, horiz
     results = {}
     for name in controllers:
         t0 = time.perf_counter()
-        ctrl = built.pop(name, None) or make_controller(name, ctx)
+        ctrl = built.get(name) if entry is not None else built.pop(name, None)
+        if ctrl is None:
+            ctrl = make_controller(name, ctx)
+            if entry is not None:
+                built[name] = ctrl
         progress = echo.progress(name, n_steps) if echo is not None else None
         res = run_closed_loop(
             ctrl, plant_robot, r, config.ts, n_steps, q_init, plant_config, config.sensors,

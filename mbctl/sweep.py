@@ -37,6 +37,8 @@ from mbctl.errors import ConfigError, MbctlError
 from mbctl.simulate import METRIC_KEYS
 
 METRICS = (*METRIC_KEYS, "wall_s")
+BATCHES_PER_WORKER = 4  # a sweep's cases go out in about this many tasks per worker
+BATCH_MAX = 16  # cases per task at most (progress and load balance)
 
 
 def parse_value(text: str):
@@ -163,8 +165,31 @@ def run_case(config, case_id: int, overrides: dict, controllers: list[str]) -> l
         return _run_case(config, case_id, overrides, controllers)
 
 
+_REUSE = threading.local()  # per worker thread: what cases of the same controller side share
+REUSE_KEYS = 4  # controller sides kept per thread (least recently used dropped)
+
+
+def _reuse_cache() -> dict:
+    """This thread's ``simulate(reuse=)`` dict, trimmed to the REUSE_KEYS last used keys."""
+    cache = getattr(_REUSE, "cache", None)
+    if cache is None:
+        cache = _REUSE.cache = {}
+    while len(cache) > REUSE_KEYS:
+        cache.pop(next(iter(cache)))
+    return cache
+
+
+def run_cases(batch: list, controllers: list[str]) -> list[dict]:
+    """Several cases in one task: ``batch`` is [(config, case_id, overrides), ...]; the
+    rows of every case, each case with its own outcomes (see :func:`run_case`)."""
+    rows = []
+    for config, case_id, overrides in batch:
+        rows.extend(run_case(config, case_id, overrides, controllers))
+    return rows
+
+
 def _run_case(config, case_id, overrides, controllers):
-    from mbctl.study import simulate
+    from mbctl.study import controller_side_key, simulate
 
     results: dict = {}
     errors: dict = {}
@@ -173,8 +198,13 @@ def _run_case(config, case_id, overrides, controllers):
     def keep(name, res, _plant):
         results[name] = res
 
+    reuse = _reuse_cache()
+    with contextlib.suppress(Exception):  # most recently used last (a bad config fails below)
+        key = controller_side_key(config)
+        if key in reuse:
+            reuse[key] = reuse.pop(key)
     try:
-        simulate(config, controllers, on_result=keep, on_analysis=analysis.append)
+        simulate(config, controllers, on_result=keep, on_analysis=analysis.append, reuse=reuse)
     except BaseException as exc:  # noqa: BLE001 - a failing case must not take the sweep down
         if isinstance(exc, KeyboardInterrupt):
             raise
@@ -375,9 +405,14 @@ def run_sweep(raw_study: dict, source: str, plan: SweepPlan, controllers: list[s
         if not scheduler:
             client.wait_for_workers(workers or os.cpu_count() or 1, timeout=60)
         n_workers = len(client.scheduler_info()["workers"])
+        # Cases go out in batches, a few per worker (fewer tasks for the scheduler, and
+        # a worker reuses what consecutive cases of the same controller side share),
+        # small enough to keep the workers evenly loaded.
+        items = [(cfg, i, case) for i, (cfg, case) in enumerate(zip(configs, plan.cases))]
+        size = max(1, min(BATCH_MAX, len(items) // (BATCHES_PER_WORKER * max(1, n_workers))))
         futures = {
-            client.submit(run_case, cfg, i, case, controllers, pure=False): i
-            for i, (cfg, case) in enumerate(zip(configs, plan.cases))
+            client.submit(run_cases, items[j : j + size], controllers, pure=False): [it[1] for it in items[j : j + size]]
+            for j in range(0, len(items), size)
         }
         rows = []
         done = 0
@@ -392,12 +427,11 @@ def run_sweep(raw_study: dict, source: str, plan: SweepPlan, controllers: list[s
                 try:
                     rows.extend(fut.result())
                 except Exception as exc:  # noqa: BLE001 - the task itself died (a worker lost, ...)
-                    i = futures[fut]
                     rows.extend({"case": i, **plan.cases[i], "controller": c, "status": "failed",
-                                 "error": _error_text(exc)} for c in controllers)
-                done += 1
+                                 "error": _error_text(exc)} for i in futures[fut] for c in controllers)
+                done += len(futures[fut])
                 if progress is not None:
-                    progress(done, len(futures))
+                    progress(done, len(items))
     rows.sort(key=lambda r: (r["case"], controllers.index(r["controller"])))
     return SweepResult(rows, plan.keys, controllers, time.perf_counter() - t0, n_workers, plan.grid_keys)
 

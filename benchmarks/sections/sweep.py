@@ -73,10 +73,33 @@ def bench_monte_carlo(quick: bool, raw: dict) -> dict:
             oks[w].append(sum(1 for r in res.rows if r["status"] == "ok"))
             log(f"  Monte Carlo: {len(plan.cases)} cases, {w} worker(s): {walls[w][-1]:.2f} s")
     ratio = med(walls[2]) / med(walls[1])
+    probe = parallel_probe()
+    log(f"  parallel probe: two CPU-bound processes at once take {probe:.2f}x one alone (1.0: two free cores)")
     return {
         "figures": {"sweep.2w_vs_1w": figure(
             ratio, "x", f"Monte Carlo of {len(plan.cases)} cases (seeds x payload), run_sweep wall time with "
             "2 local workers / 1 worker (cluster start included)", op="<=", bound=0.6)},
-        "cases": len(plan.cases), "reps": reps, "wall_s": {str(k): v for k, v in walls.items()},
+        "cases": len(plan.cases), "reps": reps, "parallel_probe": probe,
+        "parallel_probe_note": "wall of two CPU-bound processes run at once / one alone: 1.0 when two cores "
+                               "are free, 2.0 when the machine has one core's worth left; 2w/1w cannot beat "
+                               "probe / 2", "wall_s": {str(k): v for k, v in walls.items()},
         "ok_rows": {str(k): v for k, v in oks.items()},
     }
+
+
+def parallel_probe(seconds: float = 1.0) -> float:
+    """Wall time of two identical CPU-bound processes started together, over one alone:
+    how much of a second core the machine has free right now (other users' load)."""
+    import subprocess
+    import sys
+
+    code = f"import time\nt = time.process_time()\nwhile time.process_time() - t < {seconds}: pass"
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-c", code], check=True)
+    one = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    procs = [subprocess.Popen([sys.executable, "-c", code]) for _ in range(2)]
+    for p in procs:
+        p.wait()
+    two = time.perf_counter() - t0
+    return two / one
