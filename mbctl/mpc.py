@@ -394,6 +394,9 @@ class MPCController:
         self.log = StepLog.empty(0)
         self._horizon_every = 0
         self._perf = time.perf_counter_ns
+        # fixed views for the step (a slice costs per call otherwise)
+        self._xd_q, self._xd_v, self._x_d = self._xd[:n], self._xd[n:], self.x[: 2 * n]
+        self._dU_first = self.dU[:n_in]
 
     def _tabulate_schedule(self, reference: ReferenceModel, config: MPCConfig) -> np.ndarray:
         """Gains of every segment of relinearize_every steps (see MPCConfig); fills the
@@ -471,17 +474,17 @@ class MPCController:
 
     def step(self, k: int, q_meas: np.ndarray, v_est: np.ndarray) -> np.ndarray:
         """One control period: measurements in, torque command u(k) [N m] out."""
-        n, x, dU = self.n, self.x, self.dU
+        x, dU = self.x, self.dU
         # x(k) = [x_d(k) - x_d(k-1); y(k)]  (eq. 4-5)
         xd = self._xd
         if self.estimator is None:  # the sensors' angles and filtered derivative
-            np.subtract(q_meas, self._q0, out=xd[:n])
-            xd[n:] = v_est
+            np.subtract(q_meas, self._q0, out=self._xd_q)
+            self._xd_v[:] = v_est
             q_out = q_meas
         else:  # a model-based estimate from the angles and the last command
             xd[:] = self.estimator.update(q_meas, self.u_prev)
-            q_out = np.add(xd[:n], self._q0, out=self._q_hat)
-        np.subtract(xd, self._xd_prev, out=x[: 2 * n])
+            q_out = np.add(self._xd_q, self._q0, out=self._q_hat)
+        np.subtract(xd, self._xd_prev, out=self._x_d)
         self._xd_prev[:] = xd
         self.measure_output(q_out)
         self._k = k
@@ -495,7 +498,7 @@ class MPCController:
             status, iters, slack, active = self._solve_qp(k)
         t1 = self._perf()
 
-        np.add(self.u_prev, dU[: self.n_in], out=self.u)
+        np.add(self.u_prev, self._dU_first, out=self.u)
         self.u_prev[:] = self.u
         log = self.log
         if k < log.status.size:
@@ -523,6 +526,9 @@ class MPCController:
             return self._u_min_rep[0] <= u <= self._u_max_rep[0]
         cum = self._cum
         np.dot(self._L, dU, out=cum)
+        if self.n_in == 1:  # one input: the same sums and tests, with scalar bounds
+            cum += self.u_prev[0]
+            return bool(cum.max() <= self._u_max_rep[0] and cum.min() >= self._u_min_rep[0])
         cum += self._u_prev_rep()
         return bool(np.all(cum <= self._u_max_rep) and np.all(cum >= self._u_min_rep))
 
@@ -540,6 +546,8 @@ class MPCController:
             self._clip_to_box()
             return FALLBACK, qp.iterations, 0.0, False
         self.dU[:] = qp.dU
+        if self.band is None:  # no band: no slack, no band row
+            return QP_SOLVED, qp.iterations, 0.0, False
         return QP_SOLVED, qp.iterations, qp.slack(), qp.band_active()
 
     def _clip_to_box(self) -> None:

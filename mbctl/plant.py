@@ -320,6 +320,9 @@ class Plant:
         self._v_max[~((self._v_max > 0) & np.isfinite(self._v_max))] = UNLIMITED_SPEED
         self._q_lo_list, self._q_hi_list = self._q_lo.tolist(), self._q_hi.tolist()
         self._v_max_list = self._v_max.tolist()
+        # bounds on the state s = [q; v], for the per-step test in one pass
+        self._s_lo_list = self._q_lo_list + [-x for x in self._v_max_list]
+        self._s_hi_list = self._q_hi_list + self._v_max_list
         self._limit_list = [float(x) for x in self._limit]
         self._act_list = [int(i) for i in robot.actuated]
         self._c3 = np.repeat(self._c[None, :], 3, axis=0)
@@ -387,15 +390,11 @@ class Plant:
         position limits, or it runs at more than 10x its URDF velocity limit. Where the URDF
         leaves a limit at zero, the bounds are UNLIMITED_TRAVEL about the spring rest and
         UNLIMITED_SPEED."""
-        for qi, lo, hi in zip(self.q.tolist(), self._q_lo_list, self._q_hi_list):
-            if not lo <= qi <= hi:  # NaN fails this test too
+        for si, lo, hi in zip(self.s.tolist(), self._s_lo_list, self._s_hi_list):
+            if not lo <= si <= hi:  # NaN fails this test too
                 break
         else:
-            for vi, vmax in zip(self.v.tolist(), self._v_max_list):
-                if not -vmax <= vi <= vmax:
-                    break
-            else:
-                return
+            return
         q, v = self.q, self.v
         names = self.robot.joint_names
         bad = ~(np.isfinite(q) & (q >= self._q_lo) & (q <= self._q_hi))
