@@ -26,6 +26,7 @@ SECTIONS = [
     ("step", "1. Control step: twolink, erd, Np=110, Nc=1, input box (replayed closed loop)"),
     ("bench2", "2. Output-band QP: bench2, Nc=10, band rows on every horizon step"),
     ("box", "   QP solvers: the input-box QP (erd, Nc=10, saturating) and bench2 by [mpc] solver"),
+    ("loop", "3a. Closed-loop step against its pin.aba calls (recording off)"),
     ("study", "3. Study throughput: twolink, quintic 2.5 s, erd, nonlinear plant"),
     ("scaling", "4. Scaling"),
     ("sweep", "   Sweep (mbctl.sweep on a Dask LocalCluster)"),
@@ -126,6 +127,12 @@ def _section_notes(key: str, D: dict) -> list[str]:
             f"mean (max {d['iterations_max']['warm_row_scaled']}), solved {d['solved_steps']['warm_row_scaled']}/"
             f"{d['window_steps']} (unscaled {d['solved_steps']['warm']}), time x{w['time_vs_unscaled_median']:.2f} "
             f"of unscaled (median), |du - mbctl| <= {w['du_max_diff_Nm']:.1e} N m")
+    elif key == "loop":
+        d = D["loop"]
+        out.append(f"  [step {med(d['step_us']):.1f} us, floor {med(d['aba_floor_us']):.1f} us = "
+                   f"{d['aba_calls_per_step']} x pin.aba {d['aba_us_per_call']:.2f} us; {d['steps']} steps x "
+                   f"{d['reps']} reps, ratios {min(d['ratios']):.2f}..{max(d['ratios']):.2f}; fast path on "
+                   f"{100 * d['fast_path_fraction']:.0f} % of steps]")
     elif key == "study":
         d = D["study"]
         out.append(

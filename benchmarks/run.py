@@ -25,6 +25,8 @@ Sections:
    through cvxpy + OSQP and against a bare ProxSuite call on the same matrices; warm
    start against no initial guess; agreement of du. The bench2 loop itself may diverge
    with its default band, so the states come from the stable erd run above.
+3a. The closed-loop step (sensors, ctrl.step, plant RK4; recording off) against the pin.aba
+   calls it cannot avoid, alternated (benchmarks/sections/loop.py).
 3. Study throughput (twolink, quintic 2.5 s, erd, nonlinear plant): simulated seconds per
    wall second with recording off and on, and where the time goes (pyinstrument).
 4. Scaling: step cost against Np, and against the chain length (generated planar chains
@@ -47,6 +49,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))  # harness, sections, r
 from harness import T_START, Setup, _load, git_state, log, versions  # noqa: E402
 from render import render  # noqa: E402
 from sections.bench2 import bench_band  # noqa: E402
+from sections.loop import bench_loop  # noqa: E402
 from sections.micro import micro_breakdown  # noqa: E402
 from sections.scaling import bench_scaling  # noqa: E402
 from sections.solvers import bench_solvers  # noqa: E402
@@ -60,7 +63,7 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="tiny sizes; proves the suite runs (CI)")
     ap.add_argument("--json", action="store_true", help="print the figures as JSON on stdout")
     ap.add_argument("--profile", action="store_true", help="add a statement-level cost breakdown")
-    ap.add_argument("--only", default="", help="comma-separated sections: step,bench2,solvers,study,scaling,startup")
+    ap.add_argument("--only", default="", help="comma-separated sections: step,bench2,solvers,loop,study,scaling,startup")
     args = ap.parse_args(argv)
     only = {s.strip() for s in args.only.split(",") if s.strip()}
 
@@ -75,6 +78,7 @@ def main(argv=None) -> int:
             ("step", "1/5 control step", lambda: bench_step(S, args.quick)),
             ("bench2", "2/5 output-band QP (bench2)", lambda: bench_band(S, args.quick)),
             ("solvers", "2b/5 QP solvers (proxsuite, piqp, daqp)", lambda: bench_solvers(S, args.quick)),
+            ("loop", "3a/5 closed-loop step vs the pin.aba floor", lambda: bench_loop(S, args.quick)),
             ("study", "3/5 study throughput", lambda: bench_study(S, args.quick, tmp)),
             ("scaling", "4/5 scaling (Np, links, sweep)", lambda: bench_scaling(S, args.quick, tmp)),
             ("startup", "5/5 start-up", lambda: bench_startup(args.quick, tmp)),

@@ -34,6 +34,9 @@ FIGURES = [
     "study.realtime_record_on",
     "study.recording_overhead",
     "study.closed_loop_realtime",
+    "study.throughput_norecord",
+    "study.throughput_record",
+    "loop.step_vs_aba_floor",
     # 4. scaling
     "scaling.step_vs_Np_exponent",
     "scaling.step_fast_path_vs_Np_exponent",

@@ -233,6 +233,12 @@ def bench_study(S: Setup, quick: bool, tmp: Path) -> dict:
         "study.realtime_record_on": figure(
             med(rt_on), "x real time", "simulated s / wall s, run_study(record=True)",
             p99=float(np.percentile(rt_on, 1)), op=">=", bound=20.0),
+        "study.throughput_norecord": figure(
+            med(rt_off), "x real time", "simulated s per wall s of a whole study, recording off (issue 12)",
+            p99=float(np.percentile(rt_off, 1))),
+        "study.throughput_record": figure(
+            med(rt_on), "x real time", "simulated s per wall s of a whole study, recording on (issue 12)",
+            p99=float(np.percentile(rt_on, 1))),
         "study.recording_overhead": figure(
             med(on) / med(off) - 1.0, "fraction", "wall(record on) / wall(record off) - 1",
             op="<=", bound=0.25),
