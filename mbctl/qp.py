@@ -153,6 +153,13 @@ class MPCQP:
         # views of the box rows, shaped (Nc, n_in): the bounds are written in place
         self._l_box = self._l[:nU].reshape(Nc, n_in)
         self._u_box = self._u[:nU].reshape(Nc, n_in)
+        self._gU = self._g[:nU]
+        if band is not None:  # views of the band rows and a buffer for their values at z
+            m = self._eb.size
+            self._l_band, self._u_band = self._l[nU : nU + m], self._u[nU + m : nU + 2 * m]
+            self._C_band = self._C[nU : nU + 2 * m]
+            self._Cz = np.zeros(2 * m)
+            self._Cz_low, self._Cz_up = self._Cz[:m], self._Cz[m:]
         self.iterations = 0
         self.solved = False
         self.failures = 0  # solves that did not succeed since reset()
@@ -181,13 +188,13 @@ class MPCQP:
     # ------------------------------------------------------------------------- per step
     def update(self, k: int, x: np.ndarray, u_prev: np.ndarray) -> None:
         """Write g, l and u for step k, state x(k) and the previous input u(k-1)."""
-        nU, g, l, u = self.nU, self._g, self._l, self._u
-        gU = g[:nU]
+        gU = self._gU
         G_x_s = self._G_x_s
         if self._every:  # a relinearised controller: the segment's model
             seg = int(self._seg_of[k // self._every])
             G_x_s = self._G_x_seg[seg]
             if seg != self._seg:
+                nU = self.nU
                 self._H[:nU, :nU] = self._H_seg[seg]
                 self.solver.init(self._H, self._g, self._C, self._l, self._u)
                 self._seg = seg
@@ -196,11 +203,11 @@ class MPCQP:
         np.subtract(self._u_min_rep, u_prev, out=self._l_box)  # eq. 8
         np.subtract(self._u_max_rep, u_prev, out=self._u_box)
         if self.band is not None:
-            eb, m = self._eb, self._eb.size
+            eb = self._eb
             np.dot(self._F_s, x, out=eb)
             np.subtract(self._NZ_s[k], eb, out=eb)  # sigma e_free on the band rows
-            np.subtract(eb, self._band_s, out=l[nU : nU + m])
-            np.add(eb, self._band_s, out=u[nU + m : nU + 2 * m])
+            np.subtract(eb, self._band_s, out=self._l_band)
+            np.add(eb, self._band_s, out=self._u_band)
 
     def solve(self) -> bool:
         """Solve the problem as last updated; True when the solver reports success."""
@@ -222,15 +229,16 @@ class MPCQP:
 
     def slack(self) -> float:
         """The largest slack of the last solution (0 without a band)."""
+        if self.n_slack == 1:  # one slack: its value
+            return float(self.solver.x[self.nU])
         return float(np.max(self.solver.x[self.nU :])) if self.n_slack else 0.0
 
     def band_active(self, tol: float = 1e-9 + 1e-6) -> bool:
         """Whether a band row binds at the last solution (within ``tol`` band units)."""
         if self.band is None:
             return False
-        nU, m = self.nU, self._eb.size
-        Cz = self._C[nU : nU + 2 * m] @ self.solver.x
-        return bool(np.any(Cz[:m] <= self._l[nU : nU + m] + tol) or np.any(Cz[m:] >= self._u[nU + m : nU + 2 * m] - tol))
+        np.dot(self._C_band, self.solver.x, out=self._Cz)
+        return bool(np.any(self._Cz_low <= self._l_band + tol) or np.any(self._Cz_up >= self._u_band - tol))
 
     def problem(self) -> dict:
         """A copy of the problem as last updated: H, g, C, l, u (for replays and tests)."""
