@@ -351,6 +351,7 @@ class MPCController:
             GzZ = self._tabulate_schedule(reference, config)
         self._u_max_rep = np.tile(u_max, Nc)
         self._u_min_rep = np.tile(u_min, Nc)
+        self._u_max_1, self._u_min_1 = float(u_max[0]), float(u_min[0])  # (one input)
         self._L = np.kron(np.tril(np.ones((Nc, Nc))), np.eye(n_in))  # cumulative sums of du
 
         band_rows = None
@@ -526,9 +527,12 @@ class MPCController:
             return self._u_min_rep[0] <= u <= self._u_max_rep[0]
         cum = self._cum
         np.dot(self._L, dU, out=cum)
-        if self.n_in == 1:  # one input: the same sums and tests, with scalar bounds
-            cum += self.u_prev[0]
-            return bool(cum.max() <= self._u_max_rep[0] and cum.min() >= self._u_min_rep[0])
+        if self.n_in == 1:  # one input: the same sums and tests, on Python floats
+            up, lo, hi = float(self.u_prev[0]), self._u_min_1, self._u_max_1
+            for c in cum.tolist():
+                if not lo <= c + up <= hi:  # NaN fails too
+                    return False
+            return True
         cum += self._u_prev_rep()
         return bool(np.all(cum <= self._u_max_rep) and np.all(cum >= self._u_min_rep))
 

@@ -154,6 +154,8 @@ class MPCQP:
         self._l_box = self._l[:nU].reshape(Nc, n_in)
         self._u_box = self._u[:nU].reshape(Nc, n_in)
         self._gU = self._g[:nU]
+        self._l_box_flat, self._u_box_flat = self._l[:nU], self._u[:nU]
+        self._u_min_flat, self._u_max_flat = self._u_min_rep.ravel(), self._u_max_rep.ravel()
         if band is not None:  # views of the band rows and a buffer for their values at z
             m = self._eb.size
             self._l_band, self._u_band = self._l[nU : nU + m], self._u[nU + m : nU + 2 * m]
@@ -200,8 +202,13 @@ class MPCQP:
                 self._seg = seg
         np.dot(G_x_s, x, out=gU)  # g = (G_x x - G_z z) / scale
         gU += self._GzZ_s[k]
-        np.subtract(self._u_min_rep, u_prev, out=self._l_box)  # eq. 8
-        np.subtract(self._u_max_rep, u_prev, out=self._u_box)
+        if self.n_in == 1:  # eq. 8 with a scalar u(k-1): the same differences, no broadcast
+            up = u_prev[0]
+            np.subtract(self._u_min_flat, up, out=self._l_box_flat)
+            np.subtract(self._u_max_flat, up, out=self._u_box_flat)
+        else:
+            np.subtract(self._u_min_rep, u_prev, out=self._l_box)  # eq. 8
+            np.subtract(self._u_max_rep, u_prev, out=self._u_box)
         if self.band is not None:
             eb = self._eb
             np.dot(self._F_s, x, out=eb)
