@@ -326,6 +326,8 @@ class Plant:
         self._limit_list = [float(x) for x in self._limit]
         self._act_list = [int(i) for i in robot.actuated]
         self._c3 = np.repeat(self._c[None, :], 3, axis=0)
+        # the unactuated columns of b are c for good; step() writes the actuated ones
+        self._b[...] = self._c3
         self._c_act = [float(self._c[i]) for i in self._act_list]
         # fixed views into the state and work arrays (slicing costs per call otherwise)
         self._b_rows = tuple(self._b)
@@ -351,12 +353,11 @@ class Plant:
         aba, model, data, KD, f = self._aba, self.model, self.data, self._KD, self._f
         dot, multiply, subtract = np.dot, np.multiply, np.subtract
         (x0, q0, v0, a0, kk0), (x1, q1, v1, a1, kk1), (x2, q2, v2, a2, kk2), (x3, q3, v3, a3, kk3) = self._stages
-        half, k_all, weights, c3 = 0.5 * h, self._k_all, self._rk4_weights, self._c3
+        half, k_all, weights = 0.5 * h, self._k_all, self._rk4_weights
         act = tuple(zip(self._act_list, self._c_act))
         for _ in range(self.substeps):
             # generalised force at t, t + h/2, t + h with the exact first-order lag
             # tau(t) = u + (tau0 - u) exp(-t / T):  b_i = c + P tau(t_i)
-            b[...] = c3
             for (i, ci), uj, tj in zip(act, u, tau):
                 d = tj - uj
                 b[:, i] = (ci + tj, ci + uj + e_half * d, ci + uj + e_full * d)
