@@ -329,6 +329,7 @@ class Plant:
         # the unactuated columns of b are c for good; step() writes the actuated ones
         self._b[...] = self._c3
         self._c_act = [float(self._c[i]) for i in self._act_list]
+        self._act_c = tuple(zip(self._act_list, self._c_act))  # (actuated joint, its c)
         # fixed views into the state and work arrays (slicing costs per call otherwise)
         self._b_rows = tuple(self._b)
         self._rk4_weights = np.array([1.0, 2.0, 2.0, 1.0]) * (self.h / 6.0)
@@ -354,7 +355,7 @@ class Plant:
         dot, multiply, subtract = np.dot, np.multiply, np.subtract
         (x0, q0, v0, a0, kk0), (x1, q1, v1, a1, kk1), (x2, q2, v2, a2, kk2), (x3, q3, v3, a3, kk3) = self._stages
         half, k_all, weights = 0.5 * h, self._k_all, self._rk4_weights
-        act = tuple(zip(self._act_list, self._c_act))
+        act = self._act_c
         for _ in range(self.substeps):
             # generalised force at t, t + h/2, t + h with the exact first-order lag
             # tau(t) = u + (tau0 - u) exp(-t / T):  b_i = c + P tau(t_i)
