@@ -144,18 +144,21 @@ def horizon_sum(vf, n_max: int) -> np.ndarray:
     wrong-signed gain."""
     A, B, C = vf.A, vf.B, vf.C
     out = np.zeros((n_max, C.shape[0], B.shape[1]))
-    x = B.copy()
+    x, x_next = B.copy(), np.empty_like(B, dtype=float)
+    cx = np.empty((C.shape[0], B.shape[1]))
     s = np.zeros((C.shape[0], B.shape[1]))
+    matmul, add = np.matmul, np.add
     for i in range(n_max):  # in the velocity form, s(i+1) = C A^i B: one increment held
-        s = s + C @ x
-        out[i] = s
-        x = A @ x
+        matmul(C, x, out=cx)  # the same operations as s = s + C @ x; x = A @ x, in place
+        s = add(s, cx, out=out[i])
+        matmul(A, x, out=x_next)
+        x, x_next = x_next, x
     return out
 
 
 def final_sign_step(H: np.ndarray) -> int:
     """The first horizon length N (1-based) from which sign det H(N) stays at its final sign."""
-    d = np.linalg.det(H)  # one stacked call (the tune's first pass calls this per candidate)
+    d = np.linalg.det(H) if len(H) else np.zeros(0)  # one stacked call, the same values as one by one
     final = np.sign(d[-1])
     wrong = np.flatnonzero(np.sign(d) != final)
     return int(wrong[-1] + 2) if wrong.size else 1
@@ -266,8 +269,12 @@ def analyze_loop(name: str, ctrl, sensors, actuator_tau: float, resolution: floa
 
     Np = ctrl.config.Np
     n_max = max(4 * Np, int(round(2.0 / ts)))
-    H = horizon_sum(ctrl.vf, n_max)
-    n_sign = final_sign_step(H)
+    # a property of the controller's model alone: kept on it for the next analysis of
+    # the same controller (a sweep's cases that change only the plant or the sensors)
+    signs = ctrl.vf.__dict__.setdefault("_final_sign_steps", {})
+    if n_max not in signs:
+        signs[n_max] = final_sign_step(horizon_sum(ctrl.vf, n_max))
+    n_sign = signs[n_max]
     result = Analysis(
         controller=name, stable=stable, spectral_radius=rho, growth_rate_per_s=growth,
         dominant_hz=dom_hz, poles=lam,
@@ -348,10 +355,13 @@ def suggest(config, prepared, name: str) -> str | None:
     return None
 
 
-def analyze_study(config, controller: str | None = None, prepared=None, hint: bool = True) -> Analysis:
+def analyze_study(config, controller: str | None = None, prepared=None, hint: bool = True,
+                  ctrl=None) -> Analysis:
     """The analysis of ``controller`` (default: the study's first MPC controller) in the
     study ``config``, built exactly as ``mbctl study`` builds it. ``hint``: for an unstable
-    or marginal loop, search a few (Np, R) for a concrete suggestion (see ``suggest``)."""
+    or marginal loop, search a few (Np, R) for a concrete suggestion (see ``suggest``).
+    ``ctrl``: that controller already built from ``prepared`` (``mbctl study`` then runs
+    the same object)."""
     from mbctl.errors import ConfigError
     from mbctl.plant import Sensors
     from mbctl.study import controller_context, prepare
@@ -362,7 +372,8 @@ def analyze_study(config, controller: str | None = None, prepared=None, hint: bo
     name = next((c for c in names if c != "bench2"), names[0])
     from mbctl.controllers import make_controller
 
-    ctrl = make_controller(name, ctx)
+    if ctrl is None:
+        ctrl = make_controller(name, ctx)
     if not hasattr(ctrl, "K_x"):
         raise ConfigError(f"controller {name!r} is not a velocity-form MPC; mbctl analyze cannot model it")
     sensors = Sensors(config.sensors, config.ts, ctx.lm.n)
