@@ -91,9 +91,11 @@ class Registry:
         lqr = "mbctl_lqr"            # a module whose import registers "lqr", or
         lqr = "mbctl_lqr:build"      # the object itself, registered under the entry's name
 
-    ``register(name)`` is the decorator; a name registered twice is an error, and so is
-    an entry point that fails to load (the error names it). ``wrap(name, obj)`` turns a
-    bare loaded object into the table's value (e.g. a factory into a controller entry).
+    ``register(name)`` is the decorator; a name registered twice is an error. An entry
+    point that fails to load (a plugin uninstalled from under its metadata, say) does not
+    stop the others: it is reported once on stderr, and asking for its name is the error
+    that names the plugin (``unknown``). ``wrap(name, obj)`` turns a bare loaded object
+    into the table's value (e.g. a factory into a controller entry).
     """
 
     def __init__(self, what: str, group: str, *, attribute: str | None = None, builtins=None, wrap=None):
@@ -102,6 +104,7 @@ class Registry:
         self._builtins = builtins  # a callable that imports the built-in parts
         self._wrap = wrap
         self._discovered = False
+        self.broken: dict = {}  # entry-point name -> why it failed to load
 
     def add(self, name: str, value) -> None:
         from mbctl.errors import RegistryError
@@ -131,11 +134,14 @@ class Registry:
         for ep in entry_points(self.group):
             try:
                 obj = ep.load()
-            except Exception as exc:  # a broken plugin names itself
-                raise RegistryError(
-                    f"plugin entry point {ep.name} = {ep.value!r} (group {self.group}) failed to load: "
-                    f"{type(exc).__name__}: {exc}"
-                ) from None
+            except Exception as exc:  # a broken plugin names itself, and the others still work
+                why = (f"plugin entry point {ep.name} = {ep.value!r} (group {self.group}) failed to load: "
+                       f"{type(exc).__name__}: {exc}")
+                self.broken[ep.name] = why
+                import sys
+
+                sys.stderr.write(f"mbctl: warning: {why}; it is skipped\n")
+                continue
             if ep.name in self.table or not ep.attr:
                 continue  # the module registered it on import
             value = self._wrap(ep.name, obj) if self._wrap is not None else obj
@@ -146,6 +152,13 @@ class Registry:
     def names(self) -> list[str]:
         self.discover()
         return sorted(self.table)
+
+    def unknown(self, name: str, message: str) -> str:
+        """The error text for a name not in the table: ``message``, or why its plugin
+        failed to load."""
+        self.discover()
+        why = self.broken.get(name)
+        return f"{self.what} {name!r}: {why}" if why else message
 
     def __contains__(self, name) -> bool:
         self.discover()

@@ -157,7 +157,6 @@ class EmbeddedReference(ReferenceModel):
 
 def make_reference(name: str, trajectory: Trajectory, ts: float, Np: int, n_steps: int, **options):
     if name not in REFERENCE_MODELS:
-        raise RegistryError(
-            f"reference model {name!r} is unknown; expected one of {', '.join(REFERENCE_MODELS.names())}"
-        )
+        raise RegistryError(REFERENCE_MODELS.unknown(
+            name, f"reference model {name!r} is unknown; expected one of {', '.join(REFERENCE_MODELS.names())}"))
     return REFERENCE_MODELS[name](trajectory, ts, Np, n_steps, **options)

@@ -242,7 +242,6 @@ def make_trajectory(table: dict | None) -> Trajectory:
     table = dict(table or {})
     kind = table.pop("kind", "quintic")
     if not isinstance(kind, str) or kind not in TRAJECTORIES:
-        raise ConfigError(
-            f"reference.kind = {kind!r} is unknown; expected one of {', '.join(TRAJECTORIES.names())}"
-        )
+        raise ConfigError(TRAJECTORIES.unknown(
+            kind, f"reference.kind = {kind!r} is unknown; expected one of {', '.join(TRAJECTORIES.names())}"))
     return TRAJECTORIES[kind].from_table(table)

@@ -85,3 +85,22 @@ def test_lqr_gain_is_the_riccati_gain(lqr_plugin):
         P = P_next
     np.testing.assert_allclose(ctrl.K, K, rtol=1e-6)
     assert np.max(np.abs(np.linalg.eigvals(A - B @ ctrl.K))) < 1.0  # stabilising
+
+
+def test_a_broken_plugin_is_skipped_with_a_warning_and_named_when_asked_for(tmp_path):
+    """A distribution whose entry point no longer imports (uninstalled from under its
+    metadata) must not take every command down: a warning, and an error only for its name."""
+    dist = tmp_path / "site" / "mbctl_broken-0.1.dist-info"
+    dist.mkdir(parents=True)
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: mbctl-broken\nVersion: 0.1\n")
+    (dist / "entry_points.txt").write_text("[mbctl.controllers]\nghost = mbctl_ghost_module_that_is_gone\n")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), str(tmp_path / "site")])}
+    base = [sys.executable, "-m", "mbctl.cli", "study", str(ROOT / "robots" / "twolink.urdf"), "--no-record",
+            "-q", "--set", "study.duration=0.05", "--out", str(tmp_path / "r")]
+    ok = subprocess.run([*base, "--ctrl", "erd"], capture_output=True, text=True, env=env, cwd=tmp_path)
+    assert ok.returncode == 0, ok.stderr
+    assert "plugin entry point ghost" in ok.stderr and "it is skipped" in ok.stderr
+    bad = subprocess.run([*base, "--ctrl", "ghost"], capture_output=True, text=True, env=env, cwd=tmp_path)
+    assert bad.returncode == 1
+    err = [l for l in bad.stderr.splitlines() if l.startswith("mbctl: error:")]
+    assert len(err) == 1 and "controller 'ghost'" in err[0] and "No module named" in err[0]

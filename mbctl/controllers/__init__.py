@@ -204,7 +204,7 @@ def names() -> list[str]:
 
 
 def unknown_controller(name: str) -> str:
-    return f"unknown controller {name!r}; valid controllers are {', '.join(names())}"
+    return CONTROLLERS.unknown(name, f"unknown controller {name!r}; valid controllers are {', '.join(names())}")
 
 
 def make_controller(name: str, ctx: ControllerContext) -> Controller:
