@@ -544,11 +544,12 @@ def simulate(config: StudyConfig, controllers: list[str] | None = None, *, horiz
     # controller side), run as they are: a run starts with ctrl.reset
     built: dict = entry["ctrls"] if entry is not None else {}
     if on_analysis is not None or echo is not None:
-        analysis = preflight(config, controllers, prepared, built, hint=echo is not None)
+        # the concrete (Np, R) search is `mbctl analyze`'s: it would cost the run start-up
+        analysis = preflight(config, controllers, prepared, built, hint=False)
         if echo is not None and analysis is not None:
             for line in analysis.warnings():
-                hint = "; ".join(analysis.hints)
-                echo.warn(f"pre-flight: {line}" + (f" ({hint})" if hint else ""))
+                hint = "; ".join(analysis.hints + ["`mbctl analyze` on this study suggests a concrete --set"])
+                echo.warn(f"pre-flight: {line} ({hint})")
         if on_analysis is not None:
             on_analysis(analysis)
     if on_prepared is not None:
