@@ -188,11 +188,9 @@ def load_run(run_dir: Path) -> Run:
 
 # ------------------------------------------------------------------------------ figures
 def _new_figure():
-    try:
-        from matplotlib.backends.backend_agg import FigureCanvasAgg
-        from matplotlib.figure import Figure
-    except ImportError:  # pragma: no cover - matplotlib is optional
-        raise MbctlError("writing a report needs matplotlib: pip install matplotlib") from None
+    from matplotlib.backends.backend_agg import FigureCanvasAgg  # a dependency, imported only here
+    from matplotlib.figure import Figure
+
     fig = Figure(figsize=FIGSIZE, dpi=DPI)
     FigureCanvasAgg(fig)
     return fig
