@@ -424,6 +424,9 @@ class MPCController:
             seg_of.append(by_target[key])
         self._seg_of = np.array(seg_of)
         self._neg_K_x_tab = np.ascontiguousarray(np.stack([-s[1] for s in self.schedule]))
+        # fixed views and a plain list, so a step picks its gains without allocating
+        self._neg_K_x_views = tuple(self._neg_K_x_tab[i] for i in range(len(self.schedule)))
+        self._seg_list = [int(i) for i in seg_of]
         GzZ = np.empty((reference.Z.shape[0], self.nU))
         for j, i in enumerate(seg_of):  # the reference's part, per step, with its segment's gains
             rows = slice(j * every, min((j + 1) * every, reference.Z.shape[0]))
@@ -491,7 +494,7 @@ class MPCController:
         self._k = k
 
         t0 = self._perf()
-        neg_K_x = self._neg_K_x if not self._every else self._neg_K_x_tab[self._seg_of[k // self._every]]
+        neg_K_x = self._neg_K_x if not self._every else self._neg_K_x_views[self._seg_list[k // self._every]]
         np.dot(neg_K_x, x, out=dU)  # unconstrained optimum dU* = K_z z - K_x x
         dU += self._KzZ[k]
         status, iters, slack, active = FAST_PATH, 0, 0.0, False
