@@ -325,3 +325,17 @@ def test_relinearised_model_cuts_the_error_of_the_large_move():
 
     e = [simulate(c, ["preview"])[0]["preview"].metrics["e_rms_mm"] for c in (fixed, moving)]
     assert e[1] < 0.6 * e[0]
+
+
+@pytest.mark.slow
+def test_paper_best_beats_the_papers_erd_figures_with_a_stable_loop(tmp_path):
+    best = ROOT / "studies" / "paper_best.toml"
+    res = runner.invoke(app, ["study", str(best), "--ctrl", "erd", "--json", "--no-record", "--out", str(tmp_path / "r")])
+    m = json.loads(res.stdout)["erd"]
+    assert m["status"] == "ok"
+    assert m["e_max_mm"] <= 1.20 and m["e_rms_mm"] <= 0.55  # the paper's MPC-ERD: 1.20 / 0.55 mm
+    assert m["tau_max_nm"] <= 3.2
+    assert analyze_study(load_study(best)).stable
+    # same plant, sensors and reference as the paper's study
+    paper, mine = load_study(PAPER), load_study(best)
+    assert (paper.plant, paper.sensors, paper.reference) == (mine.plant, mine.sensors, mine.reference)
