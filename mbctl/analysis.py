@@ -355,10 +355,11 @@ def suggest(config, prepared, name: str) -> str | None:
     return None
 
 
-def analyze_study(config, controller: str | None = None, prepared=None, hint: bool = True,
+def analyze_study(config, controller: str | None = None, prepared=None, hint: bool = False,
                   ctrl=None) -> Analysis:
     """The analysis of ``controller`` (default: the study's first MPC controller) in the
-    study ``config``, built exactly as ``mbctl study`` builds it. ``hint``: for an unstable
+    study ``config``, built exactly as ``mbctl study`` builds it. ``hint`` (off by default;
+    ``mbctl analyze`` sets it): for an unstable
     or marginal loop, search a few (Np, R) for a concrete suggestion (see ``suggest``).
     ``ctrl``: that controller already built from ``prepared`` (``mbctl study`` then runs
     the same object)."""

@@ -247,7 +247,7 @@ def analyze(
         config = load_target(target, set_, find_equilibrium)
         if ctrl is not None:
             check_controllers(config, [ctrl])
-        res = analyze_study(config, ctrl)
+        res = analyze_study(config, ctrl, hint=True)
     if as_json:
         typer.echo(json.dumps(res.to_dict(), indent=2))
         return

@@ -447,7 +447,7 @@ def controller_context(config: StudyConfig, prepared):
 
 
 def preflight(config: StudyConfig, controllers: list[str], prepared, built: dict | None = None,
-              hint: bool = True):
+              hint: bool = False):
     """The closed-loop analysis of the study's first linear MPC controller (std, erd and
     preview share their poles), or None when no controller of the study is one.
 
