@@ -377,19 +377,7 @@ def prepare(config: StudyConfig, model=None):
     from mbctl.trajectories import make_trajectory
 
     texts = {"urdf_text": config.robot_text, "sidecar_text": config.sidecar_text}
-    if model is not None:
-        model_robot, lm, traj, n_steps, r = model
-        plant_robot = Robot.load(
-            config.robot,
-            config.sidecar,
-            **texts,
-            payload_delta=config.plant.payload_delta,
-            payload_scale=config.plant.payload_scale,
-            stiffness_scale=config.plant.stiffness_scale,
-        )
-        q_init = plant_robot.pose_for_output(r[0], lm.q0)
-        return model_robot, plant_robot, lm, traj, n_steps, r, q_init
-    model_robot = Robot.load(config.robot, config.sidecar, **texts)
+    # the simulated arm, with the plant.* mismatch (the model side may be reused)
     plant_robot = Robot.load(
         config.robot,
         config.sidecar,
@@ -398,6 +386,11 @@ def prepare(config: StudyConfig, model=None):
         payload_scale=config.plant.payload_scale,
         stiffness_scale=config.plant.stiffness_scale,
     )
+    if model is not None:
+        model_robot, lm, traj, n_steps, r = model
+        q_init = plant_robot.pose_for_output(r[0], lm.q0)
+        return model_robot, plant_robot, lm, traj, n_steps, r, q_init
+    model_robot = Robot.load(config.robot, config.sidecar, **texts)
     label = f"{config.source}: " if config.source else ""
     sizes = {"Q": model_robot.n_out, "S": model_robot.n_out, "R": model_robot.n_in,
              "u_max": model_robot.n_in, "u_min": model_robot.n_in}
