@@ -541,8 +541,10 @@ def simulate(config: StudyConfig, controllers: list[str] | None = None, *, horiz
         analysis = preflight(config, controllers, prepared, built, hint=False)
         if echo is not None and analysis is not None:
             for line in analysis.warnings():
-                hint = "; ".join(analysis.hints + ["`mbctl analyze` on this study suggests a concrete --set"])
-                echo.warn(f"pre-flight: {line} ({hint})")
+                more = ["`mbctl analyze` on this study suggests a concrete --set"] \
+                    if not analysis.stable or analysis.marginal else []
+                hint = "; ".join(analysis.hints + more)
+                echo.warn(f"pre-flight: {line}" + (f" ({hint})" if hint else ""))
         if on_analysis is not None:
             on_analysis(analysis)
     if on_prepared is not None:
