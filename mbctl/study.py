@@ -109,14 +109,12 @@ class StudyConfig:
         """The resolved config of a core or controller section (defaults when not given)."""
         if name in CORE_SECTIONS:
             return getattr(self, name)
-        if name in self.controller_sections:
-            return self.controller_sections[name]
-        from mbctl.controllers import controller_sections
+        from mbctl.controllers import resolve_section
 
-        owned = controller_sections()
-        if name not in owned:
-            raise ConfigError(f"no section [{name}]; sections are {', '.join(sorted(all_sections()))}")
-        return owned[name]()
+        try:
+            return resolve_section(name, self.controller_sections, "")
+        except MbctlError:
+            raise ConfigError(f"no section [{name}]; sections are {', '.join(sorted(all_sections()))}") from None
 
     def __getattr__(self, name: str):  # config.bench2, config.erd: controller sections
         if name.startswith("_") or name == "controller_sections":

@@ -86,12 +86,7 @@ class ControllerContext:
 
     def section(self, name: str):
         """The resolved config dataclass of the controller section ``name``."""
-        if name in self.sections:
-            return self.sections[name]
-        owned = controller_sections()
-        if name not in owned:
-            raise RegistryError(f"no controller owns the section [{name}]")
-        return owned[name]()
+        return resolve_section(name, self.sections, f"no controller owns the section [{name}]")
 
     def __getattr__(self, name: str):
         if name.startswith("_") or name == "sections":
@@ -179,6 +174,18 @@ def _core_sections() -> set[str]:
 def controller_sections() -> dict[str, type]:
     """Section name -> config dataclass, for every controller that owns one."""
     return {e.section: e.config for _, e in CONTROLLERS.items() if e.section is not None}
+
+
+def resolve_section(name: str, given: dict, missing: str):
+    """The config of the controller section ``name``: the one in ``given`` (name -> config),
+    or the owning controller's defaults; ``missing`` is the error text for a section no
+    controller owns. One lookup for the study and the controller context."""
+    if name in given:
+        return given[name]
+    owned = controller_sections()
+    if name not in owned:
+        raise RegistryError(missing)
+    return owned[name]()
 
 
 def entries() -> dict[str, ControllerEntry]:
