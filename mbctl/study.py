@@ -309,7 +309,11 @@ def study_from_dict(raw: dict, path: Path | None, overrides: dict | None = None)
             sections[key] = build_section(cls, raw.get(key, {}), f"{key}.")
         except ConfigError as exc:
             raise ConfigError(f"{label}{exc}") from None
+    # Only the controller sections the study sets travel with it (the others resolve to
+    # their defaults on use): a sweep's tasks then name no plugin the study does not use,
+    # and a worker without that plugin still runs them.
     owned = {key: sections.pop(key) for key in list(sections) if key not in CORE_SECTIONS}
+    owned = {key: cfg for key, cfg in owned.items() if key in raw}
     if study.get("name"):
         name = check_run_name(study["name"], f"{label}study.name")
     else:

@@ -154,6 +154,15 @@ def _error_text(exc: BaseException) -> str:
     return str(exc) if isinstance(exc, MbctlError) else f"{type(exc).__name__}: {exc}"
 
 
+def _task_error_text(exc: BaseException) -> str:
+    """One line for a task that died before or outside :func:`run_case`."""
+    text = _error_text(exc)
+    if "deserializ" in text.lower():
+        return ("a worker could not load the task: the workers need the same mbctl and the same "
+                "controller plugins as this process (installed before the workers started)")
+    return " ".join(text.split())
+
+
 def run_case(config, case_id: int, overrides: dict, controllers: list[str]) -> list[dict]:
     """One case on a worker: a row per controller, each with its own outcome. Never raises.
 
@@ -434,7 +443,7 @@ def run_sweep(raw_study: dict, source: str, plan: SweepPlan, controllers: list[s
                     rows.extend(fut.result())
                 except Exception as exc:  # noqa: BLE001 - the task itself died (a worker lost, ...)
                     rows.extend({"case": i, **plan.cases[i], "controller": c, "status": "failed",
-                                 "error": _error_text(exc)} for i in futures[fut] for c in controllers)
+                                 "error": _task_error_text(exc)} for i in futures[fut] for c in controllers)
                 done += len(futures[fut])
                 if progress is not None:
                     progress(done, len(items))

@@ -104,3 +104,20 @@ def test_a_broken_plugin_is_skipped_with_a_warning_and_named_when_asked_for(tmp_
     assert bad.returncode == 1
     err = [l for l in bad.stderr.splitlines() if l.startswith("mbctl: error:")]
     assert len(err) == 1 and "controller 'ghost'" in err[0] and "No module named" in err[0]
+
+
+def test_a_study_that_does_not_use_a_plugin_does_not_carry_it(lqr_plugin):
+    """A sweep's tasks name no plugin module the study does not use: workers started
+    before the plugin was installed (or without it) still run them."""
+    import pickle
+
+    from mbctl.study import study_from_dict
+
+    raw = {"study": {"robot": str(ROOT / "robots" / "twolink.urdf"), "duration": 0.1},
+           "reference": {"move_time": 0.1, "rest_time": 0.0}, "erd": {"rcond": 1e-9}}
+    config = study_from_dict(raw, None)
+    blob = pickle.dumps(config)
+    assert b"mbctl_lqr" not in blob and b"rcond" in blob  # [erd] is set, it travels
+    assert config.section("lqr").R == config.to_dict()["lqr"]["R"]  # defaults, resolved on use
+    with_lqr = study_from_dict({**raw, "lqr": {"R": 2.0}}, None)
+    assert b"mbctl_lqr" in pickle.dumps(with_lqr) and with_lqr.section("lqr").R == 2.0
