@@ -376,15 +376,24 @@ class MPCController:
         self.scale = self.qp.scale
 
         # -- per-step buffers (no allocation inside step) ------------------------------
-        self._xd = np.zeros(2 * n)
+        # the step's vectors are views of one buffer, which the compiled kernels take as
+        # one argument (mbctl.kernels; see mbctl.kernels_layout.MPCLayout)
+        from mbctl.kernels_layout import MPCLayout
+
+        L = MPCLayout(n, n_in, nU, self.vf.n_aug)
+        B = self._B = L.buffer()
+        self._xd = B[L.xd : L.xd + 2 * n]
         self._q_hat = np.zeros(n)
-        self._xd_prev = np.zeros(2 * n)
-        self.x = np.zeros(self.vf.n_aug)
-        self.dU = np.zeros(nU)
+        self._xd_prev = B[L.xd_prev : L.xd_prev + 2 * n]
+        self.x = B[L.x : L.x + L.n_aug]
+        self.dU = B[L.dU : L.dU + nU]
         self._cum = np.zeros(nU)
-        self.u = np.zeros(n_in)
-        self.u_prev = np.zeros(n_in)
-        self._q0 = lm.q0
+        self.u = B[L.u : L.u + n_in]
+        self.u_prev = B[L.u_prev : L.u_prev + n_in]
+        B[L.u_min : L.u_min + n_in] = u_min
+        B[L.u_max : L.u_max + n_in] = u_max
+        self._q0 = B[L.q0 : L.q0 + n]
+        self._q0[:] = lm.q0
         self._Cq = lm.Cd[:, :n].copy()
         self._y0 = lm.y0
         self._data = robot.new_data()
@@ -514,6 +523,50 @@ class MPCController:
             if self._horizon_every and k % self._horizon_every == 0:
                 self._snapshot(k // self._horizon_every)
         return self.u
+
+    def compiled_step(self):
+        """``step`` with its arithmetic in compiled calls (:mod:`mbctl.kernels`): the
+        velocity-form state, the unconstrained optimum and its box test; the output's
+        kinematics stay Pinocchio's and a step whose optimum leaves the box solves the QP
+        as :meth:`step` does. The same numbers to round-off. Plain :meth:`step` where
+        the kernels do not apply (a model-based estimator, the QP on every step)."""
+        if self.estimator is not None or self._always_qp:
+            return self.step
+        from mbctl.kernels import mpc_fast, mpc_state
+
+        B, u, u_prev, dU_first, KzZ = self._B, self.u, self.u_prev, self._dU_first, self._KzZ
+        measure_output, perf, solve_qp = self.measure_output, self._perf, self._solve_qp
+        every = self._every
+        neg_K_x = self._neg_K_x
+        views, segs = (self._neg_K_x_views, self._seg_list) if every else ((), [])
+        log = self.log
+        status_log, us_log, it_log, slack_log, band_log = log.status, log.solve_us, log.iterations, log.slack, log.band_active
+        n_log, horizon_every, snapshot = status_log.size, self._horizon_every, self._snapshot
+
+        def step(k, q_meas, v_est):
+            mpc_state(q_meas, v_est, B)
+            measure_output(q_meas)
+            self._k = k
+            t0 = perf()
+            if mpc_fast(views[segs[k // every]] if every else neg_K_x, KzZ, k, B):
+                t1 = perf()
+                status, iters, slack, active = FAST_PATH, 0, 0.0, False
+            else:
+                status, iters, slack, active = solve_qp(k)
+                t1 = perf()
+                np.add(u_prev, dU_first, out=u)
+                u_prev[:] = u
+            if k < n_log:
+                us_log[k] = (t1 - t0) * 1e-3
+                it_log[k] = iters
+                status_log[k] = status
+                slack_log[k] = slack
+                band_log[k] = active
+                if horizon_every and k % horizon_every == 0:
+                    snapshot(k // horizon_every)
+            return u
+
+        return step
 
     def _snapshot(self, j: int) -> None:
         """Store r_J(k) and the predicted output Y = F x + Phi dU over the horizon."""

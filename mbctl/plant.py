@@ -194,11 +194,21 @@ class Sensors:
         self._inv_ts = 1.0 / ts
         self.resolution = config.resolution
         self.rng = np.random.default_rng(config.seed)
-        self.filter = LowPass(config.speed_filter_hz, ts, config.speed_filter_order, n)
-        self.meas = np.zeros(2 * n)  # [q_meas; v_est]: one buffer, one write per sample
+        self.filter = filt = LowPass(config.speed_filter_hz, ts, config.speed_filter_order, n)
+        # One buffer for the compiled kernel (mbctl.kernels.sensors_measure), the numpy
+        # path works on views of it: [n, m, resolution, 1/Ts | b (m+1) | a (m+1) |
+        # q_prev (n) | meas (2n) | z (m x n)], m the filter's order (0: no filter).
+        m = 0 if filt.passthrough else filt.z.shape[0]
+        fb, fa = (np.ones(1), np.ones(1)) if filt.passthrough else (filt.b, filt.a)
+        o = 4 + 2 * (m + 1)
+        B = self._B = np.zeros(o + 3 * n + m * n)
+        B[:o] = np.concatenate([[n, m, self.resolution, self._inv_ts], fb, fa])
+        self._q_prev = B[o : o + n]
+        self.meas = B[o + n : o + 3 * n]  # [q_meas; v_est]: one buffer, one write per sample
         self.q_meas = self.meas[:n]
         self.v_est = self.meas[n:]
-        self._q_prev = np.zeros(n)
+        if not filt.passthrough:
+            filt.z = B[o + 3 * n :].reshape(m, n)
         self._diff = np.zeros(n)
         self._noisy = np.zeros(n)
 
@@ -236,6 +246,28 @@ class Sensors:
         self._diff *= self._inv_ts
         self.filter.step(self._diff, self.v_est)
         self._q_prev[:] = self.q_meas
+
+    def compiled_measure(self):
+        """``measure`` with its arithmetic in one compiled call (:mod:`mbctl.kernels`), which
+        also writes row k of the recordings: ``measure(q, s, X, M, k)`` with X[k] = s, the
+        true [q; v], and M[k] = [q_meas; v_est]. Same numbers as :meth:`measure`."""
+        from mbctl.kernels import sensors_measure
+
+        B, noise, rng, noisy = self._B, self.config.angle_noise, self.rng, self._noisy
+        if self._scalar and not self.filter.passthrough:  # the scalar path keeps its own state
+            self._q_prev[:] = self._qp_list
+            self.filter.z[0] = self._z_list
+
+        if noise > 0:
+            def measure(q, s, X, M, k):
+                noisy[:] = q
+                np.add(noisy, rng.normal(0.0, noise, q.shape), out=noisy)  # as measure() does
+                sensors_measure(noisy, B, s, X, M, k)
+        else:
+            def measure(q, s, X, M, k):
+                sensors_measure(q, B, s, X, M, k)
+
+        return measure
 
     def _measure_scalar(self, q: np.ndarray) -> None:
         res, inv_ts = self.resolution, self._inv_ts
@@ -290,11 +322,19 @@ class Plant:
         # RK4 work array: row i = [q_i | v_i | a_i] of stage i, so the stage derivative
         # k_i = [v_i; a_i] is one contiguous view and no stage copies its velocity. The
         # state s = [q; q'] is row 0's [q_0 | v_0] (stage 0 is the state itself).
-        self._W = np.zeros((4, 3 * n))
+        # Everything lives in one buffer, which the compiled kernels take as one argument
+        # (mbctl.kernels: a kernel call costs about 0.1 us per argument):
+        #   [header | W (4 x 3n) | f (n) | b (3 x n) | st (2n) | tau | u | constants].
+        from mbctl.kernels_layout import plant_layout
+
+        n_in = robot.n_in
+        L = self._layout = plant_layout(n, n_in)
+        self._B = np.zeros(L.size)
+        self._W = self._B[L.W : L.W + 12 * n].reshape(4, 3 * n)
         self.s = self._W[0, : 2 * n]
         self.q = self.s[:n]  # views into the state
         self.v = self.s[n:]
-        self.tau = np.zeros(robot.n_in)  # torque the actuator applies [N m]
+        self.tau = self._B[L.tau : L.tau + n_in]  # torque the actuator applies [N m]
         self._limit = robot.effort_limit
         self._act = robot.actuated
         # generalised force f = c + P tau - [K D] s
@@ -304,9 +344,9 @@ class Plant:
         h = self.h
         self._decay = (np.exp(-0.5 * h / T), np.exp(-h / T)) if T > 0 else (0.0, 0.0)
         # RK4 work arrays (no allocation in step)
-        self._st = np.zeros(2 * n)
-        self._f = np.zeros(n)
-        self._b = np.zeros((3, n))  # c + P tau at t, t + h/2, t + h
+        self._f = self._B[L.f : L.f + n]
+        self._b = self._B[L.b : L.b + 3 * n].reshape(3, n)  # c + P tau at t, t + h/2, t + h
+        self._st = self._B[L.st : L.st + 2 * n]
         model = robot.model
         self._q_lo = np.array(model.lowerPositionLimit, float)
         self._q_hi = np.array(model.upperPositionLimit, float)
@@ -386,6 +426,35 @@ class Plant:
             s += st
         self.tau[:] = tau
         self._check()
+
+    def compiled_advance(self):
+        """``step`` with the arithmetic between the ``pin.aba`` calls in compiled calls
+        (:mod:`mbctl.kernels`), which also write row k of the recordings of the command
+        and the applied torque: ``advance(u_cmd, U, T, k)``. The same RK4, actuator lag and
+        divergence test as :meth:`step`, to round-off."""
+        from mbctl.kernels import plant_begin, plant_final, plant_final_more, plant_stage0, plant_stage1, plant_stage2
+
+        self._layout.fill_constants(self._B, self.config.actuator_tau != 0, *self._decay, self.h, self._KD,
+                                    self._s_lo_list, self._s_hi_list, self._rk4_weights, self._limit_list,
+                                    self._c_act, self._act_list)
+        aba, model, data, B, f = self._aba, self.model, self.data, self._B, self._f
+        (_, q0, v0, _, _), (_, q1, v1, _, _), (_, q2, v2, _, _), (_, q3, v3, _, _) = self._stages
+        substeps, check = self.substeps, self._check
+
+        def advance(u_cmd, U, T, k):
+            plant_begin(B, u_cmd, U, T, k)
+            for _ in range(substeps - 1):
+                plant_stage0(B, aba(model, data, q0, v0, f))
+                plant_stage1(B, aba(model, data, q1, v1, f))
+                plant_stage2(B, aba(model, data, q2, v2, f))
+                plant_final_more(B, aba(model, data, q3, v3, f))
+            plant_stage0(B, aba(model, data, q0, v0, f))
+            plant_stage1(B, aba(model, data, q1, v1, f))
+            plant_stage2(B, aba(model, data, q2, v2, f))
+            if not plant_final(B, aba(model, data, q3, v3, f)):
+                check()  # raises the SimulationError that names the joint
+
+        return advance
 
     def _check(self) -> None:
         """The loop has diverged when the state is not finite, a joint leaves its URDF

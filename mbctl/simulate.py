@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mbctl.errors import SimulationError
+from mbctl.errors import ConfigError, SimulationError
 from mbctl.mpc import FALLBACK, QP_SOLVED, StepLog
 from mbctl.plant import Plant, PlantConfig, SensorConfig, Sensors
 from mbctl.robot import Robot
@@ -29,6 +29,11 @@ METRIC_KEYS = (
     "tip_vibration_mm",
 )
 NO_REST_WINDOW = 0.5  # [s]: the window of the rest metrics when the reference never rests
+KERNELS = ("auto", "python", "numba")
+# "auto" compiles a run of at least this many RK4 substeps (20 s at Ts = 1 ms): importing
+# numba and loading its cached kernels costs about 0.5 s, which the compiled loop (about
+# 20 us a step faster) wins back only on long runs (see docs/performance.md).
+AUTO_KERNEL_SUBSTEPS = 20_000
 
 
 @dataclass
@@ -117,12 +122,14 @@ def run_closed_loop(
     sensors: SensorConfig = SensorConfig(),
     progress=None,
     horizon_every: int = 0,
+    kernels: str = "python",
 ) -> RunResult:
     """Run ``ctrl`` on the nonlinear plant for ``n_steps`` periods from rest at ``q_init``.
 
     r: reference samples r(k) [m], at least n_steps rows. progress: optional callable
     (steps_done) called every 100 steps. horizon_every: keep the controller's horizon
-    every this many steps (0: none), for the recording.
+    every this many steps (0: none), for the recording. kernels: "python" (numpy),
+    "numba" (:mod:`mbctl.kernels`) or "auto" (:func:`resolve_kernels`).
     """
     n, n_in = plant_robot.n, plant_robot.n_in
     sim = Plant(plant_robot, plant, ts)
@@ -137,7 +144,8 @@ def run_closed_loop(
     M = np.empty((n_steps, 2 * n))  # measured [q_meas; v_est]
     U = np.empty((n_steps, n_in))
     T = np.empty((n_steps, n_in))
-    done, exc = run_steps(ctrl, sim, sen, n_steps, X, M, U, T, progress)
+    loop = run_steps_compiled if resolve_kernels(kernels, n_steps * sim.substeps) == "numba" else run_steps
+    done, exc = loop(ctrl, sim, sen, n_steps, X, M, U, T, progress)
     diverged = None
     if exc is not None:
         # The run ends here: keep what was simulated, and say how it ended.
@@ -203,6 +211,49 @@ def run_steps(ctrl, sim: Plant, sen: Sensors, n_steps: int, X, M, U, T, progress
     except SimulationError as exc:
         return k + 1, exc
     return n_steps, None
+
+
+def run_steps_compiled(ctrl, sim: Plant, sen: Sensors, n_steps: int, X, M, U, T, progress=None,
+                       every: int = 100):
+    """:func:`run_steps` with the sensors, the plant and (if it has ``compiled_step``)
+    the controller in compiled kernels (:mod:`mbctl.kernels`); the same contract. The
+    rows of X, M, U and T are written by the kernels."""
+    measure, advance = sen.compiled_measure(), sim.compiled_advance()
+    compiled = getattr(ctrl, "compiled_step", None)
+    step = compiled() if compiled is not None else ctrl.step
+    q, s, q_meas, v_est = sim.q, sim.s, sen.q_meas, sen.v_est
+    k = 0
+    try:
+        while k < n_steps:
+            stop = min(n_steps, k + every)
+            for k in range(k, stop):
+                measure(q, s, X, M, k)
+                advance(step(k, q_meas, v_est), U, T, k)
+            k = stop
+            if progress is not None and k % every == 0:
+                progress(k)
+    except SimulationError as exc:
+        return k + 1, exc
+    return n_steps, None
+
+
+def numba_available() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("numba") is not None
+
+
+def resolve_kernels(kernels: str, substeps: int) -> str:
+    """"python" or "numba" for a run of ``substeps`` RK4 substeps: "auto" is numba when it
+    is installed and the run has at least AUTO_KERNEL_SUBSTEPS substeps."""
+    if kernels not in KERNELS:
+        raise ConfigError(f"study.kernels = {kernels!r}; expected one of {', '.join(KERNELS)}")
+    if kernels == "numba" and not numba_available():
+        raise ConfigError("study.kernels = 'numba', but numba is not installed (pip install numba); "
+                          "use 'auto' or 'python'")
+    if kernels == "auto":
+        return "numba" if substeps >= AUTO_KERNEL_SUBSTEPS and numba_available() else "python"
+    return kernels
 
 
 def any_diverged(results: dict) -> bool:

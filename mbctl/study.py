@@ -81,6 +81,9 @@ class StudyConfig:
         [default: the sidecar's linearization.q0, else the springs' rest positions].
     find_equilibrium: solve the passive joints of q0 for static balance under gravity
         and the springs.
+    kernels: how the closed loop runs: "python" (numpy), "numba" (compiled kernels,
+        about 2.5x faster a step; needs numba) or "auto" (numba for runs of at least
+        20000 RK4 substeps, when it is installed). The two agree to round-off.
     """
 
     robot: str
@@ -91,6 +94,7 @@ class StudyConfig:
     duration: float = 0.0
     q0: tuple[float, ...] | None = None
     find_equilibrium: bool = False
+    kernels: str = "auto"
     reference: dict = field(default_factory=dict)
     mpc: MPCConfig = field(default_factory=MPCConfig)
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
@@ -142,6 +146,8 @@ class StudyConfig:
             d["study"]["q0"] = list(self.q0)
         if self.find_equilibrium:
             d["study"]["find_equilibrium"] = True
+        if self.kernels != "auto":
+            d["study"]["kernels"] = self.kernels
         for key in all_sections():
             d[key] = {k: v for k, v in dataclasses.asdict(self.section(key)).items() if v is not None}
         return d
@@ -186,6 +192,7 @@ STUDY_SCHEMA = {
     "duration": schema.Float(),
     "q0": schema.NumberList(),
     "find_equilibrium": schema.Bool(),
+    "kernels": schema.Str(),
 }
 
 
@@ -293,6 +300,11 @@ def study_from_dict(raw: dict, path: Path | None, overrides: dict | None = None)
     if q0 is not None:
         q0 = tuple(q0)
     find_eq = study.get("find_equilibrium", False)
+    from mbctl.simulate import KERNELS
+
+    kernels = study.get("kernels", "auto")
+    if kernels not in KERNELS:
+        raise ConfigError(f"{label}study.kernels = {kernels!r}; expected one of {', '.join(KERNELS)}")
     reference = raw.get("reference", {})
     if not isinstance(reference, dict):
         raise ConfigError(f"{label}[reference] must be a table")
@@ -335,6 +347,7 @@ def study_from_dict(raw: dict, path: Path | None, overrides: dict | None = None)
         duration=duration,
         q0=q0,
         find_equilibrium=find_eq,
+        kernels=kernels,
         reference=reference,
         source=str(path) if path else "",
         controller_sections=owned,
@@ -562,7 +575,7 @@ def simulate(config: StudyConfig, controllers: list[str] | None = None, *, horiz
         progress = echo.progress(name, n_steps) if echo is not None else None
         res = run_closed_loop(
             ctrl, plant_robot, r, config.ts, n_steps, q_init, plant_config, config.sensors,
-            progress=progress, horizon_every=horizon_every,
+            progress=progress, horizon_every=horizon_every, kernels=config.kernels,
         )
         if echo is not None:
             echo.done(name)

@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-HEAVY = ("scipy.signal", "rerun", "dask", "distributed", "matplotlib", "pandas")
+HEAVY = ("scipy.signal", "rerun", "dask", "distributed", "matplotlib", "pandas", "numba", "llvmlite")
 
 
 def modules_after(args: list[str], cwd: Path) -> tuple[set[str], subprocess.CompletedProcess]:

@@ -13,8 +13,9 @@ import numpy as np
 from harness import TS, Setup, figure, log, make_ctrl, med, no_gc
 
 
-def _loop_pass(S: Setup, ctrl, plant_cfg, sensor_cfg) -> float:
-    """Wall time [s] of the loop over S.n_steps steps (objects built and reset untimed)."""
+def _loop_pass(S: Setup, ctrl, plant_cfg, sensor_cfg, compiled: bool = False) -> float:
+    """Wall time [s] of the loop over S.n_steps steps (objects built and reset untimed);
+    ``compiled``: mbctl.simulate.run_steps_compiled (numba kernels), else run_steps."""
     from mbctl.plant import Plant, Sensors
 
     n = S.n_steps
@@ -27,6 +28,8 @@ def _loop_pass(S: Setup, ctrl, plant_cfg, sensor_cfg) -> float:
     ctrl.reset(sen.q_meas, sen.v_est, u_prev=S.u0, n_steps=n)
     try:
         from mbctl.simulate import run_steps
+        if compiled:
+            from mbctl.simulate import run_steps_compiled as run_steps
     except ImportError:  # before run_steps existed: the loop as run_closed_loop had it
         run_steps = None
     if run_steps is not None:
@@ -85,24 +88,50 @@ def bench_loop(S: Setup, quick: bool) -> dict:
         f = np.zeros(S.robot.n)
         f[np.asarray(S.robot.actuated)] = S.res.tau[i]
         F.append(f)
-    loop_s, aba_s = [], []
-    _loop_pass(S, ctrl, plant_cfg, sensor_cfg)  # warm-up
+    try:
+        from mbctl.simulate import numba_available
+        compiled = numba_available()
+    except ImportError:  # before the compiled kernels
+        compiled = False
+    loop_s, comp_s, aba_s = [], [], []
+    _loop_pass(S, ctrl, plant_cfg, sensor_cfg)  # warm-up (and the kernels' compilation or cache load)
+    if compiled:
+        _loop_pass(S, ctrl, plant_cfg, sensor_cfg, compiled=True)
     with no_gc():
         for rep in range(reps):
             loop_s.append(_loop_pass(S, ctrl, plant_cfg, sensor_cfg))
+            if compiled:
+                comp_s.append(_loop_pass(S, ctrl, plant_cfg, sensor_cfg, compiled=True))
             aba_s.append(_aba_pass(probe.model, probe.data, Q, V, F, calls))
     fast = float(np.mean(ctrl.log.status == FAST_PATH))
     step_us = [1e6 * w / n for w in loop_s]
+    comp_us = [1e6 * w / n for w in comp_s]
     floor_us = [1e6 * w / n for w in aba_s]
     ratios = [a / b for a, b in zip(step_us, floor_us)]
-    log(f"  loop: step {med(step_us):.1f} us, aba floor {med(floor_us):.1f} us ({calls // n} calls/step)")
+    comp_ratios = [a / b for a, b in zip(comp_us, floor_us)]
+    log(f"  loop: step {med(step_us):.1f} us (numpy)"
+        + (f", {med(comp_us):.1f} us (compiled)" if compiled else ", compiled kernels: numba not installed")
+        + f", aba floor {med(floor_us):.1f} us ({calls // n} calls/step)")
+    what = (f"closed-loop step (sensors + erd ctrl.step + recording rows + plant RK4, recording off) / its "
+            f"{calls // n} pin.aba calls, timed alternately")
     figs = {
-        "loop.step_vs_aba_floor": figure(
-            med(ratios), "x", "closed-loop step (sensors + erd ctrl.step + recording rows + plant RK4, recording "
-            f"off) / its {calls // n} pin.aba calls, timed alternately", p99=float(np.max(ratios)), op="<=", bound=3.0),
+        "loop.python_step_vs_aba_floor": figure(
+            med(ratios), "x", what + "; the numpy loop (run_steps, study.kernels = 'python')",
+            p99=float(np.max(ratios))),
     }
+    if compiled:
+        figs["loop.step_vs_aba_floor"] = figure(
+            med(comp_ratios), "x", what + "; the compiled loop (run_steps_compiled, study.kernels = 'numba')",
+            p99=float(np.max(comp_ratios)), op="<=", bound=3.0)
+        figs["loop.python_vs_compiled"] = figure(
+            med([a / b for a, b in zip(step_us, comp_us)]), "x", "numpy loop step / compiled loop step")
+    else:
+        figs["loop.step_vs_aba_floor"] = figure(
+            med(ratios), "x", what + "; numba is not installed, so the numpy loop",
+            p99=float(np.max(ratios)), op="<=", bound=3.0)
     details = {"steps": n, "reps": reps, "substeps": plant_cfg.substeps, "aba_calls_per_step": calls // n,
-               "step_us": step_us, "aba_floor_us": floor_us, "aba_us_per_call": med(floor_us) / (calls // n),
-               "fast_path_fraction": fast, "ratios": ratios,
-               "note": "p99 of the ratio is its largest rep"}
+               "step_us": step_us, "compiled_step_us": comp_us, "aba_floor_us": floor_us,
+               "aba_us_per_call": med(floor_us) / (calls // n),
+               "fast_path_fraction": fast, "ratios": ratios, "compiled_ratios": comp_ratios,
+               "note": "p99 of a ratio is its largest rep"}
     return {"figures": figs, "details": details}

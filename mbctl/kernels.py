@@ -1,0 +1,255 @@
+"""Compiled kernels of the closed loop (numba): the arithmetic between the Pinocchio calls.
+
+The loop's unavoidable work is Pinocchio's: four ``pin.aba`` calls per RK4 substep and
+the output's forward kinematics. What lies between them (the RK4 stage states, the
+spring and damper force, the exact actuator lag, the encoders, the speed filter, the
+velocity-form state, the unconstrained optimum and its box test, the recording rows) is
+a few dozen operations on vectors of a few elements; as numpy calls each costs about
+0.5 us of call overhead, so the Python loop runs at about 7x its Pinocchio floor. Here
+each stretch between two Pinocchio calls is one compiled call. The kernels are generic
+(any chain, any number of inputs and passive joints): they only do the linear algebra
+that the numpy path does, on the same arrays, in the same order of operations, except
+that the small matrix-vector products are summed in index order (numpy hands them to
+BLAS): results agree with the numpy path to round-off (tested), not bit for bit.
+
+numba is imported only here, and this module only when a run asks for the compiled
+kernels (``study.kernels``; "auto" uses them for long runs, see
+:func:`mbctl.simulate.resolve_kernels`): importing numba costs about 0.4 s, which a
+short study does not win back. Compilation is cached on disk (numba's ``cache=True``,
+in ``__pycache__`` beside this file); the first run on a machine compiles for about
+ten seconds.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from mbctl.kernels_layout import HEAD, MPC_HEAD
+
+_JIT = {"cache": True, "nogil": True, "error_model": "numpy", "boundscheck": False}
+
+
+# ---------------------------------------------------------------------- plant (RK4)
+# A kernel call costs about 0.1 us per argument, so the plant's state, work vectors and
+# constants travel as one buffer B (its layout: mbctl.kernels_layout.PlantLayout); the
+# RK4 stages are the rows [q_i | v_i | a_i] of W (4 x 3n) in it, whose views pin.aba reads.
+@njit(**_JIT)
+def _offsets(B):
+    n = int(B[0])
+    n_in = int(B[1])
+    W = HEAD
+    f = W + 12 * n
+    b = f + n
+    st = b + 3 * n
+    tau = st + 2 * n
+    u = tau + n_in
+    KD = u + n_in
+    lo = KD + 2 * n * n
+    hi = lo + 2 * n
+    w = hi + 2 * n
+    lim = w + 4
+    c = lim + n_in
+    act = c + n_in
+    return n, n_in, W, f, b, st, tau, u, KD, lo, hi, w, lim, c, act
+
+
+@njit(**_JIT)
+def _force(B, n, KD, x, brow, f):
+    """f = b_i - [K D] x_i, the matrix-vector product summed in index order (x, brow, f:
+    offsets into B)."""
+    m = 2 * n
+    for r in range(n):
+        acc = 0.0
+        base = KD + r * m
+        for c in range(m):
+            acc += B[base + c] * B[x + c]
+        B[f + r] = B[brow + r] - acc
+
+
+@njit(**_JIT)
+def _substep_force(B):
+    """The generalised force b at t, t + h/2 and t + h of one substep (the exact first-order
+    actuator lag), tau advanced to t + h, and f of stage 0."""
+    n, n_in, W, f, b, st, tau, u, KD, lo, hi, w, lim, c, act = _offsets(B)
+    e_half, e_full = B[3], B[4]
+    for j in range(n_in):
+        i = int(B[act + j])
+        ci = B[c + j]
+        uj = B[u + j]
+        tj = B[tau + j]
+        d = tj - uj
+        B[b + i] = ci + tj
+        B[b + n + i] = ci + uj + e_half * d
+        B[b + 2 * n + i] = ci + uj + e_full * d
+        B[tau + j] = uj + e_full * (tj - uj)
+    _force(B, n, KD, W, b, f)
+
+
+@njit(**_JIT)
+def plant_begin(B, u_cmd, U, T, k):
+    """Start control period k: record u_cmd and the applied torque in row k of U and T,
+    clip the command to the effort limit (ZOH), and prepare the first substep."""
+    n, n_in, W, f, b, st, tau, u, KD, lo, hi, w, lim, c, act = _offsets(B)
+    lag = B[2] != 0.0
+    for j in range(n_in):
+        U[k, j] = u_cmd[j]
+        T[k, j] = B[tau + j]
+        L = B[lim + j]
+        B[u + j] = min(max(u_cmd[j], -L), L)
+        if not lag:
+            B[tau + j] = B[u + j]
+    _substep_force(B)
+
+
+@njit(**_JIT)
+def _stage(B, a, i):
+    """Store stage i's acceleration; x_{i+1} = s + c_i k_i and its force f (c_i = h/2, h/2,
+    h for i = 0, 1, 2; b at t + h/2, t + h/2, t + h)."""
+    n, n_in, W, f, b, st, tau, u, KD, lo, hi, w, lim, c, act = _offsets(B)
+    h = B[5]
+    coef = h if i == 2 else 0.5 * h
+    row, nxt = W + 3 * n * i, W + 3 * n * (i + 1)
+    for j in range(n):
+        B[row + 2 * n + j] = a[j]
+    for j in range(2 * n):
+        B[nxt + j] = B[row + n + j] * coef + B[W + j]
+    _force(B, n, KD, nxt, b + (2 if i == 2 else 1) * n, f)
+
+
+@njit(**_JIT)
+def plant_stage0(B, a):
+    _stage(B, a, 0)
+
+
+@njit(**_JIT)
+def plant_stage1(B, a):
+    _stage(B, a, 1)
+
+
+@njit(**_JIT)
+def plant_stage2(B, a):
+    _stage(B, a, 2)
+
+
+@njit(**_JIT)
+def _final(B, a):
+    """Store stage 3's acceleration and s += (h/6)(k1 + 2 k2 + 2 k3 + k4). True while every
+    state is finite and within its bounds."""
+    n, n_in, W, f, b, st, tau, u, KD, lo, hi, w, lim, c, act = _offsets(B)
+    w0, w1, w2, w3 = B[w], B[w + 1], B[w + 2], B[w + 3]
+    r3 = W + 9 * n
+    for j in range(n):
+        B[r3 + 2 * n + j] = a[j]
+    ok = True
+    for j in range(2 * n):
+        x = w0 * B[W + n + j] + w1 * B[W + 4 * n + j] + w2 * B[W + 7 * n + j] + w3 * B[W + 10 * n + j]
+        B[st + j] = x
+        B[W + j] += x
+        if not B[lo + j] <= B[W + j] <= B[hi + j]:  # NaN fails too
+            ok = False
+    return ok
+
+
+@njit(**_JIT)
+def plant_final(B, a):
+    """The last substep's end (see _final)."""
+    return _final(B, a)
+
+
+@njit(**_JIT)
+def plant_final_more(B, a):
+    """A substep's end, and the next substep's force."""
+    ok = _final(B, a)
+    _substep_force(B)
+    return ok
+
+
+# ---------------------------------------------------------------------- sensors
+@njit(**_JIT)
+def sensors_measure(q, B, s, X, M, k):
+    """Encoders (round half to even, as np.rint), the backward difference and the speed
+    filter (transposed direct form II). B = [n, m, resolution, 1/Ts | b (m+1) | a (m+1) |
+    q_prev (n) | meas (2n) | z (m x n)], m the filter order (0: none; see Sensors).
+    Writes meas = [q_meas; v_est], and row k of the recordings X ([q; v], the true state
+    s) and M (meas)."""
+    n = int(B[0])
+    m = int(B[1])
+    res, inv_ts = B[2], B[3]
+    fb, fa = 4, 4 + m + 1
+    q_prev = 4 + 2 * (m + 1)
+    meas = q_prev + n
+    z = meas + 2 * n
+    for j in range(2 * n):
+        X[k, j] = s[j]
+    for j in range(n):
+        qm = np.rint(q[j] / res) * res if res > 0 else q[j]
+        x = (qm - B[q_prev + j]) * inv_ts
+        B[q_prev + j] = qm
+        B[meas + j] = qm
+        if m == 0:
+            y = x
+        else:
+            y = B[fb] * x + B[z + j]
+            for i in range(m - 1):
+                B[z + i * n + j] = B[fb + i + 1] * x - B[fa + i + 1] * y + B[z + (i + 1) * n + j]
+            B[z + (m - 1) * n + j] = B[fb + m] * x - B[fa + m] * y
+        B[meas + n + j] = y
+    for j in range(2 * n):
+        M[k, j] = B[meas + j]
+
+
+# ---------------------------------------------------------------------- controller
+# The controller's vectors are views of one buffer (mbctl.kernels_layout.MPCLayout).
+@njit(**_JIT)
+def _mpc_offsets(B):
+    n = int(B[0])
+    n_in = int(B[1])
+    nU = int(B[2])
+    n_aug = int(B[3])
+    q0 = MPC_HEAD
+    xd = q0 + n
+    xd_prev = xd + 2 * n
+    x = xd_prev + 2 * n
+    dU = x + n_aug
+    u = dU + nU
+    u_prev = u + n_in
+    u_min = u_prev + n_in
+    u_max = u_min + n_in
+    return n, n_in, nU, n_aug, q0, xd, xd_prev, x, dU, u, u_prev, u_min, u_max
+
+
+@njit(**_JIT)
+def mpc_state(q_meas, v_est, B):
+    """x_d(k) - x_d(k-1) of the velocity-form state, from the sensors' angles and speeds."""
+    n, n_in, nU, n_aug, q0, xd, xd_prev, x, dU, u, u_prev, u_min, u_max = _mpc_offsets(B)
+    for j in range(n):
+        B[xd + j] = q_meas[j] - B[q0 + j]
+        B[xd + n + j] = v_est[j]
+    for j in range(2 * n):
+        B[x + j] = B[xd + j] - B[xd_prev + j]
+        B[xd_prev + j] = B[xd + j]
+
+
+@njit(**_JIT)
+def mpc_fast(neg_K_x, KzZ, k, B):
+    """dU* = K_z z(k) - K_x x (K_z z(k) is row k of KzZ) and its box test over the control
+    horizon (eq. 8). When it holds, u(k) = u(k-1) + dU*_0 goes to u and u_prev and the
+    result is True; else a QP is due."""
+    n, n_in, nU, n_aug, q0, xd, xd_prev, x, dU, u, u_prev, u_min, u_max = _mpc_offsets(B)
+    for r in range(nU):
+        acc = 0.0
+        for c in range(n_aug):
+            acc += neg_K_x[r, c] * B[x + c]
+        B[dU + r] = acc + KzZ[k, r]
+    nc = nU // n_in
+    for j in range(n_in):
+        cum = 0.0
+        for i in range(nc):
+            cum += B[dU + i * n_in + j]  # the cumulative sum of du, then u(k-1) + it
+            if not B[u_min + j] <= cum + B[u_prev + j] <= B[u_max + j]:  # NaN fails too
+                return False
+    for j in range(n_in):
+        B[u + j] = B[u_prev + j] + B[dU + j]
+        B[u_prev + j] = B[u + j]
+    return True
