@@ -253,3 +253,92 @@ def mpc_fast(neg_K_x, KzZ, k, B):
         B[u + j] = B[u_prev + j] + B[dU + j]
         B[u_prev + j] = B[u + j]
     return True
+
+
+@njit(**_JIT)
+def mpc_optimum(neg_K_x, KzZ, k, B):
+    """dU* = K_z z(k) - K_x x only (a controller that solves its QP on every step)."""
+    n, n_in, nU, n_aug, q0, xd, xd_prev, x, dU, u, u_prev, u_min, u_max = _mpc_offsets(B)
+    for r in range(nU):
+        acc = 0.0
+        for c in range(n_aug):
+            acc += neg_K_x[r, c] * B[x + c]
+        B[dU + r] = acc + KzZ[k, r]
+
+
+# ---------------------------------------------------------------------- the QP (mbctl.qp)
+# MPCQP's buffer P = [nU, nz, rows, m, band | g (nz) | l (rows) | u (rows) | u_min, u_max
+# (nU each)]: the box rows come first, then the band's lower rows (m) and upper rows (m).
+QP_HEAD = 5
+
+
+@njit(**_JIT)
+def _qp_update(G_x_s, F_s, GzZ_s, NZ_s, k, x, xo, u_prev, uo, n_in, P):
+    """g, l and u of step k (MPCQP.update): g = (G_x x - G_z z(k)) / scale on dU, the box
+    rows u_min - u(k-1) <= L dU <= u_max - u(k-1) (eq. 8), and the band rows' bounds
+    sigma (e_free -+ band). x and u(k-1) are at offsets xo and uo of their arrays."""
+    nU, n_aug = G_x_s.shape
+    nz = int(P[1])
+    rows = int(P[2])
+    m = int(P[3])
+    band = P[4]
+    g = QP_HEAD
+    lo = g + nz
+    up = lo + rows
+    umin = up + rows
+    umax = umin + nU
+    for r in range(nU):
+        acc = 0.0
+        for c in range(n_aug):
+            acc += G_x_s[r, c] * x[xo + c]
+        P[g + r] = acc + GzZ_s[k, r]
+        j = r % n_in
+        P[lo + r] = P[umin + r] - u_prev[uo + j]
+        P[up + r] = P[umax + r] - u_prev[uo + j]
+    for r in range(m):
+        acc = 0.0
+        for c in range(n_aug):
+            acc += F_s[r, c] * x[xo + c]
+        eb = NZ_s[k, r] - acc
+        P[lo + nU + r] = eb - band
+        P[up + nU + m + r] = eb + band
+
+
+@njit(**_JIT)
+def qp_update(G_x_s, F_s, GzZ_s, NZ_s, k, x, u_prev, P):
+    """MPCQP.update for the state x(k) and the input u(k-1)."""
+    _qp_update(G_x_s, F_s, GzZ_s, NZ_s, k, x, 0, u_prev, 0, u_prev.shape[0], P)
+
+
+@njit(**_JIT)
+def mpc_qp_prepare(neg_K_x, KzZ, k, B, G_x_s, F_s, GzZ_s, NZ_s, P):
+    """A controller that solves its QP on every step: dU* = K_z z(k) - K_x x (its
+    fallback) and the QP's g, l and u, in one call (B: the controller's buffer)."""
+    n, n_in, nU, n_aug, q0, xd, xd_prev, x, dU, u, u_prev, u_min, u_max = _mpc_offsets(B)
+    for r in range(nU):
+        acc = 0.0
+        for c in range(n_aug):
+            acc += neg_K_x[r, c] * B[x + c]
+        B[dU + r] = acc + KzZ[k, r]
+    _qp_update(G_x_s, F_s, GzZ_s, NZ_s, k, B, x, B, u_prev, n_in, P)
+
+
+@njit(**_JIT)
+def qp_band_active(C_band, z, P, tol):
+    """Whether a band row binds at the solution z (MPCQP.band_active)."""
+    nU = int(P[0])
+    nz = int(P[1])
+    rows = int(P[2])
+    m = int(P[3])
+    lo = QP_HEAD + nz
+    up = lo + rows
+    for r in range(2 * m):
+        acc = 0.0
+        for c in range(nz):
+            acc += C_band[r, c] * z[c]
+        if r < m:
+            if acc <= P[lo + nU + r] + tol:
+                return True
+        elif acc >= P[up + nU + r] - tol:
+            return True
+    return False

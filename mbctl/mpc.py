@@ -530,12 +530,21 @@ class MPCController:
         kinematics stay Pinocchio's and a step whose optimum leaves the box solves the QP
         as :meth:`step` does. The same numbers to round-off. Plain :meth:`step` where
         the kernels do not apply (a model-based estimator, the QP on every step)."""
-        if self.estimator is not None or self._always_qp:
+        if self.estimator is not None:
             return self.step
-        from mbctl.kernels import mpc_fast, mpc_state
+        from mbctl.kernels import mpc_fast, mpc_optimum, mpc_state
 
         B, u, u_prev, dU_first, KzZ = self._B, self.u, self.u_prev, self._dU_first, self._KzZ
-        measure_output, perf, solve_qp = self.measure_output, self._perf, self._solve_qp
+        measure_output, perf = self.measure_output, self._perf
+        always_qp = self._always_qp
+        qp = self.qp
+        prepare = None
+        if always_qp and not self._every and not qp._every:
+            from mbctl.kernels import mpc_qp_prepare as prepare
+
+            F_s, NZ_s = qp.compiled_band_rows()
+            qp_args = (qp._G_x_s, F_s, qp._GzZ_s, NZ_s, qp._P)
+        solve_qp = self._compiled_solve_qp(updated=prepare is not None)
         every = self._every
         neg_K_x = self._neg_K_x
         views, segs = (self._neg_K_x_views, self._seg_list) if every else ((), [])
@@ -548,7 +557,12 @@ class MPCController:
             measure_output(q_meas)
             self._k = k
             t0 = perf()
-            if mpc_fast(views[segs[k // every]] if every else neg_K_x, KzZ, k, B):
+            if always_qp:
+                if prepare is not None:  # the optimum and the QP's vectors in one call
+                    prepare(neg_K_x, KzZ, k, B, *qp_args)
+                else:
+                    mpc_optimum(views[segs[k // every]] if every else neg_K_x, KzZ, k, B)
+            if not always_qp and mpc_fast(views[segs[k // every]] if every else neg_K_x, KzZ, k, B):
                 t1 = perf()
                 status, iters, slack, active = FAST_PATH, 0, 0.0, False
             else:
@@ -567,6 +581,25 @@ class MPCController:
             return u
 
         return step
+
+    def _compiled_solve_qp(self, updated: bool = False):
+        """:meth:`_solve_qp` with the QP's update and band test compiled; ``updated``: the
+        step has written the QP's vectors already (mbctl.kernels.mpc_qp_prepare)."""
+        qp, dU, clip, band = self.qp, self.dU, self._clip_to_box, self.band
+        update, band_active, x, u_prev, nU = qp.compiled_update(), qp.compiled_band_active(), self.x, self.u_prev, self.nU
+
+        def solve_qp(k):
+            if not updated:
+                update(k, x, u_prev)
+            if not qp.solve():
+                clip()  # the fallback: the unconstrained optimum (already in dU), clipped to the box
+                return FALLBACK, qp.iterations, 0.0, False
+            dU[:] = qp.solver.x[:nU]
+            if band is None:
+                return QP_SOLVED, qp.iterations, 0.0, False
+            return QP_SOLVED, qp.iterations, qp.slack(), band_active()
+
+        return solve_qp
 
     def _snapshot(self, j: int) -> None:
         """Store r_J(k) and the predicted output Y = F x + Phi dU over the horizon."""

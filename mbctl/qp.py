@@ -137,9 +137,18 @@ class MPCQP:
         if band is not None:
             H[nU:, nU:] = np.eye(n_slack) * band.slack_weight
         self._H, self._C = H, C
-        self._g = np.zeros(nz)
-        self._l = np.full(C.shape[0], -np.inf)
-        self._u = np.full(C.shape[0], np.inf)
+        # g, l, u and the box's bounds are views of one buffer, which the compiled update
+        # takes as one argument (mbctl.kernels.qp_update; see QP_HEAD there):
+        #   [nU, nz, rows, band rows, band | g (nz) | l (rows) | u (rows) | u_min, u_max (nU)]
+        n_rows, m_band = C.shape[0], (band.rows.size if band is not None else 0)
+        P = self._P = np.zeros(5 + nz + 2 * n_rows + 2 * nU)
+        P[:5] = (nU, nz, n_rows, m_band, self._band_s if band is not None else 0.0)
+        self._g = P[5 : 5 + nz]
+        self._l = P[5 + nz : 5 + nz + n_rows]
+        self._u = P[5 + nz + n_rows : 5 + nz + 2 * n_rows]
+        self._l[:] = -np.inf
+        self._u[:] = np.inf
+        P[5 + nz + 2 * n_rows :] = np.concatenate([self._u_min_rep.ravel(), self._u_max_rep.ravel()])
         if band is not None:
             self._g[nU:] = band.penalty
             self._l[C.shape[0] - n_slack :] = 0.0
@@ -215,6 +224,40 @@ class MPCQP:
             np.subtract(self._NZ_s[k], eb, out=eb)  # sigma e_free on the band rows
             np.subtract(eb, self._band_s, out=self._l_band)
             np.add(eb, self._band_s, out=self._u_band)
+
+    def compiled_update(self):
+        """:meth:`update` as one compiled call (:mod:`mbctl.kernels`): ``update(k, x,
+        u_prev)``; the same vectors to round-off. :meth:`update` itself for a model schedule."""
+        if self._every:
+            return self.update
+        from mbctl.kernels import qp_update
+
+        G_x_s, GzZ_s, P = self._G_x_s, self._GzZ_s, self._P
+        F_s, NZ_s = self.compiled_band_rows()
+
+        def update(k, x, u_prev):
+            qp_update(G_x_s, F_s, GzZ_s, NZ_s, k, x, u_prev, P)
+
+        return update
+
+    def compiled_band_rows(self):
+        """(F_s, NZ_s) of the band rows for the kernels: empty without a band."""
+        if self.band is not None:
+            return self._F_s, self._NZ_s
+        return np.zeros((0, self._G_x_s.shape[1])), np.zeros((1, 0))
+
+    def compiled_band_active(self, tol: float = 1e-9 + 1e-6):
+        """:meth:`band_active` as one compiled call: ``band_active()``."""
+        if self.band is None:
+            return self.band_active
+        from mbctl.kernels import qp_band_active
+
+        C_band, P, solver = self._C_band, self._P, self.solver
+
+        def band_active() -> bool:
+            return qp_band_active(C_band, solver.x, P, tol)
+
+        return band_active
 
     def solve(self) -> bool:
         """Solve the problem as last updated; True when the solver reports success."""

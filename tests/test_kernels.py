@@ -90,6 +90,8 @@ def _both(config):
     # a relinearised gain schedule, the Kalman estimator (the controller's own step)
     ("studies/paper_best.toml", {"study.duration": 0.3, "mpc.Np": 120, "study.controllers": ["erd"]}),
     ("studies/kalman.toml", {"study.duration": 0.5, "study.controllers": ["erd"]}),
+    # bench2: the QP (band rows, slack) on every step, its vectors from the kernels
+    ("studies/paper_fig4.toml", {"study.duration": 0.4, "study.controllers": ["bench2"]}),
 ])
 def test_compiled_loop_gives_the_numpy_study(target, over):
     config = load_study(ROOT / target, over)
@@ -132,3 +134,42 @@ def test_auto_compiles_only_long_runs():
 def test_kernels_key_is_checked():
     with pytest.raises(ConfigError, match=r"study.kernels = 'fast'; expected one of auto, python, numba"):
         load_study(ROOT / "studies" / "paper_fig2.toml", {"study.kernels": "fast"})
+
+
+@pytest.mark.parametrize("ctrl_name,over", [("bench2", {}), ("erd", {"mpc.Nc": 4}),
+                                            ("erd", {"mpc.Nc": 3, "study.robot": "../robots/threelink_2in.urdf"})])
+def test_compiled_qp_update_writes_the_numpy_vectors(ctrl_name, over):
+    """g, l, u of MPCQP.update against the compiled update, at random states (band rows,
+    one and two inputs), and the band test at the solution."""
+    from mbctl.controllers import make_controller
+    from mbctl.study import controller_context, prepare
+
+    if "study.robot" in over:
+        config = study_for_urdf(str(ROOT / "robots" / "threelink_2in.urdf"),
+                                {"mpc.Nc": 3, "mpc.Np": 40, "study.duration": 0.1})
+    else:
+        config = load_study(ROOT / "studies" / "paper_fig4.toml", {**over, "study.duration": 0.1})
+    prepared = prepare(config, None)
+    ctrl = make_controller(ctrl_name, controller_context(config, prepared))
+    qp = ctrl.qp
+    update = qp.compiled_update()
+    band_active = qp.compiled_band_active()
+    rng = np.random.default_rng(1)
+    for k in (0, 7, 50):
+        x = rng.normal(0.0, 0.01, ctrl.x.size)
+        u_prev = rng.normal(0.0, 0.5, ctrl.n_in)
+        qp.update(k, x, u_prev)
+        ref = qp.problem()
+        # the kernel must write every entry that update() writes: poison them first
+        nU, m = qp.nU, (qp.band.rows.size if qp.band is not None else 0)
+        qp._g[:nU] = qp._l[:nU] = qp._u[:nU] = 7.0
+        qp._l[nU : nU + m] = qp._u[nU + m : nU + 2 * m] = 7.0
+        update(k, x, u_prev)
+        for key in ("g", "l", "u"):
+            got = getattr(qp, key)
+            finite = np.isfinite(ref[key])
+            assert np.array_equal(np.isfinite(got), finite), key
+            assert np.allclose(got[finite], ref[key][finite], rtol=1e-12, atol=1e-14), key
+        if qp.band is not None:
+            assert qp.solve()
+            assert band_active() == qp.band_active()

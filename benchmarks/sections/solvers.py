@@ -41,6 +41,15 @@ def _bare_solver(name, ctrl, G, L, U, **settings):
     return t, ok, x
 
 
+def have_compiled_step(ctrl) -> bool:
+    """Whether the compiled step is there (numba installed and a version that has it)."""
+    try:
+        from mbctl.simulate import numba_available
+    except ImportError:
+        return False
+    return numba_available() and hasattr(ctrl, "compiled_step")
+
+
 def bench_solvers(S: Setup, quick: bool) -> dict:
     """bench2's band QP and the saturating box QP with [mpc] solver = proxsuite | piqp |
     daqp, against the bare solvers on the same vectors (issue 12, item 3)."""
@@ -62,17 +71,24 @@ def bench_solvers(S: Setup, quick: bool) -> dict:
     ctrls = {name: make_ctrl("bench2", S.lm, S.traj, S.n_steps, MPCConfig(Nc=10, solver=name), bench2=band)
              for name in ("proxsuite", "piqp", "daqp")}
     G, L, U = _record_qp(ctrls["proxsuite"], S, W)
+    compiled = have_compiled_step(ctrls["proxsuite"])
+    if compiled:  # warm-up: compile or load the kernels
+        replay_step(ctrls["proxsuite"], S.Qm, S.Ve, S.u0, 2, compiled=True)
     t_ctrl = {name: [] for name in ctrls}
+    t_py = {name: [] for name in ctrls}
     t_bare = {name: [] for name in ctrls}
     ok_bare, x_bare = {}, {}
     with no_gc():
         for _ in range(reps):  # interleaved: each mbctl pass, then each bare pass
             for name, ctrl in ctrls.items():
-                t_ctrl[name].append(replay_step(ctrl, S.Qm, S.Ve, S.u0, W))
+                t_py[name].append(replay_step(ctrl, S.Qm, S.Ve, S.u0, W))
+                if compiled:
+                    t_ctrl[name].append(replay_step(ctrl, S.Qm, S.Ve, S.u0, W, compiled=True))
                 t, ok, x = _bare_solver(name, ctrl, G, L, U, warm_start=band.warm_start)
                 t_bare[name].append(t)
                 ok_bare[name], x_bare[name] = ok, x
-    t_ctrl = {k: np.concatenate(v) for k, v in t_ctrl.items()}
+    t_py = {k: np.concatenate(v) for k, v in t_py.items()}
+    t_ctrl = {k: np.concatenate(v) for k, v in t_ctrl.items()} if compiled else t_py
     t_bare = {k: np.concatenate(v) for k, v in t_bare.items()}
     every = [k for k in t_bare if ok_bare[k].all()]
     fastest = min(every, key=lambda k: med(t_bare[k])) if every else "piqp"
@@ -80,10 +96,14 @@ def bench_solvers(S: Setup, quick: bool) -> dict:
     ref = x_bare["proxsuite"]
     diffs = {k: float(np.max(np.abs(x_bare[k][ok_bare[k] & ok_bare["proxsuite"]] - ref[ok_bare[k] & ok_bare["proxsuite"]])))
              if (ok_bare[k] & ok_bare["proxsuite"]).any() else math.nan for k in t_bare}
+    which = "the compiled step (numba kernels)" if compiled else "ctrl.step (numba not installed)"
     figs["bench2.mbctl_vs_fastest"] = figure(
         med(t_ctrl[fastest]) / med(t_bare[fastest]), "x",
-        f"bench2 ctrl.step with [mpc] solver = {fastest} / the fastest bare solver that solves every step "
+        f"bench2 {which} with [mpc] solver = {fastest} / the fastest bare solver that solves every step "
         f"({fastest}), same QP vectors", p99=p99(t_ctrl[fastest]) / p99(t_bare[fastest]), op="<=", bound=1.5)
+    figs["bench2.python_step_vs_fastest"] = figure(
+        med(t_py[fastest]) / med(t_bare[fastest]), "x",
+        f"bench2 ctrl.step (the numpy step) with [mpc] solver = {fastest} / the same bare solver")
     figs["bench2.mbctl_default_vs_fastest"] = figure(
         med(t_ctrl["proxsuite"]) / med(t_bare[fastest]), "x",
         f"bench2 ctrl.step with the default solver (proxsuite) / the fastest bare solver ({fastest})")
