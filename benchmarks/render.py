@@ -31,6 +31,7 @@ SECTIONS = [
     ("scaling", "4. Scaling"),
     ("sweep", "   Sweep (mbctl.sweep on a Dask LocalCluster)"),
     ("startup", "5. Start-up (whole processes, median)"),
+    ("peers", "6. Peers on the paper's step: qpmpc + DAQP, do-mpc (same x(k), r_J(k), u(k-1))"),
 ]
 
 
@@ -49,11 +50,16 @@ def render(report: dict) -> str:
     head = f"  {'figure':<44s}{'median':>11s}{'p99':>11s}{'target':>11s}{'met':>6s}"
     for key, title in SECTIONS:
         if (key == "sweep" and "scaling" not in report["details"]) or (
+            key == "box" and "solvers" not in report["details"]) or (
             key not in ("sweep", "box") and key not in report["details"]
         ):
             continue
         rows = [(k, f) for k, f in figs.items() if k.split(".")[0] == key]
         lines.append(title)
+        if key == "peers" and not report["details"]["peers"].get("available"):
+            lines.append(f"  skipped: {report['details']['peers']['note']}")
+            lines.append("")
+            continue
         if key == "sweep" and not rows:
             lines.append("  sweep wall time vs workers: not available")
             lines.append("")
@@ -174,6 +180,21 @@ def _section_notes(key: str, D: dict) -> list[str]:
             out.append(f"  [{s['cases']} cases: in process {s['in_process_s']:.2f} s, "
                        f"1 worker {s['wall_s']['1']:.2f} s, 2 workers {s['wall_s']['2']:.2f} s; "
                        f"ok rows {s['ok_rows']}]")
+    elif key == "peers":
+        d = D["peers"]
+        for name, label in (("qpmpc_daqp", "qpmpc + DAQP"), ("qpmpc_qpsolvers_daqp", "qpmpc + qpsolvers/DAQP"),
+                            ("dompc", "do-mpc")):
+            p = d[name]
+            out.append(f"  [{label}: {p['peer_step']['median_us']:.1f} us a step against mbctl "
+                       f"{p['mbctl_step']['median_us']:.2f} us; {p['steps']} steps x {d['reps']} reps; "
+                       f"max |u - u_mbctl| {p['u_max_abs_diff_Nm']:.1e} N m]")
+        s = d["saturating_check"]
+        out.append(f"  box |u| <= {s['u_max_Nm']:g} N m (agreement only): against the closed-form clip, "
+                   f"qpmpc + DAQP {s['daqp']['qpmpc_daqp_vs_exact_Nm']:.1e} N m, do-mpc "
+                   f"{s['daqp']['dompc_vs_exact_Nm']:.1e} N m, mbctl with proxsuite "
+                   f"{s['proxsuite']['mbctl_vs_exact_Nm']:.1e} N m ({s['proxsuite']['mbctl_steps_off_exact_by_more_than_tol']}"
+                   f"/{s['proxsuite']['qp_steps']} QP steps off by more than {d['tol_Nm']:g}), with daqp "
+                   f"{s['daqp']['mbctl_vs_exact_Nm']:.1e} N m")
     elif key == "startup":
         d = D["startup"]
         out.append("  [" + ", ".join(f"{k}: {v:.2f} s" for k, v in d["median_s"].items()) + f"]; {d['reps']} reps")

@@ -33,6 +33,10 @@ Sections:
    of 2..7 links) for the controller and the plant step; sweep wall time against workers.
 5. Start-up: ``mbctl study ... --no-record`` as a process against ``import mbctl`` and
    against importing the heavy stack.
+6. Peers (benchmarks/sections/peers.py): the paper's step posed to qpmpc (solved with
+   DAQP) and to do-mpc, on mbctl's own x(k), r_J(k), u(k-1); time a step against
+   ``ctrl.step``, alternated, and the first input against mbctl's. Needs the optional
+   extra ``mbctl[peers]``; skipped with a note without it, and in ``--quick``.
 """
 
 from __future__ import annotations
@@ -50,6 +54,7 @@ from harness import T_START, Setup, _load, git_state, log, versions  # noqa: E40
 from render import render  # noqa: E402
 from sections.bench2 import bench_band  # noqa: E402
 from sections.loop import bench_loop  # noqa: E402
+from sections.peers import bench_peers  # noqa: E402
 from sections.micro import micro_breakdown  # noqa: E402
 from sections.scaling import bench_scaling  # noqa: E402
 from sections.solvers import bench_solvers  # noqa: E402
@@ -63,7 +68,7 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="tiny sizes; proves the suite runs (CI)")
     ap.add_argument("--json", action="store_true", help="print the figures as JSON on stdout")
     ap.add_argument("--profile", action="store_true", help="add a statement-level cost breakdown")
-    ap.add_argument("--only", default="", help="comma-separated sections: step,bench2,solvers,loop,study,scaling,startup")
+    ap.add_argument("--only", default="", help="comma-separated sections: step,bench2,solvers,loop,study,scaling,startup,peers")
     args = ap.parse_args(argv)
     only = {s.strip() for s in args.only.split(",") if s.strip()}
 
@@ -82,6 +87,7 @@ def main(argv=None) -> int:
             ("study", "3/5 study throughput", lambda: bench_study(S, args.quick, tmp)),
             ("scaling", "4/5 scaling (Np, links, sweep)", lambda: bench_scaling(S, args.quick, tmp)),
             ("startup", "5/5 start-up", lambda: bench_startup(args.quick, tmp)),
+            ("peers", "6/6 peers: qpmpc + DAQP, do-mpc (the [peers] extra)", lambda: bench_peers(S, args.quick)),
         ]
         for key, title, fn in plan:
             if only and key not in only:
