@@ -186,7 +186,7 @@ def _section_notes(key: str, D: dict) -> list[str]:
                             ("dompc", "do-mpc")):
             p = d[name]
             out.append(f"  [{label}: {p['peer_step']['median_us']:.1f} us a step against mbctl "
-                       f"{p['mbctl_step']['median_us']:.2f} us; {p['steps']} steps x {d['reps']} reps; "
+                       f"{p['mbctl_step']['median_us']:.2f} us; {p['steps']} steps x {p.get('reps', d['reps'])} reps; "
                        f"max |u - u_mbctl| {p['u_max_abs_diff_Nm']:.1e} N m]")
         s = d["saturating_check"]
         out.append(f"  box |u| <= {s['u_max_Nm']:g} N m (agreement only): against the closed-form clip, "

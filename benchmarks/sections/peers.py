@@ -246,7 +246,7 @@ def _peer_pass(peer, rec, idx):
 
 
 def _timed(ctrl, S, peer, rec, idx, reps):
-    """Alternated: mbctl's replay of steps 0 .. max(idx), then the peer on idx; per rep."""
+    """Alternated, reps times: mbctl's replay of steps 0 .. max(idx), then the peer on idx."""
     n = max(idx) + 1
     t_mb, t_pe, diffs = [], [], []
     U_mb = np.array(rec["u"])[idx]
@@ -293,9 +293,11 @@ def bench_peers(S: Setup, quick: bool, n_qpmpc: int | None = None, n_dompc: int 
         return {"figures": {}, "details": {"available": False, "missing": missing,
                                            "note": f"missing {', '.join(missing)}: {EXTRA_NOTE}"}}
     n = S.n_steps
-    n_qpmpc = min(n, 2500 if n_qpmpc is None else n_qpmpc)
-    n_dompc = min(n, 30 if n_dompc is None else n_dompc)
-    reps = 3 if reps is None else reps
+    # short passes, many alternations: the load of a shared machine drifts less within one
+    n_qpmpc = min(n, 500 if n_qpmpc is None else n_qpmpc)
+    n_dompc = min(n, 20 if n_dompc is None else n_dompc)
+    reps = 10 if reps is None else reps
+    reps_dompc = min(reps, 3)  # do-mpc: about 0.05 s a step
     ctrl = make_ctrl("erd", S.lm, S.traj, n, MPCConfig())
     rec = record(ctrl, S, n)
     exact = exact_first_input(rec, ctrl)
@@ -343,13 +345,13 @@ def bench_peers(S: Setup, quick: bool, n_qpmpc: int | None = None, n_dompc: int 
     idx = list(range(first, first + n_dompc))
     dpeer.start(rec["x"][idx[0]], rec["u_prev"][idx[0]])
     dpeer.step(rec["x"][idx[0]], rec["rJ"][idx[0]], rec["u_prev"][idx[0]])  # first solve, untimed
-    t_mb, t_pe, diff = _timed(ctrl, S, dpeer, rec, idx, reps)
+    t_mb, t_pe, diff = _timed(ctrl, S, dpeer, rec, idx, reps_dompc)
     figs["peers.dompc_vs_mbctl"] = figure(
         med(t_pe) / med(t_mb), "x",
         "do-mpc (casadi + IPOPT, make_step, warm-started by do-mpc) a step / mbctl ctrl.step; paper's "
         "step, same x(k), r_J(k), u(k-1)", p99=p99(t_pe) / p99(t_mb))
     agreement("peers.dompc_first_input_diff", "do-mpc", diff)
-    details["dompc"] = {"steps": len(idx), "first_step": first, "mbctl_step": dist(t_mb),
+    details["dompc"] = {"steps": len(idx), "reps": reps_dompc, "first_step": first, "mbctl_step": dist(t_mb),
                         "peer_step": dist(t_pe), "nlp_variables": dpeer.n_vars, "ipopt_tol": DOMPC_TOL,
                         "u_max_abs_diff_Nm": diff}
     log(f"  do-mpc: {dist(t_pe)['median_us'] * 1e-3:.1f} ms a step, mbctl {dist(t_mb)['median_us']:.2f} us; "
