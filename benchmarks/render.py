@@ -188,6 +188,9 @@ def _section_notes(key: str, D: dict) -> list[str]:
             out.append(f"  [{label}: {p['peer_step']['median_us']:.1f} us a step against mbctl "
                        f"{p['mbctl_step']['median_us']:.2f} us; {p['steps']} steps x {p.get('reps', d['reps'])} reps; "
                        f"max |u - u_mbctl| {p['u_max_abs_diff_Nm']:.1e} N m]")
+            if "split" in p:
+                out.append(f"    timed apart: qpmpc's update {p['split']['qpmpc_update']['median_us']:.1f} us, "
+                           f"the solve {p['split']['solve']['median_us']:.1f} us")
         s = d["saturating_check"]
         out.append(f"  box |u| <= {s['u_max_Nm']:g} N m (agreement only): against the closed-form clip, "
                    f"qpmpc + DAQP {s['daqp']['qpmpc_daqp_vs_exact_Nm']:.1e} N m, do-mpc "

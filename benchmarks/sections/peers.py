@@ -133,6 +133,11 @@ class QpmpcDaqp:
 
     def step(self, x, rJ, u_prev):
         """u(k) for the velocity-form state x(k), r_J(k) and u(k-1)."""
+        self.update(x, rJ, u_prev)
+        return self.solve(u_prev)
+
+    def update(self, x, rJ, u_prev):
+        """qpmpc's part: the problem's state, targets and goal, q, and the box rows of h."""
         p, n_in, Np = self.problem, self.n_in, self.Np
         r = rJ.reshape(Np, self.n_out)
         t = self._targets
@@ -145,6 +150,10 @@ class QpmpcDaqp:
         qp.update_cost_vector(p)
         qp.h[:n_in] = self.u_max - u_prev  # the box rows of the first stage (C = None: h = e)
         qp.h[n_in:2 * n_in] = u_prev - self.u_min
+
+    def solve(self, u_prev):
+        """The solver's part: DAQP on the QP as last updated; u(k)."""
+        qp = self.qp
         if self.via == "daqp":
             self._m.update(f=qp.q, bupper=qp.h, blower=self._blower)
             sol, _fval, flag, _info = self._m.solve()
@@ -152,7 +161,21 @@ class QpmpcDaqp:
                 raise RuntimeError(f"DAQP failed on qpmpc's QP (exit flag {flag})")
         else:
             sol = self._solve_qp(qp.P, qp.q, qp.G, qp.h, solver="daqp")
-        return u_prev + sol[:n_in]
+        return u_prev + sol[:self.n_in]
+
+
+def _split(peer, rec, idx) -> dict:
+    """Where a qpmpc step goes: its update and the solve, each timed alone [ns]."""
+    t_up, t_so = np.empty(len(idx), np.int64), np.empty(len(idx), np.int64)
+    with no_gc():
+        for j, k in enumerate(idx):
+            x, rj, up = rec["x"][k], rec["rJ"][k], rec["u_prev"][k]
+            t0 = pn()
+            peer.update(x, rj, up)
+            t1 = pn()
+            peer.solve(up)
+            t_so[j], t_up[j] = pn() - t1, t1 - t0
+    return {"qpmpc_update": dist(t_up), "solve": dist(t_so)}
 
 
 class DoMpcPeer:
@@ -321,6 +344,7 @@ def bench_peers(S: Setup, quick: bool, n_qpmpc: int | None = None, n_dompc: int 
         p99=p99(t_pe) / p99(t_mb))
     agreement("peers.qpmpc_daqp_first_input_diff", "qpmpc + DAQP", diff)
     details["qpmpc_daqp"] = {"steps": n_qpmpc, "mbctl_step": dist(t_mb), "peer_step": dist(t_pe),
+                             "split": _split(peer, rec, list(range(n_qpmpc))),
                              "qp_variables": peer.n_vars, "qp_rows": peer.n_rows, "eps": QPMPC_EPS,
                              "u_max_abs_diff_Nm": diff}
     log(f"  qpmpc + DAQP: {dist(t_pe)['median_us']:.1f} us a step, mbctl {dist(t_mb)['median_us']:.2f} us; "
@@ -336,6 +360,7 @@ def bench_peers(S: Setup, quick: bool, n_qpmpc: int | None = None, n_dompc: int 
         "in qpmpc.solve_mpc) a step / mbctl ctrl.step", p99=p99(t_pe) / p99(t_mb))
     agreement("peers.qpmpc_qpsolvers_first_input_diff", "qpmpc + qpsolvers/DAQP", diff)
     details["qpmpc_qpsolvers_daqp"] = {"steps": n_qs, "mbctl_step": dist(t_mb), "peer_step": dist(t_pe),
+                                       "split": _split(qs, rec, list(range(n_qs))),
                                        "u_max_abs_diff_Nm": diff}
     log(f"  qpmpc + qpsolvers/DAQP: {dist(t_pe)['median_us']:.0f} us a step; max |u - u_mbctl| = {diff:.1e} N m")
 
