@@ -57,7 +57,7 @@ def render(report: dict) -> str:
         rows = [(k, f) for k, f in figs.items() if k.split(".")[0] == key]
         lines.append(title)
         if key == "peers" and not report["details"]["peers"].get("available"):
-            lines.append(f"  skipped: {report['details']['peers']['note']}")
+            lines.append(f"  {report['details']['peers']['note']}")
             lines.append("")
             continue
         if key == "sweep" and not rows:

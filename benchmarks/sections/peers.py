@@ -309,12 +309,13 @@ def bench_peers(S: Setup, quick: bool, n_qpmpc: int | None = None, n_dompc: int 
 
     if quick:
         log("  peers: skipped in --quick (qpmpc and do-mpc take seconds to set up)")
-        return {"figures": {}, "details": {"available": False, "note": "skipped in --quick"}}
+        return {"figures": {}, "details": {"available": False,
+                                           "note": "skipped in --quick (qpmpc and do-mpc take seconds to set up)"}}
     missing = missing_peers()
     if missing:
         log(f"  peers: {', '.join(missing)} missing ({EXTRA_NOTE}): section skipped")
         return {"figures": {}, "details": {"available": False, "missing": missing,
-                                           "note": f"missing {', '.join(missing)}: {EXTRA_NOTE}"}}
+                                           "note": f"skipped: {', '.join(missing)} missing; {EXTRA_NOTE}"}}
     n = S.n_steps
     # short passes, many alternations: the load of a shared machine drifts less within one
     n_qpmpc = min(n, 500 if n_qpmpc is None else n_qpmpc)
