@@ -391,8 +391,12 @@ def bench_peers(S: Setup, quick: bool, n_qpmpc: int | None = None, n_dompc: int 
         r = record(c, S, n)
         ex = exact_first_input(r, c)
         qp_steps = [k for k in range(n) if r["status"][k] == QP_SOLVED]
-        d = {"qp_steps": len(qp_steps), "mbctl_vs_exact_Nm": float(np.max(np.abs(np.array(r["u"]) - ex))),
-             "mbctl_steps_off_exact_by_more_than_tol": int(np.sum(np.abs(np.array(r["u"]) - ex).max(axis=1) > TOL_NM))}
+        off = np.abs(np.array(r["u"]) - ex).max(axis=1)
+        w = int(np.argmax(off))  # the step where mbctl is furthest from the clip
+        d = {"qp_steps": len(qp_steps), "mbctl_vs_exact_Nm": float(off[w]),
+             "mbctl_steps_off_exact_by_more_than_tol": int(np.sum(off > TOL_NM)),
+             "worst_step": {"k": w, "u_prev": r["u_prev"][w].tolist(), "u_mbctl": r["u"][w].tolist(),
+                            "u_exact": ex[w].tolist(), "status": int(r["status"][w])}}
         d["qpmpc_daqp_vs_mbctl_Nm"], d["qpmpc_daqp_vs_exact_Nm"] = _agree(QpmpcDaqp(c, "daqp"), r, list(range(n)), ex)
         if solver == "daqp":  # do-mpc once (its set-up takes seconds): 8 QP steps a third in
             dp = DoMpcPeer(c)
