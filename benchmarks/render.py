@@ -191,6 +191,9 @@ def _section_notes(key: str, D: dict) -> list[str]:
             if "split" in p:
                 out.append(f"    timed apart: qpmpc's update {p['split']['qpmpc_update']['median_us']:.1f} us, "
                            f"the solve {p['split']['solve']['median_us']:.1f} us")
+        if d.get("mbctl_compiled_step"):
+            out.append(f"  [mbctl's compiled step (numba): {d['mbctl_compiled_step']['median_us']:.2f} us; its u "
+                       f"within {d['mbctl_compiled_vs_step_max_abs_diff_Nm']:.1e} N m of ctrl.step's]")
         s = d["saturating_check"]
         out.append(f"  box |u| <= {s['u_max_Nm']:g} N m (agreement only): against the closed-form clip, "
                    f"qpmpc + DAQP {s['daqp']['qpmpc_daqp_vs_exact_Nm']:.1e} N m, do-mpc "

@@ -75,6 +75,9 @@ def test_peers_first_input_agrees_with_mbctl(setup):
     for key in ("qpmpc_daqp_vs_mbctl", "qpmpc_qpsolvers_daqp_vs_mbctl", "dompc_vs_mbctl"):
         v = f[f"peers.{key}"]["value"]
         assert math.isfinite(v) and v > 0, (key, v)
+    if d["mbctl_compiled_step_timed"]:  # mbctl's compiled step (numba) timed beside them
+        assert d["mbctl_compiled_vs_step_max_abs_diff_Nm"] <= TOL_NM
+        assert math.isfinite(f["peers.qpmpc_daqp_vs_mbctl_compiled"]["value"])
     # a box that binds: the peers against the closed-form clip of the scalar QP
     sat = d["saturating_check"]
     assert sat["daqp"]["qp_steps"] > 0

@@ -268,18 +268,55 @@ def _peer_pass(peer, rec, idx):
     return t, U
 
 
-def _timed(ctrl, S, peer, rec, idx, reps):
-    """Alternated, reps times: mbctl's replay of steps 0 .. max(idx), then the peer on idx."""
+def _compiled(ctrl):
+    """Whether mbctl's compiled step (``ctrl.compiled_step``, numba kernels) can be timed."""
+    try:
+        from mbctl.simulate import numba_available
+    except ImportError:  # before the compiled kernels
+        return False
+    return hasattr(ctrl, "compiled_step") and numba_available()
+
+
+def replay_compiled(ctrl, S: Setup, n: int):
+    """``replay_step`` with mbctl's compiled step: times [ns] and u(k) of steps 0 .. n-1."""
+    ctrl.reset(S.Qm[0], S.Ve[0], u_prev=S.u0, n_steps=n)
+    step = ctrl.compiled_step()  # after reset: it binds the run's log
+    t = np.empty(n, np.int64)
+    U = np.empty((n, ctrl.n_in))
+    Qm, Ve = S.Qm, S.Ve
+    for k in range(n):
+        q = Qm[k]
+        v = Ve[k]
+        t0 = pn()
+        u = step(k, q, v)
+        t[k] = pn() - t0
+        U[k] = u
+    return t, U
+
+
+def _timed(ctrl, S, peer, rec, idx, reps, compiled=False):
+    """Alternated, reps times: mbctl's replay of steps 0 .. max(idx) (and, if ``compiled``,
+    the same with mbctl's compiled step), then the peer on idx."""
     n = max(idx) + 1
-    t_mb, t_pe, diffs = [], [], []
+    t_mb, t_cp, t_pe, diffs = [], [], [], []
     U_mb = np.array(rec["u"])[idx]
+    cp_diff = 0.0
+    if compiled:
+        replay_compiled(ctrl, S, n)  # numba compiles (or loads its cache) on the first call
     with no_gc():
         for _ in range(reps):
             t_mb.append(replay_step(ctrl, S.Qm, S.Ve, S.u0, n))
+            if compiled:
+                t, U = replay_compiled(ctrl, S, n)
+                t_cp.append(t)
+                cp_diff = max(cp_diff, float(np.max(np.abs(U - np.array(rec["u"])[:n]))))
             t, U = _peer_pass(peer, rec, idx)
             t_pe.append(t)
             diffs.append(float(np.max(np.abs(U - U_mb))))
-    return np.concatenate(t_mb), np.concatenate(t_pe), max(diffs)
+    out = (np.concatenate(t_mb), np.concatenate(t_pe), max(diffs))
+    if compiled:
+        return out + (np.concatenate(t_cp), cp_diff)
+    return out + (None, None)
 
 
 def _agree(peer, rec, idx, exact):
@@ -336,14 +373,22 @@ def bench_peers(S: Setup, quick: bool, n_qpmpc: int | None = None, n_dompc: int 
                            "paper's step", op="<=", bound=TOL_NM)
 
     # qpmpc + DAQP (its own API, set up once): the first n_qpmpc steps, alternated with mbctl
+    compiled = _compiled(ctrl)
+    details["mbctl_compiled_step_timed"] = compiled
     peer = QpmpcDaqp(ctrl, "daqp")
-    t_mb, t_pe, diff = _timed(ctrl, S, peer, rec, list(range(n_qpmpc)), reps)
+    t_mb, t_pe, diff, t_cp, cp_diff = _timed(ctrl, S, peer, rec, list(range(n_qpmpc)), reps, compiled)
     figs["peers.qpmpc_daqp_vs_mbctl"] = figure(
         med(t_pe) / med(t_mb), "x",
         "qpmpc's QP (built once; update_cost_vector + box rows of h) solved by DAQP (set up once, warm "
         "active set) a step / mbctl ctrl.step; paper's step, same x(k), r_J(k), u(k-1)",
         p99=p99(t_pe) / p99(t_mb))
     agreement("peers.qpmpc_daqp_first_input_diff", "qpmpc + DAQP", diff)
+    if compiled:
+        figs["peers.qpmpc_daqp_vs_mbctl_compiled"] = figure(
+            med(t_pe) / med(t_cp), "x", "the same qpmpc + DAQP step / mbctl's compiled step "
+            "(ctrl.compiled_step, numba kernels, as long runs use)", p99=p99(t_pe) / p99(t_cp))
+        details["mbctl_compiled_step"] = dist(t_cp)
+        details["mbctl_compiled_vs_step_max_abs_diff_Nm"] = cp_diff
     details["qpmpc_daqp"] = {"steps": n_qpmpc, "mbctl_step": dist(t_mb), "peer_step": dist(t_pe),
                              "split": _split(peer, rec, list(range(n_qpmpc))),
                              "qp_variables": peer.n_vars, "qp_rows": peer.n_rows, "eps": QPMPC_EPS,
@@ -354,7 +399,7 @@ def bench_peers(S: Setup, quick: bool, n_qpmpc: int | None = None, n_dompc: int 
     # the same QP through qpsolvers.solve_qp (what qpmpc.solve_mpc calls): DAQP set up per solve
     n_qs = min(n_qpmpc, 300)
     qs = QpmpcDaqp(ctrl, "qpsolvers")
-    t_mb, t_pe, diff = _timed(ctrl, S, qs, rec, list(range(n_qs)), reps)
+    t_mb, t_pe, diff, _, _ = _timed(ctrl, S, qs, rec, list(range(n_qs)), reps)
     figs["peers.qpmpc_qpsolvers_daqp_vs_mbctl"] = figure(
         med(t_pe) / med(t_mb), "x",
         "the same qpmpc QP solved by qpsolvers.solve_qp(solver='daqp') (DAQP set up at every solve, as "
@@ -371,12 +416,16 @@ def bench_peers(S: Setup, quick: bool, n_qpmpc: int | None = None, n_dompc: int 
     idx = list(range(first, first + n_dompc))
     dpeer.start(rec["x"][idx[0]], rec["u_prev"][idx[0]])
     dpeer.step(rec["x"][idx[0]], rec["rJ"][idx[0]], rec["u_prev"][idx[0]])  # first solve, untimed
-    t_mb, t_pe, diff = _timed(ctrl, S, dpeer, rec, idx, reps_dompc)
+    t_mb, t_pe, diff, t_cp, _ = _timed(ctrl, S, dpeer, rec, idx, reps_dompc, compiled)
     figs["peers.dompc_vs_mbctl"] = figure(
         med(t_pe) / med(t_mb), "x",
         "do-mpc (casadi + IPOPT, make_step, warm-started by do-mpc) a step / mbctl ctrl.step; paper's "
         "step, same x(k), r_J(k), u(k-1)", p99=p99(t_pe) / p99(t_mb))
     agreement("peers.dompc_first_input_diff", "do-mpc", diff)
+    if compiled:
+        figs["peers.dompc_vs_mbctl_compiled"] = figure(
+            med(t_pe) / med(t_cp), "x", "the same do-mpc step / mbctl's compiled step (ctrl.compiled_step)",
+            p99=p99(t_pe) / p99(t_cp))
     details["dompc"] = {"steps": len(idx), "reps": reps_dompc, "first_step": first, "mbctl_step": dist(t_mb),
                         "peer_step": dist(t_pe), "nlp_variables": dpeer.n_vars, "ipopt_tol": DOMPC_TOL,
                         "u_max_abs_diff_Nm": diff}
