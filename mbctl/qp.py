@@ -318,6 +318,13 @@ class ProxSuiteSolver:
         qp.settings.max_iter = settings.max_iter
         qp.settings.eps_primal_inf = 1e-14
         qp.settings.eps_dual_inf = 1e-14
+        # ProxSuite stops on its primal and dual residuals; after an update it can stop
+        # there with a wrong active set (measured: box-binding steps of erd at Nc = 1,
+        # |u| <= 0.03 N m, up to 5e-3 N m off the exact clip after 2-3 iterations, reported
+        # solved). The duality gap catches those: it is checked to the same tolerance.
+        qp.settings.check_duality_gap = True
+        qp.settings.eps_duality_gap_abs = settings.eps_abs
+        qp.settings.eps_duality_gap_rel = 0.0
         guess = proxsuite.proxqp.InitialGuess
         self._initial_guess = guess.WARM_START_WITH_PREVIOUS_RESULT if settings.warm_start else guess.NO_INITIAL_GUESS
         qp.settings.initial_guess = self._initial_guess

@@ -147,3 +147,30 @@ def test_an_unknown_solver_lists_the_valid_ones():
 
     with pytest.raises(ConfigError, match=r"mpc.solver = 'nope'; expected one of daqp, piqp, proxsuite"):
         MPCConfig(solver="nope")
+
+
+@pytest.mark.parametrize("warm_start", [True, False])
+def test_proxsuite_box_steps_are_the_exact_clip(warm_start):
+    """With Nc = 1 the box QP is a scalar one: its solution is the unconstrained optimum
+    clipped to the box. ProxSuite used to stop on its residuals with a wrong active set
+    (up to 5e-3 N m off, reported solved); the duality-gap test catches that."""
+    from mbctl.study import controller_context, load_study, prepare, simulate
+
+    over = {"mpc.u_max": 0.03, "study.controllers": ["erd"], "study.duration": 1.2, "study.kernels": "python",
+            "mpc.warm_start": warm_start}
+    config = load_study(ROOT / "studies" / "paper_fig2.toml", over)
+    run = simulate(config, ["erd"])[0]["erd"]
+    ctrl = make_controller("erd", controller_context(config, prepare(config, None)))
+    n = len(run.t)
+    ctrl.reset(run.q_meas[0], run.v_est[0], u_prev=run.tau[0], n_steps=n)
+    worst, qp_steps = 0.0, 0
+    for k in range(n):
+        u_prev = float(ctrl.u_prev[0])
+        ctrl.step(k, run.q_meas[k], run.v_est[k])
+        if ctrl.log.status[k] == QP_SOLVED:
+            qp_steps += 1
+            du_star = float((ctrl._neg_K_x @ ctrl.x + ctrl._KzZ[k])[0])
+            exact = min(max(u_prev + du_star, -0.03), 0.03) - u_prev
+            worst = max(worst, abs(float(ctrl.dU[0]) - exact))
+    assert qp_steps > 500  # the box binds for much of the move
+    assert worst < TOL_NM
