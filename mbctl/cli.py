@@ -85,23 +85,20 @@ def is_study_file(target: str) -> bool:
 
 
 class Progress:
-    """Progress of each controller's run on stderr (one line, redrawn on a terminal)."""
+    """Progress of each controller's run on stderr: a bar on a terminal (mbctl._progress),
+    a "done" line per controller."""
 
     def __init__(self, enabled: bool = True):
         self.enabled = enabled
-        self.tty = sys.stderr.isatty()
+        self._bars: dict = {}
 
     def progress(self, name: str, total: int):
-        if not self.enabled or not self.tty:
+        if not self.enabled:
             return None
+        from mbctl._progress import Bar
 
-        def update(done: int) -> None:
-            if done % 250 == 0 or done == total:
-                pct = 100 * done // total
-                sys.stderr.write(f"\r  {name:>10s}: {pct:3d}% ({done}/{total} steps)")
-                sys.stderr.flush()
-
-        return update
+        bar = self._bars[name] = Bar(f"{name:>10s}", total, "steps", lines=False)
+        return bar.update
 
     def warn(self, line: str) -> None:
         """A warning: always shown, one line on stderr."""
@@ -109,8 +106,9 @@ class Progress:
         sys.stderr.flush()
 
     def done(self, name: str) -> None:
-        if self.enabled and self.tty:
-            sys.stderr.write("\r" + " " * 60 + "\r")
+        bar = self._bars.pop(name, None)
+        if bar is not None:
+            bar.close()
         if self.enabled:
             sys.stderr.write(f"  {name:>10s}: done\n")
             sys.stderr.flush()
@@ -550,19 +548,10 @@ def _with_source(raw: dict, source: str) -> dict:
 
 
 def _bar(what: str):
-    tty = sys.stderr.isatty()
+    """``update(done, total)``: a progress bar of ``what`` (mbctl._progress)."""
+    from mbctl._progress import counter
 
-    def update(done: int, total: int) -> None:
-        width = 30
-        filled = width * done // total
-        line = f"  [{'#' * filled}{'.' * (width - filled)}] {done}/{total} {what}"
-        if tty:
-            sys.stderr.write("\r" + line + ("\n" if done == total else ""))
-        elif done == total or done % max(1, total // 10) == 0:
-            sys.stderr.write(line + "\n")
-        sys.stderr.flush()
-
-    return update
+    return counter(what)
 
 
 # ------------------------------------------------------------------------------ tune

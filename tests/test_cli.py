@@ -302,3 +302,59 @@ def test_band_controller_reports_active_relaxed_and_violated(tmp_path):
     assert res.exit_code == 0, res.output
     line = next(x for x in res.stdout.splitlines() if x.startswith("bench2: output band"))
     assert "active" in line and "relaxed" in line and "violated" in line and "of 300" in line
+
+
+def _on_a_terminal(args, cwd):
+    """Run the mbctl CLI with stderr on a pseudo-terminal; (exit status, what it showed)."""
+    import os
+    import pty
+    import subprocess
+    import sys
+
+    master, slave = pty.openpty()
+    env = {**os.environ, "COLUMNS": "120", "TERM": "xterm"}
+    proc = subprocess.Popen([sys.executable, "-m", "mbctl.cli", *args], cwd=cwd, stdout=subprocess.PIPE,
+                            stderr=slave, env=env)
+    os.close(slave)
+    chunks = []
+    while True:
+        try:
+            data = os.read(master, 65536)
+        except OSError:  # the child closed the terminal
+            break
+        if not data:
+            break
+        chunks.append(data)
+    proc.wait(timeout=300)
+    os.close(master)
+    return proc.returncode, b"".join(chunks).decode(errors="replace")
+
+
+def test_progress_is_a_bar_on_a_terminal_and_lines_in_a_log(tmp_path):
+    robot = str(ROOT / "robots" / "twolink.urdf")
+    code, shown = _on_a_terminal(["study", robot, "--ctrl", "erd", "--no-record", "--set", "study.duration=1.5",
+                                  "--out", str(tmp_path / "a")], tmp_path)
+    assert code == 0, shown
+    assert "━" in shown and "steps" in shown and "erd: done" in shown  # rich's bar, then the line
+    # off a terminal: no bar characters, the same "done" line
+    proc = CliRunner().invoke(app, ["study", robot, "--ctrl", "erd", "--no-record", "--set", "study.duration=0.2",
+                                    "--out", str(tmp_path / "b")])
+    assert proc.exit_code == 0 and "━" not in proc.output
+
+
+def test_sweep_progress_prints_lines_in_a_log():
+    import io
+    import sys
+
+    from mbctl._progress import counter
+
+    err, sys.stderr = sys.stderr, io.StringIO()
+    try:
+        update = counter("cases")
+        for i in range(1, 21):
+            update(i, 20)
+        text = sys.stderr.getvalue()
+    finally:
+        sys.stderr = err
+    lines = text.strip().splitlines()
+    assert 5 <= len(lines) <= 12 and lines[-1] == "  cases: 100% (20/20)"
