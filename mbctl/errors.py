@@ -33,3 +33,4 @@ class SimulationError(MbctlError):
         super().__init__(message)
         self.joint = joint
         self.t = t
+        self.step: int | None = None  # the control step it happened in (the closed loop sets it)

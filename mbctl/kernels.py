@@ -220,6 +220,18 @@ def _mpc_offsets(B):
 
 
 @njit(**_JIT)
+def _optimum(neg_K_x, KzZ, k, B):
+    """dU* = K_z z(k) - K_x x into the buffer's dU (K_z z(k) is row k of KzZ)."""
+    n, n_in, nU, n_aug, q0, xd, xd_prev, x, dU, u, u_prev, u_min, u_max = _mpc_offsets(B)
+    for r in range(nU):
+        acc = 0.0
+        for c in range(n_aug):
+            acc += neg_K_x[r, c] * B[x + c]
+        B[dU + r] = acc + KzZ[k, r]
+    return n_in, nU, dU, u, u_prev, u_min, u_max, x
+
+
+@njit(**_JIT)
 def mpc_state(q_meas, v_est, B):
     """x_d(k) - x_d(k-1) of the velocity-form state, from the sensors' angles and speeds."""
     n, n_in, nU, n_aug, q0, xd, xd_prev, x, dU, u, u_prev, u_min, u_max = _mpc_offsets(B)
@@ -236,12 +248,7 @@ def mpc_fast(neg_K_x, KzZ, k, B):
     """dU* = K_z z(k) - K_x x (K_z z(k) is row k of KzZ) and its box test over the control
     horizon (eq. 8). When it holds, u(k) = u(k-1) + dU*_0 goes to u and u_prev and the
     result is True; else a QP is due."""
-    n, n_in, nU, n_aug, q0, xd, xd_prev, x, dU, u, u_prev, u_min, u_max = _mpc_offsets(B)
-    for r in range(nU):
-        acc = 0.0
-        for c in range(n_aug):
-            acc += neg_K_x[r, c] * B[x + c]
-        B[dU + r] = acc + KzZ[k, r]
+    n_in, nU, dU, u, u_prev, u_min, u_max, x = _optimum(neg_K_x, KzZ, k, B)
     nc = nU // n_in
     for j in range(n_in):
         cum = 0.0
@@ -258,12 +265,7 @@ def mpc_fast(neg_K_x, KzZ, k, B):
 @njit(**_JIT)
 def mpc_optimum(neg_K_x, KzZ, k, B):
     """dU* = K_z z(k) - K_x x only (a controller that solves its QP on every step)."""
-    n, n_in, nU, n_aug, q0, xd, xd_prev, x, dU, u, u_prev, u_min, u_max = _mpc_offsets(B)
-    for r in range(nU):
-        acc = 0.0
-        for c in range(n_aug):
-            acc += neg_K_x[r, c] * B[x + c]
-        B[dU + r] = acc + KzZ[k, r]
+    _optimum(neg_K_x, KzZ, k, B)
 
 
 # ---------------------------------------------------------------------- the QP (mbctl.qp)
@@ -314,12 +316,7 @@ def qp_update(G_x_s, F_s, GzZ_s, NZ_s, k, x, u_prev, P):
 def mpc_qp_prepare(neg_K_x, KzZ, k, B, G_x_s, F_s, GzZ_s, NZ_s, P):
     """A controller that solves its QP on every step: dU* = K_z z(k) - K_x x (its
     fallback) and the QP's g, l and u, in one call (B: the controller's buffer)."""
-    n, n_in, nU, n_aug, q0, xd, xd_prev, x, dU, u, u_prev, u_min, u_max = _mpc_offsets(B)
-    for r in range(nU):
-        acc = 0.0
-        for c in range(n_aug):
-            acc += neg_K_x[r, c] * B[x + c]
-        B[dU + r] = acc + KzZ[k, r]
+    n_in, nU, dU, u, u_prev, u_min, u_max, x = _optimum(neg_K_x, KzZ, k, B)
     _qp_update(G_x_s, F_s, GzZ_s, NZ_s, k, B, x, B, u_prev, n_in, P)
 
 

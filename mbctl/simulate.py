@@ -193,11 +193,10 @@ def run_steps(ctrl, sim: Plant, sen: Sensors, n_steps: int, X, M, U, T, progress
     per step here (the work is in the three calls, on preallocated buffers)."""
     measure, step, advance = sen.measure, ctrl.step, sim.step
     q, s, tau, q_meas, v_est, meas = sim.q, sim.s, sim.tau, sen.q_meas, sen.v_est, sen.meas
-    k = 0
-    try:
-        while k < n_steps:  # chunks of ``every`` steps: the progress test is out of the inner loop
-            stop = min(n_steps, k + every)
-            for k in range(k, stop):
+
+    def run(k0: int, k1: int) -> None:
+        for k in range(k0, k1):
+            try:
                 measure(q)
                 u = step(k, q_meas, v_est)
                 X[k] = s
@@ -205,12 +204,11 @@ def run_steps(ctrl, sim: Plant, sen: Sensors, n_steps: int, X, M, U, T, progress
                 U[k] = u
                 T[k] = tau
                 advance(u)
-            k = stop
-            if progress is not None and k % every == 0:
-                progress(k)
-    except SimulationError as exc:
-        return k + 1, exc
-    return n_steps, None
+            except SimulationError as exc:
+                exc.step = k
+                raise
+
+    return _in_chunks(run, n_steps, progress, every)
 
 
 def run_steps_compiled(ctrl, sim: Plant, sen: Sensors, n_steps: int, X, M, U, T, progress=None,
@@ -222,18 +220,32 @@ def run_steps_compiled(ctrl, sim: Plant, sen: Sensors, n_steps: int, X, M, U, T,
     compiled = getattr(ctrl, "compiled_step", None)
     step = compiled() if compiled is not None else ctrl.step
     q, s, q_meas, v_est = sim.q, sim.s, sen.q_meas, sen.v_est
+
+    def run(k0: int, k1: int) -> None:
+        for k in range(k0, k1):
+            try:
+                measure(q, s, X, M, k)
+                advance(step(k, q_meas, v_est), U, T, k)
+            except SimulationError as exc:
+                exc.step = k
+                raise
+
+    return _in_chunks(run, n_steps, progress, every)
+
+
+def _in_chunks(run, n_steps: int, progress, every: int):
+    """``run(k0, k1)`` over chunks of ``every`` steps (the progress test stays out of the
+    inner loop); (steps done, None), or (k + 1, the SimulationError of step k)."""
     k = 0
     try:
         while k < n_steps:
             stop = min(n_steps, k + every)
-            for k in range(k, stop):
-                measure(q, s, X, M, k)
-                advance(step(k, q_meas, v_est), U, T, k)
+            run(k, stop)
             k = stop
             if progress is not None and k % every == 0:
                 progress(k)
     except SimulationError as exc:
-        return k + 1, exc
+        return exc.step + 1, exc
     return n_steps, None
 
 
