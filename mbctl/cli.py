@@ -630,7 +630,7 @@ def format_tune(result, csv_path, fig, tuned) -> str:
     lines = [f"tune {result.config.name}: {result.controller}, {n} candidates, {n_pass} passed the linear pass, "
              f"{len(result.kept)} x {result.seeds} seeds on the plant ({result.workers} workers), "
              f"wall {result.wall_s:.1f} s"]
-    header = ("id", "Np", "Nc", "R", "pw", "speed estimate", "growth /s", "e_rms mm", "e_max mm", "tau_rms Nm",
+    header = ("id", "Np", "Nc", "relin", "R", "pw", "speed estimate", "growth /s", "e_rms mm", "e_max mm", "tau_rms Nm",
               "swing rad", "/std", "J", "verdict")
     rows = []
     ranked = sorted(result.kept, key=lambda c: (bool(c.verdict), c.objective if c.objective == c.objective else 1e300))
@@ -642,7 +642,8 @@ def format_tune(result, csv_path, fig, tuned) -> str:
         def num(v, fmt):
             return "-" if v is None else format(v, fmt)
 
-        rows.append(("*" + str(c.id) if c.chosen else str(c.id), str(r["Np"]), str(r["Nc"]), _fmt_param(r["R"]),
+        rows.append(("*" + str(c.id) if c.chosen else str(c.id), str(r["Np"]), str(r["Nc"]),
+                     str(r["relinearize_every"]), _fmt_param(r["R"]),
                      _fmt_param(r["passive_weight"]), est, f"{c.linear['growth_rate_per_s']:+.2f}",
                      num(p.get("e_rms_mm"), ".3f"), num(p.get("e_max_mm"), ".3f"), num(p.get("tau_rms_nm"), ".4f"),
                      num(p.get("passive_swing_rad"), ".3f"), num(p.get("std_ratio"), ".3f"), num(c.objective if p.get("e_rms_mm") is not None else None, ".3f"),

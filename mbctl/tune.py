@@ -15,12 +15,25 @@ out of its axis):
   passive joint at q0 [m/rad] and w1 the slowest vibration mode [rad/s]. A passive speed
   of v costs w0_p v^2, the same as the tip error that a swing of that joint of amplitude
   v / w1 would cause: the weight is measured against the tip cost it competes with;
-- the speed estimate: the ``SPEED_ESTIMATES`` of :mod:`mbctl.defaults` (the
-  differentiator's filter cut-off ``sensors.speed_filter_hz``, or ``estimator.kind =
-  "kalman"`` with ``estimator.accel_noise``);
+- the speed estimate: ``TUNE_SPEED_ESTIMATES``, the ``SPEED_ESTIMATES`` of
+  :mod:`mbctl.defaults` (the differentiator's filter cut-off ``sensors.speed_filter_hz``,
+  or ``estimator.kind = "kalman"`` with ``estimator.accel_noise``) and a Kalman filter of
+  lower process noise, ``LOW_ACCEL_NOISE``: on hanging3 and threelink_2in the passive
+  swing at rest is the encoder quantisation the loop passes on (with an ideal encoder it
+  falls from 0.048 to 0.0007 rad and from 0.074 to 0.005 rad), and a Kalman filter that
+  trusts the model more passes on less of it;
 - ``mpc.Nc`` in ``NC_GRID``.
 
 The study's own tuning is one more candidate (``source = "study"``).
+
+**Relinearised twins.** When no candidate of the plant pass meets every constraint,
+up to ``RELIN_TWINS`` of them are run once more with the prediction model relinearised
+along the plan (``mpc.relinearize_every``, one model per ``1/RELIN_SEGMENTS`` of the move;
+``source = "relin"``): those that met the swing and torque bounds and failed only on the
+RMS ratio (or on nothing), best objective first, then the smallest swing. Each twin passes
+the first pass again (its frozen loops included) before it runs. The fixed model at q0
+limits erd on an arm that moves far from it: on threelink_2in erd's RMS error falls from
+1.44 to 0.34 mm with it (std: 8.30 mm, 8.07 mm).
 
 **First pass, on the linear analysis** (:func:`mbctl.analysis.analyze_study`, the loop of
 the study's own controller, sensors and actuator lag; std, erd and preview share it).
@@ -77,18 +90,22 @@ TAU_MARGIN = 0.99  # tau_max / effort limit [-]
 MAX_WEIGHT = 0.25  # weight of the max error in the objective [-]
 SEED_ANGLE_NOISE = 1e-5  # [rad]
 STD_RATIO = 0.1  # the tuned controller's RMS error / std's, on the same tuning (0: no check) [-]
+LOW_ACCEL_NOISE = 1.0  # the extra Kalman estimate's process noise [rad/s^2]
+TUNE_SPEED_ESTIMATES = tuple(SPEED_ESTIMATES) + (("kalman", LOW_ACCEL_NOISE),)
+RELIN_TWINS = 4  # relinearised twins of a plant pass with no feasible candidate
+RELIN_SEGMENTS = 50  # models along the move of a relinearised twin [-]
 DEFAULT_BUDGET = 12
 DEFAULT_SEEDS = 3
 
 SEARCH_KEYS = ("mpc.Np", "mpc.Nc", "mpc.R", "mpc.passive_weight", "estimator.kind",
-               "sensors.speed_filter_hz", "estimator.accel_noise")
+               "sensors.speed_filter_hz", "estimator.accel_noise", "mpc.relinearize_every")
 
 
 @dataclass
 class Candidate:
     id: int
     keys: dict  # section.key -> value: the overrides of the study
-    source: str = "grid"  # "grid", or "study" (the study's own tuning)
+    source: str = "grid"  # "grid", "study" (the study's own tuning) or "relin" (a relinearised twin)
     rho: float | None = None  # R / sum s(i)^2 of a grid candidate
     pw_factor: float | None = None  # passive_weight / w0 of a grid candidate
     linear: dict = field(default_factory=dict)
@@ -162,7 +179,7 @@ def candidate_grid(config, prepared, fixed: set) -> list[Candidate]:
     w0 = passive_weight_scale(config, lm)
     factors = [None] if ("mpc.passive_weight" in fixed or w0.size == 0) else list(PW_FACTORS)
     user_estimate = any(k.startswith("estimator.") or k.startswith("sensors.speed_filter") for k in fixed)
-    estimates = [None] if user_estimate else list(SPEED_ESTIMATES)
+    estimates = [None] if user_estimate else list(TUNE_SPEED_ESTIMATES)
     ncs = [None] if "mpc.Nc" in fixed else list(NC_GRID)
     out = [Candidate(0, {}, source="study")]
     for Np in horizons:
@@ -343,6 +360,29 @@ def plant_pass(raw: dict, kept, controller: str, seeds: int, swing_bound: float,
     return result
 
 
+def relin_every(prepared) -> int:
+    """Steps between relinearisations of a twin: ``RELIN_SEGMENTS`` models along the move."""
+    r = np.asarray(prepared[5])
+    moving = np.flatnonzero(np.any(np.abs(r - r[-1]) > 1e-12, axis=1))
+    move_steps = int(moving[-1]) + 1 if moving.size else r.shape[0]
+    return max(1, int(np.ceil(move_steps / RELIN_SEGMENTS)))
+
+
+def relin_twins(kept, every: int, first_id: int, n: int = RELIN_TWINS) -> list[Candidate]:
+    """The relinearised twins of the module docstring: of the candidates run on every seed
+    without failing, those within the swing and torque bounds (verdict "" or the RMS ratio)
+    by objective, then the others by swing."""
+    ran = [c for c in kept if c.plant and c.plant.get("seeds_ok") == c.plant.get("seeds")
+           and math.isfinite(c.objective)]
+    ratio_only = sorted((c for c in ran if not c.verdict or "RMS ratio" in c.verdict), key=lambda c: c.objective)
+    rest = sorted((c for c in ran if c not in ratio_only), key=lambda c: c.plant["passive_swing_rad"])
+    out = []
+    for c in (ratio_only + rest)[:n]:
+        out.append(Candidate(first_id + len(out), {**c.keys, "mpc.relinearize_every": int(every)}, source="relin",
+                             rho=c.rho, pw_factor=c.pw_factor))
+    return out
+
+
 def _config_of(raw: dict):
     from mbctl.study import study_from_dict
 
@@ -393,6 +433,22 @@ def tune(config, controller: str = "erd", *, budget: int = DEFAULT_BUDGET, seeds
                        workers=workers, progress=progress_plant)
     result.workers = sweep.workers
     feasible = [c for c in kept if not c.verdict and math.isfinite(c.objective)]
+    if not feasible and "mpc.relinearize_every" not in (fixed or ()) and base.mpc.relinearize_every == 0:
+        twins = relin_twins(kept, relin_every(prepared), len(candidates))
+        if twins:
+            candidates.extend(twins)
+            if echo:
+                echo(f"tune: no candidate met every constraint; relinearised twins of {len(twins)} "
+                     f"(mpc.relinearize_every = {twins[0].keys['mpc.relinearize_every']}) on the linear analysis")
+            linear_pass(raw, base, twins, prepared, swing_bound, progress_linear)
+            passed = [c for c in twins if not c.screen]
+            if passed:
+                if echo:
+                    echo(f"tune: plant pass, {len(passed)} relinearised twins x {seeds} seeds")
+                plant_pass(raw, passed, controller, seeds, swing_bound, effort, std_ratio=std_ratio,
+                           scheduler=scheduler, workers=workers, progress=progress_plant)
+                kept.extend(passed)
+                feasible = [c for c in passed if not c.verdict and math.isfinite(c.objective)]
     if feasible:
         best = min(feasible, key=lambda c: c.objective)
         best.chosen = True
@@ -468,7 +524,7 @@ def _fmt(v) -> str:
     return str(v)
 
 
-CSV_COLUMNS = ("id", "source", "Np", "Nc", "rho", "R", "pw_factor", "passive_weight", "estimator", "speed_filter_hz", "accel_noise",
+CSV_COLUMNS = ("id", "source", "Np", "Nc", "relinearize_every", "rho", "R", "pw_factor", "passive_weight", "estimator", "speed_filter_hz", "accel_noise",
                "stable", "growth_rate_per_s", "dominant_hz", "quant_torque_pct", "quant_angle_rms_rad",
                "screen", "plant_run", "seeds_ok", "e_rms_mm", "e_max_mm", "e_rms_worst_mm", "e_max_worst_mm",
                "tau_rms_nm", "tau_max_nm", "passive_swing_rad", "tip_vibration_mm", "std_e_rms_mm", "std_ratio",
@@ -483,6 +539,7 @@ def candidate_row(cand: Candidate, config) -> dict:
     row = {
         "id": cand.id, "source": cand.source, "rho": cand.rho, "pw_factor": cand.pw_factor,
         "Np": k.get("mpc.Np", config.mpc.Np), "Nc": k.get("mpc.Nc", config.mpc.Nc),
+        "relinearize_every": k.get("mpc.relinearize_every", config.mpc.relinearize_every),
         "R": k.get("mpc.R", config.mpc.R), "passive_weight": k.get("mpc.passive_weight", config.mpc.passive_weight),
         "estimator": kind,
         "speed_filter_hz": k.get("sensors.speed_filter_hz", config.sensors.speed_filter_hz)
