@@ -104,3 +104,45 @@ def test_no_candidate_exits_1_naming_the_constraint(tmp_path):
     assert "no candidate passed the linear first pass" in res.output
     assert "unstable" in res.output
     assert (tmp_path / "t" / "candidates.csv").is_file() and not (tmp_path / "t" / "tuned.toml").exists()
+
+
+# Issue 9 item 4 on a new arm: the two-input arm, whose erd the fixed model at q0 limits
+# (its elbow moves far from q0), with a small budget. The grid is narrowed by --set to one
+# horizon, Nc, R and the low-noise Kalman estimate, leaving the passive weight's axis;
+# the relinearised twins of the plant pass are what meets the RMS ratio.
+ITEM4_ARM = "threelink_2in"
+ITEM4_SETS = ["mpc.Np=144", "mpc.Nc=4", "mpc.R=[0.467, 1.067]", 'estimator.kind="kalman"',
+              "estimator.accel_noise=1"]
+
+
+@pytest.mark.slow
+def test_tune_on_a_new_arm_writes_a_study_meeting_issue_9_item_4(tmp_path):
+    from mbctl.robot import Robot
+    from mbctl.tune import SWING_BOUND, STD_RATIO, TAU_MARGIN
+
+    out = tmp_path / "tune"
+    args = ["tune", str(ROBOTS / f"{ITEM4_ARM}.urdf"), "--budget", "2", "--seeds", "1", "--workers", "1",
+            "--out", str(out)]
+    for s in ITEM4_SETS:
+        args += ["--set", s]
+    res = _invoke(args)
+    assert res.exit_code == 0, res.output
+    rows = list(csv.DictReader(open(out / "candidates.csv")))
+    chosen = next(r for r in rows if r["chosen"] == "1")
+    # the fixed model did not meet every constraint; a relinearised twin did
+    assert chosen["source"] == "relin" and int(chosen["relinearize_every"]) > 0
+    assert not any(r["verdict"] == "ok" for r in rows if r["source"] != "relin" and r["plant_run"] == "1")
+    # the written study, run as it is: item 4's constraints on its own figures
+    run = tmp_path / "run"
+    res = _invoke(["study", str(out / "tuned.toml"), "--ctrl", "std", "--ctrl", "erd", "--no-record",
+                   "--out", str(run), "--quiet"])
+    assert res.exit_code == 0, res.output
+    summary = json.loads((run / "summary.json").read_text())
+    erd, std = summary["controllers"]["erd"], summary["controllers"]["std"]
+    assert erd["status"] == "ok" and std["status"] == "ok"
+    assert erd["e_rms_mm"] <= STD_RATIO * std["e_rms_mm"]
+    assert erd["passive_swing_rad"] <= SWING_BOUND
+    effort = Robot.load(str(ROBOTS / f"{ITEM4_ARM}.urdf"), None).effort_limit
+    assert erd["tau_max_nm"] <= TAU_MARGIN * float(min(effort))
+    assert summary["analysis"]["stable"] is True
+    assert summary["analysis"]["growth_rate_per_s"] <= -MIN_DECAY
