@@ -21,7 +21,7 @@ out of its axis):
   lower process noise, ``LOW_ACCEL_NOISE``: on hanging3 and threelink_2in the passive
   swing at rest is the encoder quantisation the loop passes on (with an ideal encoder it
   falls from 0.048 to 0.0007 rad and from 0.074 to 0.005 rad), and a Kalman filter that
-  trusts the model more passes on less of it;
+  trusts the model more passes on less of it (measurements in docs/results.md);
 - ``mpc.Nc`` in ``NC_GRID``.
 
 The study's own tuning is one more candidate (``source = "study"``).
@@ -32,8 +32,8 @@ along the plan (``mpc.relinearize_every``, one model per ``1/RELIN_SEGMENTS`` of
 ``source = "relin"``): those that met the swing and torque bounds and failed only on the
 RMS ratio (or on nothing), best objective first, then the smallest swing. Each twin passes
 the first pass again (its frozen loops included) before it runs. The fixed model at q0
-limits erd on an arm that moves far from it: on threelink_2in erd's RMS error falls from
-1.44 to 0.34 mm with it (std: 8.30 mm, 8.07 mm).
+limits erd on an arm that moves far from it: on threelink_2in the fixed-model candidates
+that meet the swing bound reach erd/std = 0.173 at best, their twins 0.043 (docs/results.md).
 
 **First pass, on the linear analysis** (:func:`mbctl.analysis.analyze_study`, the loop of
 the study's own controller, sensors and actuator lag; std, erd and preview share it).
