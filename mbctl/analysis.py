@@ -63,6 +63,11 @@ def closed_loop(ctrl, sensors, actuator_tau: float, plant_lm=None, frozen=None) 
     plm = lm if plant_lm is None else plant_lm
     n, m, ts = lm.n, lm.n_in, lm.ts
     K = np.asarray(ctrl.K_x if frozen is None else frozen[1])[:m]  # the first move's gains on x(k)
+    # mpc.passive_rest_angle_weight: the first move's gain on the passive angles (their
+    # offset from the rest pose is a constant input, outside the loop's dynamics)
+    K_q = np.asarray(frozen[2] if frozen is not None and len(frozen) > 2
+                     else getattr(ctrl, "K_q", np.zeros((m, 0))))[:m]
+    passive = list(lm.robot.passive) if K_q.size and np.any(K_q) else []
     Cy = lm.Cd[:, :n]  # y - y0 = Cy (q - q0): the controller's output, linearised
     kalman = ctrl.estimator
     filt = sensors.filter
@@ -110,6 +115,8 @@ def closed_loop(ctrl, sensors, actuator_tau: float, plant_lm=None, frozen=None) 
             nxt[idx["x_hat"]] = xd
         x = np.concatenate([xd - s[idx["xd_prev"]], Cy @ xd[:n]])
         u = s[idx["u_prev"]] - K @ x
+        if passive:
+            u = u - K_q @ xd[passive]
         plant = np.concatenate([xd_plant, s[idx["tau"]]]) if lag else xd_plant
         plant_next = Phi @ plant + Gam @ u
         nxt[idx["x_d"]] = plant_next[: 2 * n]

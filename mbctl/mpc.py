@@ -60,6 +60,22 @@ class MPCConfig:
         one value per passive joint. The speed is dq_p(k+i) / Ts, the passive rows of the
         velocity-form state, with a zero reference: a damping term for the modes that the
         tip hardly sees.
+    passive_rest_weight: an extra weight on the same passive speeds, only at the predicted
+        steps that fall in the plan's final rest, after the end of the move [1/(rad/s)^2]
+        (beyond the paper; 0 keeps the paper's cost): a number, or one value per passive
+        joint. The move's passive motion (the quasi-static deflection it needs) is left to
+        passive_weight; this term asks the arm to arrive at rest with the passive joints
+        still. The plan is known in advance (like the relinearised model's poses), so the
+        gains of every step are tabulated before the run, per segment of
+        relinearize_every steps (every step when relinearize_every = 0, the model then
+        staying the fixed one at q0).
+    passive_rest_angle_weight: a weight on the passive joints' predicted angles, at the
+        same rest steps, about their static balance at the plan's final pose [1/rad^2]
+        (beyond the paper; 0 keeps the paper's cost): a number, or one value per passive
+        joint. The angle q_p(k+i) = q_p(k) + the predicted increments, so the optimum gets
+        a term -K_q (q_p(k) - q_p,rest) on the measured (or estimated) passive angles.
+        Unlike a speed weight, which an optimum can meet by slowing a mode's oscillation
+        down, it asks for a smaller amplitude. Tabulated like passive_rest_weight.
     relinearize_every: steps between relinearisations of the prediction model along the
         planned trajectory [-] (beyond the paper; 0 keeps the paper's fixed model at q0).
         Segment j uses the arm linearised (Pinocchio RNEA derivatives) at the planned pose
@@ -82,6 +98,8 @@ class MPCConfig:
     max_iter: int = 1000
     output: str = "kinematic"
     passive_weight: float | list = 0.0
+    passive_rest_weight: float | list = 0.0
+    passive_rest_angle_weight: float | list = 0.0
     relinearize_every: int = 0
     solver: str = "proxsuite"
 
@@ -96,7 +114,7 @@ class MPCConfig:
                 raise ConfigError(f"mpc.{key} = {value!r}; expected an integer >= 1")
         if self.Nc > self.Np:
             raise ConfigError(f"mpc.Nc = {self.Nc} exceeds mpc.Np = {self.Np}; expected Nc <= Np")
-        for key in ("Q", "S", "passive_weight"):
+        for key in ("Q", "S", "passive_weight", "passive_rest_weight", "passive_rest_angle_weight"):
             if np.any(np.asarray(getattr(self, key), float) < 0):
                 raise ConfigError(f"mpc.{key} = {getattr(self, key)}; expected weights >= 0")
         if np.any(np.asarray(self.R, float) <= 0):
@@ -207,9 +225,13 @@ class Prediction:
     Beyond the paper, ``passive_weight`` adds performance outputs with a zero reference:
     the passive joints' speeds dq_p(k+i) / Ts = F_p x + Phi_p dU, weighted by W_p. Then
     H = Phi' W_y Phi + Phi_p' W_p Phi_p + W_du, and the state gain gets Phi_p' W_p F_p.
+
+    rest_from: with ``passive_rest_weight``, the first horizon row (0-based; row i predicts
+    step k + i + 1) that falls in the plan's final rest; rows from it on add
+    passive_rest_weight to W_p. None: no row is at rest.
     """
 
-    def __init__(self, vf: VelocityForm, config: MPCConfig):
+    def __init__(self, vf: VelocityForm, config: MPCConfig, rest_from: int | None = None):
         A, B, C = vf.A, vf.B, vf.C
         Np, Nc = config.Np, config.Nc
         n_out, n_in = C.shape[0], B.shape[1]
@@ -225,17 +247,46 @@ class Prediction:
         self.HxF = Phi.T @ (self.Wy[:, None] * F)
         n_p = len(vf.passive)
         wp = np.atleast_1d(np.asarray(config.passive_weight, float))
+        wr = np.atleast_1d(np.asarray(config.passive_rest_weight, float))
         self.F_p = self.Phi_p = self.Wp = None
+        for key, w in (("passive_weight", wp), ("passive_rest_weight", wr)):
+            if np.any(w > 0) and n_p == 0:
+                raise ConfigError(f"mpc.{key} = {getattr(config, key)}; the arm has no passive joint")
+        Wp = np.zeros(n_p * Np)
         if np.any(wp > 0):
-            if n_p == 0:
-                raise ConfigError(f"mpc.passive_weight = {config.passive_weight}; the arm has no passive joint")
-            wp = _weights(config.passive_weight, n_p, "passive_weight")
+            Wp += np.tile(_weights(config.passive_weight, n_p, "passive_weight"), Np)
+        if np.any(wr > 0) and rest_from is not None and rest_from < Np:
+            wr = _weights(config.passive_rest_weight, n_p, "passive_rest_weight")
+            Wp[max(rest_from, 0) * n_p:] += np.tile(wr, Np - max(rest_from, 0))
+        if np.any(Wp > 0):
             E = np.zeros((n_p, A.shape[0]))
             E[np.arange(n_p), vf.passive] = 1.0 / vf.ts  # dq_p / Ts: the passive speeds
             self.F_p, self.Phi_p = predict_rows(A, B, E, Np, Nc)
-            self.Wp = np.tile(wp, Np)
+            self.Wp = Wp
             self.H += self.Phi_p.T @ (self.Wp[:, None] * self.Phi_p)
             self.HxF += self.Phi_p.T @ (self.Wp[:, None] * self.F_p)
+        # The rest-angle term: d(k+i) = q_p(k) - q_rest + F_q,i x + Phi_q,i dU, the running
+        # sums of the predicted passive increments; g gets Phi_q' W_q (F_q x + T (q_p - q_rest)).
+        wa = np.atleast_1d(np.asarray(config.passive_rest_angle_weight, float))
+        self.F_q = self.Phi_q = self.Wq = None
+        self.G_q = np.zeros((Phi.shape[1], n_p))  # the gradient's gain on q_p(k) - q_rest
+        if np.any(wa > 0) and n_p == 0:
+            raise ConfigError(f"mpc.passive_rest_angle_weight = {config.passive_rest_angle_weight}; "
+                              "the arm has no passive joint")
+        if np.any(wa > 0) and rest_from is not None and rest_from < Np:
+            wa = _weights(config.passive_rest_angle_weight, n_p, "passive_rest_angle_weight")
+            Eq = np.zeros((n_p, A.shape[0]))
+            Eq[np.arange(n_p), vf.passive] = 1.0  # dq_p(k+i): the passive angle increments
+            F_e, Phi_e = predict_rows(A, B, Eq, Np, Nc)
+            self.F_q = np.cumsum(F_e.reshape(Np, n_p, -1), axis=0).reshape(Np * n_p, -1)
+            self.Phi_q = np.cumsum(Phi_e.reshape(Np, n_p, -1), axis=0).reshape(Np * n_p, -1)
+            Wq = np.zeros(n_p * Np)
+            Wq[max(rest_from, 0) * n_p:] = np.tile(wa, Np - max(rest_from, 0))
+            self.Wq = Wq
+            T = np.tile(np.eye(n_p), (Np, 1))
+            self.H += self.Phi_q.T @ (Wq[:, None] * self.Phi_q)
+            self.HxF += self.Phi_q.T @ (Wq[:, None] * self.F_q)
+            self.G_q = self.Phi_q.T @ (Wq[:, None] * T)
 
 
 @dataclass
@@ -344,10 +395,17 @@ class MPCController:
         # Beyond the paper: a prediction model relinearised along the plan, as tables of
         # gains per segment (the per-step tables then hold each step's segment).
         self._every = config.relinearize_every
+        self._rest_weighted = bool(np.any(np.asarray(config.passive_rest_weight, float) > 0)
+                                   or np.any(np.asarray(config.passive_rest_angle_weight, float) > 0))
+        self._angle_weighted = bool(np.any(np.asarray(config.passive_rest_angle_weight, float) > 0))
+        self.K_q = Hinv @ pred.G_q  # the optimum's gain on q_p(k) - q_rest (zero without the term)
+        if self._rest_weighted and not self._every:
+            self._every = 1  # the rest weight's gains change every step; the model stays at q0
         self.schedule = []  # per distinct segment: (linear model, K_x, K_z, H, G_x, G_z)
         if self._every:
             if band is not None:
-                raise ConfigError("mpc.relinearize_every is not supported with bench2's output band; set it to 0")
+                raise ConfigError("mpc.relinearize_every and mpc.passive_rest_weight are not supported with "
+                                  "bench2's output band; set them to 0")
             GzZ = self._tabulate_schedule(reference, config)
         self._u_max_rep = np.tile(u_max, Nc)
         self._u_min_rep = np.tile(u_min, Nc)
@@ -398,6 +456,8 @@ class MPCController:
         # fixed views for the step (a slice costs per call otherwise)
         self._xd_q, self._xd_v, self._x_d = self._xd[:n], self._xd[n:], self.x[: 2 * n]
         self._dU_first = self.dU[:n_in]
+        self._passive = list(robot.passive)
+        self._dq_rest = np.zeros(len(self._passive))
 
     def _tabulate_schedule(self, reference: ReferenceModel, config: MPCConfig) -> np.ndarray:
         """Gains of every segment of relinearize_every steps (see MPCConfig); fills the
@@ -406,40 +466,62 @@ class MPCController:
 
         every, Np, lm = self._every, config.Np, self.lm
         robot = lm.robot
+        relin = config.relinearize_every > 0
         n_seg = reference.n_steps // every + 1
         by_target: dict = {}
         seg_of: list = []
         q = lm.q0
+        rest_start = self.rest_start(reference) if self._rest_weighted else None
+        # the passive joints' static balance at the plan's final pose (the model's arm)
+        self.q_rest = robot.pose_for_output(reference.r[-1], lm.q0)[list(robot.passive)]
         for j in range(n_seg):
-            target = reference.r[min(j * every + Np // 2, reference.r.shape[0] - 1)]
-            key = tuple(np.round(np.atleast_1d(target), 12))
+            target = reference.r[min(j * every + Np // 2, reference.r.shape[0] - 1)] if relin else lm.y0
+            # the segment's first step k = j * every: horizon row i predicts step k + i + 1
+            rest_from = None if rest_start is None else int(np.clip(rest_start - j * every - 1, 0, Np))
+            key = (tuple(np.round(np.atleast_1d(target), 12)), rest_from)
             if key not in by_target:
-                q = robot.pose_for_output(target, q)
-                lm_j = linearize(robot, q, lm.ts)
-                pred_j = Prediction(VelocityForm(lm_j), config)
+                if relin:
+                    q = robot.pose_for_output(target, q)
+                    lm_j = linearize(robot, q, lm.ts)
+                else:
+                    lm_j = lm
+                pred_j = Prediction(VelocityForm(lm_j), config, rest_from)
                 G_z = (pred_j.Phi.T * pred_j.Wy) @ reference.N
                 Hinv = np.linalg.inv(pred_j.H)
                 by_target[key] = len(self.schedule)
-                self.schedule.append((lm_j, Hinv @ pred_j.HxF, Hinv @ G_z, pred_j.H, pred_j.HxF, G_z))
+                self.schedule.append((lm_j, Hinv @ pred_j.HxF, Hinv @ G_z, pred_j.H, pred_j.HxF, G_z,
+                                      Hinv @ pred_j.G_q, pred_j.G_q))
             seg_of.append(by_target[key])
         self._seg_of = np.array(seg_of)
         self._neg_K_x_tab = np.ascontiguousarray(np.stack([-s[1] for s in self.schedule]))
         # fixed views and a plain list, so a step picks its gains without allocating
         self._neg_K_x_views = tuple(self._neg_K_x_tab[i] for i in range(len(self.schedule)))
         self._seg_list = [int(i) for i in seg_of]
+        self._neg_K_q_views = tuple(np.ascontiguousarray(-s[6]) for s in self.schedule)
+        self._G_q_views = tuple(np.ascontiguousarray(s[7]) for s in self.schedule)
         GzZ = np.empty((reference.Z.shape[0], self.nU))
         for j, i in enumerate(seg_of):  # the reference's part, per step, with its segment's gains
             rows = slice(j * every, min((j + 1) * every, reference.Z.shape[0]))
-            _, _, K_z, _, _, G_z = self.schedule[i]
+            _, _, K_z, _, _, G_z = self.schedule[i][:6]
             self._KzZ[rows] = reference.Z[rows] @ K_z.T
             GzZ[rows] = -(reference.Z[rows] @ G_z.T)
         return GzZ
+
+    @staticmethod
+    def rest_start(reference: ReferenceModel) -> int:
+        """The first step of the plan's final rest: r(k) equals the final value for every
+        k >= it (the plan is sampled past the run's end, so the rest is always seen)."""
+        r = reference.r.reshape(reference.r.shape[0], -1)
+        moving = np.flatnonzero(np.any(np.abs(r - r[-1]) > 1e-12, axis=1))
+        return int(moving[-1]) + 1 if moving.size else 0
 
     def frozen_models(self) -> list:
         """(linear model, K_x) of each segment: the fixed model at q0, or every distinct
         relinearised one (for the closed-loop analysis)."""
         if not self.schedule:
             return [(self.lm, self.K_x)]
+        if self._angle_weighted:  # (linear model, K_x, K_q): K_q feeds back the passive angles
+            return [(s[0], s[1], s[6]) for s in self.schedule]
         return [(s[0], s[1]) for s in self.schedule]
 
     # ---------------------------------------------------------------------------- API
@@ -497,6 +579,12 @@ class MPCController:
         neg_K_x = self._neg_K_x if not self._every else self._neg_K_x_views[self._seg_list[k // self._every]]
         np.dot(neg_K_x, x, out=dU)  # unconstrained optimum dU* = K_z z - K_x x
         dU += self._KzZ[k]
+        if self._angle_weighted:  # - K_q (q_p(k) - q_rest), the rest-angle term
+            seg = self._seg_list[k // self._every]
+            dq = self._dq_rest
+            np.subtract(q_out[self._passive], self.q_rest, out=dq)
+            dU += self._neg_K_q_views[seg] @ dq
+            self.qp.extra_g = self._G_q_views[seg] @ dq
         status, iters, slack, active = FAST_PATH, 0, 0.0, False
         if self._always_qp or not self._box_ok(dU):
             status, iters, slack, active = self._solve_qp(k)

@@ -167,6 +167,7 @@ class MPCQP:
         self.failures = 0  # solves that did not succeed since reset()
 
         self._every = 0  # no schedule: one model for the whole run
+        self.extra_g = None  # a further unscaled gradient term a controller sets per step
 
     def schedule(self, seg_of: np.ndarray, every: int, H_dU: list, G_x: list) -> None:
         """A relinearised controller's models: step k uses segment seg_of[k // every], with
@@ -202,6 +203,8 @@ class MPCQP:
                 self._seg = seg
         np.dot(G_x_s, x, out=gU)  # g = (G_x x - G_z z) / scale
         gU += self._GzZ_s[k]
+        if self.extra_g is not None:  # a controller's further gradient term (unscaled)
+            gU += self.extra_g / self.scale
         if self.n_in == 1:  # eq. 8 with a scalar u(k-1): the same differences, no broadcast
             up = u_prev[0]
             np.subtract(self._u_min_flat, up, out=self._l_box_flat)

@@ -8,7 +8,7 @@ value; an unknown key is an error that names it. Sections:
                  find_equilibrium (solve the passive joints of q0 for balance)
     [reference]  kind = "quintic" | "pick_place" | "sine", and that kind's keys
     [mpc]        Np, Nc, Q, R, S, u_max, u_min, fast_path, warm_start, eps_abs, max_iter,
-                 output, passive_weight, relinearize_every, solver
+                 output, passive_weight, passive_rest_weight, relinearize_every, solver
     [estimator]  kind = "differentiator" | "kalman", accel_noise, angle_noise
     [plant]      substeps, actuator_tau, payload_delta, payload_scale, stiffness_scale
     [sensors]    encoder_ppr, angle_noise, speed_filter_hz, speed_filter_order, seed
