@@ -1,0 +1,205 @@
+"""The rest-phase damping terms of the MPC (mpc.passive_rest_weight and
+mpc.passive_rest_angle_weight, issue 9): prediction rows against rolling the model
+forward, the controller's command against the minimum of the cost rolled forward (an
+oracle that shares no code with mbctl's prediction matrices), the QP path against the
+fast path, the defaults against the paper's cost, and the closed-loop analysis."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+import pytest
+from typer.testing import CliRunner
+
+from mbctl.analysis import analyze_study, closed_loop
+from mbctl.cli import app
+from mbctl.controllers import ControllerContext, make_controller
+from mbctl.linear import linearize
+from mbctl.mpc import MPCConfig, Prediction, VelocityForm
+from mbctl.plant import Sensors
+from mbctl.robot import Robot
+from mbctl.study import controller_context, load_study, prepare
+from mbctl.trajectories import Quintic
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER = ROOT / "studies" / "paper_fig2.toml"
+BEST = ROOT / "studies" / "paper_best.toml"
+runner = CliRunner()
+
+
+def _twolink():
+    robot = Robot.load(ROOT / "robots" / "twolink.urdf")
+    return robot, linearize(robot, np.array([0.3, 0.0]), 0.001, find_equilibrium=True)
+
+
+def _hanging3():
+    """Two passive joints whose static balance moves with the pose (gravity)."""
+    robot = Robot.load(ROOT / "robots" / "hanging3.urdf")
+    return robot, linearize(robot, np.array([0.4, 0.0, 0.0]), 0.002, find_equilibrium=True)
+
+
+def test_rest_rows_match_rolling_the_model_forward():
+    """F_q x + Phi_q dU is the passive angle's predicted change (the running sum of the
+    rolled increments); the speed and angle weights sit on the rows from rest_from on."""
+    _, lm = _twolink()
+    vf = VelocityForm(lm)
+    Np, Nc, rest_from = 30, 4, 12
+    config = MPCConfig(Np=Np, Nc=Nc, passive_weight=2e-6, passive_rest_weight=5e-6,
+                       passive_rest_angle_weight=3e-3)
+    pred = Prediction(vf, config, rest_from)
+    rng = np.random.default_rng(4)
+    x = rng.normal(size=vf.n_aug) * 1e-3
+    dU = rng.normal(size=Nc) * 1e-2
+    angle = pred.F_q @ x + pred.Phi_q @ dU
+    speed = pred.F_p @ x + pred.Phi_p @ dU
+    xi, total, p = x.copy(), 0.0, vf.passive[0]
+    for i in range(Np):
+        xi = vf.A @ xi + vf.B[:, 0] * (dU[i] if i < Nc else 0.0)
+        total += xi[p]
+        assert angle[i] == pytest.approx(total, rel=1e-9, abs=1e-14)
+        assert speed[i] == pytest.approx(xi[p] / lm.ts, rel=1e-9, abs=1e-12)
+    np.testing.assert_array_equal(pred.Wq, np.r_[np.zeros(rest_from), np.full(Np - rest_from, 3e-3)])
+    np.testing.assert_allclose(pred.Wp, np.r_[np.full(rest_from, 2e-6), np.full(Np - rest_from, 2e-6 + 5e-6)], rtol=1e-15)
+    # no row at rest: the paper's cost plus passive_weight only
+    plain = Prediction(vf, config, None)
+    assert plain.Wq is None and not np.any(plain.G_q)
+    np.testing.assert_array_equal(plain.Wp, np.full(Np, 2e-6))
+
+
+def _rolled_cost(vf, x0, r, dU, q_p0, q_rest, config):
+    """eq. 7 plus the rest terms, summed by rolling x(k+1) = A x + B du one step at a
+    time: every predicted step is at rest here (a plan at rest)."""
+    x, J, q_p = x0.copy(), 0.0, q_p0.copy()
+    p, ts = vf.passive, vf.ts
+    w_speed = config.passive_weight + config.passive_rest_weight
+    for i in range(1, config.Np + 1):
+        du = dU[i - 1] if i <= config.Nc else 0.0
+        x = vf.A @ x + vf.B[:, 0] * du
+        e = r - (vf.C @ x)[0]
+        J += (config.S if i == config.Np else config.Q) * e * e
+        J += w_speed * np.sum((x[p] / ts) ** 2)
+        q_p = q_p + x[p]
+        J += config.passive_rest_angle_weight * np.sum((q_p - q_rest) ** 2)
+    return J + config.R * float(dU @ dU)
+
+
+def _fd_optimum(cost, nz, h=1e-3):
+    """argmin of a quadratic from central differences of it (exact up to rounding)."""
+    g = np.array([(cost(h * e) - cost(-h * e)) / (2 * h) for e in np.eye(nz)])
+    H = np.empty((nz, nz))
+    for i, ei in enumerate(np.eye(nz)):
+        for j, ej in enumerate(np.eye(nz)):
+            H[i, j] = (cost(h * (ei + ej)) - cost(h * (ei - ej)) - cost(h * (ej - ei)) + cost(-h * (ei + ej))) / (4 * h * h)
+    return -np.linalg.solve(H, g)
+
+
+def test_first_move_at_rest_is_the_minimum_of_the_rolled_cost_with_the_rest_terms():
+    """std at rest on a target off q0, from a swinging, deflected state: u(k) = u(k-1) +
+    du*_0, du* the minimum of the rolled cost with the rest speed and angle terms, about
+    the passive joint's static balance at the target (checked with Pinocchio's RNEA)."""
+    robot, lm = _hanging3()
+    target = float(lm.y0[0] + 0.01)
+    traj = Quintic(start=target, stop=target, move_time=1.0)  # the whole plan is at rest
+    config = MPCConfig(Np=40, Nc=3, Q=1.0, S=4.0, R=0.05, u_max=100.0, passive_weight=1e-6,
+                       passive_rest_weight=2e-6, passive_rest_angle_weight=5e-3)
+    ctrl = make_controller("std", ControllerContext(lm, traj, 10, mpc=config))
+    # the rest pose: the target's output, the passive joint balanced
+    q_star = robot.pose_for_output(np.array([target]), lm.q0)
+    model, data = robot.model, robot.model.createData()
+    tau = pin.rnea(model, data, q_star, np.zeros(robot.n), np.zeros(robot.n)) + robot.K @ (q_star - robot.q_rest)
+    assert np.max(np.abs(np.delete(tau, robot.actuated))) < 1e-9
+    assert robot.outputs(q_star)[0] == pytest.approx(target, abs=1e-12)
+    np.testing.assert_allclose(ctrl.q_rest, q_star[robot.passive], atol=1e-12)
+    assert np.max(np.abs(ctrl.q_rest - lm.q0[robot.passive])) > 1e-3  # the offset counts
+
+    rng = np.random.default_rng(5)
+    q_prev = lm.q0 + 0.02 * rng.standard_normal(robot.n)
+    v_prev = 0.05 * rng.standard_normal(robot.n)
+    q = q_prev + 0.002 * rng.standard_normal(robot.n)
+    v = v_prev + 0.1 * rng.standard_normal(robot.n)
+    ctrl.reset(q_prev, v_prev, n_steps=10)
+    u = ctrl.step(0, q, v).copy()
+    vf = VelocityForm(lm)
+    x0 = np.concatenate([q - q_prev, v - v_prev, robot.outputs(q)])
+    p = robot.passive
+    dU = _fd_optimum(lambda d: _rolled_cost(vf, x0, target, d, q[p], q_star[p], config), config.Nc)
+    np.testing.assert_allclose(u, lm.u0 + dU[:1], rtol=1e-6, atol=1e-9)
+    # without the angle term the command differs: the term is in the optimum
+    plain = make_controller("std", ControllerContext(lm, traj, 10, mpc=MPCConfig(
+        Np=40, Nc=3, Q=1.0, S=4.0, R=0.05, u_max=100.0, passive_weight=1e-6, passive_rest_weight=2e-6)))
+    plain.reset(q_prev, v_prev, n_steps=10)
+    assert abs(plain.step(0, q, v)[0] - u[0]) > 1e-3 * abs(u[0] - lm.u0[0])
+
+
+def test_defaults_keep_the_papers_fixed_gains():
+    config = load_study(PAPER)
+    ctrl = make_controller("erd", controller_context(config, prepare(config)))
+    assert config.mpc.passive_rest_weight == 0.0 and config.mpc.passive_rest_angle_weight == 0.0
+    assert ctrl.schedule == [] and len(ctrl.frozen_models()) == 1 and not np.any(ctrl.K_q)
+
+
+def test_rest_weight_without_relinearising_tabulates_per_step_gains_of_the_fixed_model():
+    config = load_study(PAPER, {"mpc.Np": 60, "mpc.R": 30.0, "mpc.passive_rest_angle_weight": 3e-3})
+    ctrl = make_controller("std", controller_context(config, prepare(config)))
+    models = ctrl.frozen_models()
+    assert all(m[0] is ctrl.lm for m in models)  # the model stays the one at q0
+    assert len(models) == config.mpc.Np + 1  # rest rows 0 .. Np: one set of gains each
+    assert not np.any(models[0][2]) and np.any(models[-1][2])  # K_q only once rest is in view
+
+
+def test_rest_angle_qp_path_matches_the_fast_path(tmp_path):
+    common = ["--ctrl", "erd", "--json", "--no-record", "--set", "reference.move_time=0.3",
+              "--set", "reference.rest_time=0.3", "--set", "mpc.Np=60", "--set", "mpc.Nc=4"]
+    fast = runner.invoke(app, ["study", str(BEST), *common, "--out", str(tmp_path / "a")])
+    qp = runner.invoke(app, ["study", str(BEST), *common, "--set", "mpc.fast_path=false", "--out", str(tmp_path / "b")])
+    assert fast.exit_code == 0, fast.output
+    a, b = (json.loads(r.stdout)["erd"] for r in (fast, qp))
+    assert b["qp_solves"] == 600 and a["qp_solves"] == 0
+    assert b["e_rms_mm"] == pytest.approx(a["e_rms_mm"], rel=1e-6)
+    assert b["passive_swing_rad"] == pytest.approx(a["passive_swing_rad"], rel=1e-6)
+
+
+def test_the_analysis_feeds_back_the_rest_angle_gain():
+    """The loop frozen at rest includes -K_q q_p: built without it, the poles differ; and
+    its first step matches the controller's own command for the same deviation."""
+    config = load_study(BEST, {"reference.move_time": 0.3, "reference.rest_time": 0.3, "mpc.Np": 60,
+                               "estimator.kind": "differentiator"})  # xd = the measured angles
+    prepared = prepare(config)
+    ctrl = make_controller("erd", controller_context(config, prepared))
+    lm_r, K_x, K_q = ctrl.frozen_models()[-1]
+    assert np.any(K_q)
+    sensors = Sensors(config.sensors, config.ts, lm_r.n)
+    with_q = closed_loop(ctrl, sensors, config.plant.actuator_tau, frozen=(lm_r, K_x, K_q))
+    without = closed_loop(ctrl, sensors, config.plant.actuator_tau, frozen=(lm_r, K_x))
+    assert not np.allclose(np.linalg.eigvals(with_q.A), np.linalg.eigvals(without.A))
+    # a deviation of the passive angle alone: the command moves by -K_q[0] times it
+    s = np.zeros(with_q.A.shape[0])
+    dq = np.zeros(lm_r.n)
+    dq[lm_r.robot.passive[0]] = 1e-3
+    du = (with_q.Cu @ s + with_q.Du @ dq) - (without.Cu @ s + without.Du @ dq)
+    assert du[0] == pytest.approx(-K_q[0, 0] * 1e-3, rel=1e-9)
+
+
+@pytest.mark.slow
+def test_paper_best_meets_the_swing_target_on_its_seeds_and_payloads(tmp_path):
+    """Issue 9's targets of studies/paper_best.toml beyond the error: swing at rest, the
+    noise seeds and the payloads."""
+    def run(*sets):
+        args = ["study", str(BEST), "--ctrl", "erd", "--json", "--no-record", "--out", str(tmp_path / "r")]
+        for s in sets:
+            args += ["--set", s]
+        res = runner.invoke(app, args)
+        assert res.exit_code == 0, res.output
+        return json.loads(res.stdout)["erd"]
+
+    nominal = run()
+    assert nominal["passive_swing_rad"] <= 0.02
+    for seed in range(3):
+        m = run("sensors.angle_noise=1e-5", f"sensors.seed={seed}")
+        assert m["e_max_mm"] <= 1.5 and m["e_rms_mm"] <= 0.65
+    for scale in (0.8, 1.2):
+        m = run(f"plant.payload_scale={scale}")
+        assert m["e_rms_mm"] <= 1.0 and m["passive_swing_rad"] <= 0.05
