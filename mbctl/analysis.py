@@ -395,7 +395,7 @@ def analyze_study(config, controller: str | None = None, prepared=None, hint: bo
     res = analyze_loop(name, ctrl, sensors, config.plant.actuator_tau, config.sensors.resolution, plant_lm)
     frozen = ctrl.frozen_models() if hasattr(ctrl, "frozen_models") else []
     if len(frozen) > 1:  # a relinearised controller: the worst of its frozen-time loops
-        picks = [frozen[i] for i in np.unique(np.linspace(0, len(frozen) - 1, MAX_FROZEN).round().astype(int))]
+        chosen = set(np.linspace(0, len(frozen) - 1, MAX_FROZEN).round().astype(int).tolist())
 
         def plant_at(lm_j):  # the simulated arm at the segment's pose, when it differs
             if plant_lm is None:
@@ -404,11 +404,21 @@ def analyze_study(config, controller: str | None = None, prepared=None, hint: bo
 
             return linearize(prepared[1], lm_j.q0, config.ts, find_equilibrium=True)
 
+        # Every frozen loop's spectral radius is cheap (no quantisation budget): screen them
+        # all and add the worst to the evenly spaced picks, so that a gain change between two
+        # picks (e.g. mpc.passive_rest_angle_weight's, as the rest comes into the horizon)
+        # is not missed.
+        radii = [float(np.max(np.abs(np.linalg.eigvals(
+            closed_loop(ctrl, sensors, config.plant.actuator_tau, plant_at(f[0]), f).A)))) for f in frozen]
+        chosen.add(int(np.argmax(radii)))
+        picks = [frozen[i] for i in sorted(chosen)]
+
         worst = max((analyze_loop(name, ctrl, sensors, config.plant.actuator_tau, config.sensors.resolution,
                                   plant_at(f[0]), f) for f in picks), key=lambda a: a.spectral_radius)
         worst.notes.append(
-            f"relinearised controller: the worst of {len(picks)} frozen-time loops along the plan "
-            f"(of {len(frozen)} models); at q0 the spectral radius is {res.spectral_radius:.6f}")
+            f"scheduled controller: the worst of {len(frozen)} frozen-time loops along the plan "
+            f"(spectral radius of each; the full analysis of {len(picks)} of them); at q0 the spectral "
+            f"radius is {res.spectral_radius:.6f}")
         res = worst
     if plant_lm is not None:
         res.notes.append("the plant part is the simulated arm (plant.* mismatch), the controller the nominal model")
