@@ -63,6 +63,11 @@ def closed_loop(ctrl, sensors, actuator_tau: float, plant_lm=None, frozen=None) 
     plm = lm if plant_lm is None else plant_lm
     n, m, ts = lm.n, lm.n_in, lm.ts
     K = np.asarray(ctrl.K_x if frozen is None else frozen[1])[:m]  # the first move's gains on x(k)
+    # mpc.passive_rest_angle_weight: the first move's gain on the passive angles (their
+    # offset from the rest pose is a constant input, outside the loop's dynamics)
+    K_q = np.asarray(frozen[2] if frozen is not None and len(frozen) > 2
+                     else getattr(ctrl, "K_q", np.zeros((m, 0))))[:m]
+    passive = list(lm.robot.passive) if K_q.size and np.any(K_q) else []
     Cy = lm.Cd[:, :n]  # y - y0 = Cy (q - q0): the controller's output, linearised
     kalman = ctrl.estimator
     filt = sensors.filter
@@ -110,6 +115,8 @@ def closed_loop(ctrl, sensors, actuator_tau: float, plant_lm=None, frozen=None) 
             nxt[idx["x_hat"]] = xd
         x = np.concatenate([xd - s[idx["xd_prev"]], Cy @ xd[:n]])
         u = s[idx["u_prev"]] - K @ x
+        if passive:
+            u = u - K_q @ xd[passive]
         plant = np.concatenate([xd_plant, s[idx["tau"]]]) if lag else xd_plant
         plant_next = Phi @ plant + Gam @ u
         nxt[idx["x_d"]] = plant_next[: 2 * n]
@@ -388,7 +395,7 @@ def analyze_study(config, controller: str | None = None, prepared=None, hint: bo
     res = analyze_loop(name, ctrl, sensors, config.plant.actuator_tau, config.sensors.resolution, plant_lm)
     frozen = ctrl.frozen_models() if hasattr(ctrl, "frozen_models") else []
     if len(frozen) > 1:  # a relinearised controller: the worst of its frozen-time loops
-        picks = [frozen[i] for i in np.unique(np.linspace(0, len(frozen) - 1, MAX_FROZEN).round().astype(int))]
+        chosen = set(np.linspace(0, len(frozen) - 1, MAX_FROZEN).round().astype(int).tolist())
 
         def plant_at(lm_j):  # the simulated arm at the segment's pose, when it differs
             if plant_lm is None:
@@ -397,11 +404,21 @@ def analyze_study(config, controller: str | None = None, prepared=None, hint: bo
 
             return linearize(prepared[1], lm_j.q0, config.ts, find_equilibrium=True)
 
+        # Every frozen loop's spectral radius is cheap (no quantisation budget): screen them
+        # all and add the worst to the evenly spaced picks, so that a gain change between two
+        # picks (e.g. mpc.passive_rest_angle_weight's, as the rest comes into the horizon)
+        # is not missed.
+        radii = [float(np.max(np.abs(np.linalg.eigvals(
+            closed_loop(ctrl, sensors, config.plant.actuator_tau, plant_at(f[0]), f).A)))) for f in frozen]
+        chosen.add(int(np.argmax(radii)))
+        picks = [frozen[i] for i in sorted(chosen)]
+
         worst = max((analyze_loop(name, ctrl, sensors, config.plant.actuator_tau, config.sensors.resolution,
                                   plant_at(f[0]), f) for f in picks), key=lambda a: a.spectral_radius)
         worst.notes.append(
-            f"relinearised controller: the worst of {len(picks)} frozen-time loops along the plan "
-            f"(of {len(frozen)} models); at q0 the spectral radius is {res.spectral_radius:.6f}")
+            f"scheduled controller: the worst of {len(frozen)} frozen-time loops along the plan "
+            f"(spectral radius of each; the full analysis of {len(picks)} of them); at q0 the spectral "
+            f"radius is {res.spectral_radius:.6f}")
         res = worst
     if plant_lm is not None:
         res.notes.append("the plant part is the simulated arm (plant.* mismatch), the controller the nominal model")
