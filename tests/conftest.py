@@ -12,6 +12,20 @@ import pytest
 
 from mbctl.robot import Robot
 
+
+# ---------------------------------------------------------------- the default run and --all
+def pytest_addoption(parser):
+    parser.addoption("--all", action="store_true", default=False,
+                     help="run every test, the ones marked slow too (CI and the README's test command do); "
+                          "without it, pyproject's addopts deselect them (-m \"not slow\")")
+
+
+def pytest_configure(config):
+    # pyproject's addopts give -m "not slow" (the fast default run); --all drops exactly that
+    # default, so that `pytest --all` is the whole suite. Any other -m is the user's and stays.
+    if config.getoption("--all") and config.option.markexpr.strip() == "not slow":
+        config.option.markexpr = ""
+
 ROBOTS = Path(__file__).resolve().parent.parent / "robots"
 G = 9.81  # Pinocchio's default gravity magnitude [m/s^2], along world -z
 

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-pytestmark = pytest.mark.slow  # see pyproject: deselected by -m "not slow"
+pytestmark = pytest.mark.slow  # see pyproject: run by `pytest --all` (and CI), not by plain `pytest`
 
 FIGURES = [
     # 1. control step

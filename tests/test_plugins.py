@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-pytestmark = pytest.mark.slow  # see pyproject: deselected by -m "not slow"
+pytestmark = pytest.mark.slow  # see pyproject: run by `pytest --all` (and CI), not by plain `pytest`
 
 
 def _mbctl(*args: str, cwd: Path) -> subprocess.CompletedProcess:

@@ -38,6 +38,7 @@ def tuned(tmp_path_factory):
     return out, rows, res.output
 
 
+@pytest.mark.slow  # the plant pass is a sweep on a local Dask cluster (--workers 2)
 def test_tune_writes_a_study_that_runs_and_reproduces_its_plant_figures(tuned, tmp_path):
     out, rows, _ = tuned
     chosen = [r for r in rows if r["chosen"] == "1"]
@@ -64,6 +65,7 @@ def test_tune_writes_a_study_that_runs_and_reproduces_its_plant_figures(tuned, t
     assert summary["analysis"]["stable"] is True
 
 
+@pytest.mark.slow  # the plant pass is a sweep on a local Dask cluster (--workers 2)
 def test_the_chosen_candidate_meets_the_constraints_and_is_the_best_feasible(tuned):
     out, rows, output = tuned
     c = next(r for r in rows if r["chosen"] == "1")
@@ -85,6 +87,7 @@ def test_the_chosen_candidate_meets_the_constraints_and_is_the_best_feasible(tun
     assert f"*{c['id']}" in output
 
 
+@pytest.mark.slow  # the plant pass is a sweep on a local Dask cluster (--workers 2)
 def test_pareto_figure_and_csv_are_consistent(tuned):
     out, rows, _ = tuned
     png = (out / "pareto.png").read_bytes()
