@@ -229,12 +229,18 @@ def test_the_table1_limit_cycle_shows_in_the_passive_swing(tmp_path):
 
 
 def test_set_takes_toml_lists(tmp_path):
+    # Np, R (a list too) and the speed estimate set to the derived ones: they leave the
+    # derivation's search (test_derived_defaults_meet_their_own_rules tests that), so the run is
+    # the derived study's and this test pays no search
     res = runner.invoke(app, ["study", str(ROOT / "robots" / "threelink_2in.urdf"), "--ctrl", "erd", "--json",
                               "--no-record", "--out", str(tmp_path / "r"), "--set", "study.duration=0.1",
-                              "--set", "reference.start=[0.04, 0.32]", "--set", "reference.stop=[0.05, 0.33]"])
+                              "--set", "reference.start=[0.04, 0.32]", "--set", "reference.stop=[0.05, 0.33]",
+                              "--set", "mpc.Np=90", "--set", "mpc.R=[0.04503, 0.09726]",
+                              "--set", 'estimator.kind="kalman"', "--set", "estimator.accel_noise=5.0"])
     assert res.exit_code == 0, res.output
     saved = (tmp_path / "r" / "study.toml").read_text()
-    assert "start = [0.04, 0.32]" in saved
+    assert "start = [0.04, 0.32]" in saved and "stop = [0.05, 0.33]" in saved
+    assert "R = [0.04503, 0.09726]" in saved
 
 
 def test_urdf_damping_is_the_default_and_the_sidecar_overrides_it(tmp_path):
@@ -309,18 +315,19 @@ def test_relinearised_gains_follow_the_planned_pose():
 
 def test_relinearised_qp_path_matches_the_fast_path(tmp_path):
     common = ["--ctrl", "erd", "--json", "--no-record", "--set", "mpc.Np=200", "--set", "mpc.R=30",
-              "--set", "mpc.relinearize_every=10", "--set", "study.duration=0.6"]
+              "--set", "mpc.relinearize_every=10", "--set", "study.duration=0.3"]  # 30 segments
     fast = runner.invoke(app, ["study", str(PAPER), *common, "--out", str(tmp_path / "a")])
     qp = runner.invoke(app, ["study", str(PAPER), *common, "--set", "mpc.fast_path=false", "--out", str(tmp_path / "b")])
     a, b = (json.loads(r.stdout)["erd"] for r in (fast, qp))
-    assert b["qp_solves"] == 600 and a["qp_solves"] == 0
+    assert b["qp_solves"] == 300 and a["qp_solves"] == 0
     assert b["e_rms_mm"] == pytest.approx(a["e_rms_mm"], rel=1e-6)
     assert b["tau_rms_nm"] == pytest.approx(a["tau_rms_nm"], rel=1e-6)
 
 
 def test_relinearised_model_cuts_the_error_of_the_large_move():
-    fixed = load_study(PAPER, {"mpc.Np": 200, "mpc.R": 30.0})
-    moving = load_study(PAPER, {"mpc.Np": 200, "mpc.R": 30.0, "mpc.relinearize_every": 10})
+    # the move itself (2 s of the paper's 2.5 s): the error of a fixed model is made there
+    fixed = load_study(PAPER, {"mpc.Np": 200, "mpc.R": 30.0, "study.duration": 2.0})
+    moving = load_study(PAPER, {"mpc.Np": 200, "mpc.R": 30.0, "mpc.relinearize_every": 10, "study.duration": 2.0})
     from mbctl.study import simulate
 
     e = [simulate(c, ["preview"])[0]["preview"].metrics["e_rms_mm"] for c in (fixed, moving)]

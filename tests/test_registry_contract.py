@@ -18,7 +18,7 @@ from mbctl.simulate import run_closed_loop
 from mbctl.trajectories import TRAJECTORIES, Quintic, make_trajectory
 
 ROOT = Path(__file__).resolve().parents[1]
-N = 300  # control steps of each contract run
+N = 100  # control steps of each contract run (three runs each; bench2 solves its band QP every step)
 U_MAX = 0.2  # N m: a box that the quintic's move exceeds, so bounds are exercised
 
 
@@ -26,7 +26,7 @@ U_MAX = 0.2  # N m: a box that the quintic's move exceeds, so bounds are exercis
 def setup():
     robot = Robot.load(ROOT / "robots" / "twolink.urdf")
     lm = linearize(robot, ts=0.001)
-    traj = Quintic(move_time=0.3, rest_time=0.0)
+    traj = Quintic(move_time=0.1, rest_time=0.0)  # a 0.1 s move: every controller reaches the box
     r = traj.sample(np.arange(N) * 0.001)[0]
     return robot, lm, traj, r, robot.pose_for_output(r[0])
 
@@ -53,6 +53,7 @@ def test_controller_contract(name, setup, request):
         assert getattr(log, key).shape == (N,), key
     assert first.u_cmd.shape == (N, robot.n_in) and np.all(np.isfinite(first.u_cmd))
     assert np.all(np.abs(first.u_cmd) <= U_MAX + 1e-9)  # |u| <= u_max
+    assert np.any(np.abs(first.u_cmd) >= U_MAX - 1e-6)  # ... and the box was reached: the check can fail
     # reset gives the same result: the same controller, run again
     again = _run(ctrl, setup)
     np.testing.assert_allclose(again.u_cmd, first.u_cmd, rtol=0, atol=1e-9)
