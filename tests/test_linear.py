@@ -233,6 +233,21 @@ def test_invariant_zeros_of_a_known_siso_system():
     np.testing.assert_allclose(np.sort(invariant_zeros(A, B, C).real), [-3.0, 2.0], rtol=1e-10)
 
 
+def test_invariant_zeros_with_a_feedthrough_and_a_fast_zero():
+    """(s + 5000)(s + 3) / ((s + 100)(s + 200)): D = 1 (a biproper system) and a zero 25
+    times faster than the fastest pole, which must not be dropped as an infinite one."""
+    den = np.poly([-100.0, -200.0])
+    num = np.poly([-5000.0, -3.0])
+    A = np.array([[-den[1], -den[2]], [1.0, 0.0]])
+    B = np.array([[1.0], [0.0]])
+    C = np.array([num[1:] - den[1:]])  # the strictly proper part: num - D den
+    D = np.array([[1.0]])
+    np.testing.assert_allclose(np.sort(invariant_zeros(A, B, C, D).real), [-5000.0, -3.0], rtol=1e-9)
+    np.testing.assert_allclose(invariant_zeros(A, B, C).real, [5000.0 / 4703.0], rtol=1e-9)  # D = 0: one zero
+    with pytest.raises(ValueError, match="square system"):
+        invariant_zeros(A, np.hstack([B, B]), C)
+
+
 # ---------------------------------------------------------------------- three-link
 def test_threelink_linearises_with_two_modes(threelink):
     lm = linearize(threelink)

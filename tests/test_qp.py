@@ -137,7 +137,7 @@ def test_a_failing_solver_hands_the_step_to_the_fallback(lm, solver):
     res = run_closed_loop(ctrl, lm.robot, r, 0.001, n, lm.robot.pose_for_output(r[0]))
     fell = res.log.status == FALLBACK
     assert fell.sum() > 20 and not np.any(res.log.status == QP_SOLVED)
-    assert res.metrics["fallbacks"] == int(fell.sum())
+    assert res.metrics["fallbacks"] == int(fell.sum()) == ctrl.qp.failures  # each failure counted once
     assert np.all(np.abs(res.u_cmd) <= limit + 1e-12)  # the clip holds the box
     assert np.sum(np.abs(res.u_cmd) >= limit - 1e-12) > 20  # and it was the clip that acted
 
@@ -147,3 +147,172 @@ def test_an_unknown_solver_lists_the_valid_ones():
 
     with pytest.raises(ConfigError, match=r"mpc.solver = 'nope'; expected one of daqp, piqp, proxsuite"):
         MPCConfig(solver="nope")
+
+
+# ------------------------------------------------- the problem data, against the docstring's
+# The QP built straight from small hand-made matrices (no controller, no arm): the rows, the
+# bounds and the gradient are checked against the formulas of mbctl/qp.py's docstring, written
+# out here independently, and the solution against the exact active-set minimiser.
+def _spd(rng, n):
+    M = rng.standard_normal((n, n))
+    return M @ M.T + n * np.eye(n)
+
+
+def test_two_input_box_rows_bounds_and_gradient_are_eq_8():
+    """Two inputs, Nc = 3: u(k-1) differs per input, so the box of each input is its own."""
+    from mbctl.qp import MPCQP
+
+    rng = np.random.default_rng(3)
+    n_in, Nc, nx, steps = 2, 3, 4, 6
+    H_dU = _spd(rng, n_in * Nc)
+    G_x = rng.standard_normal((n_in * Nc, nx))
+    GzZ = rng.standard_normal((steps, n_in * Nc))
+    u_min, u_max = np.array([-1.0, -0.5]), np.array([2.0, 0.7])
+    qp = MPCQP(H_dU, G_x, GzZ, u_min, u_max, Nc, solver=SolverSettings(eps_abs=1e-13, warm_start=False))
+    x, u_prev, k = 40.0 * rng.standard_normal(nx), np.array([0.3, -0.2]), 4
+    qp.reset()  # ProxSuite must be reset (solved once) before its first update
+    qp.update(k, x, u_prev)
+    scale = np.max(np.diag(H_dU))
+    L = np.kron(np.tril(np.ones((Nc, Nc))), np.eye(n_in))  # u(k+j) = u(k-1) + sum_{i<=j} du(k+i)
+    np.testing.assert_allclose(qp.H, H_dU / scale, rtol=1e-15)
+    np.testing.assert_array_equal(qp.C, L)
+    np.testing.assert_allclose(qp.g, (G_x @ x + GzZ[k]) / scale, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(qp.l, np.tile(u_min - u_prev, Nc), rtol=0, atol=1e-15)
+    np.testing.assert_allclose(qp.u, np.tile(u_max - u_prev, Nc), rtol=0, atol=1e-15)
+    assert qp.solve() and qp.failures == 0
+    exact = _exact_box_solution(H_dU, G_x @ x + GzZ[k], L, qp.l, qp.u)
+    u_plan = u_prev + (L @ exact).reshape(Nc, n_in)
+    assert np.any(np.isclose(u_plan, u_min) | np.isclose(u_plan, u_max))  # the box binds
+    np.testing.assert_allclose(qp.dU, exact, atol=1e-7)
+
+
+def _band_qp(slack: str, band: float, rng_seed: int = 5):
+    from mbctl.qp import MPCQP, BandRows
+
+    rng = np.random.default_rng(rng_seed)
+    Nc, nx, steps, m = 2, 3, 4, 3
+    H_dU = _spd(rng, Nc)
+    G_x, GzZ = rng.standard_normal((Nc, nx)), rng.standard_normal((steps, Nc))
+    rows = BandRows(rows=np.array([2, 4, 6]), Phi=rng.standard_normal((m, Nc)), F=rng.standard_normal((m, nx)),
+                    NZ=0.05 * rng.standard_normal((steps, m)), band=band, slack=slack, penalty=50.0,
+                    slack_weight=1e-4)
+    qp = MPCQP(H_dU, G_x, GzZ, np.array([-5.0]), np.array([5.0]), Nc, band=rows,
+               solver=SolverSettings(eps_abs=1e-12, warm_start=False))
+    return qp, rows, 0.05 * rng.standard_normal(nx), H_dU
+
+
+@pytest.mark.parametrize("slack", ["single", "per_row"])
+def test_band_rows_are_the_soft_band_in_band_units(slack):
+    qp, b, x, H_dU = _band_qp(slack, band=0.01)
+    k, u_prev = 2, np.array([0.4])
+    qp.update(k, x, u_prev)
+    m, Nc = b.rows.size, 2
+    n_s = 1 if slack == "single" else m
+    assert qp.n_slack == n_s and qp.nz == Nc + n_s
+    sigma = 1.0 / b.band
+    smap = np.ones((m, 1)) if slack == "single" else np.eye(m)
+    L = np.tril(np.ones((Nc, Nc)))
+    C = np.block([[L, np.zeros((Nc, n_s))], [sigma * b.Phi, sigma * smap], [sigma * b.Phi, -sigma * smap],
+                  [np.zeros((n_s, Nc)), np.eye(n_s)]])
+    np.testing.assert_allclose(qp.C, C, rtol=1e-15)
+    e_free = b.NZ[k] - b.F @ x  # [m]
+    np.testing.assert_allclose(qp.l[Nc:], np.concatenate([sigma * (e_free - b.band), np.full(m, -np.inf),
+                                                          np.zeros(n_s)]), rtol=1e-12)
+    np.testing.assert_allclose(qp.u[Nc:], np.concatenate([np.full(m, np.inf), sigma * (e_free + b.band),
+                                                          np.full(n_s, np.inf)]), rtol=1e-12)
+    np.testing.assert_allclose(qp.l[:Nc], -5.0 - 0.4, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(qp.H[Nc:, Nc:], b.slack_weight * np.eye(n_s), rtol=1e-15)
+    np.testing.assert_allclose(qp.g[Nc:], b.penalty, rtol=1e-15)
+    np.testing.assert_allclose(qp.H[:Nc, :Nc], H_dU / np.max(np.diag(H_dU)), rtol=1e-15)
+
+
+@pytest.mark.parametrize("slack", ["single", "per_row"])
+def test_the_band_holds_in_metres_and_slack_and_band_active_report_the_solution(slack):
+    """A tight band (1 mm, the free error is ~ 5 cm): the band binds, relaxed by the slack;
+    a wide band (1 m): it does not bind and the slack is 0."""
+    qp, b, x, _ = _band_qp(slack, band=0.001)
+    k = 1
+    qp.reset()
+    qp.update(k, x, np.array([0.0]))
+    assert qp.solve()
+    z = np.array(qp.z)
+    dU, s = z[:2], z[2:]
+    e = (b.NZ[k] - b.F @ x) - b.Phi @ dU  # the error left on the band rows [m]
+    s_rows = np.full(b.rows.size, s[0]) if slack == "single" else s
+    assert np.all(np.abs(e) <= b.band + s_rows + 1e-9)  # |e| <= band + s on every row
+    assert np.all(s >= -1e-9) and s.max() > 1e-3  # the 1 mm band is relaxed
+    assert qp.slack() == pytest.approx(s.max(), abs=1e-12)
+    assert np.isclose(np.abs(e), b.band + s_rows, atol=1e-7).any()  # a row sits on its relaxed band
+    assert qp.band_active()
+    wide, b2, x2, _ = _band_qp(slack, band=1.0)
+    wide.reset()
+    wide.update(k, x2, np.array([0.0]))
+    assert wide.solve()
+    e2 = (b2.NZ[k] - b2.F @ x2) - b2.Phi @ np.array(wide.dU)
+    assert np.all(np.abs(e2) < 0.5)  # far inside the band
+    assert wide.slack() == pytest.approx(0.0, abs=1e-8) and not wide.band_active()
+
+
+def test_a_qp_without_a_band_reports_no_slack_and_no_active_band(lm):
+    ctrl = make_controller("std", ControllerContext(lm, Quintic(), 20, mpc=MPCConfig(Nc=3, fast_path=False)))
+    ctrl.qp.reset()  # ProxSuite must be reset (solved once) before its first update
+    ctrl.qp.update(0, np.zeros(ctrl.vf.n_aug), np.zeros(1))
+    assert ctrl.qp.solve()
+    assert ctrl.qp.slack() == 0.0 and ctrl.qp.band_active() is False
+
+
+def test_an_unknown_solver_name_given_to_the_qp_itself_lists_the_valid_ones():
+    from mbctl.errors import ConfigError
+    from mbctl.qp import MPCQP
+
+    with pytest.raises(ConfigError, match=r"mpc.solver = 'nope'; expected one of daqp, piqp, proxsuite"):
+        MPCQP(np.eye(2), np.zeros((2, 1)), np.zeros((3, 2)), np.array([-1.0]), np.array([1.0]), 2,
+              solver=SolverSettings("nope"))
+
+
+# ------------------------------------------------------- the solvers in a closed loop
+@pytest.mark.parametrize("warm_start", [True, False], ids=["warm", "cold"])
+@pytest.mark.parametrize("solver", ["piqp", "daqp"])
+def test_every_solver_runs_the_saturating_closed_loop_as_proxsuite_does(lm, solver, warm_start):
+    """The solvers' own per-step path (PIQP: set up once, then update; DAQP: update, warm or
+    not), not a fresh set-up per step: the same closed loop as ProxSuite's to 1e-6 N m. At
+    eps_abs = 1e-13 (at the default 1e-10, PIQP ends up to 1.4e-5 N m off in this loop)."""
+    _require(solver)
+    tr, n = Quintic(), 300
+    r = tr.sample(np.arange(n) * 0.001)[0]
+    runs = {}
+    for name in ("proxsuite", solver):
+        mpc = MPCConfig(Nc=3, u_max=0.03, solver=name, warm_start=warm_start, eps_abs=1e-13)
+        ctrl = make_controller("erd", ControllerContext(lm, tr, n, mpc=mpc))
+        runs[name] = run_closed_loop(ctrl, lm.robot, r, 0.001, n, lm.robot.pose_for_output(r[0]))
+        assert ctrl.qp.failures == int(np.sum(runs[name].log.status == FALLBACK))
+    ref, res = runs["proxsuite"], runs[solver]
+    assert np.sum(res.log.status == QP_SOLVED) > 50 and not np.any(res.log.status == FALLBACK)
+    np.testing.assert_allclose(res.u_cmd, ref.u_cmd, rtol=0, atol=1e-6)
+
+
+def test_a_relinearised_qp_follows_its_schedule_as_the_fast_path_does(lm):
+    """mpc.relinearize_every: the QP loads each segment's H and state gain when the segment
+    starts; with an inactive box it must give the fast path's (unconstrained) moves."""
+    tr, n = Quintic(start=-0.137, stop=0.137, move_time=0.15, rest_time=0.0), 120
+    r = tr.sample(np.arange(n) * 0.001)[0]
+    runs, ctrls = {}, {}
+    for fast in (True, False):
+        mpc = MPCConfig(Np=60, R=30.0, relinearize_every=20, fast_path=fast)
+        ctrls[fast] = make_controller("erd", ControllerContext(lm, tr, n, mpc=mpc))
+        runs[fast] = run_closed_loop(ctrls[fast], lm.robot, r, 0.001, n, lm.robot.pose_for_output(r[0]))
+    gains = np.array([K[0] for _, K in ctrls[True].frozen_models()])
+    assert len(gains) >= 3 and np.ptp(gains, axis=0).max() > 1e-3 * np.abs(gains).max()  # the segments differ
+    assert np.all(runs[False].log.status == QP_SOLVED) and not np.any(runs[True].log.status == QP_SOLVED)
+    np.testing.assert_allclose(runs[False].u_cmd, runs[True].u_cmd, rtol=1e-6, atol=1e-9)
+    # a second run of the same controller starts again from the first segment
+    again = run_closed_loop(ctrls[False], lm.robot, r, 0.001, n, lm.robot.pose_for_output(r[0]))
+    np.testing.assert_allclose(again.u_cmd, runs[False].u_cmd, rtol=0, atol=1e-9)
+
+
+def test_a_qp_with_a_band_takes_no_schedule():
+    from mbctl.errors import ConfigError
+
+    qp, *_ = _band_qp("single", band=0.01)
+    with pytest.raises(ConfigError, match="takes no model schedule"):
+        qp.schedule(np.zeros(1, int), 10, [np.eye(2)], [np.zeros((2, 3))])
