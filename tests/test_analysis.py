@@ -327,7 +327,9 @@ def test_relinearised_qp_path_matches_the_fast_path(tmp_path):
 def test_relinearised_model_cuts_the_error_of_the_large_move():
     # the move itself (2 s of the paper's 2.5 s): the error of a fixed model is made there
     fixed = load_study(PAPER, {"mpc.Np": 200, "mpc.R": 30.0, "study.duration": 2.0})
-    moving = load_study(PAPER, {"mpc.Np": 200, "mpc.R": 30.0, "mpc.relinearize_every": 10, "study.duration": 2.0})
+    # every 50 steps (40 models over the move): the error is 0.34 of the fixed model's, as
+    # with every 10 steps (0.33), at a quarter of the tabulation
+    moving = load_study(PAPER, {"mpc.Np": 200, "mpc.R": 30.0, "mpc.relinearize_every": 50, "study.duration": 2.0})
     from mbctl.study import simulate
 
     e = [simulate(c, ["preview"])[0]["preview"].metrics["e_rms_mm"] for c in (fixed, moving)]

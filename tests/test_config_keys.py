@@ -217,9 +217,21 @@ def _base(context: dict) -> list[np.ndarray]:
     return _BASES[key]
 
 
+def _controllers(key: str) -> list[str]:
+    """The controllers a key's two runs use. A key passes when *any* number changes, so a
+    controller that is not the key's own adds no power, only time: bench2 (a band QP each
+    step) runs for its own section only, erd alone for its own; every other key runs std
+    and erd. Dropping a controller can only make a key test fail, never pass."""
+    if key == "mpc.u_min":  # in the saturated base study only bench2's torque reaches the lower bound
+        return ["bench2"]
+    section = key.split(".", 1)[0]
+    return {"bench2": ["bench2"], "erd": ["erd"]}.get(section, ["std", "erd"])
+
+
 @pytest.mark.parametrize("key", [k for k in numeric_keys() if k in PERTURB])
 def test_changing_a_key_changes_the_numbers(key):
     context, _why = CONTEXT.get(key, ({}, ""))
+    context = {"study.controllers": _controllers(key), **context}
     if key.startswith("reference["):  # the base of a reference key is its kind's base table
         kind = key[len("reference["):].split("]")[0]
         context = {**context, **{f"reference[{kind}].{k}": v for k, v in REFERENCES[kind].items() if k != "kind"}}
