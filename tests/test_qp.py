@@ -298,7 +298,10 @@ def test_a_relinearised_qp_follows_its_schedule_as_the_fast_path_does(lm):
     r = tr.sample(np.arange(n) * 0.001)[0]
     runs, ctrls = {}, {}
     for fast in (True, False):
-        mpc = MPCConfig(Np=60, R=30.0, relinearize_every=20, fast_path=fast)
+        # a small R, so that H is Phi' W Phi's, which moves with the pose (0.5 % between
+        # segments; at R = 30 H is R's to 1e-7 and a QP that never reloads H would pass);
+        # a wide box (|u| stays under 5 N m), so that the QP's optimum is the fast path's
+        mpc = MPCConfig(Np=60, R=1e-3, u_max=100.0, relinearize_every=20, fast_path=fast)
         ctrls[fast] = make_controller("erd", ControllerContext(lm, tr, n, mpc=mpc))
         runs[fast] = run_closed_loop(ctrls[fast], lm.robot, r, 0.001, n, lm.robot.pose_for_output(r[0]))
     gains = np.array([K[0] for _, K in ctrls[True].frozen_models()])
@@ -316,3 +319,24 @@ def test_a_qp_with_a_band_takes_no_schedule():
     qp, *_ = _band_qp("single", band=0.01)
     with pytest.raises(ConfigError, match="takes no model schedule"):
         qp.schedule(np.zeros(1, int), 10, [np.eye(2)], [np.zeros((2, 3))])
+
+
+def test_band_active_when_the_optimum_is_pushed_onto_the_band_from_inside():
+    """The free error is inside a 20 cm band (every band row's l < 0 < u), and the gradient
+    alone pushes the unconstrained optimum out of it: the solution sits on the band, and
+    band_active() must see it from the solution, not from the bounds."""
+    qp, b, _x, H_dU = _band_qp("single", band=0.2)
+    k, x = 3, np.zeros(3)  # x = 0: e_free = N z(k) only (5 cm scale)
+    qp.reset()
+    qp.update(k, x, np.array([0.0]))
+    m = b.rows.size
+    l_band, u_band = np.array(qp.l[2:2 + m]), np.array(qp.u[2 + m:2 + 2 * m])
+    assert np.all(l_band < 0) and np.all(u_band > 0)  # dU = 0 lies inside the band
+    free = np.linalg.solve(H_dU, -np.array(qp.g[:2]) * np.max(np.diag(H_dU)))  # the unconstrained dU
+    e_free = b.NZ[k]
+    assert np.any(np.abs(e_free - b.Phi @ free) > b.band)  # ... and leaves it
+    assert qp.solve()
+    e = e_free - b.Phi @ np.array(qp.dU)
+    assert np.all(np.abs(e) <= b.band + qp.slack() + 1e-9)
+    assert np.isclose(np.abs(e), b.band + qp.slack(), atol=1e-7).any()
+    assert qp.band_active()
