@@ -3,8 +3,9 @@
 The list of keys is generated from the schema (:func:`mbctl.docs.sections`: [study], each
 built-in [reference] kind, the core sections and the built-in controllers' sections), so a
 new numeric key fails :func:`test_every_numeric_key_is_covered` until it gets a
-perturbation here. For each key, a short closed loop of the two-link arm (std, erd and
-bench2, about 0.1 s) runs at a base study and at the base study with that one key changed;
+perturbation here. For each key, a short closed loop of the two-link arm (about 0.1 s; std
+and erd, or the key's own controller: see ``_controllers``) runs at a base study and at the
+base study with that one key changed;
 the fingerprint of a run is everything it produces: the plant's true trajectory (q, q'),
 the sensors' output (encoder angles, speed estimate, measured tip), the controllers'
 commands, the applied torque and every metric. The run is deterministic, so an ignored key
