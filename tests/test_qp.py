@@ -179,6 +179,11 @@ def test_two_input_box_rows_bounds_and_gradient_are_eq_8():
     np.testing.assert_allclose(qp.g, (G_x @ x + GzZ[k]) / scale, rtol=1e-12, atol=1e-15)
     np.testing.assert_allclose(qp.l, np.tile(u_min - u_prev, Nc), rtol=0, atol=1e-15)
     np.testing.assert_allclose(qp.u, np.tile(u_max - u_prev, Nc), rtol=0, atol=1e-15)
+    copy = qp.problem()  # a copy of the same problem, for replays
+    assert set(copy) == {"H", "g", "C", "l", "u"}
+    for key in copy:
+        np.testing.assert_array_equal(copy[key], getattr(qp, key))
+        assert not np.shares_memory(copy[key], getattr(qp, key))
     assert qp.solve() and qp.failures == 0
     exact = _exact_box_solution(H_dU, G_x @ x + GzZ[k], L, qp.l, qp.u)
     u_plan = u_prev + (L @ exact).reshape(Nc, n_in)
