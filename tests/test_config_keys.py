@@ -171,15 +171,19 @@ def _raw(overrides: dict) -> dict:
     return raw
 
 
-def fingerprint(overrides: dict) -> list[np.ndarray]:
+def fingerprint(overrides: dict, metrics: bool = True) -> list[np.ndarray]:
+    """What a run produces; ``metrics=False`` leaves out the metrics (computed from the
+    trajectories and the config: a key that only a metric reads, such as a band that the
+    metrics compare against but the QP ignores, must not count as heard)."""
     results, _plant = simulate(study_from_dict(_raw(overrides), None))
     parts = []
     for name in sorted(results):
         res = results[name]
         parts += [res.q, res.v, res.q_meas, res.v_est, res.y_meas, res.u_cmd, res.tau, res.r]
-        parts.append(np.array([v for k, v in sorted(res.metrics.items())
-                               if k not in WALL_CLOCK and isinstance(v, (int, float))
-                               and not isinstance(v, bool) and math.isfinite(v)], float))
+        if metrics:
+            parts.append(np.array([v for k, v in sorted(res.metrics.items())
+                                   if k not in WALL_CLOCK and isinstance(v, (int, float))
+                                   and not isinstance(v, bool) and math.isfinite(v)], float))
         parts += [res.log.status.astype(float), res.log.iterations.astype(float), res.log.slack]
     return parts
 
@@ -214,7 +218,7 @@ _BASES: dict = {}
 def _base(context: dict) -> list[np.ndarray]:
     key = repr(sorted(context.items()))
     if key not in _BASES:
-        _BASES[key] = fingerprint(context)
+        _BASES[key] = fingerprint(context, metrics=False)
     return _BASES[key]
 
 
@@ -237,7 +241,7 @@ def test_changing_a_key_changes_the_numbers(key):
         kind = key[len("reference["):].split("]")[0]
         context = {**context, **{f"reference[{kind}].{k}": v for k, v in REFERENCES[kind].items() if k != "kind"}}
     base = _base(context)
-    changed = fingerprint({**context, key: PERTURB[key]})
+    changed = fingerprint({**context, key: PERTURB[key]}, metrics=False)  # the run itself, not only its metrics
     assert _differ(base, changed) > 1e-12, f"{key} = {PERTURB[key]!r} changed no number of the run: is it ignored?"
 
 
