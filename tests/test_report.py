@@ -68,8 +68,15 @@ def band_run(tmp_path_factory) -> Path:
     return out
 
 
-def test_report_of_std_and_erd(paper_run):
+@pytest.fixture(scope="module")
+def paper_report(paper_run):
+    """The report of paper_run, written once for the tests that read it: (written, report.md)."""
     written = write_report(paper_run)
+    return written, (paper_run / "report.md").read_text()
+
+
+def test_report_of_std_and_erd(paper_run, paper_report):
+    written = paper_report[0]
     assert written == [paper_run / "tracking.png", paper_run / "torque.png", paper_run / "passive.png",
                        paper_run / "report.md"]
     assert not (paper_run / "band.png").exists()  # no controller with a band
@@ -98,9 +105,8 @@ def test_report_of_std_and_erd(paper_run):
     assert "source: none recorded" in md
 
 
-def test_report_is_idempotent_and_leaves_no_temporaries(paper_run):
-    write_report(paper_run)
-    first = (paper_run / "report.md").read_text()
+def test_report_is_idempotent_and_leaves_no_temporaries(paper_run, paper_report):
+    first = paper_report[1]  # the first write's report.md
     write_report(paper_run)
     assert (paper_run / "report.md").read_text() == first
     assert not list(paper_run.glob(".*.part"))
