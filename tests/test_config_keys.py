@@ -3,8 +3,9 @@
 The list of keys is generated from the schema (:func:`mbctl.docs.sections`: [study], each
 built-in [reference] kind, the core sections and the built-in controllers' sections), so a
 new numeric key fails :func:`test_every_numeric_key_is_covered` until it gets a
-perturbation here. For each key, a short closed loop of the two-link arm (std, erd and
-bench2, about 0.1 s) runs at a base study and at the base study with that one key changed;
+perturbation here. For each key, a short closed loop of the two-link arm (about 0.1 s; std
+and erd, or the key's own controller: see ``_controllers``) runs at a base study and at the
+base study with that one key changed;
 the fingerprint of a run is everything it produces: the plant's true trajectory (q, q'),
 the sensors' output (encoder angles, speed estimate, measured tip), the controllers'
 commands, the applied torque and every metric. The run is deterministic, so an ignored key
@@ -176,15 +177,19 @@ def _raw(overrides: dict) -> dict:
     return raw
 
 
-def fingerprint(overrides: dict) -> list[np.ndarray]:
+def fingerprint(overrides: dict, metrics: bool = True) -> list[np.ndarray]:
+    """What a run produces; ``metrics=False`` leaves out the metrics (computed from the
+    trajectories and the config: a key that only a metric reads, such as a band that the
+    metrics compare against but the QP ignores, must not count as heard)."""
     results, _plant = simulate(study_from_dict(_raw(overrides), None))
     parts = []
     for name in sorted(results):
         res = results[name]
         parts += [res.q, res.v, res.q_meas, res.v_est, res.y_meas, res.u_cmd, res.tau, res.r]
-        parts.append(np.array([v for k, v in sorted(res.metrics.items())
-                               if k not in WALL_CLOCK and isinstance(v, (int, float))
-                               and not isinstance(v, bool) and math.isfinite(v)], float))
+        if metrics:
+            parts.append(np.array([v for k, v in sorted(res.metrics.items())
+                                   if k not in WALL_CLOCK and isinstance(v, (int, float))
+                                   and not isinstance(v, bool) and math.isfinite(v)], float))
         parts += [res.log.status.astype(float), res.log.iterations.astype(float), res.log.slack]
     return parts
 
@@ -219,18 +224,30 @@ _BASES: dict = {}
 def _base(context: dict) -> list[np.ndarray]:
     key = repr(sorted(context.items()))
     if key not in _BASES:
-        _BASES[key] = fingerprint(context)
+        _BASES[key] = fingerprint(context, metrics=False)
     return _BASES[key]
+
+
+def _controllers(key: str) -> list[str]:
+    """The controllers a key's two runs use. A key passes when *any* number changes, so a
+    controller that is not the key's own adds no power, only time: bench2 (a band QP each
+    step) runs for its own section only, erd alone for its own; every other key runs std
+    and erd. Dropping a controller can only make a key test fail, never pass."""
+    if key == "mpc.u_min":  # in the saturated base study only bench2's torque reaches the lower bound
+        return ["bench2"]
+    section = key.split(".", 1)[0]
+    return {"bench2": ["bench2"], "erd": ["erd"]}.get(section, ["std", "erd"])
 
 
 @pytest.mark.parametrize("key", [k for k in numeric_keys() if k in PERTURB])
 def test_changing_a_key_changes_the_numbers(key):
     context, _why = CONTEXT.get(key, ({}, ""))
+    context = {"study.controllers": _controllers(key), **context}
     if key.startswith("reference["):  # the base of a reference key is its kind's base table
         kind = key[len("reference["):].split("]")[0]
         context = {**context, **{f"reference[{kind}].{k}": v for k, v in REFERENCES[kind].items() if k != "kind"}}
     base = _base(context)
-    changed = fingerprint({**context, key: PERTURB[key]})
+    changed = fingerprint({**context, key: PERTURB[key]}, metrics=False)  # the run itself, not only its metrics
     assert _differ(base, changed) > 1e-12, f"{key} = {PERTURB[key]!r} changed no number of the run: is it ignored?"
 
 
