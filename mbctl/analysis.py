@@ -276,9 +276,10 @@ def analyze_loop(name: str, ctrl, sensors, actuator_tau: float, resolution: floa
 
     Np = ctrl.config.Np
     n_max = max(4 * Np, int(round(2.0 / ts)))
-    # a property of the controller's model alone: kept on it for the next analysis of
-    # the same controller (a sweep's cases that change only the plant or the sensors)
-    signs = ctrl.vf.__dict__.setdefault("_final_sign_steps", {})
+    # a property of the linear model alone (not of the weights): kept on it for the next
+    # analysis of a controller on the same model (the defaults' and tune's candidates, a
+    # sweep's cases that change only the plant or the sensors)
+    signs = ctrl.lm.__dict__.setdefault("_final_sign_steps", {})
     if n_max not in signs:
         signs[n_max] = final_sign_step(horizon_sum(ctrl.vf, n_max))
     n_sign = signs[n_max]
