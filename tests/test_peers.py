@@ -57,7 +57,9 @@ def test_a_missing_peer_package_skips_the_section_with_the_extra_named():
     d = out["details"]
     assert d["available"] is False and "do_mpc" in d["missing"]
     assert "mbctl[peers]" in d["note"]
-    assert "do_mpc missing" in proc.stderr  # the note on the progress log
+    # the note on the progress log names what is missing (with the extra absent, all of it)
+    note = next(line for line in proc.stderr.splitlines() if "peers:" in line)
+    assert "do_mpc" in note and "missing" in note and "section skipped" in note
 
 
 @pytest.mark.slow  # do-mpc builds its NLP twice (about 5 s)
