@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import sys
 import tempfile
 from pathlib import Path
 
@@ -57,25 +58,43 @@ _ENTRY_POINTS: dict | None = None
 
 
 def entry_points(group: str) -> list:
-    """The installed entry points of ``group`` (importlib.metadata), read once per process
-    for every group at once: a plugin is found in any process of the same environment,
-    a Dask worker included."""
+    """The installed entry points of ``group``, read once per process for every mbctl
+    group at once: a plugin is found in any process of the same environment, a Dask
+    worker included.
+
+    The metadata directories on sys.path are listed with os.scandir and only the
+    entry_points.txt files that name an mbctl group are parsed (by importlib.metadata):
+    importing importlib.metadata and walking its ~170 distributions costs 20-30 ms of
+    every command here, for no plugin. As importlib.metadata.entry_points() does, a
+    distribution counts once, its first directory on sys.path winning."""
     global _ENTRY_POINTS
     if _ENTRY_POINTS is None:
-        from importlib.metadata import distributions
-
         found: dict = {}
         seen = set()
-        for dist in distributions():
-            # The name from the .dist-info directory, as importlib.metadata.entry_points()
-            # dedups: parsing every METADATA file for its Name costs ~0.1 s a process.
-            name = getattr(dist, "_normalized_name", None) or dist.metadata["Name"]
-            if name in seen:  # the first of a distribution on sys.path wins, as for imports
+        for entry in sys.path:
+            try:
+                names = sorted(d.name for d in os.scandir(entry or ".") if d.name.endswith((".dist-info", ".egg-info")))
+            except OSError:  # not a directory (a zip, a missing path)
                 continue
-            seen.add(name)
-            for ep in dist.entry_points:
-                if ep.group.startswith("mbctl."):
-                    found.setdefault(ep.group, []).append(ep)
+            for dirname in names:
+                name = dirname.rsplit(".", 1)[0].split("-", 1)[0].lower().replace("-", "_").replace(".", "_")
+                if name in seen:
+                    continue
+                seen.add(name)
+                path = os.path.join(entry or ".", dirname)
+                try:
+                    with open(os.path.join(path, "entry_points.txt"), encoding="utf-8") as fh:
+                        text = fh.read()
+                except OSError:
+                    continue
+                if "[mbctl." not in text:
+                    continue
+                from importlib.metadata import PathDistribution
+                from pathlib import Path
+
+                for ep in PathDistribution(Path(path)).entry_points:
+                    if ep.group.startswith("mbctl."):
+                        found.setdefault(ep.group, []).append(ep)
         _ENTRY_POINTS = found
     return list(_ENTRY_POINTS.get(group, []))
 
