@@ -24,6 +24,18 @@ SETS = ["study.duration=4.5", "mpc.Nc=1", 'estimator.kind="kalman"', "estimator.
 def _invoke(args):
     return CliRunner().invoke(app, args, catch_exceptions=False)
 
+def _run_tuned(out, tmp_path):
+    """Run the written tuned.toml as it is (std and erd); (summary, erd, std), both ok."""
+    run = tmp_path / "run"
+    res = _invoke(["study", str(out / "tuned.toml"), "--ctrl", "std", "--ctrl", "erd", "--no-record",
+                   "--out", str(run), "--quiet"])
+    assert res.exit_code == 0, res.output
+    summary = json.loads((run / "summary.json").read_text())
+    erd, std = summary["controllers"]["erd"], summary["controllers"]["std"]
+    assert erd["status"] == "ok" and std["status"] == "ok"
+    return summary, erd, std
+
+
 
 @pytest.fixture(scope="module")
 def tuned(tmp_path_factory):
@@ -50,13 +62,7 @@ def test_tune_writes_a_study_that_runs_and_reproduces_its_plant_figures(tuned, t
     assert math.isclose(float(study["mpc"]["R"]), float(c["R"]), rel_tol=1e-9)
     assert study["estimator"]["kind"] == c["estimator"] == "kalman"
     assert Path(study["study"]["robot"]).is_absolute() and Path(study["study"]["sidecar"]).is_absolute()
-    run = tmp_path / "run"
-    res = _invoke(["study", str(out / "tuned.toml"), "--ctrl", "std", "--ctrl", "erd", "--no-record",
-                   "--out", str(run), "--quiet"])
-    assert res.exit_code == 0, res.output
-    summary = json.loads((run / "summary.json").read_text())
-    erd, std = summary["controllers"]["erd"], summary["controllers"]["std"]
-    assert erd["status"] == "ok" and std["status"] == "ok"
+    summary, erd, std = _run_tuned(out, tmp_path)
     # seed 0 is the study's own sensors: the tuned study reproduces the plant pass exactly
     assert math.isclose(erd["e_rms_mm"], float(c["e_rms_mm"]), rel_tol=1e-6)
     assert math.isclose(erd["e_max_mm"], float(c["e_max_mm"]), rel_tol=1e-6)
@@ -136,13 +142,7 @@ def test_tune_on_a_new_arm_writes_a_study_meeting_issue_9_item_4(tmp_path):
     assert chosen["source"] == "relin" and int(chosen["relinearize_every"]) > 0
     assert not any(r["verdict"] == "ok" for r in rows if r["source"] != "relin" and r["plant_run"] == "1")
     # the written study, run as it is: item 4's constraints on its own figures
-    run = tmp_path / "run"
-    res = _invoke(["study", str(out / "tuned.toml"), "--ctrl", "std", "--ctrl", "erd", "--no-record",
-                   "--out", str(run), "--quiet"])
-    assert res.exit_code == 0, res.output
-    summary = json.loads((run / "summary.json").read_text())
-    erd, std = summary["controllers"]["erd"], summary["controllers"]["std"]
-    assert erd["status"] == "ok" and std["status"] == "ok"
+    summary, erd, std = _run_tuned(out, tmp_path)
     assert erd["e_rms_mm"] <= STD_RATIO * std["e_rms_mm"]
     assert erd["passive_swing_rad"] <= SWING_BOUND
     effort = Robot.load(str(ROBOTS / f"{ITEM4_ARM}.urdf"), None).effort_limit
