@@ -211,6 +211,7 @@ class Sensors:
             filt.z = B[o + 3 * n :].reshape(m, n)
         self._diff = np.zeros(n)
         self._noisy = np.zeros(n)
+        self._draw = np.zeros(n)
 
         # First-order (or no) filter: the per-joint arithmetic runs on Python floats,
         # several times cheaper than numpy calls on vectors of a few elements. Higher
@@ -235,8 +236,11 @@ class Sensors:
     def measure(self, q: np.ndarray) -> None:
         """Sample the encoders at ``q`` and update ``q_meas`` and ``v_est`` in place."""
         if self.config.angle_noise > 0:
-            self._noisy[:] = q
-            self._noisy += self.rng.normal(0.0, self.config.angle_noise, q.shape)
+            # sigma * N(0, 1) into a reused buffer: the numbers of rng.normal(0, sigma), no
+            # array allocated per sample
+            self.rng.standard_normal(out=self._draw)
+            self._draw *= self.config.angle_noise
+            np.add(q, self._draw, out=self._noisy)
             q = self._noisy
         if self._scalar:
             self._measure_scalar(q)
@@ -253,15 +257,16 @@ class Sensors:
         true [q; v], and M[k] = [q_meas; v_est]. Same numbers as :meth:`measure`."""
         from mbctl.kernels import sensors_measure
 
-        B, noise, rng, noisy = self._B, self.config.angle_noise, self.rng, self._noisy
+        B, noise, rng, noisy, draw = self._B, self.config.angle_noise, self.rng, self._noisy, self._draw
         if self._scalar and not self.filter.passthrough:  # the scalar path keeps its own state
             self._q_prev[:] = self._qp_list
             self.filter.z[0] = self._z_list
 
         if noise > 0:
             def measure(q, s, X, M, k):
-                noisy[:] = q
-                np.add(noisy, rng.normal(0.0, noise, q.shape), out=noisy)  # as measure() does
+                rng.standard_normal(out=draw)  # as measure() does
+                draw *= noise
+                np.add(q, draw, out=noisy)
                 sensors_measure(noisy, B, s, X, M, k)
         else:
             def measure(q, s, X, M, k):
