@@ -265,7 +265,7 @@ class Sensors:
         if noise > 0:
             def measure(q, s, X, M, k):
                 rng.standard_normal(out=draw)  # as measure() does
-                draw *= noise
+                np.multiply(draw, noise, out=draw)
                 np.add(q, draw, out=noisy)
                 sensors_measure(noisy, B, s, X, M, k)
         else:
