@@ -139,9 +139,10 @@ def load_target(target: str, set_: list[str] | None, find_equilibrium: bool = Fa
     """The study of ``target``: a study TOML file, or a URDF with the arm's defaults
     (see :func:`mbctl.study.study_for_urdf`), with the --set overrides applied."""
     from mbctl.study import load_study, study_for_urdf
-    from mbctl.sweep import parse_value
 
     overrides = {}
+    if set_:
+        from mbctl.sweep import parse_value  # (sweep and csv are not imported by a plain study)
     for item in set_ or []:
         key, sep, value = item.partition("=")
         if not sep or "." not in key or not value:
