@@ -445,18 +445,17 @@ class Plant:
         aba, model, data, B, f = self._aba, self.model, self.data, self._B, self._f
         (_, q0, v0, _, _), (_, q1, v1, _, _), (_, q2, v2, _, _), (_, q3, v3, _, _) = self._stages
         substeps, check = self.substeps, self._check
+        # every substep but the last ends by preparing the next one's force
+        finals = [plant_final_more] * (substeps - 1) + [plant_final]
 
         def advance(u_cmd, U, T, k):
             plant_begin(B, u_cmd, U, T, k)
-            for _ in range(substeps - 1):
+            for final in finals:
                 plant_stage0(B, aba(model, data, q0, v0, f))
                 plant_stage1(B, aba(model, data, q1, v1, f))
                 plant_stage2(B, aba(model, data, q2, v2, f))
-                plant_final_more(B, aba(model, data, q3, v3, f))
-            plant_stage0(B, aba(model, data, q0, v0, f))
-            plant_stage1(B, aba(model, data, q1, v1, f))
-            plant_stage2(B, aba(model, data, q2, v2, f))
-            if not plant_final(B, aba(model, data, q3, v3, f)):
+                ok = final(B, aba(model, data, q3, v3, f))
+            if not ok:
                 check()  # raises the SimulationError that names the joint
 
         return advance

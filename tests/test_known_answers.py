@@ -22,6 +22,7 @@ from mbctl.linear import linearize
 from mbctl.mpc import MPCConfig, VelocityForm
 from mbctl.robot import Robot
 from mbctl.trajectories import Quintic
+from oracles import fd_optimum
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -60,16 +61,6 @@ def rolled_cost(vf, x0, r, dU, Q, S, R, Np, Nc):
         du = dU[j * n_in: (j + 1) * n_in]
         J += du @ (R * du)
     return J
-
-
-def fd_optimum(cost, nz, h=1e-3):
-    """argmin of a quadratic from central differences of it (exact up to rounding)."""
-    g = np.array([(cost(h * e) - cost(-h * e)) / (2 * h) for e in np.eye(nz)])
-    H = np.empty((nz, nz))
-    for i, ei in enumerate(np.eye(nz)):
-        for j, ej in enumerate(np.eye(nz)):
-            H[i, j] = (cost(h * (ei + ej)) - cost(h * (ei - ej)) - cost(h * (ej - ei)) + cost(-h * (ei + ej))) / (4 * h * h)
-    return -np.linalg.solve(H, g)
 
 
 @pytest.mark.parametrize("case", CASES)

@@ -23,6 +23,7 @@ from mbctl.plant import Sensors
 from mbctl.robot import Robot
 from mbctl.study import controller_context, load_study, prepare
 from mbctl.trajectories import Quintic
+from oracles import fd_optimum
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "studies" / "paper_fig2.toml"
@@ -86,16 +87,6 @@ def _rolled_cost(vf, x0, r, dU, q_p0, q_rest, config):
     return J + config.R * float(dU @ dU)
 
 
-def _fd_optimum(cost, nz, h=1e-3):
-    """argmin of a quadratic from central differences of it (exact up to rounding)."""
-    g = np.array([(cost(h * e) - cost(-h * e)) / (2 * h) for e in np.eye(nz)])
-    H = np.empty((nz, nz))
-    for i, ei in enumerate(np.eye(nz)):
-        for j, ej in enumerate(np.eye(nz)):
-            H[i, j] = (cost(h * (ei + ej)) - cost(h * (ei - ej)) - cost(h * (ej - ei)) + cost(-h * (ei + ej))) / (4 * h * h)
-    return -np.linalg.solve(H, g)
-
-
 def test_first_move_at_rest_is_the_minimum_of_the_rolled_cost_with_the_rest_terms():
     """std at rest on a target off q0, from a swinging, deflected state: u(k) = u(k-1) +
     du*_0, du* the minimum of the rolled cost with the rest speed and angle terms, about
@@ -125,7 +116,7 @@ def test_first_move_at_rest_is_the_minimum_of_the_rolled_cost_with_the_rest_term
     vf = VelocityForm(lm)
     x0 = np.concatenate([q - q_prev, v - v_prev, robot.outputs(q)])
     p = robot.passive
-    dU = _fd_optimum(lambda d: _rolled_cost(vf, x0, target, d, q[p], q_star[p], config), config.Nc)
+    dU = fd_optimum(lambda d: _rolled_cost(vf, x0, target, d, q[p], q_star[p], config), config.Nc)
     np.testing.assert_allclose(u, lm.u0 + dU[:1], rtol=1e-6, atol=1e-9)
     # without the angle term the command differs: the term is in the optimum
     plain = make_controller("std", ControllerContext(lm, traj, 10, mpc=MPCConfig(
