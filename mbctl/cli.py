@@ -787,9 +787,45 @@ def linearize(
     typer.echo("  (use --json for every matrix)")
 
 
+def run_app(argv: list[str]) -> None:
+    """Run the command line on ``argv`` (without the program name).
+
+    When ``argv`` names one command, only that command is built: typer inspects the
+    signature of every command it holds at each start (about 12 ms for all eight, 3 ms
+    for one). A typer app of one command is that command, so it runs on the rest of
+    ``argv`` under the name ``mbctl <command>``, which is what its usage line and errors
+    then say, as from the whole app. ``mbctl``, ``mbctl --help``, an unknown command and
+    shell completion get the whole app, so that help and errors list every command."""
+    import os
+
+    chosen = []
+    if argv and not argv[0].startswith("-") and not any(k.startswith("_MBCTL_COMPLETE") for k in os.environ):
+        chosen = [c for c in app.registered_commands if (c.name or c.callback.__name__.replace("_", "-")) == argv[0]]
+    if len(chosen) != 1:
+        app(args=argv, prog_name="mbctl")
+        return
+    import copy
+
+    one = copy.copy(app)  # the same settings (a shallow copy: app itself is unchanged)
+    one.registered_commands = chosen
+    one(args=argv[1:], prog_name=f"mbctl {argv[0]}")
+
+
+GC_THRESHOLD = 50_000  # allocations between young-generation collections, in the mbctl process
+
+
 def main() -> None:
+    # A command allocates most of what it keeps at its start (the modules it imports, the
+    # models, the buffers). With Python's default threshold (700) the cycle collector
+    # walks those young objects about 115 times before they settle, a full collection
+    # among them: 25-30 ms of a `mbctl study` process of 0.6 s (measured with
+    # gc.callbacks). Reference counting frees everything else at once, as before; cycles
+    # are collected every GC_THRESHOLD allocations instead.
+    import gc
+
+    gc.set_threshold(GC_THRESHOLD, 20, 10)
     try:
-        app()
+        run_app(sys.argv[1:])
     except MbctlError as exc:  # pragma: no cover - commands catch their own
         typer.echo(f"mbctl: error: {exc}", err=True)
         sys.exit(1)

@@ -37,8 +37,22 @@ from mbctl.errors import ConfigError, MbctlError
 from mbctl.simulate import METRIC_KEYS
 
 METRICS = (*METRIC_KEYS, "wall_s")
-BATCHES_PER_WORKER = 4  # a sweep's cases go out in about this many tasks per worker
 BATCH_MAX = 16  # cases per task at most (progress and load balance)
+
+
+def batch_sizes(n_cases: int, n_workers: int, most: int = BATCH_MAX) -> list[int]:
+    """Task sizes for ``n_cases`` cases on ``n_workers`` workers, in submission order:
+    guided self-scheduling. Each task takes 1/(2 n_workers) of the cases still unassigned
+    (at most ``most``, at least 1), so the first tasks are large (few tasks, and a worker
+    reuses what consecutive cases share) and the last ones are single cases, which keeps
+    the workers busy to the end: with equal batches, the worker that drew one batch more
+    finishes a whole batch after the other."""
+    sizes, left, share = [], n_cases, 2 * max(1, n_workers)
+    while left > 0:
+        size = max(1, min(most, -(-left // share)))
+        sizes.append(size)
+        left -= size
+    return sizes
 
 
 def parse_value(text: str):
@@ -420,15 +434,15 @@ def run_sweep(raw_study: dict, source: str, plan: SweepPlan, controllers: list[s
         if not scheduler:
             client.wait_for_workers(workers or os.cpu_count() or 1, timeout=60)
         n_workers = len(client.scheduler_info()["workers"])
-        # Cases go out in batches, a few per worker (fewer tasks for the scheduler, and
-        # a worker reuses what consecutive cases of the same controller side share),
-        # small enough to keep the workers evenly loaded.
+        # Cases go out in batches (fewer tasks for the scheduler, and a worker reuses what
+        # consecutive cases of the same controller side share) that shrink towards the
+        # end, so that the workers finish together (batch_sizes).
         items = [(cfg, i, case) for i, (cfg, case) in enumerate(zip(configs, plan.cases))]
-        size = max(1, min(BATCH_MAX, len(items) // (BATCHES_PER_WORKER * max(1, n_workers))))
-        futures = {
-            client.submit(run_cases, items[j : j + size], controllers, pure=False): [it[1] for it in items[j : j + size]]
-            for j in range(0, len(items), size)
-        }
+        futures, j = {}, 0
+        for size in batch_sizes(len(items), n_workers):
+            batch = items[j : j + size]
+            futures[client.submit(run_cases, batch, controllers, pure=False)] = [it[1] for it in batch]
+            j += size
         rows = []
         done = 0
         pending = as_completed(futures)

@@ -358,3 +358,44 @@ def test_sweep_progress_prints_lines_in_a_log():
         sys.stderr = err
     lines = text.strip().splitlines()
     assert 5 <= len(lines) <= 12 and lines[-1] == "  cases: 100% (20/20)"
+
+
+def test_the_command_line_builds_only_the_named_command_and_says_the_same(capsys, monkeypatch):
+    """`mbctl <command> ...` builds that command alone (start-up), with the usage line,
+    options and errors of the whole app; `mbctl --help` and an unknown command get the
+    whole app."""
+    import typer.main
+
+    from mbctl.cli import run_app
+
+    built = []
+    real = typer.main.get_command
+    monkeypatch.setattr(typer.main, "get_command", lambda t: built.append(len(t.registered_commands)) or real(t))
+    with pytest.raises(SystemExit):
+        run_app(["info", "--help"])
+    with pytest.raises(SystemExit):
+        run_app(["--help"])
+    assert built == [1, len(app.registered_commands)]
+    capsys.readouterr()
+    names = [c.name or c.callback.__name__ for c in app.registered_commands]
+    assert {"study", "analyze", "sweep", "tune", "info", "linearize", "view", "report"} <= set(names)
+    runner = CliRunner()
+    for name in names:
+        with pytest.raises(SystemExit) as done:
+            run_app([name, "--help"])
+        assert done.value.code == 0
+        mine = capsys.readouterr().out
+        whole = runner.invoke(app, [name, "--help"], terminal_width=200).output
+        assert mine.splitlines()[0] == f"Usage: mbctl {name} " + whole.splitlines()[0].split(f" {name} ", 1)[1]
+        options = lambda text: sorted(w for w in text.split() if w.startswith("--"))  # noqa: E731
+        assert options(mine) == options(whole), name
+    with pytest.raises(SystemExit) as done:
+        run_app(["study", "--no-such-option"])
+    assert done.value.code == 2 and "No such option: --no-such-option" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as done:
+        run_app(["stdy"])
+    assert done.value.code == 2 and "No such command 'stdy'" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as done:
+        run_app(["--help"])
+    listing = capsys.readouterr().out
+    assert all(name in listing for name in names)

@@ -15,6 +15,8 @@ import time
 from pathlib import Path
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from typer.testing import CliRunner
 
 from mbctl.cli import app
@@ -275,3 +277,20 @@ def test_ctrl_c_while_the_local_cluster_starts_is_one_line_and_130(tmp_path):
     time.sleep(1)
     left = subprocess.run(["pgrep", "-f", "mbctl._localcluster 1"], capture_output=True, text=True).stdout
     assert left == ""
+
+
+@given(st.integers(0, 2000), st.integers(1, 64))
+@settings(max_examples=200, deadline=None)
+def test_batches_cover_every_case_once_and_shrink_to_single_cases(n_cases, n_workers):
+    """Guided self-scheduling: sizes add up to the cases, never grow, stay within
+    BATCH_MAX, and the last n_workers tasks hold one case each when there are enough
+    cases (so no worker is left with a whole batch after the others finish)."""
+    from mbctl.sweep import BATCH_MAX, batch_sizes
+
+    sizes = batch_sizes(n_cases, n_workers)
+    assert sum(sizes) == n_cases and all(1 <= s <= BATCH_MAX for s in sizes)
+    assert all(a >= b for a, b in zip(sizes, sizes[1:]))
+    if n_cases >= 2 * n_workers:
+        assert sizes[-n_workers:] == [1] * n_workers
+    if n_cases >= 2 * n_workers * BATCH_MAX:
+        assert sizes[0] == BATCH_MAX  # few tasks while many cases are left
