@@ -91,7 +91,7 @@ def _both(config):
     ("studies/paper_best.toml", {"study.duration": 0.3, "mpc.Np": 120, "study.controllers": ["erd"]}),
     ("studies/kalman.toml", {"study.duration": 0.5, "study.controllers": ["erd"]}),
     # bench2: the QP (band rows, slack) on every step, its vectors from the kernels
-    ("studies/paper_fig4.toml", {"study.duration": 0.4, "study.controllers": ["bench2"]}),
+    ("studies/paper_fig4.toml", {"study.duration": 0.2, "study.controllers": ["bench2"]}),
 ])
 def test_compiled_loop_gives_the_numpy_study(target, over):
     config = load_study(ROOT / target, over)
@@ -105,6 +105,8 @@ def test_compiled_loop_gives_the_numpy_study(target, over):
             assert b.metrics[key] == pytest.approx(a.metrics[key], rel=1e-7, abs=1e-9)
     if "mpc.u_max" in over:
         assert np.any(py["erd"].log.status != 0)  # the case did exercise the QP
+    if "bench2" in py:
+        assert np.any(py["bench2"].log.band_active)  # and the band rows did bind
 
 
 @pytest.mark.slow  # the arm-derived defaults of two arms: about 6 s

@@ -322,7 +322,7 @@ def test_a_kill_in_the_middle_of_a_run_keeps_the_finished_run(tmp_path, sig):
     proc = _mbctl("study", study, "--set", "study.duration=60", "--no-record", "-q", "--out", out,
                   preexec_fn=_default_sigint)
     _wait_for_staging(out.parent)
-    time.sleep(0.5)
+    time.sleep(0.2)  # the run is under way: its staging directory exists
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=60)
     if sig == signal.SIGINT:
