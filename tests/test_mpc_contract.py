@@ -188,3 +188,47 @@ def test_the_two_output_measurements(lm2):
     Cq = lm2.Cd[:, : lm2.robot.n]
     np.testing.assert_allclose(lin.x[-n_out:], lm2.y0 + Cq @ (q - lm2.q0), rtol=0, atol=1e-15)
     assert np.max(np.abs(kin.x[-n_out:] - lin.x[-n_out:])) > 1e-6  # they do differ there
+
+
+def test_u_min_must_lie_below_u_max_on_every_input(lm2):
+    n_in = lm2.robot.n_in
+    ok = _controller(lm2, Np=10, u_max=[0.5] * n_in, u_min=[0.5 - 1e-9] * n_in)
+    assert np.all(ok.u_min < ok.u_max)
+    with pytest.raises(ConfigError, match=r"mpc.u_min = \[0.5, -1.0\] must be below mpc.u_max = \[0.5, 1.0\]"):
+        _controller(lm2, Np=10, u_max=[0.5, 1.0], u_min=[0.5, -1.0])
+
+
+def test_fast_path_steps_log_no_band_and_their_time_in_microseconds(lm):
+    """A controller without a band: no step reports band activity or slack. The logged
+    solve times [us] add up to less than the wall time of the steps around them."""
+    import time
+
+    ctrl = _controller(lm, Np=30, Nc=2, u_max=1e-4)
+    q = lm.robot.default_q0()
+    ctrl.reset(q, np.zeros(2), u_prev=np.zeros(1), n_steps=50)
+    t0 = time.perf_counter()
+    for k in range(50):
+        ctrl.step(k, q + 1e-3 * np.sin(k), np.zeros(2))
+    wall_us = (time.perf_counter() - t0) * 1e6
+    log = ctrl.log
+    assert np.any(log.status == FAST_PATH) and np.any(log.status == QP_SOLVED)
+    assert not np.any(log.band_active) and not np.any(log.slack)
+    assert 0 < log.solve_us.sum() <= wall_us
+
+
+def test_band_rows_are_the_horizon_steps_first_to_last_by_stride_for_every_output(lm2):
+    """bench2.first_step, last_step, stride: rows (i - 1) n_out + j of the prediction, for
+    i = first_step, first_step + stride, ... <= last_step, and every output j."""
+    y0, y1 = lm2.y0.tolist(), (lm2.y0 + 0.05).tolist()
+    traj = Quintic(start=y0, stop=y1, move_time=0.2, rest_time=0.1)
+
+    def band_rows(**band):
+        ctx = ControllerContext(lm2, traj, 300, mpc=MPCConfig(Np=12), bench2=BandConfig(**band))
+        return make_controller("bench2", ctx).qp.band.rows.tolist()
+
+    assert band_rows(first_step=3, last_step=11, stride=4) == [4, 5, 12, 13, 20, 21]
+    assert band_rows(first_step=12, last_step=12) == [22, 23]  # one step: first = last = Np
+    assert band_rows(first_step=1, last_step=0, stride=5) == [0, 1, 10, 11, 20, 21]  # last 0: Np
+    for bad in ({"first_step": 5, "last_step": 4}, {"first_step": 1, "last_step": 13}, {"first_step": 13}):
+        with pytest.raises(ConfigError, match="bench2 band steps"):
+            band_rows(**bad)
