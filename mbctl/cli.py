@@ -811,7 +811,7 @@ def run_app(argv: list[str]) -> None:
     one(args=argv[1:], prog_name=f"mbctl {argv[0]}")
 
 
-GC_THRESHOLD = 50_000  # allocations between young-generation collections, in the mbctl process
+GC_THRESHOLD = 100_000  # net allocations between young-generation collections, in the mbctl process
 
 
 def main() -> None:
@@ -819,8 +819,9 @@ def main() -> None:
     # models, the buffers). With Python's default threshold (700) the cycle collector
     # walks those young objects about 115 times before they settle, a full collection
     # among them: 25-30 ms of a `mbctl study` process of 0.6 s (measured with
-    # gc.callbacks). Reference counting frees everything else at once, as before; cycles
-    # are collected every GC_THRESHOLD allocations instead.
+    # gc.callbacks; at 50 000, one collection of 18 ms is left; at 100 000, none).
+    # Reference counting frees everything else at once, as before; reference cycles wait
+    # for GC_THRESHOLD net allocations (a few tens of MB at most) instead of 700.
     import gc
 
     gc.set_threshold(GC_THRESHOLD, 20, 10)
