@@ -1,0 +1,461 @@
+"""Known answers for the closed-loop analysis (mbctl.analysis) away from the symmetric
+point: q0 != 0 under gravity (hanging3 swung sideways), two inputs and two outputs
+(threelink_2in), Q != S, per-input effort limits. The oracles share no code with the
+analysis: the loop run step by step with the controller's own ``step`` and the sensors'
+own ``measure`` on a plant discretised here with scipy's ``expm``; the poles from
+``np.linalg.eigvals``; the noise covariance from the Kronecker form of the discrete
+Lyapunov equation; the horizon sums summed term by term.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.linalg import expm
+
+from mbctl.analysis import (
+    MARGINAL,
+    Analysis,
+    _hints,
+    analyze_loop,
+    closed_loop,
+    final_sign_step,
+    horizon_sum,
+    suggest,
+)
+from mbctl.analysis import analyze_study
+from mbctl.controllers import ControllerContext, make_controller
+from mbctl.estimators import EstimatorConfig
+from mbctl.linear import linearize
+from mbctl.mpc import MPCConfig
+from mbctl.plant import SensorConfig, Sensors
+from mbctl.robot import Robot
+from mbctl.study import load_study, prepare, study_for_urdf
+from mbctl.trajectories import Quintic
+
+ROOT = Path(__file__).resolve().parents[1]
+TS = 0.002
+RES = 2 * np.pi / 4000  # one count of a 4000-pulse encoder [rad]
+
+# (robot, pose near which q0 is taken (passive joints then balanced), Q, S, R, Np, u_max)
+ARMS = {
+    "hanging3": ("hanging3.urdf", [0.4, 0.0, 0.0], 3.0, 11.0, 20.0, 120, 2.0),
+    "threelink_2in": ("threelink_2in.urdf", [0.3, -0.5, 0.2], [1.0, 4.0], [10.0, 2.0], [0.5, 2.0], 60, [3.0, 0.5]),
+}
+# (arm, estimator, speed filter [Hz], filter order, actuator lag [s])
+LOOPS = {
+    "hanging3-filter2-lag": ("hanging3", "differentiator", 40.0, 2, 0.004),
+    "hanging3-filter1-nolag": ("hanging3", "differentiator", 60.0, 1, 0.0),
+    "threelink_2in-kalman-lag": ("threelink_2in", "kalman", 50.0, 1, 0.003),
+    "threelink_2in-raw-nolag": ("threelink_2in", "differentiator", 0.0, 1, 0.0),
+}
+
+
+def _model(arm, pose=None, **robot):
+    urdf, pose0, *_ = ARMS[arm]
+    robot = Robot.load(ROOT / "robots" / urdf, **robot)
+    return linearize(robot, np.array(pose0 if pose is None else pose), TS, find_equilibrium=True)
+
+
+def _controller(arm, estimator="differentiator", lm=None, **mpc):
+    _, _, Q, S, R, Np, u_max = ARMS[arm]
+    lm = _model(arm) if lm is None else lm
+    y0 = lm.y0.tolist() if lm.n_out > 1 else float(lm.y0[0])
+    cfg = MPCConfig(**{"Np": Np, "Nc": 3, "Q": Q, "S": S, "R": R, "u_max": u_max, "output": "linear", **mpc})
+    ctx = ControllerContext(lm, Quintic(start=y0, stop=y0, move_time=1.0), 400, mpc=cfg,
+                            estimator=EstimatorConfig(kind=estimator), encoder_resolution=RES)
+    return make_controller("std", ctx)
+
+
+def _loop(name):
+    arm, est, hz, order, lag = LOOPS[name]
+    ctrl = _controller(arm, est)
+    sens = SensorConfig(encoder_ppr=0, speed_filter_hz=hz, speed_filter_order=order)
+    return ctrl, sens, lag
+
+
+def _plant(plm, lag):
+    """(Phi, Gam) of [x_d; tau - u0] with the first-order lag, ZOH on u (scipy's expm)."""
+    n, m = plm.n, plm.n_in
+    if lag:
+        Ac = np.block([[plm.Ac, plm.Bc], [np.zeros((m, 2 * n)), -np.eye(m) / lag]])
+        Bc = np.vstack([np.zeros((2 * n, m)), np.eye(m) / lag])
+    else:
+        Ac, Bc = plm.Ac, plm.Bc
+    k = Ac.shape[0]
+    E = expm(np.block([[Ac, Bc], [np.zeros((m, k + m))]]) * TS)
+    return E[:k, :k], E[:k, k:]
+
+
+def _run(ctrl, sens, lag, W, plm=None):
+    """The loop run with the controller's and the sensors' own code, from rest at q0,
+    angle noise W[k] added to the measured angles: (u - u0, tau - u0, q - q0) per step."""
+    lm = ctrl.lm
+    plm = lm if plm is None else plm
+    n, m = lm.n, lm.n_in
+    Phi, Gam = _plant(plm, lag)
+    sen = Sensors(sens, TS, n)
+    sen.reset(lm.q0)
+    ctrl.reset(sen.q_meas, sen.v_est, u_prev=lm.u0, n_steps=len(W))
+    p = np.zeros(Phi.shape[0])
+    U, T, Q = np.zeros((len(W), m)), np.zeros((len(W), m)), np.zeros((len(W), n))
+    for k, w in enumerate(W):
+        sen.measure(lm.q0 + p[:n] + w)
+        u = ctrl.step(k, sen.q_meas, sen.v_est) - lm.u0
+        U[k], Q[k] = u, p[:n]
+        T[k] = p[2 * n:] if lag else u
+        p = Phi @ p + Gam @ u
+    return U, T, Q
+
+
+def _predict(loop, W):
+    s = np.zeros(loop.A.shape[0])
+    U, T, Q = [], [], []
+    for w in W:
+        U.append(loop.Cu @ s + loop.Du @ w)
+        T.append(loop.Ct @ s + loop.Dt @ w)
+        Q.append(s[loop.q_rows])
+        s = loop.A @ s + loop.Bw @ w
+    return np.array(U), np.array(T), np.array(Q)
+
+
+def _noise(n, steps=40, seed=0):
+    return 1e-6 * np.random.default_rng(seed).standard_normal((steps, n))
+
+
+# ------------------------------------------------------------ the loop, step by step
+@pytest.mark.parametrize("name", LOOPS)
+def test_closed_loop_is_the_controller_and_sensors_run_step_by_step(name):
+    """u, the applied torque and q of the loop's matrices driven by angle noise equal the
+    controller's own steps on the plant discretised here (ZOH on u through the lag)."""
+    ctrl, sens, lag = _loop(name)
+    W = _noise(ctrl.lm.n)
+    U, T, Q = _run(ctrl, sens, lag, W)
+    loop = closed_loop(ctrl, Sensors(sens, TS, ctrl.lm.n), lag)
+    Up, Tp, Qp = _predict(loop, W)
+    assert np.max(np.abs(U)) > 1e-7 and np.max(np.abs(Q)) > 1e-9  # the noise moves the arm
+    np.testing.assert_allclose(Up, U, rtol=1e-7, atol=1e-9 * np.max(np.abs(U)))
+    np.testing.assert_allclose(Tp, T, rtol=1e-7, atol=1e-9 * np.max(np.abs(T)))
+    np.testing.assert_allclose(Qp, Q, rtol=1e-7, atol=1e-9 * np.max(np.abs(Q)))
+    assert loop.ts == TS and loop.q_rows == slice(0, ctrl.lm.n)
+
+
+def test_closed_loop_with_a_different_plant_model_runs_that_plant():
+    """plant_lm: the plant part of the loop is the other model, the controller's is not."""
+    ctrl, sens, lag = _loop("hanging3-filter2-lag")
+    plm = _model("hanging3", [0.7, 0.0, 0.0])  # the same arm, linearised elsewhere
+    W = _noise(ctrl.lm.n, seed=1)
+    U, T, Q = _run(ctrl, sens, lag, W, plm=plm)
+    loop = closed_loop(ctrl, Sensors(sens, TS, ctrl.lm.n), lag, plant_lm=plm)
+    Up, _, Qp = _predict(loop, W)
+    np.testing.assert_allclose(Up, U, rtol=1e-7, atol=1e-9 * np.max(np.abs(U)))
+    np.testing.assert_allclose(Qp, Q, rtol=1e-7, atol=1e-9 * np.max(np.abs(Q)))
+    own = closed_loop(ctrl, Sensors(sens, TS, ctrl.lm.n), lag)
+    assert not np.allclose(own.A, loop.A)
+
+
+def test_a_frozen_loop_is_the_loop_of_the_controller_built_on_that_model():
+    """frozen = (model, K_x) of another pose gives the loop of a controller built there."""
+    lm2 = _model("threelink_2in", [0.5, -0.9, 0.1])
+    here, there = _controller("threelink_2in"), _controller("threelink_2in", lm=lm2)
+    sensors = Sensors(SensorConfig(encoder_ppr=0, speed_filter_hz=50.0), TS, lm2.n)
+    frozen = closed_loop(here, sensors, 0.003, frozen=(lm2, there.K_x))
+    direct = closed_loop(there, sensors, 0.003)
+    np.testing.assert_allclose(frozen.A, direct.A, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(frozen.Cu, direct.Cu, rtol=1e-12, atol=1e-12)
+    assert not np.allclose(closed_loop(here, sensors, 0.003).A, direct.A)
+
+
+# ---------------------------------------------------------- poles, growth, mode, noise
+def _kron_lyapunov(A, Qn):
+    """P = A P A' + Qn from vec(P) = (I - A (x) A)^-1 vec(Qn) (the oracle)."""
+    k = A.shape[0]
+    return np.linalg.solve(np.eye(k * k) - np.kron(A, A), Qn.reshape(-1)).reshape(k, k)
+
+
+@pytest.mark.parametrize("name", ["hanging3-filter2-lag", "threelink_2in-kalman-lag", "threelink_2in-raw-nolag"])
+def test_analyze_loop_poles_mode_and_quantisation_against_independent_oracles(name):
+    ctrl, sens, lag = _loop(name)
+    lm = ctrl.lm
+    sensors = Sensors(sens, TS, lm.n)
+    loop = closed_loop(ctrl, sensors, lag)
+    a = analyze_loop("std", ctrl, sensors, lag, RES)
+    lam = np.linalg.eigvals(loop.A)
+    dom = lam[np.argmax(np.abs(lam))]
+    rho = np.abs(dom)
+    assert a.stable and rho < 1.0  # these loops are stable: the noise budget is finite
+    assert a.spectral_radius == pytest.approx(rho, rel=1e-12)
+    assert a.growth_rate_per_s == pytest.approx(np.log(rho) / TS, rel=1e-9)
+    assert a.dominant_hz == pytest.approx(abs(np.angle(dom)) / (2 * np.pi * TS), rel=1e-9, abs=1e-9)
+    np.testing.assert_allclose(np.sort_complex(a.poles), np.sort_complex(lam), rtol=1e-9, atol=1e-12)
+    assert np.all(np.diff(np.abs(a.poles)) <= 1e-12)  # largest first
+    # the dominant mode: the eigenvector's joint rows, largest 1; passive share of its energy
+    w, V = np.linalg.eig(loop.A)
+    v = np.abs(V[: lm.n, np.argmax(np.abs(w))])
+    shape = v / v.max()
+    assert list(a.mode_shape) == list(lm.robot.joint_names)
+    np.testing.assert_allclose(list(a.mode_shape.values()), shape, rtol=1e-6, atol=1e-9)
+    share = np.sum(shape[lm.robot.passive] ** 2) / np.sum(shape**2)
+    assert a.passive_share == pytest.approx(share, rel=1e-6, abs=1e-12)
+    # quantisation: white angle noise res^2/12 on each encoder through the loop
+    W = RES**2 / 12 * np.eye(lm.n)
+    P = _kron_lyapunov(loop.A, loop.Bw @ W @ loop.Bw.T)
+    var_u = np.diag(loop.Cu @ P @ loop.Cu.T + loop.Du @ W @ loop.Du.T)
+    var_t = np.diag(loop.Ct @ P @ loop.Ct.T + loop.Dt @ W @ loop.Dt.T)
+    np.testing.assert_allclose(a.quantization_torque_rms_nm, np.sqrt(var_u), rtol=1e-6)
+    np.testing.assert_allclose(a.quantization_torque_applied_rms_nm, np.sqrt(var_t), rtol=1e-6)
+    if lag:  # the lag filters the command: less torque reaches the arm
+        assert np.all(np.sqrt(var_t) < np.sqrt(var_u))
+    u_max = np.atleast_1d(ARMS[LOOPS[name][0]][6])
+    np.testing.assert_allclose(a.quantization_torque_pct, 100 * np.sqrt(var_u) / u_max, rtol=1e-6)
+    assert list(a.quantization_angle_rms_rad) == list(lm.robot.joint_names)
+    np.testing.assert_allclose(list(a.quantization_angle_rms_rad.values()), np.sqrt(np.diag(P)[: lm.n]), rtol=1e-6)
+    assert a.horizon_s == pytest.approx(ctrl.config.Np * TS)
+    assert a.controller == "std" and not a.marginal
+
+
+def test_the_quantisation_torque_is_the_rms_of_the_noise_driven_loop():
+    """Monte-Carlo check of the variance: the loop's own matrices driven by white noise
+    of variance res^2/12 over many runs in parallel (a second, statistical oracle)."""
+    ctrl, sens, lag = _loop("threelink_2in-kalman-lag")
+    sensors = Sensors(sens, TS, ctrl.lm.n)
+    loop = closed_loop(ctrl, sensors, lag)
+    a = analyze_loop("std", ctrl, sensors, lag, RES)
+    rng = np.random.default_rng(5)
+    runs, steps = 400, 1500
+    S = np.zeros((loop.A.shape[0], runs))
+    sig = RES / np.sqrt(12)
+    for _ in range(steps):
+        w = sig * rng.standard_normal((ctrl.lm.n, runs))
+        u, t = loop.Cu @ S + loop.Du @ w, loop.Ct @ S + loop.Dt @ w
+        S = loop.A @ S + loop.Bw @ w
+    # the last step's samples, one per run (independent runs, the loop at steady state)
+    np.testing.assert_allclose(np.sqrt(np.mean(u**2, axis=1)), a.quantization_torque_rms_nm, rtol=0.15)
+    np.testing.assert_allclose(np.sqrt(np.mean(t**2, axis=1)), a.quantization_torque_applied_rms_nm, rtol=0.15)
+
+
+def test_an_unstable_loop_has_infinite_noise_and_no_noise_without_quantisation():
+    ctrl = _controller("hanging3", Np=60)  # a real unstable pole (0 Hz)
+    sensors = Sensors(SensorConfig(encoder_ppr=0, speed_filter_hz=40.0, speed_filter_order=2), TS, ctrl.lm.n)
+    loop = closed_loop(ctrl, sensors, 0.004)
+    w, V = np.linalg.eig(loop.A)
+    i = np.argmax(np.abs(w))
+    rho = np.abs(w[i])
+    assert rho > 1.0 and w[i].imag == 0.0
+    a = analyze_loop("std", ctrl, sensors, 0.004, RES)
+    assert not a.stable and a.spectral_radius == pytest.approx(rho, rel=1e-12)
+    assert a.growth_rate_per_s == pytest.approx(np.log(rho) / TS, rel=1e-9) and a.growth_rate_per_s > 0
+    assert a.dominant_hz == 0.0
+    # a real mode: its eigenvector alone (the next one is another mode)
+    v = np.abs(V[: ctrl.lm.n, i])
+    np.testing.assert_allclose(list(a.mode_shape.values()), v / v.max(), rtol=1e-6, atol=1e-9)
+    assert a.quantization_torque_rms_nm == [np.inf] and a.quantization_torque_applied_rms_nm == [np.inf]
+    assert a.quantization_torque_pct == [np.inf]
+    assert all(v == np.inf for v in a.quantization_angle_rms_rad.values())
+    assert a.warnings()[0].startswith("the linear closed loop is unstable")
+    none = analyze_loop("std", ctrl, sensors, 0.004, 0.0)
+    assert none.quantization_torque_rms_nm == [0.0] and none.quantization_torque_pct == [0.0]
+    assert none.quantization_torque_applied_rms_nm == [0.0]
+    assert list(none.quantization_angle_rms_rad.values()) == [0.0] * ctrl.lm.n
+    stable = _controller("hanging3")
+    z = analyze_loop("std", stable, sensors, 0.004, 0.0)
+    assert z.stable and z.quantization_torque_rms_nm == [0.0]
+    assert list(z.quantization_angle_rms_rad.values()) == [0.0] * ctrl.lm.n
+
+
+def test_analyze_loop_of_a_frozen_segment_is_the_analysis_of_that_segment():
+    lm2 = _model("threelink_2in", [0.5, -0.9, 0.1])
+    here, there = _controller("threelink_2in"), _controller("threelink_2in", lm=lm2)
+    sensors = Sensors(SensorConfig(encoder_ppr=0, speed_filter_hz=50.0), TS, lm2.n)
+    frozen = analyze_loop("std", here, sensors, 0.003, RES, frozen=(lm2, there.K_x))
+    direct = analyze_loop("std", there, sensors, 0.003, RES)
+    own = analyze_loop("std", here, sensors, 0.003, RES)
+    assert frozen.spectral_radius == pytest.approx(direct.spectral_radius, rel=1e-12)
+    assert frozen.spectral_radius != pytest.approx(own.spectral_radius, rel=1e-6)
+    np.testing.assert_allclose(frozen.quantization_torque_rms_nm, direct.quantization_torque_rms_nm, rtol=1e-9)
+
+
+# ----------------------------------------------------------------- the horizon sums
+class _VF:
+    def __init__(self, A, B, C):
+        self.A, self.B, self.C = A, B, C
+
+
+def _direct_sums(vf, n_max):
+    out, x, s = [], vf.B.copy(), np.zeros((vf.C.shape[0], vf.B.shape[1]))
+    for _ in range(n_max):
+        s = s + vf.C @ x
+        out.append(s)
+        x = vf.A @ x
+    return np.array(out)
+
+
+@pytest.mark.parametrize("arm", ARMS)
+def test_horizon_sum_is_the_sum_of_the_step_response_and_the_sign_step_is_found(arm):
+    ctrl = _controller(arm)
+    vf = ctrl.vf
+    n_max = 300
+    H = horizon_sum(vf, n_max)
+    ref = _direct_sums(vf, n_max)
+    assert H.shape == (n_max, vf.C.shape[0], vf.B.shape[1])
+    np.testing.assert_allclose(H, ref, rtol=1e-9, atol=1e-12 * np.max(np.abs(ref)))
+    # the step from which the sign of det H stays final, found by walking back
+    d = np.sign(np.linalg.det(ref))
+    N = n_max
+    while N > 1 and d[N - 2] == d[-1]:
+        N -= 1
+    assert final_sign_step(H) == N
+
+
+def test_final_sign_step_of_a_non_minimum_phase_system():
+    """s(i) = C A^(i-1) B of a stable system with one positive and one negative mode: the
+    horizon sum starts negative and turns positive at a step computed here by hand."""
+    A = np.diag([0.5, 0.9])
+    B = np.array([[1.0], [1.0]])
+    C = np.array([[-2.0, 1.0]])  # sum: -2 (1 - 0.5^N)/0.5 + (1 - 0.9^N)/0.1
+    vf = _VF(A, B, C)
+    H = horizon_sum(vf, 40)
+    N = np.arange(1, 41)
+    np.testing.assert_allclose(H[:, 0, 0], -4 * (1 - 0.5**N) + 10 * (1 - 0.9**N), rtol=1e-12)
+    first = int(N[np.flatnonzero(-4 * (1 - 0.5**N) + 10 * (1 - 0.9**N) > 0)[0]])
+    assert first > 1 and final_sign_step(H) == first
+    # two inputs and outputs, a sign flip of det H at step 3 then back at 6
+    d = np.array([1.0, 1.0, -1.0, -2.0, -1.0, 3.0, 2.0, 1.0])
+    H2 = np.array([np.diag([x, 1.0]) for x in d])
+    assert final_sign_step(H2) == 6
+    assert final_sign_step(H2[:2]) == 1  # the sign never changes
+    assert final_sign_step(np.array([np.diag([-1.0, 1.0]), np.diag([1.0, 1.0])])) == 2
+
+
+@pytest.mark.parametrize("Np, n_max", [(60, 1000), (300, 1200)])
+def test_the_analysis_reports_the_final_sign_step_of_its_model(Np, n_max):
+    """final_sign_s = (first step of the final sign) Ts, over max(4 Np, 2 s / Ts) steps:
+    2 s / Ts = 1000 steps, or 4 Np when longer; kept on the model under that length."""
+    ctrl = _controller("threelink_2in", Np=Np)
+    sensors = Sensors(SensorConfig(encoder_ppr=0), TS, ctrl.lm.n)
+    a = analyze_loop("std", ctrl, sensors, 0.003, RES)
+    ref = _direct_sums(ctrl.vf, n_max)
+    d = np.sign(np.linalg.det(ref))
+    N = n_max
+    while N > 1 and d[N - 2] == d[-1]:
+        N -= 1
+    assert a.final_sign_s == pytest.approx(N * TS)
+    assert ctrl.lm._final_sign_steps == {n_max: N}
+
+
+# ------------------------------------------------------------- verdict, hints, JSON
+def _analysis(**kw):
+    base = dict(controller="std", stable=True, spectral_radius=0.99, growth_rate_per_s=-5.0, dominant_hz=3.0,
+                poles=np.array([0.99 + 0.01j, 0.5]), mode_shape={"a": 1.0, "b": 0.25}, passive_share=0.2,
+                quantization_torque_rms_nm=[0.01, 0.02], quantization_torque_pct=[1.0, 2.0],
+                quantization_torque_applied_rms_nm=[0.009, 0.019], quantization_angle_rms_rad={"a": 1e-4, "b": 2e-4},
+                final_sign_s=0.05, horizon_s=0.1)
+    base.update(kw)
+    return Analysis(**base)
+
+
+def test_marginal_and_warnings_at_their_thresholds():
+    assert not _analysis(spectral_radius=1.0 - 2 * MARGINAL).marginal
+    assert _analysis(spectral_radius=1.0 - MARGINAL).marginal
+    assert _analysis().warnings() == []
+    w = _analysis(spectral_radius=1.0 - MARGINAL / 2, growth_rate_per_s=-0.1, dominant_hz=6.25,
+                  passive_share=0.8).warnings()
+    assert w == ["the linear closed loop is marginal: dominant pole |z| = 0.99995, -0.10 /s at 6.25 Hz "
+                 "(80 % passive-joint motion)"]
+    w = _analysis(stable=False, spectral_radius=1.01, growth_rate_per_s=2.5, passive_share=0.5).warnings()
+    assert w == ["the linear closed loop is unstable: dominant pole |z| = 1.01000, +2.50 /s at 3.00 Hz"]
+    w = _analysis(quantization_torque_rms_nm=[0.01, 0.3], quantization_torque_pct=[10.0, 10.5]).warnings()
+    assert w == ["encoder quantisation alone causes 0.3 N m RMS on input 1 (10 % of its effort limit)"]
+    assert _analysis(quantization_torque_pct=[np.inf, 1.0]).warnings() == []
+
+
+def test_to_dict_is_strict_json_of_every_field():
+    d = _analysis(stable=False, spectral_radius=1.01, quantization_torque_rms_nm=[np.inf, 0.5],
+                  quantization_torque_pct=[np.inf, 5.0], quantization_torque_applied_rms_nm=[np.nan, 0.4],
+                  quantization_angle_rms_rad={"a": np.inf, "b": 1e-3}, hints=["h"], notes=["n"]).to_dict()
+    assert d == {
+        "controller": "std", "stable": False, "marginal": True, "spectral_radius": 1.01,
+        "growth_rate_per_s": -5.0, "dominant_hz": 3.0, "dominant_mode": {"a": 1.0, "b": 0.25},
+        "passive_share": 0.2, "poles": [[0.99, 0.01], [0.5, 0.0]],
+        "quantization_torque_rms_nm": [None, 0.5], "quantization_torque_pct_effort": [None, 5.0],
+        "quantization_torque_applied_rms_nm": [None, 0.4], "quantization_angle_rms_rad": {"a": None, "b": 1e-3},
+        "horizon_final_sign_s": 0.05, "horizon_s": 0.1, "hints": ["h"], "notes": ["n"],
+    }
+    assert _analysis(growth_rate_per_s=np.inf).to_dict()["growth_rate_per_s"] is None
+    d = _analysis().to_dict()
+    assert d["stable"] is True and d["marginal"] is False
+
+
+def test_hints_name_the_horizon_the_fast_oscillation_the_passive_mode_and_the_quantisation():
+    # threelink_2in with its spring 36 times stiffer: one mode near 60 Hz, so that a
+    # dominant pole above 30 Hz can be next to a mode or not
+    ctrl = _controller("threelink_2in", lm=_model("threelink_2in", stiffness_scale=36.0), Np=25)  # Ts = 2 ms
+    (f,) = [mm.freq_hz for mm in ctrl.lm.modes()]
+    assert 45.0 < f < 80.0
+    assert _hints(_analysis(), ctrl, 25) == []
+    assert _hints(_analysis(), ctrl, 27) == [
+        "Np·Ts = 50 ms ends before the tip step response's horizon sum takes its final sign (54 ms); try Np >= 41"]
+    fast = ("the loop oscillates at {:.0f} Hz, faster than the arm's modes: it is too stiff for the speed "
+            'estimate and the actuator lag; raise mpc.R (x10) or use estimator.kind = "kalman"')
+
+    def loop_hints(n_sign=1, **kw):
+        return _hints(_analysis(**{"stable": False, "spectral_radius": 1.01, "passive_share": 0.2, **kw}), ctrl, n_sign)
+
+    assert loop_hints(dominant_hz=1.5 * f) == [fast.format(1.5 * f)]
+    assert loop_hints(dominant_hz=1.2 * f) == []  # next to the mode (within 35 %)
+    assert loop_hints(dominant_hz=0.7 * f) == []
+    assert loop_hints(dominant_hz=0.5 * f) == []  # below 30 Hz
+    assert loop_hints(dominant_hz=30.0) == [] and loop_hints(dominant_hz=30.5) == [fast.format(30.5)]
+    # marginal counts, a decaying loop does not
+    assert _hints(_analysis(spectral_radius=1 - MARGINAL, dominant_hz=1.5 * f), ctrl, 1) == [fast.format(1.5 * f)]
+    assert _hints(_analysis(dominant_hz=1.5 * f), ctrl, 1) == []
+    passive = ("the dominant mode (1.00 Hz) is mostly passive-joint motion, which a tip-only cost barely sees: "
+               "set mpc.passive_weight > 0 to damp it, or lengthen Np with a larger R")
+    assert loop_hints(dominant_hz=1.0, passive_share=0.6) == [passive]
+    assert loop_hints(25, dominant_hz=1.0, passive_share=0.6) == [passive]  # Np = the sign step
+    assert loop_hints(dominant_hz=1.0, passive_share=0.5) == []
+    assert loop_hints(dominant_hz=0.5, passive_share=0.9) == []
+    h = loop_hints(26, dominant_hz=1.0, passive_share=0.9)
+    assert len(h) == 1 and h[0].startswith("Np·Ts")  # the horizon first, no passive hint then
+    assert _hints(_analysis(quantization_torque_pct=[10.0, 12.4]), ctrl, 1) == [
+        "input 1: quantisation torque is 12 % of the effort limit; lower sensors.speed_filter_hz, "
+        'raise mpc.R, or use estimator.kind = "kalman"']
+    assert _hints(_analysis(quantization_torque_pct=[np.inf, 1.0]), ctrl, 1) == []
+
+
+# ------------------------------------------------------------------ the suggestion
+def _first_good_change(study, overrides):
+    """The documented search of ``suggest`` walked here: Np x (1, 1.5, 2), R x (1, 10, 100),
+    the unchanged pair skipped, each candidate loaded from its own --set overrides."""
+    base = study(overrides)
+    for f_np in (1.0, 1.5, 2.0):
+        for f_r in (1.0, 10.0, 100.0):
+            if (f_np, f_r) == (1.0, 1.0):
+                continue
+            Np = int(round(f_np * base.mpc.Np))
+            R = [f_r * v for v in base.mpc.R] if isinstance(base.mpc.R, list) else f_r * base.mpc.R
+            a = analyze_study(study({**overrides, "mpc.Np": Np, "mpc.R": R, "mpc.Nc": min(base.mpc.Nc, Np)}))
+            if a.stable and a.growth_rate_per_s <= -0.5 and max(a.quantization_torque_pct) <= 10.0:
+                return Np, R, a.growth_rate_per_s, (f_np, f_r)
+    return None
+
+
+def test_suggest_is_the_first_tried_change_that_decays_with_little_quantisation_torque():
+    # the paper's Table 1 tuning (unstable): not the first candidates, so the order counts
+    paper = ROOT / "studies" / "paper_fig2.toml"
+    Np, R, growth, factors = _first_good_change(lambda o: load_study(paper, o), {})
+    assert factors not in ((1.0, 10.0), (1.0, 100.0))
+    config = load_study(paper)
+    text = suggest(config, prepare(config), "std")
+    assert text == f"try --set mpc.Np={Np} --set mpc.R={R:g}: the analysis then decays at {growth:.2f} /s"
+    # per-input R (a list), two inputs: the list is scaled and written as a TOML list
+    arm = str(ROOT / "robots" / "threelink_2in.urdf")
+    sets = {"mpc.Np": 90, "mpc.R": [0.04503, 0.09726], "estimator.kind": "kalman", "estimator.accel_noise": 5.0}
+    Np, R, growth, _ = _first_good_change(lambda o: study_for_urdf(arm, o), sets)
+    config = study_for_urdf(arm, sets)
+    text = suggest(config, prepare(config), "std")
+    r_text = "[" + ", ".join(f"{v:g}" for v in R) + "]"
+    assert text == f"try --set mpc.Np={Np} --set mpc.R={r_text}: the analysis then decays at {growth:.2f} /s"
