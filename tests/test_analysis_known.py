@@ -33,7 +33,7 @@ from mbctl.linear import linearize
 from mbctl.mpc import MPCConfig
 from mbctl.plant import SensorConfig, Sensors
 from mbctl.robot import Robot
-from mbctl.study import load_study, prepare, study_for_urdf
+from mbctl.study import controller_context, load_study, prepare, study_for_urdf
 from mbctl.trajectories import Quintic
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -140,7 +140,13 @@ def test_closed_loop_is_the_controller_and_sensors_run_step_by_step(name):
     np.testing.assert_allclose(Up, U, rtol=1e-7, atol=1e-9 * np.max(np.abs(U)))
     np.testing.assert_allclose(Tp, T, rtol=1e-7, atol=1e-9 * np.max(np.abs(T)))
     np.testing.assert_allclose(Qp, Q, rtol=1e-7, atol=1e-9 * np.max(np.abs(Q)))
-    assert loop.ts == TS and loop.q_rows == slice(0, ctrl.lm.n)
+    assert loop.ts == TS
+    # its states (the module's docstring): plant [x_d; tau], the sensors' last angle and
+    # filter states or the Kalman estimate, x_d(k-1), u(k-1); no unused state
+    arm, est, hz, order, _ = LOOPS[name]
+    n, m = ctrl.lm.n, ctrl.lm.n_in
+    own = (n + (order * n if hz > 0 else 0)) if est == "differentiator" else 2 * n
+    assert loop.A.shape == (2 * n + (m if lag else 0) + own + 2 * n + m,) * 2
 
 
 def test_closed_loop_with_a_different_plant_model_runs_that_plant():
@@ -449,8 +455,9 @@ def test_suggest_is_the_first_tried_change_that_decays_with_little_quantisation_
     Np, R, growth, factors = _first_good_change(lambda o: load_study(paper, o), {})
     assert factors not in ((1.0, 10.0), (1.0, 100.0))
     config = load_study(paper)
-    text = suggest(config, prepare(config), "std")
-    assert text == f"try --set mpc.Np={Np} --set mpc.R={R:g}: the analysis then decays at {growth:.2f} /s"
+    a = analyze_study(config, hint=True)  # mbctl analyze's: the suggestion is the last hint
+    assert a.hints[-1] == f"try --set mpc.Np={Np} --set mpc.R={R:g}: the analysis then decays at {growth:.2f} /s"
+    assert analyze_study(load_study(paper, {"mpc.Np": 200, "mpc.R": 100.0}), hint=True).hints == []  # stable: none
     # per-input R (a list), two inputs: the list is scaled and written as a TOML list
     arm = str(ROOT / "robots" / "threelink_2in.urdf")
     sets = {"mpc.Np": 90, "mpc.R": [0.04503, 0.09726], "estimator.kind": "kalman", "estimator.accel_noise": 5.0}
@@ -459,3 +466,56 @@ def test_suggest_is_the_first_tried_change_that_decays_with_little_quantisation_
     text = suggest(config, prepare(config), "std")
     r_text = "[" + ", ".join(f"{v:g}" for v in R) + "]"
     assert text == f"try --set mpc.Np={Np} --set mpc.R={r_text}: the analysis then decays at {growth:.2f} /s"
+
+
+# ------------------------------------------------------------- the study's analysis
+PAPER = ROOT / "studies" / "paper_fig2.toml"
+LINEAR_NOTE = ("linear analysis about q0 with the input box inactive; saturation, bench2's output "
+               "band and the arm's nonlinearity are outside it")
+
+
+def test_analyze_study_picks_the_controller_and_notes_bench2_and_the_plant_mismatch():
+    nominal = analyze_study(load_study(PAPER))
+    assert nominal.controller == "std" and nominal.notes == [LINEAR_NOTE]
+    assert not any(h.startswith("try --set") for h in nominal.hints)  # no search unless asked
+    config = load_study(PAPER, {"study.controllers": ["bench2", "erd"]})
+    first = analyze_study(config)  # the first that is not bench2
+    assert first.controller == "erd" and first.notes == [LINEAR_NOTE]
+    bench2 = analyze_study(config, "bench2")
+    assert bench2.controller == "bench2"
+    assert bench2.notes == [LINEAR_NOTE, "bench2: the poles are those of std; its output band, when active, is "
+                                         "outside this analysis"]
+    assert bench2.spectral_radius == pytest.approx(nominal.spectral_radius, rel=1e-9)
+    mismatch = "the plant part is the simulated arm (plant.* mismatch), the controller the nominal model"
+    for key, value in (("plant.payload_scale", 1.2), ("plant.payload_delta", 0.02), ("plant.stiffness_scale", 1.3)):
+        a = analyze_study(load_study(PAPER, {key: value}))
+        assert a.notes == [LINEAR_NOTE, mismatch], key
+        assert abs(a.spectral_radius - nominal.spectral_radius) > 1e-6, key
+    # the stiffer plant's loop: the controller's model, the plant linearised from its own arm
+    config = load_study(PAPER, {"plant.stiffness_scale": 1.3})
+    prepared = prepare(config)
+    ctrl = make_controller("std", controller_context(config, prepared))
+    stiff = linearize(Robot.load(ROOT / "robots" / "twolink.urdf", stiffness_scale=1.3), ctrl.lm.q0, config.ts,
+                      find_equilibrium=True)
+    loop = closed_loop(ctrl, Sensors(config.sensors, config.ts, ctrl.lm.n), config.plant.actuator_tau, stiff)
+    rho = np.max(np.abs(np.linalg.eigvals(loop.A)))
+    assert analyze_study(config, "std", prepared, ctrl=ctrl).spectral_radius == pytest.approx(rho, rel=1e-12)
+
+
+def test_a_relinearised_controller_is_analysed_at_its_worst_frozen_loop():
+    config = load_study(PAPER, {"mpc.relinearize_every": 200})  # 13 segments along the move
+    prepared = prepare(config)
+    ctrl = make_controller("std", controller_context(config, prepared))
+    frozen = ctrl.frozen_models()
+    sensors = Sensors(config.sensors, config.ts, ctrl.lm.n)
+    tau = config.plant.actuator_tau
+    radii = [np.max(np.abs(np.linalg.eigvals(closed_loop(ctrl, sensors, tau, frozen=f).A))) for f in frozen]
+    at_q0 = np.max(np.abs(np.linalg.eigvals(closed_loop(ctrl, sensors, tau).A)))
+    picks = set(np.linspace(0, len(frozen) - 1, 8).round().astype(int).tolist()) | {int(np.argmax(radii))}
+    assert len(frozen) > 8 and np.ptp(radii) > 1e-4
+    a = analyze_study(config, "std", prepared, ctrl=ctrl)
+    assert a.spectral_radius == pytest.approx(max(radii), rel=1e-12)
+    assert a.notes == [LINEAR_NOTE,
+                       f"scheduled controller: the worst of {len(frozen)} frozen-time loops along the plan (spectral "
+                       f"radius of each; the full analysis of {len(picks)} of them); at q0 the spectral radius is "
+                       f"{at_q0:.6f}"]
