@@ -47,7 +47,7 @@ ARMS = {
 }
 # (arm, estimator, speed filter [Hz], filter order, actuator lag [s])
 LOOPS = {
-    "hanging3-filter2-lag": ("hanging3", "differentiator", 40.0, 2, 0.004),
+    "hanging3-filter3-lag": ("hanging3", "differentiator", 40.0, 3, 0.004),
     "hanging3-filter1-nolag": ("hanging3", "differentiator", 60.0, 1, 0.0),
     "threelink_2in-kalman-lag": ("threelink_2in", "kalman", 50.0, 1, 0.003),
     "threelink_2in-raw-nolag": ("threelink_2in", "differentiator", 0.0, 1, 0.0),
@@ -151,7 +151,7 @@ def test_closed_loop_is_the_controller_and_sensors_run_step_by_step(name):
 
 def test_closed_loop_with_a_different_plant_model_runs_that_plant():
     """plant_lm: the plant part of the loop is the other model, the controller's is not."""
-    ctrl, sens, lag = _loop("hanging3-filter2-lag")
+    ctrl, sens, lag = _loop("hanging3-filter3-lag")
     plm = _model("hanging3", [0.7, 0.0, 0.0])  # the same arm, linearised elsewhere
     W = _noise(ctrl.lm.n, seed=1)
     U, T, Q = _run(ctrl, sens, lag, W, plm=plm)
@@ -182,7 +182,7 @@ def _kron_lyapunov(A, Qn):
     return np.linalg.solve(np.eye(k * k) - np.kron(A, A), Qn.reshape(-1)).reshape(k, k)
 
 
-@pytest.mark.parametrize("name", ["hanging3-filter2-lag", "threelink_2in-kalman-lag", "threelink_2in-raw-nolag"])
+@pytest.mark.parametrize("name", ["hanging3-filter3-lag", "threelink_2in-kalman-lag", "threelink_2in-raw-nolag"])
 def test_analyze_loop_poles_mode_and_quantisation_against_independent_oracles(name):
     ctrl, sens, lag = _loop(name)
     lm = ctrl.lm
@@ -404,6 +404,9 @@ def test_hints_name_the_horizon_the_fast_oscillation_the_passive_mode_and_the_qu
     assert _hints(_analysis(), ctrl, 25) == []
     assert _hints(_analysis(), ctrl, 27) == [
         "Np·Ts = 50 ms ends before the tip step response's horizon sum takes its final sign (54 ms); try Np >= 41"]
+    long = _controller("threelink_2in", Np=300)
+    assert _hints(_analysis(), long, 400) == [
+        "Np·Ts = 600 ms ends before the tip step response's horizon sum takes its final sign (800 ms); try Np >= 600"]
     fast = ("the loop oscillates at {:.0f} Hz, faster than the arm's modes: it is too stiff for the speed "
             'estimate and the actuator lag; raise mpc.R (x10) or use estimator.kind = "kalman"')
 
@@ -450,11 +453,12 @@ def _first_good_change(study, overrides):
 
 
 def test_suggest_is_the_first_tried_change_that_decays_with_little_quantisation_torque():
-    # the paper's Table 1 tuning (unstable): not the first candidates, so the order counts
+    # the paper's Table 1 horizon (unstable): not the first candidates, so the order counts
+    # at R = 3 (R = 1 would hide R / f for R x f)
     paper = ROOT / "studies" / "paper_fig2.toml"
-    Np, R, growth, factors = _first_good_change(lambda o: load_study(paper, o), {})
-    assert factors not in ((1.0, 10.0), (1.0, 100.0))
-    config = load_study(paper)
+    Np, R, growth, factors = _first_good_change(lambda o: load_study(paper, o), {"mpc.R": 3.0})
+    assert factors not in ((1.0, 10.0), (1.0, 100.0), (1.5, 1.0))  # earlier candidates fail
+    config = load_study(paper, {"mpc.R": 3.0})
     a = analyze_study(config, hint=True)  # mbctl analyze's: the suggestion is the last hint
     assert a.hints[-1] == f"try --set mpc.Np={Np} --set mpc.R={R:g}: the analysis then decays at {growth:.2f} /s"
     assert analyze_study(load_study(paper, {"mpc.Np": 200, "mpc.R": 100.0}), hint=True).hints == []  # stable: none
