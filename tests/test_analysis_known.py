@@ -523,3 +523,19 @@ def test_a_relinearised_controller_is_analysed_at_its_worst_frozen_loop():
                        f"scheduled controller: the worst of {len(frozen)} frozen-time loops along the plan (spectral "
                        f"radius of each; the full analysis of {len(picks)} of them); at q0 the spectral radius is "
                        f"{at_q0:.6f}"]
+
+
+def test_a_relinearised_controller_on_a_mismatched_plant_runs_that_plant_at_every_segment():
+    """plant.* mismatch and a schedule: each frozen loop's plant is the simulated arm
+    linearised at that segment's pose (here from its own Robot.load)."""
+    config = load_study(PAPER, {"mpc.relinearize_every": 600, "plant.stiffness_scale": 1.3})
+    prepared = prepare(config)
+    ctrl = make_controller("std", controller_context(config, prepared))
+    sensors = Sensors(config.sensors, config.ts, ctrl.lm.n)
+    stiff = Robot.load(ROOT / "robots" / "twolink.urdf", stiffness_scale=1.3)
+    radii = [np.max(np.abs(np.linalg.eigvals(closed_loop(
+        ctrl, sensors, config.plant.actuator_tau, linearize(stiff, f[0].q0, config.ts, find_equilibrium=True), f).A)))
+        for f in ctrl.frozen_models()]
+    a = analyze_study(config, "std", prepared, ctrl=ctrl)
+    assert a.spectral_radius == pytest.approx(max(radii), rel=1e-12)
+    assert a.notes[-1] == "the plant part is the simulated arm (plant.* mismatch), the controller the nominal model"
