@@ -518,7 +518,7 @@ def test_a_relinearised_controller_is_analysed_at_its_worst_frozen_loop():
     picks = set(np.linspace(0, len(frozen) - 1, 8).round().astype(int).tolist()) | {int(np.argmax(radii))}
     assert len(frozen) > 8 and np.ptp(radii) > 1e-4
     a = analyze_study(config, "std", prepared, ctrl=ctrl)
-    assert a.spectral_radius == pytest.approx(max(radii), rel=1e-12)
+    assert a.spectral_radius == pytest.approx(max(radii), rel=1e-12) and a.controller == "std"
     assert a.notes == [LINEAR_NOTE,
                        f"scheduled controller: the worst of {len(frozen)} frozen-time loops along the plan (spectral "
                        f"radius of each; the full analysis of {len(picks)} of them); at q0 the spectral radius is "
