@@ -268,7 +268,12 @@ def test_ctrl_c_while_the_local_cluster_starts_is_one_line_and_130(tmp_path):
                              "plant.payload_scale=0.9,1.0,1.1", "--workers", "1", "--out", str(tmp_path / "o")],
                             cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env={**os.environ, "PYTHONPATH": str(ROOT)}, start_new_session=True)
-    time.sleep(1.5)  # mbctl is planning or the cluster is starting
+    # as soon as the cluster's helper process exists (it then imports Dask, about 0.5 s,
+    # before it starts a scheduler): the interrupt lands while the cluster starts
+    t0 = time.monotonic()
+    while not subprocess.run(["pgrep", "-f", "mbctl._localcluster 1"], capture_output=True).stdout:
+        assert proc.poll() is None and time.monotonic() - t0 < 60, "the local cluster never started"
+        time.sleep(0.01)
     os.killpg(proc.pid, signal.SIGINT)
     out, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
