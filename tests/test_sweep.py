@@ -267,21 +267,29 @@ def test_ctrl_c_while_the_local_cluster_starts_is_one_line_and_130(tmp_path):
     proc = subprocess.Popen([sys.executable, "-m", "mbctl.cli", "sweep", str(study), "--vary",
                              "plant.payload_scale=0.9,1.0,1.1", "--workers", "1", "--out", str(tmp_path / "o")],
                             cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env={**os.environ, "PYTHONPATH": str(ROOT)}, start_new_session=True)
-    # as soon as the cluster's helper process exists (it then imports Dask, about 0.5 s,
-    # before it starts a scheduler): the interrupt lands while the cluster starts
-    t0 = time.monotonic()
-    while not subprocess.run(["pgrep", "-f", "mbctl._localcluster 1"], capture_output=True).stdout:
+                            env={**os.environ, "PYTHONPATH": str(ROOT)}, start_new_session=True,
+                            # a background shell may have ignored SIGINT, and Python keeps it ignored
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    # Interrupt as soon as this mbctl's own cluster helper exists: it then imports Dask
+    # (about 0.5 s) before it starts a scheduler, so the interrupt lands while the
+    # cluster starts.
+    t0, helper = time.monotonic(), ""
+    while not helper:
         assert proc.poll() is None and time.monotonic() - t0 < 60, "the local cluster never started"
         time.sleep(0.01)
+        helper = subprocess.run(["pgrep", "-P", str(proc.pid), "-f", "mbctl._localcluster 1"],
+                                capture_output=True, text=True).stdout.split()
     os.killpg(proc.pid, signal.SIGINT)
     out, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
     assert err.splitlines()[-1] == f"mbctl: interrupted; {tmp_path / 'o'} is unfinished"
     assert "Traceback" not in err and out == ""
     time.sleep(1)
-    left = subprocess.run(["pgrep", "-f", "mbctl._localcluster 1"], capture_output=True, text=True).stdout
-    assert left == ""
+    # the helper and every worker it started are gone (its session is killed; a zombie
+    # waiting for the init process to reap it runs nothing)
+    assert not Path(f"/proc/{helper[0]}").exists()
+    left = subprocess.run(["pgrep", "-a", "-s", helper[0], "-r", "R,S,D,T"], capture_output=True, text=True).stdout
+    assert left == "", (helper, left)
 
 
 @given(st.integers(0, 2000), st.integers(1, 64))
