@@ -51,15 +51,6 @@ MPC_BOUNDS = [
 ]
 
 
-@pytest.mark.parametrize("key,ok,bad,message", MPC_BOUNDS, ids=[b[0] for b in MPC_BOUNDS])
-def test_every_mpc_key_accepts_its_boundary_and_refuses_the_next_value(key, ok, bad, message):
-    over = {"Np": 5} if key == "Nc" else {}
-    assert getattr(MPCConfig(**over, **{key: ok}), key) == ok
-    with pytest.raises(ConfigError) as err:
-        MPCConfig(**over, **{key: bad})
-    assert message in str(err.value)
-
-
 @pytest.mark.parametrize("key", ["Np", "Nc", "max_iter", "relinearize_every"])
 @pytest.mark.parametrize("value", [2.0, True, "3"])
 def test_integer_keys_refuse_floats_booleans_and_text(key, value):
@@ -85,11 +76,15 @@ BAND_BOUNDS = [
 ]
 
 
-@pytest.mark.parametrize("key,ok,bad,message", BAND_BOUNDS, ids=[b[0] for b in BAND_BOUNDS])
-def test_every_band_key_accepts_its_boundary_and_refuses_the_next_value(key, ok, bad, message):
-    assert getattr(BandConfig(**{key: ok}), key) == ok
+BOUNDS = [(MPCConfig, *b) for b in MPC_BOUNDS] + [(BandConfig, *b) for b in BAND_BOUNDS]
+
+
+@pytest.mark.parametrize("cls,key,ok,bad,message", BOUNDS, ids=[f"{c.__name__}.{k}" for c, k, *_ in BOUNDS])
+def test_every_key_accepts_its_boundary_and_refuses_the_next_value(cls, key, ok, bad, message):
+    over = {"Np": 5} if (cls, key) == (MPCConfig, "Nc") else {}
+    assert getattr(cls(**over, **{key: ok}), key) == ok
     with pytest.raises(ConfigError) as err:
-        BandConfig(**{key: bad})
+        cls(**over, **{key: bad})
     assert message in str(err.value)
 
 
