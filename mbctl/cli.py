@@ -794,12 +794,10 @@ def run_app(argv: list[str]) -> None:
     signature of every command it holds at each start (about 12 ms for all eight, 3 ms
     for one). A typer app of one command is that command, so it runs on the rest of
     ``argv`` under the name ``mbctl <command>``, which is what its usage line and errors
-    then say, as from the whole app. ``mbctl``, ``mbctl --help``, an unknown command and
-    shell completion get the whole app, so that help and errors list every command."""
-    import os
-
+    then say, as from the whole app. ``mbctl``, ``mbctl --help`` and an unknown command
+    get the whole app, so that help and errors list every command."""
     chosen = []
-    if argv and not argv[0].startswith("-") and not any(k.startswith("_MBCTL_COMPLETE") for k in os.environ):
+    if argv and not argv[0].startswith("-"):
         chosen = [c for c in app.registered_commands if (c.name or c.callback.__name__.replace("_", "-")) == argv[0]]
     if len(chosen) != 1:
         app(args=argv, prog_name="mbctl")
