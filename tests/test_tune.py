@@ -37,17 +37,22 @@ def _run_tuned(out, tmp_path):
 
 
 
-@pytest.fixture(scope="module")
-def tuned(tmp_path_factory):
-    out = tmp_path_factory.mktemp("tune") / "fourlink-tune"
-    args = ["tune", str(ROBOTS / "fourlink.urdf"), "--budget", "3", "--seeds", "1", "--workers", "2",
-            "--out", str(out)]
-    for s in SETS:
+def _tune(arm: str, out, budget: int, workers: int, sets) -> tuple:
+    """`mbctl tune robots/<arm>.urdf` with one seed: (its output, the candidates.csv rows)."""
+    args = ["tune", str(ROBOTS / f"{arm}.urdf"), "--budget", str(budget), "--seeds", "1", "--workers",
+            str(workers), "--out", str(out)]
+    for s in sets:
         args += ["--set", s]
     res = _invoke(args)
     assert res.exit_code == 0, res.output
-    rows = list(csv.DictReader(open(out / "candidates.csv")))
-    return out, rows, res.output
+    return res.output, list(csv.DictReader(open(out / "candidates.csv")))
+
+
+@pytest.fixture(scope="module")
+def tuned(tmp_path_factory):
+    out = tmp_path_factory.mktemp("tune") / "fourlink-tune"
+    output, rows = _tune("fourlink", out, budget=3, workers=2, sets=SETS)
+    return out, rows, output
 
 
 @pytest.mark.slow  # the plant pass is a sweep on a local Dask cluster (--workers 2)
@@ -130,13 +135,7 @@ def test_tune_on_a_new_arm_writes_a_study_meeting_issue_9_item_4(tmp_path):
     from mbctl.tune import SWING_BOUND, STD_RATIO, TAU_MARGIN
 
     out = tmp_path / "tune"
-    args = ["tune", str(ROBOTS / f"{ITEM4_ARM}.urdf"), "--budget", "2", "--seeds", "1", "--workers", "1",
-            "--out", str(out)]
-    for s in ITEM4_SETS:
-        args += ["--set", s]
-    res = _invoke(args)
-    assert res.exit_code == 0, res.output
-    rows = list(csv.DictReader(open(out / "candidates.csv")))
+    output, rows = _tune(ITEM4_ARM, out, budget=2, workers=1, sets=ITEM4_SETS)
     chosen = next(r for r in rows if r["chosen"] == "1")
     # the fixed model did not meet every constraint; a relinearised twin did
     assert chosen["source"] == "relin" and int(chosen["relinearize_every"]) > 0
