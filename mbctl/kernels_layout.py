@@ -9,7 +9,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-HEAD = 8  # [n, n_in, lag, e_half, e_full, h, 0, 0]
+HEAD = 8  # [n, n_in, lag, e_half, e_full, h, 0, 1]
+ONE = HEAD - 1  # the constant 1 (the numpy path's linear stage maps read it: mbctl.plant)
 
 
 @dataclass(frozen=True)
@@ -54,7 +55,7 @@ class PlantLayout:
         return self.KD + 2 * n * n + 4 * n + 4 + 3 * n_in
 
     def fill_constants(self, B, lag, e_half, e_full, h, KD, lo, hi, w, limit, c_act, act) -> None:
-        B[:HEAD] = (self.n, self.n_in, float(lag), e_half, e_full, h, 0.0, 0.0)
+        B[:HEAD] = (self.n, self.n_in, float(lag), e_half, e_full, h, 0.0, 1.0)
         B[self.KD :] = np.concatenate([np.ravel(KD), lo, hi, w, limit, c_act, np.asarray(act, float)])
 
 

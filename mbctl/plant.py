@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mbctl.errors import ConfigError, SimulationError
+from mbctl.kernels_layout import ONE, plant_layout
 from mbctl.robot import Robot
 
 DIVERGENCE_SPEED_FACTOR = 10.0  # a joint this many times over its URDF velocity limit: diverged
@@ -330,7 +331,6 @@ class Plant:
         # Everything lives in one buffer, which the compiled kernels take as one argument
         # (mbctl.kernels: a kernel call costs about 0.1 us per argument):
         #   [header | W (4 x 3n) | f (n) | b (3 x n) | st (2n) | tau | u | constants].
-        from mbctl.kernels_layout import plant_layout
 
         n_in = robot.n_in
         L = self._layout = plant_layout(n, n_in)
@@ -370,66 +370,104 @@ class Plant:
         self._s_hi_list = self._q_hi_list + self._v_max_list
         self._limit_list = [float(x) for x in self._limit]
         self._act_list = [int(i) for i in robot.actuated]
-        self._c3 = np.repeat(self._c[None, :], 3, axis=0)
-        # the unactuated columns of b are c for good; step() writes the actuated ones
-        self._b[...] = self._c3
+        # the unactuated columns of b are c for good; the compiled kernels write the actuated ones
+        self._b[...] = self._c
         self._c_act = [float(self._c[i]) for i in self._act_list]
-        self._act_c = tuple(zip(self._act_list, self._c_act))  # (actuated joint, its c)
-        # fixed views into the state and work arrays (slicing costs per call otherwise)
-        self._b_rows = tuple(self._b)
         self._rk4_weights = np.array([1.0, 2.0, 2.0, 1.0]) * (self.h / 6.0)
         W = self._W
         # per stage: (state x_i, q_i, v_i, a_i, k_i = [v_i; a_i]); all views of W
         self._stages = tuple((W[i, : 2 * n], W[i, :n], W[i, n : 2 * n], W[i, 2 * n :], W[i, n:]) for i in range(4))
-        self._k_all = W[:, n:]  # (4, 2n): k_0 .. k_3
+        # the numpy path: every stage one matrix product on Z (see _stage_maps)
+        self._B[ONE] = 1.0
+        self._Z = self._B[ONE : L.u + n_in]
+        self._u = self._B[L.u : L.u + n_in]  # the clipped command [N m]
+        self._substeps = self._stage_maps()
 
     def reset(self, q: np.ndarray, v: np.ndarray | None = None, tau: np.ndarray | None = None):
         self.q[:] = q
         self.v[:] = 0.0 if v is None else v
         self.tau[:] = 0.0 if tau is None else tau
 
+    def _stage_maps(self) -> tuple:
+        """The RK4 of :meth:`step` as linear maps on Z = B[ONE : u + n_in], the slice of the
+        plant buffer from its constant 1 to the command u: it holds the state s = [q; v], the
+        stage accelerations a_0 .. a_3 (row i of W), the torque tau at the start of the
+        period and the clipped command u. Everything RK4 needs but the ABA is linear in Z:
+
+            q_i, v_i    = x + c_i k_{i-1}            (k_j = [v_j; a_j], x_j = [q_j; v_j])
+            f_i         = c + P tau(t_i) - [K D] x_i  (tau(t) = u + (tau0 - u) e^{-t/T})
+            s+ - s      = (h/6) (k_0 + 2 k_1 + 2 k_2 + k_3)
+            tau(Ts)     = u + (tau0 - u) e^{-Ts/T}
+
+        so one matrix product gives a stage's [q_i; v_i; f_i], and one the substep's state
+        increment. Returns, per substep, ((G_i, Y_i, q_i, v_i, f_i, a_i) for the four
+        stages, G_s, out): G_i maps Z to Y_i = [q_i; v_i; f_i], a work row of its own (not in
+        Z), and G_s to out, the increment of s; the last substep's G_s also gives tau(Ts)
+        below it."""
+        n, n_in, L = self.n, self.robot.n_in, self._layout
+        z0 = ONE
+        nz = L.u + n_in - z0
+        eye = np.eye(n)
+
+        def cols(at: int, width: int) -> np.ndarray:  # rows picking B[at : at + width] from Z
+            M = np.zeros((width, nz))
+            M[:, at - z0 : at - z0 + width] = np.eye(width)
+            return M
+
+        one = np.zeros((1, nz))
+        one[0, 0] = 1.0
+        q, v = cols(L.W, n), cols(L.W + n, n)
+        a = [cols(L.W + 3 * n * i + 2 * n, n) for i in range(4)]
+        tau0, u = cols(L.tau, n_in), cols(L.u, n_in)
+        P = eye[:, self._act_list]  # joint torque of the inputs
+        T, h = self.config.actuator_tau, self.h
+
+        def decay(t: float) -> float:  # e^{-t/T}; an ideal actuator applies u at once
+            return float(np.exp(-t / T)) if T > 0 else 0.0
+
+        def force(t: float, qi: np.ndarray, vi: np.ndarray) -> np.ndarray:
+            e = decay(t)
+            return self._c[:, None] * one + P @ ((1.0 - e) * u + e * tau0) - self.robot.K @ qi - self.robot.D @ vi
+
+        self._Y = np.zeros((4, 3 * n))
+        Y = self._Y
+        views = [(Y[i], Y[i, :n], Y[i, n : 2 * n], Y[i, 2 * n :], self._W[i, 2 * n :]) for i in range(4)]
+        substeps = []
+        for j in range(self.substeps):
+            t = j * h
+            qi, vi = q, v
+            stages, k = [], []
+            for i, (ci, ti) in enumerate(((0.0, t), (0.5 * h, t + 0.5 * h), (0.5 * h, t + 0.5 * h), (h, t + h))):
+                if i:
+                    qi, vi = q + ci * k[-1][0], v + ci * k[-1][1]
+                G = np.vstack([qi, vi, force(ti, qi, vi)])
+                stages.append((np.ascontiguousarray(G), *views[i]))
+                k.append((vi, a[i]))
+            w = (1.0, 2.0, 2.0, 1.0)
+            Gs = (h / 6.0) * np.vstack([sum(wi * kv for wi, (kv, _) in zip(w, k)),
+                                        sum(wi * ka for wi, (_, ka) in zip(w, k))])
+            substeps.append((tuple(stages), Gs))
+        # the last substep's map also gives the torque at the end of the period
+        e = decay(self.substeps * h)
+        substeps[-1] = (substeps[-1][0], np.vstack([substeps[-1][1], (1.0 - e) * u + e * tau0]))
+        self._inc = np.zeros(2 * n + n_in)  # [s+ - s; tau(Ts)] of a substep
+        self._ds, self._tau_next = self._inc[: 2 * n], self._inc[2 * n :]
+        return tuple((stages, np.ascontiguousarray(Gs), self._inc[: len(Gs)]) for stages, Gs in substeps)
+
     def step(self, u_cmd: np.ndarray) -> None:
-        """Advance one control period with the torque command ``u_cmd`` [N m] (ZOH)."""
-        h, s, st, b = self.h, self.s, self._st, self._b
-        b0, b1, b2 = self._b_rows
-        e_half, e_full = self._decay
-        # The actuator side is a handful of scalars: plain floats are cheaper than numpy.
-        u = [min(max(x, -lim), lim) for x, lim in zip(u_cmd.tolist(), self._limit_list)]
-        tau = u if self.config.actuator_tau == 0 else self.tau.tolist()
-        aba, model, data, KD, f = self._aba, self.model, self.data, self._KD, self._f
-        dot, multiply, subtract = np.dot, np.multiply, np.subtract
-        (x0, q0, v0, a0, kk0), (x1, q1, v1, a1, kk1), (x2, q2, v2, a2, kk2), (x3, q3, v3, a3, kk3) = self._stages
-        half, k_all, weights = 0.5 * h, self._k_all, self._rk4_weights
-        act = self._act_c
-        for _ in range(self.substeps):
-            # generalised force at t, t + h/2, t + h with the exact first-order lag
-            # tau(t) = u + (tau0 - u) exp(-t / T):  b_i = c + P tau(t_i)
-            for (i, ci), uj, tj in zip(act, u, tau):
-                d = tj - uj
-                b[:, i] = (ci + tj, ci + uj + e_half * d, ci + uj + e_full * d)
-            tau = [uj + e_full * (tj - uj) for uj, tj in zip(u, tau)]
-            # stage i: x_i = s + c_i k_{i-1};  f = b_i - [K D] x_i;  a_i = ABA(q_i, v_i, f)
-            dot(KD, s, out=f)
-            subtract(b0, f, out=f)
-            a0[:] = aba(model, data, q0, v0, f)
-            multiply(kk0, half, out=x1)
-            x1 += s
-            dot(KD, x1, out=f)
-            subtract(b1, f, out=f)
-            a1[:] = aba(model, data, q1, v1, f)
-            multiply(kk1, half, out=x2)
-            x2 += s
-            dot(KD, x2, out=f)
-            subtract(b1, f, out=f)
-            a2[:] = aba(model, data, q2, v2, f)
-            multiply(kk2, h, out=x3)
-            x3 += s
-            dot(KD, x3, out=f)
-            subtract(b2, f, out=f)
-            a3[:] = aba(model, data, q3, v3, f)
-            dot(weights, k_all, out=st)  # (h/6) (k1 + 2 k2 + 2 k3 + k4)
-            s += st
-        self.tau[:] = tau
+        """Advance one control period with the torque command ``u_cmd`` [N m] (ZOH): per RK4
+        stage one matrix product and one ``pin.aba`` call (:meth:`_stage_maps`)."""
+        Z, dot, aba, model, data = self._Z, np.dot, self._aba, self.model, self.data
+        # a handful of scalars: plain floats are cheaper than numpy's ufuncs
+        self._u[:] = [min(max(x, -lim), lim) for x, lim in zip(u_cmd.tolist(), self._limit_list)]
+        s, ds = self.s, self._ds
+        for stages, Gs, out in self._substeps:
+            for G, y, q, v, f, a in stages:
+                dot(G, Z, out=y)
+                a[:] = aba(model, data, q, v, f)
+            dot(Gs, Z, out=out)
+            s += ds
+        self.tau[:] = self._tau_next
         self._check()
 
     def compiled_advance(self):

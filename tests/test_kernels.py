@@ -59,7 +59,8 @@ def test_compiled_plant_gives_the_numpy_trajectory(urdf, substeps, lag):
         T_ref = a.tau.copy()
         a.step(u_seq[k])
         advance(u_seq[k], U, T, k)
-        assert np.array_equal(U[k], u_seq[k]) and np.array_equal(T[k], T_ref)
+        # the kernels step the lag substep by substep, numpy in one matrix product: round-off
+        assert np.array_equal(U[k], u_seq[k]) and np.max(np.abs(T[k] - T_ref)) < 1e-13 * (1.0 + np.max(limit))
     scale = 1.0 + np.max(np.abs(a.s))
     assert np.max(np.abs(a.s - b.s)) < 1e-11 * scale
     assert np.max(np.abs(a.tau - b.tau)) < 1e-12 * (1.0 + np.max(limit))
