@@ -465,8 +465,14 @@ class MPCController:
         # fixed views for the step (a slice costs per call otherwise)
         self._xd_q, self._xd_v, self._x_d = self._xd[:n], self._xd[n:], self.x[: 2 * n]
         self._dU_first = self.dU[:n_in]
-        self._passive = list(robot.passive)
+        # -K_x x of a step: numpy adds in place on a one-element array (the paper's dU) at
+        # three times the cost of adding into another array
+        self._neg_K_x_x = np.zeros(nU)
+        self._passive = np.array(robot.passive, dtype=np.intp)
         self._dq_rest = np.zeros(len(self._passive))
+        self._q_passive = np.zeros(len(self._passive))
+        self._Kq_dq = np.zeros(nU)  # -K_q (q_p - q_rest) of a step
+        self._G_q_dq = np.zeros(nU)  # its gradient term in the QP
 
     def _tabulate_schedule(self, reference: ReferenceModel, config: MPCConfig) -> np.ndarray:
         """Gains of every segment of relinearize_every steps (see MPCConfig); fills the
@@ -586,14 +592,17 @@ class MPCController:
 
         t0 = self._perf()
         neg_K_x = self._neg_K_x if not self._every else self._neg_K_x_views[self._seg_list[k // self._every]]
-        np.dot(neg_K_x, x, out=dU)  # unconstrained optimum dU* = K_z z - K_x x
-        dU += self._KzZ[k]
+        np.dot(neg_K_x, x, out=self._neg_K_x_x)  # unconstrained optimum dU* = K_z z - K_x x
+        np.add(self._neg_K_x_x, self._KzZ[k], out=dU)
         if self._angle_weighted:  # - K_q (q_p(k) - q_rest), the rest-angle term
             seg = self._seg_list[k // self._every]
             dq = self._dq_rest
-            np.subtract(q_out[self._passive], self.q_rest, out=dq)
-            dU += self._neg_K_q_views[seg] @ dq
-            self.qp.extra_g = self._G_q_views[seg] @ dq
+            np.take(q_out, self._passive, out=self._q_passive)
+            np.subtract(self._q_passive, self.q_rest, out=dq)
+            np.dot(self._neg_K_q_views[seg], dq, out=self._Kq_dq)
+            dU += self._Kq_dq
+            np.dot(self._G_q_views[seg], dq, out=self._G_q_dq)
+            self.qp.extra_g = self._G_q_dq
         status, iters, slack, active = FAST_PATH, 0, 0.0, False
         if self._always_qp or not self._box_ok(dU):
             status, iters, slack, active = self._solve_qp(k)

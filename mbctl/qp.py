@@ -163,6 +163,7 @@ class MPCQP:
         self._l_box = self._l[:nU].reshape(Nc, n_in)
         self._u_box = self._u[:nU].reshape(Nc, n_in)
         self._gU = self._g[:nU]
+        self._extra_g_s = np.zeros(nU)  # extra_g / scale
         self._l_box_flat, self._u_box_flat = self._l[:nU], self._u[:nU]
         self._u_min_flat, self._u_max_flat = self._u_min_rep.ravel(), self._u_max_rep.ravel()
         if band is not None:  # views of the band rows and a buffer for their values at z
@@ -213,7 +214,8 @@ class MPCQP:
         np.dot(G_x_s, x, out=gU)  # g = (G_x x - G_z z) / scale
         gU += self._GzZ_s[k]
         if self.extra_g is not None:  # a controller's further gradient term (unscaled)
-            gU += self.extra_g / self.scale
+            np.divide(self.extra_g, self.scale, out=self._extra_g_s)
+            gU += self._extra_g_s
         if self.n_in == 1:  # eq. 8 with a scalar u(k-1): the same differences, no broadcast
             up = u_prev[0]
             np.subtract(self._u_min_flat, up, out=self._l_box_flat)
