@@ -144,23 +144,37 @@ def closed_loop(ctrl, sensors, actuator_tau: float, plant_lm=None, frozen=None) 
     return ClosedLoop(A=A, Bw=Bw, Cu=Cu, Du=Du, Ct=Ct, Dt=Dt, q_rows=slice(0, n), ts=ts)
 
 
-def horizon_sum(vf, n_max: int) -> np.ndarray:
+def horizon_sum(vf, n_max: int, block: int = 32) -> np.ndarray:
     """H(N) = sum_{i=1..N} s(i) for N = 1 .. n_max: the horizon sum of the output's
     response to a unit input step, (n_max, n_out, n_in). With Nc = 1 the MPC gain is
     proportional to it, so a horizon that ends before H takes its final sign gives a
-    wrong-signed gain."""
+    wrong-signed gain.
+
+    In the velocity form s(i) = C A^(i-1) B (one increment held). The responses come
+    ``block`` steps at a time: X_0 = [B, A B, .., A^(block-1) B], X_(j+1) = A^block X_j,
+    and the sums are one cumulative sum, so 2000 steps are about 200 numpy calls instead
+    of 6000 (the pre-flight of every study runs this)."""
     A, B, C = vf.A, vf.B, vf.C
-    out = np.zeros((n_max, C.shape[0], B.shape[1]))
-    x, x_next = B.copy(), np.empty_like(B, dtype=float)
-    cx = np.empty((C.shape[0], B.shape[1]))
-    s = np.zeros((C.shape[0], B.shape[1]))
-    matmul, add = np.matmul, np.add
-    for i in range(n_max):  # in the velocity form, s(i+1) = C A^i B: one increment held
-        matmul(C, x, out=cx)  # the same operations as s = s + C @ x; x = A @ x, in place
-        s = add(s, cx, out=out[i])
-        matmul(A, x, out=x_next)
-        x, x_next = x_next, x
-    return out
+    n, m = B.shape
+    p = C.shape[0]
+    if n_max <= 0:
+        return np.zeros((0, p, m))
+    block = max(1, min(block, n_max))
+    X = np.empty((block, n, m))  # X[i] = A^i B
+    X[0] = B
+    for i in range(1, block):
+        np.matmul(A, X[i - 1], out=X[i])
+    A_block = np.linalg.matrix_power(A, block)
+    X = X.transpose(1, 0, 2).reshape(n, block * m)  # [A^0 B | A^1 B | ..]
+    n_blocks = -(-n_max // block)
+    S = np.empty((n_blocks, p, block * m))
+    for j in range(n_blocks):
+        np.matmul(C, X, out=S[j])
+        if j + 1 < n_blocks:
+            X = A_block @ X
+    # S[j][:, i*m:(i+1)*m] = s(j*block + i + 1): to (steps, p, m), then the running sum
+    steps = S.reshape(n_blocks, p, block, m).transpose(0, 2, 1, 3).reshape(n_blocks * block, p, m)[:n_max]
+    return np.cumsum(steps, axis=0)
 
 
 def final_sign_step(H: np.ndarray) -> int:

@@ -316,6 +316,19 @@ def test_horizon_sum_is_the_sum_of_the_step_response_and_the_sign_step_is_found(
     assert final_sign_step(H) == N
 
 
+@pytest.mark.parametrize("n_max", [1, 31, 32, 33, 64, 101])
+@pytest.mark.parametrize("block", [1, 7, 32, 500])
+def test_horizon_sum_in_blocks_is_the_step_by_step_sum(n_max, block):
+    """The responses are computed ``block`` steps at a time (A^block applied to a block):
+    every block size, with n_max below, at and past a block boundary, gives the sums
+    (two inputs and two outputs)."""
+    vf = _controller("threelink_2in").vf
+    ref = _direct_sums(vf, n_max)
+    H = horizon_sum(vf, n_max, block=block)
+    assert H.shape == ref.shape
+    np.testing.assert_allclose(H, ref, rtol=1e-9, atol=1e-12 * np.max(np.abs(ref)))
+
+
 def test_final_sign_step_of_a_non_minimum_phase_system():
     """s(i) = C A^(i-1) B of a stable system with one positive and one negative mode: the
     horizon sum starts negative and turns positive at a step computed here by hand."""
