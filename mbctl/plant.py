@@ -276,16 +276,27 @@ class Sensors:
         return measure
 
     def _measure_scalar(self, q: np.ndarray) -> None:
+        # one pass over the joints on Python floats (a comprehension per quantity costs
+        # twice as much): quantise, difference, filter
         res, inv_ts = self.resolution, self._inv_ts
-        qs = q.tolist()
-        qm = [round(x / res) * res for x in qs] if res > 0 else qs  # round half to even, as np.rint
-        x = [(a - b) * inv_ts for a, b in zip(qm, self._qp_list)]
+        quantised = res > 0
+        qm, v = [], []
         if self.filter.passthrough:
-            v = x
+            for x, p in zip(q.tolist(), self._qp_list):
+                m = round(x / res) * res if quantised else x  # round half to even, as np.rint
+                qm.append(m)
+                v.append((m - p) * inv_ts)
         else:
             b0, b1, a1 = self._b0, self._b1, self._a1
-            v = [b0 * xi + zi for xi, zi in zip(x, self._z_list)]
-            self._z_list = [b1 * xi - a1 * yi for xi, yi in zip(x, v)]
+            z = []
+            for x, p, zi in zip(q.tolist(), self._qp_list, self._z_list):
+                m = round(x / res) * res if quantised else x
+                d = (m - p) * inv_ts
+                y = b0 * d + zi
+                qm.append(m)
+                v.append(y)
+                z.append(b1 * d - a1 * y)
+            self._z_list = z
         self.meas[:] = qm + v
         self._qp_list = qm
 

@@ -338,9 +338,12 @@ class Robot:
     # ------------------------------------------------------------------ sizes
     def __post_init__(self):
         # (j, frame id, axis) of each output, for the per-step forward kinematics
-        self._output_triples = tuple(
-            (j, f, a) for j, (f, a) in enumerate(zip(self.output_frame_ids, self.output_axes))
-        )
+        # grouped by frame, so that a frame with several output axes is placed once:
+        # ((frame id, ((j, axis), ...)), ...)
+        frames: dict = {}
+        for j, (f, a) in enumerate(zip(self.output_frame_ids, self.output_axes)):
+            frames.setdefault(int(f), []).append((j, int(a)))
+        self._output_frames = tuple((f, tuple(pairs)) for f, pairs in frames.items())
 
     @property
     def n(self) -> int:
@@ -432,16 +435,25 @@ class Robot:
         model = self.model
         pin.forwardKinematics(model, data, q if isinstance(q, np.ndarray) else np.asarray(q, float))
         place = pin.updateFramePlacement
-        for j, f, a in self._output_triples:
-            out[j] = place(model, data, f).translation[a]
+        for f, pairs in self._output_frames:
+            t = place(model, data, f).translation
+            for j, a in pairs:
+                out[j] = t[a]
         return out
 
     def outputs_along(self, Q: np.ndarray) -> np.ndarray:
-        """y(q) for every row of ``Q`` (steps x n) [m]."""
+        """y(q) for every row of ``Q`` (steps x n) [m]: :meth:`outputs`, row by row."""
+        import pinocchio as pin
+
         data = self.new_data()
         out = np.empty((Q.shape[0], self.n_out))
-        for k, q in enumerate(Q):
-            self.outputs(q, data, out[k])
+        model, fk, place, frames = self.model, pin.forwardKinematics, pin.updateFramePlacement, self._output_frames
+        for q, row in zip(np.asarray(Q, float), out):
+            fk(model, data, q)
+            for f, pairs in frames:
+                t = place(model, data, f).translation
+                for j, a in pairs:
+                    row[j] = t[a]
         return out
 
     def frame_positions(self, Q: np.ndarray, frame_id: int) -> np.ndarray:
