@@ -1,7 +1,7 @@
 #!/usr/bin/env python
-"""Start-up, decomposed: the floor's imports, the floor + typer's pydantic coercion, the
-floor + every mbctl module a study imports, and ``mbctl study`` itself, as processes,
-alternated, medians (bytecode caching on, as benchmarks/sections/startup.py).
+"""Start-up, decomposed: the floor's imports, the floor + typer, the floor + typer + every
+mbctl module a study imports, and ``mbctl study`` itself, as processes, alternated,
+medians (bytecode caching on, as benchmarks/sections/startup.py).
 
     python benchmarks/startup_ab.py [--reps 9] [--base /path/to/other/checkout]
 
@@ -28,10 +28,10 @@ def main() -> int:
     args = ap.parse_args()
     py = sys.executable
     study = ["-m", "mbctl.cli", "study", "robots/twolink.urdf", "--ctrl", "erd", "--no-record", "--out"]
-    mods = "mbctl.cli, mbctl.study, mbctl.simulate, mbctl.mpc, mbctl.analysis, typer._adapters"
+    mods = "mbctl.cli, mbctl.study, mbctl.simulate, mbctl.mpc, mbctl.analysis, mbctl.controllers.erd, mbctl.rundir"
     cmds = {
         "floor: import pinocchio, proxsuite, scipy.linalg": [py, "-c", "import pinocchio, proxsuite, scipy.linalg"],
-        "floor + typer + typer._adapters (pydantic)": [py, "-c", "import pinocchio, proxsuite, scipy.linalg, typer, typer._adapters"],
+        "floor + typer": [py, "-c", "import pinocchio, proxsuite, scipy.linalg, typer"],
         "floor + typer + the study's mbctl modules": [py, "-c", f"import pinocchio, proxsuite, scipy.linalg, {mods}"],
         "mbctl study --ctrl erd --no-record": [py, *study, "/tmp/mbctl-startup-ab"],
     }
