@@ -38,17 +38,21 @@ def main() -> int:
     env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
     env["PYTHONPATH"] = str(ROOT)
     envs = {k: env for k in cmds}
+    cwds = {k: ROOT for k in cmds}
     if args.base:
+        # run from the other checkout: `python -m` puts the working directory first on
+        # sys.path, ahead of PYTHONPATH
         key = f"the same, PYTHONPATH={args.base}"
         cmds[key] = [py, *study, "/tmp/mbctl-startup-ab-base"]
         envs[key] = {**env, "PYTHONPATH": args.base}
+        cwds[key] = Path(args.base)
     for k, c in cmds.items():  # warm-up: bytecode, page cache
-        subprocess.run(c, capture_output=True, env=envs[k], cwd=ROOT)
+        subprocess.run(c, capture_output=True, env=envs[k], cwd=cwds[k])
     walls = {k: [] for k in cmds}
     for _ in range(args.reps):
         for k, c in cmds.items():
             t0 = time.perf_counter()
-            proc = subprocess.run(c, capture_output=True, env=envs[k], cwd=ROOT)
+            proc = subprocess.run(c, capture_output=True, env=envs[k], cwd=cwds[k])
             walls[k].append(time.perf_counter() - t0)
             if proc.returncode != 0:
                 raise SystemExit(f"{' '.join(c)} failed: {proc.stderr.decode()[-500:]}")
