@@ -333,47 +333,37 @@ def test_noise_has_the_configured_standard_deviation():
     assert abs(np.mean(err)) < 1e-4
 
 
-def test_scalar_sensor_path_equals_the_vector_filter():
-    """The float fast path of Sensors (first-order filter) gives exactly what quantize +
-    backward difference + the vector LowPass give."""
+@pytest.mark.parametrize("ppr,hz", [(4000, 40.0), (0, 40.0), (4000, 0.0), (0, 0.0)])
+def test_scalar_sensor_path_equals_the_vector_filter(ppr, hz):
+    """The float fast path of Sensors (first-order or no filter, one pass over the joints)
+    gives what quantize + backward difference + the vector LowPass give, and bit for bit
+    what Sensors' own vector path gives."""
     from mbctl.plant import LowPass, SensorConfig, Sensors, quantize
 
     ts, n = 1e-3, 3
-    sen = Sensors(SensorConfig(speed_filter_hz=40.0), ts, n)
+    cfg = SensorConfig(encoder_ppr=ppr, speed_filter_hz=hz, speed_filter_order=1)
+    sen, vec = Sensors(cfg, ts, n), Sensors(cfg, ts, n)
+    vec._scalar = False  # the vector path, as for higher filter orders
+    assert sen._scalar
     res = sen.resolution
-    lp = LowPass(40.0, ts, 1, n)
+    lp = LowPass(hz, ts, 1, n)
     rng = np.random.default_rng(7)
     q = rng.normal(0, 0.3, n)
     sen.reset(q)
+    vec.reset(q)
     prev = quantize(q, res)
     lp.reset(np.zeros(n))
     v = np.zeros(n)
+    v_peak = 0.0
     for _ in range(500):
         q = q + rng.normal(0, 2e-3, n)
         sen.measure(q)
+        vec.measure(q)
         qm = quantize(q, res)
         lp.step((qm - prev) / ts, v)
         prev = qm
         np.testing.assert_array_equal(sen.q_meas, qm)
         np.testing.assert_allclose(sen.v_est, v, rtol=1e-13, atol=1e-12)
-
-
-@pytest.mark.parametrize("ppr,hz", [(4000, 50.0), (0, 50.0), (4000, 0.0), (0, 0.0)])
-def test_the_scalar_sensor_path_gives_the_vector_path_bit_for_bit(ppr, hz):
-    """A first-order (or no) filter runs on Python floats, one pass over the joints; the
-    vector path (quantize, numpy difference, LowPass.step) is the reference."""
-    cfg = SensorConfig(encoder_ppr=ppr, speed_filter_hz=hz, speed_filter_order=1)
-    a, b = Sensors(cfg, 1e-3, 3), Sensors(cfg, 1e-3, 3)
-    b._scalar = False
-    assert a._scalar
-    q0 = np.array([0.1, -0.4, 1.3])
-    a.reset(q0)
-    b.reset(q0)
-    v_peak = 0.0
-    for k in range(300):
-        q = q0 + 0.2 * np.sin(0.02 * k * np.array([1.0, 2.0, 3.0]))
-        a.measure(q)
-        b.measure(q)
-        assert np.array_equal(a.meas, b.meas), k
-        v_peak = max(v_peak, float(np.max(np.abs(a.v_est))))
-    assert v_peak > 1.0  # the speeds did move (up to 0.2 * 0.02 * 3 / 1 ms = 12 rad/s)
+        assert np.array_equal(sen.meas, vec.meas)
+        v_peak = max(v_peak, float(np.max(np.abs(sen.v_est))))
+    assert v_peak > 0.5  # the speeds did move (steps of 2 mrad in 1 ms)
