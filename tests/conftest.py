@@ -160,7 +160,12 @@ def _pip_install(*extra: str):
 @pytest.fixture(scope="session")
 def lqr_plugin() -> Path:
     """examples/lqr_plugin, pip-installed (editable) into the test environment unless this
-    checkout's copy already is: the controller plugin contract from outside the package."""
+    checkout's copy already is: the controller plugin contract from outside the package.
+    A plugin installed here is uninstalled at the end of the session, so the tests leave
+    the environment as they found it (an installed plugin is imported by every command)."""
+    import importlib
+    import subprocess
+    import sys
     from importlib.metadata import PackageNotFoundError, distribution
 
     try:
@@ -172,9 +177,6 @@ def lqr_plugin() -> Path:
         if proc.returncode != 0:  # an old setuptools without bdist_wheel: build it isolated
             proc = _pip_install()
         assert proc.returncode == 0, proc.stderr[-2000:]
-        import importlib
-        import sys
-
         # the editable install's .pth runs at interpreter start-up: this process imports
         # the plugin from its source folder (subprocesses and Dask workers through the .pth)
         sys.path.insert(0, str(PLUGIN))
@@ -185,7 +187,10 @@ def lqr_plugin() -> Path:
         from mbctl.controllers import CONTROLLERS
 
         CONTROLLERS._discovered = False
-    return PLUGIN
+    yield PLUGIN
+    if not installed:
+        subprocess.run([sys.executable, "-m", "pip", "uninstall", "-y", "-q", "mbctl-lqr"],
+                       capture_output=True, text=True, timeout=600)
 
 
 @pytest.fixture(scope="session")
