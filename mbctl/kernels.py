@@ -323,6 +323,32 @@ def mpc_qp_prepare(neg_K_x, KzZ, k, B, G_x_s, F_s, GzZ_s, NZ_s, P):
 @njit(**_JIT)
 def qp_band_active(C_band, z, P, tol):
     """Whether a band row binds at the solution z (MPCQP.band_active)."""
+    return _band_binds(C_band, z, P, tol)
+
+
+@njit(**_JIT)
+def mpc_qp_accept(z, B, C_band, P, tol):
+    """A step whose QP was solved (MPCController._solve_qp and the step's end): dU = the
+    first nU entries of the solution z and u(k) = u(k-1) + dU_0 into the controller's
+    buffer B; returns (the largest slack, 0 without one; whether a band row binds)."""
+    n, n_in, nU, n_aug, q0, xd, xd_prev, x, dU, u, u_prev, u_min, u_max = _mpc_offsets(B)
+    for r in range(nU):
+        B[dU + r] = z[r]
+    for j in range(n_in):
+        B[u + j] = B[u_prev + j] + B[dU + j]
+        B[u_prev + j] = B[u + j]
+    nz = int(P[1])
+    slack = 0.0
+    if nz > nU:
+        slack = z[nU]
+        for r in range(nU + 1, nz):
+            if z[r] > slack:
+                slack = z[r]
+    return slack, _band_binds(C_band, z, P, tol)
+
+
+@njit(**_JIT)
+def _band_binds(C_band, z, P, tol):
     nU = int(P[0])
     nz = int(P[1])
     rows = int(P[2])

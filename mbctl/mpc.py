@@ -631,7 +631,7 @@ class MPCController:
             return self.step
         from mbctl.kernels import mpc_fast, mpc_optimum, mpc_state
 
-        B, u, u_prev, dU_first, KzZ = self._B, self.u, self.u_prev, self._dU_first, self._KzZ
+        B, u, KzZ = self._B, self.u, self._KzZ
         measure_output, perf = self.measure_output, self._perf
         always_qp = self._always_qp
         qp = self.qp
@@ -662,11 +662,9 @@ class MPCController:
             if not always_qp and mpc_fast(views[segs[k // every]] if every else neg_K_x, KzZ, k, B):
                 t1 = perf()
                 status, iters, slack, active = FAST_PATH, 0, 0.0, False
-            else:
+            else:  # u(k) too: the fast path's kernel and solve_qp write it
                 status, iters, slack, active = solve_qp(k)
                 t1 = perf()
-                np.add(u_prev, dU_first, out=u)
-                u_prev[:] = u
             if k < n_log:
                 us_log[k] = (t1 - t0) * 1e-3
                 it_log[k] = iters
@@ -680,21 +678,22 @@ class MPCController:
         return step
 
     def _compiled_solve_qp(self, updated: bool = False):
-        """:meth:`_solve_qp` with the QP's update and band test compiled; ``updated``: the
-        step has written the QP's vectors already (mbctl.kernels.mpc_qp_prepare)."""
-        qp, dU, clip, band = self.qp, self.dU, self._clip_to_box, self.band
-        update, band_active, x, u_prev, nU = qp.compiled_update(), qp.compiled_band_active(), self.x, self.u_prev, self.nU
+        """:meth:`_solve_qp` and the step's u(k) = u(k-1) + dU_0, with the QP's update, the
+        copy of its solution, the slack and the band test compiled; ``updated``: the step
+        has written the QP's vectors already (mbctl.kernels.mpc_qp_prepare)."""
+        qp, clip, u, dU_first = self.qp, self._clip_to_box, self.u, self._dU_first
+        update, accept, x, u_prev = qp.compiled_update(), qp.compiled_accept(self._B), self.x, self.u_prev
 
         def solve_qp(k):
             if not updated:
                 update(k, x, u_prev)
             if not qp.solve():
                 clip()  # the fallback: the unconstrained optimum (already in dU), clipped to the box
+                np.add(u_prev, dU_first, out=u)
+                u_prev[:] = u
                 return FALLBACK, qp.iterations, 0.0, False
-            dU[:] = qp.solver.x[:nU]
-            if band is None:
-                return QP_SOLVED, qp.iterations, 0.0, False
-            return QP_SOLVED, qp.iterations, qp.slack(), band_active()
+            slack, active = accept(qp.solver.x)
+            return QP_SOLVED, qp.iterations, slack, active
 
         return solve_qp
 

@@ -264,6 +264,20 @@ class MPCQP:
 
         return band_active
 
+    def compiled_accept(self, B: np.ndarray, tol: float = 1e-9 + 1e-6):
+        """For a controller whose buffer is B (mbctl.kernels_layout.MPCLayout): after a
+        successful :meth:`solve`, ``accept(z)`` writes dU and u(k) into B and returns
+        (:meth:`slack`, :meth:`band_active`), in one compiled call."""
+        from mbctl.kernels import mpc_qp_accept
+
+        C_band = self._C_band if self.band is not None else np.zeros((0, self.nz))
+        P = self._P
+
+        def accept(z):
+            return mpc_qp_accept(z, B, C_band, P, tol)
+
+        return accept
+
     def solve(self) -> bool:
         """Solve the problem as last updated; True when the solver reports success."""
         ok = self.solver.solve(self._g, self._l, self._u)
@@ -342,7 +356,9 @@ class ProxSuiteSolver:
 
     def init(self, H, g, C, l, u) -> None:
         self._init = (H, g.copy(), C, l.copy(), u.copy())
-        self.qp.init(H, g, None, None, C, l, u)
+        # as reset() does: ProxSuite crashes (a segmentation fault) in a solve after an
+        # update of a problem it has never solved
+        self.reset()
 
     def reset(self) -> None:
         H, g, C, l, u = self._init

@@ -102,6 +102,9 @@ def test_compiled_loop_gives_the_numpy_study(target, over):
         assert a.metrics["status"] == b.metrics["status"] == "ok"
         assert np.max(np.abs(a.q - b.q)) < 1e-9 and np.max(np.abs(a.u_cmd - b.u_cmd)) < 1e-9
         assert np.array_equal(a.log.status, b.log.status)  # the same fast-path / QP steps
+        # what a solved QP step logs: its slack and whether a band row binds
+        assert np.array_equal(a.log.band_active, b.log.band_active)
+        assert np.max(np.abs(a.log.slack - b.log.slack), initial=0.0) < 1e-9
         for key in ("e_max_mm", "e_rms_mm", "tau_rms_nm", "passive_swing_rad"):
             assert b.metrics[key] == pytest.approx(a.metrics[key], rel=1e-7, abs=1e-9)
     if "mpc.u_max" in over:
@@ -176,3 +179,12 @@ def test_compiled_qp_update_writes_the_numpy_vectors(ctrl_name, over):
         if qp.band is not None:
             assert qp.solve()
             assert band_active() == qp.band_active()
+        # a solved step's end, in one kernel: dU, u(k) = u(k-1) + dU_0, slack, band test
+        assert qp.solve()
+        ctrl.u_prev[:] = u_prev
+        ctrl.dU[:] = ctrl.u[:] = 7.0
+        slack, active = qp.compiled_accept(ctrl._B)(qp.solver.x)
+        z = np.array(qp.solver.x)
+        assert np.array_equal(ctrl.dU, z[: qp.nU])
+        assert np.array_equal(ctrl.u, u_prev + z[: ctrl.n_in]) and np.array_equal(ctrl.u_prev, ctrl.u)
+        assert slack == qp.slack() and active == qp.band_active()

@@ -372,3 +372,36 @@ def test_band_active_when_the_optimum_is_pushed_onto_the_band_from_inside():
     assert np.all(np.abs(e) <= b.band + qp.slack() + 1e-9)
     assert np.isclose(np.abs(e), b.band + qp.slack(), atol=1e-7).any()
     assert qp.band_active()
+
+
+_SOLVE_BEFORE_RESET = """
+import numpy as np
+from mbctl.controllers import ControllerContext, make_controller
+from mbctl.linear import linearize
+from mbctl.mpc import BandConfig, MPCConfig
+from mbctl.robot import Robot
+from mbctl.trajectories import Quintic
+lm = linearize(Robot.load({urdf!r}), ts=0.001)
+ctrl = make_controller({name!r}, ControllerContext(lm, Quintic(), 50, mpc=MPCConfig(Nc=4, solver={solver!r}),
+                                                  bench2=BandConfig()))
+qp = ctrl.qp
+rng = np.random.default_rng(1)
+for k in (0, 7):
+    qp.update(k, rng.normal(0.0, 0.01, ctrl.x.size), rng.normal(0.0, 0.1, ctrl.n_in))
+    assert qp.solve(), k
+print("solved")
+"""
+
+
+@pytest.mark.parametrize("name", ["erd", "bench2"])
+def test_a_qp_solves_before_any_reset(name):
+    """A controller's QP can be updated and solved as soon as it is built, before any
+    ctrl.reset(): ProxSuite crashed (a segmentation fault) when it solved after an update
+    of a problem it had never solved. In a child process, so that a crash fails this test
+    and not the whole run."""
+    import subprocess
+    import sys
+
+    code = _SOLVE_BEFORE_RESET.format(urdf=str(ROOT / "robots" / "twolink.urdf"), name=name, solver="proxsuite")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0 and "solved" in proc.stdout, proc.stderr[-1500:]
