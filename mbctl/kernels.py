@@ -321,12 +321,6 @@ def mpc_qp_prepare(neg_K_x, KzZ, k, B, G_x_s, F_s, GzZ_s, NZ_s, P):
 
 
 @njit(**_JIT)
-def qp_band_active(C_band, z, P, tol):
-    """Whether a band row binds at the solution z (MPCQP.band_active)."""
-    return _band_binds(C_band, z, P, tol)
-
-
-@njit(**_JIT)
 def mpc_qp_accept(z, B, C_band, P, tol):
     """A step whose QP was solved (MPCController._solve_qp and the step's end): dU = the
     first nU entries of the solution z and u(k) = u(k-1) + dU_0 into the controller's
@@ -349,6 +343,7 @@ def mpc_qp_accept(z, B, C_band, P, tol):
 
 @njit(**_JIT)
 def _band_binds(C_band, z, P, tol):
+    """Whether a band row binds at the solution z (MPCQP.band_active)."""
     nU = int(P[0])
     nz = int(P[1])
     rows = int(P[2])

@@ -251,19 +251,6 @@ class MPCQP:
             return self._F_s, self._NZ_s
         return np.zeros((0, self._G_x_s.shape[1])), np.zeros((1, 0))
 
-    def compiled_band_active(self, tol: float = 1e-9 + 1e-6):
-        """:meth:`band_active` as one compiled call: ``band_active()``."""
-        if self.band is None:
-            return self.band_active
-        from mbctl.kernels import qp_band_active
-
-        C_band, P, solver = self._C_band, self._P, self.solver
-
-        def band_active() -> bool:
-            return qp_band_active(C_band, solver.x, P, tol)
-
-        return band_active
-
     def compiled_accept(self, B: np.ndarray, tol: float = 1e-9 + 1e-6):
         """For a controller whose buffer is B (mbctl.kernels_layout.MPCLayout): after a
         successful :meth:`solve`, ``accept(z)`` writes dU and u(k) into B and returns

@@ -159,7 +159,6 @@ def test_compiled_qp_update_writes_the_numpy_vectors(ctrl_name, over):
     ctrl = make_controller(ctrl_name, controller_context(config, prepared))
     qp = ctrl.qp
     update = qp.compiled_update()
-    band_active = qp.compiled_band_active()
     rng = np.random.default_rng(1)
     for k in (0, 7, 50):
         x = rng.normal(0.0, 0.01, ctrl.x.size)
@@ -176,9 +175,6 @@ def test_compiled_qp_update_writes_the_numpy_vectors(ctrl_name, over):
             finite = np.isfinite(ref[key])
             assert np.array_equal(np.isfinite(got), finite), key
             assert np.allclose(got[finite], ref[key][finite], rtol=1e-12, atol=1e-14), key
-        if qp.band is not None:
-            assert qp.solve()
-            assert band_active() == qp.band_active()
         # a solved step's end, in one kernel: dU, u(k) = u(k-1) + dU_0, slack, band test
         assert qp.solve()
         ctrl.u_prev[:] = u_prev
