@@ -362,7 +362,6 @@ class Plant:
         # RK4 work arrays (no allocation in step)
         self._f = self._B[L.f : L.f + n]
         self._b = self._B[L.b : L.b + 3 * n].reshape(3, n)  # c + P tau at t, t + h/2, t + h
-        self._st = self._B[L.st : L.st + 2 * n]
         model = robot.model
         self._q_lo = np.array(model.lowerPositionLimit, float)
         self._q_hi = np.array(model.upperPositionLimit, float)
@@ -440,8 +439,7 @@ class Plant:
             e = decay(t)
             return self._c[:, None] * one + P @ ((1.0 - e) * u + e * tau0) - self.robot.K @ qi - self.robot.D @ vi
 
-        self._Y = np.zeros((4, 3 * n))
-        Y = self._Y
+        Y = np.zeros((4, 3 * n))  # the stages' [q_i; v_i; f_i], read by pin.aba
         views = [(Y[i], Y[i, :n], Y[i, n : 2 * n], Y[i, 2 * n :], self._W[i, 2 * n :]) for i in range(4)]
         substeps = []
         for j in range(self.substeps):
