@@ -17,7 +17,10 @@ model, the sensors' filter coefficients, and the plant's actuator time constant.
 map is linear, so its matrix is read off column by column from one step function.
 
 Encoder quantisation is modelled as white angle noise of variance res^2 / 12 on every
-encoder; the torque it causes follows from the discrete Lyapunov equation of the loop.
+encoder; the torque it causes follows from the loop's stationary covariance
+P = sum_k A^k Bw W Bw' A'^k (:func:`noise_covariance_factor`, square-root doubling in a
+balanced basis, so P = L L' is positive semi-definite by construction and no variance can
+come out negative; a loop whose covariance does not converge is reported as marginal).
 
 Outside this analysis: an active input box (saturation), bench2's output band, and the
 nonlinearity of the arm away from q0.
@@ -30,10 +33,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mbctl.linear import zoh
+from mbctl.rules import QUANT_WARN_PCT
 
-MARGINAL = 1e-4  # |z| >= 1 - MARGINAL counts as marginal (a warning)
+MARGINAL = 1e-4  # 1 - MARGINAL <= |z| < 1 counts as marginal; |z| >= 1 as unstable
 MAX_FROZEN = 8  # frozen-time loops analysed for a relinearised controller
-QUANT_WARN_PCT = 10.0  # quantisation torque above this % of the effort limit: a warning
+DOUBLINGS = 64  # square-root doublings of the noise covariance: sums of up to 2^64 steps
 
 
 @dataclass
@@ -144,6 +148,40 @@ def closed_loop(ctrl, sensors, actuator_tau: float, plant_lm=None, frozen=None) 
     return ClosedLoop(A=A, Bw=Bw, Cu=Cu, Du=Du, Ct=Ct, Dt=Dt, q_rows=slice(0, n), ts=ts)
 
 
+def noise_covariance_factor(A: np.ndarray, G: np.ndarray) -> np.ndarray | None:
+    """L with L L' = P = sum_{k>=0} A^k G G' A'^k, the stationary covariance of
+    s(k+1) = A s(k) + G w(k) for unit white w; None when the sum does not converge.
+
+    Square-root doubling: L_(j+1) L_(j+1)' = L_j L_j' + A^(2^j) L_j L_j' A'^(2^j), each
+    step one QR of [L_j, A^(2^j) L_j], so P stays positive semi-definite in floating point
+    and every variance c P c' = |c L|^2 is >= 0. It runs in the basis that balances A
+    (scipy's matrix_balance): the loop mixes states of very different scales (angles in
+    rad, torques in N m, filter states), on which the bilinear Lyapunov solver that scipy
+    uses from n = 10 on lost the accuracy of the small entries, and gave negative
+    variances."""
+    from scipy.linalg import matrix_balance, qr
+
+    n = A.shape[0]
+    if n == 0 or G.size == 0:
+        return np.zeros((n, 0))
+    _, (scale, _perm) = matrix_balance(A, permute=False, separate=True)
+    Ab = A * scale[None, :] / scale[:, None]  # D^-1 A D
+    L = G / scale[:, None]
+    Ak = Ab
+    for _ in range(DOUBLINGS):
+        with np.errstate(over="ignore", invalid="ignore"):
+            AL = Ak @ L
+            if not np.all(np.isfinite(AL)):
+                return None
+            done = np.linalg.norm(AL) <= 1e-9 * np.linalg.norm(L)  # the rest adds < 1e-18 of P
+        if done:
+            return L * scale[:, None]
+        L = qr(np.hstack([L, AL]).T, mode="r", check_finite=False)[0][: min(n, 2 * L.shape[1])].T
+        with np.errstate(over="ignore", invalid="ignore"):
+            Ak = Ak @ Ak
+    return None
+
+
 def horizon_sum(vf, n_max: int, block: int = 32) -> np.ndarray:
     """H(N) = sum_{i=1..N} s(i) for N = 1 .. n_max: the horizon sum of the output's
     response to a unit input step, (n_max, n_out, n_in). With Nc = 1 the MPC gain is
@@ -200,24 +238,40 @@ class Analysis:
     quantization_torque_rms_nm: list  # of the command u [N m]
     quantization_torque_pct: list  # % of each input's effort limit
     quantization_torque_applied_rms_nm: list  # of the torque after the actuator lag [N m]
+    quantization_torque_applied_pct: list  # % of each input's effort limit (what the rules use)
     quantization_angle_rms_rad: dict  # joint -> RMS angle that quantisation alone causes [rad]
     final_sign_s: float  # when the horizon sum takes its final sign [s]
     horizon_s: float  # Np Ts [s]
-    hints: list = field(default_factory=list)
+    hints: list = field(default_factory=list)  # concrete --set changes the analysis checked (see suggest)
     notes: list = field(default_factory=list)
+    diagnosis: list = field(default_factory=list)  # why the loop fails, as facts (no change proposed)
 
     @property
     def marginal(self) -> bool:
+        """Near the unit circle (1 - MARGINAL <= |z|) or unstable: a reason to warn."""
         return self.spectral_radius >= 1.0 - MARGINAL
+
+    @property
+    def status(self) -> str:
+        """Exactly one of "stable", "marginal" (stable, but within MARGINAL of the unit
+        circle, or with a noise covariance that does not converge) and "unstable"."""
+        if not self.stable:
+            return "unstable"
+        if self.marginal or not all(np.isfinite(self.quantization_torque_applied_rms_nm)):
+            return "marginal"
+        return "stable"
 
     def to_dict(self) -> dict:
         def num(x):
             return float(x) if np.isfinite(x) else None
 
+        status = self.status
         return {
             "controller": self.controller,
-            "stable": bool(self.stable),
-            "marginal": bool(self.marginal),
+            "status": status,  # exactly one of the three flags below is true
+            "stable": status == "stable",
+            "marginal": status == "marginal",
+            "unstable": status == "unstable",
             "spectral_radius": num(self.spectral_radius),
             "growth_rate_per_s": num(self.growth_rate_per_s),
             "dominant_hz": num(self.dominant_hz),
@@ -227,28 +281,30 @@ class Analysis:
             "quantization_torque_rms_nm": [num(v) for v in self.quantization_torque_rms_nm],
             "quantization_torque_pct_effort": [num(v) for v in self.quantization_torque_pct],
             "quantization_torque_applied_rms_nm": [num(v) for v in self.quantization_torque_applied_rms_nm],
+            "quantization_torque_applied_pct_effort": [num(v) for v in self.quantization_torque_applied_pct],
             "quantization_angle_rms_rad": {k: num(v) for k, v in self.quantization_angle_rms_rad.items()},
             "horizon_final_sign_s": float(self.final_sign_s),
             "horizon_s": float(self.horizon_s),
             "hints": list(self.hints),
+            "diagnosis": list(self.diagnosis),
             "notes": list(self.notes),
         }
 
     def warnings(self) -> list[str]:
         """One line per reason to worry: unstable or marginal loop, quantisation torque."""
         out = []
-        if not self.stable or self.marginal:
-            what = "unstable" if not self.stable else "marginal"
+        if self.status != "stable":
+            what = self.status
             out.append(
                 f"the linear closed loop is {what}: dominant pole |z| = {self.spectral_radius:.5f}, "
                 f"{self.growth_rate_per_s:+.2f} /s at {self.dominant_hz:.2f} Hz"
                 + (f" ({100 * self.passive_share:.0f} % passive-joint motion)" if self.passive_share > 0.5 else "")
             )
-        for i, pct in enumerate(self.quantization_torque_pct):
+        for i, pct in enumerate(self.quantization_torque_applied_pct):
             if np.isfinite(pct) and pct > QUANT_WARN_PCT:
                 out.append(
-                    f"encoder quantisation alone causes {self.quantization_torque_rms_nm[i]:.3g} N m RMS "
-                    f"on input {i} ({pct:.0f} % of its effort limit)"
+                    f"encoder quantisation alone causes {self.quantization_torque_applied_rms_nm[i]:.3g} N m RMS "
+                    f"of applied torque on input {i} ({pct:.0f} % of its effort limit)"
                 )
         return out
 
@@ -256,8 +312,6 @@ class Analysis:
 def analyze_loop(name: str, ctrl, sensors, actuator_tau: float, resolution: float, plant_lm=None,
                  frozen=None) -> Analysis:
     """Poles, dominant mode, quantisation torque and hints of one controller's loop."""
-    from scipy.linalg import solve_discrete_lyapunov
-
     lm = ctrl.lm if frozen is None else frozen[0]
     robot = lm.robot
     loop = closed_loop(ctrl, sensors, actuator_tau, plant_lm, frozen)
@@ -274,19 +328,22 @@ def analyze_loop(name: str, ctrl, sensors, actuator_tau: float, resolution: floa
     passive_share = float(energy[robot.passive].sum() / energy.sum()) if energy.sum() > 0 else 0.0
     stable = rho < 1.0
 
-    sigma2 = resolution**2 / 12.0
-    if stable and sigma2 > 0:
-        W = sigma2 * np.eye(lm.n)
-        P = solve_discrete_lyapunov(loop.A, loop.Bw @ W @ loop.Bw.T)
-        tq = np.sqrt(np.maximum(np.diag(loop.Cu @ P @ loop.Cu.T + loop.Du @ W @ loop.Du.T), 0.0))
-        tq_applied = np.sqrt(np.maximum(np.diag(loop.Ct @ P @ loop.Ct.T + loop.Dt @ W @ loop.Dt.T), 0.0))
-        q_noise = np.sqrt(np.maximum(np.diag(P)[loop.q_rows], 0.0))
-    else:
-        tq = np.full(lm.n_in, np.inf if sigma2 > 0 else 0.0)
+    sigma = resolution / np.sqrt(12.0)
+    L = noise_covariance_factor(loop.A, sigma * loop.Bw) if stable and sigma > 0 else None
+    if L is not None:  # every variance a sum of squares: >= 0 by construction, never clipped
+        def rms(C, D):
+            return np.sqrt(np.sum((C @ L) ** 2, axis=1) + sigma**2 * np.sum(D**2, axis=1))
+
+        tq = rms(loop.Cu, loop.Du)
+        tq_applied = rms(loop.Ct, loop.Dt)
+        q_noise = np.sqrt(np.sum(L[loop.q_rows] ** 2, axis=1))
+    else:  # unstable, or a covariance that does not converge: unbounded; no encoder: none
+        tq = np.full(lm.n_in, np.inf if sigma > 0 else 0.0)
         tq_applied = tq
-        q_noise = np.full(lm.n, np.inf if sigma2 > 0 else 0.0)
+        q_noise = np.full(lm.n, np.inf if sigma > 0 else 0.0)
     effort = np.asarray(ctrl.u_max, float)
     pct = 100.0 * tq / effort
+    pct_applied = 100.0 * tq_applied / effort
 
     Np = ctrl.config.Np
     n_max = max(4 * Np, int(round(2.0 / ts)))
@@ -303,10 +360,11 @@ def analyze_loop(name: str, ctrl, sensors, actuator_tau: float, resolution: floa
         mode_shape=dict(zip(robot.joint_names, shape.tolist())), passive_share=passive_share,
         quantization_torque_rms_nm=tq.tolist(), quantization_torque_pct=pct.tolist(),
         quantization_torque_applied_rms_nm=tq_applied.tolist(),
+        quantization_torque_applied_pct=pct_applied.tolist(),
         quantization_angle_rms_rad=dict(zip(robot.joint_names, q_noise.tolist())),
         final_sign_s=n_sign * ts, horizon_s=Np * ts,
     )
-    result.hints = _hints(result, ctrl, n_sign)
+    result.diagnosis = _diagnosis(result, ctrl, n_sign)
     result.notes = [
         "linear analysis about q0 with the input box inactive; saturation, bench2's output "
         "band and the arm's nonlinearity are outside it"
@@ -314,67 +372,168 @@ def analyze_loop(name: str, ctrl, sensors, actuator_tau: float, resolution: floa
     return result
 
 
-def _hints(res: Analysis, ctrl, n_sign: int) -> list[str]:
+DRIVABLE_SHARE = 1e-3  # a mode driven less than this share of the best-driven mode: not drivable
+FAST_HZ = 30.0  # a dominant pole faster than this, and away from the arm's modes: too stiff
+
+
+def controllability_shares(lm) -> list[tuple[float, float]]:
+    """(frequency [Hz], share) of each vibration mode of the arm's linear model: the modal
+    input gain |w' B| |v_q| (w, v the left and right eigenvectors of Ac, v_q its joint
+    part), relative to the best-driven mode's (1 for that mode, 0 for one no input
+    reaches)."""
+    from scipy.linalg import eig
+
+    lam, WL, V = eig(lm.Ac, left=True, right=True)  # unit-norm left (WL) and right (V) eigenvectors
+    n = lm.n
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        # w' B / w' v: the modal input of the right eigenvector's normalisation (w' v = 1)
+        gain = (np.linalg.norm(WL.conj().T @ lm.Bc, axis=1) * np.linalg.norm(V[:n], axis=0)
+                / np.abs(np.sum(WL.conj() * V, axis=0)))
+    finite = np.isfinite(gain)
+    gain = np.where(finite, gain, gain[finite].max(initial=0.0))  # a defective pair: as the best-driven
+    top = float(gain.max(initial=0.0))
+    return [(float(abs(lam[i]) / (2 * np.pi)), float(gain[i] / top) if top > 0 else 0.0)
+            for i in range(lam.size) if lam[i].imag > 1e-9]
+
+
+def _estimate_label(ctrl) -> str:
+    est = ctrl.estimator
+    return "the Kalman filter" if est is not None else "the filtered difference"
+
+
+def _diagnosis(res: Analysis, ctrl, n_sign: int) -> list[str]:
+    """Why the loop fails, as facts about it (a change to try is ``suggest``'s, checked)."""
     cfg = ctrl.config
-    hints = []
+    out = []
     ts = ctrl.lm.ts
     if cfg.Np < n_sign:
-        hints.append(
+        out.append(
             f"Np·Ts = {1e3 * cfg.Np * ts:.0f} ms ends before the tip step response's horizon sum "
-            f"takes its final sign ({1e3 * n_sign * ts:.0f} ms); try Np >= {int(np.ceil(1.5 * n_sign))}"
+            f"takes its final sign ({1e3 * n_sign * ts:.0f} ms): the gain has the wrong sign"
         )
-    if not res.stable or res.marginal:
-        modes = ctrl.lm.modes()
-        near_mode = any(abs(res.dominant_hz - mm.freq_hz) < 0.35 * mm.freq_hz for mm in modes)
-        if res.dominant_hz > 30.0 and not near_mode:
-            hints.append(
-                f"the loop oscillates at {res.dominant_hz:.0f} Hz, faster than the arm's modes: it is "
-                "too stiff for the speed estimate and the actuator lag; raise mpc.R (x10) or use "
-                'estimator.kind = "kalman"'
+    if res.status != "stable":
+        shares = controllability_shares(ctrl.lm)
+        near = [(f, c) for f, c in shares if abs(res.dominant_hz - f) < 0.35 * f]
+        if res.dominant_hz > FAST_HZ and not near:
+            out.append(
+                f"the loop oscillates at {res.dominant_hz:.0f} Hz, faster than the arm's modes: the gains are "
+                f"too stiff for the speed estimate ({_estimate_label(ctrl)}) and the actuator lag"
             )
         elif res.passive_share > 0.5 and res.dominant_hz > 0.5 and cfg.Np >= n_sign:
-            hints.append(
-                f"the dominant mode ({res.dominant_hz:.2f} Hz) is mostly passive-joint motion, which a "
-                "tip-only cost barely sees: set mpc.passive_weight > 0 to damp it, or lengthen Np with a "
-                "larger R"
-            )
-    for i, pct in enumerate(res.quantization_torque_pct):
+            share = max((c for _f, c in near), default=1.0)
+            if share >= DRIVABLE_SHARE:
+                out.append(
+                    f"the dominant mode ({res.dominant_hz:.2f} Hz) is mostly passive-joint motion, which a "
+                    "tip-only cost barely sees"
+                )
+            else:
+                out.append(
+                    f"the dominant mode ({res.dominant_hz:.2f} Hz) is mostly passive-joint motion that the "
+                    f"inputs barely drive (controllability share {share:.1e}): no weight can damp it"
+                )
+    for i, pct in enumerate(res.quantization_torque_applied_pct):
         if np.isfinite(pct) and pct > QUANT_WARN_PCT:
-            hints.append(
-                f"input {i}: quantisation torque is {pct:.0f} % of the effort limit; lower "
-                'sensors.speed_filter_hz, raise mpc.R, or use estimator.kind = "kalman"'
-            )
-    return hints
+            out.append(f"input {i}: encoder quantisation alone drives {pct:.0f} % of the effort limit")
+    return out
 
 
 SUGGEST_NP = (1.0, 1.5, 2.0)  # factors on Np tried for a concrete hint
 SUGGEST_R = (1.0, 10.0, 100.0)  # factors on R
-SUGGEST_DECAY = 0.5  # a suggested loop decays at least this fast [1/s]
+SUGGEST_PW = (0.1, 1.0)  # passive weights tried, in units of rules.passive_weight_scale
+SUGGEST_BUDGET_S = 30.0  # wall-time budget of the search [s]
 
 
-def suggest(config, prepared, name: str) -> str | None:
-    """A concrete change of (Np, R) that makes an unstable or marginal loop decay at
-    SUGGEST_DECAY /s or faster with a quantisation torque under QUANT_WARN_PCT % (the
-    smallest change first), as --set options; None when none of the few tried does."""
-    import dataclasses
+def _fmt_value(v) -> str:
+    if isinstance(v, str):
+        return f'"{v}"'
+    if isinstance(v, list):
+        return "[" + ", ".join(f"{x:g}" for x in v) + "]"
+    return f"{v:g}" if isinstance(v, float) else str(v)
+
+
+def suggestion_candidates(config, prepared) -> list[dict]:
+    """The changes ``suggest`` tries, smallest first, as --set keys; none of them already in
+    effect: (Np, R) by the factors above; the horizons of the rules (:func:`mbctl.rules.horizons`)
+    at the same dimensionless rho; each speed estimate of the rules that is not the study's;
+    a passive-speed weight when there is none and a passive joint."""
+    from mbctl import rules
+    from mbctl.mpc import VelocityForm
 
     mpc = config.mpc
+    lm = prepared[2]
+    out, seen = [], set()
+
+    def add(keys):
+        sig = tuple(sorted((k, str(v)) for k, v in keys.items()))
+        if keys and sig not in seen:
+            seen.add(sig)
+            out.append(keys)
+
+    def scaled(f):
+        return [f * v for v in mpc.R] if isinstance(mpc.R, list) else f * mpc.R
+
     for f_np in SUGGEST_NP:
         for f_r in SUGGEST_R:
             if f_np == 1.0 and f_r == 1.0:
                 continue
-            R = [f_r * v for v in mpc.R] if isinstance(mpc.R, list) else f_r * mpc.R
             Np = int(round(f_np * mpc.Np))
-            trial = dataclasses.replace(config, mpc=dataclasses.replace(mpc, Np=Np, R=R, Nc=min(mpc.Nc, Np)))
-            try:
-                a = analyze_study(trial, name, prepared, hint=False)
-            except Exception:  # noqa: BLE001 - a candidate that cannot be built is no hint
-                continue
-            if a.stable and a.growth_rate_per_s <= -SUGGEST_DECAY and max(a.quantization_torque_pct) <= QUANT_WARN_PCT:
-                r_text = f"[{', '.join(f'{v:g}' for v in R)}]" if isinstance(R, list) else f"{R:g}"
-                return (f"try --set mpc.Np={Np} --set mpc.R={r_text}: the analysis then decays at "
-                        f"{a.growth_rate_per_s:.2f} /s")
-    return None
+            keys = {"mpc.Np": Np, "mpc.R": scaled(f_r)}
+            if mpc.Nc > Np:
+                keys["mpc.Nc"] = Np
+            add(keys)
+    vf = VelocityForm(lm)
+    n_sign = lm.__dict__.get("_final_sign_steps", {})
+    n_sign = min(n_sign.values()) if n_sign else final_sign_step(horizon_sum(vf, int(round(2.0 / lm.ts))))
+    R0 = np.atleast_1d(np.asarray(mpc.R, float))
+    rho = float(np.mean(R0 / np.maximum(rules.r_scale(vf, mpc.Np), 1e-300)))
+    for Np in rules.horizons(lm, n_sign):
+        if Np != mpc.Np:
+            add({"mpc.Np": Np, "mpc.R": rules.r_value(vf, Np, rho), **({"mpc.Nc": Np} if mpc.Nc > Np else {})})
+    current = (config.estimator.kind,
+               config.estimator.accel_noise if config.estimator.kind == "kalman" else config.sensors.speed_filter_hz)
+    for est in (*rules.SPEED_ESTIMATES, ("kalman", 1.0)):
+        if (est[0], float(est[1])) != (current[0], float(current[1])):
+            add(rules.estimate_keys(est))
+    pw = np.atleast_1d(np.asarray(mpc.passive_weight, float))
+    if len(lm.robot.passive) and not np.any(pw):
+        w0 = rules.passive_weight_scale(mpc.Q, lm)
+        for f in SUGGEST_PW:
+            add({"mpc.passive_weight": rules.scalar_or_list(f * w0)})
+    return out
+
+
+def suggest(config, prepared, name: str, budget_s: float = SUGGEST_BUDGET_S) -> str:
+    """A concrete change (as --set options) whose loop the analysis checked: it meets every
+    acceptance rule of :mod:`mbctl.rules` (stable, decay, quantisation torque and angle).
+    The first of :func:`suggestion_candidates` that does, or a line saying that none of
+    those tried did."""
+    import dataclasses
+    import time
+
+    from mbctl import rules
+    from mbctl.study import study_from_dict
+
+    t0 = time.perf_counter()
+    raw = config.to_dict()
+    if config.sidecar:
+        raw["study"]["sidecar"] = config.sidecar
+    tried = 0
+    for keys in suggestion_candidates(config, prepared):
+        if time.perf_counter() - t0 > budget_s:
+            break
+        tried += 1
+        try:
+            trial = dataclasses.replace(study_from_dict(raw, None, keys), robot_text=config.robot_text,
+                                        sidecar_text=config.sidecar_text)
+            a = analyze_study(trial, name, prepared, hint=False)
+        except Exception:  # noqa: BLE001 - a candidate that cannot be built is no hint
+            continue
+        if rules.meets(a):
+            sets = " ".join(f"--set {k}={_fmt_value(v)}" for k, v in keys.items())
+            return (f"try {sets}: the analysis then finds it stable, decaying at {a.growth_rate_per_s:.2f} /s, "
+                    f"quantisation torque {max(a.quantization_torque_applied_pct):.1f} % of the effort limit")
+    return (f"no --set found: none of {tried} changes tried (Np, R, the speed estimate, the passive weight) "
+            "meets every rule on the analysis; `mbctl tune` searches further, on the plant")
 
 
 def analyze_study(config, controller: str | None = None, prepared=None, hint: bool = False,
@@ -439,8 +598,9 @@ def analyze_study(config, controller: str | None = None, prepared=None, hint: bo
         res.notes.append("the plant part is the simulated arm (plant.* mismatch), the controller the nominal model")
     if name == "bench2":
         res.notes.append("bench2: the poles are those of std; its output band, when active, is outside this analysis")
-    if hint and (not res.stable or res.marginal):
-        concrete = suggest(config, prepared, name)
-        if concrete:
-            res.hints.append(concrete)
+    if hint:
+        from mbctl import rules
+
+        if not rules.meets(res):
+            res.hints.append(suggest(config, prepared, name))
     return res

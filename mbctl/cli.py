@@ -254,9 +254,7 @@ def analyze(
 
 
 def format_analysis(res, config) -> str:
-    verdict = "stable" if res.stable else "UNSTABLE"
-    if res.stable and res.marginal:
-        verdict = "marginal"
+    verdict = {"stable": "stable", "marginal": "marginal", "unstable": "UNSTABLE"}[res.status]
     lines = [
         f"closed loop of {res.controller} on {Path(config.robot).name}: Ts = {config.ts * 1e3:g} ms, "
         f"Np = {config.mpc.Np}, Nc = {config.mpc.Nc}, R = {config.mpc.R}, "
@@ -274,6 +272,8 @@ def format_analysis(res, config) -> str:
             lines.append(f"  quantisation torque, input {i}: unbounded (the loop is unstable)")
     lines.append(f"  horizon Np Ts = {1e3 * res.horizon_s:.0f} ms; the tip step response's horizon sum "
                  f"takes its final sign at {1e3 * res.final_sign_s:.0f} ms")
+    for d in res.diagnosis:
+        lines.append(f"  why: {d}")
     for h in res.hints:
         lines.append(f"  hint: {h}")
     for note in res.notes:
@@ -600,7 +600,9 @@ def tune(
                          progress_plant=_bar("runs (plant)"), echo=lambda s: typer.echo(s, err=True))
         csv_path = tn.write_candidates(result, out_dir / "candidates.csv")
         fig = tn.plot_pareto(result, out_dir / "pareto.png") if result.kept else None
-        tuned = tn.write_tuned(result, out_dir / "tuned.toml") if result.chosen is not None else None
+        # the chosen candidate as tuned.toml; when none met every rule, the nearest as best.toml
+        tuned = (tn.write_tuned(result, out_dir / ("tuned.toml" if result.chosen is not None else "best.toml"))
+                 if result.tuned is not None else None)
     except MbctlError as exc:
         _fail(str(exc))
     except KeyboardInterrupt:
@@ -609,7 +611,9 @@ def tune(
         _fail(f"{out_dir}: cannot write the tune's results ({exc.strerror or exc})")
     typer.echo(format_tune(result, csv_path, fig, tuned))
     if result.chosen is None:
-        _fail(tn.failure_message(result) + f"; every candidate is in {csv_path}")
+        typer.echo(tn.format_rule_table(result))
+        best = f"; the nearest candidate is in {tuned}" if tuned is not None else ""
+        _fail(tn.failure_message(result) + best + f"; every candidate is in {csv_path}")
 
 
 def format_tune(result, csv_path, fig, tuned) -> str:
@@ -649,7 +653,7 @@ def format_tune(result, csv_path, fig, tuned) -> str:
         keys = ", ".join(f"{k}={_fmt_param(v)}" for k, v in result.chosen.keys.items()) or "the study's own tuning"
         lines.append(f"chosen: candidate {result.chosen.id}: {keys}")
     lines.append("wrote " + ", ".join(str(p) for p in (tuned, fig, csv_path) if p is not None))
-    if tuned is not None:
+    if tuned is not None and result.chosen is not None:
         lines.append(f"run it: mbctl study {tuned} --ctrl std --ctrl {result.controller}")
     return "\n".join(lines)
 

@@ -11,38 +11,69 @@
   the first joint through every joint to the first output frame), shared equally among the
   outputs. It lasts ``MOVE_PERIODS`` periods of the slowest vibration mode (within
   ``MOVE_TIME_RANGE``), and is followed by a rest of ``REST_PERIODS`` such periods (at
-  least ``MIN_REST`` s), long enough to see a passive joint swing.
-- **Horizon.** With Nc = 1 the gain is proportional to the horizon sum of the tip's step
-  response; a non-minimum-phase arm's sum starts with the wrong sign. Np is one of
-  ``NP_MARGINS`` times the step at which it takes its final sign (at least ``NP_MIN``),
-  the shortest that admits a weight and speed estimate meeting the rules below.
-- **Weights.** Q = S = 1 per output [1/m^2]. R is made dimensionless against the squared
-  horizon sum: R = rho * sum_i s(i)^2, the tracking part of H for Nc = 1, so the weights do
-  not depend on units or on Np. rho runs through ``RHO_CANDIDATES`` (from the most
-  aggressive), and for each the speed estimate through ``SPEED_ESTIMATES``; the first pair whose
-  closed loop (:mod:`mbctl.analysis`) decays at ``MIN_DECAY`` /s or faster, whose
-  quantisation torque stays under ``QUANT_PCT`` % of every effort limit, and whose
-  quantisation-driven joint motion stays under ``QUANT_ANGLE`` rad RMS is taken.
+  least ``MIN_REST`` s, at most ``MAX_REST`` s), long enough to see a passive joint swing.
+- **The design** (:mod:`mbctl.rules`: the horizon rule, the weight scaling, the speed
+  estimates and the acceptance rules). First pass, Nc = 1: the horizons of
+  :func:`mbctl.rules.horizons` (shortest first), for each the dimensionless weight rho of
+  ``rules.RHO_CANDIDATES`` from the most aggressive, for each the speed estimates of
+  ``rules.SPEED_ESTIMATES``; the first candidate that meets every acceptance rule of
+  :func:`mbctl.rules.linear_unmet` is taken.
+- **When none does**, a second pass (a bounded automatic tune on the linear analysis, its
+  budget ``SECOND_PASS_BUDGET_S`` s printed): Nc in ``SECOND_NC``, a coarser rho grid
+  widened by ``R_ABSOLUTE_DECADES`` decades below it (the upright arms want R far below
+  the squared horizon sum, which their unstable pole inflates), the passive-speed weight
+  and (when the build has it) the passive-angle weight at ``PASSIVE_FACTORS`` of their
+  arm scales (:func:`mbctl.rules.passive_weight_scale`,
+  :func:`mbctl.rules.passive_angle_weight_scale`), and the speed estimates plus a
+  low-noise Kalman filter. The first candidate meeting every rule is taken.
+- **When no candidate meets the rules**, the design returned is the one nearest to them
+  (:func:`mbctl.rules.shortfall`), marked as failing: ``mbctl study`` then stops with exit
+  status 1 and one message naming each unmet rule, the best value found and the command to
+  run next (:func:`refusal`); ``mbctl analyze`` and ``mbctl tune`` start from it. A user
+  who sets mpc.Np or mpc.R (``--set``) owns the design: it then runs, with the pre-flight's
+  warnings.
 """
 
 from __future__ import annotations
 
+import math
+import time
+from dataclasses import dataclass, field
+
 import numpy as np
+
+from mbctl import rules
 
 TRAVEL_FRACTION = 0.2  # total travel of the outputs / reach [-]
 MOVE_PERIODS = 10.0  # move time in periods of the slowest vibration mode [-]
 MOVE_TIME_RANGE = (1.0, 5.0)  # [s]
 REST_PERIODS = 5.0
 MIN_REST = 0.5  # [s]
-NP_MARGINS = (1.5, 2.5, 4.0)
-NP_MIN = 20
-RHO_CANDIDATES = tuple(float(f"{v:.3g}") for v in np.logspace(-3, 3, 13))  # 2 a decade
-# (estimator kind, speed filter cut-off [Hz] or Kalman process noise [rad/s^2])
-SPEED_ESTIMATES = (("differentiator", 50.0), ("differentiator", 30.0), ("differentiator", 20.0),
-                   ("kalman", 20.0), ("kalman", 5.0))
-MIN_DECAY = 0.2  # the slowest closed-loop pole must decay at least this fast [1/s]
-QUANT_PCT = 3.0  # [% of the effort limit]
-QUANT_ANGLE = 0.03  # RMS joint angle that quantisation alone may cause [rad]
+MAX_REST = 10.0  # [s]
+SECOND_PASS_BUDGET_S = 90.0  # wall-time budget of the second pass [s]
+SECOND_NC = (4,)
+SECOND_RHO = (1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0)
+R_ABSOLUTE_DECADES = 6  # the second pass also tries rho down to 10^-6 of SECOND_RHO[0]
+PASSIVE_FACTORS = (0.0, 0.1, 1.0)
+SECOND_ESTIMATES = (("kalman", 5.0), ("kalman", 1.0), ("differentiator", 20.0))
+# kept for the names other modules import
+MIN_DECAY = rules.MIN_DECAY
+QUANT_PCT = rules.QUANT_PCT
+QUANT_ANGLE = rules.QUANT_ANGLE
+
+
+@dataclass
+class Design:
+    """What the derivation found: the raw study, and when no candidate met the rules, the
+    unmet rules of the nearest one (``unmet`` empty: the design meets every rule)."""
+
+    raw: dict
+    unmet: list = field(default_factory=list)  # of rules.Unmet, of the design returned
+    tried: int = 0
+    searched: bool = True  # False when the user's keys left nothing to search
+    wall_s: float = 0.0
+    robot_spec: str = ""
+    overrides: dict = field(default_factory=dict)
 
 
 def reach(robot, q0: np.ndarray) -> float:
@@ -64,7 +95,7 @@ def derived_reference(robot, lm) -> dict:
     period = 1.0 / f_slow
     lo, hi = MOVE_TIME_RANGE
     move = float(np.clip(MOVE_PERIODS * period, lo, hi))
-    rest = float(max(MIN_REST, REST_PERIODS * period))
+    rest = float(np.clip(REST_PERIODS * period, MIN_REST, MAX_REST))
     half = 0.5 * TRAVEL_FRACTION * reach(robot, lm.q0) / np.sqrt(lm.n_out)
     y0 = lm.y0
     start = [float(round(v, 6)) for v in y0 - half]
@@ -79,15 +110,29 @@ def derived_reference(robot, lm) -> dict:
 
 
 def derive_study(robot_spec: str, sidecar: str | None, overrides: dict | None = None) -> dict:
-    """The raw study table for a URDF with no study of its own. A user's ``overrides``
-    (section.key -> value) of the searched keys (mpc.Np, mpc.R, the speed estimate) are
-    kept and taken out of the search; the caller applies every override on top."""
+    """The raw study table for a URDF with no study of its own (see :func:`derive_design`)."""
+    return derive_design(robot_spec, sidecar, overrides).raw
+
+
+def _has_key(section_cls, key: str) -> bool:
+    import dataclasses
+
+    return any(f.name == key for f in dataclasses.fields(section_cls))
+
+
+def derive_design(robot_spec: str, sidecar: str | None, overrides: dict | None = None, echo=None) -> Design:
+    """The derived design of the module docstring. A user's ``overrides`` (section.key ->
+    value) of the searched keys (mpc.Np, mpc.Nc, mpc.R, the weights, the speed estimate)
+    are kept and taken out of the search; the caller applies every override on top.
+    ``echo(line)``: where the second pass announces its budget (default: standard error)."""
     from mbctl.analysis import analyze_study, final_sign_step, horizon_sum
+    from mbctl.errors import MbctlError
     from mbctl.linear import linearize
-    from mbctl.mpc import VelocityForm
+    from mbctl.mpc import MPCConfig, VelocityForm
     from mbctl.robot import Robot
     from mbctl.study import prepare, study_from_dict
 
+    t0 = time.perf_counter()
     overrides = dict(overrides or {})
     # The tuning is designed for the nominal plant and the default sensors: a --set of
     # plant.* or sensors.* (an ideal encoder, say) changes the run, not the design, except
@@ -103,44 +148,117 @@ def derive_study(robot_spec: str, sidecar: str | None, overrides: dict | None = 
     lm = linearize(robot, base.q0, base.ts, find_equilibrium=base.find_equilibrium)
     if overrides.get("reference.kind", "quintic") == "quintic":  # --set reference.* applies on top
         raw["reference"] = derived_reference(robot, lm)
-    user_estimate = any(k.startswith(("estimator.", "sensors.speed_filter")) for k in design)
-    estimates = [None] if user_estimate else SPEED_ESTIMATES
-    rhos = [None] if "mpc.R" in design else RHO_CANDIDATES
-    n_sign = final_sign_step(horizon_sum(VelocityForm(lm), int(round(2.0 / base.ts))))
-    horizons = ([None] if "mpc.Np" in design
-                else sorted({max(NP_MIN, int(np.ceil(f * n_sign))) for f in NP_MARGINS}))
-    prepared = None
-    best = None  # when no candidate meets every rule: the fastest-decaying stable one
-    for Np in horizons:  # the shortest horizon first, then the most aggressive weight
-        mpc = {} if Np is None else {"Np": Np}
-        if rhos != [None]:
-            vf = VelocityForm(lm)
-            H = horizon_sum(vf, Np or base.mpc.Np)
-            steps = np.diff(np.concatenate([np.zeros((1, *H.shape[1:])), H]), axis=0)  # s(i)
-            sq = np.einsum("ioj,ioj->j", steps, steps)  # per input: sum_i |s(i)|^2
-        for rho in rhos:
-            for est in estimates:
-                trial = {k: (dict(v) if isinstance(v, dict) else v) for k, v in raw.items()}
-                trial["mpc"] = dict(mpc)
-                if rho is not None:
-                    R = [float(f"{rho * v:.4g}") for v in sq]
-                    trial["mpc"]["R"] = R if len(R) > 1 else R[0]
-                if est is not None:
-                    kind, value = est
-                    trial["estimator"] = {"kind": kind}
-                    if kind == "differentiator":
-                        trial["sensors"] = {"speed_filter_hz": value}
-                    else:
-                        trial["estimator"]["accel_noise"] = value
-                config = study_from_dict(trial, None, design)
-                # the candidates differ only in the controller and the speed estimate
-                prepared = prepared or prepare(config)
-                res = analyze_study(config, "std", prepared)
-                if (res.stable and res.growth_rate_per_s <= -MIN_DECAY
-                        and max(res.quantization_torque_pct) <= QUANT_PCT
-                        and max(res.quantization_angle_rms_rad.values()) <= QUANT_ANGLE):
-                    return trial
-                score = res.growth_rate_per_s if res.stable else np.inf
-                if best is None or score < best[0]:
-                    best = (score, trial)
-    return best[1]
+    vf = VelocityForm(lm)
+    n_sign = final_sign_step(horizon_sum(vf, int(round(2.0 / base.ts))))
+    fixed_np = "mpc.Np" in design
+    horizons = [int(design["mpc.Np"])] if fixed_np else rules.horizons(lm, n_sign)
+    fixed_est = rules.user_estimate(design)
+    fixed_r = "mpc.R" in design
+    has_angle = _has_key(MPCConfig, "passive_angle_weight")
+    result = Design(raw=raw, robot_spec=robot_spec, overrides=overrides)
+    state = {"prepared": None, "best": None, "tried": 0}
+    scales: dict = {}
+
+    def trial_of(Np, Nc, rho, est, pw, pa) -> dict:
+        trial = {k: (dict(v) if isinstance(v, dict) else v) for k, v in raw.items()}
+        mpc = trial["mpc"] = {}
+        if not fixed_np:
+            mpc["Np"] = int(Np)
+        if Nc is not None and "mpc.Nc" not in design:
+            mpc["Nc"] = int(min(Nc, Np))
+        if rho is not None and not fixed_r:
+            if Np not in scales:
+                scales[Np] = rules.r_scale(vf, Np)
+            mpc["R"] = rules.scalar_or_list(rho * scales[Np])
+        if pw is not None and "mpc.passive_weight" not in design and len(robot.passive):
+            mpc["passive_weight"] = rules.scalar_or_list(pw * rules.passive_weight_scale(base.mpc.Q, lm)) if pw else 0.0
+        if pa is not None and has_angle and "mpc.passive_angle_weight" not in design and len(robot.passive):
+            mpc["passive_angle_weight"] = (rules.scalar_or_list(pa * rules.passive_angle_weight_scale(base.mpc.Q, lm))
+                                           if pa else 0.0)
+        if est is not None and not fixed_est:
+            for section, table in rules.estimate_tables(est).items():
+                trial.setdefault(section, {}).update(table)
+        return trial
+
+    def judge(trial) -> bool:
+        """Analyse one candidate; True when it meets every rule."""
+        state["tried"] += 1
+        try:
+            config = study_from_dict(trial, None, design)
+            # the candidates differ only in the controller and the speed estimate
+            state["prepared"] = state["prepared"] or prepare(config)
+            res = analyze_study(config, "std", state["prepared"])
+        except (MbctlError, np.linalg.LinAlgError):  # a candidate that cannot be built
+            return False
+        score = rules.shortfall(res)
+        if state["best"] is None or score < state["best"][0]:
+            state["best"] = (score, trial, rules.linear_unmet(res))
+        return score == 0.0
+
+    rhos = [None] if fixed_r else list(rules.RHO_CANDIDATES)
+    estimates = [None] if fixed_est else list(rules.SPEED_ESTIMATES)
+    first = [(Np, None, rho, est, None, None) for Np in horizons for rho in rhos for est in estimates]
+    result.searched = not (fixed_np or fixed_r)  # a user who sets Np or R owns the design
+    for cand in first:  # the shortest horizon first, then the most aggressive weight
+        trial = trial_of(*cand)
+        if judge(trial):
+            result.raw, result.tried = trial, state["tried"]
+            result.wall_s = time.perf_counter() - t0
+            return result
+    second = []
+    if result.searched:
+        lo = SECOND_RHO[0]
+        rho2 = [None] if fixed_r else sorted({*SECOND_RHO, *(lo * 10.0**-k for k in range(1, R_ABSOLUTE_DECADES + 1))})
+        ncs = [None] if "mpc.Nc" in design else list(SECOND_NC)
+        est2 = [None] if fixed_est else list(SECOND_ESTIMATES)
+        pws = [None] if ("mpc.passive_weight" in design or len(robot.passive) == 0) else list(PASSIVE_FACTORS)
+        pas = [None] if (not has_angle or "mpc.passive_angle_weight" in design or len(robot.passive) == 0) \
+            else list(PASSIVE_FACTORS)
+        # the angle weight first (what balances an upright arm), then the longer horizons
+        second = [(Np, Nc, rho, est, pw, pa) for pa in reversed(pas) for Nc in ncs for Np in horizons
+                  for rho in rho2 for pw in pws for est in est2]
+    if second:
+        say = echo or _stderr
+        say(f"mbctl: derived design: none of {state['tried']} first-pass candidates meets the rules; "
+            f"second pass over {len(second)} candidates (Nc, wider R, passive weights, estimates), "
+            f"budget {SECOND_PASS_BUDGET_S:g} s")
+        t1 = time.perf_counter()
+        for cand in second:
+            if time.perf_counter() - t1 > SECOND_PASS_BUDGET_S:
+                break
+            trial = trial_of(*cand)
+            if judge(trial):
+                result.raw, result.tried = trial, state["tried"]
+                result.wall_s = time.perf_counter() - t0
+                return result
+    result.tried = state["tried"]
+    result.wall_s = time.perf_counter() - t0
+    if state["best"] is not None:
+        _score, trial, unmet = state["best"]
+        result.raw, result.unmet = trial, unmet
+    else:
+        result.raw = trial_of(horizons[0], None, rhos[0], estimates[0], None, None)
+        result.unmet = [rules.Unmet("stable", math.inf, 0.0)]
+    return result
+
+
+def _stderr(line: str) -> None:
+    import sys
+
+    print(line, file=sys.stderr, flush=True)
+
+
+def refusal(design: Design, target: str) -> str | None:
+    """The one message of ``mbctl study`` when the derived design meets no rule set (None
+    when it meets every rule, or when the user fixed every searched key)."""
+    if not design.unmet or not design.searched:
+        return None
+    mpc = design.raw.get("mpc", {})
+    keys = {f"mpc.{k}": v for k, v in mpc.items()}
+    keys.update({f"estimator.{k}": v for k, v in design.raw.get("estimator", {}).items()})
+    keys.update({f"sensors.{k}": v for k, v in design.raw.get("sensors", {}).items()})
+    best = ", ".join(f"{k}={v}" for k, v in keys.items())
+    unmet = "; ".join(u.text() for u in design.unmet)
+    return (f"{target}: no derived design meets the rules ({design.tried} candidates on the linear analysis, "
+            f"{design.wall_s:.0f} s); the nearest ({best}) fails: {unmet}. Next: `mbctl tune {target}` "
+            f"(a search on the nonlinear plant), or `mbctl analyze {target} --set ...` to try a design by hand")

@@ -106,6 +106,9 @@ class StudyConfig:
     # workers that share no file system); None reads the files named by robot and sidecar.
     robot_text: str | None = field(default=None, repr=False, compare=False)
     sidecar_text: str | None = field(default=None, repr=False, compare=False)
+    # The derived design's verdict (mbctl.defaults.Design) of a bare URDF, else None: run_study
+    # refuses a derived design that meets no rule set (mbctl.defaults.refusal).
+    design: object = field(default=None, repr=False, compare=False)
     # the sections owned by controllers (erd, bench2, plugins'): name -> config dataclass
     controller_sections: dict = field(default_factory=dict)
 
@@ -246,11 +249,12 @@ def study_for_urdf(robot: str, overrides: dict | None = None) -> StudyConfig:
         from mbctl.robot import Robot
 
         Robot.load(robot, sidecar)
-    from mbctl.defaults import derive_study
+    from mbctl.defaults import derive_design
 
-    raw = derive_study(spec, str(Path(sidecar).resolve()) if sidecar else None, overrides)
+    design = derive_design(spec, str(Path(sidecar).resolve()) if sidecar else None, overrides)
+    raw = design.raw
     raw["study"]["name"] = name
-    return study_from_dict(raw, None, overrides)
+    return dataclasses.replace(study_from_dict(raw, None, overrides), design=design)
 
 
 def read_study_toml(path: str | Path) -> dict:
@@ -556,9 +560,10 @@ def simulate(config: StudyConfig, controllers: list[str] | None = None, *, horiz
         analysis = preflight(config, controllers, prepared, built, hint=False)
         if echo is not None and analysis is not None:
             for line in analysis.warnings():
-                more = ["`mbctl analyze` on this study suggests a concrete --set"] \
-                    if not analysis.stable or analysis.marginal else []
-                hint = "; ".join(analysis.hints + more)
+                # facts only; a change to try is `mbctl analyze`'s, which checks it first
+                more = ["`mbctl analyze` on this study searches for a --set that it checks"] \
+                    if analysis.status != "stable" else []
+                hint = "; ".join(analysis.diagnosis + analysis.hints + more)
                 echo.warn(f"pre-flight: {line}" + (f" ({hint})" if hint else ""))
         if on_analysis is not None:
             on_analysis(analysis)
@@ -627,6 +632,12 @@ def run_study(
     controllers = check_controllers(config, controllers)
     for name in controllers:  # each names files in the run directory
         check_run_name(name, "controller name")
+    if config.design is not None:  # a derived design that meets no rule set does not run
+        from mbctl.defaults import refusal
+
+        why = refusal(config.design, config.design.robot_spec)
+        if why:
+            raise ConfigError(why)
     record = config.record.enabled if record is None else record
     out_dir = Path(out_dir) if out_dir is not None else default_out_dir(config)
     rundir = RunDirectory(out_dir)

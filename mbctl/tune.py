@@ -5,18 +5,20 @@ The search runs in two passes over an arm-derived grid of candidates.
 **The grid** (every axis a key of the study; a key the user fixes with ``--set`` is taken
 out of its axis):
 
-- ``mpc.Np``: ``NP_MARGINS`` (those of :mod:`mbctl.defaults`) times the step at which the
-  horizon sum of the tip's step response takes its final sign (at least ``NP_MIN``), plus
-  the study's own Np;
-- ``mpc.R``: dimensionless as in :mod:`mbctl.defaults`, R = rho * sum_i s(i)^2 per input
-  over the candidate's horizon, with rho in ``RHO_GRID`` (one a decade);
+- ``mpc.Np``: the horizons of the rules (:func:`mbctl.rules.horizons`: the sign-change
+  rule, and multiples of the slowest mode's period and of the unstable pole's time
+  constant, up to ``rules.NP_MAX_S``), plus the study's own Np;
+- ``mpc.R``: dimensionless as in :mod:`mbctl.rules`, R = rho * sum_i s(i)^2 per input
+  over the candidate's horizon, with rho in ``RHO_GRID`` (one a decade, down to 1e-6 for
+  Nc > 1: an upright arm's unstable pole inflates the squared sum);
 - ``mpc.passive_weight``: ``PW_FACTORS`` times, per passive joint p,
-  w0_p = sum_o Q_o c_op^2 / w1^2, where c_op = dy_o/dq_p is the tip sensitivity of the
-  passive joint at q0 [m/rad] and w1 the slowest vibration mode [rad/s]. A passive speed
-  of v costs w0_p v^2, the same as the tip error that a swing of that joint of amplitude
-  v / w1 would cause: the weight is measured against the tip cost it competes with;
+  w0_p = sum_o Q_o c_op^2 / w1^2 (:func:`mbctl.rules.passive_weight_scale`): a passive
+  speed of v costs w0_p v^2, the same as the tip error that a swing of that joint of
+  amplitude v / w1 would cause;
+- ``mpc.passive_angle_weight`` (when the build has the term): ``PA_FACTORS`` times
+  a0_p = sum_o Q_o c_op^2 (:func:`mbctl.rules.passive_angle_weight_scale`);
 - the speed estimate: ``TUNE_SPEED_ESTIMATES``, the ``SPEED_ESTIMATES`` of
-  :mod:`mbctl.defaults` (the differentiator's filter cut-off ``sensors.speed_filter_hz``,
+  :mod:`mbctl.rules` (the differentiator's filter cut-off ``sensors.speed_filter_hz``,
   or ``estimator.kind = "kalman"`` with ``estimator.accel_noise``) and a Kalman filter of
   lower process noise, ``LOW_ACCEL_NOISE``: on hanging3 and threelink_2in the passive
   swing at rest is the encoder quantisation the loop passes on (with an ideal encoder it
@@ -24,7 +26,10 @@ out of its axis):
   trusts the model more passes on less of it (measurements in docs/results.md);
 - ``mpc.Nc`` in ``NC_GRID``.
 
-The study's own tuning is one more candidate (``source = "study"``).
+The study's own tuning is one more candidate (``source = "study"``). The grid is walked
+round-robin over the horizons (every horizon's first candidates before any horizon's
+later ones), within the linear pass's wall-time budget (``LINEAR_BUDGET_S``, printed);
+candidates the budget leaves out are marked ``screen = "budget"``.
 
 **Relinearised twins.** When no candidate of the plant pass meets every constraint,
 up to ``RELIN_TWINS`` of them are run once more with the prediction model relinearised
@@ -37,10 +42,10 @@ that meet the swing bound reach erd/std = 0.173 at best, their twins 0.043 (docs
 
 **First pass, on the linear analysis** (:func:`mbctl.analysis.analyze_study`, the loop of
 the study's own controller, sensors and actuator lag; std, erd and preview share it).
-A candidate survives when its closed loop decays at ``MIN_DECAY`` /s or faster, the
-encoder quantisation torque is at most ``QUANT_PCT`` % of every effort limit, and the
-RMS joint angle that quantisation alone causes is at most ``QUANT_ANGLE_FRACTION`` of the
-swing bound (a loose filter: the plant pass measures the swing itself). Of each
+A candidate survives when it meets every acceptance rule of :func:`mbctl.rules.linear_unmet`
+(stable, decaying at ``MIN_DECAY`` /s or faster, applied quantisation torque at most
+``QUANT_PCT`` % of every effort limit, quantisation-driven RMS joint angle at most
+``QUANT_ANGLE_FRACTION`` of the swing bound). Of each
 (Np, Nc, R, passive_weight) only the speed estimate whose loop decays fastest stays. The
 decay rate (the slowest pole's) ranks how well a candidate damps, rho how tightly it
 tracks; so the ``budget`` candidates that go on are taken round-robin over the (Np, R)
@@ -77,19 +82,19 @@ from pathlib import Path
 
 import numpy as np
 
-from mbctl.defaults import NP_MARGINS, NP_MIN, QUANT_PCT, SPEED_ESTIMATES
+from mbctl import rules
 from mbctl.errors import ConfigError
+from mbctl.rules import (MIN_DECAY, QUANT_ANGLE_FRACTION, QUANT_PCT, SPEED_ESTIMATES, STD_RATIO, SWING_BOUND,
+                         TAU_MARGIN)
 
 RHO_GRID = (1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0, 1000.0)  # R / sum s(i)^2 [-]
+RHO_GRID_LOW = (1e-6, 1e-5, 1e-4)  # further rho for Nc > 1 [-]
 PW_FACTORS = (0.0, 1e-2, 3e-2, 0.1, 0.3, 1.0, 3.0)  # passive_weight / w0 [-]
+PA_FACTORS = (0.0, 0.1, 1.0, 10.0)  # passive_angle_weight / a0 [-]
 NC_GRID = (1, 4)
-MIN_DECAY = 0.5  # the slowest closed-loop pole must decay at least this fast [1/s]
-SWING_BOUND = 0.05  # passive swing at rest [rad]
-QUANT_ANGLE_FRACTION = 0.5  # quantisation RMS angle / swing bound [-]
-TAU_MARGIN = 0.99  # tau_max / effort limit [-]
+LINEAR_BUDGET_S = 150.0  # wall-time budget of the linear pass [s]
 MAX_WEIGHT = 0.25  # weight of the max error in the objective [-]
 SEED_ANGLE_NOISE = 1e-5  # [rad]
-STD_RATIO = 0.1  # the tuned controller's RMS error / std's, on the same tuning (0: no check) [-]
 LOW_ACCEL_NOISE = 1.0  # the extra Kalman estimate's process noise [rad/s^2]
 TUNE_SPEED_ESTIMATES = tuple(SPEED_ESTIMATES) + (("kalman", LOW_ACCEL_NOISE),)
 RELIN_TWINS = 4  # relinearised twins of a plant pass with no feasible candidate
@@ -97,7 +102,7 @@ RELIN_SEGMENTS = 50  # models along the move of a relinearised twin [-]
 DEFAULT_BUDGET = 12
 DEFAULT_SEEDS = 3
 
-SEARCH_KEYS = ("mpc.Np", "mpc.Nc", "mpc.R", "mpc.passive_weight", "estimator.kind",
+SEARCH_KEYS = ("mpc.Np", "mpc.Nc", "mpc.R", "mpc.passive_weight", "mpc.passive_angle_weight", "estimator.kind",
                "sensors.speed_filter_hz", "estimator.accel_noise", "mpc.relinearize_every")
 
 
@@ -108,7 +113,9 @@ class Candidate:
     source: str = "grid"  # "grid", "study" (the study's own tuning) or "relin" (a relinearised twin)
     rho: float | None = None  # R / sum s(i)^2 of a grid candidate
     pw_factor: float | None = None  # passive_weight / w0 of a grid candidate
+    pa_factor: float | None = None  # passive_angle_weight / a0 of a grid candidate
     linear: dict = field(default_factory=dict)
+    unmet: list = field(default_factory=list)  # the rules.Unmet of the linear pass
     screen: str = ""  # "" when it passed the first pass, else the reason
     plant: dict | None = None  # aggregated over seeds, when run on the plant
     verdict: str = ""  # "" when it met every constraint on the plant, else the reason
@@ -127,8 +134,10 @@ class TuneResult:
     seeds: int
     swing_bound: float
     effort: float
+    std_ratio: float = STD_RATIO
     wall_s: float = 0.0
     workers: int = 0
+    best: Candidate | None = None  # the chosen candidate, or the nearest to the rules when none met them
 
 
 def _round(v: float, digits: int = 4) -> float:
@@ -150,22 +159,19 @@ def effort_limit(config, robot) -> float:
 
 
 def passive_weight_scale(config, lm) -> np.ndarray:
-    """w0_p = sum_o Q_o (dy_o/dq_p)^2 / w1^2 per passive joint (see the module docstring)."""
-    robot = lm.robot
-    passive = list(robot.passive)
-    if not passive:
-        return np.zeros(0)
-    Cy = lm.Cd[:, : lm.n]
-    Q = np.broadcast_to(np.asarray(config.mpc.Q, float), (lm.n_out,))
-    c2 = (Q[:, None] * Cy**2).sum(axis=0)
-    c2 = np.maximum(c2, 1e-6 * max(c2.max(), 1e-30))  # a joint the tip cannot see at q0
-    modes = lm.modes()
-    w1 = 2 * np.pi * (modes[0].freq_hz if modes else 1.0)
-    return c2[passive] / w1**2
+    """w0_p per passive joint (:func:`mbctl.rules.passive_weight_scale`)."""
+    return rules.passive_weight_scale(config.mpc.Q, lm)
+
+
+def _has_angle_weight() -> bool:
+    from mbctl.mpc import MPCConfig
+
+    return any(f.name == "passive_angle_weight" for f in dataclasses.fields(MPCConfig))
 
 
 def candidate_grid(config, prepared, fixed: set) -> list[Candidate]:
-    """The study's own tuning, then the grid of the module docstring."""
+    """The study's own tuning, then the grid of the module docstring, round-robin over the
+    horizons."""
     from mbctl.analysis import final_sign_step, horizon_sum
     from mbctl.mpc import VelocityForm
 
@@ -174,86 +180,101 @@ def candidate_grid(config, prepared, fixed: set) -> list[Candidate]:
     ts = config.ts
     n_sign = final_sign_step(horizon_sum(vf, int(round(2.0 / ts))))
     horizons = ([config.mpc.Np] if "mpc.Np" in fixed
-                else sorted({max(NP_MIN, int(np.ceil(f * n_sign))) for f in NP_MARGINS} | {config.mpc.Np}))
-    rhos = [None] if "mpc.R" in fixed else list(RHO_GRID)
+                else sorted(set(rules.horizons(lm, n_sign)) | {config.mpc.Np}))
     w0 = passive_weight_scale(config, lm)
     factors = [None] if ("mpc.passive_weight" in fixed or w0.size == 0) else list(PW_FACTORS)
-    user_estimate = any(k.startswith("estimator.") or k.startswith("sensors.speed_filter") for k in fixed)
-    estimates = [None] if user_estimate else list(TUNE_SPEED_ESTIMATES)
+    a0 = rules.passive_angle_weight_scale(config.mpc.Q, lm)
+    angle = [None] if ("mpc.passive_angle_weight" in fixed or a0.size == 0 or not _has_angle_weight()) \
+        else list(PA_FACTORS)
+    estimates = [None] if rules.user_estimate(fixed) else list(TUNE_SPEED_ESTIMATES)
     ncs = [None] if "mpc.Nc" in fixed else list(NC_GRID)
-    out = [Candidate(0, {}, source="study")]
+    per_np: dict = {}
     for Np in horizons:
-        H = horizon_sum(vf, Np)
-        steps = np.diff(np.concatenate([np.zeros((1, *H.shape[1:])), H]), axis=0)  # s(i)
-        sq = np.einsum("ioj,ioj->j", steps, steps)  # per input: sum_i |s(i)|^2
+        sq = rules.r_scale(vf, Np)
+        rows = per_np[Np] = []
         for Nc in ncs:
             if Nc is not None and Nc > Np:
                 continue
+            rhos = [None] if "mpc.R" in fixed else (list(RHO_GRID) if (Nc or config.mpc.Nc) <= 1
+                                                    else list(RHO_GRID_LOW) + list(RHO_GRID))
             for rho in rhos:
-                for factor in factors:
-                    for est in estimates:
-                        keys = {"mpc.Np": int(Np)}
-                        if Nc is not None:
-                            keys["mpc.Nc"] = int(Nc)
-                        if rho is not None:
-                            keys["mpc.R"] = _scalar_or_list(rho * sq)
-                        if factor is not None:
-                            keys["mpc.passive_weight"] = _scalar_or_list(factor * w0) if factor else 0.0
-                        if est is not None:
-                            kind, value = est
-                            keys["estimator.kind"] = kind
-                            if kind == "differentiator":
-                                keys["sensors.speed_filter_hz"] = float(value)
-                            else:
-                                keys["estimator.accel_noise"] = float(value)
-                        out.append(Candidate(len(out), keys, rho=rho, pw_factor=factor))
+                for pa in angle:
+                    for factor in factors:
+                        for est in estimates:
+                            keys = {"mpc.Np": int(Np)}
+                            if Nc is not None:
+                                keys["mpc.Nc"] = int(Nc)
+                            if rho is not None:
+                                keys["mpc.R"] = _scalar_or_list(rho * sq)
+                            if factor is not None:
+                                keys["mpc.passive_weight"] = _scalar_or_list(factor * w0) if factor else 0.0
+                            if pa is not None:
+                                keys["mpc.passive_angle_weight"] = _scalar_or_list(pa * a0) if pa else 0.0
+                            if est is not None:
+                                keys.update(rules.estimate_keys(est))
+                            rows.append((keys, rho, factor, pa))
+    out = [Candidate(0, {}, source="study")]
+    depth = 0
+    while any(len(rows) > depth for rows in per_np.values()):
+        for Np in horizons:
+            if len(per_np[Np]) > depth:
+                keys, rho, factor, pa = per_np[Np][depth]
+                out.append(Candidate(len(out), keys, rho=rho, pw_factor=factor, pa_factor=pa))
+        depth += 1
     return out
 
 
 def screen(res, swing_bound: float) -> str:
-    """Why a candidate fails the first pass ("" when it passes)."""
-    if not res.stable:
-        return "unstable"
-    if res.growth_rate_per_s > -MIN_DECAY:
-        return "decay"
-    if max(res.quantization_torque_pct) > QUANT_PCT:
-        return "quant_torque"
-    if max(res.quantization_angle_rms_rad.values()) > QUANT_ANGLE_FRACTION * swing_bound:
-        return "quant_angle"
-    return ""
+    """Why a candidate fails the first pass ("" when it passes): the first unmet rule of
+    :func:`mbctl.rules.linear_unmet` ("unstable" for the stability rule)."""
+    unmet = rules.linear_unmet(res, swing_bound)
+    if not unmet:
+        return ""
+    return "unstable" if unmet[0].rule == "stable" else unmet[0].rule
 
 
 SCREEN_TEXT = {
-    "unstable": "an unstable linear closed loop",
+    "unstable": "an unstable (or marginal) linear closed loop",
     "decay": f"a closed loop decaying slower than {MIN_DECAY} /s",
-    "quant_torque": f"quantisation torque above {QUANT_PCT:g} % of the effort limit",
+    "quant_torque": f"applied quantisation torque above {QUANT_PCT:g} % of the effort limit",
     "quant_angle": "quantisation-driven joint angle above {:.3g} rad RMS",
     "failed": "a controller that cannot be built",
+    "budget": "left out by the linear pass's time budget",
 }
 
 
-def linear_pass(raw: dict, config, candidates, prepared, swing_bound: float, progress=None) -> None:
-    """Fill ``linear`` and ``screen`` of every candidate."""
+def linear_pass(raw: dict, config, candidates, prepared, swing_bound: float, progress=None,
+                budget_s: float | None = None) -> None:
+    """Fill ``linear``, ``unmet`` and ``screen`` of every candidate (within ``budget_s`` of
+    wall time: the rest get screen "budget")."""
+    import time
+
     from mbctl.analysis import analyze_study
     from mbctl.errors import MbctlError
     from mbctl.study import study_from_dict
 
+    t0 = time.perf_counter()
     for i, cand in enumerate(candidates):
-        try:
-            cfg = study_from_dict(raw, None, cand.keys)
-            res = analyze_study(cfg, "std", prepared)
-        except MbctlError as exc:
-            cand.screen = "failed"
-            cand.linear = {"error": str(exc)}
+        if budget_s is not None and time.perf_counter() - t0 > budget_s:
+            cand.screen = "budget"
         else:
-            cand.linear = {
-                "stable": bool(res.stable),
-                "growth_rate_per_s": float(res.growth_rate_per_s),
-                "dominant_hz": float(res.dominant_hz),
-                "quant_torque_pct": float(max(res.quantization_torque_pct)),
-                "quant_angle_rms_rad": float(max(res.quantization_angle_rms_rad.values())),
-            }
-            cand.screen = screen(res, swing_bound)
+            try:
+                cfg = study_from_dict(raw, None, cand.keys)
+                res = analyze_study(cfg, "std", prepared)
+            except (MbctlError, np.linalg.LinAlgError) as exc:
+                cand.screen = "failed"
+                cand.linear = {"error": str(exc)}
+            else:
+                cand.linear = {
+                    "stable": res.status == "stable",
+                    "growth_rate_per_s": float(res.growth_rate_per_s),
+                    "dominant_hz": float(res.dominant_hz),
+                    "quant_torque_pct": float(max(res.quantization_torque_applied_pct)),
+                    "quant_angle_rms_rad": float(max(res.quantization_angle_rms_rad.values())),
+                    "shortfall": rules.shortfall(res, swing_bound),
+                }
+                cand.unmet = rules.linear_unmet(res, swing_bound)
+                cand.screen = screen(res, swing_bound)
         if progress is not None:
             progress(i + 1, len(candidates))
 
@@ -268,7 +289,8 @@ def select(candidates, budget: int) -> list[Candidate]:
     for c in survivors:
         if c.source == "study":
             continue
-        sig = tuple(str(c.keys.get(k)) for k in ("mpc.Np", "mpc.Nc", "mpc.R", "mpc.passive_weight"))
+        sig = tuple(str(c.keys.get(k)) for k in ("mpc.Np", "mpc.Nc", "mpc.R", "mpc.passive_weight",
+                                                  "mpc.passive_angle_weight"))
         if sig in seen:  # another speed estimate of the same weights: the faster-decaying one stays
             continue
         seen.add(sig)
@@ -391,12 +413,12 @@ def _config_of(raw: dict):
 
 def tune(config, controller: str = "erd", *, budget: int = DEFAULT_BUDGET, seeds: int = DEFAULT_SEEDS,
          swing_bound: float = SWING_BOUND, std_ratio: float = STD_RATIO, fixed: set | None = None,
-         scheduler=None, workers=None,
+         scheduler=None, workers=None, linear_budget_s: float = LINEAR_BUDGET_S,
          progress_linear=None, progress_plant=None, echo=None) -> TuneResult:
     """The two passes of the module docstring on the study ``config`` (resolved)."""
     import time
 
-    from mbctl.study import check_controllers, prepare
+    from mbctl.study import check_controllers, prepare, study_from_dict
 
     if budget < 1:
         raise ConfigError(f"--budget {budget}; expected >= 1")
@@ -417,11 +439,15 @@ def tune(config, controller: str = "erd", *, budget: int = DEFAULT_BUDGET, seeds
     effort = effort_limit(base, robot)
     candidates = candidate_grid(base, prepared, set(fixed or ()))
     if echo:
-        echo(f"tune: first pass, {len(candidates)} candidates on the linear analysis")
-    linear_pass(raw, base, candidates, prepared, swing_bound, progress_linear)
+        echo(f"tune: first pass, {len(candidates)} candidates on the linear analysis "
+             f"(budget {linear_budget_s:g} s)")
+    linear_pass(raw, base, candidates, prepared, swing_bound, progress_linear, budget_s=linear_budget_s)
     kept = select(candidates, budget)
-    result = TuneResult(base, controller, candidates, kept, None, None, seeds, swing_bound, effort)
+    result = TuneResult(base, controller, candidates, kept, None, None, seeds, swing_bound, effort, std_ratio)
     if not kept:
+        result.best = best_candidate(result)
+        if result.best is not None:
+            result.tuned = study_from_dict(raw, None, result.best.keys)
         result.wall_s = time.perf_counter() - t0
         return result
     if echo:
@@ -453,11 +479,25 @@ def tune(config, controller: str = "erd", *, budget: int = DEFAULT_BUDGET, seeds
         best = min(feasible, key=lambda c: c.objective)
         best.chosen = True
         result.chosen = best
-        from mbctl.study import study_from_dict
-
-        result.tuned = study_from_dict(raw, None, best.keys)
+    result.best = result.chosen or best_candidate(result)
+    if result.best is not None:
+        result.tuned = study_from_dict(raw, None, result.best.keys)
     result.wall_s = time.perf_counter() - t0
     return result
+
+
+def best_candidate(result: TuneResult) -> Candidate | None:
+    """The candidate nearest to every rule when none meets them all: of those run on the
+    plant, the first by (seeds failed, verdict, objective); else the linear pass's by
+    :func:`mbctl.rules.shortfall`."""
+    if result.chosen is not None:
+        return result.chosen
+    ran = [c for c in result.kept if c.plant is not None]
+    if ran:
+        return min(ran, key=lambda c: (c.plant.get("seeds", 0) - c.plant.get("seeds_ok", 0),
+                                       c.objective if math.isfinite(c.objective) else math.inf))
+    judged = [c for c in result.candidates if "shortfall" in c.linear]
+    return min(judged, key=lambda c: c.linear["shortfall"]) if judged else None
 
 
 def study_table(config) -> dict:
@@ -512,6 +552,64 @@ def failure_message(result: TuneResult) -> str:
     return (f"none of the {len(result.kept)} candidates run on the plant met every constraint ({detail})" + tail)
 
 
+RULE_ROWS = (  # (rule, what it asks, the key of the value to minimise, where it is measured)
+    ("stable", "a stable linear closed loop", "growth_rate_per_s", "linear"),
+    ("decay", f"decay >= {MIN_DECAY:g} /s", "growth_rate_per_s", "linear"),
+    ("quant_torque", f"applied quantisation torque <= {QUANT_PCT:g} % of the effort limit", "quant_torque_pct",
+     "linear"),
+    ("quant_angle", "quantisation-driven joint angle <= {:.3g} rad RMS", "quant_angle_rms_rad", "linear"),
+    ("status", "status ok on every seed", "seeds_failed", "plant"),
+    ("swing", "passive swing at rest <= {:g} rad", "passive_swing_rad", "plant"),
+    ("tau_max", "tau_max <= {:g} x the effort limit", "tau_max_nm", "plant"),
+    ("std_ratio", "RMS error <= {:g} x std's", "std_ratio", "plant"),
+)
+
+
+def rule_table(result: TuneResult) -> list[dict]:
+    """Why each rule failed: per rule, how many candidates it eliminated and the best value
+    any candidate reached (the smallest growth rate, quantisation figure, swing, ...)."""
+    rows = []
+    judged = [c for c in result.candidates if c.linear and "growth_rate_per_s" in c.linear]
+    stable = [c for c in judged if c.linear.get("stable")]
+    ran = [c for c in result.kept if c.plant is not None]
+    for rule, text, key, where in RULE_ROWS:
+        if rule == "quant_angle":
+            text = text.format(QUANT_ANGLE_FRACTION * result.swing_bound)
+        elif rule == "swing":
+            text = text.format(result.swing_bound)
+        elif rule == "tau_max":
+            text = text.format(TAU_MARGIN)
+        elif rule == "std_ratio":
+            text = text.format(result.std_ratio)
+        if where == "linear":
+            failed = sum(1 for c in judged if any(u.rule == rule for u in c.unmet))
+            pool = judged if rule == "stable" else stable
+            vals = [c.linear[key] for c in pool if math.isfinite(c.linear.get(key, math.nan))]
+        else:
+            if rule == "status":
+                failed = sum(1 for c in ran if c.plant.get("seeds_ok", 0) < c.plant.get("seeds", 0))
+                vals = [c.plant.get("seeds", 0) - c.plant.get("seeds_ok", 0) for c in ran]
+            else:
+                word = {"swing": "passive swing", "tau_max": "tau_max", "std_ratio": "RMS ratio"}[rule]
+                failed = sum(1 for c in ran if word in c.verdict)
+                vals = [c.plant[key] for c in ran if key in c.plant]
+        rows.append({"rule": rule, "asks": text, "where": where, "failed": failed,
+                     "candidates": len(judged) if where == "linear" else len(ran),
+                     "best": min(vals) if vals else None})
+    return rows
+
+
+def format_rule_table(result: TuneResult) -> str:
+    lines = ["why each rule failed (candidates it eliminated, the best value any candidate reached):"]
+    rows = rule_table(result)
+    w = max(len(r["asks"]) for r in rows)
+    for r in rows:
+        best = "-" if r["best"] is None else f"{r['best']:.4g}"
+        lines.append(f"  {r['asks'].ljust(w)}  {r['where']:6s}  failed {r['failed']:4d} of {r['candidates']:4d}  "
+                     f"best {best}")
+    return "\n".join(lines)
+
+
 def _fmt(v) -> str:
     if v is None:
         return ""
@@ -524,9 +622,10 @@ def _fmt(v) -> str:
     return str(v)
 
 
-CSV_COLUMNS = ("id", "source", "Np", "Nc", "relinearize_every", "rho", "R", "pw_factor", "passive_weight", "estimator", "speed_filter_hz", "accel_noise",
+CSV_COLUMNS = ("id", "source", "Np", "Nc", "relinearize_every", "rho", "R", "pw_factor", "passive_weight",
+               "pa_factor", "passive_angle_weight", "estimator", "speed_filter_hz", "accel_noise",
                "stable", "growth_rate_per_s", "dominant_hz", "quant_torque_pct", "quant_angle_rms_rad",
-               "screen", "plant_run", "seeds_ok", "e_rms_mm", "e_max_mm", "e_rms_worst_mm", "e_max_worst_mm",
+               "screen", "unmet", "plant_run", "seeds_ok", "e_rms_mm", "e_max_mm", "e_rms_worst_mm", "e_max_worst_mm",
                "tau_rms_nm", "tau_max_nm", "passive_swing_rad", "tip_vibration_mm", "std_e_rms_mm", "std_ratio",
                "objective", "verdict",
                "chosen")
@@ -541,6 +640,9 @@ def candidate_row(cand: Candidate, config) -> dict:
         "Np": k.get("mpc.Np", config.mpc.Np), "Nc": k.get("mpc.Nc", config.mpc.Nc),
         "relinearize_every": k.get("mpc.relinearize_every", config.mpc.relinearize_every),
         "R": k.get("mpc.R", config.mpc.R), "passive_weight": k.get("mpc.passive_weight", config.mpc.passive_weight),
+        "pa_factor": cand.pa_factor,
+        "passive_angle_weight": k.get("mpc.passive_angle_weight", getattr(config.mpc, "passive_angle_weight", None)),
+        "unmet": "; ".join(u.text() for u in cand.unmet),
         "estimator": kind,
         "speed_filter_hz": k.get("sensors.speed_filter_hz", config.sensors.speed_filter_hz)
         if kind == "differentiator" else None,
@@ -617,25 +719,33 @@ def plot_pareto(result: TuneResult, path: Path) -> Path:
 
 
 def write_tuned(result: TuneResult, path: Path) -> Path:
-    """The chosen candidate's complete study (study.to_toml of its resolved StudyConfig)."""
+    """The chosen candidate's complete study (study.to_toml of its resolved StudyConfig),
+    or, when none met every rule, the best one (:func:`best_candidate`), its header naming
+    what it fails."""
     from mbctl.study import to_toml
 
     tuned = result.tuned
     d = study_table(tuned)
-    d["study"]["name"] = f"{result.config.name}-tuned"
+    c = result.best if result.chosen is None else result.chosen
+    ok = result.chosen is not None
+    d["study"]["name"] = f"{result.config.name}-{'tuned' if ok else 'best'}"
     controllers = list(d["study"]["controllers"])
     if result.controller not in controllers:
         controllers.append(result.controller)
     d["study"]["controllers"] = controllers
-    c = result.chosen
-    head = [
-        f"# Written by mbctl tune (candidate {c.id} of {len(result.candidates)}, objective "
-        f"{c.objective:.4g} = RMS + {MAX_WEIGHT:g} max [mm] of {result.controller}, means over {result.seeds} seeds).",
-        f"# Plant pass: {result.controller} e_rms {c.plant['e_rms_mm']:.4g} mm, e_max {c.plant['e_max_mm']:.4g} mm, "
-        f"passive swing <= {c.plant['passive_swing_rad']:.3g} rad; linear: {c.linear['growth_rate_per_s']:+.3g} /s.",
-        f"# Tuned keys: {', '.join(f'{k} = {_fmt(v)}' for k, v in c.keys.items()) or 'the study’s own'}.",
-        "",
-    ]
+    head = [f"# Written by mbctl tune (candidate {c.id} of {len(result.candidates)}"
+            + (f", objective {c.objective:.4g} = RMS + {MAX_WEIGHT:g} max [mm] of {result.controller}, means over "
+               f"{result.seeds} seeds)." if math.isfinite(c.objective) else ").")]
+    if not ok:
+        why = "; ".join(u.text() for u in c.unmet) or c.verdict or c.screen
+        head.append(f"# NOT a design that meets every rule: the nearest candidate found ({why}).")
+    if c.plant and "e_rms_mm" in c.plant:
+        head.append(f"# Plant pass: {result.controller} e_rms {c.plant['e_rms_mm']:.4g} mm, e_max "
+                    f"{c.plant['e_max_mm']:.4g} mm, passive swing <= {c.plant['passive_swing_rad']:.3g} rad; "
+                    f"linear: {c.linear['growth_rate_per_s']:+.3g} /s.")
+    elif "growth_rate_per_s" in c.linear:
+        head.append(f"# Linear: {c.linear['growth_rate_per_s']:+.3g} /s (not run on the plant).")
+    head += [f"# Tuned keys: {', '.join(f'{k} = {_fmt(v)}' for k, v in c.keys.items()) or 'the study’s own'}.", ""]
     text = "\n".join(head) + to_toml(d)
     tmp = path.with_name(f".{path.name}.part")
     tmp.write_text(text)

@@ -31,7 +31,7 @@ def test_table1_tuning_is_linearly_unstable_at_the_flexible_mode():
     assert 2.3 <= a.growth_rate_per_s <= 3.0
     assert 6.0 <= a.dominant_hz <= 6.7
     assert a.passive_share > 0.5  # it is the passive joint that swings
-    assert any("passive_weight" in h for h in a.hints)
+    assert any("mostly passive-joint motion" in d for d in a.diagnosis)
 
 
 def test_long_horizon_large_r_is_stable_with_the_known_quantisation_torque():
@@ -49,7 +49,7 @@ def test_threelink_short_horizon_has_a_real_unstable_pole_and_says_why():
     assert a.dominant_hz == pytest.approx(0.0, abs=1e-6)  # a real pole
     assert a.growth_rate_per_s == pytest.approx(15.6, abs=0.5)
     assert a.final_sign_s == pytest.approx(0.120, abs=0.002)
-    assert any("takes its final sign (120 ms); try Np >= 180" in h for h in a.hints)
+    assert any("takes its final sign (120 ms): the gain has the wrong sign" in d for d in a.diagnosis)
 
 
 # ------------------------------------------------- the same loop, simulated on the linear plant

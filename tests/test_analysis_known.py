@@ -19,11 +19,13 @@ from scipy.linalg import expm
 from mbctl.analysis import (
     MARGINAL,
     Analysis,
-    _hints,
+    _diagnosis,
     analyze_loop,
     closed_loop,
+    controllability_shares,
     final_sign_step,
     horizon_sum,
+    noise_covariance_factor,
     suggest,
 )
 from mbctl.analysis import analyze_study
@@ -370,10 +372,22 @@ def _analysis(**kw):
     base = dict(controller="std", stable=True, spectral_radius=0.99, growth_rate_per_s=-5.0, dominant_hz=3.0,
                 poles=np.array([0.99 + 0.01j, 0.5]), mode_shape={"a": 1.0, "b": 0.25}, passive_share=0.2,
                 quantization_torque_rms_nm=[0.01, 0.02], quantization_torque_pct=[1.0, 2.0],
-                quantization_torque_applied_rms_nm=[0.009, 0.019], quantization_angle_rms_rad={"a": 1e-4, "b": 2e-4},
-                final_sign_s=0.05, horizon_s=0.1)
+                quantization_torque_applied_rms_nm=[0.009, 0.019], quantization_torque_applied_pct=[0.9, 1.9],
+                quantization_angle_rms_rad={"a": 1e-4, "b": 2e-4}, final_sign_s=0.05, horizon_s=0.1)
     base.update(kw)
     return Analysis(**base)
+
+
+def test_status_is_exactly_one_of_stable_marginal_unstable():
+    assert _analysis().status == "stable"
+    assert _analysis(spectral_radius=1.0 - 2 * MARGINAL).status == "stable"
+    assert _analysis(spectral_radius=1.0 - MARGINAL).status == "marginal"
+    assert _analysis(quantization_torque_applied_rms_nm=[np.inf, 0.1]).status == "marginal"  # no covariance
+    assert _analysis(stable=False, spectral_radius=1.01).status == "unstable"
+    for a in (_analysis(), _analysis(spectral_radius=1.0 - MARGINAL), _analysis(stable=False, spectral_radius=1.01)):
+        d = a.to_dict()
+        flags = [d["stable"], d["marginal"], d["unstable"]]
+        assert flags.count(True) == 1 and d[d["status"]] is True
 
 
 def test_marginal_and_warnings_at_their_thresholds():
@@ -386,103 +400,160 @@ def test_marginal_and_warnings_at_their_thresholds():
                  "(80 % passive-joint motion)"]
     w = _analysis(stable=False, spectral_radius=1.01, growth_rate_per_s=2.5, passive_share=0.5).warnings()
     assert w == ["the linear closed loop is unstable: dominant pole |z| = 1.01000, +2.50 /s at 3.00 Hz"]
-    w = _analysis(quantization_torque_rms_nm=[0.01, 0.3], quantization_torque_pct=[10.0, 10.5]).warnings()
-    assert w == ["encoder quantisation alone causes 0.3 N m RMS on input 1 (10 % of its effort limit)"]
-    assert _analysis(quantization_torque_pct=[np.inf, 1.0]).warnings() == []
+    # the applied torque (after the actuator lag) is what the warning and the rules use
+    w = _analysis(quantization_torque_applied_rms_nm=[0.01, 0.3], quantization_torque_applied_pct=[10.0, 10.5],
+                  quantization_torque_pct=[50.0, 50.0]).warnings()
+    assert w == ["encoder quantisation alone causes 0.3 N m RMS of applied torque on input 1 (10 % of its effort limit)"]
+    assert _analysis(quantization_torque_applied_pct=[np.inf, 1.0]).warnings() == []
 
 
 def test_to_dict_is_strict_json_of_every_field():
     d = _analysis(stable=False, spectral_radius=1.01, quantization_torque_rms_nm=[np.inf, 0.5],
                   quantization_torque_pct=[np.inf, 5.0], quantization_torque_applied_rms_nm=[np.nan, 0.4],
-                  quantization_angle_rms_rad={"a": np.inf, "b": 1e-3}, hints=["h"], notes=["n"]).to_dict()
+                  quantization_torque_applied_pct=[np.nan, 4.0],
+                  quantization_angle_rms_rad={"a": np.inf, "b": 1e-3}, hints=["h"], notes=["n"],
+                  diagnosis=["d"]).to_dict()
     assert d == {
-        "controller": "std", "stable": False, "marginal": True, "spectral_radius": 1.01,
+        "controller": "std", "status": "unstable", "stable": False, "marginal": False, "unstable": True,
+        "spectral_radius": 1.01,
         "growth_rate_per_s": -5.0, "dominant_hz": 3.0, "dominant_mode": {"a": 1.0, "b": 0.25},
         "passive_share": 0.2, "poles": [[0.99, 0.01], [0.5, 0.0]],
         "quantization_torque_rms_nm": [None, 0.5], "quantization_torque_pct_effort": [None, 5.0],
-        "quantization_torque_applied_rms_nm": [None, 0.4], "quantization_angle_rms_rad": {"a": None, "b": 1e-3},
-        "horizon_final_sign_s": 0.05, "horizon_s": 0.1, "hints": ["h"], "notes": ["n"],
+        "quantization_torque_applied_rms_nm": [None, 0.4], "quantization_torque_applied_pct_effort": [None, 4.0],
+        "quantization_angle_rms_rad": {"a": None, "b": 1e-3},
+        "horizon_final_sign_s": 0.05, "horizon_s": 0.1, "hints": ["h"], "diagnosis": ["d"], "notes": ["n"],
     }
     assert _analysis(growth_rate_per_s=np.inf).to_dict()["growth_rate_per_s"] is None
     d = _analysis().to_dict()
-    assert d["stable"] is True and d["marginal"] is False
+    assert d["stable"] is True and d["marginal"] is False and d["unstable"] is False
 
 
-def test_hints_name_the_horizon_the_fast_oscillation_the_passive_mode_and_the_quantisation():
+def test_diagnosis_names_the_horizon_the_fast_oscillation_the_passive_mode_and_the_quantisation():
     # threelink_2in with its spring 36 times stiffer: one mode near 60 Hz, so that a
     # dominant pole above 30 Hz can be next to a mode or not
     ctrl = _controller("threelink_2in", lm=_model("threelink_2in", stiffness_scale=36.0), Np=25)  # Ts = 2 ms
     (f,) = [mm.freq_hz for mm in ctrl.lm.modes()]
     assert 45.0 < f < 80.0
-    assert _hints(_analysis(), ctrl, 25) == []
-    assert _hints(_analysis(), ctrl, 27) == [
-        "Np·Ts = 50 ms ends before the tip step response's horizon sum takes its final sign (54 ms); try Np >= 41"]
-    long = _controller("threelink_2in", Np=300)
-    assert _hints(_analysis(), long, 400) == [
-        "Np·Ts = 600 ms ends before the tip step response's horizon sum takes its final sign (800 ms); try Np >= 600"]
-    fast = ("the loop oscillates at {:.0f} Hz, faster than the arm's modes: it is too stiff for the speed "
-            'estimate and the actuator lag; raise mpc.R (x10) or use estimator.kind = "kalman"')
+    assert _diagnosis(_analysis(), ctrl, 25) == []
+    assert _diagnosis(_analysis(), ctrl, 27) == [
+        "Np·Ts = 50 ms ends before the tip step response's horizon sum takes its final sign (54 ms): "
+        "the gain has the wrong sign"]
+    fast = ("the loop oscillates at {:.0f} Hz, faster than the arm's modes: the gains are too stiff for the speed "
+            "estimate (the filtered difference) and the actuator lag")
 
-    def loop_hints(n_sign=1, **kw):
-        return _hints(_analysis(**{"stable": False, "spectral_radius": 1.01, "passive_share": 0.2, **kw}), ctrl, n_sign)
+    def loop_diag(n_sign=1, **kw):
+        return _diagnosis(_analysis(**{"stable": False, "spectral_radius": 1.01, "passive_share": 0.2, **kw}),
+                          ctrl, n_sign)
 
-    assert loop_hints(dominant_hz=1.5 * f) == [fast.format(1.5 * f)]
-    assert loop_hints(dominant_hz=1.2 * f) == []  # next to the mode (within 35 %)
-    assert loop_hints(dominant_hz=0.7 * f) == []
-    assert loop_hints(dominant_hz=0.5 * f) == []  # below 30 Hz
-    assert loop_hints(dominant_hz=30.0) == [] and loop_hints(dominant_hz=30.5) == [fast.format(30.5)]
+    assert loop_diag(dominant_hz=1.5 * f) == [fast.format(1.5 * f)]
+    assert loop_diag(dominant_hz=1.2 * f) == []  # next to the mode (within 35 %)
+    assert loop_diag(dominant_hz=0.5 * f) == []  # below 30 Hz
+    assert loop_diag(dominant_hz=30.0) == [] and loop_diag(dominant_hz=30.5) == [fast.format(30.5)]
     # marginal counts, a decaying loop does not
-    assert _hints(_analysis(spectral_radius=1 - MARGINAL, dominant_hz=1.5 * f), ctrl, 1) == [fast.format(1.5 * f)]
-    assert _hints(_analysis(dominant_hz=1.5 * f), ctrl, 1) == []
-    passive = ("the dominant mode (1.00 Hz) is mostly passive-joint motion, which a tip-only cost barely sees: "
-               "set mpc.passive_weight > 0 to damp it, or lengthen Np with a larger R")
-    assert loop_hints(dominant_hz=1.0, passive_share=0.6) == [passive]
-    assert loop_hints(25, dominant_hz=1.0, passive_share=0.6) == [passive]  # Np = the sign step
-    assert loop_hints(dominant_hz=1.0, passive_share=0.5) == []
-    assert loop_hints(dominant_hz=0.5, passive_share=0.9) == []
-    h = loop_hints(26, dominant_hz=1.0, passive_share=0.9)
-    assert len(h) == 1 and h[0].startswith("Np·Ts")  # the horizon first, no passive hint then
-    assert _hints(_analysis(quantization_torque_pct=[10.0, 12.4]), ctrl, 1) == [
-        "input 1: quantisation torque is 12 % of the effort limit; lower sensors.speed_filter_hz, "
-        'raise mpc.R, or use estimator.kind = "kalman"']
-    assert _hints(_analysis(quantization_torque_pct=[np.inf, 1.0]), ctrl, 1) == []
+    assert _diagnosis(_analysis(spectral_radius=1 - MARGINAL, dominant_hz=1.5 * f), ctrl, 1) == [fast.format(1.5 * f)]
+    assert _diagnosis(_analysis(dominant_hz=1.5 * f), ctrl, 1) == []
+    # a Kalman filter is named as such: nothing says "use kalman" when it is in effect
+    kal = _controller("threelink_2in", lm=ctrl.lm, Np=25, estimator="kalman")
+    (d,) = _diagnosis(_analysis(stable=False, spectral_radius=1.01, dominant_hz=1.5 * f), kal, 1)
+    assert "(the Kalman filter)" in d and "kalman\"" not in d
+    passive = ("the dominant mode (1.00 Hz) is mostly passive-joint motion, which a tip-only cost barely sees")
+    assert loop_diag(dominant_hz=1.0, passive_share=0.6) == [passive]
+    assert loop_diag(dominant_hz=1.0, passive_share=0.5) == []
+    assert loop_diag(dominant_hz=0.5, passive_share=0.9) == []
+    assert _diagnosis(_analysis(quantization_torque_applied_pct=[10.0, 12.4]), ctrl, 1) == [
+        "input 1: encoder quantisation alone drives 12 % of the effort limit"]
+    assert _diagnosis(_analysis(quantization_torque_applied_pct=[np.inf, 1.0]), ctrl, 1) == []
+
+
+def test_a_mode_the_inputs_cannot_drive_gets_no_weight_to_damp_it():
+    """hanging3 with its input matrix projected off the slowest mode's left eigenvector: that
+    mode's controllability share is ~0, and a dominant mode there gets no advice to weight it."""
+    lm = _model("hanging3")
+    shares = controllability_shares(lm)
+    assert max(c for _f, c in shares) == pytest.approx(1.0)
+    assert all(0.0 <= c <= 1.0 for _f, c in shares)
+    # make the input matrix miss the slowest mode: project B off its left eigenvector
+    lam, V = np.linalg.eig(lm.Ac)
+    W = np.linalg.inv(V)
+    k = int(np.argmin([abs(x) if x.imag > 1e-9 else np.inf for x in lam]))
+    w = W[k].conj()
+    B = lm.Bc - np.outer(V[:, k], W[k] @ lm.Bc) - np.outer(V[:, k].conj(), W[k].conj() @ lm.Bc)
+    lm2 = dataclasses.replace(lm, Bc=B.real)
+    f_slow = abs(lam[k]) / (2 * np.pi)
+    share = dict(controllability_shares(lm2))
+    near = [c for f, c in share.items() if abs(f - f_slow) < 1e-6 * f_slow]
+    assert near and near[0] < 1e-9
+    assert abs(w @ lm2.Bc).max() < 1e-9 * abs(w @ lm.Bc).max()
+    ctrl = _controller("hanging3")
+    ctrl.lm = lm2  # the diagnosis reads the controller's model
+    (d,) = _diagnosis(_analysis(stable=False, spectral_radius=1.01, dominant_hz=f_slow, passive_share=0.9), ctrl, 1)
+    assert "barely drive" in d and "no weight can damp it" in d
+
+
+def test_noise_covariance_factor_is_the_lyapunov_solution_and_never_negative():
+    rng = np.random.default_rng(3)
+    n = 6
+    T = rng.normal(size=(n, n))
+    A = T @ np.diag(rng.uniform(-0.9, 0.9, n)) @ np.linalg.inv(T)
+    G = rng.normal(size=(n, 2))
+    L = noise_covariance_factor(A, G)
+    P = L @ L.T
+    # the Kronecker form of P = A P A' + G G' (an independent solve)
+    vecP = np.linalg.solve(np.eye(n * n) - np.kron(A, A), (G @ G.T).reshape(-1))
+    np.testing.assert_allclose(P, vecP.reshape(n, n), rtol=1e-7)
+    # a loop of badly mixed scales with a pole near -1 (what a stiff gain on a torque
+    # state gives): every variance of the factor is a sum of squares
+    D = np.diag(10.0 ** np.arange(-6, 6, 2))
+    A2 = D @ T @ np.diag([-0.999999, 0.5, 0.3, -0.2, 0.1, 0.0]) @ np.linalg.inv(T) @ np.linalg.inv(D)
+    L2 = noise_covariance_factor(A2, D @ G)
+    assert L2 is not None and np.all(np.sum(L2**2, axis=1) >= 0)
+    P2 = L2 @ L2.T
+    res = np.linalg.norm(P2 - A2 @ P2 @ A2.T - D @ G @ G.T @ D) / np.linalg.norm(P2)
+    assert res < 1e-6
+    assert noise_covariance_factor(np.diag([1.0001, 0.5]), np.ones((2, 1))) is None  # unstable: no covariance
 
 
 # ------------------------------------------------------------------ the suggestion
-def _first_good_change(study, overrides):
-    """The documented search of ``suggest`` walked here: Np x (1, 1.5, 2), R x (1, 10, 100),
-    the unchanged pair skipped, each candidate loaded from its own --set overrides."""
-    base = study(overrides)
-    for f_np in (1.0, 1.5, 2.0):
-        for f_r in (1.0, 10.0, 100.0):
-            if (f_np, f_r) == (1.0, 1.0):
-                continue
-            Np = int(round(f_np * base.mpc.Np))
-            R = [f_r * v for v in base.mpc.R] if isinstance(base.mpc.R, list) else f_r * base.mpc.R
-            a = analyze_study(study({**overrides, "mpc.Np": Np, "mpc.R": R, "mpc.Nc": min(base.mpc.Nc, Np)}))
-            if a.stable and a.growth_rate_per_s <= -0.5 and max(a.quantization_torque_pct) <= 10.0:
-                return Np, R, a.growth_rate_per_s, (f_np, f_r)
-    return None
+def test_every_hint_is_a_set_that_the_analysis_checked():
+    """The paper's Table 1 (unstable): the suggestion's --set, applied, meets every rule."""
+    from mbctl import rules
+    from mbctl.sweep import parse_value
 
-
-def test_suggest_is_the_first_tried_change_that_decays_with_little_quantisation_torque():
-    # the paper's Table 1 horizon (unstable): not the first candidates, so the order counts
-    # at R = 3 (R = 1 would hide R / f for R x f)
     paper = ROOT / "studies" / "paper_fig2.toml"
-    Np, R, growth, factors = _first_good_change(lambda o: load_study(paper, o), {"mpc.R": 3.0})
-    assert factors not in ((1.0, 10.0), (1.0, 100.0), (1.5, 1.0))  # earlier candidates fail
-    config = load_study(paper, {"mpc.R": 3.0})
-    a = analyze_study(config, hint=True)  # mbctl analyze's: the suggestion is the last hint
-    assert a.hints[-1] == f"try --set mpc.Np={Np} --set mpc.R={R:g}: the analysis then decays at {growth:.2f} /s"
-    assert analyze_study(load_study(paper, {"mpc.Np": 200, "mpc.R": 100.0}), hint=True).hints == []  # stable: none
-    # per-input R (a list), two inputs: the list is scaled and written as a TOML list
+    config = load_study(paper)
+    a = analyze_study(config, hint=True)
+    assert a.status == "unstable"
+    (h,) = a.hints
+    assert h.startswith("try --set ")
+    sets = h[len("try "):h.index(":")].split("--set ")[1:]
+    overrides = {}
+    for item in sets:
+        k, _, v = item.strip().partition("=")
+        overrides[k] = parse_value(v)
+    checked = analyze_study(load_study(paper, overrides))
+    assert rules.meets(checked)
+    assert f"{checked.growth_rate_per_s:.2f} /s" in h
+    assert analyze_study(load_study(paper, {"mpc.Np": 200, "mpc.R": 100.0}), hint=True).hints == []  # meets: none
+
+
+def test_no_hint_is_a_change_already_in_effect():
+    from mbctl.analysis import suggestion_candidates
+
     arm = str(ROOT / "robots" / "threelink_2in.urdf")
     sets = {"mpc.Np": 90, "mpc.R": [0.04503, 0.09726], "estimator.kind": "kalman", "estimator.accel_noise": 5.0}
-    Np, R, growth, _ = _first_good_change(lambda o: study_for_urdf(arm, o), sets)
     config = study_for_urdf(arm, sets)
-    text = suggest(config, prepare(config), "std")
-    r_text = "[" + ", ".join(f"{v:g}" for v in R) + "]"
-    assert text == f"try --set mpc.Np={Np} --set mpc.R={r_text}: the analysis then decays at {growth:.2f} /s"
+    for keys in suggestion_candidates(config, prepare(config)):
+        current = {"mpc.Np": config.mpc.Np, "mpc.R": config.mpc.R, "estimator.kind": config.estimator.kind,
+                   "estimator.accel_noise": config.estimator.accel_noise}
+        assert any(current.get(k, object()) != v for k, v in keys.items())  # each changes something
+        if keys.get("estimator.kind") == "kalman":
+            assert keys["estimator.accel_noise"] != 5.0
+
+
+def test_a_suggestion_that_finds_nothing_says_so():
+    config = load_study(ROOT / "studies" / "paper_fig2.toml")
+    text = suggest(config, prepare(config), "std", budget_s=0.0)
+    assert text.startswith("no --set found: none of 0 changes tried")
 
 
 # ------------------------------------------------------------- the study's analysis

@@ -1,0 +1,260 @@
+"""The design rules of mbctl, in one place: what a design must meet, and how the searched
+values are scaled to the arm. :mod:`mbctl.defaults` (the derived study), :mod:`mbctl.tune`
+and ``mbctl analyze``'s suggestion (:func:`mbctl.analysis.suggest`) all use these.
+
+**Acceptance on the linear closed loop** (:mod:`mbctl.analysis`, the study's controller,
+sensors and actuator lag; std, erd and preview share it). A design is accepted when
+
+- ``stable``: the loop is stable (every pole inside the unit circle, not marginal);
+- ``decay``: its slowest pole decays at ``MIN_DECAY`` /s or faster;
+- ``quant_torque``: the torque that encoder quantisation alone causes, as applied (after
+  the actuator lag), is at most ``QUANT_PCT`` % of every effort limit; above 100 % the input
+  box would clip it, and the loop the analysis models is no longer the one that runs;
+- ``quant_angle``: the RMS joint angle that quantisation alone causes is at most
+  ``QUANT_ANGLE_FRACTION`` of the passive swing bound (``SWING_BOUND``): a loop that
+  passes the encoder's noise on as motion cannot hold the arm still.
+
+**Acceptance on the plant** (``mbctl tune``'s second pass): every run "ok", the passive
+swing at rest at most ``SWING_BOUND``, the largest torque under ``TAU_MARGIN`` times the
+effort limit, and the tuned controller's RMS error at most ``STD_RATIO`` times std's.
+
+**The horizon** (:func:`horizons`). With Nc = 1 the gain is proportional to the horizon sum
+of the tip's step response, which for a non-minimum-phase arm starts with the wrong sign:
+Np is at least ``NP_MARGINS[0]`` times the step at which it takes its final sign. That
+alone gives Np = 1 on a minimum-phase or an upright arm, whose sum has its final sign at
+once; so Np also covers the dynamics that matter: at least ``MIN_PERIODS`` periods of the
+slowest vibration mode and ``MIN_TIME_CONSTANTS`` time constants of the slowest unstable
+open-loop pole. The candidates run from that floor through ``NP_MARGINS`` times the sign
+step, ``PERIOD_MULTIPLES`` periods and ``TIME_CONSTANT_MULTIPLES`` time constants (the
+upright pendubot, by hand: 600 ms, three time constants of its 5 /s pole), shortest
+first, at most ``NP_MAX_S`` s.
+
+**The weights.** R is dimensionless against the tracking part of the Hessian:
+R = rho * sum_i |s(i)|^2 per input over the candidate's horizon, s(i) the tip's response to
+one held increment (:func:`r_scale`), so the same rho means the same balance on any arm, in
+any units, at any Np. ``mpc.passive_weight`` is measured against the tip cost it competes
+with (:func:`passive_weight_scale`), ``mpc.passive_angle_weight`` likewise
+(:func:`passive_angle_weight_scale`).
+
+**The speed estimate.** ``SPEED_ESTIMATES``: the differentiator's low-pass filter at a few
+cut-offs, then a Kalman filter at two process noises (:func:`estimate_keys` turns one into
+study keys).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+# --- acceptance on the linear closed loop
+MIN_DECAY = 0.5  # the slowest closed-loop pole must decay at least this fast [1/s]
+QUANT_PCT = 3.0  # applied quantisation torque [% of the effort limit]
+SWING_BOUND = 0.05  # passive swing at rest [rad]
+QUANT_ANGLE_FRACTION = 0.6  # quantisation RMS joint angle / swing bound [-]
+QUANT_ANGLE = QUANT_ANGLE_FRACTION * SWING_BOUND  # [rad]
+QUANT_WARN_PCT = 10.0  # a warning (not a rule): quantisation torque above this % of the effort limit
+# --- acceptance on the plant (mbctl tune)
+TAU_MARGIN = 0.99  # tau_max / effort limit [-]
+STD_RATIO = 0.1  # the tuned controller's RMS error / std's, on the same tuning [-]
+
+# --- the horizon
+NP_MIN = 20  # [samples]
+NP_MARGINS = (1.5, 2.5, 4.0)  # times the step at which the horizon sum takes its final sign
+MIN_PERIODS = 0.25  # the horizon covers at least this many periods of the slowest mode
+MIN_TIME_CONSTANTS = 0.5  # .. and this many time constants of the slowest unstable pole
+PERIOD_MULTIPLES = (0.5, 1.0, 2.0)  # further candidates [periods of the slowest mode]
+TIME_CONSTANT_MULTIPLES = (1.5, 3.0, 6.0)  # [time constants of the slowest unstable pole]
+NP_MAX_S = 2.0  # the longest horizon searched [s]
+
+# --- the weights and the speed estimate
+RHO_CANDIDATES = tuple(float(f"{v:.3g}") for v in np.logspace(-3, 3, 13))  # 2 a decade [-]
+# (estimator kind, speed filter cut-off [Hz] or Kalman process noise [rad/s^2])
+SPEED_ESTIMATES = (("differentiator", 50.0), ("differentiator", 30.0), ("differentiator", 20.0),
+                   ("kalman", 20.0), ("kalman", 5.0))
+
+
+# ------------------------------------------------------------------------------ acceptance
+@dataclass(frozen=True)
+class Unmet:
+    """One acceptance rule a design fails: its name, the design's value and the bound."""
+
+    rule: str  # "stable", "decay", "quant_torque", "quant_angle"
+    value: float
+    bound: float
+
+    def text(self) -> str:
+        if self.rule == "stable":
+            return (f"the closed loop is not stable (growth rate {self.value:+.3g} /s)"
+                    if math.isfinite(self.value) else "the closed loop is not stable")
+        if self.rule == "decay":
+            return f"the closed loop decays at {-self.value:.3g} /s, slower than {self.bound:g} /s"
+        if self.rule == "quant_torque":
+            return (f"quantisation torque {self.value:.3g} % of the effort limit, above {self.bound:g} %"
+                    if math.isfinite(self.value) else "quantisation torque unbounded")
+        if self.rule == "quant_angle":
+            return f"quantisation-driven joint angle {self.value:.3g} rad RMS, above {self.bound:.3g} rad"
+        return f"{self.rule} {self.value:.3g} (bound {self.bound:g})"
+
+
+LINEAR_RULES = ("stable", "decay", "quant_torque", "quant_angle")
+
+
+def linear_unmet(res, swing_bound: float = SWING_BOUND) -> list[Unmet]:
+    """Every acceptance rule on the linear closed loop that the analysis ``res``
+    (a :class:`mbctl.analysis.Analysis`) fails; empty when the design is accepted."""
+    out = []
+    if res.status != "stable":
+        out.append(Unmet("stable", res.growth_rate_per_s, 0.0))
+        return out  # an unstable loop has no decay rate nor noise figures to speak of
+    if res.growth_rate_per_s > -MIN_DECAY:
+        out.append(Unmet("decay", res.growth_rate_per_s, MIN_DECAY))
+    q = max(res.quantization_torque_applied_pct)
+    if not q <= QUANT_PCT:
+        out.append(Unmet("quant_torque", q, QUANT_PCT))
+    a = max(res.quantization_angle_rms_rad.values())
+    if not a <= QUANT_ANGLE_FRACTION * swing_bound:
+        out.append(Unmet("quant_angle", a, QUANT_ANGLE_FRACTION * swing_bound))
+    return out
+
+
+def meets(res, swing_bound: float = SWING_BOUND) -> bool:
+    """True when the analysis ``res`` meets every linear acceptance rule."""
+    return not linear_unmet(res, swing_bound)
+
+
+def shortfall(res, swing_bound: float = SWING_BOUND) -> float:
+    """How far ``res`` is from acceptance, one number to rank designs that fail (0 when it
+    meets every rule; an unstable loop ranks after every stable one, by its growth rate)."""
+    if res.status != "stable":
+        g = res.growth_rate_per_s
+        return 1e6 + (g if math.isfinite(g) else 1e6)
+    total = 0.0
+    for u in linear_unmet(res, swing_bound):
+        if u.rule == "decay":
+            total += (MIN_DECAY + res.growth_rate_per_s) / MIN_DECAY
+        elif math.isfinite(u.value):
+            total += math.log(u.value / u.bound)
+        else:
+            total += 1e3
+    return total
+
+
+# ------------------------------------------------------------------------------ the horizon
+def slowest_period(lm) -> float | None:
+    """The period of the slowest vibration mode of the linear model [s], or None."""
+    modes = lm.modes()
+    return 1.0 / modes[0].freq_hz if modes and modes[0].freq_hz > 0 else None
+
+
+def unstable_time_constant(lm) -> float | None:
+    """The time constant 1 / Re(p) of the slowest unstable open-loop pole [s], or None."""
+    p = lm.poles()
+    scale = max(1.0, float(np.abs(p).max(initial=1.0)))
+    re = p.real[p.real > 1e-9 * scale]
+    return 1.0 / float(re.min()) if re.size else None
+
+
+def horizon_floor(lm, n_sign: int) -> int:
+    """The shortest horizon the rules allow [samples] (see the module docstring)."""
+    ts = lm.ts
+    floor = max(NP_MIN, int(math.ceil(NP_MARGINS[0] * n_sign)))
+    T = slowest_period(lm)
+    if T is not None:
+        floor = max(floor, int(math.ceil(MIN_PERIODS * T / ts)))
+    tau = unstable_time_constant(lm)
+    if tau is not None:
+        floor = max(floor, int(math.ceil(MIN_TIME_CONSTANTS * tau / ts)))
+    return min(floor, max(NP_MIN, int(round(NP_MAX_S / ts))))
+
+
+def horizons(lm, n_sign: int) -> list[int]:
+    """The horizon candidates [samples], shortest first (see the module docstring)."""
+    ts = lm.ts
+    floor = horizon_floor(lm, n_sign)
+    top = max(floor, int(round(NP_MAX_S / ts)))
+    out = {floor}
+    out |= {int(math.ceil(f * n_sign)) for f in NP_MARGINS}
+    T = slowest_period(lm)
+    if T is not None:
+        out |= {int(math.ceil(f * T / ts)) for f in PERIOD_MULTIPLES}
+    tau = unstable_time_constant(lm)
+    if tau is not None:
+        out |= {int(math.ceil(f * tau / ts)) for f in TIME_CONSTANT_MULTIPLES}
+    return sorted(n for n in out if floor <= n <= top)
+
+
+# ------------------------------------------------------------------------------ the weights
+def r_scale(vf, Np: int) -> np.ndarray:
+    """sum_i |s(i)|^2 per input over Np steps, s(i) the outputs' response to one held input
+    increment: the tracking part of the Hessian for Nc = 1 (R = rho times this)."""
+    from mbctl.analysis import horizon_sum
+
+    H = horizon_sum(vf, Np)
+    steps = np.diff(np.concatenate([np.zeros((1, *H.shape[1:])), H]), axis=0)  # s(i)
+    return np.einsum("ioj,ioj->j", steps, steps)
+
+
+def scalar_or_list(values, digits: int = 4):
+    values = [float(f"{float(v):.{digits}g}") for v in np.atleast_1d(values)]
+    return values if len(values) > 1 else values[0]
+
+
+def r_value(vf, Np: int, rho: float):
+    """mpc.R for the dimensionless weight ``rho`` at horizon ``Np`` (a number or a list)."""
+    return scalar_or_list(rho * r_scale(vf, Np))
+
+
+def tip_sensitivity2(lm, Q) -> np.ndarray:
+    """sum_o Q_o (dy_o/dq_j)^2 per joint at q0 [1/rad^2], floored at 1e-6 of the largest
+    (a joint the tip cannot see at q0)."""
+    Cy = lm.Cd[:, : lm.n]
+    Qv = np.broadcast_to(np.asarray(Q, float), (lm.n_out,))
+    c2 = (Qv[:, None] * Cy**2).sum(axis=0)
+    return np.maximum(c2, 1e-6 * max(float(c2.max(initial=0.0)), 1e-30))
+
+
+def passive_weight_scale(Q, lm) -> np.ndarray:
+    """w0_p = sum_o Q_o c_op^2 / w1^2 per passive joint, c_op = dy_o/dq_p at q0 [m/rad] and
+    w1 the slowest vibration mode [rad/s] (1 Hz when it has none): a passive speed v costs
+    w0_p v^2, the same as the tip error that a swing of amplitude v / w1 of that joint
+    would cause."""
+    passive = list(lm.robot.passive)
+    if not passive:
+        return np.zeros(0)
+    T = slowest_period(lm)
+    w1 = 2 * np.pi / (T if T is not None else 1.0)
+    return tip_sensitivity2(lm, Q)[passive] / w1**2
+
+
+def passive_angle_weight_scale(Q, lm) -> np.ndarray:
+    """a0_p = sum_o Q_o c_op^2 per passive joint [1/rad^2]: an angle error of the passive
+    joint costs what the tip error it causes costs."""
+    passive = list(lm.robot.passive)
+    if not passive:
+        return np.zeros(0)
+    return tip_sensitivity2(lm, Q)[passive]
+
+
+# ------------------------------------------------------------------------------ estimates
+def estimate_keys(est) -> dict:
+    """The study keys (section.key -> value) of a speed estimate (kind, value)."""
+    kind, value = est
+    if kind == "differentiator":
+        return {"estimator.kind": "differentiator", "sensors.speed_filter_hz": float(value)}
+    return {"estimator.kind": "kalman", "estimator.accel_noise": float(value)}
+
+
+def estimate_tables(est) -> dict:
+    """The same as raw study tables: {"estimator": {...}, "sensors": {...}}."""
+    out: dict = {}
+    for dotted, v in estimate_keys(est).items():
+        section, _, key = dotted.partition(".")
+        out.setdefault(section, {})[key] = v
+    return out
+
+
+def user_estimate(keys) -> bool:
+    """True when the user's keys fix the speed estimate (it is then not searched)."""
+    return any(k.startswith(("estimator.", "sensors.speed_filter")) for k in keys)
