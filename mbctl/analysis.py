@@ -431,10 +431,7 @@ def _diagnosis(res: Analysis, ctrl, n_sign: int) -> list[str]:
                     f"the dominant mode ({res.dominant_hz:.2f} Hz) is mostly passive-joint motion that the "
                     f"inputs barely drive (controllability share {share:.1e}): no weight can damp it"
                 )
-    for i, pct in enumerate(res.quantization_torque_applied_pct):
-        if np.isfinite(pct) and pct > QUANT_WARN_PCT:
-            out.append(f"input {i}: encoder quantisation alone drives {pct:.0f} % of the effort limit")
-    return out
+    return out  # (a large quantisation torque is one of the warnings, with its figure)
 
 
 SUGGEST_NP = (1.0, 1.5, 2.0)  # factors on Np tried for a concrete hint

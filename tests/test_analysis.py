@@ -109,6 +109,33 @@ def test_quantisation_torque_matches_a_simulation_with_white_angle_noise(estimat
     assert rms == pytest.approx(a.quantization_torque_rms_nm[0], rel=0.08)
 
 
+LARGE_QUANT = {"mpc.Np": 200, "mpc.R": 10.0}  # the paper's arm, a stiff weight: 15 % of the effort limit
+
+
+def test_a_large_quantisation_torque_matches_the_nonlinear_plant_with_its_quantising_encoder():
+    """Where the figure decides a design (15 % of the effort limit, not a few per mille), the
+    applied torque the analysis predicts from white angle noise is what the nonlinear arm,
+    with its real 4000-count encoders, does at rest after a small move."""
+    from mbctl.study import simulate
+
+    config = load_study(PAPER, {**LARGE_QUANT, "reference.start": -0.01, "reference.stop": 0.01,
+                                "reference.move_time": 1.0, "reference.rest_time": 6.0,
+                                "study.controllers": ["std"]})
+    a = analyze_study(config)
+    assert a.status == "stable"
+    assert 10.0 < a.quantization_torque_applied_pct[0] < 30.0  # large, and far from saturating the box
+    results, _ = simulate(config, ["std"])
+    res = results["std"]
+    rest = res.t > 3.0  # two seconds after the move, on to the end of the rest
+    tau = res.tau[rest, 0] - res.tau[rest, 0].mean()
+    u = res.u_cmd[rest, 0] - res.u_cmd[rest, 0].mean()
+    assert np.sqrt(np.mean(tau**2)) == pytest.approx(a.quantization_torque_applied_rms_nm[0], rel=0.15)
+    assert np.sqrt(np.mean(u**2)) == pytest.approx(a.quantization_torque_rms_nm[0], rel=0.15)
+    # and the same figure against the linear loop driven by white noise (the model's own oracle)
+    _, U = _linear_loop(load_study(PAPER, LARGE_QUANT), 30000, noise=True)
+    assert float(np.sqrt(np.mean(U[3000:, 0] ** 2))) == pytest.approx(a.quantization_torque_rms_nm[0], rel=0.08)
+
+
 def test_the_analysis_uses_the_speed_filter_and_the_actuator_lag_of_the_study():
     base = analyze_study(load_study(PAPER, {"mpc.Np": 200, "mpc.R": 100.0}))
     slower = analyze_study(load_study(PAPER, {"mpc.Np": 200, "mpc.R": 100.0, "sensors.speed_filter_hz": 20.0}))

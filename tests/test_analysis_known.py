@@ -428,7 +428,7 @@ def test_to_dict_is_strict_json_of_every_field():
     assert d["stable"] is True and d["marginal"] is False and d["unstable"] is False
 
 
-def test_diagnosis_names_the_horizon_the_fast_oscillation_the_passive_mode_and_the_quantisation():
+def test_diagnosis_names_the_horizon_the_fast_oscillation_and_the_passive_mode():
     # threelink_2in with its spring 36 times stiffer: one mode near 60 Hz, so that a
     # dominant pole above 30 Hz can be next to a mode or not
     ctrl = _controller("threelink_2in", lm=_model("threelink_2in", stiffness_scale=36.0), Np=25)  # Ts = 2 ms
@@ -460,9 +460,7 @@ def test_diagnosis_names_the_horizon_the_fast_oscillation_the_passive_mode_and_t
     assert loop_diag(dominant_hz=1.0, passive_share=0.6) == [passive]
     assert loop_diag(dominant_hz=1.0, passive_share=0.5) == []
     assert loop_diag(dominant_hz=0.5, passive_share=0.9) == []
-    assert _diagnosis(_analysis(quantization_torque_applied_pct=[10.0, 12.4]), ctrl, 1) == [
-        "input 1: encoder quantisation alone drives 12 % of the effort limit"]
-    assert _diagnosis(_analysis(quantization_torque_applied_pct=[np.inf, 1.0]), ctrl, 1) == []
+    assert _diagnosis(_analysis(quantization_torque_applied_pct=[10.0, 12.4]), ctrl, 1) == []  # a warning
 
 
 def test_a_mode_the_inputs_cannot_drive_gets_no_weight_to_damp_it():
