@@ -135,7 +135,7 @@ def TsOption(what: str):  # noqa: N802 - an Annotated type, named like one
     return Annotated[float, typer.Option(help=f"Sample time {what} [s].")]
 
 
-def load_target(target: str, set_: list[str] | None, find_equilibrium: bool = False):
+def load_target(target: str, set_: list[str] | None, find_equilibrium: bool = False, second_pass: bool = True):
     """The study of ``target``: a study TOML file, or a URDF with the arm's defaults
     (see :func:`mbctl.study.study_for_urdf`), with the --set overrides applied."""
     from mbctl.study import load_study, study_for_urdf
@@ -152,7 +152,7 @@ def load_target(target: str, set_: list[str] | None, find_equilibrium: bool = Fa
         overrides["study.find_equilibrium"] = True
     if is_study_file(target):
         return load_study(target, overrides)
-    return study_for_urdf(target, overrides)
+    return study_for_urdf(target, overrides, second_pass=second_pass)
 
 
 @app.command()
@@ -590,7 +590,8 @@ def tune(
     try:
         if workers is not None and workers < 1:
             raise MbctlError(f"--workers {workers}; expected >= 1 (or leave it out: one per core)")
-        config = load_target(target, set_, find_equilibrium)
+        # a derived design's second pass is tune's own grid: the first pass is the start
+        config = load_target(target, set_, find_equilibrium, second_pass=False)
         fixed = {item.partition("=")[0].strip() for item in set_ or []}
         out_dir = out or Path("runs") / f"{config.name}-tune"
         out_dir.mkdir(parents=True, exist_ok=True)

@@ -120,11 +120,14 @@ def _has_key(section_cls, key: str) -> bool:
     return any(f.name == key for f in dataclasses.fields(section_cls))
 
 
-def derive_design(robot_spec: str, sidecar: str | None, overrides: dict | None = None, echo=None) -> Design:
+def derive_design(robot_spec: str, sidecar: str | None, overrides: dict | None = None, echo=None,
+                  second_pass: bool = True) -> Design:
     """The derived design of the module docstring. A user's ``overrides`` (section.key ->
     value) of the searched keys (mpc.Np, mpc.Nc, mpc.R, the weights, the speed estimate)
     are kept and taken out of the search; the caller applies every override on top.
-    ``echo(line)``: where the second pass announces its budget (default: standard error)."""
+    ``echo(line)``: where the second pass announces its budget (default: standard error).
+    ``second_pass``: False stops after the first pass (``mbctl tune`` searches that space
+    itself)."""
     from mbctl.analysis import analyze_study, final_sign_step, horizon_sum
     from mbctl.errors import MbctlError
     from mbctl.linear import linearize
@@ -206,7 +209,7 @@ def derive_design(robot_spec: str, sidecar: str | None, overrides: dict | None =
             result.wall_s = time.perf_counter() - t0
             return result
     second = []
-    if result.searched:
+    if result.searched and second_pass:
         lo = SECOND_RHO[0]
         rho2 = [None] if fixed_r else sorted({*SECOND_RHO, *(lo * 10.0**-k for k in range(1, R_ABSOLUTE_DECADES + 1))})
         ncs = [None] if "mpc.Nc" in design else list(SECOND_NC)

@@ -85,8 +85,9 @@ class Unmet:
     bound: float
 
     def text(self) -> str:
-        if self.rule == "stable":
-            return (f"the closed loop is not stable (growth rate {self.value:+.3g} /s)"
+        if self.rule == "stable":  # value: the growth rate; < 0 for a marginal loop
+            what = "marginal" if self.value < 0 else "unstable"
+            return (f"the closed loop is {what} (growth rate {self.value:+.3g} /s)"
                     if math.isfinite(self.value) else "the closed loop is not stable")
         if self.rule == "decay":
             return f"the closed loop decays at {-self.value:.3g} /s, slower than {self.bound:g} /s"

@@ -222,7 +222,7 @@ def load_study(path: str | Path, overrides: dict | None = None) -> StudyConfig:
     return study_from_dict(read_study_toml(path), path, overrides)
 
 
-def study_for_urdf(robot: str, overrides: dict | None = None) -> StudyConfig:
+def study_for_urdf(robot: str, overrides: dict | None = None, second_pass: bool = True) -> StudyConfig:
     """The study `mbctl study <urdf>` runs: the one the arm's sidecar names in
     ``[defaults] study``, or else one derived from the arm (:mod:`mbctl.defaults`).
     ``overrides`` (section.key -> value) win over both."""
@@ -251,7 +251,8 @@ def study_for_urdf(robot: str, overrides: dict | None = None) -> StudyConfig:
         Robot.load(robot, sidecar)
     from mbctl.defaults import derive_design
 
-    design = derive_design(spec, str(Path(sidecar).resolve()) if sidecar else None, overrides)
+    design = derive_design(spec, str(Path(sidecar).resolve()) if sidecar else None, overrides,
+                           second_pass=second_pass)
     raw = design.raw
     raw["study"]["name"] = name
     return dataclasses.replace(study_from_dict(raw, None, overrides), design=design)

@@ -118,6 +118,15 @@ def test_no_candidate_exits_1_naming_the_constraint(tmp_path):
     assert "no candidate passed the linear first pass" in res.output
     assert "unstable" in res.output
     assert (tmp_path / "t" / "candidates.csv").is_file() and not (tmp_path / "t" / "tuned.toml").exists()
+    # it still writes the nearest candidate, saying what it fails, and why each rule failed
+    best = (tmp_path / "t" / "best.toml").read_text()
+    assert "# NOT a design that meets every rule" in best and "unstable" in best
+    assert "why each rule failed" in res.output
+    line = next(x for x in res.output.splitlines() if "a stable linear closed loop" in x)
+    n = sum(1 for r in csv.DictReader(open(tmp_path / "t" / "candidates.csv")) if r["screen"] != "budget")
+    assert f"failed {n:4d} of {n:4d}" in line  # every judged candidate fails stability
+    rows = list(csv.DictReader(open(tmp_path / "t" / "candidates.csv")))
+    assert all("unstable" in r["unmet"] for r in rows if r["screen"] == "unstable")
 
 
 # Issue 9 item 4 on a new arm: the two-input arm, whose erd the fixed model at q0 limits

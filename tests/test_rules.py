@@ -1,0 +1,164 @@
+"""The design rules (mbctl.rules): the horizon from the arm's physics, the weight scales,
+the speed estimates, the acceptance thresholds, and the derived design's decision when no
+candidate meets them."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from mbctl import defaults, rules
+from mbctl.analysis import Analysis, final_sign_step, horizon_sum
+from mbctl.cli import app
+from mbctl.linear import linearize
+from mbctl.mpc import VelocityForm
+from mbctl.robot import Robot
+
+ROOT = Path(__file__).resolve().parent.parent
+ROBOTS = ROOT / "robots"
+DP = "example-robot-data:double_pendulum_description/urdf/double_pendulum.urdf"
+
+
+def _lm(urdf, sidecar=None):
+    return linearize(Robot.load(urdf, sidecar), None, 0.001)
+
+
+def _analysis(**kw):
+    base = dict(controller="std", stable=True, spectral_radius=0.99, growth_rate_per_s=-5.0, dominant_hz=3.0,
+                poles=np.array([0.99]), mode_shape={"a": 1.0}, passive_share=0.2,
+                quantization_torque_rms_nm=[0.01], quantization_torque_pct=[1.0],
+                quantization_torque_applied_rms_nm=[0.009], quantization_torque_applied_pct=[0.9],
+                quantization_angle_rms_rad={"a": 1e-4}, final_sign_s=0.05, horizon_s=0.1)
+    base.update(kw)
+    return Analysis(**base)
+
+
+# ------------------------------------------------------------------------------ the horizon
+def test_the_horizon_is_past_the_sign_change_of_a_non_minimum_phase_arm():
+    lm = _lm(ROBOTS / "threelink.urdf")
+    n_sign = final_sign_step(horizon_sum(VelocityForm(lm), 2000))
+    assert n_sign == 120
+    hs = rules.horizons(lm, n_sign)
+    assert hs[0] == rules.horizon_floor(lm, n_sign) == 180  # 1.5 x the sign step (the shipped design)
+    assert hs == sorted(hs) and hs[-1] <= rules.NP_MAX_S / lm.ts
+    assert {180, 300, 480} <= set(hs)  # the sign-change margins
+    T = rules.slowest_period(lm)
+    assert T == pytest.approx(1 / lm.modes()[0].freq_hz)
+    assert math.ceil(2.0 * T / lm.ts) in hs  # two periods of the slowest mode
+
+
+def test_an_arm_whose_sum_has_its_sign_at_once_gets_the_unstable_poles_time_constants(tmp_path):
+    """The upright double pendulum: the sign rule alone gives 1 step; the rules cover half
+    its unstable pole's time constant and search up to six of them."""
+    lm = _lm(DP, ROBOTS / "double_pendulum.toml")
+    tau = rules.unstable_time_constant(lm)
+    p = lm.poles()
+    assert tau == pytest.approx(1.0 / p.real.max())  # the one unstable pole, +5.58 /s
+    hs = rules.horizons(lm, 1)
+    assert hs[0] >= max(rules.NP_MIN, math.ceil(rules.MIN_TIME_CONSTANTS * tau / lm.ts))
+    for f in rules.TIME_CONSTANT_MULTIPLES:
+        assert math.ceil(f * tau / lm.ts) in hs
+    assert rules.unstable_time_constant(_lm(ROBOTS / "threelink.urdf")) is None  # a stable arm
+
+
+# ------------------------------------------------------------------------------ the weights
+def test_r_scale_is_the_squared_sum_of_the_held_increment_response():
+    vf = VelocityForm(_lm(ROBOTS / "threelink_2in.urdf"))
+    Np = 50
+    s = np.zeros((Np, vf.C.shape[0], vf.B.shape[1]))
+    x = vf.B.copy()
+    for i in range(Np):  # s(i) = C A^(i-1) B, summed term by term
+        s[i] = vf.C @ x
+        x = vf.A @ x
+    np.testing.assert_allclose(rules.r_scale(vf, Np), (s**2).sum(axis=(0, 1)), rtol=1e-10)
+    R = rules.r_value(vf, Np, 0.1)
+    assert isinstance(R, list) and len(R) == 2
+    np.testing.assert_allclose(R, 0.1 * (s**2).sum(axis=(0, 1)), rtol=1e-3)
+
+
+def test_passive_scales_are_the_tip_cost_of_each_passive_joint():
+    lm = _lm(ROBOTS / "hanging3.urdf")
+    Q = 2.0
+    c = lm.Cd[0, : lm.n]
+    a0 = rules.passive_angle_weight_scale(Q, lm)
+    np.testing.assert_allclose(a0, Q * c[lm.robot.passive] ** 2)
+    w1 = 2 * np.pi * lm.modes()[0].freq_hz
+    np.testing.assert_allclose(rules.passive_weight_scale(Q, lm), a0 / w1**2)
+    assert rules.passive_weight_scale(Q, _lm(ROBOTS / "twolink.urdf")).size == 1
+
+
+def test_estimate_keys_and_tables():
+    assert rules.estimate_keys(("kalman", 5.0)) == {"estimator.kind": "kalman", "estimator.accel_noise": 5.0}
+    assert rules.estimate_tables(("differentiator", 20.0)) == {
+        "estimator": {"kind": "differentiator"}, "sensors": {"speed_filter_hz": 20.0}}
+    assert rules.user_estimate({"sensors.speed_filter_hz": 1}) and not rules.user_estimate({"mpc.R": 1})
+
+
+# ------------------------------------------------------------------------------ acceptance
+def test_each_acceptance_rule_at_its_threshold():
+    assert rules.linear_unmet(_analysis()) == []
+    assert [u.rule for u in rules.linear_unmet(_analysis(stable=False, spectral_radius=1.01, growth_rate_per_s=2.0))] \
+        == ["stable"]
+    marginal = rules.linear_unmet(_analysis(spectral_radius=1 - 1e-5, growth_rate_per_s=-0.01))
+    assert [u.rule for u in marginal] == ["stable"] and "marginal" in marginal[0].text()
+    d = rules.MIN_DECAY
+    assert rules.meets(_analysis(growth_rate_per_s=-d))
+    assert [u.rule for u in rules.linear_unmet(_analysis(growth_rate_per_s=-0.99 * d))] == ["decay"]
+    # the applied torque decides, not the command's
+    assert rules.meets(_analysis(quantization_torque_pct=[50.0], quantization_torque_applied_pct=[rules.QUANT_PCT]))
+    (u,) = rules.linear_unmet(_analysis(quantization_torque_applied_pct=[1.01 * rules.QUANT_PCT]))
+    assert u.rule == "quant_torque" and f"{rules.QUANT_PCT:g} %" in u.text()
+    (u,) = rules.linear_unmet(_analysis(quantization_angle_rms_rad={"a": 1.01 * rules.QUANT_ANGLE}))
+    assert u.rule == "quant_angle"
+    assert rules.meets(_analysis(quantization_angle_rms_rad={"a": rules.QUANT_ANGLE}))
+    # the shortfall ranks: meets < fails one rule a little < fails more < unstable
+    s = [rules.shortfall(a) for a in (_analysis(), _analysis(growth_rate_per_s=-0.4),
+                                      _analysis(growth_rate_per_s=-0.1, quantization_torque_applied_pct=[30.0]),
+                                      _analysis(stable=False, spectral_radius=1.01, growth_rate_per_s=0.1))]
+    assert s[0] == 0.0 and s == sorted(s) and len(set(s)) == 4
+
+
+def test_one_set_of_thresholds_shared_by_defaults_tune_and_analyze():
+    from mbctl import analysis, tune
+
+    assert defaults.MIN_DECAY == tune.MIN_DECAY == rules.MIN_DECAY
+    assert tune.QUANT_PCT == defaults.QUANT_PCT == rules.QUANT_PCT
+    assert tune.SWING_BOUND == rules.SWING_BOUND and defaults.QUANT_ANGLE == rules.QUANT_ANGLE
+    assert not hasattr(analysis, "SUGGEST_DECAY")
+    assert analysis.QUANT_WARN_PCT == rules.QUANT_WARN_PCT
+
+
+# ------------------------------------------------------------------------------ the decision
+@pytest.fixture
+def impossible(monkeypatch):
+    """Rules nothing can meet (a decay of 1e9 /s), and a search of five candidates."""
+    monkeypatch.setattr(rules, "MIN_DECAY", 1e9)
+    monkeypatch.setattr(rules, "RHO_CANDIDATES", (10.0,))
+    monkeypatch.setattr(rules, "SPEED_ESTIMATES", (("kalman", 5.0),))
+    monkeypatch.setattr(defaults, "SECOND_PASS_BUDGET_S", 0.0)
+
+
+def test_no_design_meeting_the_rules_is_a_refusal_naming_each_rule(impossible):
+    arm = str(ROBOTS / "threelink.urdf")
+    d = defaults.derive_design(arm, None, {})
+    assert d.unmet and d.searched and d.tried == len(rules.horizons(_lm(arm), 120))
+    msg = defaults.refusal(d, arm)
+    assert "no derived design meets the rules" in msg
+    assert "slower than 1e+09 /s" in msg and f"mbctl tune {arm}" in msg
+    assert "mpc.Np=" in msg and "mpc.R=" in msg  # the nearest design, as keys
+
+
+def test_study_exits_1_rather_than_run_a_design_that_fails_the_rules(impossible, tmp_path):
+    arm = str(ROBOTS / "threelink.urdf")
+    res = CliRunner().invoke(app, ["study", arm, "--ctrl", "std", "--no-record", "--out", str(tmp_path / "r")])
+    assert res.exit_code == 1
+    assert "no derived design meets the rules" in res.output and "mbctl tune" in res.output
+    assert not (tmp_path / "r").exists()  # nothing ran
+    # a user who sets Np (or R) owns the design: it runs
+    res = CliRunner().invoke(app, ["study", arm, "--ctrl", "std", "--no-record", "--out", str(tmp_path / "u"),
+                                   "--set", "mpc.Np=180", "--set", "study.duration=0.5"])
+    assert res.exit_code == 0, res.output
