@@ -38,8 +38,11 @@ _EXPORTS = {
     # stages 2-5: the linear model, the velocity form, prediction, the QP
     "LinearModel": "mbctl.linear",
     "linearize": "mbctl.linear",
-    "VelocityForm": "mbctl.mpc",
-    "Prediction": "mbctl.mpc",
+    "VelocityForm": "mbctl.velocity",
+    "Prediction": "mbctl.costs",
+    "CostTerm": "mbctl.costs",
+    "register_cost": "mbctl.costs",
+    "LinearFeedback": "mbctl.feedback",
     "MPCConfig": "mbctl.mpc",
     "BandConfig": "mbctl.mpc",
     "MPCController": "mbctl.mpc",
@@ -61,7 +64,8 @@ _EXPORTS = {
     "study_from_dict": "mbctl.study",
     "run_study": "mbctl.study",
     "simulate": "mbctl.study",
-    "analyze_study": "mbctl.analysis",
+    "prepare": "mbctl.build",
+    "analyze_study": "mbctl.preflight",
     "run_sweep": "mbctl.sweep",
 }
 

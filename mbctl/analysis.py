@@ -12,8 +12,9 @@ closed-loop poles; only the feedforward K_z z differs. The loop is
                 controller's steady-state Kalman filter
     controller  x(k) = [x_d(k) - x_d(k-1); y(k)],  u(k) = u(k-1) - K_x[0] x(k)
 
-and is built from the very objects a study runs: the controller's K_x, Kalman gain and
-model, the sensors' filter coefficients, and the plant's actuator time constant. Its one-step
+and is built from the very objects a study runs: the controller's linear law (its
+:class:`mbctl.feedback.LinearFeedback`: K_x, the angle terms' K_o, the Kalman gain and the
+model), the sensors' filter coefficients, and the plant's actuator time constant. Its one-step
 map is linear, so its matrix is read off column by column from one step function.
 
 Encoder quantisation is modelled as white angle noise of variance res^2 / 12 on every
@@ -29,7 +30,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mbctl.feedback import Gains, LinearFeedback
 from mbctl.linear import zoh
+from mbctl.velocity import VelocityForm, final_sign_step, horizon_sum  # noqa: F401 - re-exported
 
 MARGINAL = 1e-4  # |z| >= 1 - MARGINAL counts as marginal (a warning)
 MAX_FROZEN = 8  # frozen-time loops analysed for a relinearised controller
@@ -51,25 +54,26 @@ class ClosedLoop:
     ts: float
 
 
-def closed_loop(ctrl, sensors, actuator_tau: float, plant_lm=None, frozen=None) -> ClosedLoop:
-    """The linear closed loop of ``ctrl`` (an :class:`mbctl.mpc.MPCController`) with the
-    speed estimate of ``sensors`` (a :class:`mbctl.plant.Sensors`) and the actuator lag.
+def closed_loop(fb: LinearFeedback, sensors, actuator_tau: float, plant_lm=None,
+                gains: Gains | None = None) -> ClosedLoop:
+    """The linear closed loop of a controller's law ``fb`` (its ``linear_feedback()``) with
+    the speed estimate of ``sensors`` (a :class:`mbctl.plant.Sensors`) and the actuator lag.
 
     plant_lm: the linear model of the simulated arm when it differs from the controller's
     (plant.payload_scale, payload_delta, stiffness_scale); default the controller's own.
-    frozen: (linear model, K_x) of one segment of a relinearised controller: the loop
-    frozen at that segment's operating point (see ``MPCController.frozen_models``)."""
-    lm = ctrl.lm if frozen is None else frozen[0]
+    gains: one law of ``fb.frozen`` (a scheduled controller): the loop frozen at that
+    segment's operating point; default ``fb.gains``."""
+    gains = fb.gains if gains is None else gains
+    lm = gains.lm
     plm = lm if plant_lm is None else plant_lm
     n, m, ts = lm.n, lm.n_in, lm.ts
-    K = np.asarray(ctrl.K_x if frozen is None else frozen[1])[:m]  # the first move's gains on x(k)
-    # mpc.passive_rest_angle_weight: the first move's gain on the passive angles (their
-    # offset from the rest pose is a constant input, outside the loop's dynamics)
-    K_q = np.asarray(frozen[2] if frozen is not None and len(frozen) > 2
-                     else getattr(ctrl, "K_q", np.zeros((m, 0))))[:m]
-    passive = list(lm.robot.passive) if K_q.size and np.any(K_q) else []
+    K = gains.K_x  # the first move's gains on x(k)
+    # an angle term's gain on q[joints] (their offset from the reference pose is a constant
+    # input, outside the loop's dynamics)
+    K_o = gains.K_o
+    joints = list(gains.joints) if K_o.size and np.any(K_o) else []
     Cy = lm.Cd[:, :n]  # y - y0 = Cy (q - q0): the controller's output, linearised
-    kalman = ctrl.estimator
+    kalman = fb.estimator
     filt = sensors.filter
     lag = actuator_tau > 0
     if lag:  # plant state [x_d; tau - u0], input u - u0
@@ -115,8 +119,8 @@ def closed_loop(ctrl, sensors, actuator_tau: float, plant_lm=None, frozen=None) 
             nxt[idx["x_hat"]] = xd
         x = np.concatenate([xd - s[idx["xd_prev"]], Cy @ xd[:n]])
         u = s[idx["u_prev"]] - K @ x
-        if passive:
-            u = u - K_q @ xd[passive]
+        if joints:
+            u = u - K_o @ xd[joints]
         plant = np.concatenate([xd_plant, s[idx["tau"]]]) if lag else xd_plant
         plant_next = Phi @ plant + Gam @ u
         nxt[idx["x_d"]] = plant_next[: 2 * n]
@@ -142,47 +146,6 @@ def closed_loop(ctrl, sensors, actuator_tau: float, plant_lm=None, frozen=None) 
     # The applied torque is the lagged state (sampled at k), or the command itself.
     Ct, Dt = (np.eye(ns)[idx["tau"]], np.zeros((m, n))) if lag else (Cu, Du)
     return ClosedLoop(A=A, Bw=Bw, Cu=Cu, Du=Du, Ct=Ct, Dt=Dt, q_rows=slice(0, n), ts=ts)
-
-
-def horizon_sum(vf, n_max: int, block: int = 32) -> np.ndarray:
-    """H(N) = sum_{i=1..N} s(i) for N = 1 .. n_max: the horizon sum of the output's
-    response to a unit input step, (n_max, n_out, n_in). With Nc = 1 the MPC gain is
-    proportional to it, so a horizon that ends before H takes its final sign gives a
-    wrong-signed gain.
-
-    In the velocity form s(i) = C A^(i-1) B (one increment held). The responses come
-    ``block`` steps at a time: X_0 = [B, A B, .., A^(block-1) B], X_(j+1) = A^block X_j,
-    and the sums are one cumulative sum, so 2000 steps are about 200 numpy calls instead
-    of 6000 (the pre-flight of every study runs this)."""
-    A, B, C = vf.A, vf.B, vf.C
-    n, m = B.shape
-    p = C.shape[0]
-    if n_max <= 0:
-        return np.zeros((0, p, m))
-    block = max(1, min(block, n_max))
-    X = np.empty((block, n, m))  # X[i] = A^i B
-    X[0] = B
-    for i in range(1, block):
-        np.matmul(A, X[i - 1], out=X[i])
-    A_block = np.linalg.matrix_power(A, block)
-    X = X.transpose(1, 0, 2).reshape(n, block * m)  # [A^0 B | A^1 B | ..]
-    n_blocks = -(-n_max // block)
-    S = np.empty((n_blocks, p, block * m))
-    for j in range(n_blocks):
-        np.matmul(C, X, out=S[j])
-        if j + 1 < n_blocks:
-            X = A_block @ X
-    # S[j][:, i*m:(i+1)*m] = s(j*block + i + 1): to (steps, p, m), then the running sum
-    steps = S.reshape(n_blocks, p, block, m).transpose(0, 2, 1, 3).reshape(n_blocks * block, p, m)[:n_max]
-    return np.cumsum(steps, axis=0)
-
-
-def final_sign_step(H: np.ndarray) -> int:
-    """The first horizon length N (1-based) from which sign det H(N) stays at its final sign."""
-    d = np.linalg.det(H) if len(H) else np.zeros(0)  # one stacked call, the same values as one by one
-    final = np.sign(d[-1])
-    wrong = np.flatnonzero(np.sign(d) != final)
-    return int(wrong[-1] + 2) if wrong.size else 1
 
 
 @dataclass
@@ -229,7 +192,7 @@ class Analysis:
             "quantization_torque_applied_rms_nm": [num(v) for v in self.quantization_torque_applied_rms_nm],
             "quantization_angle_rms_rad": {k: num(v) for k, v in self.quantization_angle_rms_rad.items()},
             "horizon_final_sign_s": float(self.final_sign_s),
-            "horizon_s": float(self.horizon_s),
+            "horizon_s": num(self.horizon_s),
             "hints": list(self.hints),
             "notes": list(self.notes),
         }
@@ -253,14 +216,15 @@ class Analysis:
         return out
 
 
-def analyze_loop(name: str, ctrl, sensors, actuator_tau: float, resolution: float, plant_lm=None,
-                 frozen=None) -> Analysis:
-    """Poles, dominant mode, quantisation torque and hints of one controller's loop."""
+def analyze_loop(name: str, fb: LinearFeedback, sensors, actuator_tau: float, resolution: float, plant_lm=None,
+                 gains: Gains | None = None) -> Analysis:
+    """Poles, dominant mode, quantisation torque and hints of one controller's loop: its
+    law ``fb`` (a :class:`mbctl.feedback.LinearFeedback`), frozen at ``gains`` if given."""
     from scipy.linalg import solve_discrete_lyapunov
 
-    lm = ctrl.lm if frozen is None else frozen[0]
+    lm = fb.lm if gains is None else gains.lm
     robot = lm.robot
-    loop = closed_loop(ctrl, sensors, actuator_tau, plant_lm, frozen)
+    loop = closed_loop(fb, sensors, actuator_tau, plant_lm, gains)
     lam, vec = np.linalg.eig(loop.A)
     order = np.argsort(-np.abs(lam))
     lam, vec = lam[order], vec[:, order]
@@ -285,17 +249,17 @@ def analyze_loop(name: str, ctrl, sensors, actuator_tau: float, resolution: floa
         tq = np.full(lm.n_in, np.inf if sigma2 > 0 else 0.0)
         tq_applied = tq
         q_noise = np.full(lm.n, np.inf if sigma2 > 0 else 0.0)
-    effort = np.asarray(ctrl.u_max, float)
+    effort = np.asarray(fb.u_max, float)
     pct = 100.0 * tq / effort
 
-    Np = ctrl.config.Np
-    n_max = max(4 * Np, int(round(2.0 / ts)))
+    Np = fb.Np
+    n_max = max(4 * (Np or 0), int(round(2.0 / ts)))
     # a property of the linear model alone (not of the weights): kept on it for the next
     # analysis of a controller on the same model (the defaults' and tune's candidates, a
     # sweep's cases that change only the plant or the sensors)
-    signs = ctrl.lm.__dict__.setdefault("_final_sign_steps", {})
+    signs = fb.lm.__dict__.setdefault("_final_sign_steps", {})
     if n_max not in signs:
-        signs[n_max] = final_sign_step(horizon_sum(ctrl.vf, n_max))
+        signs[n_max] = final_sign_step(horizon_sum(VelocityForm(fb.lm), n_max))
     n_sign = signs[n_max]
     result = Analysis(
         controller=name, stable=stable, spectral_radius=rho, growth_rate_per_s=growth,
@@ -304,9 +268,9 @@ def analyze_loop(name: str, ctrl, sensors, actuator_tau: float, resolution: floa
         quantization_torque_rms_nm=tq.tolist(), quantization_torque_pct=pct.tolist(),
         quantization_torque_applied_rms_nm=tq_applied.tolist(),
         quantization_angle_rms_rad=dict(zip(robot.joint_names, q_noise.tolist())),
-        final_sign_s=n_sign * ts, horizon_s=Np * ts,
+        final_sign_s=n_sign * ts, horizon_s=Np * ts if Np else np.inf,
     )
-    result.hints = _hints(result, ctrl, n_sign)
+    result.hints = _hints(result, fb, n_sign)
     result.notes = [
         "linear analysis about q0 with the input box inactive; saturation, bench2's output "
         "band and the arm's nonlinearity are outside it"
@@ -314,17 +278,17 @@ def analyze_loop(name: str, ctrl, sensors, actuator_tau: float, resolution: floa
     return result
 
 
-def _hints(res: Analysis, ctrl, n_sign: int) -> list[str]:
-    cfg = ctrl.config
+def _hints(res: Analysis, fb: LinearFeedback, n_sign: int) -> list[str]:
+    Np = fb.Np if fb.Np is not None else np.inf  # None: an infinite-horizon law
     hints = []
-    ts = ctrl.lm.ts
-    if cfg.Np < n_sign:
+    ts = fb.lm.ts
+    if Np < n_sign:
         hints.append(
-            f"Np·Ts = {1e3 * cfg.Np * ts:.0f} ms ends before the tip step response's horizon sum "
+            f"Np·Ts = {1e3 * Np * ts:.0f} ms ends before the tip step response's horizon sum "
             f"takes its final sign ({1e3 * n_sign * ts:.0f} ms); try Np >= {int(np.ceil(1.5 * n_sign))}"
         )
     if not res.stable or res.marginal:
-        modes = ctrl.lm.modes()
+        modes = fb.lm.modes()
         near_mode = any(abs(res.dominant_hz - mm.freq_hz) < 0.35 * mm.freq_hz for mm in modes)
         if res.dominant_hz > 30.0 and not near_mode:
             hints.append(
@@ -332,7 +296,7 @@ def _hints(res: Analysis, ctrl, n_sign: int) -> list[str]:
                 "too stiff for the speed estimate and the actuator lag; raise mpc.R (x10) or use "
                 'estimator.kind = "kalman"'
             )
-        elif res.passive_share > 0.5 and res.dominant_hz > 0.5 and cfg.Np >= n_sign:
+        elif res.passive_share > 0.5 and res.dominant_hz > 0.5 and Np >= n_sign:
             hints.append(
                 f"the dominant mode ({res.dominant_hz:.2f} Hz) is mostly passive-joint motion, which a "
                 "tip-only cost barely sees: set mpc.passive_weight > 0 to damp it, or lengthen Np with a "
@@ -352,10 +316,12 @@ SUGGEST_R = (1.0, 10.0, 100.0)  # factors on R
 SUGGEST_DECAY = 0.5  # a suggested loop decays at least this fast [1/s]
 
 
-def suggest(config, prepared, name: str) -> str | None:
+def suggest(config, prepared, name: str, analyze) -> str | None:
     """A concrete change of (Np, R) that makes an unstable or marginal loop decay at
     SUGGEST_DECAY /s or faster with a quantisation torque under QUANT_WARN_PCT % (the
-    smallest change first), as --set options; None when none of the few tried does."""
+    smallest change first), as --set options; None when none of the few tried does.
+    analyze(trial_config, name, prepared) -> Analysis: the analysis of a trial study
+    (:func:`mbctl.preflight.analyze_study`)."""
     import dataclasses
 
     mpc = config.mpc
@@ -367,7 +333,7 @@ def suggest(config, prepared, name: str) -> str | None:
             Np = int(round(f_np * mpc.Np))
             trial = dataclasses.replace(config, mpc=dataclasses.replace(mpc, Np=Np, R=R, Nc=min(mpc.Nc, Np)))
             try:
-                a = analyze_study(trial, name, prepared, hint=False)
+                a = analyze(trial, name, prepared)
             except Exception:  # noqa: BLE001 - a candidate that cannot be built is no hint
                 continue
             if a.stable and a.growth_rate_per_s <= -SUGGEST_DECAY and max(a.quantization_torque_pct) <= QUANT_WARN_PCT:
@@ -377,70 +343,30 @@ def suggest(config, prepared, name: str) -> str | None:
     return None
 
 
-def analyze_study(config, controller: str | None = None, prepared=None, hint: bool = False,
-                  ctrl=None) -> Analysis:
-    """The analysis of ``controller`` (default: the study's first MPC controller) in the
-    study ``config``, built exactly as ``mbctl study`` builds it. ``hint`` (off by default;
-    ``mbctl analyze`` sets it): for an unstable
-    or marginal loop, search a few (Np, R) for a concrete suggestion (see ``suggest``).
-    ``ctrl``: that controller already built from ``prepared`` (``mbctl study`` then runs
-    the same object)."""
-    from mbctl.errors import ConfigError
-    from mbctl.plant import Sensors
-    from mbctl.study import controller_context, prepare
-
-    prepared = prepared or prepare(config)
-    ctx = controller_context(config, prepared)
-    names = [controller] if controller else list(config.controllers)
-    name = next((c for c in names if c != "bench2"), names[0])
-    from mbctl.controllers import make_controller
-
-    if ctrl is None:
-        ctrl = make_controller(name, ctx)
-    if not hasattr(ctrl, "K_x"):
-        raise ConfigError(f"controller {name!r} is not a velocity-form MPC; mbctl analyze cannot model it")
-    sensors = Sensors(config.sensors, config.ts, ctx.lm.n)
-    plant_lm = None
-    p = config.plant
-    if p.payload_scale != 1.0 or p.payload_delta != 0.0 or p.stiffness_scale != 1.0:
-        from mbctl.linear import linearize
-
-        # the simulated arm differs from the controller's model: linearise it where it rests
-        plant_lm = linearize(prepared[1], ctx.lm.q0, config.ts, find_equilibrium=True)
-    res = analyze_loop(name, ctrl, sensors, config.plant.actuator_tau, config.sensors.resolution, plant_lm)
-    frozen = ctrl.frozen_models() if hasattr(ctrl, "frozen_models") else []
-    if len(frozen) > 1:  # a relinearised controller: the worst of its frozen-time loops
+def analyze_feedback(name: str, fb: LinearFeedback, sensors, actuator_tau: float, resolution: float,
+                     plant_lm=None, plant_at=None) -> Analysis:
+    """:func:`analyze_loop` of a controller's law; for a scheduled law (``fb.frozen``), the
+    worst of its frozen-time loops along the plan. plant_at(lm_j): the simulated arm's
+    linear model at segment j's pose when it differs from the controller's (None: the
+    controller's own)."""
+    res = analyze_loop(name, fb, sensors, actuator_tau, resolution, plant_lm)
+    frozen = fb.frozen
+    if len(frozen) > 1:  # a scheduled controller: the worst of its frozen-time loops
         chosen = set(np.linspace(0, len(frozen) - 1, MAX_FROZEN).round().astype(int).tolist())
-
-        def plant_at(lm_j):  # the simulated arm at the segment's pose, when it differs
-            if plant_lm is None:
-                return None
-            from mbctl.linear import linearize
-
-            return linearize(prepared[1], lm_j.q0, config.ts, find_equilibrium=True)
-
+        plant_of = plant_at or (lambda lm_j: None)
         # Every frozen loop's spectral radius is cheap (no quantisation budget): screen them
         # all and add the worst to the evenly spaced picks, so that a gain change between two
         # picks (e.g. mpc.passive_rest_angle_weight's, as the rest comes into the horizon)
         # is not missed.
         radii = [float(np.max(np.abs(np.linalg.eigvals(
-            closed_loop(ctrl, sensors, config.plant.actuator_tau, plant_at(f[0]), f).A)))) for f in frozen]
+            closed_loop(fb, sensors, actuator_tau, plant_of(g.lm), g).A)))) for g in frozen]
         chosen.add(int(np.argmax(radii)))
         picks = [frozen[i] for i in sorted(chosen)]
-
-        worst = max((analyze_loop(name, ctrl, sensors, config.plant.actuator_tau, config.sensors.resolution,
-                                  plant_at(f[0]), f) for f in picks), key=lambda a: a.spectral_radius)
+        worst = max((analyze_loop(name, fb, sensors, actuator_tau, resolution, plant_of(g.lm), g) for g in picks),
+                    key=lambda a: a.spectral_radius)
         worst.notes.append(
             f"scheduled controller: the worst of {len(frozen)} frozen-time loops along the plan "
             f"(spectral radius of each; the full analysis of {len(picks)} of them); at q0 the spectral "
             f"radius is {res.spectral_radius:.6f}")
         res = worst
-    if plant_lm is not None:
-        res.notes.append("the plant part is the simulated arm (plant.* mismatch), the controller the nominal model")
-    if name == "bench2":
-        res.notes.append("bench2: the poles are those of std; its output band, when active, is outside this analysis")
-    if hint and (not res.stable or res.marginal):
-        concrete = suggest(config, prepared, name)
-        if concrete:
-            res.hints.append(concrete)
     return res

@@ -239,7 +239,7 @@ def analyze(
     Built from the study's own controller, sensors and actuator lag. std, erd and preview
     share their poles (only the feedforward differs). Active constraints (a saturated
     input box, bench2's output band) are outside this linear analysis."""
-    from mbctl.analysis import analyze_study
+    from mbctl.preflight import analyze_study
     from mbctl.study import check_controllers
 
     with reported():
@@ -468,7 +468,8 @@ def sweep(
         if not plan.keys:
             raise MbctlError("nothing to sweep: give --vary section.key=V1,V2 or --samples N --perturb ...")
         configs = case_configs(raw, source, plan)
-        from mbctl.study import prepare, preflight
+        from mbctl.build import prepare
+        from mbctl.preflight import preflight
 
         nominal = preflight(config, controllers, prepare(config))  # of the nominal study
         for line in nominal.warnings() if nominal is not None else []:

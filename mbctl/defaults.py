@@ -29,6 +29,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from mbctl.build import prepare
+from mbctl.linear import linearize
+from mbctl.preflight import analyze_study
+from mbctl.robot import Robot
+from mbctl.studyconfig import study_from_dict
+from mbctl.velocity import VelocityForm, final_sign_step, horizon_sum
+
 TRAVEL_FRACTION = 0.2  # total travel of the outputs / reach [-]
 MOVE_PERIODS = 10.0  # move time in periods of the slowest vibration mode [-]
 MOVE_TIME_RANGE = (1.0, 5.0)  # [s]
@@ -82,12 +89,6 @@ def derive_study(robot_spec: str, sidecar: str | None, overrides: dict | None = 
     """The raw study table for a URDF with no study of its own. A user's ``overrides``
     (section.key -> value) of the searched keys (mpc.Np, mpc.R, the speed estimate) are
     kept and taken out of the search; the caller applies every override on top."""
-    from mbctl.analysis import analyze_study, final_sign_step, horizon_sum
-    from mbctl.linear import linearize
-    from mbctl.mpc import VelocityForm
-    from mbctl.robot import Robot
-    from mbctl.study import prepare, study_from_dict
-
     overrides = dict(overrides or {})
     # The tuning is designed for the nominal plant and the default sensors: a --set of
     # plant.* or sensors.* (an ideal encoder, say) changes the run, not the design, except

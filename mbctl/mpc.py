@@ -23,10 +23,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mbctl.costs import Prediction, channel_weights, cost_terms
 from mbctl.errors import ConfigError
+from mbctl.feedback import Gains, LinearFeedback
 from mbctl.linear import LinearModel
 from mbctl.qp import SOLVERS, BandRows, MPCQP, SolverSettings
 from mbctl.references import ReferenceModel
+from mbctl.velocity import VelocityForm, predict_rows
+
+__all__ = ["BandConfig", "FALLBACK", "FAST_PATH", "MPCConfig", "MPCController", "Prediction", "QP_SOLVED",
+           "Segment", "StepLog", "VelocityForm", "predict_rows"]
 
 # Per-step outcome codes in ``MPCController.status``
 FAST_PATH, QP_SOLVED, FALLBACK = 0, 1, 2
@@ -73,9 +79,15 @@ class MPCConfig:
         same rest steps, about their static balance at the plan's final pose [1/rad^2]
         (beyond the paper; 0 keeps the paper's cost): a number, or one value per passive
         joint. The angle q_p(k+i) = q_p(k) + the predicted increments, so the optimum gets
-        a term -K_q (q_p(k) - q_p,rest) on the measured (or estimated) passive angles.
+        a term -K_o (q_p(k) - q_p,rest) on the measured (or estimated) passive angles.
         Unlike a speed weight, which an optimum can meet by slowing a mode's oscillation
         down, it asks for a smaller amplitude. Tabulated like passive_rest_weight.
+    passive_angle_weight: a weight on the passive joints' predicted angles over the whole
+        horizon (rows i = 1 .. Np), about the linearisation pose's passive angles (the
+        segment's planned pose when relinearize_every > 0) [1/rad^2] (beyond the paper; 0
+        keeps the paper's cost): a number, or one value per passive joint. A regulation
+        term on the passive state, like LQR's for balancing an upright acrobot or cart-pole;
+        the optimum gets a term -K_o (q_p(k) - q_p,lin).
     relinearize_every: steps between relinearisations of the prediction model along the
         planned trajectory [-] (beyond the paper; 0 keeps the paper's fixed model at q0).
         Segment j uses the arm linearised (Pinocchio RNEA derivatives) at the planned pose
@@ -100,6 +112,7 @@ class MPCConfig:
     passive_weight: float | list = 0.0
     passive_rest_weight: float | list = 0.0
     passive_rest_angle_weight: float | list = 0.0
+    passive_angle_weight: float | list = 0.0
     relinearize_every: int = 0
     solver: str = "proxsuite"
 
@@ -114,7 +127,8 @@ class MPCConfig:
                 raise ConfigError(f"mpc.{key} = {value!r}; expected an integer >= 1")
         if self.Nc > self.Np:
             raise ConfigError(f"mpc.Nc = {self.Nc} exceeds mpc.Np = {self.Np}; expected Nc <= Np")
-        for key in ("Q", "S", "passive_weight", "passive_rest_weight", "passive_rest_angle_weight"):
+        for key in ("Q", "S", "passive_weight", "passive_rest_weight", "passive_rest_angle_weight",
+                    "passive_angle_weight"):
             if np.any(np.asarray(getattr(self, key), float) < 0):
                 raise ConfigError(f"mpc.{key} = {getattr(self, key)}; expected weights >= 0")
         if np.any(np.asarray(self.R, float) <= 0):
@@ -174,119 +188,24 @@ class BandConfig:
             raise ConfigError(f"bench2.slack = {self.slack!r}; expected 'single' or 'per_row'")
 
 
-def _weights(value, size: int, name: str) -> np.ndarray:
-    w = np.atleast_1d(np.asarray(value, float))
-    if w.size == 1:
-        w = np.repeat(w, size)
-    if w.size != size:
-        expected = "1" if size == 1 else f"1 or {size}"
-        raise ConfigError(f"mpc.{name} has {w.size} values; expected {expected} (one per channel)")
-    return w
+_weights = channel_weights
 
 
-class VelocityForm:
-    """eq. 4-5: the augmented model with the embedded integrator, n_aug = 2n + n_out."""
+@dataclass(frozen=True)
+class Segment:
+    """The law of one segment of a scheduled controller (see ``MPCConfig.relinearize_every``):
+    its linear model, the gains of dU* = K_z z - K_x x - K_o o and the QP's H, G_x, G_z and
+    G_o (unscaled), with o = q[offset_joints] - o_ref (the angle terms' offsets)."""
 
-    def __init__(self, lm: LinearModel):
-        Ad, Bd, Cd = lm.Ad, lm.Bd, lm.Cd
-        nx, n_out = Ad.shape[0], Cd.shape[0]
-        self.ts = lm.ts
-        self.passive = lm.robot.passive  # indices of the passive joints in q
-        self.A = np.block([[Ad, np.zeros((nx, n_out))], [Cd @ Ad, np.eye(n_out)]])
-        self.B = np.vstack([Bd, Cd @ Bd])
-        self.C = np.hstack([np.zeros((n_out, nx)), np.eye(n_out)])
-
-    @property
-    def n_aug(self) -> int:
-        return self.A.shape[0]
-
-
-def predict_rows(A: np.ndarray, B: np.ndarray, C: np.ndarray, Np: int, Nc: int):
-    """(F, Phi) with z(k+i) = C x(k+i) = F_i x(k) + Phi_i dU for i = 1 .. Np, stacked by
-    time: rows (i-1) p .. i p - 1 hold step i (p = rows of C); Nc moves, then held."""
-    p, n_in = C.shape[0], B.shape[1]
-    F = np.zeros((p * Np, A.shape[0]))
-    CAB = np.zeros((Np, p, n_in))  # C A^i B, i = 0 .. Np-1
-    Ak = np.eye(A.shape[0])
-    for i in range(Np):
-        CAB[i] = C @ Ak @ B
-        Ak = A @ Ak
-        F[i * p : (i + 1) * p] = C @ Ak
-    Phi = np.zeros((p * Np, n_in * Nc))
-    for i in range(Np):
-        for j in range(min(i + 1, Nc)):
-            Phi[i * p : (i + 1) * p, j * n_in : (j + 1) * n_in] = CAB[i - j]
-    return F, Phi
-
-
-class Prediction:
-    """eq. 6-7: Y = F x + Phi dU over Np steps with Nc moves, and the weights.
-
-    Beyond the paper, ``passive_weight`` adds performance outputs with a zero reference:
-    the passive joints' speeds dq_p(k+i) / Ts = F_p x + Phi_p dU, weighted by W_p. Then
-    H = Phi' W_y Phi + Phi_p' W_p Phi_p + W_du, and the state gain gets Phi_p' W_p F_p.
-
-    rest_from: with ``passive_rest_weight``, the first horizon row (0-based; row i predicts
-    step k + i + 1) that falls in the plan's final rest; rows from it on add
-    passive_rest_weight to W_p. None: no row is at rest.
-    """
-
-    def __init__(self, vf: VelocityForm, config: MPCConfig, rest_from: int | None = None):
-        A, B, C = vf.A, vf.B, vf.C
-        Np, Nc = config.Np, config.Nc
-        n_out, n_in = C.shape[0], B.shape[1]
-        F, Phi = predict_rows(A, B, C, Np, Nc)
-        Q = _weights(config.Q, n_out, "Q")
-        S = _weights(config.S, n_out, "S")
-        R = _weights(config.R, n_in, "R")
-        self.F, self.Phi = F, Phi
-        self.Wy = np.concatenate([np.tile(Q, Np - 1), S])  # diagonal of W_y
-        self.Wdu = np.tile(R, Nc)  # diagonal of W_du
-        self.H = Phi.T @ (self.Wy[:, None] * Phi) + np.diag(self.Wdu)
-        # the state's part of the gradient: g = -(Phi' W_y (r_J - F x)) + Phi_p' W_p F_p x
-        self.HxF = Phi.T @ (self.Wy[:, None] * F)
-        n_p = len(vf.passive)
-        wp = np.atleast_1d(np.asarray(config.passive_weight, float))
-        wr = np.atleast_1d(np.asarray(config.passive_rest_weight, float))
-        self.F_p = self.Phi_p = self.Wp = None
-        for key, w in (("passive_weight", wp), ("passive_rest_weight", wr)):
-            if np.any(w > 0) and n_p == 0:
-                raise ConfigError(f"mpc.{key} = {getattr(config, key)}; the arm has no passive joint")
-        Wp = np.zeros(n_p * Np)
-        if np.any(wp > 0):
-            Wp += np.tile(_weights(config.passive_weight, n_p, "passive_weight"), Np)
-        if np.any(wr > 0) and rest_from is not None and rest_from < Np:
-            wr = _weights(config.passive_rest_weight, n_p, "passive_rest_weight")
-            Wp[max(rest_from, 0) * n_p:] += np.tile(wr, Np - max(rest_from, 0))
-        if np.any(Wp > 0):
-            E = np.zeros((n_p, A.shape[0]))
-            E[np.arange(n_p), vf.passive] = 1.0 / vf.ts  # dq_p / Ts: the passive speeds
-            self.F_p, self.Phi_p = predict_rows(A, B, E, Np, Nc)
-            self.Wp = Wp
-            self.H += self.Phi_p.T @ (self.Wp[:, None] * self.Phi_p)
-            self.HxF += self.Phi_p.T @ (self.Wp[:, None] * self.F_p)
-        # The rest-angle term: d(k+i) = q_p(k) - q_rest + F_q,i x + Phi_q,i dU, the running
-        # sums of the predicted passive increments; g gets Phi_q' W_q (F_q x + T (q_p - q_rest)).
-        wa = np.atleast_1d(np.asarray(config.passive_rest_angle_weight, float))
-        self.F_q = self.Phi_q = self.Wq = None
-        self.G_q = np.zeros((Phi.shape[1], n_p))  # the gradient's gain on q_p(k) - q_rest
-        if np.any(wa > 0) and n_p == 0:
-            raise ConfigError(f"mpc.passive_rest_angle_weight = {config.passive_rest_angle_weight}; "
-                              "the arm has no passive joint")
-        if np.any(wa > 0) and rest_from is not None and rest_from < Np:
-            wa = _weights(config.passive_rest_angle_weight, n_p, "passive_rest_angle_weight")
-            Eq = np.zeros((n_p, A.shape[0]))
-            Eq[np.arange(n_p), vf.passive] = 1.0  # dq_p(k+i): the passive angle increments
-            F_e, Phi_e = predict_rows(A, B, Eq, Np, Nc)
-            self.F_q = np.cumsum(F_e.reshape(Np, n_p, -1), axis=0).reshape(Np * n_p, -1)
-            self.Phi_q = np.cumsum(Phi_e.reshape(Np, n_p, -1), axis=0).reshape(Np * n_p, -1)
-            Wq = np.zeros(n_p * Np)
-            Wq[max(rest_from, 0) * n_p:] = np.tile(wa, Np - max(rest_from, 0))
-            self.Wq = Wq
-            T = np.tile(np.eye(n_p), (Np, 1))
-            self.H += self.Phi_q.T @ (Wq[:, None] * self.Phi_q)
-            self.HxF += self.Phi_q.T @ (Wq[:, None] * self.F_q)
-            self.G_q = self.Phi_q.T @ (Wq[:, None] * T)
+    lm: LinearModel
+    K_x: np.ndarray
+    K_z: np.ndarray
+    H: np.ndarray
+    G_x: np.ndarray
+    G_z: np.ndarray
+    K_o: np.ndarray
+    G_o: np.ndarray
+    o_ref: np.ndarray
 
 
 @dataclass
@@ -336,8 +255,8 @@ class MPCController:
     The controller turns the measurement into x(k), runs the fast path, the QP
     (``self.qp``, an :class:`mbctl.qp.MPCQP`) and the fallback, and accumulates u.
 
-    For the closed-loop analysis (:mod:`mbctl.analysis`) it exposes ``K_x`` (the gain of
-    dU* = K_z z - K_x x), ``lm``, ``vf``, ``pred``, ``estimator``, ``config`` and ``u_max``.
+    For the closed-loop analysis (:mod:`mbctl.analysis`) it implements the linear-feedback
+    contract, :meth:`linear_feedback` (:mod:`mbctl.feedback`).
     """
 
     name = "mpc"
@@ -350,11 +269,13 @@ class MPCController:
         band: BandConfig | None = None,
         band_reference: ReferenceModel | None = None,
         estimator=None,
+        terms: list | None = None,
     ):
         """band_reference: the reference model the band is drawn around (default: the
         controller's own); it must lift to r_J like ``reference`` (n_out Np rows).
         estimator: an object with reset(q_meas) and update(q_meas, u_prev) -> x_d, e.g. a
-        :class:`mbctl.estimators.KalmanEstimator`; None uses the sensors' estimate."""
+        :class:`mbctl.estimators.KalmanEstimator`; None uses the sensors' estimate.
+        terms: the cost terms (:mod:`mbctl.costs`); default those of ``config`` (no plugin's)."""
         self.lm, self.reference, self.config, self.band = lm, reference, config, band
         self.band_reference = band_reference
         self.estimator = estimator  # None: use the sensors' angles and speed estimate
@@ -366,7 +287,8 @@ class MPCController:
                 f"controller expects Np = {config.Np}, n_out = {lm.n_out}"
             )
         self.vf = VelocityForm(lm)
-        self.pred = Prediction(self.vf, config)
+        self.terms = cost_terms(config) if terms is None else list(terms)
+        self.pred = Prediction(self.vf, config, terms=self.terms)
         n, n_in, n_out = lm.n, lm.n_in, lm.n_out
         Np, Nc = config.Np, config.Nc
         self.n, self.n_in, self.n_out = n, n_in, n_out
@@ -380,9 +302,8 @@ class MPCController:
 
         # -- constant matrices (built once) ------------------------------------------
         pred = self.pred
-        PhiT_Wy = pred.Phi.T * pred.Wy  # Phi' W_y
-        self.G_z = PhiT_Wy @ reference.N  # g = -(G_z z - G_x x)
-        self.G_x = pred.HxF  # Phi' W_y F (+ Phi_p' W_p F_p with the passive damping term)
+        self.G_z = pred.G_r @ reference.N  # g = -(G_z z - G_x x), G_r = Phi' W_y
+        self.G_x = pred.HxF  # the terms' sum: Phi' W_y F (+ the passive terms')
         Hinv = np.linalg.inv(pred.H)
         self.K_z = Hinv @ self.G_z  # unconstrained optimum dU* = K_z z - K_x x
         self.K_x = Hinv @ self.G_x
@@ -395,18 +316,22 @@ class MPCController:
         # Beyond the paper: a prediction model relinearised along the plan, as tables of
         # gains per segment (the per-step tables then hold each step's segment).
         self._every = config.relinearize_every
-        self._rest_weighted = bool(np.any(np.asarray(config.passive_rest_weight, float) > 0)
-                                   or np.any(np.asarray(config.passive_rest_angle_weight, float) > 0))
-        self._angle_weighted = bool(np.any(np.asarray(config.passive_rest_angle_weight, float) > 0))
-        self.K_q = Hinv @ pred.G_q  # the optimum's gain on q_p(k) - q_rest (zero without the term)
+        self._rest_weighted = any(t.scheduled for t in self.terms)
+        # an angle term's offset o(k) = q(k)[offset_joints] - o_ref: dU* gets -K_o o(k)
+        self._offset = any(t.offset for t in self.terms)
+        self.K_o = Hinv @ pred.G_o  # the optimum's gain on o(k) (no column without an angle term)
+        self.offset_joints = pred.offset_joints
         if self._rest_weighted and not self._every:
             self._every = 1  # the rest weight's gains change every step; the model stays at q0
-        self.schedule = []  # per distinct segment: (linear model, K_x, K_z, H, G_x, G_z)
+        self.schedule: list[Segment] = []  # per distinct segment of a scheduled controller
         if self._every:
             if band is not None:
                 raise ConfigError("mpc.relinearize_every and mpc.passive_rest_weight are not supported with "
                                   "bench2's output band; set them to 0")
             GzZ = self._tabulate_schedule(reference, config)
+        if self._offset and band is not None:
+            raise ConfigError("mpc.passive_angle_weight and mpc.passive_rest_angle_weight are not supported "
+                              "with bench2's output band; set them to 0")
         self._u_max_rep = np.tile(u_max, Nc)
         self._u_min_rep = np.tile(u_min, Nc)
         self._u_max_1, self._u_min_1 = float(u_max[0]), float(u_min[0])  # (one input)
@@ -430,7 +355,7 @@ class MPCController:
         solver = SolverSettings(config.solver, config.eps_abs, config.max_iter, warm)
         self.qp = MPCQP(pred.H, self.G_x, GzZ, u_min, u_max, Nc, band_rows, solver)
         if self._every:
-            self.qp.schedule(self._seg_of, self._every, [s[3] for s in self.schedule], [s[4] for s in self.schedule])
+            self.qp.schedule(self._seg_of, self._every, [s.H for s in self.schedule], [s.G_x for s in self.schedule])
         self.scale = self.qp.scale
 
         # -- per-step buffers (no allocation inside step) ------------------------------
@@ -468,11 +393,16 @@ class MPCController:
         # -K_x x of a step: numpy adds in place on a one-element array (the paper's dU) at
         # three times the cost of adding into another array
         self._neg_K_x_x = np.zeros(nU)
-        self._passive = np.array(robot.passive, dtype=np.intp)
-        self._dq_rest = np.zeros(len(self._passive))
-        self._q_passive = np.zeros(len(self._passive))
-        self._Kq_dq = np.zeros(nU)  # -K_q (q_p - q_rest) of a step
-        self._G_q_dq = np.zeros(nU)  # its gradient term in the QP
+        n_o = self.offset_joints.size
+        self._o = np.zeros(n_o)  # o(k) = q(k)[offset_joints] - o_ref
+        self._q_o = np.zeros(n_o)
+        self._Ko_o = np.zeros(nU)  # -K_o o(k) of a step
+        self._G_o_o = np.zeros(nU)  # its gradient term in the QP (qp.extra_g)
+        if not self.schedule:  # one law: the offset's tables hold one segment
+            self._seg_list = [0]
+            self._neg_K_o_views = (np.ascontiguousarray(-self.K_o),)
+            self._G_o_views = (np.ascontiguousarray(pred.G_o),)
+            self._o_ref_views = (np.ascontiguousarray(pred.offset_ref),)
 
     def _tabulate_schedule(self, reference: ReferenceModel, config: MPCConfig) -> np.ndarray:
         """Gains of every segment of relinearize_every steps (see MPCConfig); fills the
@@ -487,8 +417,8 @@ class MPCController:
         seg_of: list = []
         q = lm.q0
         rest_start = self.rest_start(reference) if self._rest_weighted else None
-        # the passive joints' static balance at the plan's final pose (the model's arm)
-        self.q_rest = robot.pose_for_output(reference.r[-1], lm.q0)[list(robot.passive)]
+        # the arm's static balance at the plan's final pose (the model's arm)
+        self.q_final = robot.pose_for_output(reference.r[-1], lm.q0)
         for j in range(n_seg):
             target = reference.r[min(j * every + Np // 2, reference.r.shape[0] - 1)] if relin else lm.y0
             # the segment's first step k = j * every: horizon row i predicts step k + i + 1
@@ -500,26 +430,28 @@ class MPCController:
                     lm_j = linearize(robot, q, lm.ts)
                 else:
                     lm_j = lm
-                pred_j = Prediction(VelocityForm(lm_j), config, rest_from)
-                G_z = (pred_j.Phi.T * pred_j.Wy) @ reference.N
+                pred_j = Prediction(VelocityForm(lm_j), config, rest_from, terms=self.terms, q_lin=lm_j.q0,
+                                    q_final=self.q_final)
+                G_z = pred_j.G_r @ reference.N
                 Hinv = np.linalg.inv(pred_j.H)
                 by_target[key] = len(self.schedule)
-                self.schedule.append((lm_j, Hinv @ pred_j.HxF, Hinv @ G_z, pred_j.H, pred_j.HxF, G_z,
-                                      Hinv @ pred_j.G_q, pred_j.G_q))
+                self.schedule.append(Segment(lm_j, Hinv @ pred_j.HxF, Hinv @ G_z, pred_j.H, pred_j.HxF, G_z,
+                                             Hinv @ pred_j.G_o, pred_j.G_o, pred_j.offset_ref))
             seg_of.append(by_target[key])
         self._seg_of = np.array(seg_of)
-        self._neg_K_x_tab = np.ascontiguousarray(np.stack([-s[1] for s in self.schedule]))
+        self._neg_K_x_tab = np.ascontiguousarray(np.stack([-s.K_x for s in self.schedule]))
         # fixed views and a plain list, so a step picks its gains without allocating
         self._neg_K_x_views = tuple(self._neg_K_x_tab[i] for i in range(len(self.schedule)))
         self._seg_list = [int(i) for i in seg_of]
-        self._neg_K_q_views = tuple(np.ascontiguousarray(-s[6]) for s in self.schedule)
-        self._G_q_views = tuple(np.ascontiguousarray(s[7]) for s in self.schedule)
+        self._neg_K_o_views = tuple(np.ascontiguousarray(-s.K_o) for s in self.schedule)
+        self._G_o_views = tuple(np.ascontiguousarray(s.G_o) for s in self.schedule)
+        self._o_ref_views = tuple(np.ascontiguousarray(s.o_ref) for s in self.schedule)
         GzZ = np.empty((reference.Z.shape[0], self.nU))
         for j, i in enumerate(seg_of):  # the reference's part, per step, with its segment's gains
             rows = slice(j * every, min((j + 1) * every, reference.Z.shape[0]))
-            _, _, K_z, _, _, G_z = self.schedule[i][:6]
-            self._KzZ[rows] = reference.Z[rows] @ K_z.T
-            GzZ[rows] = -(reference.Z[rows] @ G_z.T)
+            seg = self.schedule[i]
+            self._KzZ[rows] = reference.Z[rows] @ seg.K_z.T
+            GzZ[rows] = -(reference.Z[rows] @ seg.G_z.T)
         return GzZ
 
     @staticmethod
@@ -530,14 +462,14 @@ class MPCController:
         moving = np.flatnonzero(np.any(np.abs(r - r[-1]) > 1e-12, axis=1))
         return int(moving[-1]) + 1 if moving.size else 0
 
-    def frozen_models(self) -> list:
-        """(linear model, K_x) of each segment: the fixed model at q0, or every distinct
-        relinearised one (for the closed-loop analysis)."""
-        if not self.schedule:
-            return [(self.lm, self.K_x)]
-        if self._angle_weighted:  # (linear model, K_x, K_q): K_q feeds back the passive angles
-            return [(s[0], s[1], s[6]) for s in self.schedule]
-        return [(s[0], s[1]) for s in self.schedule]
+    def linear_feedback(self) -> LinearFeedback:
+        """The controller's law with the input box inactive (:mod:`mbctl.feedback`): the
+        gains at the model's q0, and those of every distinct segment of a schedule (a
+        relinearised model, a rest term's per-step gains)."""
+        joints = tuple(self.offset_joints.tolist())
+        frozen = tuple(Gains(s.lm, s.K_x, s.K_o, joints) for s in self.schedule)
+        return LinearFeedback(Gains(self.lm, self.K_x, self.K_o, joints), u_max=self.u_max,
+                              estimator=self.estimator, Np=self.config.Np, frozen=frozen)
 
     # ---------------------------------------------------------------------------- API
     def reset(
@@ -594,15 +526,15 @@ class MPCController:
         neg_K_x = self._neg_K_x if not self._every else self._neg_K_x_views[self._seg_list[k // self._every]]
         np.dot(neg_K_x, x, out=self._neg_K_x_x)  # unconstrained optimum dU* = K_z z - K_x x
         np.add(self._neg_K_x_x, self._KzZ[k], out=dU)
-        if self._angle_weighted:  # - K_q (q_p(k) - q_rest), the rest-angle term
-            seg = self._seg_list[k // self._every]
-            dq = self._dq_rest
-            np.take(q_out, self._passive, out=self._q_passive)
-            np.subtract(self._q_passive, self.q_rest, out=dq)
-            np.dot(self._neg_K_q_views[seg], dq, out=self._Kq_dq)
-            dU += self._Kq_dq
-            np.dot(self._G_q_views[seg], dq, out=self._G_q_dq)
-            self.qp.extra_g = self._G_q_dq
+        if self._offset:  # - K_o o(k), the angle terms (o = q[offset_joints] - o_ref)
+            seg = self._seg_list[k // self._every] if self._every else 0
+            o = self._o
+            np.take(q_out, self.offset_joints, out=self._q_o)
+            np.subtract(self._q_o, self._o_ref_views[seg], out=o)
+            np.dot(self._neg_K_o_views[seg], o, out=self._Ko_o)
+            dU += self._Ko_o
+            np.dot(self._G_o_views[seg], o, out=self._G_o_o)
+            self.qp.extra_g = self._G_o_o
         status, iters, slack, active = FAST_PATH, 0, 0.0, False
         if self._always_qp or not self._box_ok(dU):
             status, iters, slack, active = self._solve_qp(k)
@@ -626,8 +558,8 @@ class MPCController:
         velocity-form state, the unconstrained optimum and its box test; the output's
         kinematics stay Pinocchio's and a step whose optimum leaves the box solves the QP
         as :meth:`step` does. The same numbers to round-off. Plain :meth:`step` where
-        the kernels do not apply (a model-based estimator, the passive rest-angle term)."""
-        if self.estimator is not None or self._angle_weighted:
+        the kernels do not apply (a model-based estimator, an angle term's offset)."""
+        if self.estimator is not None or self._offset:
             return self.step
         from mbctl.kernels import mpc_fast, mpc_optimum, mpc_state
 

@@ -15,6 +15,7 @@ from mbctl.errors import ConfigError, SimulationError
 from mbctl.mpc import FALLBACK, QP_SOLVED, StepLog
 from mbctl.plant import Plant, PlantConfig, SensorConfig, Sensors
 from mbctl.robot import Robot
+from mbctl.studyconfig import KERNELS
 
 METRIC_KEYS = (
     "e_max_mm",
@@ -29,7 +30,6 @@ METRIC_KEYS = (
     "tip_vibration_mm",
 )
 NO_REST_WINDOW = 0.5  # [s]: the window of the rest metrics when the reference never rests
-KERNELS = ("auto", "python", "numba")
 # "auto" compiles a run of at least this many RK4 substeps (20 s at Ts = 1 ms): importing
 # numba and loading its cached kernels costs about 0.5 s, which the compiled loop (about
 # 20 us a step faster) wins back only on long runs (see docs/performance.md).

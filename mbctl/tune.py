@@ -79,6 +79,7 @@ import numpy as np
 
 from mbctl.defaults import NP_MARGINS, NP_MIN, QUANT_PCT, SPEED_ESTIMATES
 from mbctl.errors import ConfigError
+from mbctl.velocity import VelocityForm, final_sign_step, horizon_sum
 
 RHO_GRID = (1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0, 1000.0)  # R / sum s(i)^2 [-]
 PW_FACTORS = (0.0, 1e-2, 3e-2, 0.1, 0.3, 1.0, 3.0)  # passive_weight / w0 [-]
@@ -166,10 +167,7 @@ def passive_weight_scale(config, lm) -> np.ndarray:
 
 def candidate_grid(config, prepared, fixed: set) -> list[Candidate]:
     """The study's own tuning, then the grid of the module docstring."""
-    from mbctl.analysis import final_sign_step, horizon_sum
-    from mbctl.mpc import VelocityForm
-
-    lm = prepared[2]
+    lm = prepared.lm
     vf = VelocityForm(lm)
     ts = config.ts
     n_sign = final_sign_step(horizon_sum(vf, int(round(2.0 / ts))))
@@ -234,7 +232,7 @@ SCREEN_TEXT = {
 
 def linear_pass(raw: dict, config, candidates, prepared, swing_bound: float, progress=None) -> None:
     """Fill ``linear`` and ``screen`` of every candidate."""
-    from mbctl.analysis import analyze_study
+    from mbctl.preflight import analyze_study
     from mbctl.errors import MbctlError
     from mbctl.study import study_from_dict
 
@@ -362,7 +360,7 @@ def plant_pass(raw: dict, kept, controller: str, seeds: int, swing_bound: float,
 
 def relin_every(prepared) -> int:
     """Steps between relinearisations of a twin: ``RELIN_SEGMENTS`` models along the move."""
-    r = np.asarray(prepared[5])
+    r = np.asarray(prepared.r)
     moving = np.flatnonzero(np.any(np.abs(r - r[-1]) > 1e-12, axis=1))
     move_steps = int(moving[-1]) + 1 if moving.size else r.shape[0]
     return max(1, int(np.ceil(move_steps / RELIN_SEGMENTS)))
@@ -413,7 +411,7 @@ def tune(config, controller: str = "erd", *, budget: int = DEFAULT_BUDGET, seeds
     raw = study_table(config)
     base = _config_of(raw)
     prepared = prepare(base)
-    robot = prepared[0]
+    robot = prepared.model_robot
     effort = effort_limit(base, robot)
     candidates = candidate_grid(base, prepared, set(fixed or ()))
     if echo:

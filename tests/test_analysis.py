@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from mbctl.analysis import analyze_study
+from mbctl.preflight import analyze_study
 from mbctl.linear import zoh
 from mbctl.cli import app
 from mbctl.controllers import make_controller
@@ -130,7 +130,8 @@ def test_passive_speed_prediction_rows_match_rolling_the_model_forward():
     rng = np.random.default_rng(1)
     x = rng.normal(size=vf.n_aug) * 1e-3
     dU = rng.normal(size=config.mpc.Nc) * 1e-2
-    z = pred.F_p @ x + pred.Phi_p @ dU
+    F_p, Phi_p, _ = pred.rows("passive_weight")
+    z = F_p @ x + Phi_p @ dU
     xi, passive = x.copy(), vf.passive
     for i in range(config.mpc.Np):
         du = dU[min(i, config.mpc.Nc - 1)] if i < config.mpc.Nc else 0.0
@@ -202,7 +203,7 @@ def test_derived_defaults_meet_their_own_rules(arm):
     ref = config.reference
     start, stop = np.atleast_1d(ref["start"]), np.atleast_1d(ref["stop"])
     assert start.size == config.mpc.Q if isinstance(config.mpc.Q, list) else start.size >= 1
-    lm_y0 = prepare(config)[2].y0
+    lm_y0 = prepare(config).lm.y0
     assert 0.5 * (start + stop) == pytest.approx(lm_y0, abs=1e-5)  # centred on the outputs at q0
 
 
@@ -301,15 +302,15 @@ def test_relinearised_gains_follow_the_planned_pose():
     config = load_study(PAPER, {"mpc.Np": 200, "mpc.R": 30.0, "mpc.relinearize_every": 50})
     ctx = controller_context(config, prepare(config))
     ctrl = make_controller("erd", ctx)
-    models = ctrl.frozen_models()
+    models = ctrl.linear_feedback().frozen
     assert len(models) > 3
     # the output row moves with the arm (tip x = -(l1 sin qA + l2 sin(qA + qB))): cos qA
-    c0 = [abs(lm_j.Cd[0, 0]) for lm_j, _ in models]
+    c0 = [abs(g.lm.Cd[0, 0]) for g in models]
     assert max(c0) / min(c0) > 1.05
-    gains = np.array([K[0] for _, K in models])
+    gains = np.array([g.K_x[0] for g in models])
     assert np.ptp(gains, axis=0).max() > 0  # the gains are not all the same
     # a model is the arm linearised at its planned pose: its tip x is the planned reference
-    lm_mid = models[len(models) // 2][0]
+    lm_mid = models[len(models) // 2].lm
     assert lm_mid.robot.outputs(lm_mid.q0)[0] == pytest.approx(lm_mid.y0[0])
 
 

@@ -26,7 +26,8 @@ from mbctl.analysis import (
     horizon_sum,
     suggest,
 )
-from mbctl.analysis import analyze_study
+from mbctl.feedback import Gains
+from mbctl.preflight import _trial, analyze_study
 from mbctl.controllers import ControllerContext, make_controller
 from mbctl.estimators import EstimatorConfig
 from mbctl.linear import linearize
@@ -134,7 +135,7 @@ def test_closed_loop_is_the_controller_and_sensors_run_step_by_step(name):
     ctrl, sens, lag = _loop(name)
     W = _noise(ctrl.lm.n)
     U, T, Q = _run(ctrl, sens, lag, W)
-    loop = closed_loop(ctrl, Sensors(sens, TS, ctrl.lm.n), lag)
+    loop = closed_loop(ctrl.linear_feedback(), Sensors(sens, TS, ctrl.lm.n), lag)
     Up, Tp, Qp = _predict(loop, W)
     assert np.max(np.abs(U)) > 1e-7 and np.max(np.abs(Q)) > 1e-9  # the noise moves the arm
     np.testing.assert_allclose(Up, U, rtol=1e-7, atol=1e-9 * np.max(np.abs(U)))
@@ -155,24 +156,24 @@ def test_closed_loop_with_a_different_plant_model_runs_that_plant():
     plm = _model("hanging3", [0.7, 0.0, 0.0])  # the same arm, linearised elsewhere
     W = _noise(ctrl.lm.n, seed=1)
     U, T, Q = _run(ctrl, sens, lag, W, plm=plm)
-    loop = closed_loop(ctrl, Sensors(sens, TS, ctrl.lm.n), lag, plant_lm=plm)
+    loop = closed_loop(ctrl.linear_feedback(), Sensors(sens, TS, ctrl.lm.n), lag, plant_lm=plm)
     Up, _, Qp = _predict(loop, W)
     np.testing.assert_allclose(Up, U, rtol=1e-7, atol=1e-9 * np.max(np.abs(U)))
     np.testing.assert_allclose(Qp, Q, rtol=1e-7, atol=1e-9 * np.max(np.abs(Q)))
-    own = closed_loop(ctrl, Sensors(sens, TS, ctrl.lm.n), lag)
+    own = closed_loop(ctrl.linear_feedback(), Sensors(sens, TS, ctrl.lm.n), lag)
     assert not np.allclose(own.A, loop.A)
 
 
 def test_a_frozen_loop_is_the_loop_of_the_controller_built_on_that_model():
-    """frozen = (model, K_x) of another pose gives the loop of a controller built there."""
+    """gains = Gains(model, K_x) of another pose gives the loop of a controller built there."""
     lm2 = _model("threelink_2in", [0.5, -0.9, 0.1])
     here, there = _controller("threelink_2in"), _controller("threelink_2in", lm=lm2)
     sensors = Sensors(SensorConfig(encoder_ppr=0, speed_filter_hz=50.0), TS, lm2.n)
-    frozen = closed_loop(here, sensors, 0.003, frozen=(lm2, there.K_x))
-    direct = closed_loop(there, sensors, 0.003)
+    frozen = closed_loop(here.linear_feedback(), sensors, 0.003, gains=Gains(lm2, there.K_x))
+    direct = closed_loop(there.linear_feedback(), sensors, 0.003)
     np.testing.assert_allclose(frozen.A, direct.A, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(frozen.Cu, direct.Cu, rtol=1e-12, atol=1e-12)
-    assert not np.allclose(closed_loop(here, sensors, 0.003).A, direct.A)
+    assert not np.allclose(closed_loop(here.linear_feedback(), sensors, 0.003).A, direct.A)
 
 
 # ---------------------------------------------------------- poles, growth, mode, noise
@@ -187,8 +188,8 @@ def test_analyze_loop_poles_mode_and_quantisation_against_independent_oracles(na
     ctrl, sens, lag = _loop(name)
     lm = ctrl.lm
     sensors = Sensors(sens, TS, lm.n)
-    loop = closed_loop(ctrl, sensors, lag)
-    a = analyze_loop("std", ctrl, sensors, lag, RES)
+    loop = closed_loop(ctrl.linear_feedback(), sensors, lag)
+    a = analyze_loop("std", ctrl.linear_feedback(), sensors, lag, RES)
     lam = np.linalg.eigvals(loop.A)
     dom = lam[np.argmax(np.abs(lam))]
     rho = np.abs(dom)
@@ -228,8 +229,8 @@ def test_the_quantisation_torque_is_the_rms_of_the_noise_driven_loop():
     of variance res^2/12 over many runs in parallel (a second, statistical oracle)."""
     ctrl, sens, lag = _loop("threelink_2in-kalman-lag")
     sensors = Sensors(sens, TS, ctrl.lm.n)
-    loop = closed_loop(ctrl, sensors, lag)
-    a = analyze_loop("std", ctrl, sensors, lag, RES)
+    loop = closed_loop(ctrl.linear_feedback(), sensors, lag)
+    a = analyze_loop("std", ctrl.linear_feedback(), sensors, lag, RES)
     rng = np.random.default_rng(5)
     runs, steps = 400, 1500
     S = np.zeros((loop.A.shape[0], runs))
@@ -246,12 +247,12 @@ def test_the_quantisation_torque_is_the_rms_of_the_noise_driven_loop():
 def test_an_unstable_loop_has_infinite_noise_and_no_noise_without_quantisation():
     ctrl = _controller("hanging3", Np=60)  # a real unstable pole (0 Hz)
     sensors = Sensors(SensorConfig(encoder_ppr=0, speed_filter_hz=40.0, speed_filter_order=2), TS, ctrl.lm.n)
-    loop = closed_loop(ctrl, sensors, 0.004)
+    loop = closed_loop(ctrl.linear_feedback(), sensors, 0.004)
     w, V = np.linalg.eig(loop.A)
     i = np.argmax(np.abs(w))
     rho = np.abs(w[i])
     assert rho > 1.0 and w[i].imag == 0.0
-    a = analyze_loop("std", ctrl, sensors, 0.004, RES)
+    a = analyze_loop("std", ctrl.linear_feedback(), sensors, 0.004, RES)
     assert not a.stable and a.spectral_radius == pytest.approx(rho, rel=1e-12)
     assert a.growth_rate_per_s == pytest.approx(np.log(rho) / TS, rel=1e-9) and a.growth_rate_per_s > 0
     assert a.dominant_hz == 0.0
@@ -262,12 +263,12 @@ def test_an_unstable_loop_has_infinite_noise_and_no_noise_without_quantisation()
     assert a.quantization_torque_pct == [np.inf]
     assert all(v == np.inf for v in a.quantization_angle_rms_rad.values())
     assert a.warnings()[0].startswith("the linear closed loop is unstable")
-    none = analyze_loop("std", ctrl, sensors, 0.004, 0.0)
+    none = analyze_loop("std", ctrl.linear_feedback(), sensors, 0.004, 0.0)
     assert none.quantization_torque_rms_nm == [0.0] and none.quantization_torque_pct == [0.0]
     assert none.quantization_torque_applied_rms_nm == [0.0]
     assert list(none.quantization_angle_rms_rad.values()) == [0.0] * ctrl.lm.n
     stable = _controller("hanging3")
-    z = analyze_loop("std", stable, sensors, 0.004, 0.0)
+    z = analyze_loop("std", stable.linear_feedback(), sensors, 0.004, 0.0)
     assert z.stable and z.quantization_torque_rms_nm == [0.0]
     assert list(z.quantization_angle_rms_rad.values()) == [0.0] * ctrl.lm.n
 
@@ -276,9 +277,9 @@ def test_analyze_loop_of_a_frozen_segment_is_the_analysis_of_that_segment():
     lm2 = _model("threelink_2in", [0.5, -0.9, 0.1])
     here, there = _controller("threelink_2in"), _controller("threelink_2in", lm=lm2)
     sensors = Sensors(SensorConfig(encoder_ppr=0, speed_filter_hz=50.0), TS, lm2.n)
-    frozen = analyze_loop("std", here, sensors, 0.003, RES, frozen=(lm2, there.K_x))
-    direct = analyze_loop("std", there, sensors, 0.003, RES)
-    own = analyze_loop("std", here, sensors, 0.003, RES)
+    frozen = analyze_loop("std", here.linear_feedback(), sensors, 0.003, RES, gains=Gains(lm2, there.K_x))
+    direct = analyze_loop("std", there.linear_feedback(), sensors, 0.003, RES)
+    own = analyze_loop("std", here.linear_feedback(), sensors, 0.003, RES)
     assert frozen.spectral_radius == pytest.approx(direct.spectral_radius, rel=1e-12)
     assert frozen.spectral_radius != pytest.approx(own.spectral_radius, rel=1e-6)
     np.testing.assert_allclose(frozen.quantization_torque_rms_nm, direct.quantization_torque_rms_nm, rtol=1e-9)
@@ -355,7 +356,7 @@ def test_the_analysis_reports_the_final_sign_step_of_its_model(Np, n_max):
     2 s / Ts = 1000 steps, or 4 Np when longer; kept on the model under that length."""
     ctrl = _controller("threelink_2in", Np=Np)
     sensors = Sensors(SensorConfig(encoder_ppr=0), TS, ctrl.lm.n)
-    a = analyze_loop("std", ctrl, sensors, 0.003, RES)
+    a = analyze_loop("std", ctrl.linear_feedback(), sensors, 0.003, RES)
     ref = _direct_sums(ctrl.vf, n_max)
     d = np.sign(np.linalg.det(ref))
     N = n_max
@@ -414,17 +415,17 @@ def test_hints_name_the_horizon_the_fast_oscillation_the_passive_mode_and_the_qu
     ctrl = _controller("threelink_2in", lm=_model("threelink_2in", stiffness_scale=36.0), Np=25)  # Ts = 2 ms
     (f,) = [mm.freq_hz for mm in ctrl.lm.modes()]
     assert 45.0 < f < 80.0
-    assert _hints(_analysis(), ctrl, 25) == []
-    assert _hints(_analysis(), ctrl, 27) == [
+    assert _hints(_analysis(), ctrl.linear_feedback(), 25) == []
+    assert _hints(_analysis(), ctrl.linear_feedback(), 27) == [
         "Np·Ts = 50 ms ends before the tip step response's horizon sum takes its final sign (54 ms); try Np >= 41"]
     long = _controller("threelink_2in", Np=300)
-    assert _hints(_analysis(), long, 400) == [
+    assert _hints(_analysis(), long.linear_feedback(), 400) == [
         "Np·Ts = 600 ms ends before the tip step response's horizon sum takes its final sign (800 ms); try Np >= 600"]
     fast = ("the loop oscillates at {:.0f} Hz, faster than the arm's modes: it is too stiff for the speed "
             'estimate and the actuator lag; raise mpc.R (x10) or use estimator.kind = "kalman"')
 
     def loop_hints(n_sign=1, **kw):
-        return _hints(_analysis(**{"stable": False, "spectral_radius": 1.01, "passive_share": 0.2, **kw}), ctrl, n_sign)
+        return _hints(_analysis(**{"stable": False, "spectral_radius": 1.01, "passive_share": 0.2, **kw}), ctrl.linear_feedback(), n_sign)
 
     assert loop_hints(dominant_hz=1.5 * f) == [fast.format(1.5 * f)]
     assert loop_hints(dominant_hz=1.2 * f) == []  # next to the mode (within 35 %)
@@ -432,8 +433,8 @@ def test_hints_name_the_horizon_the_fast_oscillation_the_passive_mode_and_the_qu
     assert loop_hints(dominant_hz=0.5 * f) == []  # below 30 Hz
     assert loop_hints(dominant_hz=30.0) == [] and loop_hints(dominant_hz=30.5) == [fast.format(30.5)]
     # marginal counts, a decaying loop does not
-    assert _hints(_analysis(spectral_radius=1 - MARGINAL, dominant_hz=1.5 * f), ctrl, 1) == [fast.format(1.5 * f)]
-    assert _hints(_analysis(dominant_hz=1.5 * f), ctrl, 1) == []
+    assert _hints(_analysis(spectral_radius=1 - MARGINAL, dominant_hz=1.5 * f), ctrl.linear_feedback(), 1) == [fast.format(1.5 * f)]
+    assert _hints(_analysis(dominant_hz=1.5 * f), ctrl.linear_feedback(), 1) == []
     passive = ("the dominant mode (1.00 Hz) is mostly passive-joint motion, which a tip-only cost barely sees: "
                "set mpc.passive_weight > 0 to damp it, or lengthen Np with a larger R")
     assert loop_hints(dominant_hz=1.0, passive_share=0.6) == [passive]
@@ -442,10 +443,10 @@ def test_hints_name_the_horizon_the_fast_oscillation_the_passive_mode_and_the_qu
     assert loop_hints(dominant_hz=0.5, passive_share=0.9) == []
     h = loop_hints(26, dominant_hz=1.0, passive_share=0.9)
     assert len(h) == 1 and h[0].startswith("Np·Ts")  # the horizon first, no passive hint then
-    assert _hints(_analysis(quantization_torque_pct=[10.0, 12.4]), ctrl, 1) == [
+    assert _hints(_analysis(quantization_torque_pct=[10.0, 12.4]), ctrl.linear_feedback(), 1) == [
         "input 1: quantisation torque is 12 % of the effort limit; lower sensors.speed_filter_hz, "
         'raise mpc.R, or use estimator.kind = "kalman"']
-    assert _hints(_analysis(quantization_torque_pct=[np.inf, 1.0]), ctrl, 1) == []
+    assert _hints(_analysis(quantization_torque_pct=[np.inf, 1.0]), ctrl.linear_feedback(), 1) == []
 
 
 # ------------------------------------------------------------------ the suggestion
@@ -480,7 +481,7 @@ def test_suggest_is_the_first_tried_change_that_decays_with_little_quantisation_
     sets = {"mpc.Np": 90, "mpc.R": [0.04503, 0.09726], "estimator.kind": "kalman", "estimator.accel_noise": 5.0}
     Np, R, growth, _ = _first_good_change(lambda o: study_for_urdf(arm, o), sets)
     config = study_for_urdf(arm, sets)
-    text = suggest(config, prepare(config), "std")
+    text = suggest(config, prepare(config), "std", _trial)
     r_text = "[" + ", ".join(f"{v:g}" for v in R) + "]"
     assert text == f"try --set mpc.Np={Np} --set mpc.R={r_text}: the analysis then decays at {growth:.2f} /s"
 
@@ -514,7 +515,7 @@ def test_analyze_study_picks_the_controller_and_notes_bench2_and_the_plant_misma
     ctrl = make_controller("std", controller_context(config, prepared))
     stiff = linearize(Robot.load(ROOT / "robots" / "twolink.urdf", stiffness_scale=1.3), ctrl.lm.q0, config.ts,
                       find_equilibrium=True)
-    loop = closed_loop(ctrl, Sensors(config.sensors, config.ts, ctrl.lm.n), config.plant.actuator_tau, stiff)
+    loop = closed_loop(ctrl.linear_feedback(), Sensors(config.sensors, config.ts, ctrl.lm.n), config.plant.actuator_tau, stiff)
     rho = np.max(np.abs(np.linalg.eigvals(loop.A)))
     assert analyze_study(config, "std", prepared, ctrl=ctrl).spectral_radius == pytest.approx(rho, rel=1e-12)
 
@@ -523,11 +524,11 @@ def test_a_relinearised_controller_is_analysed_at_its_worst_frozen_loop():
     config = load_study(PAPER, {"mpc.relinearize_every": 200})  # 13 segments along the move
     prepared = prepare(config)
     ctrl = make_controller("std", controller_context(config, prepared))
-    frozen = ctrl.frozen_models()
+    frozen = ctrl.linear_feedback().frozen
     sensors = Sensors(config.sensors, config.ts, ctrl.lm.n)
     tau = config.plant.actuator_tau
-    radii = [np.max(np.abs(np.linalg.eigvals(closed_loop(ctrl, sensors, tau, frozen=f).A))) for f in frozen]
-    at_q0 = np.max(np.abs(np.linalg.eigvals(closed_loop(ctrl, sensors, tau).A)))
+    radii = [np.max(np.abs(np.linalg.eigvals(closed_loop(ctrl.linear_feedback(), sensors, tau, gains=f).A))) for f in frozen]
+    at_q0 = np.max(np.abs(np.linalg.eigvals(closed_loop(ctrl.linear_feedback(), sensors, tau).A)))
     picks = set(np.linspace(0, len(frozen) - 1, 8).round().astype(int).tolist()) | {int(np.argmax(radii))}
     assert len(frozen) > 8 and np.ptp(radii) > 1e-4
     a = analyze_study(config, "std", prepared, ctrl=ctrl)
@@ -547,8 +548,8 @@ def test_a_relinearised_controller_on_a_mismatched_plant_runs_that_plant_at_ever
     sensors = Sensors(config.sensors, config.ts, ctrl.lm.n)
     stiff = Robot.load(ROOT / "robots" / "twolink.urdf", stiffness_scale=1.3)
     radii = [np.max(np.abs(np.linalg.eigvals(closed_loop(
-        ctrl, sensors, config.plant.actuator_tau, linearize(stiff, f[0].q0, config.ts, find_equilibrium=True), f).A)))
-        for f in ctrl.frozen_models()]
+        ctrl.linear_feedback(), sensors, config.plant.actuator_tau, linearize(stiff, f.lm.q0, config.ts, find_equilibrium=True), f).A)))
+        for f in ctrl.linear_feedback().frozen]
     a = analyze_study(config, "std", prepared, ctrl=ctrl)
     assert a.spectral_radius == pytest.approx(max(radii), rel=1e-12)
     assert a.notes[-1] == "the plant part is the simulated arm (plant.* mismatch), the controller the nominal model"

@@ -71,6 +71,7 @@ PERTURB = {
     "mpc.passive_weight": 1e-3,
     "mpc.passive_rest_weight": 1e-3,
     "mpc.passive_rest_angle_weight": 1.0,
+    "mpc.passive_angle_weight": 1.0,
     "mpc.relinearize_every": 20,
     "estimator.accel_noise": 200.0,
     "estimator.angle_noise": 1e-3,
@@ -124,6 +125,8 @@ CONTEXT = {
                                 "bench2's band does not support the rest weights' gain schedule (a ConfigError)"),
     "mpc.passive_rest_angle_weight": ({"study.controllers": ["std", "erd"]},
                                       "bench2's band does not support the rest weights' gain schedule (a ConfigError)"),
+    "mpc.passive_angle_weight": ({"study.controllers": ["std", "erd"]},
+                                 "bench2's band does not support the angle terms' offset (a ConfigError)"),
     "bench2.penalty": ({"bench2.band": 0.0005}, "the slack penalty matters only when the band is relaxed"),
     "bench2.slack_weight": ({"bench2.band": 0.0005}, "the slack weight matters only when the band is relaxed"),
 }

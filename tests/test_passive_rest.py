@@ -14,9 +14,11 @@ import pinocchio as pin
 import pytest
 from typer.testing import CliRunner
 
-from mbctl.analysis import analyze_study, closed_loop
+from mbctl.analysis import closed_loop
+from mbctl.preflight import analyze_study
 from mbctl.cli import app
 from mbctl.controllers import ControllerContext, make_controller
+from mbctl.feedback import Gains
 from mbctl.linear import linearize
 from mbctl.mpc import MPCConfig, Prediction, VelocityForm
 from mbctl.plant import Sensors
@@ -54,20 +56,26 @@ def test_rest_rows_match_rolling_the_model_forward():
     rng = np.random.default_rng(4)
     x = rng.normal(size=vf.n_aug) * 1e-3
     dU = rng.normal(size=Nc) * 1e-2
-    angle = pred.F_q @ x + pred.Phi_q @ dU
-    speed = pred.F_p @ x + pred.Phi_p @ dU
+    F_q, Phi_q, Wq = pred.rows("passive_rest_angle_weight")
+    F_p, Phi_p, Wp = pred.rows("passive_weight")
+    F_r, Phi_r, Wr = pred.rows("passive_rest_weight")
+    np.testing.assert_array_equal(F_r, F_p)  # the rest speed term weights the same rows
+    angle = F_q @ x + Phi_q @ dU
+    speed = F_p @ x + Phi_p @ dU
     xi, total, p = x.copy(), 0.0, vf.passive[0]
     for i in range(Np):
         xi = vf.A @ xi + vf.B[:, 0] * (dU[i] if i < Nc else 0.0)
         total += xi[p]
         assert angle[i] == pytest.approx(total, rel=1e-9, abs=1e-14)
         assert speed[i] == pytest.approx(xi[p] / lm.ts, rel=1e-9, abs=1e-12)
-    np.testing.assert_array_equal(pred.Wq, np.r_[np.zeros(rest_from), np.full(Np - rest_from, 3e-3)])
-    np.testing.assert_allclose(pred.Wp, np.r_[np.full(rest_from, 2e-6), np.full(Np - rest_from, 2e-6 + 5e-6)], rtol=1e-15)
+    np.testing.assert_array_equal(Wq, np.r_[np.zeros(rest_from), np.full(Np - rest_from, 3e-3)])
+    np.testing.assert_array_equal(Wp, np.full(Np, 2e-6))
+    np.testing.assert_array_equal(Wr, np.r_[np.zeros(rest_from), np.full(Np - rest_from, 5e-6)])
     # no row at rest: the paper's cost plus passive_weight only
     plain = Prediction(vf, config, None)
-    assert plain.Wq is None and not np.any(plain.G_q)
-    np.testing.assert_array_equal(plain.Wp, np.full(Np, 2e-6))
+    assert plain.rows("passive_rest_angle_weight") is None and not np.any(plain.G_o)
+    assert plain.rows("passive_rest_weight") is None
+    np.testing.assert_array_equal(plain.rows("passive_weight")[2], np.full(Np, 2e-6))
 
 
 def _rolled_cost(vf, x0, r, dU, q_p0, q_rest, config):
@@ -103,8 +111,9 @@ def test_first_move_at_rest_is_the_minimum_of_the_rolled_cost_with_the_rest_term
     tau = pin.rnea(model, data, q_star, np.zeros(robot.n), np.zeros(robot.n)) + robot.K @ (q_star - robot.q_rest)
     assert np.max(np.abs(np.delete(tau, robot.actuated))) < 1e-9
     assert robot.outputs(q_star)[0] == pytest.approx(target, abs=1e-12)
-    np.testing.assert_allclose(ctrl.q_rest, q_star[robot.passive], atol=1e-12)
-    assert np.max(np.abs(ctrl.q_rest - lm.q0[robot.passive])) > 1e-3  # the offset counts
+    q_rest = ctrl.schedule[-1].o_ref  # the rest-angle term's offset reference
+    np.testing.assert_allclose(q_rest, q_star[robot.passive], atol=1e-12)
+    assert np.max(np.abs(q_rest - lm.q0[robot.passive])) > 1e-3  # the offset counts
 
     rng = np.random.default_rng(5)
     q_prev = lm.q0 + 0.02 * rng.standard_normal(robot.n)
@@ -129,16 +138,17 @@ def test_defaults_keep_the_papers_fixed_gains():
     config = load_study(PAPER)
     ctrl = make_controller("erd", controller_context(config, prepare(config)))
     assert config.mpc.passive_rest_weight == 0.0 and config.mpc.passive_rest_angle_weight == 0.0
-    assert ctrl.schedule == [] and len(ctrl.frozen_models()) == 1 and not np.any(ctrl.K_q)
+    fb = ctrl.linear_feedback()
+    assert ctrl.schedule == [] and fb.frozen == () and fb.gains.K_o.size == 0
 
 
 def test_rest_weight_without_relinearising_tabulates_per_step_gains_of_the_fixed_model():
     config = load_study(PAPER, {"mpc.Np": 60, "mpc.R": 30.0, "mpc.passive_rest_angle_weight": 3e-3})
     ctrl = make_controller("std", controller_context(config, prepare(config)))
-    models = ctrl.frozen_models()
-    assert all(m[0] is ctrl.lm for m in models)  # the model stays the one at q0
+    models = ctrl.linear_feedback().frozen
+    assert all(m.lm is ctrl.lm for m in models)  # the model stays the one at q0
     assert len(models) == config.mpc.Np + 1  # rest rows 0 .. Np: one set of gains each
-    assert not np.any(models[0][2]) and np.any(models[-1][2])  # K_q only once rest is in view
+    assert not np.any(models[0].K_o) and np.any(models[-1].K_o)  # K_o only once rest is in view
 
 
 def test_rest_angle_qp_path_matches_the_fast_path(tmp_path):
@@ -154,17 +164,19 @@ def test_rest_angle_qp_path_matches_the_fast_path(tmp_path):
 
 
 def test_the_analysis_feeds_back_the_rest_angle_gain():
-    """The loop frozen at rest includes -K_q q_p: built without it, the poles differ; and
+    """The loop frozen at rest includes -K_o q_p: built without it, the poles differ; and
     its first step matches the controller's own command for the same deviation."""
     config = load_study(BEST, {"reference.move_time": 0.3, "reference.rest_time": 0.3, "mpc.Np": 60,
                                "estimator.kind": "differentiator"})  # xd = the measured angles
     prepared = prepare(config)
     ctrl = make_controller("erd", controller_context(config, prepared))
-    lm_r, K_x, K_q = ctrl.frozen_models()[-1]
-    assert np.any(K_q)
+    fb = ctrl.linear_feedback()
+    rest = fb.frozen[-1]
+    lm_r, K_q = rest.lm, rest.K_o
+    assert np.any(K_q) and rest.joints == tuple(lm_r.robot.passive)
     sensors = Sensors(config.sensors, config.ts, lm_r.n)
-    with_q = closed_loop(ctrl, sensors, config.plant.actuator_tau, frozen=(lm_r, K_x, K_q))
-    without = closed_loop(ctrl, sensors, config.plant.actuator_tau, frozen=(lm_r, K_x))
+    with_q = closed_loop(fb, sensors, config.plant.actuator_tau, gains=rest)
+    without = closed_loop(fb, sensors, config.plant.actuator_tau, gains=Gains(lm_r, rest.K_x))
     assert not np.allclose(np.linalg.eigvals(with_q.A), np.linalg.eigvals(without.A))
     # a deviation of the passive angle alone: the command moves by -K_q[0] times it
     s = np.zeros(with_q.A.shape[0])

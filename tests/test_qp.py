@@ -336,7 +336,7 @@ def test_a_relinearised_qp_follows_its_schedule_as_the_fast_path_does(lm):
         mpc = MPCConfig(Np=60, R=1e-3, u_max=100.0, relinearize_every=20, fast_path=fast)
         ctrls[fast] = make_controller("erd", ControllerContext(lm, tr, n, mpc=mpc))
         runs[fast] = run_closed_loop(ctrls[fast], lm.robot, r, 0.001, n, lm.robot.pose_for_output(r[0]))
-    gains = np.array([K[0] for _, K in ctrls[True].frozen_models()])
+    gains = np.array([g.K_x[0] for g in ctrls[True].linear_feedback().frozen])
     assert len(gains) >= 3 and np.ptp(gains, axis=0).max() > 1e-3 * np.abs(gains).max()  # the segments differ
     assert np.all(runs[False].log.status == QP_SOLVED) and not np.any(runs[True].log.status == QP_SOLVED)
     np.testing.assert_allclose(runs[False].u_cmd, runs[True].u_cmd, rtol=1e-6, atol=1e-9)

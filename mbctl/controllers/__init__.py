@@ -28,6 +28,7 @@ from typing import Callable, Protocol, runtime_checkable
 import numpy as np
 
 from mbctl._util import Registry
+from mbctl.costs import cost_sections
 from mbctl.errors import RegistryError
 
 
@@ -76,13 +77,20 @@ class ControllerContext:
         self.estimator = estimator if estimator is not None else EstimatorConfig()
         self.encoder_resolution = encoder_resolution
         self.sections = {**(sections or {}), **section_configs}
-        owned = controller_sections()
+        owned = {**controller_sections(), **cost_sections()}
         unknown = [key for key in self.sections if key not in owned]
         if unknown:
             raise RegistryError(
-                f"no controller owns the section [{unknown[0]}]; controller sections are "
+                f"no controller or cost term owns the section [{unknown[0]}]; their sections are "
                 f"{', '.join(sorted(owned)) or 'none'}"
             )
+
+    def cost_terms(self) -> list:
+        """The MPC's cost terms (:func:`mbctl.costs.cost_terms`): the [mpc] ones, and the
+        plugin terms whose sections switch them on."""
+        from mbctl.costs import cost_terms
+
+        return cost_terms(self.mpc, self.sections)
 
     def section(self, name: str):
         """The resolved config dataclass of the controller section ``name``."""
@@ -91,7 +99,7 @@ class ControllerContext:
     def __getattr__(self, name: str):
         if name.startswith("_") or name == "sections":
             raise AttributeError(name)
-        if name in controller_sections():
+        if name in controller_sections() or name in cost_sections():
             return self.section(name)
         raise AttributeError(f"ControllerContext has no attribute {name!r}")
 
@@ -182,7 +190,7 @@ def resolve_section(name: str, given: dict, missing: str):
     controller owns. One lookup for the study and the controller context."""
     if name in given:
         return given[name]
-    owned = controller_sections()
+    owned = {**controller_sections(), **cost_sections()}  # plugin cost terms' sections too
     if name not in owned:
         raise RegistryError(missing)
     return owned[name]()
@@ -203,7 +211,7 @@ def mpc_with_reference(ctx: ControllerContext, reference: str, **options):
     from mbctl.references import make_reference
 
     ref = make_reference(reference, ctx.trajectory, ctx.lm.ts, ctx.mpc.Np, ctx.n_steps, **options)
-    return MPCController(ctx.lm, ref, ctx.mpc, estimator=make_estimator(ctx))
+    return MPCController(ctx.lm, ref, ctx.mpc, estimator=make_estimator(ctx), terms=ctx.cost_terms())
 
 
 def names() -> list[str]:

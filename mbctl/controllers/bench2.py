@@ -26,4 +26,5 @@ def build(ctx: ControllerContext) -> MPCController:
     band_ref = None
     if band.reference == "plan":  # a band around the planned path r(k+i)
         band_ref = make_reference("preview", ctx.trajectory, ctx.lm.ts, ctx.mpc.Np, ctx.n_steps)
-    return MPCController(ctx.lm, ref, ctx.mpc, band=band, band_reference=band_ref, estimator=make_estimator(ctx))
+    return MPCController(ctx.lm, ref, ctx.mpc, band=band, band_reference=band_ref, estimator=make_estimator(ctx),
+                         terms=ctx.cost_terms())

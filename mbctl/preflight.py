@@ -1,0 +1,85 @@
+"""The pre-flight: the closed-loop analysis of a study's controller, built exactly as
+``mbctl study`` builds it (``mbctl analyze``, the warnings before a run, the design rules'
+candidates and ``mbctl tune``'s linear pass).
+
+:mod:`mbctl.analysis` works on built objects (a controller's
+:class:`mbctl.feedback.LinearFeedback`, the sensors, the actuator lag); this module builds
+them from a study.
+"""
+
+from __future__ import annotations
+
+from mbctl.analysis import Analysis, analyze_feedback, suggest
+from mbctl.build import Prepared, controller_context, prepare
+from mbctl.controllers import make_controller
+from mbctl.errors import ConfigError, MbctlError
+from mbctl.feedback import LinearController
+from mbctl.linear import linearize
+from mbctl.plant import Sensors
+
+
+def analyze_study(config, controller: str | None = None, prepared: Prepared | None = None, hint: bool = False,
+                  ctrl=None) -> Analysis:
+    """The analysis of ``controller`` (default: the study's first controller but bench2) in
+    the study ``config``, built exactly as ``mbctl study`` builds it. ``hint`` (off by
+    default; ``mbctl analyze`` sets it): for an unstable or marginal loop, search a few
+    (Np, R) for a concrete suggestion (:func:`mbctl.analysis.suggest`). ``ctrl``: that
+    controller already built from ``prepared`` (``mbctl study`` then runs the same object).
+
+    The controller must implement the linear-feedback contract
+    (:class:`mbctl.feedback.LinearController`); one that does not is a ConfigError."""
+    prepared = prepared or prepare(config)
+    ctx = controller_context(config, prepared)
+    names = [controller] if controller else list(config.controllers)
+    name = next((c for c in names if c != "bench2"), names[0])
+    if ctrl is None:
+        ctrl = make_controller(name, ctx)
+    if not isinstance(ctrl, LinearController):
+        raise ConfigError(f"controller {name!r} exposes no linear feedback (linear_feedback(), see "
+                          "mbctl.feedback); mbctl analyze cannot model it")
+    fb = ctrl.linear_feedback()
+    sensors = Sensors(config.sensors, config.ts, ctx.lm.n)
+    plant_lm = plant_at = None
+    p = config.plant
+    if p.payload_scale != 1.0 or p.payload_delta != 0.0 or p.stiffness_scale != 1.0:
+        # the simulated arm differs from the controller's model: linearise it where it rests
+        plant_lm = linearize(prepared.plant_robot, ctx.lm.q0, config.ts, find_equilibrium=True)
+
+        def plant_at(lm_j):  # the simulated arm at a segment's pose
+            return linearize(prepared.plant_robot, lm_j.q0, config.ts, find_equilibrium=True)
+
+    res = analyze_feedback(name, fb, sensors, config.plant.actuator_tau, config.sensors.resolution, plant_lm,
+                           plant_at)
+    if plant_lm is not None:
+        res.notes.append("the plant part is the simulated arm (plant.* mismatch), the controller the nominal model")
+    if name == "bench2":
+        res.notes.append("bench2: the poles are those of std; its output band, when active, is outside this analysis")
+    if hint and (not res.stable or res.marginal):
+        concrete = suggest(config, prepared, name, _trial)
+        if concrete:
+            res.hints.append(concrete)
+    return res
+
+
+def _trial(config, name: str, prepared: Prepared) -> Analysis:
+    return analyze_study(config, name, prepared, hint=False)
+
+
+def preflight(config, controllers: list[str], prepared: Prepared, built: dict | None = None,
+              hint: bool = False) -> Analysis | None:
+    """The closed-loop analysis of the study's first controller that exposes a linear
+    feedback (std, erd and preview share their poles), or None when none does.
+
+    built: name -> controller built from ``prepared``; a controller the analysis builds is
+    added to it, so the run that follows uses that object rather than building it again.
+    hint: search a concrete (Np, R) for an unstable loop (for a person; sweeps skip it)."""
+    for name in controllers:
+        try:
+            ctrl = None
+            if built is not None:
+                ctrl = built.get(name) or built.setdefault(
+                    name, make_controller(name, controller_context(config, prepared)))
+            return analyze_study(config, name, prepared, hint=hint, ctrl=ctrl)
+        except MbctlError:
+            continue
+    return None
