@@ -6,6 +6,7 @@ import os
 import sys
 import tempfile
 from pathlib import Path
+from mbctl.errors import RegistryError
 
 try:  # Python >= 3.11
     import tomllib
@@ -126,8 +127,6 @@ class Registry:
         self.broken: dict = {}  # entry-point name -> why it failed to load
 
     def add(self, name: str, value) -> None:
-        from mbctl.errors import RegistryError
-
         if name in self.table:
             raise RegistryError(f"{self.what} {name!r} is registered twice")
         self.table[name] = value
@@ -148,8 +147,6 @@ class Registry:
         self._discovered = True
         if self._builtins is not None:
             self._builtins()
-        from mbctl.errors import RegistryError
-
         for ep in entry_points(self.group):
             try:
                 obj = ep.load()

@@ -15,6 +15,10 @@ from typing import Annotated, Optional
 
 import typer
 
+# Lazy imports: each command imports its stage (study, sweep, tune, report) inside its
+# function, so that `mbctl --help` and argument errors load none of them: importing them at
+# the top measured 1.9-2.5 s against 0.7-1.0 s for mbctl.cli alone (3 runs each, load 14,
+# `python -c "import mbctl.study, mbctl.sweep, mbctl.tune, mbctl.report"`).
 from mbctl.errors import MbctlError
 
 app = typer.Typer(

@@ -22,6 +22,10 @@ import dataclasses
 import inspect
 import re
 import sys
+from mbctl import schema
+from mbctl.controllers import entries
+from mbctl.studyconfig import CORE_SECTIONS, STUDY_SCHEMA, StudyConfig
+from mbctl.trajectories import TRAJECTORIES
 
 HEADER = """# Study-file reference
 
@@ -39,8 +43,6 @@ command line, `mbctl study FILE --set section.key=VALUE`, and swept, `mbctl swee
 
 def _kind_label(kind) -> str:
     """A short type name for a :mod:`mbctl.schema` kind."""
-    from mbctl import schema
-
     if isinstance(kind, schema.Optional):
         return _kind_label(kind.inner)
     labels = {
@@ -142,11 +144,6 @@ def _builtin(cls) -> bool:
 
 def sections():
     """(title, dataclass, schema, default overrides) of every documented table, in order."""
-    from mbctl import schema
-    from mbctl.controllers import entries
-    from mbctl.study import CORE_SECTIONS, STUDY_SCHEMA, StudyConfig
-    from mbctl.trajectories import TRAJECTORIES
-
     out = [("[study]", StudyConfig, STUDY_SCHEMA, {"controllers": ["std", "erd"]})]
     for kind in sorted(TRAJECTORIES.names(), key=lambda k: k != "quintic"):  # the default first
         cls = TRAJECTORIES[kind]

@@ -26,7 +26,8 @@ import numpy as np
 from mbctl.costs import Prediction, channel_weights, cost_terms
 from mbctl.errors import ConfigError
 from mbctl.feedback import Gains, LinearFeedback
-from mbctl.linear import LinearModel
+from mbctl.kernels_layout import MPCLayout
+from mbctl.linear import LinearModel, linearize
 from mbctl.qp import SOLVERS, BandRows, MPCQP, SolverSettings
 from mbctl.references import ReferenceModel
 from mbctl.velocity import VelocityForm, predict_rows
@@ -361,8 +362,6 @@ class MPCController:
         # -- per-step buffers (no allocation inside step) ------------------------------
         # the step's vectors are views of one buffer, which the compiled kernels take as
         # one argument (mbctl.kernels; see mbctl.kernels_layout.MPCLayout)
-        from mbctl.kernels_layout import MPCLayout
-
         L = MPCLayout(n, n_in, nU, self.vf.n_aug)
         B = self._B = L.buffer()
         self._xd = B[L.xd : L.xd + 2 * n]
@@ -407,8 +406,6 @@ class MPCController:
     def _tabulate_schedule(self, reference: ReferenceModel, config: MPCConfig) -> np.ndarray:
         """Gains of every segment of relinearize_every steps (see MPCConfig); fills the
         per-step feedforward table and returns the QP's per-step -G_z z(k) (unscaled)."""
-        from mbctl.linear import linearize
-
         every, Np, lm = self._every, config.Np, self.lm
         robot = lm.robot
         relin = config.relinearize_every > 0
@@ -561,7 +558,7 @@ class MPCController:
         the kernels do not apply (a model-based estimator, an angle term's offset)."""
         if self.estimator is not None or self._offset:
             return self.step
-        from mbctl.kernels import mpc_fast, mpc_optimum, mpc_state
+        from mbctl.kernels import mpc_fast, mpc_optimum, mpc_state  # lazy: numba, ~0.5 s to import with the cached kernels
 
         B, u, KzZ = self._B, self.u, self._KzZ
         measure_output, perf = self.measure_output, self._perf
@@ -569,7 +566,7 @@ class MPCController:
         qp = self.qp
         prepare = None
         if always_qp and not self._every and not qp._every:
-            from mbctl.kernels import mpc_qp_prepare as prepare
+            from mbctl.kernels import mpc_qp_prepare as prepare  # lazy: numba, ~0.5 s to import with the cached kernels
 
             F_s, NZ_s = qp.compiled_band_rows()
             qp_args = (qp._G_x_s, F_s, qp._GzZ_s, NZ_s, qp._P)

@@ -18,6 +18,7 @@ import numpy as np
 
 from mbctl.errors import ConfigError, SimulationError
 from mbctl.kernels_layout import ONE, plant_layout
+from mbctl.linear import linearize
 from mbctl.robot import Robot
 
 DIVERGENCE_SPEED_FACTOR = 10.0  # a joint this many times over its URDF velocity limit: diverged
@@ -256,7 +257,7 @@ class Sensors:
         """``measure`` with its arithmetic in one compiled call (:mod:`mbctl.kernels`), which
         also writes row k of the recordings: ``measure(q, s, X, M, k)`` with X[k] = s, the
         true [q; v], and M[k] = [q_meas; v_est]. Same numbers as :meth:`measure`."""
-        from mbctl.kernels import sensors_measure
+        from mbctl.kernels import sensors_measure  # lazy: numba, ~0.5 s to import with the cached kernels
 
         B, noise, rng, noisy, draw = self._B, self.config.angle_noise, self.rng, self._noisy, self._draw
         if self._scalar and not self.filter.passthrough:  # the scalar path keeps its own state
@@ -303,8 +304,6 @@ class Sensors:
 
 def auto_substeps(robot: Robot, ts: float, target: float = 0.1) -> int:
     """Fewest RK4 substeps with |lambda_max| * ts / substeps <= target (linearised at q0)."""
-    from mbctl.linear import linearize
-
     lam = np.abs(linearize(robot, robot.default_q0(), ts, find_equilibrium=True).poles()).max()
     if not np.isfinite(lam) or lam * ts / target > 1e300:
         raise ConfigError(
@@ -484,7 +483,8 @@ class Plant:
         (:mod:`mbctl.kernels`), which also write row k of the recordings of the command
         and the applied torque: ``advance(u_cmd, U, T, k)``. The same RK4, actuator lag and
         divergence test as :meth:`step`, to round-off."""
-        from mbctl.kernels import plant_begin, plant_final, plant_final_more, plant_stage0, plant_stage1, plant_stage2
+        from mbctl.kernels import (  # lazy: numba, ~0.5 s to import with the cached kernels
+            plant_begin, plant_final, plant_final_more, plant_stage0, plant_stage1, plant_stage2)
 
         self._layout.fill_constants(self._B, self.config.actuator_tau != 0, *self._decay, self.h, self._KD,
                                     self._s_lo_list, self._s_hi_list, self._rk4_weights, self._limit_list,

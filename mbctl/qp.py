@@ -235,7 +235,7 @@ class MPCQP:
         u_prev)``; the same vectors to round-off. :meth:`update` itself for a model schedule."""
         if self._every:
             return self.update
-        from mbctl.kernels import qp_update
+        from mbctl.kernels import qp_update  # lazy: numba, ~0.5 s to import with the cached kernels
 
         G_x_s, GzZ_s, P = self._G_x_s, self._GzZ_s, self._P
         F_s, NZ_s = self.compiled_band_rows()
@@ -255,7 +255,7 @@ class MPCQP:
         """For a controller whose buffer is B (mbctl.kernels_layout.MPCLayout): after a
         successful :meth:`solve`, ``accept(z)`` writes dU and u(k) into B and returns
         (:meth:`slack`, :meth:`band_active`), in one compiled call."""
-        from mbctl.kernels import mpc_qp_accept
+        from mbctl.kernels import mpc_qp_accept  # lazy: numba, ~0.5 s to import with the cached kernels
 
         C_band = self._C_band if self.band is not None else np.zeros((0, self.nz))
         P = self._P

@@ -33,6 +33,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from mbctl.trajectories import make_trajectory
 
 APPLICATION_ID = "mbctl"
 
@@ -156,8 +157,6 @@ def _log_horizon(rec, res, config) -> None:
     ahead_ms = np.arange(1, Np + 1) * ts * 1e3
     future = None
     if config is not None:
-        from mbctl.trajectories import make_trajectory
-
         traj = make_trajectory(config.reference)
         future = traj.sample(np.arange(res.t.size + Np + 1) * ts)[0]
     colors = {"reference": [40, 160, 60], "predicted": [230, 90, 30], "true_future": [150, 150, 150]}

@@ -25,7 +25,9 @@ from pathlib import Path
 import numpy as np
 
 from mbctl._util import atomic_write
+from mbctl.controllers import baseline
 from mbctl.errors import ConfigError, MbctlError
+from mbctl.rundir import is_inside
 
 FIGSIZE = (10.0, 7.0)  # inches
 DPI = 120  # -> 1200 x 840 pixels
@@ -128,8 +130,6 @@ def load_run(run_dir: Path) -> Run:
     ctrl_metrics = summary.get("controllers") if isinstance(summary, dict) else None
     if not isinstance(ctrl_metrics, dict) or not ctrl_metrics:
         raise _not_a_run(run_dir, "summary.json lists no controllers")
-    from mbctl.rundir import is_inside
-
     controllers = {}
     for name, metrics in ctrl_metrics.items():
         # summary.json names files: only plain names, and only files inside run_dir
@@ -369,8 +369,6 @@ def improvements(run: Run) -> dict:
     """name -> (max, RMS) improvement of the error over the baseline controller (the
     registry's, std) in %, 100 (1 - e / e_std); empty when the baseline is not in the run.
     None where the baseline's error is 0 or missing."""
-    from mbctl.controllers import baseline
-
     base_name = baseline()
     if base_name not in run.controllers:
         return {}
@@ -442,8 +440,6 @@ def render_markdown(run: Run, figures: list[str]) -> str:
             lines.append(f"- hint: {hint}")
     imp = improvements(run)
     if imp:
-        from mbctl.controllers import baseline
-
         base = baseline()
         lines += ["", f"## Improvement over {base}", "",
                   f"100 (1 - e / e_{base}); positive is a smaller error than {base}.", "",

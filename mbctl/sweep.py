@@ -32,9 +32,13 @@ from pathlib import Path
 
 import numpy as np
 
+from mbctl._localcluster import local_cluster
+from mbctl._util import tomllib
 from mbctl.errors import ConfigError, MbctlError
-
+from mbctl.robot import Robot
 from mbctl.simulate import METRIC_KEYS
+from mbctl.study import simulate
+from mbctl.studyconfig import controller_side_key, study_from_dict
 
 METRICS = (*METRIC_KEYS, "wall_s")
 BATCH_MAX = 16  # cases per task at most (progress and load balance)
@@ -58,8 +62,6 @@ def batch_sizes(n_cases: int, n_workers: int, most: int = BATCH_MAX) -> list[int
 def parse_value(text: str):
     """A TOML value: '3' -> 3, '0.5' -> 0.5, 'true' -> True, '[0.04, 0.32]' -> [0.04, 0.32],
     '"kalman"' -> 'kalman'; text that is no TOML value stays a string ('kalman')."""
-    from mbctl._util import tomllib
-
     stripped = text.strip()
     low = stripped.lower()
     if low in ("true", "false"):  # TOML is case-sensitive; accept True/False from shells too
@@ -110,8 +112,6 @@ def plan_sweep(raw_study: dict, vary: list[tuple[str, list]], samples: int = 0,
                perturb: list[tuple[str, float]] | None = None, seed: int = 0) -> SweepPlan:
     """The grid of ``vary`` values; with ``samples`` > 0, that many Monte Carlo draws per
     grid point, each ``perturb`` key uniform in nominal * (1 ± fraction)."""
-    from mbctl.study import study_from_dict
-
     perturb = perturb or []
     keys = [k for k, _ in vary] + [k for k, _ in perturb if k not in dict(vary)]
     grid = list(itertools.product(*[vals for _, vals in vary])) if vary else [()]
@@ -146,9 +146,6 @@ def case_configs(raw_study: dict, source: str, plan: SweepPlan):
     """The resolved study of every case, each carrying its URDF and sidecar text, so a
     worker needs no file of this machine. Robots are checked (and read) once each."""
     import dataclasses
-
-    from mbctl.robot import Robot
-    from mbctl.study import study_from_dict
 
     path = Path(source) if source else None
     texts: dict = {}
@@ -212,8 +209,6 @@ def run_cases(batch: list, controllers: list[str]) -> list[dict]:
 
 
 def _run_case(config, case_id, overrides, controllers):
-    from mbctl.study import controller_side_key, simulate
-
     results: dict = {}
     errors: dict = {}
     analysis: list = []
@@ -422,8 +417,6 @@ def run_sweep(raw_study: dict, source: str, plan: SweepPlan, controllers: list[s
         if scheduler:
             address = scheduler
         else:
-            from mbctl._localcluster import local_cluster
-
             address = stack.enter_context(local_cluster(workers or os.cpu_count() or 1))
         try:
             client = Client(address, timeout=f"{timeout:g}s")

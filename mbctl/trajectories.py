@@ -12,6 +12,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
+from mbctl import schema
 from mbctl._util import Registry
 from mbctl.errors import ConfigError
 
@@ -63,8 +64,6 @@ class Trajectory(ABC):
 
     @classmethod
     def from_table(cls, table: dict) -> "Trajectory":
-        from mbctl import schema
-
         spec = schema.schema_of(cls)
         unknown = [key for key in table if key not in spec]
         if unknown:

@@ -78,7 +78,13 @@ from pathlib import Path
 import numpy as np
 
 from mbctl.defaults import NP_MARGINS, NP_MIN, QUANT_PCT, SPEED_ESTIMATES
-from mbctl.errors import ConfigError
+from mbctl.errors import ConfigError, MbctlError
+from mbctl.preflight import analyze_study
+from mbctl.robot import Robot
+from mbctl.build import check_controllers, prepare
+from mbctl.study import to_toml
+from mbctl.studyconfig import study_from_dict
+from mbctl.sweep import SweepPlan, case_configs, run_sweep
 from mbctl.velocity import VelocityForm, final_sign_step, horizon_sum
 
 RHO_GRID = (1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0, 1000.0)  # R / sum s(i)^2 [-]
@@ -232,10 +238,6 @@ SCREEN_TEXT = {
 
 def linear_pass(raw: dict, config, candidates, prepared, swing_bound: float, progress=None) -> None:
     """Fill ``linear`` and ``screen`` of every candidate."""
-    from mbctl.preflight import analyze_study
-    from mbctl.errors import MbctlError
-    from mbctl.study import study_from_dict
-
     for i, cand in enumerate(candidates):
         try:
             cfg = study_from_dict(raw, None, cand.keys)
@@ -297,8 +299,6 @@ def plant_pass(raw: dict, kept, controller: str, seeds: int, swing_bound: float,
                std_ratio: float = 0.0, scheduler=None, workers=None, progress=None):
     """Run every kept candidate with every seed through the sweep machinery; fill
     ``plant``, ``verdict`` and ``objective``. Returns the sweep's result."""
-    from mbctl.sweep import SweepPlan, case_configs, run_sweep
-
     seed_sets = seed_keys(_config_of(raw), seeds)
     cases, owner = [], []
     for cand in kept:
@@ -382,8 +382,6 @@ def relin_twins(kept, every: int, first_id: int, n: int = RELIN_TWINS) -> list[C
 
 
 def _config_of(raw: dict):
-    from mbctl.study import study_from_dict
-
     return study_from_dict(raw, None)
 
 
@@ -394,7 +392,6 @@ def tune(config, controller: str = "erd", *, budget: int = DEFAULT_BUDGET, seeds
     """The two passes of the module docstring on the study ``config`` (resolved)."""
     import time
 
-    from mbctl.study import check_controllers, prepare
 
     if budget < 1:
         raise ConfigError(f"--budget {budget}; expected >= 1")
@@ -451,8 +448,6 @@ def tune(config, controller: str = "erd", *, budget: int = DEFAULT_BUDGET, seeds
         best = min(feasible, key=lambda c: c.objective)
         best.chosen = True
         result.chosen = best
-        from mbctl.study import study_from_dict
-
         result.tuned = study_from_dict(raw, None, best.keys)
     result.wall_s = time.perf_counter() - t0
     return result
@@ -461,8 +456,6 @@ def tune(config, controller: str = "erd", *, budget: int = DEFAULT_BUDGET, seeds
 def study_table(config) -> dict:
     """The raw table of a resolved study, with the sidecar's absolute path, so that the
     study (and tuned.toml) runs from any directory."""
-    from mbctl.robot import Robot
-
     raw = config.to_dict()
     robot = Robot.load(config.robot, config.sidecar, urdf_text=config.robot_text, sidecar_text=config.sidecar_text)
     if robot.sidecar.path is not None:
@@ -616,8 +609,6 @@ def plot_pareto(result: TuneResult, path: Path) -> Path:
 
 def write_tuned(result: TuneResult, path: Path) -> Path:
     """The chosen candidate's complete study (study.to_toml of its resolved StudyConfig)."""
-    from mbctl.study import to_toml
-
     tuned = result.tuned
     d = study_table(tuned)
     d["study"]["name"] = f"{result.config.name}-tuned"

@@ -28,8 +28,11 @@ from typing import Callable, Protocol, runtime_checkable
 import numpy as np
 
 from mbctl._util import Registry
-from mbctl.costs import cost_sections
+from mbctl.costs import cost_sections, cost_terms
 from mbctl.errors import RegistryError
+from mbctl.estimators import EstimatorConfig, KalmanEstimator
+from mbctl.mpc import MPCConfig, MPCController
+from mbctl.references import make_reference
 
 
 @runtime_checkable
@@ -69,9 +72,6 @@ class ControllerContext:
 
     def __init__(self, lm, trajectory, n_steps: int, mpc=None, estimator=None,
                  encoder_resolution: float = 0.0, sections: dict | None = None, **section_configs):
-        from mbctl.estimators import EstimatorConfig
-        from mbctl.mpc import MPCConfig
-
         self.lm, self.trajectory, self.n_steps = lm, trajectory, n_steps
         self.mpc = mpc if mpc is not None else MPCConfig()
         self.estimator = estimator if estimator is not None else EstimatorConfig()
@@ -88,8 +88,6 @@ class ControllerContext:
     def cost_terms(self) -> list:
         """The MPC's cost terms (:func:`mbctl.costs.cost_terms`): the [mpc] ones, and the
         plugin terms whose sections switch them on."""
-        from mbctl.costs import cost_terms
-
         return cost_terms(self.mpc, self.sections)
 
     def section(self, name: str):
@@ -107,8 +105,6 @@ class ControllerContext:
 def make_estimator(ctx: ControllerContext):
     """The controller-side state estimator of ``ctx.estimator`` (None: the sensors')."""
     if ctx.estimator.kind == "kalman":
-        from mbctl.estimators import KalmanEstimator
-
         return KalmanEstimator(ctx.lm, ctx.estimator, ctx.encoder_resolution)
     return None
 
@@ -207,9 +203,6 @@ def baseline() -> str | None:
 
 def mpc_with_reference(ctx: ControllerContext, reference: str, **options):
     """The shared velocity-form MPC with the named reference model (see references.py)."""
-    from mbctl.mpc import MPCController
-    from mbctl.references import make_reference
-
     ref = make_reference(reference, ctx.trajectory, ctx.lm.ts, ctx.mpc.Np, ctx.n_steps, **options)
     return MPCController(ctx.lm, ref, ctx.mpc, estimator=make_estimator(ctx), terms=ctx.cost_terms())
 
