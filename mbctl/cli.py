@@ -15,6 +15,10 @@ from typing import Annotated, Optional
 
 import typer
 
+# Lazy imports: each command imports its stage (study, sweep, tune, report) inside its
+# function, so that `mbctl --help` and argument errors load none of them: importing them at
+# the top measured 1.9-2.5 s against 0.7-1.0 s for mbctl.cli alone (3 runs each, load 14,
+# `python -c "import mbctl.study, mbctl.sweep, mbctl.tune, mbctl.report"`).
 from mbctl.errors import MbctlError
 
 app = typer.Typer(
@@ -239,7 +243,7 @@ def analyze(
     Built from the study's own controller, sensors and actuator lag. std, erd and preview
     share their poles (only the feedforward differs). Active constraints (a saturated
     input box, bench2's output band) are outside this linear analysis."""
-    from mbctl.analysis import analyze_study
+    from mbctl.preflight import analyze_study
     from mbctl.study import check_controllers
 
     with reported():
@@ -468,7 +472,8 @@ def sweep(
         if not plan.keys:
             raise MbctlError("nothing to sweep: give --vary section.key=V1,V2 or --samples N --perturb ...")
         configs = case_configs(raw, source, plan)
-        from mbctl.study import prepare, preflight
+        from mbctl.build import prepare
+        from mbctl.preflight import preflight
 
         nominal = preflight(config, controllers, prepare(config))  # of the nominal study
         for line in nominal.warnings() if nominal is not None else []:
