@@ -44,6 +44,33 @@ def test_kalman_tracks_the_linear_model_from_quantised_angles(lm):
     assert np.sqrt(np.mean(err[:, lm.n :] ** 2)) < 0.05 * res / lm.ts
 
 
+def test_kalman_at_a_gravity_loaded_pose_predicts_with_the_torque_about_u0():
+    """hanging3 swung 0.4 rad sideways: holding it takes a torque u0 != 0, and the model is
+    in deviations, x(k+1) = Ad x(k) + Bd (u(k) - u0). On exact angles the filter started at
+    the true state stays on it, whatever its gain; the true system here is (Ac, Bc) held at
+    Ts by scipy's expm, not the model's own Ad, Bd."""
+    from scipy.linalg import expm
+
+    robot = Robot.load(ROOT / "robots" / "hanging3.urdf")
+    lm = linearize(robot, np.array([0.4, 0.0, 0.0]), 0.002, find_equilibrium=True)
+    assert np.abs(lm.u0).max() > 0.05  # the premise: a torque holds the arm
+    n, m = lm.n, lm.n_in
+    E = expm(np.block([[lm.Ac, lm.Bc], [np.zeros((m, 2 * n + m))]]) * lm.ts)
+    Ad, Bd = E[: 2 * n, : 2 * n], E[: 2 * n, 2 * n :]
+    est = KalmanEstimator(lm, EstimatorConfig(kind="kalman"), 2 * np.pi / 4000)
+    x = np.zeros(2 * n)
+    est.reset(lm.q0 + x[:n])
+    u = lm.u0.copy()  # u(k-1): the holding torque, then a swing about it
+    worst = 0.0
+    for k in range(400):
+        x = Ad @ x + Bd @ (u - lm.u0)
+        xh = est.update(lm.q0 + x[:n], u)
+        worst = max(worst, np.abs(xh - x).max())
+        u = lm.u0 + 0.05 * np.sin(2 * np.pi * 3.0 * k * lm.ts)
+    assert np.abs(x[n:]).max() > 0.05  # the arm moved
+    assert worst < 1e-9
+
+
 def test_kalman_cuts_torque_chatter_in_closed_loop(tmp_path):
     """Same study with the paper's differentiator and with the Kalman filter."""
     base = load_study(ROOT / "studies" / "paper_fig2.toml")

@@ -305,11 +305,12 @@ def _mbctl(*args, **kw):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
 
 
-def _wait_for_staging(parent: Path, timeout=30.0) -> None:
+def _wait_for_staging(parent: Path, timeout=60.0, holding: str = "") -> None:
+    """Until the run's staging directory exists (and holds the file ``holding``, if given)."""
     t0 = time.perf_counter()
-    while not list(parent.glob(".x.tmp-*")):
-        assert time.perf_counter() - t0 < timeout, "the run never started"
-        time.sleep(0.05)
+    while not [d for d in parent.glob(".x.tmp-*") if not holding or (d / holding).is_file()]:
+        assert time.perf_counter() - t0 < timeout, f"the run never started{' ' + holding if holding else ''}"
+        time.sleep(0.02)
 
 
 def _default_sigint():
@@ -319,12 +320,14 @@ def _default_sigint():
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT])
 def test_a_kill_in_the_middle_of_a_run_keeps_the_finished_run(tmp_path, sig):
     study, out, before = _finished_run(tmp_path)
-    proc = _mbctl("study", study, "--set", "study.duration=60", "--no-record", "-q", "--out", out,
-                  preexec_fn=_default_sigint)
-    _wait_for_staging(out.parent)
-    time.sleep(0.2)  # the run is under way: its staging directory exists
+    # two controllers: std's results in the staging directory are the marker that the run is
+    # in its simulation loop (preview's), not setting up (a time to wait is not, under load)
+    proc = _mbctl("study", study, "--set", "study.duration=8", "--set", "study.controllers=['std','preview']",
+                  "--no-record", "-q", "--out", out, preexec_fn=_default_sigint)
+    _wait_for_staging(out.parent, holding="std.npz")
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=60)
+    assert proc.returncode != 0, "preview's run ended before the signal came"
     if sig == signal.SIGINT:
         assert proc.returncode == 130
         assert _errors(err) == f"mbctl: interrupted; {out} is unfinished; nothing in it was changed"

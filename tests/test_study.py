@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -86,7 +87,8 @@ def test_recording_holds_the_run_and_verifies(tmp_path):
     np.testing.assert_array_equal(q_b, res.q[:, 1])
     np.testing.assert_allclose(data["/error/tip.x"][1], 1e3 * (res.r - res.y)[:, 0])
     np.testing.assert_array_equal(data["/ctrl/tau/0"][1], res.tau[:, 0])
-    rerun = subprocess.run(["rerun", "rrd", "verify", str(path)], capture_output=True, text=True)
+    # rerun's checker as the module of this interpreter: the test needs no venv on PATH
+    rerun = subprocess.run([sys.executable, "-m", "rerun", "rrd", "verify", str(path)], capture_output=True, text=True)
     assert rerun.returncode == 0, rerun.stderr
     # the 3D arm, its markers, and the horizon as the controller saw it
     rows = read_entities(path)
