@@ -54,8 +54,9 @@ def reported(interrupted=None, os_error=None):
         yield
     except MbctlError as exc:
         _fail(str(exc))
-    except KeyboardInterrupt:
-        _interrupted(interrupted() if interrupted is not None else "")
+    except KeyboardInterrupt as exc:
+        message = getattr(exc, "message", None)  # mbctl.rundir.RunInterrupted: what was kept, and where
+        _interrupted(message or (interrupted() if interrupted is not None else ""))
     except OSError as exc:
         if os_error is None:
             raise
@@ -438,6 +439,8 @@ def sweep(
     ] = 10.0,
     out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Output directory [default: runs/<study>-sweep].")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print every row as JSON (strict: null for missing values).")] = False,
+    yes: Annotated[bool, typer.Option("--yes", help="Run a sweep of more cases than mbctl runs unasked "
+                                      "(mbctl.sweep.MAX_CASES).")] = False,
 ):
     """Run a grid or a Monte Carlo of variations of a study, for every controller, on Dask.
 
@@ -448,38 +451,61 @@ def sweep(
     sidecar text, so workers need no shared file system. The exit status is 1 when any
     (case, controller) failed or diverged; the CSV and the figure are written anyway.
     """
+    from mbctl.rundir import RunDirectory, RunInterrupted, keep_message
+
     out_dir = None
     with reported(interrupted=lambda: f"{out_dir or 'the sweep'} is unfinished",
                   os_error=lambda exc: f"{out_dir}: cannot write the sweep ({exc.strerror or exc})"):
         from mbctl.study import check_controllers, study_from_dict
-        from mbctl.sweep import (case_configs, parse_perturb, parse_vary, plan_sweep, plot_sweep,
-                                 run_sweep, strict_json, write_csv)
+        from mbctl.sweep import (SchedulerLost, SweepWriter, case_configs, parse_perturb, parse_vary,
+                                 plan_sweep, plot_sweep, run_sweep, strict_json)
 
         if workers is not None and workers < 1:
             raise MbctlError(f"--workers {workers}; expected >= 1 (or leave it out: one per core)")
         raw, source = _raw_study(target)
         config = study_from_dict(raw, Path(source) if source else None)
         out_dir = out or Path("runs") / f"{config.name}-sweep"
+        rundir = RunDirectory(out_dir, "sweep")
+        rundir.check()  # before any work: a directory that is not a sweep's is refused
         controllers = check_controllers(config, ctrl)
         plan = plan_sweep(
             raw if not source else _with_source(raw, source),
             [parse_vary(v) for v in vary or []], samples, [parse_perturb(p) for p in perturb or []], seed,
+            confirm=yes, estimate=_sweep_estimate(config, vary, samples, controllers, scheduler, workers),
         )
         if not plan.keys:
             raise MbctlError("nothing to sweep: give --vary section.key=V1,V2 or --samples N --perturb ...")
+        for note in plan.notes:
+            typer.echo(f"mbctl: note: {note}", err=True)
         configs = case_configs(raw, source, plan)
         from mbctl.study import prepare, preflight
 
         nominal = preflight(config, controllers, prepare(config))  # of the nominal study
         for line in nominal.warnings() if nominal is not None else []:
             typer.echo(f"mbctl: warning: pre-flight (nominal study): {line}", err=True)
-        out_dir.mkdir(parents=True, exist_ok=True)
         typer.echo(f"sweep: {len(plan.cases)} cases x {len(controllers)} controllers "
                    f"({', '.join(controllers)}) on {scheduler or 'a local cluster'}", err=True)
-        result = run_sweep(raw, source, plan, controllers, scheduler=scheduler, workers=workers,
-                           progress=_bar("cases"), configs=configs, timeout=timeout)
-        csv_path = write_csv(result, out_dir / "sweep.csv")
-        fig = plot_sweep(result, out_dir / "sweep.png")
+        with rundir:
+            writer = SweepWriter(rundir.open(), plan, controllers, source)
+            try:
+                result = run_sweep(raw, source, plan, controllers, scheduler=scheduler, workers=workers,
+                                   progress=_bar("cases"), configs=configs, timeout=timeout, on_rows=writer.add)
+            except KeyboardInterrupt:
+                done = writer.stop(controllers)
+                raise RunInterrupted(keep_message(rundir, f"{done} of {len(plan.cases)} cases done" if done
+                                                  else None)) from None
+            except SchedulerLost as exc:
+                done = writer.stop(controllers)
+                where = keep_message(rundir, "cases" if done else None, short=True)
+                raise MbctlError(f"{exc}" + (f", {where}" if where else "")) from None
+            except BaseException:
+                writer.close()
+                raise
+            csv_name = writer.finish(result).name
+            fig = plot_sweep(result, rundir.staging / "sweep.png")
+            rundir.commit()
+        csv_path = out_dir / csv_name
+        fig = out_dir / fig.name if fig is not None else None
     if as_json:
         typer.echo(strict_json(result.rows))
     else:
@@ -518,6 +544,27 @@ def format_sweep(result, plan, controllers, samples, csv_path, fig) -> str:
         lines.append(f"{row['status']}: case {row['case']} ({params}) {row['controller']}: {row['error']}")
     lines.append(f"wrote {csv_path}" + (f" and {fig}" if fig else ""))
     return "\n".join(lines)
+
+
+def _sweep_estimate(config, vary, samples, controllers, scheduler, workers) -> str:
+    """A rough wall time of a sweep, for the refusal of a very large one."""
+    import os
+
+    from mbctl.sweep import STEP_COST_S
+    from mbctl.trajectories import make_trajectory
+
+    try:
+        n_values = [len([v for v in spec.partition("=")[2].split(",") if v.strip()]) for spec in vary or []]
+        n_cases = math.prod(n_values) * max(1, samples)
+        n_steps = (config.duration or make_trajectory(config.reference).duration) / config.ts
+        n_workers = workers or (None if scheduler else os.cpu_count() or 1)
+        seconds = n_cases * len(controllers) * n_steps * STEP_COST_S / (n_workers or 1)
+    except Exception:  # noqa: BLE001 - an estimate only; the plan's own checks come next
+        return ""
+    when = f"{seconds / 3600:.1f} h" if seconds >= 3600 else f"{seconds / 60:.0f} min"
+    on = f"{n_workers} workers" if n_workers else "one worker (more divide it)"
+    return (f"{n_cases * len(controllers)} runs of {n_steps:.0f} steps, roughly {when} on {on} "
+            f"at {STEP_COST_S * 1e3:g} ms a step; ")
 
 
 def _fmt_param(v) -> str:

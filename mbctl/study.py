@@ -643,6 +643,20 @@ def run_study(
                 "the directory is unchanged"
             ) from None
 
+    analysis = []
+    finished: dict = {}  # name -> metrics, as each controller finishes
+
+    def summary_of(metrics: dict, n_steps: int) -> dict:
+        return {
+            "study": config.name,
+            "source": config.source,
+            "robot": config.robot,
+            "n_steps": n_steps,
+            "ts": config.ts,
+            "controllers": metrics,
+            "analysis": analysis[0].to_dict() if analysis and analysis[0] is not None else None,
+        }
+
     def write(name, res, plant_robot):
         _write(rundir.staging / f"{name}.npz", lambda p: save_npz(res, p))
         if record:
@@ -650,23 +664,26 @@ def run_study(
 
             _write(rundir.staging / f"{name}.rrd", lambda p: write_recording(res, p, config, plant_robot))
             recordings[name] = out_dir / f"{name}.rrd"
+        # what an interrupt or a kill keeps (mbctl.rundir): the controllers finished so far
+        finished[name] = res.metrics
+        partial = {**summary_of(dict(finished), res.t.size), "complete": False,
+                   "unfinished": [c for c in controllers if c not in finished]}
+        if len(finished) == 1:
+            _write(rundir.staging / "study.toml", lambda p: p.write_text(to_toml(config.to_dict())))
+        _write(rundir.staging / "summary.json", lambda p: p.write_text(json.dumps(partial, indent=2)))
 
-    analysis = []
     with rundir:
-        results, _ = simulate(
-            config, controllers, horizon_every=config.record.horizon_every if record else 0,
-            echo=echo, on_result=write, on_prepared=rundir.open, on_analysis=analysis.append,
-        )
+        try:
+            results, _ = simulate(
+                config, controllers, horizon_every=config.record.horizon_every if record else 0,
+                echo=echo, on_result=write, on_prepared=rundir.open, on_analysis=analysis.append,
+            )
+        except KeyboardInterrupt:
+            from mbctl.rundir import interrupted
+
+            raise interrupted(rundir, list(finished), "controller") from None
         n_steps = next(iter(results.values())).t.size
-        summary = {
-            "study": config.name,
-            "source": config.source,
-            "robot": config.robot,
-            "n_steps": n_steps,
-            "ts": config.ts,
-            "controllers": {name: res.metrics for name, res in results.items()},
-            "analysis": analysis[0].to_dict() if analysis and analysis[0] is not None else None,
-        }
+        summary = summary_of({name: res.metrics for name, res in results.items()}, n_steps)
         _write(rundir.staging / "study.toml", lambda p: p.write_text(to_toml(config.to_dict())))
         _write(rundir.staging / "summary.json", lambda p: p.write_text(json.dumps(summary, indent=2)))
         rundir.commit()

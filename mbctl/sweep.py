@@ -78,9 +78,11 @@ def parse_vary(spec: str) -> tuple[str, list]:
     """'plant.payload_scale=0.8,1,1.2' -> ('plant.payload_scale', [0.8, 1, 1.2])."""
     key, sep, values = spec.partition("=")
     key = key.strip()
-    if not sep or "." not in key or not values.strip():
-        raise ConfigError(f"--vary {spec!r}; expected section.key=V1,V2,... e.g. plant.payload_scale=0.8,1,1.2")
-    return key, [parse_value(v) for v in values.split(",") if v.strip()]
+    parsed = [parse_value(v) for v in values.split(",") if v.strip()]
+    if not sep or "." not in key or not parsed:
+        raise ConfigError(f"--vary {spec!r}; expected section.key=V1,V2,... (at least one value), "
+                          "e.g. plant.payload_scale=0.8,1,1.2")
+    return key, parsed
 
 
 def parse_perturb(spec: str) -> tuple[str, float]:
@@ -92,9 +94,18 @@ def parse_perturb(spec: str) -> tuple[str, float]:
         frac = float(text[:-1]) / 100 if text.endswith("%") else float(text)
     except ValueError:
         frac = -1.0
-    if not sep or "." not in key or not frac >= 0:
-        raise ConfigError(f"--perturb {spec!r}; expected section.key=±PCT, e.g. plant.payload_scale=±20%")
+    if not sep or "." not in key or not (0 <= frac < math.inf):
+        raise ConfigError(f"--perturb {spec!r}; expected section.key=±PCT (a finite percentage), "
+                          "e.g. plant.payload_scale=±20%")
     return key, frac
+
+
+MAX_CASES = 2000  # a larger sweep runs only with --yes (confirm=True)
+STEP_COST_S = 2e-4  # a rough cost of one control step of one controller on one worker [s]
+
+
+class NeedsConfirmation(ConfigError):
+    """A plan larger than MAX_CASES, not confirmed."""
 
 
 @dataclass
@@ -104,22 +115,42 @@ class SweepPlan:
     keys: list[str]  # every key a case sets (grid axes, then perturbed keys)
     cases: list[dict] = field(default_factory=list)
     grid_keys: list[str] = field(default_factory=list)  # the --vary axes only
+    notes: list[str] = field(default_factory=list)  # what the plan changed of what was asked (rounding)
 
 
 def plan_sweep(raw_study: dict, vary: list[tuple[str, list]], samples: int = 0,
-               perturb: list[tuple[str, float]] | None = None, seed: int = 0) -> SweepPlan:
+               perturb: list[tuple[str, float]] | None = None, seed: int = 0, *, confirm: bool = False,
+               estimate: str = "") -> SweepPlan:
     """The grid of ``vary`` values; with ``samples`` > 0, that many Monte Carlo draws per
-    grid point, each ``perturb`` key uniform in nominal * (1 ± fraction)."""
+    grid point, each ``perturb`` key uniform in nominal * (1 ± fraction) (an integer key
+    rounded to the nearest integer, said in ``notes``). A key given twice, ``samples``
+    without ``perturb`` (identical cases) and more than MAX_CASES cases without
+    ``confirm`` are errors; ``estimate`` is added to the last ("about 3 h; ")."""
     from mbctl.study import study_from_dict
 
     perturb = perturb or []
+    for option, pairs in (("--vary", vary), ("--perturb", perturb)):
+        seen: set = set()
+        for key, _ in pairs:
+            if key in seen:
+                raise ConfigError(f"{option} {key} is given twice; give each key once"
+                                  + (f", with all its values ({key}=V1,V2,...)" if option == "--vary" else ""))
+            seen.add(key)
     keys = [k for k, _ in vary] + [k for k, _ in perturb if k not in dict(vary)]
-    grid = list(itertools.product(*[vals for _, vals in vary])) if vary else [()]
     if samples < 0:
         raise ConfigError(f"--samples {samples}; expected >= 0")
     if perturb and samples == 0:
         raise ConfigError("--perturb needs --samples N (the number of Monte Carlo draws)")
+    if samples and not perturb:
+        raise ConfigError(f"--samples {samples} without --perturb would run {samples} identical cases; "
+                          "give --perturb section.key=±PCT")
+    n_cases = math.prod(len(vals) for _, vals in vary) * max(1, samples)
+    if n_cases > MAX_CASES and not confirm:
+        raise NeedsConfirmation(
+            f"the sweep has {n_cases} cases (more than {MAX_CASES}); {estimate or ''}add --yes to run it")
+    grid = list(itertools.product(*[vals for _, vals in vary])) if vary else [()]
     rng = np.random.default_rng(seed)
+    integer_keys: set = set()
     cases = []
     for point in grid:
         base = dict(zip([k for k, _ in vary], point))
@@ -134,12 +165,18 @@ def plan_sweep(raw_study: dict, vary: list[tuple[str, list]], samples: int = 0,
                 value = getattr(getattr(nominal, section, None), name, None)
                 if not isinstance(value, (int, float)) or isinstance(value, bool):
                     raise ConfigError(f"--perturb {key}: not a numeric study key")
-                case[key] = float(value) * (1.0 + rng.uniform(-frac, frac))
+                drawn = float(value) * (1.0 + rng.uniform(-frac, frac))
+                if isinstance(value, int):  # an integer key (mpc.Np): the nearest integer
+                    integer_keys.add(key)
+                    drawn = int(round(drawn))
+                case[key] = drawn
             cases.append(case)
+    notes = [f"--perturb {key}: an integer key, each draw rounded to the nearest integer" for key in
+             sorted(integer_keys)]
     # Validate every case now: a bad key fails before any work is sent out.
     for case in cases:
         study_from_dict(raw_study, None, case)
-    return SweepPlan(keys=keys, cases=cases, grid_keys=[k for k, _ in vary])
+    return SweepPlan(keys=keys, cases=cases, grid_keys=[k for k, _ in vary], notes=notes)
 
 
 def case_configs(raw_study: dict, source: str, plan: SweepPlan):
@@ -170,6 +207,12 @@ def _error_text(exc: BaseException) -> str:
 
 def _task_error_text(exc: BaseException) -> str:
     """One line for a task that died before or outside :func:`run_case`."""
+    last = getattr(exc, "last_worker", None)  # distributed's KilledWorker
+    if last is not None:
+        where = getattr(last, "address", None) or str(last)
+        tries = getattr(exc, "allowed_failures", None)
+        return (f"the Dask worker {where} died running this case"
+                + (f" (tried on {tries + 1} workers, each died)" if isinstance(tries, int) else ""))
     text = _error_text(exc)
     if "deserializ" in text.lower():
         return ("a worker could not load the task: the workers need the same mbctl and the same "
@@ -205,10 +248,33 @@ def _reuse_cache() -> dict:
 def run_cases(batch: list, controllers: list[str]) -> list[dict]:
     """Several cases in one task: ``batch`` is [(config, case_id, overrides), ...]; the
     rows of every case, each case with its own outcomes (see :func:`run_case`)."""
+    from mbctl.controllers import CONTROLLERS
+
+    missing = [c for c in controllers if c not in CONTROLLERS]
+    if missing:  # a plugin installed where the sweep started, not on this worker
+        where = _worker_address()
+        rows = []
+        for _config, case_id, overrides in batch:
+            for name in controllers:
+                why = (f"controller {name!r} is not installed on the Dask worker {where}: install its "
+                       "plugin there (as where the sweep started) and restart the worker"
+                       if name in missing else "not run: another controller of the case is missing on the worker")
+                rows.append({"case": case_id, **overrides, "controller": name, "status": "failed", "error": why,
+                             **dict.fromkeys(METRICS)})
+        return rows
     rows = []
     for config, case_id, overrides in batch:
         rows.extend(run_case(config, case_id, overrides, controllers))
     return rows
+
+
+def _worker_address() -> str:
+    try:
+        from distributed import get_worker
+
+        return get_worker().address
+    except Exception:  # noqa: BLE001 - not on a Dask worker
+        return "(this process)"
 
 
 def _run_case(config, case_id, overrides, controllers):
@@ -358,24 +424,37 @@ def check_scheduler(address: str, timeout: float = 5.0) -> str:
     host = host.strip("[]")
     if not colon or not host or not port.isdigit() or not 0 < int(port) < 65536:
         raise ConfigError(f"--scheduler {address}: expected tcp://HOST:PORT, e.g. tcp://127.0.0.1:8786")
+    deadline = time.monotonic() + timeout
+
+    def read(sock, n: int) -> bytes:
+        data = b""
+        while len(data) < n:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise socket.timeout
+            sock.settimeout(left)
+            chunk = sock.recv(min(n - len(data), 65536))
+            if not chunk:
+                break
+            data += chunk
+        return data
+
     try:
         with socket.create_connection((host, int(port)), timeout=timeout) as sock:
-            # A Dask scheduler speaks first: its handshake starts with the 8-byte length
-            # of a small message. An HTTP server waits for a request; a proxy sends text.
-            sock.settimeout(timeout)
-            head = b""
-            while len(head) < 8:
-                chunk = sock.recv(8 - len(head))
-                if not chunk:
-                    break
-                head += chunk
+            # A Dask scheduler speaks first: its handshake is the 8-byte length of a small
+            # message, then the message. An HTTP server waits for a request; a proxy sends
+            # text; a stalled server sends part of it: all within the one deadline.
+            head = read(sock, 8)
+            size = struct.unpack("<Q", head)[0] if len(head) == 8 else 0
+            if 0 < size < 1 << 24 and len(read(sock, size)) < size:
+                size = 0
     except socket.timeout:
         raise ConfigError(f"--scheduler {address}: no Dask scheduler answered within {timeout:g} s "
                           "(nothing there, or not a Dask scheduler)") from None
     except OSError as exc:
         raise ConfigError(f"--scheduler {address}: cannot reach a Dask scheduler "
                           f"({exc.strerror or exc})") from None
-    if len(head) < 8 or not 0 < struct.unpack("<Q", head)[0] < 1 << 24:
+    if not 0 < size < 1 << 24:
         raise ConfigError(f"--scheduler {address}: the server there is not a Dask scheduler "
                           "(start one with `dask scheduler`)")
     return f"tcp://{rest}"
@@ -391,21 +470,47 @@ def _quiet_dask_logs() -> None:
     errors itself, in one line."""
     import logging
 
-    for name in ("distributed", "tornado", "asyncio"):
-        logging.getLogger(name).setLevel(logging.CRITICAL)
+    roots = ("distributed", "tornado", "asyncio", "dask")
+    names = [n for n in list(logging.root.manager.loggerDict) if n.split(".")[0] in roots]
+    for name in (*roots, *names):
+        logging.getLogger(name).setLevel(logging.CRITICAL + 10)  # above CRITICAL: nothing
+
+
+class SchedulerLost(MbctlError):
+    """The Dask scheduler went away in the middle of a sweep; ``rows`` are the outcomes of
+    the ``done`` cases (of ``total``) that had finished."""
+
+    def __init__(self, address: str, rows: list, done: int, total: int):
+        super().__init__(f"the scheduler at {address} went away; {done} of {total} cases done")
+        self.address, self.rows, self.done, self.total = address, rows, done, total
+
+
+POLL_S = 1.0  # how often the wait asks the scheduler for its workers [s]
+
+
+def _workers_of(client, timeout: float) -> dict:
+    """The scheduler's workers (address -> threads), within ``timeout`` s; raises when the
+    scheduler does not answer."""
+    return client.nthreads(callback_timeout=timeout)
 
 
 def run_sweep(raw_study: dict, source: str, plan: SweepPlan, controllers: list[str], *,
               scheduler: str | None = None, workers: int | None = None, progress=None,
-              configs: list | None = None, timeout: float = 10.0) -> SweepResult:
+              configs: list | None = None, timeout: float = 10.0, on_rows=None) -> SweepResult:
     """Run every case of ``plan`` for every controller on Dask; see the module docstring.
 
     timeout: how long to wait for the scheduler [s]: the Dask client's connection
         timeout; the handshake probe of an external ``scheduler`` (:func:`check_scheduler`)
-        gets half of it.
+        must complete within it, and so must every later question to the scheduler.
 
     ``configs`` are the cases' resolved studies (:func:`case_configs`), built here if not
-    given; each task carries its study and robot text, nothing is read on the workers."""
+    given; each task carries its study and robot text, nothing is read on the workers.
+
+    on_rows(rows, cases_done, cases_total): called as each task finishes, with its rows
+    (:class:`SweepWriter` keeps them on disk). A scheduler that goes away, or stops
+    answering for ``timeout`` s, raises :class:`SchedulerLost` with the rows so far; a
+    cluster left without workers for ``timeout`` s fails the cases left, naming the
+    workers that went away (Dask itself retries a lost worker's cases on the others)."""
     if workers is not None and workers < 1:
         raise ConfigError(f"--workers {workers}; expected >= 1")
     if not (math.isfinite(timeout) and timeout > 0):
@@ -414,9 +519,10 @@ def run_sweep(raw_study: dict, source: str, plan: SweepPlan, controllers: list[s
         configs = case_configs(raw_study, source, plan)
     t0 = time.perf_counter()
     if scheduler:
-        scheduler = check_scheduler(scheduler, timeout / 2)
-    _quiet_dask_logs()
+        scheduler = check_scheduler(scheduler, timeout)
     from dask.distributed import Client, as_completed
+
+    _quiet_dask_logs()  # after the import: distributed sets its loggers' levels when imported
 
     with contextlib.ExitStack() as stack:
         if scheduler:
@@ -433,7 +539,18 @@ def run_sweep(raw_study: dict, source: str, plan: SweepPlan, controllers: list[s
         stack.callback(_close_quietly, client)
         if not scheduler:
             client.wait_for_workers(workers or os.cpu_count() or 1, timeout=60)
-        n_workers = len(client.scheduler_info()["workers"])
+        n_workers, until = 0, time.monotonic() + timeout
+        while not n_workers:  # an external cluster's workers may still be starting
+            try:
+                n_workers = len(_workers_of(client, timeout))
+            except Exception as exc:  # noqa: BLE001 - it answered the handshake, then nothing
+                raise ConfigError(f"{address}: the Dask scheduler did not answer within {timeout:g} s "
+                                  f"({_error_text(exc)})") from None
+            if not n_workers:
+                if time.monotonic() > until:
+                    raise ConfigError(f"--scheduler {address}: no Dask worker joined within {timeout:g} s; "
+                                      f"start one (`dask worker {address}`) or raise --timeout")
+                time.sleep(0.2)
         # Cases go out in batches (fewer tasks for the scheduler, and a worker reuses what
         # consecutive cases of the same controller side share) that shrink towards the
         # end, so that the workers finish together (batch_sizes).
@@ -446,36 +563,153 @@ def run_sweep(raw_study: dict, source: str, plan: SweepPlan, controllers: list[s
         rows = []
         done = 0
         pending = as_completed(futures)
+        where = address if scheduler else f"the local Dask cluster ({address})"
+        seen = set(_workers_of(client, timeout))
+        next_poll = time.monotonic() + POLL_S
+        alone_since = None  # since when no worker is left
+
+        finished: set = set()
+
+        def finish(fut, fut_rows) -> None:
+            nonlocal done
+            finished.add(fut)
+            rows.extend(fut_rows)
+            done += len(futures[fut])
+            if on_rows is not None:
+                on_rows(fut_rows, done, len(items))
+            if progress is not None:
+                progress(done, len(items))
+
+        def failed_rows(fut, text):
+            return [{"case": i, **plan.cases[i], "controller": c, "status": "failed", "error": text}
+                    for i in futures[fut] for c in controllers]
+
         while not pending.is_empty():
-            # polled, so that a Ctrl-C stops the wait at once (a blocking wait defers it)
+            # polled, so that a Ctrl-C stops the wait at once (a blocking wait defers it),
+            # and so that every wait has a deadline: a scheduler that stops answering, or a
+            # cluster left without workers, ends the wait (the cases finished are kept)
             batch = pending.next_batch(block=False)
-            if not batch:
-                time.sleep(0.05)
+            if batch:
+                for fut in batch:
+                    try:
+                        fut_rows = fut.result(timeout=timeout)
+                    except KeyboardInterrupt:
+                        raise
+                    except BaseException as exc:  # noqa: BLE001 - the task died (a worker lost, cancelled, ...)
+                        if fut.status == "cancelled" or client.status not in ("running", "newly-created"):
+                            raise SchedulerLost(where, rows, done, len(items)) from None
+                        fut_rows = failed_rows(fut, _task_error_text(exc))
+                    finish(fut, fut_rows)
                 continue
-            for fut in batch:
-                try:
-                    rows.extend(fut.result())
-                except Exception as exc:  # noqa: BLE001 - the task itself died (a worker lost, ...)
-                    rows.extend({"case": i, **plan.cases[i], "controller": c, "status": "failed",
-                                 "error": _task_error_text(exc)} for i in futures[fut] for c in controllers)
-                done += len(futures[fut])
-                if progress is not None:
-                    progress(done, len(items))
+            time.sleep(0.05)
+            now = time.monotonic()
+            if now < next_poll:
+                continue
+            next_poll = now + POLL_S
+            try:
+                workers = _workers_of(client, timeout)
+            except KeyboardInterrupt:
+                raise
+            except BaseException:  # noqa: BLE001 - no answer within the timeout, a closed comm, ...
+                raise SchedulerLost(where, rows, done, len(items)) from None
+            if workers:
+                seen |= set(workers)
+                alone_since = None
+                continue
+            alone_since = alone_since or now
+            if now - alone_since < max(timeout, 2 * POLL_S):
+                continue
+            # no worker for the timeout: the cases left fail, naming the workers that went away
+            gone = ", ".join(sorted(seen)) or "none had joined"
+            text = (f"no Dask worker left at {where} for {now - alone_since:.0f} s (the workers that went "
+                    f"away: {gone}); start workers, or rerun the cases that failed")
+            left = [f for f in futures if f not in finished]
+            with contextlib.suppress(Exception):
+                client.cancel(left)
+            for fut in left:
+                finish(fut, failed_rows(fut, text))
+            break
     rows.sort(key=lambda r: (r["case"], controllers.index(r["controller"])))
     return SweepResult(rows, plan.keys, controllers, time.perf_counter() - t0, n_workers, plan.grid_keys)
 
 
+def csv_columns(keys) -> list[str]:
+    return ["case", *keys, "controller", "status", "stable", "growth_rate_per_s", *METRICS, "error"]
+
+
+def _csv_cell(value):
+    return "" if value is None else value
+
+
 def write_csv(result: SweepResult, path: Path) -> Path:
-    columns = ["case", *result.keys, "controller", "status", "stable", "growth_rate_per_s", *METRICS, "error"]
+    columns = csv_columns(result.keys)
     tmp = path.with_name(f".{path.name}.part")
     with open(tmp, "w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=columns, extrasaction="ignore")
         writer.writeheader()
         for row in result.rows:
-            writer.writerow({c: ("" if row.get(c) is None else row.get(c)) for c in columns})
+            writer.writerow({c: _csv_cell(row.get(c)) for c in columns})
     os.replace(tmp, path)
     result.csv_path = path
     return path
+
+
+class SweepWriter:
+    """A sweep's run directory while it runs (a :class:`mbctl.rundir.RunDirectory` staging
+    directory): sweep.csv gets the rows of each case as it finishes (flushed, so a sweep
+    killed after 8 of 16 cases leaves 8 cases' rows), and sweep.json, the marker of a sweep
+    run, says how many cases are done and whether the sweep is complete."""
+
+    def __init__(self, directory: Path, plan: SweepPlan, controllers: list[str], source: str = ""):
+        self.directory = Path(directory)
+        self.columns = csv_columns(plan.keys)
+        self.rows: list[dict] = []
+        self.meta = {"kind": "sweep", "complete": False, "cases": len(plan.cases), "cases_done": 0,
+                     "controllers": list(controllers), "keys": list(plan.keys), "grid_keys": list(plan.grid_keys),
+                     "source": source}
+        self._fh = open(self.directory / "sweep.csv", "w", newline="")
+        self._csv = csv.DictWriter(self._fh, fieldnames=self.columns, extrasaction="ignore")
+        self._csv.writeheader()
+        self._fh.flush()
+        self._marker()
+
+    def _marker(self) -> None:
+        from mbctl._util import atomic_write
+
+        text = strict_json(self.meta)
+        atomic_write(self.directory / "sweep.json", lambda p: p.write_text(text))
+
+    def add(self, rows: list[dict], done: int, total: int) -> None:
+        """The rows of finished cases (``done`` of ``total`` cases now)."""
+        for row in rows:
+            self._csv.writerow({c: _csv_cell(_finite_or_none(row.get(c))) for c in self.columns})
+        self._fh.flush()
+        self.rows.extend(rows)
+        self.meta["cases_done"] = done
+        self._marker()
+
+    def close(self) -> None:
+        if not self._fh.closed:
+            self._fh.close()
+
+    def stop(self, controllers: list[str]) -> int:
+        """An unfinished sweep: sweep.csv rewritten in case order; the number of cases done."""
+        self.close()
+        order = {c: i for i, c in enumerate(controllers)}
+        self.rows.sort(key=lambda r: (r["case"], order.get(r["controller"], 0)))
+        result = SweepResult(self.rows, self.meta["keys"], controllers, 0.0, 0, self.meta["grid_keys"])
+        write_csv(result, self.directory / "sweep.csv")
+        self._marker()
+        return self.meta["cases_done"]
+
+    def finish(self, result: SweepResult) -> Path:
+        """The complete sweep: sweep.csv in case order, and the marker says complete."""
+        self.close()
+        path = write_csv(result, self.directory / "sweep.csv")
+        self.meta.update(complete=True, cases_done=self.meta["cases"], workers=result.workers,
+                         wall_s=result.wall_s)
+        self._marker()
+        return path
 
 
 def summarize(result: SweepResult, metric: str = "e_rms_mm") -> list[tuple]:
@@ -530,7 +764,8 @@ def plot_sweep(result: SweepResult, path: Path, metrics=("e_max_mm", "e_rms_mm",
                 ax.plot(xs[order], ys[order], ".", alpha=0.35, color=line.get_color())
         ax.set_ylabel(metric.replace("_mm", " [mm]").replace("_nm", " [N m]"))
         ax.grid(alpha=0.3)
-        ax.legend()
+        if ax.get_legend_handles_labels()[0]:  # no line when every case failed
+            ax.legend()
     axes[-1].set_xlabel(key)
     if not numeric:
         axes[-1].set_xticks(range(len(categories)), categories)
