@@ -214,6 +214,9 @@ def study(
         for path in figures:
             typer.echo(f"  wrote {path}")
         if spawn:
+            if not result.recordings:
+                _fail("--spawn: this run wrote no recordings (recording is off); run it without --no-record "
+                      "(or record.enabled = true)")
             _open_viewer(list(result.recordings.values()))
     from mbctl.simulate import any_diverged
 
@@ -288,15 +291,26 @@ def view(
     ctrl: Annotated[Optional[list[str]], typer.Option("--ctrl", "-c", help="Only these controllers.")] = None,
 ):
     """Open a past run's recordings in the Rerun viewer (needs a display)."""
+    from mbctl.recording import check_recording
+    from mbctl.report import load_run
     from mbctl.rundir import is_inside
 
-    # only recordings inside the run directory (a link to a file elsewhere is not opened)
-    paths = sorted(p for p in Path(run_dir).glob("*.rrd") if p.is_file() and is_inside(p, Path(run_dir)))
-    if ctrl:
-        paths = [p for p in paths if p.stem in ctrl]
-    if not paths:
-        _fail(f"{run_dir}: no .rrd recordings" + (f" for {', '.join(ctrl)}" if ctrl else "")
-              + "; run `mbctl study` with recording on")
+    with reported():
+        run = load_run(Path(run_dir))  # every field and array of the run, before anything opens
+        if ctrl:
+            unknown = [c for c in ctrl if c not in run.controllers]
+            if unknown:
+                raise MbctlError(f"{run_dir}: no controller {unknown[0]!r} in this run; it has "
+                                 f"{', '.join(run.controllers)}")
+        # only recordings of the run's controllers, inside the run directory (a link to a
+        # file elsewhere is not opened), each a whole Rerun recording
+        paths = [Path(run_dir) / f"{name}.rrd" for name in (ctrl or run.controllers)]
+        paths = [p for p in paths if p.is_file() and is_inside(p, Path(run_dir))]
+        if not paths:
+            raise MbctlError(f"{run_dir}: no .rrd recordings" + (f" for {', '.join(ctrl)}" if ctrl else "")
+                             + "; run `mbctl study` with recording on")
+        for path in paths:
+            check_recording(path)
     _open_viewer(paths)
 
 
@@ -632,31 +646,55 @@ def tune(
     tuned.toml (run it with `mbctl study DIR/tuned.toml`), pareto.png and candidates.csv.
     Exit status 1 when no candidate meets every constraint."""
     from mbctl import tune as tn
+    from mbctl.rundir import RunDirectory
 
     out_dir = None
     try:
         if workers is not None and workers < 1:
             raise MbctlError(f"--workers {workers}; expected >= 1 (or leave it out: one per core)")
+        if not (math.isfinite(swing_bound) and swing_bound > 0):
+            raise MbctlError(f"--swing-bound {swing_bound:g} rad; expected a finite number > 0")
+        if not (math.isfinite(std_ratio) and std_ratio >= 0):
+            raise MbctlError(f"--std-ratio {std_ratio:g}; expected a finite number >= 0 (0 drops the check)")
         config = load_target(target, set_, find_equilibrium)
         fixed = {item.partition("=")[0].strip() for item in set_ or []}
         out_dir = out or Path("runs") / f"{config.name}-tune"
-        out_dir.mkdir(parents=True, exist_ok=True)
+        # one run-directory discipline (mbctl.rundir): a directory that is not a tune's is
+        # refused before any work, and the results replace an earlier tune's as a whole
+        rundir = RunDirectory(out_dir, "tune")
+        rundir.check()
         result = tn.tune(config, ctrl, budget=budget, seeds=seeds, swing_bound=swing_bound, std_ratio=std_ratio,
                          fixed=fixed,
                          scheduler=scheduler, workers=workers, progress_linear=_bar("candidates (linear)"),
                          progress_plant=_bar("runs (plant)"), echo=lambda s: typer.echo(s, err=True))
-        csv_path = tn.write_candidates(result, out_dir / "candidates.csv")
-        fig = tn.plot_pareto(result, out_dir / "pareto.png") if result.kept else None
-        tuned = tn.write_tuned(result, out_dir / "tuned.toml") if result.chosen is not None else None
+        with rundir:
+            staging = rundir.open()
+            names = [tn.write_candidates(result, staging / "candidates.csv").name]
+            names.append(tn.plot_pareto(result, staging / "pareto.png").name if result.kept else None)
+            names.append(tn.write_tuned(result, staging / "tuned.toml").name if result.chosen is not None else None)
+            _write_tune_marker(staging, result)
+            rundir.commit()
+        csv_path, fig, tuned = (out_dir / n if n else None for n in names)
     except MbctlError as exc:
         _fail(str(exc))
     except KeyboardInterrupt:
-        _interrupted(f"{out_dir or 'the tune'} is unfinished")
+        _interrupted(f"{out_dir or 'the tune'} is unfinished; nothing in it was changed")
     except OSError as exc:
-        _fail(f"{out_dir}: cannot write the tune's results ({exc.strerror or exc})")
+        _fail(f"{out_dir}: cannot write the tune's results ({exc.strerror or exc}); nothing in it was changed")
     typer.echo(format_tune(result, csv_path, fig, tuned))
     if result.chosen is None:
         _fail(tn.failure_message(result) + f"; every candidate is in {csv_path}")
+
+
+def _write_tune_marker(directory: Path, result) -> None:
+    """tune.json, the marker of a tune's directory (mbctl.rundir)."""
+    from mbctl._util import atomic_write
+
+    meta = {"kind": "tune", "complete": True, "study": result.config.name, "controller": result.controller,
+            "candidates": len(result.candidates),
+            "chosen": result.chosen.id if result.chosen is not None else None}
+    text = json.dumps(meta, indent=2)
+    atomic_write(directory / "tune.json", lambda p: p.write_text(text))
 
 
 def format_tune(result, csv_path, fig, tuned) -> str:

@@ -222,3 +222,24 @@ def has_blueprint(path: Path) -> bool:
     from rerun.chunk import RrdReader
 
     return bool(RrdReader(str(path)).blueprints())
+
+
+def check_recording(path: Path) -> None:
+    """Refuse, with one line naming the file, an ``.rrd`` that is not a whole Rerun
+    recording (a foreign file, a truncated one): every chunk is read, as a viewer would."""
+    import warnings
+
+    from mbctl.errors import ConfigError
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # "no footer/manifest": a truncated recording
+            from rerun.chunk import RrdReader
+
+            for _chunk in RrdReader(str(path)).stream():
+                pass
+    except Exception as exc:  # noqa: BLE001 - RuntimeError from the reader, a RerunWarning, OSError
+        why = " ".join(str(exc).split()).replace(f" at {path}", "")
+        if "footer" in why or "manifest" in why:
+            why = "it is truncated (no footer): the run that wrote it did not finish"
+        raise ConfigError(f"{path}: not a readable Rerun recording ({why})") from None

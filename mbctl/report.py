@@ -113,11 +113,143 @@ def _output_labels(metrics: dict, n_out: int) -> tuple[str, ...]:
     return ("y",) if n_out == 1 else tuple(f"y{j + 1}" for j in range(n_out))
 
 
+MAX_NAME_BYTES = 200  # a controller's name names its files: <name>.npz, <name>.rrd
+
+
+def check_file_name(name, what: str) -> str | None:
+    """Why ``name`` cannot name a file of a run directory (None: it can): a plain,
+    printable, one-line name of at most MAX_NAME_BYTES bytes."""
+    if not isinstance(name, str) or not name:
+        return f"{what} {name!r} is not a name"
+    if name in (".", "..") or "/" in name or "\\" in name or "\0" in name:
+        return f"{what} {name!r}, not a plain name"
+    if not name.isprintable():
+        return f"{what} {name!r} has a control character (a newline, an escape); expected a printable name"
+    if len(name.encode("utf-8", "surrogateescape")) > MAX_NAME_BYTES:
+        return f"{what} of {len(name)} characters; expected at most {MAX_NAME_BYTES} bytes (it names a file)"
+    return None
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+# summary.json: key -> (what it must be, a check); a missing key is allowed (older runs)
+_SUMMARY_FIELDS = {
+    "study": ("a string", lambda v: isinstance(v, str)),
+    "source": ("a string or null", lambda v: v is None or isinstance(v, str)),
+    "robot": ("a string or null", lambda v: v is None or isinstance(v, str)),
+    "n_steps": ("an integer >= 0", lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 0),
+    "ts": ("a finite number > 0", lambda v: _is_number(v) and np.isfinite(v) and v > 0),
+    "complete": ("true or false", lambda v: isinstance(v, bool)),
+    "unfinished": ("a list of names", lambda v: isinstance(v, list) and all(isinstance(x, str) for x in v)),
+    "analysis": ("an object or null", lambda v: v is None or isinstance(v, dict)),
+}
+_ANALYSIS_FIELDS = {
+    "controller": ("a string", lambda v: isinstance(v, str)),
+    "stable": ("true or false", lambda v: isinstance(v, bool)),
+    "marginal": ("true or false", lambda v: isinstance(v, bool)),
+    "hints": ("a list of strings", lambda v: isinstance(v, list) and all(isinstance(x, str) for x in v)),
+    "spectral_radius": ("a number or null", lambda v: v is None or _is_number(v)),
+    "dominant_hz": ("a number or null", lambda v: v is None or _is_number(v)),
+    "growth_rate_per_s": ("a number or null", lambda v: v is None or _is_number(v)),
+}
+
+
+def check_summary(summary, run_dir: Path) -> None:
+    """Every field of summary.json that the report reads has the right type; the error
+    names the field."""
+    if not isinstance(summary, dict):
+        raise _not_a_run(run_dir, "summary.json is not a JSON object")
+    for table, fields, where in ((summary, _SUMMARY_FIELDS, ""),
+                                 (summary.get("analysis") or {}, _ANALYSIS_FIELDS, "analysis.")):
+        for key, (what, ok) in fields.items():
+            if key in table and not ok(table[key]):
+                raise _not_a_run(run_dir, f"summary.json {where}{key} = {_short(table[key])}; expected {what}")
+    controllers = summary.get("controllers")
+    if not isinstance(controllers, dict) or not controllers:
+        raise _not_a_run(run_dir, "summary.json lists no controllers")
+    for name, metrics in controllers.items():
+        why = check_file_name(name, "summary.json names a controller")
+        if why:
+            raise _not_a_run(run_dir, why)
+        if not isinstance(metrics, dict):
+            raise _not_a_run(run_dir, f"summary.json controllers.{name} is not an object of metrics")
+        for key, value in metrics.items():
+            if key in ("status", "message", "diverged_joint"):
+                if value is not None and not isinstance(value, str):
+                    raise _not_a_run(run_dir, f"summary.json controllers.{name}.{key} = {_short(value)}; "
+                                     "expected a string")
+            elif value is not None and not _is_number(value) and not isinstance(value, (bool, str)):
+                raise _not_a_run(run_dir, f"summary.json controllers.{name}.{key} = {_short(value)}; "
+                                 "expected a number or null")
+
+
+def _short(value) -> str:
+    text = json.dumps(value) if not isinstance(value, str) else repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def _array(z, key: str, name: str, run_dir: Path, ndims=(1, 2), kinds="fiu") -> np.ndarray:
+    a = z[key]
+    if a.dtype.kind not in kinds or a.ndim not in ndims:
+        raise _not_a_run(run_dir, f"{name}.npz {key} has shape {a.shape} and dtype {a.dtype}; expected "
+                         f"{' or '.join(f'{d}-D' for d in ndims)} numbers")
+    return a
+
+
+def _read_npz(path: Path, name: str, run_dir: Path) -> dict:
+    """The arrays of one controller, every shape checked against ``t``."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            missing = [k for k in NPZ_KEYS if k not in z.files]
+            if missing:
+                raise _not_a_run(run_dir, f"{name}.npz has no {', '.join(missing)}")
+            t = _array(z, "t", name, run_dir, ndims=(1,))
+            data = {"t": t}
+            for key in ("r", "y", "tau"):
+                data[key] = _array(z, key, name, run_dir)
+            data["band"] = _array(z, "band", name, run_dir, ndims=(0, 1))
+            if "q" in z.files:
+                data["q"] = _array(z, "q", name, run_dir)
+            if "passive" in z.files:
+                data["passive"] = _array(z, "passive", name, run_dir, ndims=(1,), kinds="iu")
+            if "joint_names" in z.files:
+                data["joint_names"] = _array(z, "joint_names", name, run_dir, ndims=(1,), kinds="U")
+    except MbctlError:
+        raise
+    except Exception as exc:  # a truncated or foreign file: zipfile, OSError, ValueError...
+        raise _not_a_run(run_dir, f"{name}.npz is not readable: {exc}") from None
+    n = t.shape[0]
+    for key in ("r", "y", "tau", "q"):
+        if key in data and data[key].shape[0] != n:
+            raise _not_a_run(run_dir, f"{name}.npz {key} has {data[key].shape[0]} rows; t has {n}")
+    if _as_2d(data["r"]).shape != _as_2d(data["y"]).shape:
+        raise _not_a_run(run_dir, f"{name}.npz r has shape {data['r'].shape}, y {data['y'].shape}; expected the same")
+    if data["band"].size > 1:
+        raise _not_a_run(run_dir, f"{name}.npz band has {data['band'].size} values; expected one")
+    if "q" in data:
+        n_q = _as_2d(data["q"]).shape[1]
+        passive = data.get("passive", np.zeros(0, int))
+        if passive.size and (passive.min() < 0 or passive.max() >= n_q):
+            raise _not_a_run(run_dir, f"{name}.npz passive {passive.tolist()} names joints outside q's {n_q}")
+        names = data.get("joint_names")
+        if names is not None and names.size not in (0, n_q):
+            raise _not_a_run(run_dir, f"{name}.npz joint_names has {names.size} names; q has {n_q} joints")
+    return data
+
+
 def load_run(run_dir: Path) -> Run:
-    """Read a finished run directory; a :class:`ConfigError` names it if it is not one."""
+    """Read a finished run directory, every field and array checked before anything is
+    drawn; a :class:`ConfigError` names the run directory and the field if it is not one."""
     run_dir = Path(run_dir)
+    try:
+        run_dir.stat()
+    except OSError as exc:
+        raise _not_a_run(run_dir, "no such directory" if isinstance(exc, FileNotFoundError)
+                         else f"cannot read it: {exc.strerror or exc}") from None
     if not run_dir.is_dir():
-        raise _not_a_run(run_dir, "no such directory")
+        raise _not_a_run(run_dir, "not a directory")
     summary_path = run_dir / "summary.json"
     if not summary_path.is_file():
         raise _not_a_run(run_dir, "no summary.json")
@@ -125,34 +257,18 @@ def load_run(run_dir: Path) -> Run:
         summary = json.loads(summary_path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise _not_a_run(run_dir, f"summary.json is not readable JSON: {exc}") from None
-    ctrl_metrics = summary.get("controllers") if isinstance(summary, dict) else None
-    if not isinstance(ctrl_metrics, dict) or not ctrl_metrics:
-        raise _not_a_run(run_dir, "summary.json lists no controllers")
+    check_summary(summary, run_dir)
     from mbctl.rundir import is_inside
 
     controllers = {}
-    for name, metrics in ctrl_metrics.items():
-        # summary.json names files: only plain names, and only files inside run_dir
-        if not isinstance(name, str) or not name or name in (".", "..") or "/" in name \
-                or "\\" in name or "\0" in name:
-            raise _not_a_run(run_dir, f"summary.json names a controller {name!r}, not a plain name")
+    for name, metrics in summary["controllers"].items():
         path = run_dir / f"{name}.npz"
         if not path.is_file():
             raise _not_a_run(run_dir, f"{name}.npz is missing")
         if not is_inside(path, run_dir):
             raise _not_a_run(run_dir, f"{name}.npz links outside the run directory")
-        try:
-            with np.load(path) as z:
-                missing = [k for k in NPZ_KEYS if k not in z.files]
-                if missing:
-                    raise _not_a_run(run_dir, f"{name}.npz has no {', '.join(missing)}")
-                data = {k: z[k] for k in ("t", "r", "y", "tau", "band")}
-                extra = {k: z[k] for k in ("q", "joint_names", "passive") if k in z.files}  # newer runs
-        except MbctlError:
-            raise
-        except Exception as exc:  # a truncated or foreign file: zipfile, OSError, ValueError...
-            raise _not_a_run(run_dir, f"{name}.npz is not readable: {exc}") from None
-        band = float(np.asarray(data["band"]).reshape(-1)[0]) if np.size(data["band"]) else np.nan
+        data = _read_npz(path, name, run_dir)
+        band = float(np.asarray(data["band"], float).reshape(-1)[0]) if np.size(data["band"]) else np.nan
         controllers[name] = ControllerRun(
             name=name,
             t=np.asarray(data["t"], float).reshape(-1),
@@ -160,12 +276,19 @@ def load_run(run_dir: Path) -> Run:
             y=_as_2d(data["y"]),
             tau=_as_2d(data["tau"]),
             band=band if np.isfinite(band) else None,
-            metrics=metrics if isinstance(metrics, dict) else {},
-            q=_as_2d(extra["q"]) if "q" in extra else None,
-            joint_names=tuple(str(v) for v in extra.get("joint_names", ())),
-            passive=tuple(int(i) for i in extra.get("passive", ())),
+            metrics=metrics,
+            q=_as_2d(data["q"]) if "q" in data else None,
+            joint_names=tuple(str(v) for v in data.get("joint_names", ())),
+            passive=tuple(int(i) for i in data.get("passive", ())),
         )
     first = next(iter(controllers.values()))
+    for name, c in controllers.items():  # the figures draw every controller on the same axes
+        for what, a, b in (("outputs", c.r.shape[1], first.r.shape[1]), ("inputs", c.tau.shape[1], first.tau.shape[1])):
+            if a != b:
+                raise _not_a_run(run_dir, f"{name}.npz has {a} {what}; {first.name}.npz has {b}")
+        if (c.q is None) != (first.q is None) or (c.q is not None and c.q.shape[1] != first.q.shape[1]) \
+                or c.passive != first.passive:
+            raise _not_a_run(run_dir, f"{name}.npz has other joints than {first.name}.npz")
     study = None
     study_path = run_dir / "study.toml"
     if study_path.is_file() and is_inside(study_path, run_dir):
@@ -416,6 +539,10 @@ def render_markdown(run: Run, figures: list[str]) -> str:
     if isinstance(ts, (int, float)):
         lines.append(f"- Ts = {ts * 1e3:g} ms, {n_steps} steps ({n_steps * ts:.3f} s)")
     lines.append(f"- outputs: {', '.join(run.output_labels)}; controllers: {', '.join(run.controllers)}")
+    if s.get("complete") is False:
+        left = ", ".join(s.get("unfinished") or []) or "the rest"
+        lines.append(f"- **unfinished**: the run was interrupted before {left} finished; "
+                     "only the controllers that finished are here")
     source = s.get("source") or ""
     lines.append(f"- source: `{source}`" if source else
                  "- source: none recorded (a bare URDF or a study built in code)")
@@ -466,23 +593,35 @@ def render_markdown(run: Run, figures: list[str]) -> str:
 
 # ------------------------------------------------------------------------------ entry point
 def write_report(run_dir: Path) -> list[Path]:
-    """Write tracking.png, torque.png, band.png (when a controller has a band) and report.md
-    into ``run_dir``; return the written paths in that order.
+    """Write tracking.png, torque.png, passive.png (with passive joints), band.png (when a
+    controller has a band) and report.md into ``run_dir``; return the written paths.
 
-    Raises :class:`ConfigError` naming ``run_dir`` when it is not a finished run directory
-    (no summary.json, or a controller's .npz missing or unreadable).
-    """
-    run = load_run(Path(run_dir))
-    d = run.run_dir
-    written = [plot_tracking(run, d / "tracking.png"), plot_torque(run, d / "torque.png")]
-    if has_passive_joints(run):
-        written.append(plot_passive(run, d / "passive.png"))
-    if band_controllers(run):
-        written.append(plot_band(run, d / "band.png"))
-    else:
-        (d / "band.png").unlink(missing_ok=True)  # a stale figure from an earlier report
-    md = render_markdown(run, [p.name for p in written])
-    report = d / "report.md"
-    atomic_write(report, lambda p: p.write_text(md))
-    written.append(report)
-    return written
+    Raises :class:`ConfigError` naming ``run_dir`` and the field when it is not a finished
+    run directory; every field and array is checked before anything is written. The
+    report is written as a run is (:mod:`mbctl.rundir`): under the run's lock, into a copy
+    of the run (hard links), swapped in when every figure is written, so a report that
+    fails leaves the run as it was."""
+    from mbctl.rundir import RunDirectory
+
+    run_dir = Path(run_dir)
+    load_run(run_dir)  # every check, before the lock (a damaged run is refused at once)
+    rundir = RunDirectory(run_dir, "study")
+    rundir.check_existing()
+    with rundir:
+        staging = rundir.open(copy=True)
+        run = load_run(run_dir)  # again under the lock: what the copy holds
+        written = [plot_tracking(run, staging / "tracking.png"), plot_torque(run, staging / "torque.png")]
+        if has_passive_joints(run):
+            written.append(plot_passive(run, staging / "passive.png"))
+        else:
+            (staging / "passive.png").unlink(missing_ok=True)  # a stale figure from an earlier report
+        if band_controllers(run):
+            written.append(plot_band(run, staging / "band.png"))
+        else:
+            (staging / "band.png").unlink(missing_ok=True)
+        md = render_markdown(run, [p.name for p in written])
+        report = staging / "report.md"
+        atomic_write(report, lambda p: p.write_text(md))
+        written.append(report)
+        rundir.commit()
+    return [run_dir / p.name for p in written]

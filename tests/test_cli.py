@@ -195,7 +195,12 @@ def test_view_without_display_says_how_to_open(tmp_path, monkeypatch):
     res = runner.invoke(app, ["view", str(out)])
     _one_line_error(res, "no display", f"rerun {out / 'erd.rrd'}")
     res = runner.invoke(app, ["view", str(tmp_path / "empty")])
-    _one_line_error(res, "no .rrd recordings")
+    _one_line_error(res, "not a finished run directory (no such directory)")
+    bare = tmp_path / "bare"
+    res = runner.invoke(app, ["study", str(_short_study(tmp_path)), "--ctrl", "erd", "--out", str(bare), "-q",
+                              "--no-record"])
+    assert res.exit_code == 0, res.output
+    _one_line_error(runner.invoke(app, ["view", str(bare)]), "no .rrd recordings")
 
 
 def test_study_report_writes_figures(tmp_path):
