@@ -10,15 +10,21 @@ from __future__ import annotations
 import sys
 
 
+EVERY_S = 2.0  # off a terminal, a line at least this often while a bar is open [s]
+
+
 class Bar:
     """One progress bar of ``total`` units of ``what``: ``update(done)``, then ``close()``.
 
-    lines: off a terminal, print a line at every 10 % (else print nothing there)."""
+    On a terminal, rich's bar (which redraws its clock by itself). Off a terminal, a line
+    at least every EVERY_S seconds, from a small thread, however long one unit takes (a
+    slow plugin's step), and with ``lines`` also one at every 10 %."""
 
     def __init__(self, label: str, total: int, what: str = "", *, lines: bool = True):
         self.label, self.total, self.what, self.lines = label, max(1, int(total)), what, lines
         self._next_line = 0
         self._rich = None
+        self._done = 0
         if sys.stderr.isatty():
             from rich.console import Console
             from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn,
@@ -29,20 +35,51 @@ class Bar:
                                   console=Console(stderr=True), transient=True)
             self._rich.start()
             self._task = self._rich.add_task(label, total=self.total)
+            return
+        import threading
+        import time
+
+        self._clock = time.monotonic
+        self._t0 = self._last = self._clock()
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._beat, name="mbctl-progress", daemon=True)
+        self._thread.start()
+
+    def _line(self, clock: bool = True) -> None:
+        done = self._done
+        pct = 100 * done // self.total
+        elapsed = f", {self._clock() - self._t0:.0f} s" if clock else ""
+        sys.stderr.write(f"  {self.label}: {pct:3d}% ({done}/{self.total}{' ' + self.what if self.what else ''}"
+                         f"{elapsed})\n")
+        sys.stderr.flush()
+        self._last = self._clock()
+
+    def _beat(self) -> None:
+        while not self._stop.wait(0.1):
+            with self._lock:
+                if not self._stop.is_set() and self._clock() - self._last >= EVERY_S:
+                    self._line()
 
     def update(self, done: int) -> None:
         if self._rich is not None:
             self._rich.update(self._task, completed=done)
-        elif self.lines and (done >= self._next_line or done >= self.total):
-            pct = 100 * done // self.total
-            sys.stderr.write(f"  {self.label}: {pct:3d}% ({done}/{self.total}{' ' + self.what if self.what else ''})\n")
-            sys.stderr.flush()
-            self._next_line = done + max(1, self.total // 10)
+            return
+        with self._lock:
+            self._done = done
+            if self.lines and (done >= self._next_line or done >= self.total):
+                self._line(clock=False)
+                self._next_line = done + max(1, self.total // 10)
+            elif self._clock() - self._last >= EVERY_S:
+                self._line()
 
     def close(self) -> None:
         if self._rich is not None:
             self._rich.stop()
             self._rich = None
+        elif getattr(self, "_stop", None) is not None and not self._stop.is_set():
+            with self._lock:
+                self._stop.set()
 
 
 def counter(what: str):

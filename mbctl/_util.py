@@ -124,6 +124,8 @@ class Registry:
         self._wrap = wrap
         self._discovered = False
         self.broken: dict = {}  # entry-point name -> why it failed to load
+        self.origin: dict = {}  # name -> the plugin entry point that registered it
+        self._loading = None  # the entry point being loaded (its registrations are its)
 
     def add(self, name: str, value) -> None:
         from mbctl.errors import RegistryError
@@ -131,6 +133,8 @@ class Registry:
         if name in self.table:
             raise RegistryError(f"{self.what} {name!r} is registered twice")
         self.table[name] = value
+        if self._loading is not None:
+            self.origin[name] = f"{self._loading.name} = {self._loading.value!r}"
 
     def register(self, name: str):
         def deco(obj):
@@ -151,22 +155,33 @@ class Registry:
         from mbctl.errors import RegistryError
 
         for ep in entry_points(self.group):
+            before = dict(self.table)
+            self._loading = ep
             try:
                 obj = ep.load()
-            except Exception as exc:  # a broken plugin names itself, and the others still work
-                why = (f"plugin entry point {ep.name} = {ep.value!r} (group {self.group}) failed to load: "
-                       f"{type(exc).__name__}: {exc}")
-                self.broken[ep.name] = why
+                if ep.name in self.table or not ep.attr:
+                    continue  # the module registered it on import
+                value = self._wrap(ep.name, obj) if self._wrap is not None else obj
+                if self.attribute is not None and not self._wrap:
+                    setattr(value, self.attribute, ep.name)
+                self.add(ep.name, value)
+            except KeyboardInterrupt:
+                raise
+            except BaseException as exc:  # noqa: BLE001 - a plugin that raises, exits or names a
+                # non-callable names itself, is skipped, and the others still work (SystemExit too)
+                kind = "exited" if isinstance(exc, SystemExit) else "failed to load"
+                detail = f"sys.exit({exc.code!r})" if isinstance(exc, SystemExit) else f"{type(exc).__name__}: {exc}"
+                why = f"plugin entry point {ep.name} = {ep.value!r} (group {self.group}) {kind}: {detail}"
+                self.broken[ep.name] = " ".join(why.split())
+                for name in set(self.table) - set(before):  # half-registered: nothing of it is kept
+                    self.table.pop(name, None)
+                    self.origin.pop(name, None)
                 import sys
 
-                sys.stderr.write(f"mbctl: warning: {why}; it is skipped\n")
-                continue
-            if ep.name in self.table or not ep.attr:
-                continue  # the module registered it on import
-            value = self._wrap(ep.name, obj) if self._wrap is not None else obj
-            if self.attribute is not None and not self._wrap:
-                setattr(value, self.attribute, ep.name)
-            self.add(ep.name, value)
+                sys.stderr.write(f"mbctl: warning: {self.broken[ep.name]}; it is skipped\n")
+                sys.stderr.flush()
+            finally:
+                self._loading = None
 
     def names(self) -> list[str]:
         self.discover()

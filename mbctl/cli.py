@@ -221,9 +221,10 @@ def study(
     from mbctl.simulate import any_diverged
 
     if any_diverged(result.results):
-        bad = [f"{n} ({r.metrics['message']})" for n, r in result.results.items()
+        bad = [(r.metrics.get("status"), f"{n} ({r.metrics['message']})") for n, r in result.results.items()
                if r.metrics.get("status") != "ok"]
-        typer.echo(f"mbctl: error: diverged: {'; '.join(bad)}; every controller's outcome is in "
+        kinds = " or ".join(sorted({k for k, _ in bad}))  # diverged, failed (a plugin that broke its contract)
+        typer.echo(f"mbctl: error: {kinds}: {'; '.join(t for _, t in bad)}; every controller's outcome is in "
                    f"{result.out_dir / 'summary.json'}", err=True)
         raise typer.Exit(code=1)
 
@@ -365,11 +366,15 @@ def format_summary(result) -> str:
     ]
     for name, res in result.results.items():
         m = res.metrics
+
+        def num(key, spec):  # "-" for a controller that failed before its first step
+            return "-" if m.get(key) is None else format(m[key], spec)
+
         rows.append((
-            name, m.get("status", "ok"), f"{m['e_max_mm']:.2f}", f"{m['e_rms_mm']:.2f}",
-            f"{m['passive_swing_rad']:.3f}", f"{m['tip_vibration_mm']:.2f}", f"{m['tau_max_nm']:.3f}",
-            f"{m['tau_rms_nm']:.4f}", f"{m['solve_us_median']:.1f}", f"{m['solve_us_p99']:.1f}",
-            str(m["fallbacks"]), "-" if m["band_violations"] is None else str(m["band_violations"]),
+            name, m.get("status", "ok"), num("e_max_mm", ".2f"), num("e_rms_mm", ".2f"),
+            num("passive_swing_rad", ".3f"), num("tip_vibration_mm", ".2f"), num("tau_max_nm", ".3f"),
+            num("tau_rms_nm", ".4f"), num("solve_us_median", ".1f"), num("solve_us_p99", ".1f"),
+            num("fallbacks", "d"), num("band_violations", "d"),
         ))
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     lines = [f"study {cfg.name}: {Path(cfg.robot).name}, Ts = {cfg.ts * 1e3:g} ms, "
@@ -399,6 +404,8 @@ def format_summary(result) -> str:
         lines.append("per output (max|e| / RMS e, mm):")
         for name, res in result.results.items():
             m = res.metrics
+            if any(f"e_max_mm[{lab}]" not in m for lab in labels):
+                continue  # failed before its first step
             per = ", ".join(
                 f"{lab} {m[f'e_max_mm[{lab}]']:.2f} / {m[f'e_rms_mm[{lab}]']:.2f}" for lab in labels
             )

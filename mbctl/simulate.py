@@ -76,7 +76,10 @@ class RunResult:
 
 
 def compute_metrics(res: RunResult) -> dict:
-    """The summary numbers of one run (see ``METRIC_KEYS``), in mm, N m and us."""
+    """The summary numbers of one run (see ``METRIC_KEYS``), in mm, N m and us; None for
+    each when the run has no step (a controller that failed before its first)."""
+    if res.t.size == 0:
+        return {**dict.fromkeys(METRIC_KEYS), "qp_solves": 0, "qp_iterations_mean": None, "rest_s": 0.0}
     e = res.e
     e_norm = np.linalg.norm(e, axis=1)  # Euclidean tip error for several outputs
     tau = res.tau
@@ -138,22 +141,36 @@ def run_closed_loop(
     sen.reset(sim.q)
     u0, _ = plant_robot.static_residual(q_init)
     sim.tau[:] = u0
-    ctrl.reset(sen.q_meas, sen.v_est, u_prev=u0, n_steps=n_steps, horizon_every=horizon_every)
+    plugin = _plugin_of(ctrl)
+    step = None
+    if plugin is None:
+        ctrl.reset(sen.q_meas, sen.v_est, u_prev=u0, n_steps=n_steps, horizon_every=horizon_every)
+    else:  # a plugin runs sandboxed: whatever it does is its own outcome
+        _sandboxed(plugin, "reset", ctrl.reset, sen.q_meas, sen.v_est, u_prev=u0, n_steps=n_steps,
+                   horizon_every=horizon_every)
+        step = guard_step(ctrl.step, n_in, plugin)
 
     X = np.empty((n_steps, 2 * n))  # true [q; v] per step
     M = np.empty((n_steps, 2 * n))  # measured [q_meas; v_est]
     U = np.empty((n_steps, n_in))
     T = np.empty((n_steps, n_in))
     loop = run_steps_compiled if resolve_kernels(kernels, n_steps * sim.substeps) == "numba" else run_steps
-    done, exc = loop(ctrl, sim, sen, n_steps, X, M, U, T, progress)
+    done, exc = loop(ctrl, sim, sen, n_steps, X, M, U, T, progress, step=step)
     diverged = None
     if exc is not None:
         # The run ends here: keep what was simulated, and say how it ended.
-        diverged = {"status": "diverged", "diverged_at_s": done * ts, "diverged_joint": exc.joint,
-                    "message": f"{exc} at t = {done * ts:.3f} s"}
+        if isinstance(exc, ControllerFault):  # step k itself failed: its row was never written
+            done -= 1
+            diverged = {"status": "failed", "message": f"{exc} (at t = {done * ts:.3f} s)"}
+        else:
+            diverged = {"status": "diverged", "diverged_at_s": done * ts, "diverged_joint": exc.joint,
+                        "message": f"{exc} at t = {done * ts:.3f} s"}
         n_steps = done
         X, M, U, T = (a[:n_steps] for a in (X, M, U, T))
-        ctrl.log = ctrl.log.truncated(n_steps)
+        if plugin is None:
+            ctrl.log = ctrl.log.truncated(n_steps)
+        else:
+            ctrl.log = _sandboxed(plugin, "log.truncated", lambda: ctrl.log.truncated(n_steps))
     Q, V = np.ascontiguousarray(X[:, :n]), np.ascontiguousarray(X[:, n:])
     Qm, Ve = np.ascontiguousarray(M[:, :n]), np.ascontiguousarray(M[:, n:])
     y = plant_robot.outputs_along(Q)
@@ -177,21 +194,114 @@ def run_closed_loop(
         band=band,
         passive=tuple(int(i) for i in plant_robot.passive),
     )
-    res.metrics = {"status": "ok", "message": "", **compute_metrics(res)}
+    if plugin is None:
+        res.metrics = {"status": "ok", "message": "", **compute_metrics(res)}
+    else:
+        res.metrics = {"status": "ok", "message": "", **_sandboxed(plugin, "log", compute_metrics, res)}
     if diverged is not None:
         res.metrics.update(diverged)
     return res
 
 
-def run_steps(ctrl, sim: Plant, sen: Sensors, n_steps: int, X, M, U, T, progress=None, every: int = 100):
+# ------------------------------------------------------------------------------ plugins, sandboxed
+# A plugin's step may take this long [s] before its run is failed (checked when it
+# returns); slow plugins run, with progress at least every PROGRESS_EVERY_S.
+PLUGIN_STEP_LIMIT_S = 10.0
+PROGRESS_EVERY_S = 2.0
+
+
+class ControllerFault(SimulationError):
+    """A plugin controller's step broke its contract (raised, returned None, the wrong
+    shape, NaN or infinity, or took longer than PLUGIN_STEP_LIMIT_S): the run of that
+    controller ends as ``status = "failed"``, with the plugin named."""
+
+
+def _plugin_of(ctrl) -> str | None:
+    from mbctl.controllers import plugin_of
+
+    name = getattr(ctrl, "name", None)
+    return plugin_of(name) if isinstance(name, str) else None
+
+
+def _sandboxed(plugin: str, what: str, call, *args, **kwargs):
+    """``call(*args, **kwargs)``; anything it raises but Ctrl-C is that plugin's failure."""
+    from mbctl.controllers import ControllerFailed, _exc_text
+
+    try:
+        return call(*args, **kwargs)
+    except KeyboardInterrupt:
+        raise
+    except BaseException as exc:  # noqa: BLE001 - SystemExit too: a plugin cannot end mbctl
+        raise ControllerFailed(f"{plugin}: {what} raised {_exc_text(exc)}") from None
+
+
+def guard_step(step, n_in: int, plugin: str, limit_s: float | None = None):
+    """``step`` (a plugin's) wrapped so that a broken contract is a :class:`ControllerFault`
+    naming ``plugin``: an exception, None, a command that is not ``n_in`` finite numbers,
+    or a step longer than ``limit_s`` [s] (PLUGIN_STEP_LIMIT_S). Returns a float array of
+    shape (n_in,). Built-in controllers are not wrapped (no cost in their loop)."""
+    import time as _time
+
+    from mbctl.controllers import _exc_text
+
+    limit = PLUGIN_STEP_LIMIT_S if limit_s is None else limit_s
+    clock = _time.perf_counter
+
+    def guarded(k, q_meas, v_est):
+        t0 = clock()
+        try:
+            u = step(k, q_meas, v_est)
+        except KeyboardInterrupt:
+            raise
+        except BaseException as exc:  # noqa: BLE001
+            raise ControllerFault(f"{plugin}: step {k} raised {_exc_text(exc)}") from None
+        took = clock() - t0
+        if took > limit:
+            raise ControllerFault(f"{plugin}: step {k} took {took:.1f} s, more than the "
+                                  f"{limit:g} s a step may take (mbctl.simulate.PLUGIN_STEP_LIMIT_S)")
+        if u is None:
+            raise ControllerFault(f"{plugin}: step {k} returned None; expected {n_in} torques [N m]")
+        try:
+            a = np.asarray(u, dtype=float)
+        except (TypeError, ValueError):
+            raise ControllerFault(f"{plugin}: step {k} returned a {type(u).__name__}; expected {n_in} "
+                                  "torques [N m]") from None
+        if a.shape != (n_in,):
+            raise ControllerFault(f"{plugin}: step {k} returned shape {a.shape}; expected ({n_in},), "
+                                  f"one torque per input")
+        if not np.isfinite(a).all():
+            raise ControllerFault(f"{plugin}: step {k} returned {a.tolist()}; expected finite torques")
+        return a
+
+    return guarded
+
+
+def failed_run(name: str, message: str, robot: Robot, r: np.ndarray, ts: float) -> RunResult:
+    """The outcome of a controller that failed before its first step: no time series,
+    ``status = "failed"`` and why."""
+    n, n_in = robot.n, robot.n_in
+    empty = np.empty
+    res = RunResult(
+        name=name, t=empty(0), q=empty((0, n)), v=empty((0, n)), q_meas=empty((0, n)), v_est=empty((0, n)),
+        r=np.asarray(r[:0]), y=empty((0, robot.n_out)), y_meas=empty((0, robot.n_out)), u_cmd=empty((0, n_in)),
+        tau=empty((0, n_in)), log=StepLog.empty(0), output_labels=robot.output_labels,
+        joint_names=robot.joint_names, passive=tuple(int(i) for i in robot.passive),
+    )
+    res.metrics = {"status": "failed", "message": message, **compute_metrics(res)}
+    return res
+
+
+def run_steps(ctrl, sim: Plant, sen: Sensors, n_steps: int, X, M, U, T, progress=None, every: int = 100,
+              step=None):
     """The closed loop itself, steps k = 0 .. n_steps - 1: sample the sensors, step the
     controller, record, advance the plant. Row k of X gets the plant's [q; v] at k, of M
     the sensors' [q_meas; v_est], of U the command and of T the applied torque.
 
     Returns (steps done, None), or (k + 1, the SimulationError) when the plant diverged in
     step k. ``progress(steps_done)`` is called every ``every`` steps. Nothing is allocated
-    per step here (the work is in the three calls, on preallocated buffers)."""
-    measure, step, advance = sen.measure, ctrl.step, sim.step
+    per step here (the work is in the three calls, on preallocated buffers). ``step``
+    replaces ``ctrl.step`` (a plugin's, guarded: :func:`guard_step`)."""
+    measure, step, advance = sen.measure, step or ctrl.step, sim.step
     q, s, tau, q_meas, v_est, meas = sim.q, sim.s, sim.tau, sen.q_meas, sen.v_est, sen.meas
 
     def run(k0: int, k1: int) -> None:
@@ -212,13 +322,14 @@ def run_steps(ctrl, sim: Plant, sen: Sensors, n_steps: int, X, M, U, T, progress
 
 
 def run_steps_compiled(ctrl, sim: Plant, sen: Sensors, n_steps: int, X, M, U, T, progress=None,
-                       every: int = 100):
+                       every: int = 100, step=None):
     """:func:`run_steps` with the sensors, the plant and (if it has ``compiled_step``)
     the controller in compiled kernels (:mod:`mbctl.kernels`); the same contract. The
     rows of X, M, U and T are written by the kernels."""
     measure, advance = sen.compiled_measure(), sim.compiled_advance()
-    compiled = getattr(ctrl, "compiled_step", None)
-    step = compiled() if compiled is not None else ctrl.step
+    if step is None:
+        compiled = getattr(ctrl, "compiled_step", None)
+        step = compiled() if compiled is not None else ctrl.step
     q, s, q_meas, v_est = sim.q, sim.s, sen.q_meas, sen.v_est
 
     def run(k0: int, k1: int) -> None:
@@ -233,17 +344,33 @@ def run_steps_compiled(ctrl, sim: Plant, sen: Sensors, n_steps: int, X, M, U, T,
     return _in_chunks(run, n_steps, progress, every)
 
 
+CHUNK_S = 0.25  # a chunk of the loop between progress reports takes about this long at most [s]
+
+
 def _in_chunks(run, n_steps: int, progress, every: int):
-    """``run(k0, k1)`` over chunks of ``every`` steps (the progress test stays out of the
-    inner loop); (steps done, None), or (k + 1, the SimulationError of step k)."""
+    """``run(k0, k1)`` over chunks of at most ``every`` steps (the progress test stays out
+    of the inner loop); (steps done, None), or (k + 1, the SimulationError of step k).
+
+    With ``progress``, chunks start at one step and double up to ``every`` while they take
+    less than CHUNK_S, and shrink when they take longer: a controller of 1 s a step
+    reports every step, a fast one every ``every`` steps (one clock read per chunk)."""
+    import time as _time
+
     k = 0
+    size = 1 if progress is not None else every
     try:
         while k < n_steps:
-            stop = min(n_steps, k + every)
+            stop = min(n_steps, k + size)
+            t0 = _time.perf_counter()
             run(k, stop)
+            took = _time.perf_counter() - t0
             k = stop
-            if progress is not None and k % every == 0:
+            if progress is not None:
                 progress(k)
+                if took > CHUNK_S:
+                    size = max(1, int(size * CHUNK_S / took))
+                elif took < CHUNK_S / 4 and size < every:
+                    size = min(every, 2 * size)
     except SimulationError as exc:
         return exc.step + 1, exc
     return n_steps, None

@@ -523,7 +523,7 @@ def simulate(config: StudyConfig, controllers: list[str] | None = None, *, horiz
     start of every run, so a reused one runs exactly as a new one. Not thread-safe: one
     dict per thread.
     """
-    from mbctl.controllers import make_controller
+    from mbctl.controllers import ControllerFailed, make_controller
     from mbctl.simulate import run_closed_loop
 
     from mbctl.plant import auto_substeps
@@ -568,15 +568,20 @@ def simulate(config: StudyConfig, controllers: list[str] | None = None, *, horiz
     for name in controllers:
         t0 = time.perf_counter()
         ctrl = built.get(name) if entry is not None else built.pop(name, None)
-        if ctrl is None:
-            ctrl = make_controller(name, ctx)
-            if entry is not None:
-                built[name] = ctrl
         progress = echo.progress(name, n_steps) if echo is not None else None
-        res = run_closed_loop(
-            ctrl, plant_robot, r, config.ts, n_steps, q_init, plant_config, config.sensors,
-            progress=progress, horizon_every=horizon_every, kernels=config.kernels,
-        )
+        try:
+            if ctrl is None:
+                ctrl = make_controller(name, ctx)
+                if entry is not None:
+                    built[name] = ctrl
+            res = run_closed_loop(
+                ctrl, plant_robot, r, config.ts, n_steps, q_init, plant_config, config.sensors,
+                progress=progress, horizon_every=horizon_every, kernels=config.kernels,
+            )
+        except ControllerFailed as exc:  # a plugin that broke its contract: its own outcome
+            from mbctl.simulate import failed_run
+
+            res = failed_run(name, str(exc), plant_robot, r, config.ts)
         if echo is not None:
             echo.done(name)
         res.metrics["wall_s"] = time.perf_counter() - t0

@@ -28,7 +28,7 @@ from typing import Callable, Protocol, runtime_checkable
 import numpy as np
 
 from mbctl._util import Registry
-from mbctl.errors import RegistryError
+from mbctl.errors import MbctlError, RegistryError
 
 
 @runtime_checkable
@@ -214,18 +214,54 @@ def unknown_controller(name: str) -> str:
     return CONTROLLERS.unknown(name, f"unknown controller {name!r}; valid controllers are {', '.join(names())}")
 
 
+class ControllerFailed(MbctlError):
+    """A plugin controller broke its contract (its factory raised, or returned something
+    that is no controller): that controller's failed outcome, the plugin named."""
+
+
+def plugin_of(name: str) -> str | None:
+    """How to name the plugin behind controller ``name`` in a message ("plugin controller
+    'lqr' (entry point lqr = 'mbctl_lqr')"), or None for a controller of mbctl itself.
+    A plugin's controller runs sandboxed (see :func:`mbctl.simulate.guard_step`)."""
+    if name not in CONTROLLERS:
+        return None
+    origin = CONTROLLERS.origin.get(name)
+    module = getattr(CONTROLLERS[name].factory, "__module__", "") or ""
+    if origin is None and (module == "mbctl" or module.startswith("mbctl.")):
+        return None
+    return f"plugin controller {name!r} ({'entry point ' + origin if origin else 'module ' + module})"
+
+
 def make_controller(name: str, ctx: ControllerContext) -> Controller:
     if name not in CONTROLLERS:
         raise RegistryError(unknown_controller(name))
-    ctrl = CONTROLLERS[name].factory(ctx)
+    plugin = plugin_of(name)
+    if plugin is None:
+        ctrl = CONTROLLERS[name].factory(ctx)
+    else:
+        try:
+            ctrl = CONTROLLERS[name].factory(ctx)
+        except (KeyboardInterrupt, MbctlError):
+            raise
+        except BaseException as exc:  # noqa: BLE001 - a plugin's bug (or sys.exit) is its own outcome
+            raise ControllerFailed(f"{plugin}: its factory raised {_exc_text(exc)}") from None
     if not _has_contract(ctrl):
         missing = [m for m in ("reset", "step", "log") if not hasattr(ctrl, m)]
-        raise RegistryError(
-            f"controller {name!r}: its factory returned a {type(ctrl).__name__} without "
+        raise (ControllerFailed if plugin else RegistryError)(
+            f"{plugin or f'controller {name!r}'}: its factory returned a {type(ctrl).__name__} without "
             f"{', '.join(missing)}; a controller needs reset(), step() and log (mbctl.controllers.Controller)"
         )
-    ctrl.name = name
+    try:
+        ctrl.name = name
+    except Exception as exc:  # noqa: BLE001 - a read-only object
+        raise ControllerFailed(f"{plugin or f'controller {name!r}'}: cannot set its name ({_exc_text(exc)})") from None
     return ctrl
+
+
+def _exc_text(exc: BaseException) -> str:
+    if isinstance(exc, SystemExit):
+        return f"SystemExit (sys.exit({exc.code!r}))"
+    return " ".join(f"{type(exc).__name__}: {exc}".split())[:300]
 
 
 def _has_contract(ctrl) -> bool:

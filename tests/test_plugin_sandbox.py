@@ -1,0 +1,162 @@
+"""Issue 20, item 4: plugins are sandboxed by contract. tests/data/badplug is a folder with
+a distribution's metadata (badplug-0.1.dist-info/entry_points.txt) and plugin controllers
+that break the contract in every way; with the folder on PYTHONPATH, mbctl finds them as
+it finds any installed plugin. A broken step, reset or factory is that controller's failed
+outcome, the plugin named; a plugin that exits or fails on import, or names no callable,
+is skipped with one warning; a slow step still shows progress."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from mbctl.simulate import ControllerFault, guard_step
+
+ROOT = Path(__file__).resolve().parents[1]
+PLUGINS = ROOT / "tests" / "data" / "badplug"
+TWOLINK = ROOT / "robots" / "twolink.urdf"
+BROKEN = {  # entry point -> what its one warning says
+    "p_notcallable": "the entry point names 42, not a factory",
+    "p_importexit": "exited: sys.exit(3)",
+    "p_importfails": "failed to load: ImportError: needs libfoo",
+}
+
+
+def _mbctl(*args, cwd: Path, timeout: float = 300) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), str(PLUGINS)])}
+    return subprocess.run([sys.executable, "-m", "mbctl.cli", *map(str, args)], cwd=cwd, env=env,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def _warnings(stderr: str) -> list[str]:
+    return [ln for ln in stderr.splitlines() if ln.startswith("mbctl: warning: plugin entry point")]
+
+
+def _errors(stderr: str) -> list[str]:
+    return [ln for ln in stderr.splitlines() if ln.startswith("mbctl: error: ")]
+
+
+def test_broken_plugins_are_skipped_with_one_warning_each_and_stop_no_study(tmp_path):
+    proc = _mbctl("study", TWOLINK, "--set", "study.duration=0.05", "--no-record", "-q", "--ctrl", "std",
+                  "--out", tmp_path / "run", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    warnings = _warnings(proc.stderr)
+    assert len(warnings) == len(BROKEN), warnings
+    for name, why in BROKEN.items():
+        [line] = [w for w in warnings if f"entry point {name} =" in w]
+        assert why in line and line.endswith("; it is skipped")
+    assert "Traceback" not in proc.stderr
+    # asking for a skipped plugin by name is one line that says why it was skipped
+    proc = _mbctl("study", TWOLINK, "--no-record", "--ctrl", "p_importexit", cwd=tmp_path)
+    assert proc.returncode == 1 and _errors(proc.stderr) == [
+        f"mbctl: error: controller 'p_importexit': plugin entry point p_importexit = 'badplug_exit' "
+        "(group mbctl.controllers) exited: sys.exit(3)"]
+
+
+BAD_STEPS = {  # controller -> what its failure says (each fails at its step 5)
+    "p_raises": "step 5 raised ValueError: boom",
+    "p_shape": "step 5 returned shape (2,); expected (1,)",
+    "p_none": "step 5 returned None",
+    "p_nan": "step 5 returned [nan]; expected finite torques",
+    "p_exits": "step 5 raised SystemExit (sys.exit(4))",
+}
+
+
+def test_a_plugin_that_breaks_its_contract_is_that_controller_s_failed_outcome(tmp_path):
+    out = tmp_path / "run"
+    names = ["std", *BAD_STEPS, "p_factory", "p_good"]
+    args = [a for n in names for a in ("--ctrl", n)]
+    proc = _mbctl("study", TWOLINK, "--set", "study.duration=0.05", "--no-record", "-q", *args, "--out", out,
+                  cwd=tmp_path)
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
+    [line] = _errors(proc.stderr)
+    assert line.startswith("mbctl: error: failed: ") and str(out / "summary.json") in line
+    summary = json.loads((out / "summary.json").read_text())
+    m = summary["controllers"]
+    assert m["std"]["status"] == "ok" and m["p_good"]["status"] == "ok"  # the others are untouched
+    for name, why in {**BAD_STEPS, "p_factory": "its factory raised RuntimeError: no factory today"}.items():
+        assert m[name]["status"] == "failed", name
+        assert m[name]["message"].startswith(f"plugin controller {name!r} (entry point {name} = 'badplug:"), m[name]
+        assert why in m[name]["message"] and name in line
+    with np.load(out / "p_raises.npz") as z:  # the steps before the fault are kept, and only those
+        assert z["t"].shape == (5,) and np.isfinite(z["tau"]).all()
+    with np.load(out / "p_factory.npz") as z:
+        assert z["t"].shape == (0,)
+    with np.load(out / "std.npz") as z:
+        assert z["t"].shape == (50,)
+    # the run is a complete run: its report is written
+    proc = _mbctl("report", out, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert "p_raises" in (out / "report.md").read_text()
+
+
+@pytest.mark.slow
+def test_a_plugin_that_breaks_its_contract_in_a_sweep_is_a_failed_row(tmp_path):
+    out = tmp_path / "sweep"
+    study = tmp_path / "s.toml"
+    study.write_text(f'[study]\nrobot = "{TWOLINK}"\nduration = 0.05\n')
+    proc = _mbctl("sweep", study, "--vary", "plant.payload_scale=0.9,1.1", "--ctrl", "std", "--ctrl",
+                  "p_raises", "--workers", "1", "--out", out, cwd=tmp_path)
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
+    rows = list(csv.DictReader(open(out / "sweep.csv")))
+    assert [(r["case"], r["controller"], r["status"]) for r in rows] == [
+        ("0", "std", "ok"), ("0", "p_raises", "failed"), ("1", "std", "ok"), ("1", "p_raises", "failed")]
+    assert all("plugin controller 'p_raises'" in r["error"] and "raised ValueError: boom" in r["error"]
+               for r in rows if r["controller"] == "p_raises")
+
+
+def test_a_slow_plugin_shows_progress_every_two_seconds_off_a_terminal(tmp_path):
+    """p_slow takes 0.3 s a step: 30 steps, about 9 s, with stderr a pipe."""
+    t0 = time.monotonic()
+    proc = _mbctl("study", TWOLINK, "--set", "study.ts=0.01", "--set", "study.duration=0.3", "--set",
+                  "sensors.speed_filter_hz=20", "--no-record", "--ctrl", "p_slow", "--out", tmp_path / "run",
+                  cwd=tmp_path)
+    elapsed = time.monotonic() - t0
+    assert proc.returncode == 0, proc.stderr
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip().startswith("p_slow:") and "steps" in ln]
+    assert len(lines) >= 3, proc.stderr  # at least every 2 s of about 9 s
+    done = [int(ln.split("(")[1].split("/")[0]) for ln in lines]
+    assert done == sorted(done) and 0 < done[0] < 30  # counts that move, step by step
+    assert elapsed > 9  # (30 steps of 0.3 s really ran)
+
+
+def test_a_step_longer_than_the_limit_fails_naming_the_plugin():
+    def slow(k, q, v):
+        time.sleep(0.05)
+        return np.zeros(1)
+
+    step = guard_step(slow, 1, "plugin controller 'x' (module m)", limit_s=0.01)
+    with pytest.raises(ControllerFault, match=r"plugin controller 'x' \(module m\): step 3 took 0\.\d s, more than"):
+        step(3, None, None)
+
+
+outputs = st.one_of(
+    st.none(), st.integers(), st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=3),
+    st.lists(st.floats(allow_nan=True, allow_infinity=True), max_size=4),
+    st.lists(st.lists(st.floats(-1, 1), min_size=1, max_size=2), max_size=3),
+    st.just(object()), st.just({"u": 1.0}),
+)
+
+
+@settings(max_examples=200, deadline=None)
+@given(n_in=st.integers(1, 3), value=outputs)
+def test_any_step_output_is_a_command_or_a_controller_fault(n_in, value):
+    """Whatever a plugin's step returns: a finite float array of shape (n_in,), or a
+    ControllerFault that names the plugin; nothing else gets through."""
+    step = guard_step(lambda k, q, v: value, n_in, "plugin controller 'h' (module hyp)")
+    try:
+        u = step(0, None, None)
+    except ControllerFault as exc:
+        assert str(exc).startswith("plugin controller 'h' (module hyp): step 0 ")
+        return
+    assert isinstance(u, np.ndarray) and u.dtype == float and u.shape == (n_in,) and np.isfinite(u).all()
