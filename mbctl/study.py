@@ -43,14 +43,14 @@ import numpy as np
 from mbctl import limits
 from mbctl._util import atomic_write
 from mbctl.build import Prepared, check_controllers, check_work, controller_context, prepare
-from mbctl.controllers import make_controller
+from mbctl.controllers import ControllerFailed, make_controller
 from mbctl.defaults import derive_study
 from mbctl.errors import ConfigError, MbctlError
 from mbctl.plant import auto_substeps
 from mbctl.preflight import preflight
 from mbctl.recording import write_recording
 from mbctl.robot import Robot, Sidecar, default_sidecar_path, resolve_urdf
-from mbctl.rundir import RunDirectory, RunDirectoryError
+from mbctl.rundir import RunDirectory, RunDirectoryError, interrupted
 from mbctl.studyconfig import (  # noqa: F401 - re-exported: the study's config stage
     CORE_SECTIONS,
     DEFAULT_CONTROLLERS,
@@ -135,7 +135,7 @@ def simulate(config: StudyConfig, controllers: list[str] | None = None, *, horiz
     """
     # lazy: importing the module mbctl.simulate binds the package attribute mbctl.simulate to
     # it, which would hide this function, exported as mbctl.simulate (mbctl/__init__.py)
-    from mbctl.simulate import run_closed_loop
+    from mbctl.simulate import failed_run, run_closed_loop
 
     controllers = check_controllers(config, controllers)
     entry = None
@@ -177,15 +177,18 @@ def simulate(config: StudyConfig, controllers: list[str] | None = None, *, horiz
     for name in controllers:
         t0 = time.perf_counter()
         ctrl = built.get(name) if entry is not None else built.pop(name, None)
-        if ctrl is None:
-            ctrl = make_controller(name, ctx)
-            if entry is not None:
-                built[name] = ctrl
         progress = echo.progress(name, n_steps) if echo is not None else None
-        res = run_closed_loop(
-            ctrl, plant_robot, prepared.r, config.ts, n_steps, prepared.q_init, plant_config, config.sensors,
-            progress=progress, horizon_every=horizon_every, kernels=config.kernels,
-        )
+        try:
+            if ctrl is None:
+                ctrl = make_controller(name, ctx)
+                if entry is not None:
+                    built[name] = ctrl
+            res = run_closed_loop(
+                ctrl, plant_robot, prepared.r, config.ts, n_steps, prepared.q_init, plant_config, config.sensors,
+                progress=progress, horizon_every=horizon_every, kernels=config.kernels,
+            )
+        except ControllerFailed as exc:  # a plugin that broke its contract: its own outcome
+            res = failed_run(name, str(exc), plant_robot, prepared.r, config.ts)
         if echo is not None:
             echo.done(name)
         res.metrics["wall_s"] = time.perf_counter() - t0
@@ -248,28 +251,43 @@ def run_study(
                 "the directory is unchanged"
             ) from None
 
-    def write(name, res, plant_robot):
-        _write(rundir.staging / f"{name}.npz", lambda p: save_npz(res, p))
-        if record:
-            _write(rundir.staging / f"{name}.rrd", lambda p: write_recording(res, p, config, plant_robot))
-            recordings[name] = out_dir / f"{name}.rrd"
-
     analysis = []
-    with rundir:
-        results, _ = simulate(
-            config, controllers, horizon_every=config.record.horizon_every if record else 0,
-            echo=echo, on_result=write, on_prepared=rundir.open, on_analysis=analysis.append,
-        )
-        n_steps = next(iter(results.values())).t.size
-        summary = {
+    finished: dict = {}  # name -> metrics, as each controller finishes
+
+    def summary_of(metrics: dict, n_steps: int) -> dict:
+        return {
             "study": config.name,
             "source": config.source,
             "robot": config.robot,
             "n_steps": n_steps,
             "ts": config.ts,
-            "controllers": {name: res.metrics for name, res in results.items()},
+            "controllers": metrics,
             "analysis": analysis[0].to_dict() if analysis and analysis[0] is not None else None,
         }
+
+    def write(name, res, plant_robot):
+        _write(rundir.staging / f"{name}.npz", lambda p: save_npz(res, p))
+        if record:
+            _write(rundir.staging / f"{name}.rrd", lambda p: write_recording(res, p, config, plant_robot))
+            recordings[name] = out_dir / f"{name}.rrd"
+        # what an interrupt or a kill keeps (mbctl.rundir): the controllers finished so far
+        finished[name] = res.metrics
+        partial = {**summary_of(dict(finished), res.t.size), "complete": False,
+                   "unfinished": [c for c in controllers if c not in finished]}
+        if len(finished) == 1:
+            _write(rundir.staging / "study.toml", lambda p: p.write_text(to_toml(config.to_dict())))
+        _write(rundir.staging / "summary.json", lambda p: p.write_text(json.dumps(partial, indent=2)))
+
+    with rundir:
+        try:
+            results, _ = simulate(
+                config, controllers, horizon_every=config.record.horizon_every if record else 0,
+                echo=echo, on_result=write, on_prepared=rundir.open, on_analysis=analysis.append,
+            )
+        except KeyboardInterrupt:
+            raise interrupted(rundir, list(finished), "controller") from None
+        n_steps = next(iter(results.values())).t.size
+        summary = summary_of({name: res.metrics for name, res in results.items()}, n_steps)
         _write(rundir.staging / "study.toml", lambda p: p.write_text(to_toml(config.to_dict())))
         _write(rundir.staging / "summary.json", lambda p: p.write_text(json.dumps(summary, indent=2)))
         rundir.commit()
