@@ -33,6 +33,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+
+from mbctl.errors import ConfigError
 from mbctl.trajectories import make_trajectory
 
 APPLICATION_ID = "mbctl"
@@ -227,8 +229,6 @@ def check_recording(path: Path) -> None:
     """Refuse, with one line naming the file, an ``.rrd`` that is not a whole Rerun
     recording (a foreign file, a truncated one): every chunk is read, as a viewer would."""
     import warnings
-
-    from mbctl.errors import ConfigError
 
     try:
         with warnings.catch_warnings():

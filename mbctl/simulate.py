@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mbctl.controllers import ControllerFailed, _exc_text, plugin_of
 from mbctl.errors import ConfigError, SimulationError
 from mbctl.mpc import FALLBACK, QP_SOLVED, StepLog
 from mbctl.plant import Plant, PlantConfig, SensorConfig, Sensors
@@ -217,16 +218,12 @@ class ControllerFault(SimulationError):
 
 
 def _plugin_of(ctrl) -> str | None:
-    from mbctl.controllers import plugin_of
-
     name = getattr(ctrl, "name", None)
     return plugin_of(name) if isinstance(name, str) else None
 
 
 def _sandboxed(plugin: str, what: str, call, *args, **kwargs):
     """``call(*args, **kwargs)``; anything it raises but Ctrl-C is that plugin's failure."""
-    from mbctl.controllers import ControllerFailed, _exc_text
-
     try:
         return call(*args, **kwargs)
     except KeyboardInterrupt:
@@ -241,8 +238,6 @@ def guard_step(step, n_in: int, plugin: str, limit_s: float | None = None):
     or a step longer than ``limit_s`` [s] (PLUGIN_STEP_LIMIT_S). Returns a float array of
     shape (n_in,). Built-in controllers are not wrapped (no cost in their loop)."""
     import time as _time
-
-    from mbctl.controllers import _exc_text
 
     limit = PLUGIN_STEP_LIMIT_S if limit_s is None else limit_s
     clock = _time.perf_counter
