@@ -701,18 +701,22 @@ def info(
         return
     lines = [f"{robot.urdf_path}  (sidecar {robot.sidecar.path})",
              f"  {robot.n} DOF, {robot.n_in} actuated, {robot.n - robot.n_in} passive; "
-             f"outputs: {', '.join(robot.output_labels)}; q0 = {np.round(lm.q0, 6).tolist()} rad", ""]
-    lines.append(f"  {'joint':<16s}{'kind':<10s}{'k [Nm/rad]':>12s}{'d [Nms/rad]':>22s}"
-                 f"{'armature [kg m2]':>18s}{'effort [Nm]':>19s}")
+             f"outputs: {', '.join(robot.output_labels)}; q0 = {np.round(lm.q0, 6).tolist()} "
+             f"{_coordinate_units(robot)}"]
+    lines += [f"  note: {note}" for note in robot.notes] + [""]
+    rows = [("joint", "kind", "stiffness", "damping", "armature", "effort limit")]
     for i, name in enumerate(robot.joint_names):
         act = bool(robot.P[i].any())
-        effort = f"{robot.model.effortLimit[i]:g}" if act else "-"
         src = robot.sources.get(name, {})
-        damping = f"{robot.D[i, i]:.4g} ({src.get('damping', 'sidecar')})"
-        if act:
-            effort += f" ({src.get('effort', 'urdf')})"
-        lines.append(f"  {name:<16s}{'actuated' if act else 'passive':<10s}{robot.K[i, i]:>12.4g}"
-                     f"{damping:>22s}{robot.model.armature[i]:>18.4g}{effort:>19s}")
+        effort = (f"{robot.model.effortLimit[i]:g} {robot.unit(i, 'effort')} ({src.get('effort', 'urdf')})"
+                  if act else "-")
+        rows.append((name, f"{'actuated' if act else 'passive'} {robot.joint_kinds[i]}",
+                     f"{robot.K[i, i]:.4g} {robot.unit(i, 'stiffness')}",
+                     f"{robot.D[i, i]:.4g} {robot.unit(i, 'damping')} ({src.get('damping', 'sidecar')})",
+                     f"{robot.model.armature[i]:.4g} {robot.unit(i, 'armature')}", effort))
+    widths = [max(len(row[c]) for row in rows) for c in range(len(rows[0]))]
+    for row in rows:  # every column as wide as its longest entry: any joint name fits
+        lines.append("  " + "  ".join(cell.ljust(w) for cell, w in zip(row, widths)).rstrip())
     lines.append("  (stiffness and armature come from the sidecar; damping and effort from the URDF unless "
                  "the sidecar gives them)")
     lines.append("")
@@ -727,6 +731,12 @@ def info(
     lines.append(f"  non-minimum phase: {'yes' if nmp else 'no'}"
                  + (" (right-half-plane zero)" if nmp else ""))
     typer.echo("\n".join(lines))
+
+
+def _coordinate_units(robot) -> str:
+    """"rad" when every coordinate is an angle, else the unit of each, "(m, rad)"."""
+    units = [robot.unit(i, "q") for i in range(robot.n)]
+    return units[0] if len(set(units)) == 1 else f"({', '.join(units)})"
 
 
 def _fmt_complex(values) -> str:

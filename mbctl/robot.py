@@ -142,6 +142,87 @@ def _check_physical(urdf_path: Path, model, names, q) -> None:
             )
 
 
+def _unwrap_continuous(urdf_path: Path, model, urdf_text: str | None):
+    """A URDF ``continuous`` joint is read as a revolute joint without position limits
+    (Pinocchio models it by (cos, sin), two coordinates; mbctl's chains have one angle per
+    joint). Returns the model and a note per joint so read."""
+    import pinocchio as pin
+
+    wrapped = [model.names[j] for j in range(1, model.njoints) if model.nqs[j] == 2 and model.nvs[j] == 1]
+    if not wrapped:
+        return model, []
+    import xml.etree.ElementTree as ET
+
+    text = urdf_text if urdf_text is not None else Path(urdf_path).read_text()
+    root = ET.fromstring(text)
+    for joint in root.iter("joint"):
+        if joint.get("type") == "continuous":
+            joint.set("type", "revolute")
+            limit = joint.find("limit")
+            if limit is None:
+                limit = ET.SubElement(joint, "limit", {"effort": "0", "velocity": "0"})
+            limit.set("lower", "0")  # lower = upper: no position limit (as mbctl reads URDFs)
+            limit.set("upper", "0")
+    with _quiet_stderr():
+        model = pin.buildModelFromXML(ET.tostring(root, encoding="unicode"))
+    return model, [f"joint {name!r} is continuous; read as revolute, one angle [rad] without limits"
+                   for name in wrapped]
+
+
+def _lock_joints(urdf_path: Path, side: Sidecar, model):
+    """Remove the locked joints from ``model`` (``pin.buildReducedModel``): the ones the
+    sidecar gives ``locked = <position>``, and every movable joint it does not name, at 0
+    (the URDF's zero position), with a note. Returns the model and the notes."""
+    import pinocchio as pin
+
+    names = list(model.names[1:])
+    for name in side.locked:
+        if name not in names:
+            raise RobotError(
+                f"{side.path}: joints.{name} does not exist in {urdf_path.name}; "
+                f"its movable joints are {', '.join(names)}"
+            )
+    unnamed = [name for name in names if name not in side.joints]
+    locks = {**side.locked, **{name: 0.0 for name in unnamed}}
+    if not locks:
+        return model, []
+    if len(locks) == len(names):
+        raise RobotError(
+            f"{side.path}: every joint of {urdf_path.name} is locked ({', '.join(names)}); "
+            "give at least one [joints.<name>] table with actuated = true"
+        )
+    q_ref = pin.neutral(model)
+    for name, position in locks.items():
+        jid = model.getJointId(name)
+        q_ref[model.idx_qs[jid]] = position
+    # buildReducedModel keeps the moving joints' limits; armature and damping are the
+    # sidecar's (set in _build), so the reduced model's are overwritten there.
+    reduced = pin.buildReducedModel(model, [model.getJointId(name) for name in locks], q_ref)
+    notes = []
+    if unnamed:
+        notes.append(
+            f"{side.path.name} does not name {', '.join(unnamed)}: locked at 0 (give "
+            "[joints.<name>] locked = <position> to lock elsewhere, or actuated = true|false to keep)"
+        )
+    return reduced, notes
+
+
+# Units of a joint's quantities by its kind: a revolute joint's coordinate is an angle, a
+# prismatic joint's a length, and every force, stiffness, damping and inertia follows.
+UNITS = {
+    "revolute": {"q": "rad", "v": "rad/s", "effort": "N m", "stiffness": "N m/rad",
+                 "damping": "N m s/rad", "armature": "kg m^2"},
+    "prismatic": {"q": "m", "v": "m/s", "effort": "N", "stiffness": "N/m",
+                  "damping": "N s/m", "armature": "kg"},
+}
+
+
+def joint_kind(model, jid: int) -> str:
+    """"revolute" or "prismatic": the kind of the 1-DoF joint ``jid`` of a Pinocchio model."""
+    short = model.joints[jid].shortname()
+    return "prismatic" if short.startswith("JointModelP") else "revolute"
+
+
 @dataclass
 class Robot:
     """A serial chain with actuated and passive (spring-loaded) 1-DoF joints.
@@ -163,6 +244,11 @@ class Robot:
     output_axes: tuple[int, ...]
     # joint -> {value: "urdf" | "sidecar"}: where the damping and effort limit came from
     sources: dict = field(default_factory=dict)
+    # What loading decided that the files do not say outright (joints locked by default,
+    # continuous joints read as revolute): one line each, for the user to see.
+    notes: tuple[str, ...] = ()
+    # "revolute" or "prismatic" per coordinate (see UNITS)
+    joint_kinds: tuple[str, ...] = ()
 
     # ------------------------------------------------------------------ loading
     @classmethod
@@ -217,12 +303,17 @@ class Robot:
                   if "Error:" in line]
         if errors:
             raise RobotError(f"{urdf_path}: not a valid URDF ({errors[0]})")
+        model, notes = _unwrap_continuous(urdf_path, model, urdf_text)
+        model, locked_notes = _lock_joints(urdf_path, side, model)
+        notes += locked_notes
         if not stiffness_scale > 0 or not np.isfinite(stiffness_scale):
             raise RobotError(f"stiffness_scale = {stiffness_scale}; expected a finite number > 0")
         for key, value in (("payload_delta", payload_delta), ("payload_scale", payload_scale)):
             if not np.isfinite(value):
                 raise RobotError(f"{key} = {value}; expected a finite number")
-        return cls._build(urdf_path, side, model, payload_delta, stiffness_scale, payload_scale)
+        robot = cls._build(urdf_path, side, model, payload_delta, stiffness_scale, payload_scale)
+        robot.notes = tuple(notes)
+        return robot
 
     @classmethod
     def _build(cls, urdf_path, side: Sidecar, model, payload_delta, stiffness_scale,
@@ -237,14 +328,14 @@ class Robot:
                     "coordinates; mbctl supports serial chains of 1-DoF revolute or "
                     "prismatic joints (use type=\"revolute\" with limits, not \"continuous\")"
                 )
-        for name in side.joints:
+        for name in side.moving:
             if name not in names:
                 raise RobotError(
                     f"{side.path}: joints.{name} does not exist in {urdf_path.name}; "
                     f"its movable joints are {', '.join(names)}"
                 )
         for name in names:
-            if name not in side.joints:
+            if name not in side.moving:
                 raise RobotError(
                     f"{side.path}: URDF joint {name!r} is not described; add [joints.{name}] "
                     "with actuated = true or false"
@@ -333,6 +424,7 @@ class Robot:
             output_frame_ids=tuple(frame_ids),
             output_axes=tuple(AXES[o.axis] for o in side.outputs),
             sources=sources,
+            joint_kinds=tuple(joint_kind(model, j) for j in range(1, model.njoints)),
         )
 
     # ------------------------------------------------------------------ sizes
@@ -366,6 +458,12 @@ class Robot:
     def passive(self) -> np.ndarray:
         """Indices of the passive coordinates."""
         return np.flatnonzero(self.P.sum(axis=1) == 0)
+
+    def unit(self, i: int, quantity: str) -> str:
+        """The unit of ``quantity`` (a key of UNITS: q, v, effort, stiffness, damping,
+        armature) for coordinate ``i``: rad and N m for a revolute joint, m and N for a
+        prismatic one."""
+        return UNITS[self.joint_kinds[i] if self.joint_kinds else "revolute"][quantity]
 
     @property
     def output_labels(self) -> tuple[str, ...]:

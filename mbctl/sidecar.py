@@ -29,7 +29,14 @@ class JointSpec:
     damping: viscous damping [N m s/rad], >= 0; None takes the URDF's <dynamics damping>
         (0 when the URDF gives none).
     armature: rotor inertia reflected to the joint [kg m^2], >= 0.
-    effort: torque limit [N m] of an actuated joint; None takes the URDF's effort limit.
+    effort: torque limit [N m] (or force limit [N]) of an actuated joint; None takes the
+        URDF's effort limit.
+    resolution: one encoder count of this joint [rad] (or [m] for a prismatic joint), >= 0
+        (0: not quantised); None takes the study's (sensors.encoder_ppr for a revolute
+        joint, sensors.linear_resolution for a prismatic one).
+    locked: the joint is removed from the model, held at this position [rad] (or [m])
+        (Pinocchio's reduced model); a locked table has no other key. ``actuated`` is
+        then False and means nothing.
     """
 
     name: str
@@ -39,6 +46,8 @@ class JointSpec:
     damping: float | None = None
     armature: float = 0.0
     effort: float | None = None
+    resolution: float | None = None
+    locked: float | None = None
 
 
 @dataclass(frozen=True)
@@ -77,17 +86,38 @@ class Sidecar:
         except RobotError as exc:
             raise RobotError(f"{path}: {exc}") from None
 
+    @property
+    def moving(self) -> dict[str, JointSpec]:
+        """The joints the sidecar keeps in the model (every joint not locked)."""
+        return {name: spec for name, spec in self.joints.items() if spec.locked is None}
+
+    @property
+    def locked(self) -> dict[str, float]:
+        """Joint name -> the position it is locked at [rad or m], as the sidecar says."""
+        return {name: spec.locked for name, spec in self.joints.items() if spec.locked is not None}
+
     @classmethod
     def _from_table(cls, path: Path, raw: dict) -> "Sidecar":
         raw = schema.check_table(raw, SIDECAR_SCHEMA, "", error=RobotError)
         joints_raw = raw.get("joints")
         if not joints_raw:
-            raise RobotError("missing [joints.<name>] tables (one per URDF joint)")
+            raise RobotError("missing [joints.<name>] tables (one per URDF joint of interest)")
         joints: dict[str, JointSpec] = {}
         for name, spec in joints_raw.items():
+            if isinstance(spec, dict) and "locked" in spec:
+                values = schema.check_table(spec, JOINT_SCHEMA, f"joints.{name}.", error=RobotError)
+                other = sorted(set(values) - {"locked"})
+                if other:
+                    raise RobotError(
+                        f"joints.{name} is locked = {values['locked']:g} and also gives {', '.join(other)}; "
+                        "a locked joint is removed from the model: give locked alone, or remove it"
+                    )
+                joints[name] = JointSpec(name=name, actuated=False, locked=values["locked"])
+                continue
             values = schema.check_table(spec, JOINT_SCHEMA, f"joints.{name}.", error=RobotError,
-                                        required=("actuated",), hints={"actuated": "true or false"})
-            for key in ("stiffness", "damping", "armature"):
+                                        required=("actuated",),
+                                        hints={"actuated": "true or false (or locked = <angle> to remove it)"})
+            for key in ("stiffness", "damping", "armature", "resolution"):
                 if (values.get(key) or 0.0) < 0:
                     raise RobotError(f"joints.{name}.{key} = {values[key]} is negative; expected >= 0")
             if "effort" in values and not values["effort"] > 0:

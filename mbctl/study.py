@@ -24,6 +24,8 @@ and one section per controller that owns one (the registry, :mod:`mbctl.controll
 
 from __future__ import annotations
 
+import os
+
 import dataclasses
 import json
 import time
@@ -226,7 +228,8 @@ def study_for_urdf(robot: str, overrides: dict | None = None) -> StudyConfig:
     from mbctl.robot import Sidecar, default_sidecar_path, resolve_urdf
 
     overrides = dict(overrides or {})
-    spec = robot if robot.startswith("example-robot-data:") else str(Path(robot).resolve())
+    # absolute, but a link stays a link: a linked URDF's sidecar is the one beside the link
+    spec = robot if robot.startswith("example-robot-data:") else os.path.abspath(robot)
     sidecar = overrides.pop("study.sidecar", None)
     sidecar_path = Path(sidecar) if sidecar else default_sidecar_path(resolve_urdf(robot), robot)
     side = Sidecar.load(sidecar_path) if sidecar_path.is_file() else None
@@ -285,7 +288,8 @@ def study_from_dict(raw: dict, path: Path | None, overrides: dict | None = None)
     robot = study["robot"]
     base = path.parent if path else Path(".")
     if not robot.startswith("example-robot-data:") and not Path(robot).is_absolute():
-        robot = str((base / robot).resolve())  # absolute: study.toml in a run dir re-runs anywhere
+        # absolute: study.toml in a run dir re-runs anywhere (links kept: see study_for_urdf)
+        robot = os.path.abspath(base / robot)
     sidecar = study.get("sidecar")
     if sidecar and not Path(sidecar).is_absolute():
         sidecar = str((base / sidecar).resolve())

@@ -15,7 +15,12 @@ from mbctl.recording import has_blueprint, read_entities, read_scalars
 from mbctl.study import load_study, run_study, study_from_dict
 
 ROOT = Path(__file__).resolve().parents[1]
-ROBOTS = sorted((ROOT / "robots").glob("*.urdf"))
+# The shelf's long chains have a fast pole (chain16 ~ 3 900 rad/s, chain32 ~ 40 000 rad/s),
+# so the plant takes 39 and 407 RK4 substeps per control step: chain16 runs in the slow
+# suite, chain32 (about a minute per controller for 0.2 s) only in tests/test_shelf.py
+# (load, linearise, info) and the benchmarks.
+ROBOTS = [p if p.stem != "chain16" else pytest.param(p, marks=pytest.mark.slow)
+          for p in sorted((ROOT / "robots").glob("*.urdf")) if p.stem != "chain32"]
 EXAMPLE_PENDULUM = "example-robot-data:double_pendulum_description/urdf/double_pendulum.urdf"
 STUDIES = sorted((ROOT / "studies").glob("*.toml"))
 
