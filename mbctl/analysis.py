@@ -205,6 +205,12 @@ class Analysis:
     horizon_s: float  # Np Ts [s]
     hints: list = field(default_factory=list)
     notes: list = field(default_factory=list)
+    # the unit of each input's effort: "N m" for a revolute joint's motor, "N" for a
+    # prismatic one's (the *_nm figures are in it)
+    effort_units: tuple = ()
+
+    def effort_unit(self, i: int) -> str:
+        return self.effort_units[i] if i < len(self.effort_units) else "N m"
 
     @property
     def marginal(self) -> bool:
@@ -247,7 +253,8 @@ class Analysis:
         for i, pct in enumerate(self.quantization_torque_pct):
             if np.isfinite(pct) and pct > QUANT_WARN_PCT:
                 out.append(
-                    f"encoder quantisation alone causes {self.quantization_torque_rms_nm[i]:.3g} N m RMS "
+                    f"encoder quantisation alone causes {self.quantization_torque_rms_nm[i]:.3g} "
+                    f"{self.effort_unit(i)} RMS "
                     f"on input {i} ({pct:.0f} % of its effort limit)"
                 )
         return out
@@ -274,17 +281,18 @@ def analyze_loop(name: str, ctrl, sensors, actuator_tau: float, resolution: floa
     passive_share = float(energy[robot.passive].sum() / energy.sum()) if energy.sum() > 0 else 0.0
     stable = rho < 1.0
 
-    sigma2 = resolution**2 / 12.0
-    if stable and sigma2 > 0:
-        W = sigma2 * np.eye(lm.n)
+    # white quantisation noise of variance res^2 / 12 on each joint (res per joint [rad or m])
+    sigma2 = np.broadcast_to(np.asarray(resolution, float) ** 2 / 12.0, (lm.n,))
+    if stable and sigma2.any():
+        W = np.diag(sigma2)
         P = solve_discrete_lyapunov(loop.A, loop.Bw @ W @ loop.Bw.T)
         tq = np.sqrt(np.maximum(np.diag(loop.Cu @ P @ loop.Cu.T + loop.Du @ W @ loop.Du.T), 0.0))
         tq_applied = np.sqrt(np.maximum(np.diag(loop.Ct @ P @ loop.Ct.T + loop.Dt @ W @ loop.Dt.T), 0.0))
         q_noise = np.sqrt(np.maximum(np.diag(P)[loop.q_rows], 0.0))
     else:
-        tq = np.full(lm.n_in, np.inf if sigma2 > 0 else 0.0)
+        tq = np.full(lm.n_in, np.inf if sigma2.any() else 0.0)
         tq_applied = tq
-        q_noise = np.full(lm.n, np.inf if sigma2 > 0 else 0.0)
+        q_noise = np.full(lm.n, np.inf if sigma2.any() else 0.0)
     effort = np.asarray(ctrl.u_max, float)
     pct = 100.0 * tq / effort
 
@@ -305,6 +313,7 @@ def analyze_loop(name: str, ctrl, sensors, actuator_tau: float, resolution: floa
         quantization_torque_applied_rms_nm=tq_applied.tolist(),
         quantization_angle_rms_rad=dict(zip(robot.joint_names, q_noise.tolist())),
         final_sign_s=n_sign * ts, horizon_s=Np * ts,
+        effort_units=tuple(robot.unit(int(i), "effort") for i in robot.actuated),
     )
     result.hints = _hints(result, ctrl, n_sign)
     result.notes = [
@@ -399,7 +408,7 @@ def analyze_study(config, controller: str | None = None, prepared=None, hint: bo
         ctrl = make_controller(name, ctx)
     if not hasattr(ctrl, "K_x"):
         raise ConfigError(f"controller {name!r} is not a velocity-form MPC; mbctl analyze cannot model it")
-    sensors = Sensors(config.sensors, config.ts, ctx.lm.n)
+    sensors = Sensors(config.sensors, config.ts, ctx.lm.n, config.sensors.resolutions(ctx.lm.robot))
     plant_lm = None
     p = config.plant
     if p.payload_scale != 1.0 or p.payload_delta != 0.0 or p.stiffness_scale != 1.0:
@@ -407,7 +416,7 @@ def analyze_study(config, controller: str | None = None, prepared=None, hint: bo
 
         # the simulated arm differs from the controller's model: linearise it where it rests
         plant_lm = linearize(prepared[1], ctx.lm.q0, config.ts, find_equilibrium=True)
-    res = analyze_loop(name, ctrl, sensors, config.plant.actuator_tau, config.sensors.resolution, plant_lm)
+    res = analyze_loop(name, ctrl, sensors, config.plant.actuator_tau, sensors.resolution, plant_lm)
     frozen = ctrl.frozen_models() if hasattr(ctrl, "frozen_models") else []
     if len(frozen) > 1:  # a relinearised controller: the worst of its frozen-time loops
         chosen = set(np.linspace(0, len(frozen) - 1, MAX_FROZEN).round().astype(int).tolist())
@@ -428,7 +437,7 @@ def analyze_study(config, controller: str | None = None, prepared=None, hint: bo
         chosen.add(int(np.argmax(radii)))
         picks = [frozen[i] for i in sorted(chosen)]
 
-        worst = max((analyze_loop(name, ctrl, sensors, config.plant.actuator_tau, config.sensors.resolution,
+        worst = max((analyze_loop(name, ctrl, sensors, config.plant.actuator_tau, sensors.resolution,
                                   plant_at(f[0]), f) for f in picks), key=lambda a: a.spectral_radius)
         worst.notes.append(
             f"scheduled controller: the worst of {len(frozen)} frozen-time loops along the plan "

@@ -269,7 +269,8 @@ def format_analysis(res, config) -> str:
     ]
     for i, (t, pct) in enumerate(zip(res.quantization_torque_rms_nm, res.quantization_torque_pct)):
         if math.isfinite(t):
-            lines.append(f"  quantisation torque, input {i}: {t:.4f} N m RMS ({pct:.1f} % of the effort limit)")
+            lines.append(f"  quantisation torque, input {i}: {t:.4f} {res.effort_unit(i)} RMS "
+                         f"({pct:.1f} % of the effort limit)")
         else:
             lines.append(f"  quantisation torque, input {i}: unbounded (the loop is unstable)")
     lines.append(f"  horizon Np Ts = {1e3 * res.horizon_s:.0f} ms; the tip step response's horizon sum "

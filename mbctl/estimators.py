@@ -57,12 +57,15 @@ class KalmanEstimator:
         self.lm = lm
         Ad, Bd = lm.Ad, lm.Bd
         Cq = np.hstack([np.eye(n), np.zeros((n, n))])
-        sigma_q = config.angle_noise or max(resolution, 1e-9) / np.sqrt(12.0)
+        # per joint: the angle noise, else the quantisation's (resolution [rad or m], one
+        # for every joint or one per joint)
+        res = np.broadcast_to(np.asarray(resolution, float), (n,))
+        sigma_q = np.full(n, config.angle_noise) if config.angle_noise else np.maximum(res, 1e-9) / np.sqrt(12.0)
         ts = lm.ts
         # acceleration noise enters like an input: G = [ts^2/2 I; ts I]
         G = np.vstack([0.5 * ts**2 * np.eye(n), ts * np.eye(n)])
         W = config.accel_noise**2 * (G @ G.T) + 1e-18 * np.eye(2 * n)
-        V = sigma_q**2 * np.eye(n)
+        V = np.diag(sigma_q**2)
         P = solve_discrete_are(Ad.T, Cq.T, W, V)
         self.L = P @ Cq.T @ np.linalg.inv(Cq @ P @ Cq.T + V)
         self.Ad, self.Bd, self.Cq = Ad, Bd, Cq

@@ -169,20 +169,23 @@ def plant_final_more(B, a):
 @njit(**_JIT)
 def sensors_measure(q, B, s, X, M, k):
     """Encoders (round half to even, as np.rint), the backward difference and the speed
-    filter (transposed direct form II). B = [n, m, resolution, 1/Ts | b (m+1) | a (m+1) |
-    q_prev (n) | meas (2n) | z (m x n)], m the filter order (0: none; see Sensors).
+    filter (transposed direct form II). B = [n, m, 0, 1/Ts | b (m+1) | a (m+1) |
+    resolution (n) | q_prev (n) | meas (2n) | z (m x n)], m the filter order (0: none;
+    see Sensors), one encoder count per joint (0: not quantised).
     Writes meas = [q_meas; v_est], and row k of the recordings X ([q; v], the true state
     s) and M (meas)."""
     n = int(B[0])
     m = int(B[1])
-    res, inv_ts = B[2], B[3]
+    inv_ts = B[3]
     fb, fa = 4, 4 + m + 1
-    q_prev = 4 + 2 * (m + 1)
+    res_at = 4 + 2 * (m + 1)
+    q_prev = res_at + n
     meas = q_prev + n
     z = meas + 2 * n
     for j in range(2 * n):
         X[k, j] = s[j]
     for j in range(n):
+        res = B[res_at + j]
         qm = np.rint(q[j] / res) * res if res > 0 else q[j]
         x = (qm - B[q_prev + j]) * inv_ts
         B[q_prev + j] = qm

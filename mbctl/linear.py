@@ -155,7 +155,8 @@ def linearize(
         worst = int(np.argmax(np.abs(residual)))
         raise RobotError(
             f"q0 = {np.round(q0, 6).tolist()} is not an equilibrium: joint "
-            f"{robot.joint_names[worst]!r} has a residual torque of {residual[worst]:.4g} N m "
+            f"{robot.joint_names[worst]!r} has a residual {'force' if robot.unit(worst, 'effort') == 'N' else 'torque'} "
+            f"of {residual[worst]:.4g} {robot.unit(worst, 'effort')} "
             "that no actuator can hold; give an equilibrium, or solve the passive joints for balance "
             "with --find-equilibrium (study key study.find_equilibrium = true)"
         )

@@ -4,10 +4,11 @@ Plant: Pinocchio forward dynamics (ABA) with springs, viscous damping and rotor 
 integrated by fixed-step RK4 over each control period under a zero-order-hold torque
 command. A first-order actuator lag and the effort limit sit between command and joint.
 
-Sensors: incremental encoders quantised at ``encoder_ppr`` pulses per revolution, with
-optional white noise, and a speed estimate that is the backward difference of the
-quantised angles through a Butterworth low-pass filter (closed-form design, as
-``scipy.signal.butter``).
+Sensors: incremental encoders, one per joint, quantised at ``encoder_ppr`` pulses per
+revolution on a revolute joint and at ``linear_resolution`` [m] on a prismatic one (or at
+the sidecar's ``joints.<name>.resolution``), with optional white noise, and a speed
+estimate that is the backward difference of the quantised coordinates through a
+Butterworth low-pass filter (closed-form design, as ``scipy.signal.butter``).
 """
 
 from __future__ import annotations
@@ -61,8 +62,13 @@ class PlantConfig:
 class SensorConfig:
     """Encoders and the speed estimate.
 
-    encoder_ppr: encoder pulses per revolution [1/rev]; 0 disables quantisation.
-    angle_noise: standard deviation of white noise on the angles [rad].
+    encoder_ppr: encoder pulses per revolution [1/rev] of every revolute joint; 0 disables
+        their quantisation.
+    linear_resolution: one count of the linear encoder of every prismatic joint [m]; 0
+        disables their quantisation. A sidecar's joints.<name>.resolution [rad or m]
+        overrides either for its joint.
+    angle_noise: standard deviation of white noise on the joint coordinates [rad, or m
+        on a prismatic joint].
     speed_filter_hz: cut-off of the low-pass filter on the numerical derivative [Hz];
         0 disables the filter (raw backward difference).
     speed_filter_order: order of the Butterworth low-pass filter [-].
@@ -70,6 +76,7 @@ class SensorConfig:
     """
 
     encoder_ppr: int = 4000
+    linear_resolution: float = 1.0e-5
     angle_noise: float = 0.0
     speed_filter_hz: float = 50.0
     speed_filter_order: int = 1
@@ -78,6 +85,9 @@ class SensorConfig:
     def __post_init__(self):
         if not isinstance(self.encoder_ppr, int) or self.encoder_ppr < 0:
             raise ConfigError(f"sensors.encoder_ppr = {self.encoder_ppr!r}; expected an integer >= 0")
+        if not (np.isfinite(self.linear_resolution) and self.linear_resolution >= 0):
+            raise ConfigError(f"sensors.linear_resolution = {self.linear_resolution} m; expected a finite "
+                              "number >= 0 (one count of a prismatic joint's encoder; 0: not quantised)")
         if self.angle_noise < 0:
             raise ConfigError(f"sensors.angle_noise = {self.angle_noise} rad; expected >= 0")
         if not isinstance(self.seed, int) or self.seed < 0:
@@ -91,20 +101,45 @@ class SensorConfig:
 
     @property
     def resolution(self) -> float:
-        """One encoder count [rad] (0 when quantisation is off)."""
+        """One encoder count of a revolute joint [rad] (0 when quantisation is off)."""
         return 2 * np.pi / self.encoder_ppr if self.encoder_ppr else 0.0
 
+    def resolutions(self, robot: Robot) -> np.ndarray:
+        """One encoder count per joint of ``robot`` [rad or m]: the sidecar's
+        ``joints.<name>.resolution`` where it gives one, else :attr:`resolution` for a
+        revolute joint and ``linear_resolution`` for a prismatic one (0: not quantised)."""
+        out = np.empty(robot.n)
+        for i, name in enumerate(robot.joint_names):
+            spec = robot.sidecar.joints.get(name)
+            if spec is not None and spec.resolution is not None:
+                out[i] = spec.resolution
+            elif robot.joint_kinds and robot.joint_kinds[i] == "prismatic":
+                out[i] = self.linear_resolution
+            else:
+                out[i] = self.resolution
+        return out
 
-def quantize(q: np.ndarray, resolution: float, out: np.ndarray | None = None) -> np.ndarray:
-    """Round each angle to the nearest encoder count (``resolution`` [rad]; 0: identity)."""
+
+def quantize(q: np.ndarray, resolution, out: np.ndarray | None = None) -> np.ndarray:
+    """Round each coordinate to the nearest encoder count: ``resolution`` [rad or m] is
+    one count for every coordinate, or one per coordinate; 0 leaves a coordinate as it is."""
     if out is None:
         out = np.empty_like(q, dtype=float)
-    if resolution <= 0:
-        out[...] = q
+    res = np.asarray(resolution, float)
+    if res.ndim == 0:
+        if res <= 0:
+            out[...] = q
+            return out
+        np.divide(q, res, out=out)
+        np.rint(out, out=out)
+        out *= res
         return out
-    np.divide(q, resolution, out=out)
+    off = ~(res > 0)
+    safe = np.where(off, 1.0, res)
+    np.divide(q, safe, out=out)
     np.rint(out, out=out)
-    out *= resolution
+    out *= safe
+    np.copyto(out, q, where=off)
     return out
 
 
@@ -189,21 +224,31 @@ class LowPass:
 class Sensors:
     """Encoders plus the filtered numerical derivative; what the controller can see."""
 
-    def __init__(self, config: SensorConfig, ts: float, n: int):
+    def __init__(self, config: SensorConfig, ts: float, n: int, resolution=None):
+        """resolution: one encoder count per joint [rad or m] (``config.resolutions(robot)``);
+        None: ``config.resolution`` for every joint."""
         self.config = config
         self.ts = ts
         self._inv_ts = 1.0 / ts
-        self.resolution = config.resolution
+        res = np.full(n, config.resolution) if resolution is None else np.array(resolution, float).reshape(-1)
+        if res.shape != (n,) or not np.all(np.isfinite(res) & (res >= 0)):
+            raise ConfigError(f"encoder resolutions {res.tolist()}; expected {n} finite numbers >= 0")
+        self.resolution = res  # [rad or m] per joint
+        # quantize() on the vector path without allocation: the counts (1 where a joint is
+        # not quantised) and the joints that are not
+        self._res_off = ~(res > 0)
+        self._res_safe = np.where(self._res_off, 1.0, res)
+        self._res_list = res.tolist()
         self.rng = np.random.default_rng(config.seed)
         self.filter = filt = LowPass(config.speed_filter_hz, ts, config.speed_filter_order, n)
         # One buffer for the compiled kernel (mbctl.kernels.sensors_measure), the numpy
-        # path works on views of it: [n, m, resolution, 1/Ts | b (m+1) | a (m+1) |
+        # path works on views of it: [n, m, 0, 1/Ts | b (m+1) | a (m+1) | resolution (n) |
         # q_prev (n) | meas (2n) | z (m x n)], m the filter's order (0: no filter).
         m = 0 if filt.passthrough else filt.z.shape[0]
         fb, fa = (np.ones(1), np.ones(1)) if filt.passthrough else (filt.b, filt.a)
-        o = 4 + 2 * (m + 1)
+        o = 4 + 2 * (m + 1) + n
         B = self._B = np.zeros(o + 3 * n + m * n)
-        B[:o] = np.concatenate([[n, m, self.resolution, self._inv_ts], fb, fa])
+        B[:o] = np.concatenate([[n, m, 0.0, self._inv_ts], fb, fa, res])
         self._q_prev = B[o : o + n]
         self.meas = B[o + n : o + 3 * n]  # [q_meas; v_est]: one buffer, one write per sample
         self.q_meas = self.meas[:n]
@@ -226,7 +271,7 @@ class Sensors:
 
     def reset(self, q: np.ndarray) -> None:
         """Start at rest at ``q``."""
-        quantize(q, self.resolution, out=self._q_prev)
+        self._quantize(q, self._q_prev)
         self.q_meas[:] = self._q_prev
         self.v_est[:] = 0.0
         self.filter.reset(self.v_est)
@@ -246,11 +291,18 @@ class Sensors:
         if self._scalar:
             self._measure_scalar(q)
             return
-        quantize(q, self.resolution, out=self.q_meas)
+        self._quantize(q, self.q_meas)
         np.subtract(self.q_meas, self._q_prev, out=self._diff)
         self._diff *= self._inv_ts
         self.filter.step(self._diff, self.v_est)
         self._q_prev[:] = self.q_meas
+
+    def _quantize(self, q: np.ndarray, out: np.ndarray) -> None:
+        """quantize(q, self.resolution, out) without allocating."""
+        np.divide(q, self._res_safe, out=out)
+        np.rint(out, out=out)
+        out *= self._res_safe
+        np.copyto(out, q, where=self._res_off)
 
     def compiled_measure(self):
         """``measure`` with its arithmetic in one compiled call (:mod:`mbctl.kernels`), which
@@ -278,19 +330,18 @@ class Sensors:
     def _measure_scalar(self, q: np.ndarray) -> None:
         # one pass over the joints on Python floats (a comprehension per quantity costs
         # twice as much): quantise, difference, filter
-        res, inv_ts = self.resolution, self._inv_ts
-        quantised = res > 0
+        inv_ts = self._inv_ts
         qm, v = [], []
         if self.filter.passthrough:
-            for x, p in zip(q.tolist(), self._qp_list):
-                m = round(x / res) * res if quantised else x  # round half to even, as np.rint
+            for x, p, res in zip(q.tolist(), self._qp_list, self._res_list):
+                m = round(x / res) * res if res > 0 else x  # round half to even, as np.rint
                 qm.append(m)
                 v.append((m - p) * inv_ts)
         else:
             b0, b1, a1 = self._b0, self._b1, self._a1
             z = []
-            for x, p, zi in zip(q.tolist(), self._qp_list, self._z_list):
-                m = round(x / res) * res if quantised else x
+            for x, p, zi, res in zip(q.tolist(), self._qp_list, self._z_list, self._res_list):
+                m = round(x / res) * res if res > 0 else x
                 d = (m - p) * inv_ts
                 y = b0 * d + zi
                 qm.append(m)

@@ -155,7 +155,7 @@ def _unwrap_continuous(urdf_path: Path, model, urdf_text: str | None):
 
     text = urdf_text if urdf_text is not None else Path(urdf_path).read_text()
     root = ET.fromstring(text)
-    for joint in root.iter("joint"):
+    for joint in root.findall("joint"):
         if joint.get("type") == "continuous":
             joint.set("type", "revolute")
             limit = joint.find("limit")

@@ -121,7 +121,8 @@ class Sidecar:
                 if (values.get(key) or 0.0) < 0:
                     raise RobotError(f"joints.{name}.{key} = {values[key]} is negative; expected >= 0")
             if "effort" in values and not values["effort"] > 0:
-                raise RobotError(f"joints.{name}.effort = {values['effort']}; expected a torque limit > 0 [N m]")
+                raise RobotError(f"joints.{name}.effort = {values['effort']}; expected a limit > 0 "
+                                 "[N m, or N on a prismatic joint]")
             joints[name] = JointSpec(name=name, **values)
         if "output" not in raw:
             raise RobotError("missing [output] table with frames = [...] and axes = [...]")

@@ -133,7 +133,7 @@ def run_closed_loop(
     """
     n, n_in = plant_robot.n, plant_robot.n_in
     sim = Plant(plant_robot, plant, ts)
-    sen = Sensors(sensors, ts, n)
+    sen = Sensors(sensors, ts, n, sensors.resolutions(plant_robot))
     sim.reset(q_init)
     sen.reset(sim.q)
     u0, _ = plant_robot.static_residual(q_init)

@@ -50,7 +50,7 @@ def find_equilibrium(robot, q, *, tol: float = 1e-12, max_iter: int = 50) -> np.
         q, r = trial, r_trial
     raise RobotError(
         f"no equilibrium found near q = {np.round(q, 6).tolist()}: passive residual "
-        f"{np.abs(r[p]).max():.3e} N m after {max_iter} Newton steps"
+        f"{np.abs(r[p]).max():.3e} {robot.unit(int(p[np.argmax(np.abs(r[p]))]), 'effort')} after {max_iter} Newton steps"
     )
 
 

@@ -454,7 +454,7 @@ def controller_context(config: StudyConfig, prepared):
     _model_robot, _plant_robot, lm, traj, n_steps, _r, _q_init = prepared
     return ControllerContext(
         lm=lm, trajectory=traj, n_steps=n_steps, mpc=config.mpc, estimator=config.estimator,
-        encoder_resolution=config.sensors.resolution, sections=dict(config.controller_sections),
+        encoder_resolution=config.sensors.resolutions(_model_robot), sections=dict(config.controller_sections),
     )
 
 

@@ -134,6 +134,8 @@ EXEMPT = {
                             "(tests/test_study.py::test_every_controller_on_every_robot_gives_finite_values "
                             "checks the logged horizons)",
     "record.arm_every": "what is written to the Rerun recording, no number of the run (ditto)",
+    "sensors.linear_resolution": "the encoder count of a prismatic joint, and the base arm has none "
+                                 "(tests/test_sensors.py quantises a cart-pole's cart with it)",
 }
 
 
@@ -262,6 +264,7 @@ SIDECAR_PERTURB = {
     "joints.joint_B.rest": ("rest = 0.0 ", "rest = 0.2 "),
     "joints.joint_B.damping": ("damping = 2.0e-4", "damping = 1.0e-3"),
     "linearization.q0": ("q0 = [0.0, 0.0]", "q0 = [0.3, 0.0]"),
+    "joints.joint_A.resolution": ("[joints.joint_A]\n", "[joints.joint_A]\nresolution = 1.0e-4\n"),
     # an extra frame 1 cm beyond the tip, made the output
     "frames.<name>.xyz": ('frames = ["tip"]\naxes = ["x"]\n',
                           'frames = ["mark"]\naxes = ["x"]\n\n[frames.mark]\nparent = "tip"\nxyz = [0.0, 0.01, 0.0]\n'),
@@ -276,7 +279,17 @@ def _model_numbers(sidecar_text: str) -> list[np.ndarray]:
     lm = linearize(robot, None, 0.001, find_equilibrium=True)  # a spring's rest moves the balance
     # the static residual at q0: the spring force the rest angle sets
     residual = robot.static_residual(lm.q0)[1]
-    return [robot.effort_limit, lm.q0, lm.u0, lm.y0, residual, lm.Ad, lm.Bd, lm.Cd, lm.Me, lm.De, lm.Ke]
+    from mbctl.plant import SensorConfig
+
+    return [robot.effort_limit, lm.q0, lm.u0, lm.y0, residual, lm.Ad, lm.Bd, lm.Cd, lm.Me, lm.De, lm.Ke,
+            SensorConfig().resolutions(robot)]
+
+
+# sidecar key -> why no perturbation of robots/twolink.toml covers it, and which test does
+SIDECAR_EXEMPT = {
+    "joints.<name>.locked": "removes the joint from the model (another model, not other numbers); "
+                            "tests/test_locking.py checks it against the URDF edited to fixed",
+}
 
 
 def test_every_numeric_sidecar_key_is_covered():
@@ -286,7 +299,7 @@ def test_every_numeric_sidecar_key_is_covered():
     keys |= {f"linearization.{k}" for k, kind in LINEARIZATION_SCHEMA.items() if _numeric(kind)}
     keys |= {f"frames.<name>.{k}" for k, kind in FRAME_SCHEMA.items() if _numeric(kind)}
     covered = {k.replace("joint_A", "<name>").replace("joint_B", "<name>") for k in SIDECAR_PERTURB}
-    assert keys == covered
+    assert keys == covered | set(SIDECAR_EXEMPT)
 
 
 @pytest.mark.parametrize("key", SIDECAR_PERTURB)

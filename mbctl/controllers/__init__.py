@@ -60,7 +60,7 @@ class ControllerContext:
 
     lm: the linear model (:class:`mbctl.linear.LinearModel`); trajectory: the planned
     reference; n_steps: control steps of the run; mpc: the shared [mpc] tuning; estimator:
-    the [estimator] settings; encoder_resolution: one encoder count [rad] (for the Kalman
+    the [estimator] settings; encoder_resolution: one encoder count per joint [rad or m] (for the Kalman
     filter); sections: the resolved study sections owned by controllers (name ->
     dataclass). A section not given is its dataclass's defaults. ``ctx.bench2`` reads
     as ``ctx.section("bench2")``.
