@@ -95,7 +95,7 @@ def controller_context(config: StudyConfig, prepared: Prepared) -> ControllerCon
     """The :class:`ControllerContext` of a prepared study (see ``prepare``)."""
     return ControllerContext(
         lm=prepared.lm, trajectory=prepared.trajectory, n_steps=prepared.n_steps, mpc=config.mpc, estimator=config.estimator,
-        encoder_resolution=config.sensors.resolution, sections=dict(config.controller_sections),
+        encoder_resolution=config.sensors.resolutions(prepared.model_robot), sections=dict(config.controller_sections),
     )
 
 

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import shutil
 import time
 from dataclasses import dataclass
@@ -78,7 +79,8 @@ def study_for_urdf(robot: str, overrides: dict | None = None) -> StudyConfig:
     ``overrides`` (section.key -> value) win over both."""
 
     overrides = dict(overrides or {})
-    spec = robot if robot.startswith("example-robot-data:") else str(Path(robot).resolve())
+    # absolute, but a link stays a link: a linked URDF's sidecar is the one beside the link
+    spec = robot if robot.startswith("example-robot-data:") else os.path.abspath(robot)
     sidecar = overrides.pop("study.sidecar", None)
     sidecar_path = Path(sidecar) if sidecar else default_sidecar_path(resolve_urdf(robot), robot)
     side = Sidecar.load(sidecar_path) if sidecar_path.is_file() else None
