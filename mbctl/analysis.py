@@ -12,8 +12,9 @@ closed-loop poles; only the feedforward K_z z differs. The loop is
                 controller's steady-state Kalman filter
     controller  x(k) = [x_d(k) - x_d(k-1); y(k)],  u(k) = u(k-1) - K_x[0] x(k)
 
-and is built from the very objects a study runs: the controller's K_x, Kalman gain and
-model, the sensors' filter coefficients, and the plant's actuator time constant. Its one-step
+and is built from the very objects a study runs: the controller's linear law (its
+:class:`mbctl.feedback.LinearFeedback`: K_x, the angle terms' K_o, the Kalman gain and the
+model), the sensors' filter coefficients, and the plant's actuator time constant. Its one-step
 map is linear, so its matrix is read off column by column from one step function.
 
 Encoder quantisation is modelled as white angle noise of variance res^2 / 12 on every
@@ -32,8 +33,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mbctl import rules
+from mbctl.feedback import Gains, LinearFeedback
 from mbctl.linear import zoh
 from mbctl.rules import QUANT_WARN_PCT
+from mbctl.velocity import VelocityForm, final_sign_step, horizon_sum  # noqa: F401 - re-exported
 
 MARGINAL = 1e-4  # 1 - MARGINAL <= |z| < 1 counts as marginal; |z| >= 1 as unstable
 MAX_FROZEN = 8  # frozen-time loops analysed for a relinearised controller
@@ -55,25 +59,26 @@ class ClosedLoop:
     ts: float
 
 
-def closed_loop(ctrl, sensors, actuator_tau: float, plant_lm=None, frozen=None) -> ClosedLoop:
-    """The linear closed loop of ``ctrl`` (an :class:`mbctl.mpc.MPCController`) with the
-    speed estimate of ``sensors`` (a :class:`mbctl.plant.Sensors`) and the actuator lag.
+def closed_loop(fb: LinearFeedback, sensors, actuator_tau: float, plant_lm=None,
+                gains: Gains | None = None) -> ClosedLoop:
+    """The linear closed loop of a controller's law ``fb`` (its ``linear_feedback()``) with
+    the speed estimate of ``sensors`` (a :class:`mbctl.plant.Sensors`) and the actuator lag.
 
     plant_lm: the linear model of the simulated arm when it differs from the controller's
     (plant.payload_scale, payload_delta, stiffness_scale); default the controller's own.
-    frozen: (linear model, K_x) of one segment of a relinearised controller: the loop
-    frozen at that segment's operating point (see ``MPCController.frozen_models``)."""
-    lm = ctrl.lm if frozen is None else frozen[0]
+    gains: one law of ``fb.frozen`` (a scheduled controller): the loop frozen at that
+    segment's operating point; default ``fb.gains``."""
+    gains = fb.gains if gains is None else gains
+    lm = gains.lm
     plm = lm if plant_lm is None else plant_lm
     n, m, ts = lm.n, lm.n_in, lm.ts
-    K = np.asarray(ctrl.K_x if frozen is None else frozen[1])[:m]  # the first move's gains on x(k)
-    # mpc.passive_rest_angle_weight: the first move's gain on the passive angles (their
-    # offset from the rest pose is a constant input, outside the loop's dynamics)
-    K_q = np.asarray(frozen[2] if frozen is not None and len(frozen) > 2
-                     else getattr(ctrl, "K_q", np.zeros((m, 0))))[:m]
-    passive = list(lm.robot.passive) if K_q.size and np.any(K_q) else []
+    K = gains.K_x  # the first move's gains on x(k)
+    # an angle term's gain on q[joints] (their offset from the reference pose is a constant
+    # input, outside the loop's dynamics)
+    K_o = gains.K_o
+    joints = list(gains.joints) if K_o.size and np.any(K_o) else []
     Cy = lm.Cd[:, :n]  # y - y0 = Cy (q - q0): the controller's output, linearised
-    kalman = ctrl.estimator
+    kalman = fb.estimator
     filt = sensors.filter
     lag = actuator_tau > 0
     if lag:  # plant state [x_d; tau - u0], input u - u0
@@ -119,8 +124,8 @@ def closed_loop(ctrl, sensors, actuator_tau: float, plant_lm=None, frozen=None) 
             nxt[idx["x_hat"]] = xd
         x = np.concatenate([xd - s[idx["xd_prev"]], Cy @ xd[:n]])
         u = s[idx["u_prev"]] - K @ x
-        if passive:
-            u = u - K_q @ xd[passive]
+        if joints:
+            u = u - K_o @ xd[joints]
         plant = np.concatenate([xd_plant, s[idx["tau"]]]) if lag else xd_plant
         plant_next = Phi @ plant + Gam @ u
         nxt[idx["x_d"]] = plant_next[: 2 * n]
@@ -182,47 +187,6 @@ def noise_covariance_factor(A: np.ndarray, G: np.ndarray) -> np.ndarray | None:
     return None
 
 
-def horizon_sum(vf, n_max: int, block: int = 32) -> np.ndarray:
-    """H(N) = sum_{i=1..N} s(i) for N = 1 .. n_max: the horizon sum of the output's
-    response to a unit input step, (n_max, n_out, n_in). With Nc = 1 the MPC gain is
-    proportional to it, so a horizon that ends before H takes its final sign gives a
-    wrong-signed gain.
-
-    In the velocity form s(i) = C A^(i-1) B (one increment held). The responses come
-    ``block`` steps at a time: X_0 = [B, A B, .., A^(block-1) B], X_(j+1) = A^block X_j,
-    and the sums are one cumulative sum, so 2000 steps are about 200 numpy calls instead
-    of 6000 (the pre-flight of every study runs this)."""
-    A, B, C = vf.A, vf.B, vf.C
-    n, m = B.shape
-    p = C.shape[0]
-    if n_max <= 0:
-        return np.zeros((0, p, m))
-    block = max(1, min(block, n_max))
-    X = np.empty((block, n, m))  # X[i] = A^i B
-    X[0] = B
-    for i in range(1, block):
-        np.matmul(A, X[i - 1], out=X[i])
-    A_block = np.linalg.matrix_power(A, block)
-    X = X.transpose(1, 0, 2).reshape(n, block * m)  # [A^0 B | A^1 B | ..]
-    n_blocks = -(-n_max // block)
-    S = np.empty((n_blocks, p, block * m))
-    for j in range(n_blocks):
-        np.matmul(C, X, out=S[j])
-        if j + 1 < n_blocks:
-            X = A_block @ X
-    # S[j][:, i*m:(i+1)*m] = s(j*block + i + 1): to (steps, p, m), then the running sum
-    steps = S.reshape(n_blocks, p, block, m).transpose(0, 2, 1, 3).reshape(n_blocks * block, p, m)[:n_max]
-    return np.cumsum(steps, axis=0)
-
-
-def final_sign_step(H: np.ndarray) -> int:
-    """The first horizon length N (1-based) from which sign det H(N) stays at its final sign."""
-    d = np.linalg.det(H) if len(H) else np.zeros(0)  # one stacked call, the same values as one by one
-    final = np.sign(d[-1])
-    wrong = np.flatnonzero(np.sign(d) != final)
-    return int(wrong[-1] + 2) if wrong.size else 1
-
-
 @dataclass
 class Analysis:
     """What ``analyze`` finds; ``to_dict`` gives the JSON of ``mbctl analyze --json``."""
@@ -245,6 +209,12 @@ class Analysis:
     hints: list = field(default_factory=list)  # concrete --set changes the analysis checked (see suggest)
     notes: list = field(default_factory=list)
     diagnosis: list = field(default_factory=list)  # why the loop fails, as facts (no change proposed)
+    # the unit of each input's effort: "N m" for a revolute joint's motor, "N" for a
+    # prismatic one's (the *_nm figures are in it)
+    effort_units: tuple = ()
+
+    def effort_unit(self, i: int) -> str:
+        return self.effort_units[i] if i < len(self.effort_units) else "N m"
 
     @property
     def marginal(self) -> bool:
@@ -284,7 +254,7 @@ class Analysis:
             "quantization_torque_applied_pct_effort": [num(v) for v in self.quantization_torque_applied_pct],
             "quantization_angle_rms_rad": {k: num(v) for k, v in self.quantization_angle_rms_rad.items()},
             "horizon_final_sign_s": float(self.final_sign_s),
-            "horizon_s": float(self.horizon_s),
+            "horizon_s": num(self.horizon_s),
             "hints": list(self.hints),
             "diagnosis": list(self.diagnosis),
             "notes": list(self.notes),
@@ -303,18 +273,20 @@ class Analysis:
         for i, pct in enumerate(self.quantization_torque_applied_pct):
             if np.isfinite(pct) and pct > QUANT_WARN_PCT:
                 out.append(
-                    f"encoder quantisation alone causes {self.quantization_torque_applied_rms_nm[i]:.3g} N m RMS "
-                    f"of applied torque on input {i} ({pct:.0f} % of its effort limit)"
+                    f"encoder quantisation alone causes {self.quantization_torque_applied_rms_nm[i]:.3g} "
+                    f"{self.effort_unit(i)} RMS of applied torque "
+                    f"on input {i} ({pct:.0f} % of its effort limit)"
                 )
         return out
 
 
-def analyze_loop(name: str, ctrl, sensors, actuator_tau: float, resolution: float, plant_lm=None,
-                 frozen=None) -> Analysis:
-    """Poles, dominant mode, quantisation torque and hints of one controller's loop."""
-    lm = ctrl.lm if frozen is None else frozen[0]
+def analyze_loop(name: str, fb: LinearFeedback, sensors, actuator_tau: float, resolution: float, plant_lm=None,
+                 gains: Gains | None = None) -> Analysis:
+    """Poles, dominant mode, quantisation torque and hints of one controller's loop: its
+    law ``fb`` (a :class:`mbctl.feedback.LinearFeedback`), frozen at ``gains`` if given."""
+    lm = fb.lm if gains is None else gains.lm
     robot = lm.robot
-    loop = closed_loop(ctrl, sensors, actuator_tau, plant_lm, frozen)
+    loop = closed_loop(fb, sensors, actuator_tau, plant_lm, gains)
     lam, vec = np.linalg.eig(loop.A)
     order = np.argsort(-np.abs(lam))
     lam, vec = lam[order], vec[:, order]
@@ -328,31 +300,32 @@ def analyze_loop(name: str, ctrl, sensors, actuator_tau: float, resolution: floa
     passive_share = float(energy[robot.passive].sum() / energy.sum()) if energy.sum() > 0 else 0.0
     stable = rho < 1.0
 
-    sigma = resolution / np.sqrt(12.0)
-    L = noise_covariance_factor(loop.A, sigma * loop.Bw) if stable and sigma > 0 else None
+    # white quantisation noise of variance res^2 / 12 on each joint (res per joint [rad or m])
+    sigma = np.broadcast_to(np.asarray(resolution, float) / np.sqrt(12.0), (lm.n,))
+    L = noise_covariance_factor(loop.A, loop.Bw * sigma[None, :]) if stable and sigma.any() else None
     if L is not None:  # every variance a sum of squares: >= 0 by construction, never clipped
         def rms(C, D):
-            return np.sqrt(np.sum((C @ L) ** 2, axis=1) + sigma**2 * np.sum(D**2, axis=1))
+            return np.sqrt(np.sum((C @ L) ** 2, axis=1) + np.sum((D * sigma[None, :]) ** 2, axis=1))
 
         tq = rms(loop.Cu, loop.Du)
         tq_applied = rms(loop.Ct, loop.Dt)
         q_noise = np.sqrt(np.sum(L[loop.q_rows] ** 2, axis=1))
     else:  # unstable, or a covariance that does not converge: unbounded; no encoder: none
-        tq = np.full(lm.n_in, np.inf if sigma > 0 else 0.0)
+        tq = np.full(lm.n_in, np.inf if sigma.any() else 0.0)
         tq_applied = tq
-        q_noise = np.full(lm.n, np.inf if sigma > 0 else 0.0)
-    effort = np.asarray(ctrl.u_max, float)
+        q_noise = np.full(lm.n, np.inf if sigma.any() else 0.0)
+    effort = np.asarray(fb.u_max, float)
     pct = 100.0 * tq / effort
     pct_applied = 100.0 * tq_applied / effort
 
-    Np = ctrl.config.Np
-    n_max = max(4 * Np, int(round(2.0 / ts)))
+    Np = fb.Np
+    n_max = max(4 * (Np or 0), int(round(2.0 / ts)))
     # a property of the linear model alone (not of the weights): kept on it for the next
     # analysis of a controller on the same model (the defaults' and tune's candidates, a
     # sweep's cases that change only the plant or the sensors)
-    signs = ctrl.lm.__dict__.setdefault("_final_sign_steps", {})
+    signs = fb.lm.__dict__.setdefault("_final_sign_steps", {})
     if n_max not in signs:
-        signs[n_max] = final_sign_step(horizon_sum(ctrl.vf, n_max))
+        signs[n_max] = final_sign_step(horizon_sum(VelocityForm(fb.lm), n_max))
     n_sign = signs[n_max]
     result = Analysis(
         controller=name, stable=stable, spectral_radius=rho, growth_rate_per_s=growth,
@@ -362,9 +335,10 @@ def analyze_loop(name: str, ctrl, sensors, actuator_tau: float, resolution: floa
         quantization_torque_applied_rms_nm=tq_applied.tolist(),
         quantization_torque_applied_pct=pct_applied.tolist(),
         quantization_angle_rms_rad=dict(zip(robot.joint_names, q_noise.tolist())),
-        final_sign_s=n_sign * ts, horizon_s=Np * ts,
+        final_sign_s=n_sign * ts, horizon_s=Np * ts if Np else np.inf,
+        effort_units=tuple(robot.unit(int(i), "effort") for i in robot.actuated),
     )
-    result.diagnosis = _diagnosis(result, ctrl, n_sign)
+    result.diagnosis = _diagnosis(result, fb, n_sign)
     result.notes = [
         "linear analysis about q0 with the input box inactive; saturation, bench2's output "
         "band and the arm's nonlinearity are outside it"
@@ -378,15 +352,14 @@ FAST_HZ = 30.0  # a dominant pole faster than this, and away from the arm's mode
 
 def controllability_shares(lm) -> list[tuple[float, float]]:
     """(frequency [Hz], share) of each vibration mode of the arm's linear model: the modal
-    input gain |w' B| |v_q| (w, v the left and right eigenvectors of Ac, v_q its joint
-    part), relative to the best-driven mode's (1 for that mode, 0 for one no input
+    input gain |w' B| |v_q| / |w' v| (w, v the left and right eigenvectors of Ac, v_q its
+    joint part), relative to the best-driven mode's (1 for that mode, 0 for one no input
     reaches)."""
     from scipy.linalg import eig
 
     lam, WL, V = eig(lm.Ac, left=True, right=True)  # unit-norm left (WL) and right (V) eigenvectors
     n = lm.n
     with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-        # w' B / w' v: the modal input of the right eigenvector's normalisation (w' v = 1)
         gain = (np.linalg.norm(WL.conj().T @ lm.Bc, axis=1) * np.linalg.norm(V[:n], axis=0)
                 / np.abs(np.sum(WL.conj() * V, axis=0)))
     finite = np.isfinite(gain)
@@ -396,30 +369,26 @@ def controllability_shares(lm) -> list[tuple[float, float]]:
             for i in range(lam.size) if lam[i].imag > 1e-9]
 
 
-def _estimate_label(ctrl) -> str:
-    est = ctrl.estimator
-    return "the Kalman filter" if est is not None else "the filtered difference"
-
-
-def _diagnosis(res: Analysis, ctrl, n_sign: int) -> list[str]:
+def _diagnosis(res: Analysis, fb: LinearFeedback, n_sign: int) -> list[str]:
     """Why the loop fails, as facts about it (a change to try is ``suggest``'s, checked)."""
-    cfg = ctrl.config
+    Np = fb.Np if fb.Np is not None else np.inf  # None: an infinite-horizon law
     out = []
-    ts = ctrl.lm.ts
-    if cfg.Np < n_sign:
+    ts = fb.lm.ts
+    if Np < n_sign:
         out.append(
-            f"Np·Ts = {1e3 * cfg.Np * ts:.0f} ms ends before the tip step response's horizon sum "
+            f"Np·Ts = {1e3 * Np * ts:.0f} ms ends before the tip step response's horizon sum "
             f"takes its final sign ({1e3 * n_sign * ts:.0f} ms): the gain has the wrong sign"
         )
     if res.status != "stable":
-        shares = controllability_shares(ctrl.lm)
+        shares = controllability_shares(fb.lm)
         near = [(f, c) for f, c in shares if abs(res.dominant_hz - f) < 0.35 * f]
         if res.dominant_hz > FAST_HZ and not near:
+            estimate = "the Kalman filter" if fb.estimator is not None else "the filtered difference"
             out.append(
                 f"the loop oscillates at {res.dominant_hz:.0f} Hz, faster than the arm's modes: the gains are "
-                f"too stiff for the speed estimate ({_estimate_label(ctrl)}) and the actuator lag"
+                f"too stiff for the speed estimate ({estimate}) and the actuator lag"
             )
-        elif res.passive_share > 0.5 and res.dominant_hz > 0.5 and cfg.Np >= n_sign:
+        elif res.passive_share > 0.5 and res.dominant_hz > 0.5 and Np >= n_sign:
             share = max((c for _f, c in near), default=1.0)
             if share >= DRIVABLE_SHARE:
                 out.append(
@@ -448,16 +417,26 @@ def _fmt_value(v) -> str:
     return f"{v:g}" if isinstance(v, float) else str(v)
 
 
-def suggestion_candidates(config, prepared) -> list[dict]:
-    """The changes ``suggest`` tries, smallest first, as --set keys; none of them already in
-    effect: (Np, R) by the factors above; the horizons of the rules (:func:`mbctl.rules.horizons`)
-    at the same dimensionless rho; each speed estimate of the rules that is not the study's;
-    a passive-speed weight when there is none and a passive joint."""
-    from mbctl import rules
-    from mbctl.mpc import VelocityForm
+def with_keys(config, keys: dict):
+    """``config`` (a StudyConfig) with ``keys`` (section.key -> value) of its mpc,
+    estimator and sensors sections replaced."""
+    import dataclasses
 
+    sections: dict = {}
+    for dotted, value in keys.items():
+        section, _, key = dotted.partition(".")
+        sections.setdefault(section, {})[key] = value
+    return dataclasses.replace(config, **{sec: dataclasses.replace(getattr(config, sec), **kv)
+                                          for sec, kv in sections.items()})
+
+
+def suggestion_candidates(config, lm) -> list[dict]:
+    """The changes ``suggest`` tries, smallest first, as --set keys; none of them already in
+    effect: (Np, R) by the factors above; the horizons of the rules
+    (:func:`mbctl.rules.horizons`) at the same dimensionless rho; each speed estimate of the
+    rules that is not the study's; a passive-speed weight when there is none and a passive
+    joint."""
     mpc = config.mpc
-    lm = prepared[2]
     out, seen = [], set()
 
     def add(keys):
@@ -479,17 +458,17 @@ def suggestion_candidates(config, prepared) -> list[dict]:
                 keys["mpc.Nc"] = Np
             add(keys)
     vf = VelocityForm(lm)
-    n_sign = lm.__dict__.get("_final_sign_steps", {})
-    n_sign = min(n_sign.values()) if n_sign else final_sign_step(horizon_sum(vf, int(round(2.0 / lm.ts))))
+    signs = lm.__dict__.get("_final_sign_steps", {})
+    n_sign = signs[max(signs)] if signs else final_sign_step(horizon_sum(vf, int(round(2.0 / lm.ts))))
     R0 = np.atleast_1d(np.asarray(mpc.R, float))
     rho = float(np.mean(R0 / np.maximum(rules.r_scale(vf, mpc.Np), 1e-300)))
     for Np in rules.horizons(lm, n_sign):
         if Np != mpc.Np:
             add({"mpc.Np": Np, "mpc.R": rules.r_value(vf, Np, rho), **({"mpc.Nc": Np} if mpc.Nc > Np else {})})
-    current = (config.estimator.kind,
-               config.estimator.accel_noise if config.estimator.kind == "kalman" else config.sensors.speed_filter_hz)
+    kind = config.estimator.kind
+    current = (kind, float(config.estimator.accel_noise if kind == "kalman" else config.sensors.speed_filter_hz))
     for est in (*rules.SPEED_ESTIMATES, ("kalman", 1.0)):
-        if (est[0], float(est[1])) != (current[0], float(current[1])):
+        if (est[0], float(est[1])) != current:
             add(rules.estimate_keys(est))
     pw = np.atleast_1d(np.asarray(mpc.passive_weight, float))
     if len(lm.robot.passive) and not np.any(pw):
@@ -499,30 +478,22 @@ def suggestion_candidates(config, prepared) -> list[dict]:
     return out
 
 
-def suggest(config, prepared, name: str, budget_s: float = SUGGEST_BUDGET_S) -> str:
+def suggest(config, prepared, name: str, analyze, budget_s: float = SUGGEST_BUDGET_S) -> str:
     """A concrete change (as --set options) whose loop the analysis checked: it meets every
     acceptance rule of :mod:`mbctl.rules` (stable, decay, quantisation torque and angle).
     The first of :func:`suggestion_candidates` that does, or a line saying that none of
-    those tried did."""
-    import dataclasses
+    those tried did. analyze(trial_config, name, prepared) -> Analysis: the analysis of a
+    trial study (:func:`mbctl.preflight.analyze_study`)."""
     import time
 
-    from mbctl import rules
-    from mbctl.study import study_from_dict
-
     t0 = time.perf_counter()
-    raw = config.to_dict()
-    if config.sidecar:
-        raw["study"]["sidecar"] = config.sidecar
     tried = 0
-    for keys in suggestion_candidates(config, prepared):
+    for keys in suggestion_candidates(config, prepared.lm):
         if time.perf_counter() - t0 > budget_s:
             break
         tried += 1
         try:
-            trial = dataclasses.replace(study_from_dict(raw, None, keys), robot_text=config.robot_text,
-                                        sidecar_text=config.sidecar_text)
-            a = analyze_study(trial, name, prepared, hint=False)
+            a = analyze(with_keys(config, keys), name, prepared)
         except Exception:  # noqa: BLE001 - a candidate that cannot be built is no hint
             continue
         if rules.meets(a):
@@ -533,71 +504,30 @@ def suggest(config, prepared, name: str, budget_s: float = SUGGEST_BUDGET_S) -> 
             "meets every rule on the analysis; `mbctl tune` searches further, on the plant")
 
 
-def analyze_study(config, controller: str | None = None, prepared=None, hint: bool = False,
-                  ctrl=None) -> Analysis:
-    """The analysis of ``controller`` (default: the study's first MPC controller) in the
-    study ``config``, built exactly as ``mbctl study`` builds it. ``hint`` (off by default;
-    ``mbctl analyze`` sets it): for an unstable
-    or marginal loop, search a few (Np, R) for a concrete suggestion (see ``suggest``).
-    ``ctrl``: that controller already built from ``prepared`` (``mbctl study`` then runs
-    the same object)."""
-    from mbctl.errors import ConfigError
-    from mbctl.plant import Sensors
-    from mbctl.study import controller_context, prepare
-
-    prepared = prepared or prepare(config)
-    ctx = controller_context(config, prepared)
-    names = [controller] if controller else list(config.controllers)
-    name = next((c for c in names if c != "bench2"), names[0])
-    from mbctl.controllers import make_controller
-
-    if ctrl is None:
-        ctrl = make_controller(name, ctx)
-    if not hasattr(ctrl, "K_x"):
-        raise ConfigError(f"controller {name!r} is not a velocity-form MPC; mbctl analyze cannot model it")
-    sensors = Sensors(config.sensors, config.ts, ctx.lm.n)
-    plant_lm = None
-    p = config.plant
-    if p.payload_scale != 1.0 or p.payload_delta != 0.0 or p.stiffness_scale != 1.0:
-        from mbctl.linear import linearize
-
-        # the simulated arm differs from the controller's model: linearise it where it rests
-        plant_lm = linearize(prepared[1], ctx.lm.q0, config.ts, find_equilibrium=True)
-    res = analyze_loop(name, ctrl, sensors, config.plant.actuator_tau, config.sensors.resolution, plant_lm)
-    frozen = ctrl.frozen_models() if hasattr(ctrl, "frozen_models") else []
-    if len(frozen) > 1:  # a relinearised controller: the worst of its frozen-time loops
+def analyze_feedback(name: str, fb: LinearFeedback, sensors, actuator_tau: float, resolution: float,
+                     plant_lm=None, plant_at=None) -> Analysis:
+    """:func:`analyze_loop` of a controller's law; for a scheduled law (``fb.frozen``), the
+    worst of its frozen-time loops along the plan. plant_at(lm_j): the simulated arm's
+    linear model at segment j's pose when it differs from the controller's (None: the
+    controller's own)."""
+    res = analyze_loop(name, fb, sensors, actuator_tau, resolution, plant_lm)
+    frozen = fb.frozen
+    if len(frozen) > 1:  # a scheduled controller: the worst of its frozen-time loops
         chosen = set(np.linspace(0, len(frozen) - 1, MAX_FROZEN).round().astype(int).tolist())
-
-        def plant_at(lm_j):  # the simulated arm at the segment's pose, when it differs
-            if plant_lm is None:
-                return None
-            from mbctl.linear import linearize
-
-            return linearize(prepared[1], lm_j.q0, config.ts, find_equilibrium=True)
-
+        plant_of = plant_at or (lambda lm_j: None)
         # Every frozen loop's spectral radius is cheap (no quantisation budget): screen them
         # all and add the worst to the evenly spaced picks, so that a gain change between two
         # picks (e.g. mpc.passive_rest_angle_weight's, as the rest comes into the horizon)
         # is not missed.
         radii = [float(np.max(np.abs(np.linalg.eigvals(
-            closed_loop(ctrl, sensors, config.plant.actuator_tau, plant_at(f[0]), f).A)))) for f in frozen]
+            closed_loop(fb, sensors, actuator_tau, plant_of(g.lm), g).A)))) for g in frozen]
         chosen.add(int(np.argmax(radii)))
         picks = [frozen[i] for i in sorted(chosen)]
-
-        worst = max((analyze_loop(name, ctrl, sensors, config.plant.actuator_tau, config.sensors.resolution,
-                                  plant_at(f[0]), f) for f in picks), key=lambda a: a.spectral_radius)
+        worst = max((analyze_loop(name, fb, sensors, actuator_tau, resolution, plant_of(g.lm), g) for g in picks),
+                    key=lambda a: a.spectral_radius)
         worst.notes.append(
             f"scheduled controller: the worst of {len(frozen)} frozen-time loops along the plan "
             f"(spectral radius of each; the full analysis of {len(picks)} of them); at q0 the spectral "
             f"radius is {res.spectral_radius:.6f}")
         res = worst
-    if plant_lm is not None:
-        res.notes.append("the plant part is the simulated arm (plant.* mismatch), the controller the nominal model")
-    if name == "bench2":
-        res.notes.append("bench2: the poles are those of std; its output band, when active, is outside this analysis")
-    if hint:
-        from mbctl import rules
-
-        if not rules.meets(res):
-            res.hints.append(suggest(config, prepared, name))
     return res

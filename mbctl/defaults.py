@@ -43,6 +43,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mbctl import rules
+from mbctl.build import prepare
+from mbctl.errors import MbctlError
+from mbctl.linear import linearize
+from mbctl.mpc import MPCConfig
+from mbctl.preflight import analyze_study
+from mbctl.robot import Robot
+from mbctl.studyconfig import study_from_dict
+from mbctl.velocity import VelocityForm, final_sign_step, horizon_sum
 
 TRAVEL_FRACTION = 0.2  # total travel of the outputs / reach [-]
 MOVE_PERIODS = 10.0  # move time in periods of the slowest vibration mode [-]
@@ -128,13 +136,6 @@ def derive_design(robot_spec: str, sidecar: str | None, overrides: dict | None =
     ``echo(line)``: where the second pass announces its budget (default: standard error).
     ``second_pass``: False stops after the first pass (``mbctl tune`` searches that space
     itself)."""
-    from mbctl.analysis import analyze_study, final_sign_step, horizon_sum
-    from mbctl.errors import MbctlError
-    from mbctl.linear import linearize
-    from mbctl.mpc import MPCConfig, VelocityForm
-    from mbctl.robot import Robot
-    from mbctl.study import prepare, study_from_dict
-
     t0 = time.perf_counter()
     overrides = dict(overrides or {})
     # The tuning is designed for the nominal plant and the default sensors: a --set of

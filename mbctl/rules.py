@@ -48,6 +48,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mbctl.velocity import horizon_sum
+
 # --- acceptance on the linear closed loop
 MIN_DECAY = 0.5  # the slowest closed-loop pole must decay at least this fast [1/s]
 QUANT_PCT = 3.0  # applied quantisation torque [% of the effort limit]
@@ -190,8 +192,6 @@ def horizons(lm, n_sign: int) -> list[int]:
 def r_scale(vf, Np: int) -> np.ndarray:
     """sum_i |s(i)|^2 per input over Np steps, s(i) the outputs' response to one held input
     increment: the tracking part of the Hessian for Nc = 1 (R = rho times this)."""
-    from mbctl.analysis import horizon_sum
-
     H = horizon_sum(vf, Np)
     steps = np.diff(np.concatenate([np.zeros((1, *H.shape[1:])), H]), axis=0)  # s(i)
     return np.einsum("ioj,ioj->j", steps, steps)

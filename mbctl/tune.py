@@ -83,7 +83,15 @@ from pathlib import Path
 import numpy as np
 
 from mbctl import rules
-from mbctl.errors import ConfigError
+from mbctl.build import check_controllers, prepare
+from mbctl.errors import ConfigError, MbctlError
+from mbctl.mpc import MPCConfig
+from mbctl.preflight import analyze_study
+from mbctl.robot import Robot
+from mbctl.study import to_toml
+from mbctl.studyconfig import study_from_dict
+from mbctl.sweep import SweepPlan, case_configs, run_sweep
+from mbctl.velocity import VelocityForm, final_sign_step, horizon_sum
 from mbctl.rules import (MIN_DECAY, QUANT_ANGLE_FRACTION, QUANT_PCT, SPEED_ESTIMATES, STD_RATIO, SWING_BOUND,
                          TAU_MARGIN)
 
@@ -164,18 +172,13 @@ def passive_weight_scale(config, lm) -> np.ndarray:
 
 
 def _has_angle_weight() -> bool:
-    from mbctl.mpc import MPCConfig
-
     return any(f.name == "passive_angle_weight" for f in dataclasses.fields(MPCConfig))
 
 
 def candidate_grid(config, prepared, fixed: set) -> list[Candidate]:
     """The study's own tuning, then the grid of the module docstring, round-robin over the
     horizons."""
-    from mbctl.analysis import final_sign_step, horizon_sum
-    from mbctl.mpc import VelocityForm
-
-    lm = prepared[2]
+    lm = prepared.lm
     vf = VelocityForm(lm)
     ts = config.ts
     n_sign = final_sign_step(horizon_sum(vf, int(round(2.0 / ts))))
@@ -249,10 +252,6 @@ def linear_pass(raw: dict, config, candidates, prepared, swing_bound: float, pro
     wall time: the rest get screen "budget")."""
     import time
 
-    from mbctl.analysis import analyze_study
-    from mbctl.errors import MbctlError
-    from mbctl.study import study_from_dict
-
     t0 = time.perf_counter()
     for i, cand in enumerate(candidates):
         if budget_s is not None and time.perf_counter() - t0 > budget_s:
@@ -321,8 +320,6 @@ def plant_pass(raw: dict, kept, controller: str, seeds: int, swing_bound: float,
                std_ratio: float = 0.0, scheduler=None, workers=None, progress=None):
     """Run every kept candidate with every seed through the sweep machinery; fill
     ``plant``, ``verdict`` and ``objective``. Returns the sweep's result."""
-    from mbctl.sweep import SweepPlan, case_configs, run_sweep
-
     seed_sets = seed_keys(_config_of(raw), seeds)
     cases, owner = [], []
     for cand in kept:
@@ -384,7 +381,7 @@ def plant_pass(raw: dict, kept, controller: str, seeds: int, swing_bound: float,
 
 def relin_every(prepared) -> int:
     """Steps between relinearisations of a twin: ``RELIN_SEGMENTS`` models along the move."""
-    r = np.asarray(prepared[5])
+    r = np.asarray(prepared.r)
     moving = np.flatnonzero(np.any(np.abs(r - r[-1]) > 1e-12, axis=1))
     move_steps = int(moving[-1]) + 1 if moving.size else r.shape[0]
     return max(1, int(np.ceil(move_steps / RELIN_SEGMENTS)))
@@ -406,8 +403,6 @@ def relin_twins(kept, every: int, first_id: int, n: int = RELIN_TWINS) -> list[C
 
 
 def _config_of(raw: dict):
-    from mbctl.study import study_from_dict
-
     return study_from_dict(raw, None)
 
 
@@ -417,8 +412,6 @@ def tune(config, controller: str = "erd", *, budget: int = DEFAULT_BUDGET, seeds
          progress_linear=None, progress_plant=None, echo=None) -> TuneResult:
     """The two passes of the module docstring on the study ``config`` (resolved)."""
     import time
-
-    from mbctl.study import check_controllers, prepare, study_from_dict
 
     if budget < 1:
         raise ConfigError(f"--budget {budget}; expected >= 1")
@@ -435,7 +428,7 @@ def tune(config, controller: str = "erd", *, budget: int = DEFAULT_BUDGET, seeds
     raw = study_table(config)
     base = _config_of(raw)
     prepared = prepare(base)
-    robot = prepared[0]
+    robot = prepared.model_robot
     effort = effort_limit(base, robot)
     candidates = candidate_grid(base, prepared, set(fixed or ()))
     if echo:
@@ -503,8 +496,6 @@ def best_candidate(result: TuneResult) -> Candidate | None:
 def study_table(config) -> dict:
     """The raw table of a resolved study, with the sidecar's absolute path, so that the
     study (and tuned.toml) runs from any directory."""
-    from mbctl.robot import Robot
-
     raw = config.to_dict()
     robot = Robot.load(config.robot, config.sidecar, urdf_text=config.robot_text, sidecar_text=config.sidecar_text)
     if robot.sidecar.path is not None:
@@ -722,8 +713,6 @@ def write_tuned(result: TuneResult, path: Path) -> Path:
     """The chosen candidate's complete study (study.to_toml of its resolved StudyConfig),
     or, when none met every rule, the best one (:func:`best_candidate`), its header naming
     what it fails."""
-    from mbctl.study import to_toml
-
     tuned = result.tuned
     d = study_table(tuned)
     c = result.best if result.chosen is None else result.chosen

@@ -28,7 +28,8 @@ from mbctl.analysis import (
     noise_covariance_factor,
     suggest,
 )
-from mbctl.analysis import analyze_study
+from mbctl.feedback import Gains
+from mbctl.preflight import _trial, analyze_study
 from mbctl.controllers import ControllerContext, make_controller
 from mbctl.estimators import EstimatorConfig
 from mbctl.linear import linearize
@@ -136,7 +137,7 @@ def test_closed_loop_is_the_controller_and_sensors_run_step_by_step(name):
     ctrl, sens, lag = _loop(name)
     W = _noise(ctrl.lm.n)
     U, T, Q = _run(ctrl, sens, lag, W)
-    loop = closed_loop(ctrl, Sensors(sens, TS, ctrl.lm.n), lag)
+    loop = closed_loop(ctrl.linear_feedback(), Sensors(sens, TS, ctrl.lm.n), lag)
     Up, Tp, Qp = _predict(loop, W)
     assert np.max(np.abs(U)) > 1e-7 and np.max(np.abs(Q)) > 1e-9  # the noise moves the arm
     np.testing.assert_allclose(Up, U, rtol=1e-7, atol=1e-9 * np.max(np.abs(U)))
@@ -157,24 +158,24 @@ def test_closed_loop_with_a_different_plant_model_runs_that_plant():
     plm = _model("hanging3", [0.7, 0.0, 0.0])  # the same arm, linearised elsewhere
     W = _noise(ctrl.lm.n, seed=1)
     U, T, Q = _run(ctrl, sens, lag, W, plm=plm)
-    loop = closed_loop(ctrl, Sensors(sens, TS, ctrl.lm.n), lag, plant_lm=plm)
+    loop = closed_loop(ctrl.linear_feedback(), Sensors(sens, TS, ctrl.lm.n), lag, plant_lm=plm)
     Up, _, Qp = _predict(loop, W)
     np.testing.assert_allclose(Up, U, rtol=1e-7, atol=1e-9 * np.max(np.abs(U)))
     np.testing.assert_allclose(Qp, Q, rtol=1e-7, atol=1e-9 * np.max(np.abs(Q)))
-    own = closed_loop(ctrl, Sensors(sens, TS, ctrl.lm.n), lag)
+    own = closed_loop(ctrl.linear_feedback(), Sensors(sens, TS, ctrl.lm.n), lag)
     assert not np.allclose(own.A, loop.A)
 
 
 def test_a_frozen_loop_is_the_loop_of_the_controller_built_on_that_model():
-    """frozen = (model, K_x) of another pose gives the loop of a controller built there."""
+    """gains = Gains(model, K_x) of another pose gives the loop of a controller built there."""
     lm2 = _model("threelink_2in", [0.5, -0.9, 0.1])
     here, there = _controller("threelink_2in"), _controller("threelink_2in", lm=lm2)
     sensors = Sensors(SensorConfig(encoder_ppr=0, speed_filter_hz=50.0), TS, lm2.n)
-    frozen = closed_loop(here, sensors, 0.003, frozen=(lm2, there.K_x))
-    direct = closed_loop(there, sensors, 0.003)
+    frozen = closed_loop(here.linear_feedback(), sensors, 0.003, gains=Gains(lm2, there.K_x))
+    direct = closed_loop(there.linear_feedback(), sensors, 0.003)
     np.testing.assert_allclose(frozen.A, direct.A, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(frozen.Cu, direct.Cu, rtol=1e-12, atol=1e-12)
-    assert not np.allclose(closed_loop(here, sensors, 0.003).A, direct.A)
+    assert not np.allclose(closed_loop(here.linear_feedback(), sensors, 0.003).A, direct.A)
 
 
 # ---------------------------------------------------------- poles, growth, mode, noise
@@ -189,8 +190,8 @@ def test_analyze_loop_poles_mode_and_quantisation_against_independent_oracles(na
     ctrl, sens, lag = _loop(name)
     lm = ctrl.lm
     sensors = Sensors(sens, TS, lm.n)
-    loop = closed_loop(ctrl, sensors, lag)
-    a = analyze_loop("std", ctrl, sensors, lag, RES)
+    loop = closed_loop(ctrl.linear_feedback(), sensors, lag)
+    a = analyze_loop("std", ctrl.linear_feedback(), sensors, lag, RES)
     lam = np.linalg.eigvals(loop.A)
     dom = lam[np.argmax(np.abs(lam))]
     rho = np.abs(dom)
@@ -230,8 +231,8 @@ def test_the_quantisation_torque_is_the_rms_of_the_noise_driven_loop():
     of variance res^2/12 over many runs in parallel (a second, statistical oracle)."""
     ctrl, sens, lag = _loop("threelink_2in-kalman-lag")
     sensors = Sensors(sens, TS, ctrl.lm.n)
-    loop = closed_loop(ctrl, sensors, lag)
-    a = analyze_loop("std", ctrl, sensors, lag, RES)
+    loop = closed_loop(ctrl.linear_feedback(), sensors, lag)
+    a = analyze_loop("std", ctrl.linear_feedback(), sensors, lag, RES)
     rng = np.random.default_rng(5)
     runs, steps = 400, 1500
     S = np.zeros((loop.A.shape[0], runs))
@@ -248,12 +249,12 @@ def test_the_quantisation_torque_is_the_rms_of_the_noise_driven_loop():
 def test_an_unstable_loop_has_infinite_noise_and_no_noise_without_quantisation():
     ctrl = _controller("hanging3", Np=60)  # a real unstable pole (0 Hz)
     sensors = Sensors(SensorConfig(encoder_ppr=0, speed_filter_hz=40.0, speed_filter_order=2), TS, ctrl.lm.n)
-    loop = closed_loop(ctrl, sensors, 0.004)
+    loop = closed_loop(ctrl.linear_feedback(), sensors, 0.004)
     w, V = np.linalg.eig(loop.A)
     i = np.argmax(np.abs(w))
     rho = np.abs(w[i])
     assert rho > 1.0 and w[i].imag == 0.0
-    a = analyze_loop("std", ctrl, sensors, 0.004, RES)
+    a = analyze_loop("std", ctrl.linear_feedback(), sensors, 0.004, RES)
     assert not a.stable and a.spectral_radius == pytest.approx(rho, rel=1e-12)
     assert a.growth_rate_per_s == pytest.approx(np.log(rho) / TS, rel=1e-9) and a.growth_rate_per_s > 0
     assert a.dominant_hz == 0.0
@@ -264,12 +265,12 @@ def test_an_unstable_loop_has_infinite_noise_and_no_noise_without_quantisation()
     assert a.quantization_torque_pct == [np.inf]
     assert all(v == np.inf for v in a.quantization_angle_rms_rad.values())
     assert a.warnings()[0].startswith("the linear closed loop is unstable")
-    none = analyze_loop("std", ctrl, sensors, 0.004, 0.0)
+    none = analyze_loop("std", ctrl.linear_feedback(), sensors, 0.004, 0.0)
     assert none.quantization_torque_rms_nm == [0.0] and none.quantization_torque_pct == [0.0]
     assert none.quantization_torque_applied_rms_nm == [0.0]
     assert list(none.quantization_angle_rms_rad.values()) == [0.0] * ctrl.lm.n
     stable = _controller("hanging3")
-    z = analyze_loop("std", stable, sensors, 0.004, 0.0)
+    z = analyze_loop("std", stable.linear_feedback(), sensors, 0.004, 0.0)
     assert z.stable and z.quantization_torque_rms_nm == [0.0]
     assert list(z.quantization_angle_rms_rad.values()) == [0.0] * ctrl.lm.n
 
@@ -278,9 +279,9 @@ def test_analyze_loop_of_a_frozen_segment_is_the_analysis_of_that_segment():
     lm2 = _model("threelink_2in", [0.5, -0.9, 0.1])
     here, there = _controller("threelink_2in"), _controller("threelink_2in", lm=lm2)
     sensors = Sensors(SensorConfig(encoder_ppr=0, speed_filter_hz=50.0), TS, lm2.n)
-    frozen = analyze_loop("std", here, sensors, 0.003, RES, frozen=(lm2, there.K_x))
-    direct = analyze_loop("std", there, sensors, 0.003, RES)
-    own = analyze_loop("std", here, sensors, 0.003, RES)
+    frozen = analyze_loop("std", here.linear_feedback(), sensors, 0.003, RES, gains=Gains(lm2, there.K_x))
+    direct = analyze_loop("std", there.linear_feedback(), sensors, 0.003, RES)
+    own = analyze_loop("std", here.linear_feedback(), sensors, 0.003, RES)
     assert frozen.spectral_radius == pytest.approx(direct.spectral_radius, rel=1e-12)
     assert frozen.spectral_radius != pytest.approx(own.spectral_radius, rel=1e-6)
     np.testing.assert_allclose(frozen.quantization_torque_rms_nm, direct.quantization_torque_rms_nm, rtol=1e-9)
@@ -357,7 +358,7 @@ def test_the_analysis_reports_the_final_sign_step_of_its_model(Np, n_max):
     2 s / Ts = 1000 steps, or 4 Np when longer; kept on the model under that length."""
     ctrl = _controller("threelink_2in", Np=Np)
     sensors = Sensors(SensorConfig(encoder_ppr=0), TS, ctrl.lm.n)
-    a = analyze_loop("std", ctrl, sensors, 0.003, RES)
+    a = analyze_loop("std", ctrl.linear_feedback(), sensors, 0.003, RES)
     ref = _direct_sums(ctrl.vf, n_max)
     d = np.sign(np.linalg.det(ref))
     N = n_max
@@ -434,8 +435,8 @@ def test_diagnosis_names_the_horizon_the_fast_oscillation_and_the_passive_mode()
     ctrl = _controller("threelink_2in", lm=_model("threelink_2in", stiffness_scale=36.0), Np=25)  # Ts = 2 ms
     (f,) = [mm.freq_hz for mm in ctrl.lm.modes()]
     assert 45.0 < f < 80.0
-    assert _diagnosis(_analysis(), ctrl, 25) == []
-    assert _diagnosis(_analysis(), ctrl, 27) == [
+    assert _diagnosis(_analysis(), ctrl.linear_feedback(), 25) == []
+    assert _diagnosis(_analysis(), ctrl.linear_feedback(), 27) == [
         "Np·Ts = 50 ms ends before the tip step response's horizon sum takes its final sign (54 ms): "
         "the gain has the wrong sign"]
     fast = ("the loop oscillates at {:.0f} Hz, faster than the arm's modes: the gains are too stiff for the speed "
@@ -443,24 +444,24 @@ def test_diagnosis_names_the_horizon_the_fast_oscillation_and_the_passive_mode()
 
     def loop_diag(n_sign=1, **kw):
         return _diagnosis(_analysis(**{"stable": False, "spectral_radius": 1.01, "passive_share": 0.2, **kw}),
-                          ctrl, n_sign)
+                          ctrl.linear_feedback(), n_sign)
 
     assert loop_diag(dominant_hz=1.5 * f) == [fast.format(1.5 * f)]
     assert loop_diag(dominant_hz=1.2 * f) == []  # next to the mode (within 35 %)
     assert loop_diag(dominant_hz=0.5 * f) == []  # below 30 Hz
     assert loop_diag(dominant_hz=30.0) == [] and loop_diag(dominant_hz=30.5) == [fast.format(30.5)]
     # marginal counts, a decaying loop does not
-    assert _diagnosis(_analysis(spectral_radius=1 - MARGINAL, dominant_hz=1.5 * f), ctrl, 1) == [fast.format(1.5 * f)]
-    assert _diagnosis(_analysis(dominant_hz=1.5 * f), ctrl, 1) == []
+    assert _diagnosis(_analysis(spectral_radius=1 - MARGINAL, dominant_hz=1.5 * f), ctrl.linear_feedback(), 1) == [fast.format(1.5 * f)]
+    assert _diagnosis(_analysis(dominant_hz=1.5 * f), ctrl.linear_feedback(), 1) == []
     # a Kalman filter is named as such: nothing says "use kalman" when it is in effect
     kal = _controller("threelink_2in", lm=ctrl.lm, Np=25, estimator="kalman")
-    (d,) = _diagnosis(_analysis(stable=False, spectral_radius=1.01, dominant_hz=1.5 * f), kal, 1)
+    (d,) = _diagnosis(_analysis(stable=False, spectral_radius=1.01, dominant_hz=1.5 * f), kal.linear_feedback(), 1)
     assert "(the Kalman filter)" in d and "kalman\"" not in d
     passive = ("the dominant mode (1.00 Hz) is mostly passive-joint motion, which a tip-only cost barely sees")
     assert loop_diag(dominant_hz=1.0, passive_share=0.6) == [passive]
     assert loop_diag(dominant_hz=1.0, passive_share=0.5) == []
     assert loop_diag(dominant_hz=0.5, passive_share=0.9) == []
-    assert _diagnosis(_analysis(quantization_torque_applied_pct=[10.0, 12.4]), ctrl, 1) == []  # a warning
+    assert _diagnosis(_analysis(quantization_torque_applied_pct=[10.0, 12.4]), ctrl.linear_feedback(), 1) == []  # a warning
 
 
 def test_a_mode_the_inputs_cannot_drive_gets_no_weight_to_damp_it():
@@ -482,9 +483,9 @@ def test_a_mode_the_inputs_cannot_drive_gets_no_weight_to_damp_it():
     near = [c for f, c in share.items() if abs(f - f_slow) < 1e-6 * f_slow]
     assert near and near[0] < 1e-9
     assert abs(w @ lm2.Bc).max() < 1e-9 * abs(w @ lm.Bc).max()
-    ctrl = _controller("hanging3")
-    ctrl.lm = lm2  # the diagnosis reads the controller's model
-    (d,) = _diagnosis(_analysis(stable=False, spectral_radius=1.01, dominant_hz=f_slow, passive_share=0.9), ctrl, 1)
+    fb = _controller("hanging3").linear_feedback()
+    fb = dataclasses.replace(fb, gains=dataclasses.replace(fb.gains, lm=lm2))  # the diagnosis reads the law's model
+    (d,) = _diagnosis(_analysis(stable=False, spectral_radius=1.01, dominant_hz=f_slow, passive_share=0.9), fb, 1)
     assert "barely drive" in d and "no weight can damp it" in d
 
 
@@ -540,7 +541,7 @@ def test_no_hint_is_a_change_already_in_effect():
     arm = str(ROOT / "robots" / "threelink_2in.urdf")
     sets = {"mpc.Np": 90, "mpc.R": [0.04503, 0.09726], "estimator.kind": "kalman", "estimator.accel_noise": 5.0}
     config = study_for_urdf(arm, sets)
-    for keys in suggestion_candidates(config, prepare(config)):
+    for keys in suggestion_candidates(config, prepare(config).lm):
         current = {"mpc.Np": config.mpc.Np, "mpc.R": config.mpc.R, "estimator.kind": config.estimator.kind,
                    "estimator.accel_noise": config.estimator.accel_noise}
         assert any(current.get(k, object()) != v for k, v in keys.items())  # each changes something
@@ -550,7 +551,7 @@ def test_no_hint_is_a_change_already_in_effect():
 
 def test_a_suggestion_that_finds_nothing_says_so():
     config = load_study(ROOT / "studies" / "paper_fig2.toml")
-    text = suggest(config, prepare(config), "std", budget_s=0.0)
+    text = suggest(config, prepare(config), "std", _trial, budget_s=0.0)
     assert text.startswith("no --set found: none of 0 changes tried")
 
 
@@ -583,7 +584,7 @@ def test_analyze_study_picks_the_controller_and_notes_bench2_and_the_plant_misma
     ctrl = make_controller("std", controller_context(config, prepared))
     stiff = linearize(Robot.load(ROOT / "robots" / "twolink.urdf", stiffness_scale=1.3), ctrl.lm.q0, config.ts,
                       find_equilibrium=True)
-    loop = closed_loop(ctrl, Sensors(config.sensors, config.ts, ctrl.lm.n), config.plant.actuator_tau, stiff)
+    loop = closed_loop(ctrl.linear_feedback(), Sensors(config.sensors, config.ts, ctrl.lm.n), config.plant.actuator_tau, stiff)
     rho = np.max(np.abs(np.linalg.eigvals(loop.A)))
     assert analyze_study(config, "std", prepared, ctrl=ctrl).spectral_radius == pytest.approx(rho, rel=1e-12)
 
@@ -592,11 +593,11 @@ def test_a_relinearised_controller_is_analysed_at_its_worst_frozen_loop():
     config = load_study(PAPER, {"mpc.relinearize_every": 200})  # 13 segments along the move
     prepared = prepare(config)
     ctrl = make_controller("std", controller_context(config, prepared))
-    frozen = ctrl.frozen_models()
+    frozen = ctrl.linear_feedback().frozen
     sensors = Sensors(config.sensors, config.ts, ctrl.lm.n)
     tau = config.plant.actuator_tau
-    radii = [np.max(np.abs(np.linalg.eigvals(closed_loop(ctrl, sensors, tau, frozen=f).A))) for f in frozen]
-    at_q0 = np.max(np.abs(np.linalg.eigvals(closed_loop(ctrl, sensors, tau).A)))
+    radii = [np.max(np.abs(np.linalg.eigvals(closed_loop(ctrl.linear_feedback(), sensors, tau, gains=f).A))) for f in frozen]
+    at_q0 = np.max(np.abs(np.linalg.eigvals(closed_loop(ctrl.linear_feedback(), sensors, tau).A)))
     picks = set(np.linspace(0, len(frozen) - 1, 8).round().astype(int).tolist()) | {int(np.argmax(radii))}
     assert len(frozen) > 8 and np.ptp(radii) > 1e-4
     a = analyze_study(config, "std", prepared, ctrl=ctrl)
@@ -616,8 +617,8 @@ def test_a_relinearised_controller_on_a_mismatched_plant_runs_that_plant_at_ever
     sensors = Sensors(config.sensors, config.ts, ctrl.lm.n)
     stiff = Robot.load(ROOT / "robots" / "twolink.urdf", stiffness_scale=1.3)
     radii = [np.max(np.abs(np.linalg.eigvals(closed_loop(
-        ctrl, sensors, config.plant.actuator_tau, linearize(stiff, f[0].q0, config.ts, find_equilibrium=True), f).A)))
-        for f in ctrl.frozen_models()]
+        ctrl.linear_feedback(), sensors, config.plant.actuator_tau, linearize(stiff, f.lm.q0, config.ts, find_equilibrium=True), f).A)))
+        for f in ctrl.linear_feedback().frozen]
     a = analyze_study(config, "std", prepared, ctrl=ctrl)
     assert a.spectral_radius == pytest.approx(max(radii), rel=1e-12)
     assert a.notes[-1] == "the plant part is the simulated arm (plant.* mismatch), the controller the nominal model"
