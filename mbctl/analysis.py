@@ -362,11 +362,12 @@ def controllability_shares(lm) -> list[tuple[float, float]]:
     with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
         gain = (np.linalg.norm(WL.conj().T @ lm.Bc, axis=1) * np.linalg.norm(V[:n], axis=0)
                 / np.abs(np.sum(WL.conj() * V, axis=0)))
+    modes = [i for i in range(lam.size) if lam[i].imag > 1e-9]  # one per oscillatory pair
+    gain = gain[modes]  # (a rigid-body pair at 0 is defective: its gain is not a mode's)
     finite = np.isfinite(gain)
     gain = np.where(finite, gain, gain[finite].max(initial=0.0))  # a defective pair: as the best-driven
     top = float(gain.max(initial=0.0))
-    return [(float(abs(lam[i]) / (2 * np.pi)), float(gain[i] / top) if top > 0 else 0.0)
-            for i in range(lam.size) if lam[i].imag > 1e-9]
+    return [(float(abs(lam[i]) / (2 * np.pi)), float(g / top) if top > 0 else 0.0) for i, g in zip(modes, gain)]
 
 
 def _diagnosis(res: Analysis, fb: LinearFeedback, n_sign: int) -> list[str]:
@@ -405,7 +406,7 @@ def _diagnosis(res: Analysis, fb: LinearFeedback, n_sign: int) -> list[str]:
 
 SUGGEST_NP = (1.0, 1.5, 2.0)  # factors on Np tried for a concrete hint
 SUGGEST_R = (1.0, 10.0, 100.0)  # factors on R
-SUGGEST_PW = (0.1, 1.0)  # passive weights tried, in units of rules.passive_weight_scale
+SUGGEST_PW = (0.1, 0.3)  # passive weights tried, in units of rules.passive_weight_scale
 SUGGEST_BUDGET_S = 30.0  # wall-time budget of the search [s]
 
 
@@ -435,7 +436,7 @@ def suggestion_candidates(config, lm) -> list[dict]:
     effect: (Np, R) by the factors above; the horizons of the rules
     (:func:`mbctl.rules.horizons`) at the same dimensionless rho; each speed estimate of the
     rules that is not the study's; a passive-speed weight when there is none and a passive
-    joint."""
+    joint, alone, then with each (Np, R) change, then with a low-noise Kalman filter too."""
     mpc = config.mpc
     out, seen = [], set()
 
@@ -473,8 +474,15 @@ def suggestion_candidates(config, lm) -> list[dict]:
     pw = np.atleast_1d(np.asarray(mpc.passive_weight, float))
     if len(lm.robot.passive) and not np.any(pw):
         w0 = rules.passive_weight_scale(mpc.Q, lm)
+        moves = [k for k in out if set(k) <= {"mpc.Np", "mpc.R", "mpc.Nc"}][: len(SUGGEST_NP) * len(SUGGEST_R) - 1]
         for f in SUGGEST_PW:
             add({"mpc.passive_weight": rules.scalar_or_list(f * w0)})
+        # a damping weight with a longer horizon or a larger R, then with a low-noise Kalman filter
+        for est in ([None] if current == ("kalman", 1.0) else [None, ("kalman", 1.0)]):
+            for f in SUGGEST_PW:
+                for keys in moves:
+                    add({**keys, "mpc.passive_weight": rules.scalar_or_list(f * w0),
+                         **(rules.estimate_keys(est) if est else {})})
     return out
 
 

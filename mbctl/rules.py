@@ -11,8 +11,12 @@ sensors and actuator lag; std, erd and preview share it). A design is accepted w
   the actuator lag), is at most ``QUANT_PCT`` % of every effort limit; above 100 % the input
   box would clip it, and the loop the analysis models is no longer the one that runs;
 - ``quant_angle``: the RMS joint angle that quantisation alone causes is at most
-  ``QUANT_ANGLE_FRACTION`` of the passive swing bound (``SWING_BOUND``): a loop that
-  passes the encoder's noise on as motion cannot hold the arm still.
+  ``QUANT_ANGLE_FRACTION`` = 1/6 of the passive swing bound (``SWING_BOUND``): noise of RMS
+  sigma swings about 6 sigma peak to peak, the measure of the swing bound, so a loop that
+  passes the encoder's noise on as more motion cannot hold the arm still. Measured on the
+  8-link chain: a design at 0.029 rad RMS (the 0.6 of the bound used before) diverged on
+  the nonlinear plant within 0.3 s, with the torque far from its limit; one at 0.008 rad
+  ran.
 
 **Acceptance on the plant** (``mbctl tune``'s second pass): every run "ok", the passive
 swing at rest at most ``SWING_BOUND``, the largest torque under ``TAU_MARGIN`` times the
@@ -54,7 +58,7 @@ from mbctl.velocity import horizon_sum
 MIN_DECAY = 0.5  # the slowest closed-loop pole must decay at least this fast [1/s]
 QUANT_PCT = 3.0  # applied quantisation torque [% of the effort limit]
 SWING_BOUND = 0.05  # passive swing at rest [rad]
-QUANT_ANGLE_FRACTION = 0.6  # quantisation RMS joint angle / swing bound [-]
+QUANT_ANGLE_FRACTION = 1.0 / 6.0  # quantisation RMS joint angle / swing bound: ~6 sigma peak to peak [-]
 QUANT_ANGLE = QUANT_ANGLE_FRACTION * SWING_BOUND  # [rad]
 QUANT_WARN_PCT = 10.0  # a warning (not a rule): quantisation torque above this % of the effort limit
 # --- acceptance on the plant (mbctl tune)

@@ -532,7 +532,7 @@ def test_every_hint_is_a_set_that_the_analysis_checked():
     checked = analyze_study(load_study(paper, overrides))
     assert rules.meets(checked)
     assert f"{checked.growth_rate_per_s:.2f} /s" in h
-    assert analyze_study(load_study(paper, {"mpc.Np": 200, "mpc.R": 100.0}), hint=True).hints == []  # meets: none
+    assert analyze_study(load_study(ROOT / "studies" / "paper_best.toml"), hint=True).hints == []  # meets: none
 
 
 def test_no_hint_is_a_change_already_in_effect():
