@@ -28,7 +28,8 @@ out of its axis):
 
 The study's own tuning is one more candidate (``source = "study"``). The grid is walked
 round-robin over the horizons (every horizon's first candidates before any horizon's
-later ones), within the linear pass's wall-time budget (``LINEAR_BUDGET_S``, printed);
+later ones), each horizon's coarse to fine (every (Nc, rho) with no passive weight and
+the first speed estimate, then the candidates one axis away from that, and so on), within the linear pass's wall-time budget (``LINEAR_BUDGET_S``, printed);
 candidates the budget leaves out are marked ``screen = "budget"``.
 
 **Relinearised twins.** When no candidate of the plant pass meets every constraint,
@@ -201,9 +202,9 @@ def candidate_grid(config, prepared, fixed: set) -> list[Candidate]:
             rhos = [None] if "mpc.R" in fixed else (list(RHO_GRID) if (Nc or config.mpc.Nc) <= 1
                                                     else list(RHO_GRID_LOW) + list(RHO_GRID))
             for rho in rhos:
-                for pa in angle:
-                    for factor in factors:
-                        for est in estimates:
+                for ia, pa in enumerate(angle):
+                    for iw, factor in enumerate(factors):
+                        for ie, est in enumerate(estimates):
                             keys = {"mpc.Np": int(Np)}
                             if Nc is not None:
                                 keys["mpc.Nc"] = int(Nc)
@@ -215,13 +216,16 @@ def candidate_grid(config, prepared, fixed: set) -> list[Candidate]:
                                 keys["mpc.passive_angle_weight"] = _scalar_or_list(pa * a0) if pa else 0.0
                             if est is not None:
                                 keys.update(rules.estimate_keys(est))
-                            rows.append((keys, rho, factor, pa))
+                            rows.append((ia + iw + ie, len(rows), keys, rho, factor, pa))
+        # coarse to fine: every (Nc, rho) with no passive weight and the first estimate, then
+        # those one axis away from it, and so on (what a time budget cuts is the fine end)
+        rows.sort(key=lambda row: row[:2])
     out = [Candidate(0, {}, source="study")]
     depth = 0
     while any(len(rows) > depth for rows in per_np.values()):
         for Np in horizons:
             if len(per_np[Np]) > depth:
-                keys, rho, factor, pa = per_np[Np][depth]
+                _rank, _i, keys, rho, factor, pa = per_np[Np][depth]
                 out.append(Candidate(len(out), keys, rho=rho, pw_factor=factor, pa_factor=pa))
         depth += 1
     return out
