@@ -526,7 +526,8 @@ def failure_message(result: TuneResult) -> str:
             b = min(best, key=lambda c: c.linear["growth_rate_per_s"])
             tail = (f"; the fastest-decaying stable one decays at {b.linear['growth_rate_per_s']:+.2f} /s with "
                     f"{b.linear['quant_torque_pct']:.1f} % quantisation torque")
-        return (f"no candidate passed the linear first pass ({len(result.candidates)} tried): "
+        judged = sum(1 for c in result.candidates if c.screen != "budget")
+        return (f"no candidate passed the linear first pass ({judged} of {len(result.candidates)} analysed): "
                 + ", ".join(parts) + tail)
     from collections import Counter as C2
 
