@@ -276,7 +276,8 @@ def format_analysis(res, config) -> str:
             lines.append(f"  quantisation torque, input {i}: {t:.4f} N m RMS ({pct:.1f} % of the effort limit)")
         else:
             lines.append(f"  quantisation torque, input {i}: unbounded (the loop is unstable)")
-    lines.append(f"  horizon Np Ts = {1e3 * res.horizon_s:.0f} ms; the tip step response's horizon sum "
+    horizon = f"Np Ts = {1e3 * res.horizon_s:.0f} ms" if math.isfinite(res.horizon_s) else "infinite"
+    lines.append(f"  horizon {horizon}; the tip step response's horizon sum "
                  f"takes its final sign at {1e3 * res.final_sign_s:.0f} ms")
     for h in res.hints:
         lines.append(f"  hint: {h}")

@@ -24,6 +24,7 @@ class VelocityForm:
         self.ts = lm.ts
         self.passive = lm.robot.passive  # indices of the passive joints in q
         self.q0 = lm.q0  # the linearisation pose [rad]
+        self.Cd = Cd  # the output rows of the model's state, y - y0 = Cd x_d
         self.A = np.block([[Ad, np.zeros((nx, n_out))], [Cd @ Ad, np.eye(n_out)]])
         self.B = np.vstack([Bd, Cd @ Bd])
         self.C = np.hstack([np.zeros((n_out, nx)), np.eye(n_out)])

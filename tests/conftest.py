@@ -147,50 +147,65 @@ def gravity_twolink(tmp_path) -> Robot:
 
 
 PLUGIN = ROBOTS.parent / "examples" / "lqr_plugin"
+COST_PLUGIN = ROBOTS.parent / "examples" / "cost_plugin"
 
 
-def _pip_install(*extra: str):
+def _pip_install(path: Path, *extra: str):
     import subprocess
     import sys
 
-    return subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", *extra, "-e", str(PLUGIN)],
+    return subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", *extra, "-e", str(path)],
                           capture_output=True, text=True, timeout=600)
 
 
-@pytest.fixture(scope="session")
-def lqr_plugin() -> Path:
-    """examples/lqr_plugin, pip-installed (editable) into the test environment unless this
-    checkout's copy already is: the controller plugin contract from outside the package.
-    A plugin installed here is uninstalled at the end of the session, so the tests leave
-    the environment as they found it (an installed plugin is imported by every command)."""
+def _installed_plugin(path: Path, dist: str, registry):
+    """pip-install (editable) the example plugin at ``path`` into the test environment
+    unless this checkout's copy already is; yield; uninstall it at the end if it was
+    installed here (an installed plugin is imported by every command)."""
     import importlib
     import subprocess
     import sys
     from importlib.metadata import PackageNotFoundError, distribution
 
     try:
-        installed = str(PLUGIN) in (distribution("mbctl-lqr").read_text("direct_url.json") or "")
+        installed = str(path) in (distribution(dist).read_text("direct_url.json") or "")
     except PackageNotFoundError:
         installed = False
     if not installed:
-        proc = _pip_install("--no-build-isolation")
+        proc = _pip_install(path, "--no-build-isolation")
         if proc.returncode != 0:  # an old setuptools without bdist_wheel: build it isolated
-            proc = _pip_install()
+            proc = _pip_install(path)
         assert proc.returncode == 0, proc.stderr[-2000:]
         # the editable install's .pth runs at interpreter start-up: this process imports
         # the plugin from its source folder (subprocesses and Dask workers through the .pth)
-        sys.path.insert(0, str(PLUGIN))
+        sys.path.insert(0, str(path))
         importlib.invalidate_caches()
         import mbctl._util as util
 
         util._ENTRY_POINTS = None  # read the entry points again
-        from mbctl.controllers import CONTROLLERS
-
-        CONTROLLERS._discovered = False
-    yield PLUGIN
+        registry._discovered = False
+    yield path
     if not installed:
-        subprocess.run([sys.executable, "-m", "pip", "uninstall", "-y", "-q", "mbctl-lqr"],
+        subprocess.run([sys.executable, "-m", "pip", "uninstall", "-y", "-q", dist],
                        capture_output=True, text=True, timeout=600)
+
+
+@pytest.fixture(scope="session")
+def lqr_plugin() -> Path:
+    """examples/lqr_plugin, pip-installed (editable) for the session: the controller plugin
+    contract from outside the package (see _installed_plugin)."""
+    from mbctl.controllers import CONTROLLERS
+
+    yield from _installed_plugin(PLUGIN, "mbctl-lqr", CONTROLLERS)
+
+
+@pytest.fixture(scope="session")
+def cost_plugin() -> Path:
+    """examples/cost_plugin, pip-installed (editable) for the session: the cost-term plugin
+    contract from outside the package (see _installed_plugin)."""
+    from mbctl.costs import COSTS
+
+    yield from _installed_plugin(COST_PLUGIN, "mbctl-tipspeed", COSTS)
 
 
 @pytest.fixture(scope="session")

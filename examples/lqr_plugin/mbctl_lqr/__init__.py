@@ -8,6 +8,10 @@ optimal law is du(k) = -K (x(k) - x_r), K from the discrete algebraic Riccati eq
 (scipy.linalg.solve_discrete_are), and u(k) = u(k-1) + du(k), clipped to |u| <= u_max.
 The integrator embedded in the velocity form gives offset-free tracking.
 
+With the clip inactive the law is linear, so the controller implements mbctl's
+linear-feedback contract (``linear_feedback()``, :mod:`mbctl.feedback`): ``mbctl analyze
+--ctrl lqr`` then computes its closed-loop poles with the study's sensors and actuator lag.
+
 Registered as the mbctl controller "lqr", with its own study section [lqr].
 """
 
@@ -19,7 +23,9 @@ import numpy as np
 
 from mbctl.controllers import ControllerContext, register
 from mbctl.errors import ConfigError
-from mbctl.mpc import StepLog, VelocityForm
+from mbctl.feedback import Gains, LinearFeedback
+from mbctl.mpc import StepLog
+from mbctl.velocity import VelocityForm
 
 __all__ = ["LQRConfig", "LQRController", "build"]
 
@@ -67,7 +73,6 @@ class LQRController:
         self.u_max = np.broadcast_to(np.asarray(u_max, float), (n_in,)).copy()
         self.r = r  # r(k), one row per step [m]
         self.n, self.n_out, self.n_in = lm.n, n_out, n_in
-        self.estimator = None
         self._robot, self._data = lm.robot, lm.robot.new_data()
         self.x = np.zeros(self.vf.n_aug)
         self._xd = np.zeros(2 * lm.n)
@@ -76,6 +81,11 @@ class LQRController:
         self.u = np.zeros(n_in)
         self.u_prev = np.zeros(n_in)
         self.log = StepLog.empty(0)
+
+    def linear_feedback(self) -> LinearFeedback:
+        """The unclipped law u(k) = u(k-1) - K x(k) + K x_r(k): one gain for the whole run,
+        the sensors' speed estimate, an infinite horizon (mbctl.feedback)."""
+        return LinearFeedback(Gains(self.lm, self.K), u_max=self.u_max, estimator=None, Np=None)
 
     def reset(self, q_meas, v_est, u_prev=None, n_steps: int = 0, horizon_every: int = 0) -> None:
         n = self.n
