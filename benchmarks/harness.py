@@ -96,10 +96,12 @@ def make_ctrl(name, lm, traj, n_steps, mpc, **kw):
 
 def replay_step(ctrl, Qm, Ve, u0, n, compiled: bool = False) -> np.ndarray:
     """Reset, then time each ``ctrl.step(k, q_meas, v_est)`` on recorded measurements [ns];
-    ``compiled``: the step of the compiled loop (``ctrl.compiled_step()``, numba kernels)."""
+    ``compiled``: the step of the compiled loop (``mbctl.compiled.controller_step(ctrl)``, numba kernels)."""
     ctrl.reset(Qm[0], Ve[0], u_prev=u0, n_steps=n)
     t = np.empty(n, np.int64)
-    step = ctrl.compiled_step() if compiled else ctrl.step
+    from mbctl.compiled import controller_step
+
+    step = controller_step(ctrl) if compiled else ctrl.step
     for k in range(n):
         q = Qm[k]
         v = Ve[k]

@@ -25,12 +25,12 @@ import numpy as np
 
 from mbctl.costs import Prediction, channel_weights, cost_terms
 from mbctl.errors import ConfigError
-from mbctl.feedback import Gains, LinearFeedback
-from mbctl.kernels_layout import MPCLayout
-from mbctl.linear import LinearModel, linearize
+from mbctl.feedback import LinearFeedback
+from mbctl.law import MPCLaw, Segment, rest_start
+from mbctl.linear import LinearModel
 from mbctl.qp import SOLVERS, BandRows, MPCQP, SolverSettings
 from mbctl.references import ReferenceModel
-from mbctl.velocity import VelocityForm, predict_rows
+from mbctl.velocity import VelocityForm, VelocityState, predict_rows
 
 __all__ = ["BandConfig", "FALLBACK", "FAST_PATH", "MPCConfig", "MPCController", "Prediction", "QP_SOLVED",
            "Segment", "StepLog", "VelocityForm", "predict_rows"]
@@ -192,23 +192,6 @@ class BandConfig:
 _weights = channel_weights
 
 
-@dataclass(frozen=True)
-class Segment:
-    """The law of one segment of a scheduled controller (see ``MPCConfig.relinearize_every``):
-    its linear model, the gains of dU* = K_z z - K_x x - K_o o and the QP's H, G_x, G_z and
-    G_o (unscaled), with o = q[offset_joints] - o_ref (the angle terms' offsets)."""
-
-    lm: LinearModel
-    K_x: np.ndarray
-    K_z: np.ndarray
-    H: np.ndarray
-    G_x: np.ndarray
-    G_z: np.ndarray
-    K_o: np.ndarray
-    G_o: np.ndarray
-    o_ref: np.ndarray
-
-
 @dataclass
 class StepLog:
     """What the controller did at each step (preallocated)."""
@@ -222,6 +205,7 @@ class StepLog:
     horizon_every: int = 0
     horizon_ref: np.ndarray | None = None  # r_J(k), (snapshots, Np * n_out) [m]
     horizon_pred: np.ndarray | None = None  # Y = F x + Phi dU, (snapshots, Np * n_out) [m]
+    band: float | None = None  # the output band's half-width [m] (bench2), None without one
 
     def truncated(self, n: int) -> "StepLog":
         """The first ``n`` steps (a run that ended early)."""
@@ -230,7 +214,7 @@ class StepLog:
             solve_us=self.solve_us[:n], iterations=self.iterations[:n], status=self.status[:n],
             slack=self.slack[:n], band_active=self.band_active[:n], horizon_every=self.horizon_every,
             horizon_ref=None if self.horizon_ref is None else self.horizon_ref[:snaps],
-            horizon_pred=None if self.horizon_pred is None else self.horizon_pred[:snaps],
+            horizon_pred=None if self.horizon_pred is None else self.horizon_pred[:snaps], band=self.band,
         )
 
     @classmethod
@@ -253,8 +237,12 @@ class MPCController:
 
     The reference model (std, erd, preview, ...) and the optional output band are the
     only things that differ between controllers; the step is the same (template method).
-    The controller turns the measurement into x(k), runs the fast path, the QP
-    (``self.qp``, an :class:`mbctl.qp.MPCQP`) and the fallback, and accumulates u.
+    Three parts: the law (``self.law``, :class:`mbctl.law.MPCLaw`: the gains and their
+    schedule), the velocity-form state (``self.state``, :class:`mbctl.velocity.VelocityState`)
+    and the QP (``self.qp``, :class:`mbctl.qp.MPCQP`). A step turns the measurement into
+    x(k), takes the law's unconstrained optimum, solves the QP when it leaves the box (or
+    always, with a band), falls back to the clipped optimum when the QP fails, and
+    accumulates u. The compiled step is :func:`mbctl.compiled.controller_step`.
 
     For the closed-loop analysis (:mod:`mbctl.analysis`) it implements the linear-feedback
     contract, :meth:`linear_feedback` (:mod:`mbctl.feedback`).
@@ -281,113 +269,59 @@ class MPCController:
         self.band_reference = band_reference
         self.estimator = estimator  # None: use the sensors' angles and speed estimate
         self._k = 0
-        robot = lm.robot
         if reference.Np != config.Np or reference.n_out != lm.n_out:
             raise ConfigError(
                 f"reference model has Np = {reference.Np}, n_out = {reference.n_out}; the "
                 f"controller expects Np = {config.Np}, n_out = {lm.n_out}"
             )
-        self.vf = VelocityForm(lm)
-        self.terms = cost_terms(config) if terms is None else list(terms)
-        self.pred = Prediction(self.vf, config, terms=self.terms)
         n, n_in, n_out = lm.n, lm.n_in, lm.n_out
-        Np, Nc = config.Np, config.Nc
+        Nc = config.Nc
         self.n, self.n_in, self.n_out = n, n_in, n_out
-        nU = n_in * Nc
-        self.nU = nU
-        u_max = _weights(robot.effort_limit if config.u_max is None else config.u_max, n_in, "u_max")
+        self.nU = nU = n_in * Nc
+        u_max = _weights(lm.robot.effort_limit if config.u_max is None else config.u_max, n_in, "u_max")
         u_min = -u_max if config.u_min is None else _weights(config.u_min, n_in, "u_min")
         if np.any(u_min >= u_max):
             raise ConfigError(f"mpc.u_min = {u_min.tolist()} must be below mpc.u_max = {u_max.tolist()}")
         self.u_max, self.u_min = u_max, u_min
 
-        # -- constant matrices (built once) ------------------------------------------
-        pred = self.pred
-        self.G_z = pred.G_r @ reference.N  # g = -(G_z z - G_x x), G_r = Phi' W_y
-        self.G_x = pred.HxF  # the terms' sum: Phi' W_y F (+ the passive terms')
-        Hinv = np.linalg.inv(pred.H)
-        self.K_z = Hinv @ self.G_z  # unconstrained optimum dU* = K_z z - K_x x
-        self.K_x = Hinv @ self.G_x
-        # The reference state z(k) of every step is known before the run, so its part of
-        # the optimum and of the gradient is tabulated once: per step only x changes.
-        #   dU*(k) = K_z z(k) - K_x x(k);   g(k) = (G_x x(k) - G_z z(k)) / scale
-        self._neg_K_x = np.ascontiguousarray(-self.K_x)
-        self._KzZ = np.ascontiguousarray(reference.Z @ self.K_z.T)
-        GzZ = -(reference.Z @ self.G_z.T)
-        # Beyond the paper: a prediction model relinearised along the plan, as tables of
-        # gains per segment (the per-step tables then hold each step's segment).
-        self._every = config.relinearize_every
-        self._rest_weighted = any(t.scheduled for t in self.terms)
-        # an angle term's offset o(k) = q(k)[offset_joints] - o_ref: dU* gets -K_o o(k)
-        self._offset = any(t.offset for t in self.terms)
-        self.K_o = Hinv @ pred.G_o  # the optimum's gain on o(k) (no column without an angle term)
-        self.offset_joints = pred.offset_joints
-        if self._rest_weighted and not self._every:
-            self._every = 1  # the rest weight's gains change every step; the model stays at q0
-        self.schedule: list[Segment] = []  # per distinct segment of a scheduled controller
-        if self._every:
-            if band is not None:
-                raise ConfigError("mpc.relinearize_every and mpc.passive_rest_weight are not supported with "
-                                  "bench2's output band; set them to 0")
-            GzZ = self._tabulate_schedule(reference, config)
-        if self._offset and band is not None:
-            raise ConfigError("mpc.passive_angle_weight and mpc.passive_rest_angle_weight are not supported "
-                              "with bench2's output band; set them to 0")
+        # -- the law: gains and schedule (built once) ---------------------------------
+        self.terms = cost_terms(config) if terms is None else list(terms)
+        law = self.law = MPCLaw(lm, reference, config, self.terms, banded=band is not None)
+        self.vf, self.pred, self.schedule = law.vf, law.pred, law.schedule
+        self.K_x, self.K_z, self.K_o, self.G_x, self.G_z = law.K_x, law.K_z, law.K_o, law.G_x, law.G_z
+        self.offset_joints = law.offset_joints
+        self._neg_K_x, self._KzZ, self._every, self._offset = law.neg_K_x, law.KzZ, law.every, law.offset
+
+        # -- the QP (matrices once, vectors per step) ---------------------------------
         self._u_max_rep = np.tile(u_max, Nc)
         self._u_min_rep = np.tile(u_min, Nc)
         self._u_max_1, self._u_min_1 = float(u_max[0]), float(u_min[0])  # (one input)
         self._L = np.kron(np.tril(np.ones((Nc, Nc))), np.eye(n_in))  # cumulative sums of du
-
-        band_rows = None
-        if band is not None:
-            last = band.last_step or Np
-            if not band.first_step <= last <= Np:
-                raise ConfigError(
-                    f"bench2 band steps {band.first_step}..{last} are outside the horizon 1..{Np}"
-                )
-            steps = np.arange(band.first_step - 1, last, band.stride)
-            sel = (steps[:, None] * n_out + np.arange(n_out)[None, :]).ravel()
-            band_ref = band_reference or reference
-            band_rows = BandRows(
-                rows=sel, Phi=pred.Phi[sel], F=pred.F[sel], NZ=band_ref.Z @ band_ref.N[sel].T,
-                band=band.band, slack=band.slack, penalty=band.penalty, slack_weight=band.slack_weight,
-            )
         warm = band.warm_start if band is not None else config.warm_start
         solver = SolverSettings(config.solver, config.eps_abs, config.max_iter, warm)
-        self.qp = MPCQP(pred.H, self.G_x, GzZ, u_min, u_max, Nc, band_rows, solver)
+        self.qp = MPCQP(self.pred.H, self.G_x, law.GzZ, u_min, u_max, Nc, self._band_rows(), solver)
         if self._every:
-            self.qp.schedule(self._seg_of, self._every, [s.H for s in self.schedule], [s.G_x for s in self.schedule])
+            self.qp.schedule(law.seg_of, self._every, [s.H for s in self.schedule], [s.G_x for s in self.schedule])
         self.scale = self.qp.scale
 
-        # -- per-step buffers (no allocation inside step) ------------------------------
+        # -- the state and the per-step buffers (no allocation inside step) ------------
         # the step's vectors are views of one buffer, which the compiled kernels take as
-        # one argument (mbctl.kernels; see mbctl.kernels_layout.MPCLayout)
-        L = MPCLayout(n, n_in, nU, self.vf.n_aug)
-        B = self._B = L.buffer()
-        self._xd = B[L.xd : L.xd + 2 * n]
-        self._q_hat = np.zeros(n)
-        self._xd_prev = B[L.xd_prev : L.xd_prev + 2 * n]
-        self.x = B[L.x : L.x + L.n_aug]
+        # one argument (mbctl.compiled; see mbctl.kernels_layout.MPCLayout)
+        state = self.state = VelocityState(lm, nU, estimator, config.output)
+        L, B = state.layout, state.B
+        self._B, self.x = B, state.x
         self.dU = B[L.dU : L.dU + nU]
-        self._cum = np.zeros(nU)
         self.u = B[L.u : L.u + n_in]
         self.u_prev = B[L.u_prev : L.u_prev + n_in]
         B[L.u_min : L.u_min + n_in] = u_min
         B[L.u_max : L.u_max + n_in] = u_max
-        self._q0 = B[L.q0 : L.q0 + n]
-        self._q0[:] = lm.q0
-        self._Cq = lm.Cd[:, :n].copy()
-        self._y0 = lm.y0
-        self._data = robot.new_data()
+        self._update_state, self.measure_output = state.update, state.measure_output
+        self._cum = np.zeros(nU)
         self._always_qp = band is not None or not config.fast_path
-        self._y_out = self.x[2 * n : 2 * n + n_out]  # y(k) is written straight into x
-        self._robot = robot
         self._lo_rep = np.zeros(nU)
         self.log = StepLog.empty(0)
         self._horizon_every = 0
         self._perf = time.perf_counter_ns
-        # fixed views for the step (a slice costs per call otherwise)
-        self._xd_q, self._xd_v, self._x_d = self._xd[:n], self._xd[n:], self.x[: 2 * n]
         self._dU_first = self.dU[:n_in]
         # -K_x x of a step: numpy adds in place on a one-element array (the paper's dU) at
         # three times the cost of adding into another array
@@ -397,76 +331,35 @@ class MPCController:
         self._q_o = np.zeros(n_o)
         self._Ko_o = np.zeros(nU)  # -K_o o(k) of a step
         self._G_o_o = np.zeros(nU)  # its gradient term in the QP (qp.extra_g)
-        if not self.schedule:  # one law: the offset's tables hold one segment
-            self._seg_list = [0]
-            self._neg_K_o_views = (np.ascontiguousarray(-self.K_o),)
-            self._G_o_views = (np.ascontiguousarray(pred.G_o),)
-            self._o_ref_views = (np.ascontiguousarray(pred.offset_ref),)
 
-    def _tabulate_schedule(self, reference: ReferenceModel, config: MPCConfig) -> np.ndarray:
-        """Gains of every segment of relinearize_every steps (see MPCConfig); fills the
-        per-step feedforward table and returns the QP's per-step -G_z z(k) (unscaled)."""
-        every, Np, lm = self._every, config.Np, self.lm
-        robot = lm.robot
-        relin = config.relinearize_every > 0
-        n_seg = reference.n_steps // every + 1
-        by_target: dict = {}
-        seg_of: list = []
-        q = lm.q0
-        rest_start = self.rest_start(reference) if self._rest_weighted else None
-        # the arm's static balance at the plan's final pose (the model's arm)
-        self.q_final = robot.pose_for_output(reference.r[-1], lm.q0)
-        for j in range(n_seg):
-            target = reference.r[min(j * every + Np // 2, reference.r.shape[0] - 1)] if relin else lm.y0
-            # the segment's first step k = j * every: horizon row i predicts step k + i + 1
-            rest_from = None if rest_start is None else int(np.clip(rest_start - j * every - 1, 0, Np))
-            key = (tuple(np.round(np.atleast_1d(target), 12)), rest_from)
-            if key not in by_target:
-                if relin:
-                    q = robot.pose_for_output(target, q)
-                    lm_j = linearize(robot, q, lm.ts)
-                else:
-                    lm_j = lm
-                pred_j = Prediction(VelocityForm(lm_j), config, rest_from, terms=self.terms, q_lin=lm_j.q0,
-                                    q_final=self.q_final)
-                G_z = pred_j.G_r @ reference.N
-                Hinv = np.linalg.inv(pred_j.H)
-                by_target[key] = len(self.schedule)
-                self.schedule.append(Segment(lm_j, Hinv @ pred_j.HxF, Hinv @ G_z, pred_j.H, pred_j.HxF, G_z,
-                                             Hinv @ pred_j.G_o, pred_j.G_o, pred_j.offset_ref))
-            seg_of.append(by_target[key])
-        self._seg_of = np.array(seg_of)
-        self._neg_K_x_tab = np.ascontiguousarray(np.stack([-s.K_x for s in self.schedule]))
-        # fixed views and a plain list, so a step picks its gains without allocating
-        self._neg_K_x_views = tuple(self._neg_K_x_tab[i] for i in range(len(self.schedule)))
-        self._seg_list = [int(i) for i in seg_of]
-        self._neg_K_o_views = tuple(np.ascontiguousarray(-s.K_o) for s in self.schedule)
-        self._G_o_views = tuple(np.ascontiguousarray(s.G_o) for s in self.schedule)
-        self._o_ref_views = tuple(np.ascontiguousarray(s.o_ref) for s in self.schedule)
-        GzZ = np.empty((reference.Z.shape[0], self.nU))
-        for j, i in enumerate(seg_of):  # the reference's part, per step, with its segment's gains
-            rows = slice(j * every, min((j + 1) * every, reference.Z.shape[0]))
-            seg = self.schedule[i]
-            self._KzZ[rows] = reference.Z[rows] @ seg.K_z.T
-            GzZ[rows] = -(reference.Z[rows] @ seg.G_z.T)
-        return GzZ
+    def _band_rows(self) -> BandRows | None:
+        """bench2's band rows of the QP, or None without a band."""
+        band, Np, n_out, pred = self.band, self.config.Np, self.n_out, self.pred
+        if band is None:
+            return None
+        last = band.last_step or Np
+        if not band.first_step <= last <= Np:
+            raise ConfigError(f"bench2 band steps {band.first_step}..{last} are outside the horizon 1..{Np}")
+        steps = np.arange(band.first_step - 1, last, band.stride)
+        sel = (steps[:, None] * n_out + np.arange(n_out)[None, :]).ravel()
+        band_ref = self.band_reference or self.reference
+        return BandRows(
+            rows=sel, Phi=pred.Phi[sel], F=pred.F[sel], NZ=band_ref.Z @ band_ref.N[sel].T,
+            band=band.band, slack=band.slack, penalty=band.penalty, slack_weight=band.slack_weight,
+        )
 
-    @staticmethod
-    def rest_start(reference: ReferenceModel) -> int:
-        """The first step of the plan's final rest: r(k) equals the final value for every
-        k >= it (the plan is sampled past the run's end, so the rest is always seen)."""
-        r = reference.r.reshape(reference.r.shape[0], -1)
-        moving = np.flatnonzero(np.any(np.abs(r - r[-1]) > 1e-12, axis=1))
-        return int(moving[-1]) + 1 if moving.size else 0
+    @property
+    def q_final(self):
+        """The arm's static balance at the plan's final output (a scheduled law), or None."""
+        return self.law.q_final
+
+    rest_start = staticmethod(rest_start)
 
     def linear_feedback(self) -> LinearFeedback:
         """The controller's law with the input box inactive (:mod:`mbctl.feedback`): the
         gains at the model's q0, and those of every distinct segment of a schedule (a
         relinearised model, a rest term's per-step gains)."""
-        joints = tuple(self.offset_joints.tolist())
-        frozen = tuple(Gains(s.lm, s.K_x, s.K_o, joints) for s in self.schedule)
-        return LinearFeedback(Gains(self.lm, self.K_x, self.K_o, joints), u_max=self.u_max,
-                              estimator=self.estimator, Np=self.config.Np, frozen=frozen)
+        return self.law.linear_feedback(self.u_max, self.estimator)
 
     # ---------------------------------------------------------------------------- API
     def reset(
@@ -482,55 +375,32 @@ class MPCController:
         n_steps: steps to log. horizon_every: keep the horizon (r_J and the predicted
         output) every this many steps, for the recording; 0 keeps none.
         """
-        np.subtract(q_meas, self._q0, out=self._xd_prev[: self.n])
-        self._xd_prev[self.n :] = v_est
-        if self.estimator is not None:
-            self.estimator.reset(q_meas)
+        self.state.reset(q_meas, v_est)
         self.u_prev[:] = self.lm.u0 if u_prev is None else u_prev
         self.log = StepLog.empty(n_steps, horizon_every, self.n_out * self.config.Np)
+        self.log.band = None if self.band is None else self.band.band
         self._horizon_every = horizon_every
         self.dU[:] = 0.0
         self.qp.reset()  # a fresh problem and warm start for every run
 
-    def measure_output(self, q_meas: np.ndarray) -> np.ndarray:
-        """y(k) [m] from the encoder angles, written into the state x(k)."""
-        y = self._y_out
-        if self.config.output == "linear":
-            np.dot(self._Cq, self._xd[: self.n], out=y)
-            y += self._y0
-        else:
-            self._robot.outputs(q_meas, self._data, y)
-        return y
-
     def step(self, k: int, q_meas: np.ndarray, v_est: np.ndarray) -> np.ndarray:
         """One control period: measurements in, torque command u(k) [N m] out."""
-        x, dU = self.x, self.dU
-        # x(k) = [x_d(k) - x_d(k-1); y(k)]  (eq. 4-5)
-        xd = self._xd
-        if self.estimator is None:  # the sensors' angles and filtered derivative
-            np.subtract(q_meas, self._q0, out=self._xd_q)
-            self._xd_v[:] = v_est
-            q_out = q_meas
-        else:  # a model-based estimate from the angles and the last command
-            xd[:] = self.estimator.update(q_meas, self.u_prev)
-            q_out = np.add(self._xd_q, self._q0, out=self._q_hat)
-        np.subtract(xd, self._xd_prev, out=self._x_d)
-        self._xd_prev[:] = xd
-        self.measure_output(q_out)
+        x, dU, law = self.x, self.dU, self.law
+        q_out = self._update_state(q_meas, v_est, self.u_prev)  # x(k) (eq. 4-5)
         self._k = k
 
         t0 = self._perf()
-        neg_K_x = self._neg_K_x if not self._every else self._neg_K_x_views[self._seg_list[k // self._every]]
+        neg_K_x = self._neg_K_x if not self._every else law.neg_K_x_views[law.seg_list[k // self._every]]
         np.dot(neg_K_x, x, out=self._neg_K_x_x)  # unconstrained optimum dU* = K_z z - K_x x
         np.add(self._neg_K_x_x, self._KzZ[k], out=dU)
         if self._offset:  # - K_o o(k), the angle terms (o = q[offset_joints] - o_ref)
-            seg = self._seg_list[k // self._every] if self._every else 0
+            seg = law.seg_list[k // self._every] if self._every else 0
             o = self._o
             np.take(q_out, self.offset_joints, out=self._q_o)
-            np.subtract(self._q_o, self._o_ref_views[seg], out=o)
-            np.dot(self._neg_K_o_views[seg], o, out=self._Ko_o)
+            np.subtract(self._q_o, law.o_ref_views[seg], out=o)
+            np.dot(law.neg_K_o_views[seg], o, out=self._Ko_o)
             dU += self._Ko_o
-            np.dot(self._G_o_views[seg], o, out=self._G_o_o)
+            np.dot(law.G_o_views[seg], o, out=self._G_o_o)
             self.qp.extra_g = self._G_o_o
         status, iters, slack, active = FAST_PATH, 0, 0.0, False
         if self._always_qp or not self._box_ok(dU):
@@ -549,82 +419,6 @@ class MPCController:
             if self._horizon_every and k % self._horizon_every == 0:
                 self._snapshot(k // self._horizon_every)
         return self.u
-
-    def compiled_step(self):
-        """``step`` with its arithmetic in compiled calls (:mod:`mbctl.kernels`): the
-        velocity-form state, the unconstrained optimum and its box test; the output's
-        kinematics stay Pinocchio's and a step whose optimum leaves the box solves the QP
-        as :meth:`step` does. The same numbers to round-off. Plain :meth:`step` where
-        the kernels do not apply (a model-based estimator, an angle term's offset)."""
-        if self.estimator is not None or self._offset:
-            return self.step
-        from mbctl.kernels import mpc_fast, mpc_optimum, mpc_state  # lazy: numba, ~0.5 s to import with the cached kernels
-
-        B, u, KzZ = self._B, self.u, self._KzZ
-        measure_output, perf = self.measure_output, self._perf
-        always_qp = self._always_qp
-        qp = self.qp
-        prepare = None
-        if always_qp and not self._every and not qp._every:
-            from mbctl.kernels import mpc_qp_prepare as prepare  # lazy: numba, ~0.5 s to import with the cached kernels
-
-            F_s, NZ_s = qp.compiled_band_rows()
-            qp_args = (qp._G_x_s, F_s, qp._GzZ_s, NZ_s, qp._P)
-        solve_qp = self._compiled_solve_qp(updated=prepare is not None)
-        every = self._every
-        neg_K_x = self._neg_K_x
-        views, segs = (self._neg_K_x_views, self._seg_list) if every else ((), [])
-        log = self.log
-        status_log, us_log, it_log, slack_log, band_log = log.status, log.solve_us, log.iterations, log.slack, log.band_active
-        n_log, horizon_every, snapshot = status_log.size, self._horizon_every, self._snapshot
-
-        def step(k, q_meas, v_est):
-            mpc_state(q_meas, v_est, B)
-            measure_output(q_meas)
-            self._k = k
-            t0 = perf()
-            if always_qp:
-                if prepare is not None:  # the optimum and the QP's vectors in one call
-                    prepare(neg_K_x, KzZ, k, B, *qp_args)
-                else:
-                    mpc_optimum(views[segs[k // every]] if every else neg_K_x, KzZ, k, B)
-            if not always_qp and mpc_fast(views[segs[k // every]] if every else neg_K_x, KzZ, k, B):
-                t1 = perf()
-                status, iters, slack, active = FAST_PATH, 0, 0.0, False
-            else:  # u(k) too: the fast path's kernel and solve_qp write it
-                status, iters, slack, active = solve_qp(k)
-                t1 = perf()
-            if k < n_log:
-                us_log[k] = (t1 - t0) * 1e-3
-                it_log[k] = iters
-                status_log[k] = status
-                slack_log[k] = slack
-                band_log[k] = active
-                if horizon_every and k % horizon_every == 0:
-                    snapshot(k // horizon_every)
-            return u
-
-        return step
-
-    def _compiled_solve_qp(self, updated: bool = False):
-        """:meth:`_solve_qp` and the step's u(k) = u(k-1) + dU_0, with the QP's update, the
-        copy of its solution, the slack and the band test compiled; ``updated``: the step
-        has written the QP's vectors already (mbctl.kernels.mpc_qp_prepare)."""
-        qp, clip, u, dU_first = self.qp, self._clip_to_box, self.u, self._dU_first
-        update, accept, x, u_prev = qp.compiled_update(), qp.compiled_accept(self._B), self.x, self.u_prev
-
-        def solve_qp(k):
-            if not updated:
-                update(k, x, u_prev)
-            if not qp.solve():
-                clip()  # the fallback: the unconstrained optimum (already in dU), clipped to the box
-                np.add(u_prev, dU_first, out=u)
-                u_prev[:] = u
-                return FALLBACK, qp.iterations, 0.0, False
-            slack, active = accept(qp.solver.x)
-            return QP_SOLVED, qp.iterations, slack, active
-
-        return solve_qp
 
     def _snapshot(self, j: int) -> None:
         """Store r_J(k) and the predicted output Y = F x + Phi dU over the horizon."""

@@ -253,29 +253,6 @@ class Sensors:
         self.filter.step(self._diff, self.v_est)
         self._q_prev[:] = self.q_meas
 
-    def compiled_measure(self):
-        """``measure`` with its arithmetic in one compiled call (:mod:`mbctl.kernels`), which
-        also writes row k of the recordings: ``measure(q, s, X, M, k)`` with X[k] = s, the
-        true [q; v], and M[k] = [q_meas; v_est]. Same numbers as :meth:`measure`."""
-        from mbctl.kernels import sensors_measure  # lazy: numba, ~0.5 s to import with the cached kernels
-
-        B, noise, rng, noisy, draw = self._B, self.config.angle_noise, self.rng, self._noisy, self._draw
-        if self._scalar and not self.filter.passthrough:  # the scalar path keeps its own state
-            self._q_prev[:] = self._qp_list
-            self.filter.z[0] = self._z_list
-
-        if noise > 0:
-            def measure(q, s, X, M, k):
-                rng.standard_normal(out=draw)  # as measure() does
-                np.multiply(draw, noise, out=draw)
-                np.add(q, draw, out=noisy)
-                sensors_measure(noisy, B, s, X, M, k)
-        else:
-            def measure(q, s, X, M, k):
-                sensors_measure(q, B, s, X, M, k)
-
-        return measure
-
     def _measure_scalar(self, q: np.ndarray) -> None:
         # one pass over the joints on Python floats (a comprehension per quantity costs
         # twice as much): quantise, difference, filter
@@ -477,35 +454,6 @@ class Plant:
             s += ds
         self.tau[:] = self._tau_next
         self._check()
-
-    def compiled_advance(self):
-        """``step`` with the arithmetic between the ``pin.aba`` calls in compiled calls
-        (:mod:`mbctl.kernels`), which also write row k of the recordings of the command
-        and the applied torque: ``advance(u_cmd, U, T, k)``. The same RK4, actuator lag and
-        divergence test as :meth:`step`, to round-off."""
-        from mbctl.kernels import (  # lazy: numba, ~0.5 s to import with the cached kernels
-            plant_begin, plant_final, plant_final_more, plant_stage0, plant_stage1, plant_stage2)
-
-        self._layout.fill_constants(self._B, self.config.actuator_tau != 0, *self._decay, self.h, self._KD,
-                                    self._s_lo_list, self._s_hi_list, self._rk4_weights, self._limit_list,
-                                    self._c_act, self._act_list)
-        aba, model, data, B, f = self._aba, self.model, self.data, self._B, self._f
-        (_, q0, v0, _, _), (_, q1, v1, _, _), (_, q2, v2, _, _), (_, q3, v3, _, _) = self._stages
-        substeps, check = self.substeps, self._check
-        # every substep but the last ends by preparing the next one's force
-        finals = [plant_final_more] * (substeps - 1) + [plant_final]
-
-        def advance(u_cmd, U, T, k):
-            plant_begin(B, u_cmd, U, T, k)
-            for final in finals:
-                plant_stage0(B, aba(model, data, q0, v0, f))
-                plant_stage1(B, aba(model, data, q1, v1, f))
-                plant_stage2(B, aba(model, data, q2, v2, f))
-                ok = final(B, aba(model, data, q3, v3, f))
-            if not ok:
-                check()  # raises the SimulationError that names the joint
-
-        return advance
 
     def _check(self) -> None:
         """The loop has diverged when the state is not finite, a joint leaves its URDF

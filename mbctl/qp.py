@@ -230,41 +230,6 @@ class MPCQP:
             np.subtract(eb, self._band_s, out=self._l_band)
             np.add(eb, self._band_s, out=self._u_band)
 
-    def compiled_update(self):
-        """:meth:`update` as one compiled call (:mod:`mbctl.kernels`): ``update(k, x,
-        u_prev)``; the same vectors to round-off. :meth:`update` itself for a model schedule."""
-        if self._every:
-            return self.update
-        from mbctl.kernels import qp_update  # lazy: numba, ~0.5 s to import with the cached kernels
-
-        G_x_s, GzZ_s, P = self._G_x_s, self._GzZ_s, self._P
-        F_s, NZ_s = self.compiled_band_rows()
-
-        def update(k, x, u_prev):
-            qp_update(G_x_s, F_s, GzZ_s, NZ_s, k, x, u_prev, P)
-
-        return update
-
-    def compiled_band_rows(self):
-        """(F_s, NZ_s) of the band rows for the kernels: empty without a band."""
-        if self.band is not None:
-            return self._F_s, self._NZ_s
-        return np.zeros((0, self._G_x_s.shape[1])), np.zeros((1, 0))
-
-    def compiled_accept(self, B: np.ndarray, tol: float = 1e-9 + 1e-6):
-        """For a controller whose buffer is B (mbctl.kernels_layout.MPCLayout): after a
-        successful :meth:`solve`, ``accept(z)`` writes dU and u(k) into B and returns
-        (:meth:`slack`, :meth:`band_active`), in one compiled call."""
-        from mbctl.kernels import mpc_qp_accept  # lazy: numba, ~0.5 s to import with the cached kernels
-
-        C_band = self._C_band if self.band is not None else np.zeros((0, self.nz))
-        P = self._P
-
-        def accept(z):
-            return mpc_qp_accept(z, B, C_band, P, tol)
-
-        return accept
-
     def solve(self) -> bool:
         """Solve the problem as last updated; True when the solver reports success."""
         ok = self.solver.solve(self._g, self._l, self._u)

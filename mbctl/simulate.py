@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mbctl import compiled
 from mbctl.errors import ConfigError, SimulationError
 from mbctl.mpc import FALLBACK, QP_SOLVED, StepLog
 from mbctl.plant import Plant, PlantConfig, SensorConfig, Sensors
@@ -158,9 +159,9 @@ def run_closed_loop(
     Qm, Ve = np.ascontiguousarray(M[:, :n]), np.ascontiguousarray(M[:, n:])
     y = plant_robot.outputs_along(Q)
     y_meas = plant_robot.outputs_along(Qm)
-    band = getattr(getattr(ctrl, "band", None), "band", None)
+    band = ctrl.log.band  # the output band of the run, if the controller has one (StepLog.band)
     res = RunResult(
-        name=getattr(ctrl, "name", "ctrl"),
+        name=ctrl.name,
         t=np.arange(n_steps) * ts,
         q=Q,
         v=V,
@@ -213,12 +214,11 @@ def run_steps(ctrl, sim: Plant, sen: Sensors, n_steps: int, X, M, U, T, progress
 
 def run_steps_compiled(ctrl, sim: Plant, sen: Sensors, n_steps: int, X, M, U, T, progress=None,
                        every: int = 100):
-    """:func:`run_steps` with the sensors, the plant and (if it has ``compiled_step``)
-    the controller in compiled kernels (:mod:`mbctl.kernels`); the same contract. The
-    rows of X, M, U and T are written by the kernels."""
-    measure, advance = sen.compiled_measure(), sim.compiled_advance()
-    compiled = getattr(ctrl, "compiled_step", None)
-    step = compiled() if compiled is not None else ctrl.step
+    """:func:`run_steps` with the sensors, the plant and (an MPC controller's step) the
+    controller in compiled kernels (:mod:`mbctl.compiled`); the same contract. The rows of
+    X, M, U and T are written by the kernels."""
+    measure, advance = compiled.sensors_measure(sen), compiled.plant_advance(sim)
+    step = compiled.controller_step(ctrl)
     q, s, q_meas, v_est = sim.q, sim.s, sen.q_meas, sen.v_est
 
     def run(k0: int, k1: int) -> None:

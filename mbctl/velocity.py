@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from mbctl.kernels_layout import MPCLayout
 from mbctl.linear import LinearModel
 
 
@@ -32,6 +33,71 @@ class VelocityForm:
     @property
     def n_aug(self) -> int:
         return self.A.shape[0]
+
+
+class VelocityState:
+    """The velocity-form state x(k) = [x_d(k) - x_d(k-1); y(k)] of a controller, built from
+    the measurements at each step (eq. 4-5), in the controller's buffer.
+
+    x_d = [q - q0; v]: the encoder angles and the sensors' speed estimate, or the state
+    ``estimator``'s estimate (an object with reset(q_meas) and update(q_meas, u_prev) ->
+    x_d, e.g. :class:`mbctl.estimators.KalmanEstimator`). y(k): the forward kinematics of
+    those angles (``output = "kinematic"``) or y0 + Cd x_d (``"linear"``).
+
+    The buffer ``B`` (:class:`mbctl.kernels_layout.MPCLayout`) holds x_d, x_d(k-1), x and
+    the controller's dU, u, u(k-1) and box, so that a compiled step takes one argument
+    (:mod:`mbctl.compiled`); the attributes are views of it."""
+
+    def __init__(self, lm: LinearModel, nU: int, estimator=None, output: str = "kinematic"):
+        n, n_in, n_out = lm.n, lm.n_in, lm.n_out
+        self.n, self.estimator, self.linear_output = n, estimator, output == "linear"
+        L = self.layout = MPCLayout(n, n_in, nU, 2 * n + n_out)
+        B = self.B = L.buffer()
+        self.xd = B[L.xd : L.xd + 2 * n]
+        self.xd_prev = B[L.xd_prev : L.xd_prev + 2 * n]
+        self.x = B[L.x : L.x + L.n_aug]
+        self.q0 = B[L.q0 : L.q0 + n]
+        self.q0[:] = lm.q0
+        self._q_hat = np.zeros(n)
+        self._Cq = lm.Cd[:, :n].copy()
+        self._y0 = lm.y0
+        self._robot, self._data = lm.robot, lm.robot.new_data()
+        self.y = self.x[2 * n : 2 * n + n_out]  # y(k) is written straight into x
+        # fixed views for the step (a slice costs per call otherwise)
+        self._xd_q, self._xd_v, self._x_d = self.xd[:n], self.xd[n:], self.x[: 2 * n]
+
+    def reset(self, q_meas: np.ndarray, v_est: np.ndarray) -> None:
+        """x_d(-1) from a measured state at rest."""
+        np.subtract(q_meas, self.q0, out=self.xd_prev[: self.n])
+        self.xd_prev[self.n :] = v_est
+        if self.estimator is not None:
+            self.estimator.reset(q_meas)
+
+    def update(self, q_meas: np.ndarray, v_est: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
+        """Write x(k) (and x_d(k) as the next step's x_d(k-1)); returns the joint angles
+        y(k) was measured from: the encoders' or the estimate's."""
+        xd = self.xd
+        if self.estimator is None:  # the sensors' angles and filtered derivative
+            np.subtract(q_meas, self.q0, out=self._xd_q)
+            self._xd_v[:] = v_est
+            q_out = q_meas
+        else:  # a model-based estimate from the angles and the last command
+            xd[:] = self.estimator.update(q_meas, u_prev)
+            q_out = np.add(self._xd_q, self.q0, out=self._q_hat)
+        np.subtract(xd, self.xd_prev, out=self._x_d)
+        self.xd_prev[:] = xd
+        self.measure_output(q_out)
+        return q_out
+
+    def measure_output(self, q_meas: np.ndarray) -> np.ndarray:
+        """y(k) [m] from the joint angles, written into the state x(k)."""
+        y = self.y
+        if self.linear_output:
+            np.dot(self._Cq, self._xd_q, out=y)
+            y += self._y0
+        else:
+            self._robot.outputs(q_meas, self._data, y)
+        return y
 
 
 def predict_rows(A: np.ndarray, B: np.ndarray, C: np.ndarray, Np: int, Nc: int):

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from mbctl import compiled
 from mbctl.errors import ConfigError, SimulationError
 from mbctl.plant import Plant, PlantConfig, SensorConfig, Sensors
 from mbctl.robot import Robot
@@ -27,7 +28,7 @@ def test_compiled_sensors_give_the_numpy_numbers(order, hz, noise):
     q0 = np.array([0.1, -0.2, 0.3])
     a.reset(q0)
     b.reset(q0)
-    measure = b.compiled_measure()
+    measure = compiled.sensors_measure(b)
     X, M = np.zeros((400, 6)), np.zeros((400, 6))
     s = np.arange(6.0)
     for k in range(400):
@@ -48,7 +49,7 @@ def test_compiled_plant_gives_the_numpy_trajectory(urdf, substeps, lag):
     q0 = robot.default_q0() + 0.05
     a.reset(q0)
     b.reset(q0)
-    advance = b.compiled_advance()
+    advance = compiled.plant_advance(b)
     n = 600
     U, T = np.zeros((n, robot.n_in)), np.zeros((n, robot.n_in))
     rng = np.random.default_rng(0)
@@ -72,7 +73,7 @@ def test_compiled_plant_names_the_diverging_joint():
     a = Plant(robot, PlantConfig(substeps=1), 1e-3)
     a.reset(robot.default_q0())
     a.v[0] = np.nan
-    advance = a.compiled_advance()
+    advance = compiled.plant_advance(a)
     with pytest.raises(SimulationError, match="simulation diverged: joint 'joint_A'"):
         advance(np.zeros(robot.n_in), np.zeros((1, robot.n_in)), np.zeros((1, robot.n_in)), 0)
 
@@ -158,7 +159,7 @@ def test_compiled_qp_update_writes_the_numpy_vectors(ctrl_name, over):
     prepared = prepare(config, None)
     ctrl = make_controller(ctrl_name, controller_context(config, prepared))
     qp = ctrl.qp
-    update = qp.compiled_update()
+    update = compiled.qp_update(qp)
     rng = np.random.default_rng(1)
     for k in (0, 7, 50):
         x = rng.normal(0.0, 0.01, ctrl.x.size)
@@ -179,7 +180,7 @@ def test_compiled_qp_update_writes_the_numpy_vectors(ctrl_name, over):
         assert qp.solve()
         ctrl.u_prev[:] = u_prev
         ctrl.dU[:] = ctrl.u[:] = 7.0
-        slack, active = qp.compiled_accept(ctrl._B)(qp.solver.x)
+        slack, active = compiled.qp_accept(qp, ctrl._B)(qp.solver.x)
         z = np.array(qp.solver.x)
         assert np.array_equal(ctrl.dU, z[: qp.nU])
         assert np.array_equal(ctrl.u, u_prev + z[: ctrl.n_in]) and np.array_equal(ctrl.u_prev, ctrl.u)

@@ -274,13 +274,17 @@ def _compiled(ctrl):
         from mbctl.simulate import numba_available
     except ImportError:  # before the compiled kernels
         return False
-    return hasattr(ctrl, "compiled_step") and numba_available()
+    from mbctl.mpc import MPCController
+
+    return isinstance(ctrl, MPCController) and numba_available()
 
 
 def replay_compiled(ctrl, S: Setup, n: int):
     """``replay_step`` with mbctl's compiled step: times [ns] and u(k) of steps 0 .. n-1."""
     ctrl.reset(S.Qm[0], S.Ve[0], u_prev=S.u0, n_steps=n)
-    step = ctrl.compiled_step()  # after reset: it binds the run's log
+    from mbctl.compiled import controller_step
+
+    step = controller_step(ctrl)  # after reset: it binds the run's log
     t = np.empty(n, np.int64)
     U = np.empty((n, ctrl.n_in))
     Qm, Ve = S.Qm, S.Ve

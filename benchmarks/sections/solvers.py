@@ -47,7 +47,9 @@ def have_compiled_step(ctrl) -> bool:
         from mbctl.simulate import numba_available
     except ImportError:
         return False
-    return numba_available() and hasattr(ctrl, "compiled_step")
+    from mbctl.mpc import MPCController
+
+    return numba_available() and isinstance(ctrl, MPCController)
 
 
 def bench_solvers(S: Setup, quick: bool) -> dict:
