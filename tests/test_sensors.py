@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from mbctl.analysis import analyze_study
+from mbctl.preflight import analyze_study
 from mbctl.cli import app
 from mbctl.errors import RobotError
 from mbctl.linear import linearize
