@@ -38,7 +38,7 @@ def analyze_study(config, controller: str | None = None, prepared: Prepared | No
         raise ConfigError(f"controller {name!r} exposes no linear feedback (linear_feedback(), see "
                           "mbctl.feedback); mbctl analyze cannot model it")
     fb = ctrl.linear_feedback()
-    sensors = Sensors(config.sensors, config.ts, ctx.lm.n)
+    sensors = Sensors(config.sensors, config.ts, ctx.lm.n, config.sensors.resolutions(ctx.lm.robot))
     plant_lm = plant_at = None
     p = config.plant
     if p.payload_scale != 1.0 or p.payload_delta != 0.0 or p.stiffness_scale != 1.0:
@@ -48,7 +48,7 @@ def analyze_study(config, controller: str | None = None, prepared: Prepared | No
         def plant_at(lm_j):  # the simulated arm at a segment's pose
             return linearize(prepared.plant_robot, lm_j.q0, config.ts, find_equilibrium=True)
 
-    res = analyze_feedback(name, fb, sensors, config.plant.actuator_tau, config.sensors.resolution, plant_lm,
+    res = analyze_feedback(name, fb, sensors, config.plant.actuator_tau, sensors.resolution, plant_lm,
                            plant_at)
     if plant_lm is not None:
         res.notes.append("the plant part is the simulated arm (plant.* mismatch), the controller the nominal model")

@@ -8,6 +8,7 @@ value; an unknown key is an error that names it.
 from __future__ import annotations
 
 import dataclasses
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -233,7 +234,8 @@ def study_from_dict(raw: dict, path: Path | None, overrides: dict | None = None)
     robot = study["robot"]
     base = path.parent if path else Path(".")
     if not robot.startswith("example-robot-data:") and not Path(robot).is_absolute():
-        robot = str((base / robot).resolve())  # absolute: study.toml in a run dir re-runs anywhere
+        # absolute: study.toml in a run dir re-runs anywhere (links kept: see study_for_urdf)
+        robot = os.path.abspath(base / robot)
     sidecar = study.get("sidecar")
     if sidecar and not Path(sidecar).is_absolute():
         sidecar = str((base / sidecar).resolve())

@@ -29,7 +29,7 @@ import numpy as np
 
 from mbctl._util import Registry
 from mbctl.costs import cost_sections, cost_terms
-from mbctl.errors import RegistryError
+from mbctl.errors import MbctlError, RegistryError
 from mbctl.estimators import EstimatorConfig, KalmanEstimator
 from mbctl.mpc import MPCConfig, MPCController
 from mbctl.references import make_reference
@@ -64,7 +64,7 @@ class ControllerContext:
 
     lm: the linear model (:class:`mbctl.linear.LinearModel`); trajectory: the planned
     reference; n_steps: control steps of the run; mpc: the shared [mpc] tuning; estimator:
-    the [estimator] settings; encoder_resolution: one encoder count [rad] (for the Kalman
+    the [estimator] settings; encoder_resolution: one encoder count per joint [rad or m] (for the Kalman
     filter); sections: the resolved study sections owned by controllers (name ->
     dataclass). A section not given is its dataclass's defaults. ``ctx.bench2`` reads
     as ``ctx.section("bench2")``.
@@ -215,18 +215,54 @@ def unknown_controller(name: str) -> str:
     return CONTROLLERS.unknown(name, f"unknown controller {name!r}; valid controllers are {', '.join(names())}")
 
 
+class ControllerFailed(MbctlError):
+    """A plugin controller broke its contract (its factory raised, or returned something
+    that is no controller): that controller's failed outcome, the plugin named."""
+
+
+def plugin_of(name: str) -> str | None:
+    """How to name the plugin behind controller ``name`` in a message ("plugin controller
+    'lqr' (entry point lqr = 'mbctl_lqr')"), or None for a controller of mbctl itself.
+    A plugin's controller runs sandboxed (see :func:`mbctl.simulate.guard_step`)."""
+    if name not in CONTROLLERS:
+        return None
+    origin = CONTROLLERS.origin.get(name)
+    module = getattr(CONTROLLERS[name].factory, "__module__", "") or ""
+    if origin is None and (module == "mbctl" or module.startswith("mbctl.")):
+        return None
+    return f"plugin controller {name!r} ({'entry point ' + origin if origin else 'module ' + module})"
+
+
 def make_controller(name: str, ctx: ControllerContext) -> Controller:
     if name not in CONTROLLERS:
         raise RegistryError(unknown_controller(name))
-    ctrl = CONTROLLERS[name].factory(ctx)
+    plugin = plugin_of(name)
+    if plugin is None:
+        ctrl = CONTROLLERS[name].factory(ctx)
+    else:
+        try:
+            ctrl = CONTROLLERS[name].factory(ctx)
+        except (KeyboardInterrupt, MbctlError):
+            raise
+        except BaseException as exc:  # noqa: BLE001 - a plugin's bug (or sys.exit) is its own outcome
+            raise ControllerFailed(f"{plugin}: its factory raised {_exc_text(exc)}") from None
     if not _has_contract(ctrl):
         missing = [m for m in ("reset", "step", "log") if not hasattr(ctrl, m)]
-        raise RegistryError(
-            f"controller {name!r}: its factory returned a {type(ctrl).__name__} without "
+        raise (ControllerFailed if plugin else RegistryError)(
+            f"{plugin or f'controller {name!r}'}: its factory returned a {type(ctrl).__name__} without "
             f"{', '.join(missing)}; a controller needs reset(), step() and log (mbctl.controllers.Controller)"
         )
-    ctrl.name = name
+    try:
+        ctrl.name = name
+    except Exception as exc:  # noqa: BLE001 - a read-only object
+        raise ControllerFailed(f"{plugin or f'controller {name!r}'}: cannot set its name ({_exc_text(exc)})") from None
     return ctrl
+
+
+def _exc_text(exc: BaseException) -> str:
+    if isinstance(exc, SystemExit):
+        return f"SystemExit (sys.exit({exc.code!r}))"
+    return " ".join(f"{type(exc).__name__}: {exc}".split())[:300]
 
 
 def _has_contract(ctrl) -> bool:
