@@ -7,7 +7,8 @@ Every section of a study file and every key in it comes from the code that reads
 trajectory kinds, the core sections from :data:`mbctl.study.CORE_SECTIONS` and the
 controllers' own sections from the controller registry. A key's type comes from its
 :mod:`mbctl.schema` kind, its default from the dataclass field, and its description (with
-its unit in brackets) from the dataclass docstring, whose entries read ``key: text`` (or
+its unit in brackets) from the dataclass docstring, its range from the schema
+(:func:`mbctl.schema.bounded`), whose entries read ``key: text`` (or
 ``key1, key2: text`` for keys that share one). ``tests/test_docs.py`` fails when the
 committed ``docs/study-reference.md`` differs from this output, or when a key has no
 description.
@@ -107,15 +108,17 @@ def doc_entries(cls, keys) -> tuple[str, dict[str, str], list[str]]:
 
 
 def _table(rows) -> list[str]:
-    lines = ["| key | type | default | description |", "|---|---|---|---|"]
-    for key, kind, default, text in rows:
+    lines = ["| key | type | range | default | description |", "|---|---|---|---|---|"]
+    for key, kind, limit, default, text in rows:
         text = text.replace("|", "\\|")
-        lines.append(f"| `{key}` | {kind} | {default} | {text} |")
+        limit = limit.replace("|", "\\|") if limit else "-"
+        lines.append(f"| `{key}` | {kind} | {limit} | {default} | {text} |")
     return lines
 
 
 def section_rows(cls, kinds: dict, defaults: dict | None = None):
-    """(key, type, default, description) of every key of ``kinds``, described by ``cls``."""
+    """(key, type, range, default, description) of every key of ``kinds``, described by
+    ``cls``; the range is the schema's (:func:`mbctl.schema.bounded`)."""
     _, entries, _ = doc_entries(cls, kinds)
     fields = {f.name: f for f in dataclasses.fields(cls)}
     rows = []
@@ -125,7 +128,7 @@ def section_rows(cls, kinds: dict, defaults: dict | None = None):
         else:
             default = _default(fields[key]) if key in fields else dataclasses.MISSING
         shown = "required" if default is dataclasses.MISSING else _toml(default)
-        rows.append((key, _kind_label(kind), shown, entries.get(key, "")))
+        rows.append((key, _kind_label(kind), schema.limit_text(kind), shown, entries.get(key, "")))
     return rows
 
 

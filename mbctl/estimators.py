@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mbctl import schema
 from mbctl.errors import ConfigError
 from mbctl.linear import LinearModel
 
@@ -22,6 +23,7 @@ ESTIMATORS = ("differentiator", "kalman")
 
 
 @dataclass(frozen=True)
+@schema.bounded("estimator", kind=ESTIMATORS, accel_noise=schema.above(0.0), angle_noise=schema.at_least(0.0))
 class EstimatorConfig:
     """The controller's state estimate.
 
@@ -35,11 +37,6 @@ class EstimatorConfig:
     accel_noise: float = 20.0
     angle_noise: float = 0.0
 
-    def __post_init__(self):
-        if self.kind not in ESTIMATORS:
-            raise ConfigError(f"estimator.kind = {self.kind!r}; expected one of {', '.join(ESTIMATORS)}")
-        if not self.accel_noise > 0 or self.angle_noise < 0:
-            raise ConfigError("estimator.accel_noise must be > 0 and estimator.angle_noise >= 0")
 
 
 class KalmanEstimator:

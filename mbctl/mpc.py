@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mbctl import schema
 from mbctl.costs import Prediction, channel_weights, cost_terms
 from mbctl.errors import ConfigError
 from mbctl.feedback import LinearFeedback
@@ -39,7 +40,14 @@ __all__ = ["BandConfig", "FALLBACK", "FAST_PATH", "MPCConfig", "MPCController", 
 FAST_PATH, QP_SOLVED, FALLBACK = 0, 1, 2
 
 
+WEIGHTS = schema.at_least(0.0, noun="weights")
+
+
 @dataclass(frozen=True)
+@schema.bounded("mpc", Np=schema.at_least(1), Nc=schema.at_least(1), Q=WEIGHTS, R=schema.above(0.0, noun="weights"),
+                S=WEIGHTS, eps_abs=schema.above(0.0), max_iter=schema.at_least(1), output=("kinematic", "linear"),
+                passive_weight=WEIGHTS, passive_rest_weight=WEIGHTS, passive_rest_angle_weight=WEIGHTS,
+                passive_angle_weight=WEIGHTS, relinearize_every=schema.at_least(0))
 class MPCConfig:
     """Tuning of the velocity-form MPC (paper Table 1 by default).
 
@@ -117,32 +125,17 @@ class MPCConfig:
     relinearize_every: int = 0
     solver: str = "proxsuite"
 
-    def __post_init__(self):
-        if not isinstance(self.relinearize_every, int) or isinstance(self.relinearize_every, bool) \
-                or self.relinearize_every < 0:
-            raise ConfigError(f"mpc.relinearize_every = {self.relinearize_every!r}; expected an integer >= 0 "
-                              "(0: the fixed model at q0)")
-        for key in ("Np", "Nc", "max_iter"):
-            value = getattr(self, key)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise ConfigError(f"mpc.{key} = {value!r}; expected an integer >= 1")
+    def __post_init__(self):  # the keys' ranges: @bounded above (the schema checks them)
         if self.Nc > self.Np:
             raise ConfigError(f"mpc.Nc = {self.Nc} exceeds mpc.Np = {self.Np}; expected Nc <= Np")
-        for key in ("Q", "S", "passive_weight", "passive_rest_weight", "passive_rest_angle_weight",
-                    "passive_angle_weight"):
-            if np.any(np.asarray(getattr(self, key), float) < 0):
-                raise ConfigError(f"mpc.{key} = {getattr(self, key)}; expected weights >= 0")
-        if np.any(np.asarray(self.R, float) <= 0):
-            raise ConfigError(f"mpc.R = {self.R}; expected weights > 0 (the QP must be strictly convex)")
-        if self.output not in ("kinematic", "linear"):
-            raise ConfigError(f"mpc.output = {self.output!r}; expected 'kinematic' or 'linear'")
-        if not self.eps_abs > 0:
-            raise ConfigError(f"mpc.eps_abs = {self.eps_abs}; expected > 0")
         if self.solver not in SOLVERS:
             raise ConfigError(f"mpc.solver = {self.solver!r}; expected one of {', '.join(SOLVERS.names())}")
 
 
 @dataclass(frozen=True)
+@schema.bounded("bench2", band=schema.above(0.0, unit="m"), first_step=schema.at_least(1),
+                last_step=schema.at_least(0), stride=schema.at_least(1), reference=("held", "plan"),
+                slack=("single", "per_row"), penalty=schema.above(0.0), slack_weight=schema.above(0.0))
 class BandConfig:
     """Benchmark 2: the soft output-error band |r_i - y(k+i|k)| <= band over the horizon.
 
@@ -175,18 +168,6 @@ class BandConfig:
     penalty: float = 100.0
     slack_weight: float = 1e-6
     warm_start: bool = False
-
-    def __post_init__(self):
-        if not self.band > 0:
-            raise ConfigError(f"bench2.band = {self.band} m; expected > 0")
-        if self.first_step < 1 or self.last_step < 0 or self.stride < 1:
-            raise ConfigError("bench2.first_step and bench2.stride must be >= 1, bench2.last_step >= 0")
-        if self.penalty <= 0 or self.slack_weight <= 0:
-            raise ConfigError("bench2.penalty and bench2.slack_weight must be > 0")
-        if self.reference not in ("held", "plan"):
-            raise ConfigError(f"bench2.reference = {self.reference!r}; expected 'held' or 'plan'")
-        if self.slack not in ("single", "per_row"):
-            raise ConfigError(f"bench2.slack = {self.slack!r}; expected 'single' or 'per_row'")
 
 
 _weights = channel_weights

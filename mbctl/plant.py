@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mbctl import schema
 from mbctl.errors import ConfigError, SimulationError
 from mbctl.kernels_layout import ONE, plant_layout
 from mbctl.linear import linearize
@@ -30,6 +31,8 @@ UNLIMITED_SPEED = 1e3
 
 
 @dataclass(frozen=True)
+@schema.bounded("plant", substeps=schema.at_least(0), actuator_tau=schema.at_least(0.0, unit="s"),
+                payload_scale=schema.at_least(0.0), stiffness_scale=schema.above(0.0))
 class PlantConfig:
     """The nonlinear plant.
 
@@ -48,18 +51,11 @@ class PlantConfig:
     payload_scale: float = 1.0
     stiffness_scale: float = 1.0
 
-    def __post_init__(self):
-        if not isinstance(self.substeps, int) or self.substeps < 0:
-            raise ConfigError(f"plant.substeps = {self.substeps!r}; expected an integer >= 0 (0: auto)")
-        if self.actuator_tau < 0:
-            raise ConfigError(f"plant.actuator_tau = {self.actuator_tau} s; expected >= 0")
-        if self.payload_scale < 0:
-            raise ConfigError(f"plant.payload_scale = {self.payload_scale}; expected >= 0")
-        if self.stiffness_scale <= 0:
-            raise ConfigError(f"plant.stiffness_scale = {self.stiffness_scale}; expected > 0")
-
 
 @dataclass(frozen=True)
+@schema.bounded("sensors", encoder_ppr=schema.at_least(0), linear_resolution=schema.at_least(0.0, unit="m"),
+                angle_noise=schema.at_least(0.0), speed_filter_hz=schema.at_least(0.0, unit="Hz"),
+                speed_filter_order=schema.between(1, 4), seed=schema.at_least(0))
 class SensorConfig:
     """Encoders and the speed estimate.
 
@@ -82,23 +78,6 @@ class SensorConfig:
     speed_filter_hz: float = 50.0
     speed_filter_order: int = 1
     seed: int = 0
-
-    def __post_init__(self):
-        if not isinstance(self.encoder_ppr, int) or self.encoder_ppr < 0:
-            raise ConfigError(f"sensors.encoder_ppr = {self.encoder_ppr!r}; expected an integer >= 0")
-        if not (np.isfinite(self.linear_resolution) and self.linear_resolution >= 0):
-            raise ConfigError(f"sensors.linear_resolution = {self.linear_resolution} m; expected a finite "
-                              "number >= 0 (one count of a prismatic joint's encoder; 0: not quantised)")
-        if self.angle_noise < 0:
-            raise ConfigError(f"sensors.angle_noise = {self.angle_noise} rad; expected >= 0")
-        if not isinstance(self.seed, int) or self.seed < 0:
-            raise ConfigError(f"sensors.seed = {self.seed!r}; expected an integer >= 0")
-        if self.speed_filter_hz < 0:
-            raise ConfigError(f"sensors.speed_filter_hz = {self.speed_filter_hz} Hz; expected >= 0")
-        if self.speed_filter_order not in (1, 2, 3, 4):
-            raise ConfigError(
-                f"sensors.speed_filter_order = {self.speed_filter_order!r}; expected 1, 2, 3 or 4"
-            )
 
     @property
     def resolution(self) -> float:

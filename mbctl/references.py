@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mbctl import schema
 from mbctl._util import Registry
 from mbctl.errors import ConfigError, RegistryError
 from mbctl.trajectories import Trajectory
@@ -31,6 +32,8 @@ register_reference = REFERENCE_MODELS.register
 
 
 @dataclass(frozen=True)
+@schema.bounded("erd", ns=schema.Range(lo=2, also=(0,)), window_start=schema.at_least(0.0, unit="s"),
+                rcond=schema.at_least(0.0))
 class ErdConfig:
     """The DMD fit of the embedded reference model (eq. 11-12).
 
@@ -44,11 +47,6 @@ class ErdConfig:
     window_start: float = 0.0
     rcond: float = 1e-12
 
-    def __post_init__(self):
-        if not isinstance(self.ns, int) or self.ns < 0 or self.ns == 1:
-            raise ConfigError(f"erd.ns = {self.ns!r}; expected 0 (whole plan) or an integer >= 2")
-        if self.window_start < 0:
-            raise ConfigError(f"erd.window_start = {self.window_start} s; expected >= 0")
 
 
 def dmd(X: np.ndarray, X1: np.ndarray, rcond: float = 1e-12) -> np.ndarray:

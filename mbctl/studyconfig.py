@@ -30,6 +30,7 @@ DEFAULT_CONTROLLERS = ("std", "erd")
 
 
 @dataclass(frozen=True)
+@schema.bounded("record", horizon_every=schema.at_least(0), arm_every=schema.at_least(1))
 class RecordConfig:
     """Rerun recording.
 
@@ -42,12 +43,6 @@ class RecordConfig:
     enabled: bool = True
     horizon_every: int = 50
     arm_every: int = 10
-
-    def __post_init__(self):
-        if self.horizon_every < 0:
-            raise ConfigError(f"record.horizon_every = {self.horizon_every}; expected >= 0")
-        if self.arm_every < 1:
-            raise ConfigError(f"record.arm_every = {self.arm_every}; expected >= 1")
 
 
 @dataclass(frozen=True)
@@ -171,11 +166,11 @@ STUDY_SCHEMA = {
     "sidecar": schema.Str(),
     "name": schema.Str(),
     "controllers": schema.StrList(),
-    "ts": schema.Float(),
-    "duration": schema.Float(),
+    "ts": schema.limited(schema.Float(), schema.above(0.0, unit="s")),
+    "duration": schema.limited(schema.Float(), schema.at_least(0.0, unit="s")),
     "q0": schema.NumberList(),
     "find_equilibrium": schema.Bool(),
-    "kernels": schema.Str(),
+    "kernels": schema.limited(schema.Str(), KERNELS),
 }
 
 
@@ -241,18 +236,12 @@ def study_from_dict(raw: dict, path: Path | None, overrides: dict | None = None)
         sidecar = str((base / sidecar).resolve())
     controllers = study.get("controllers", list(DEFAULT_CONTROLLERS))
     ts = study.get("ts", 0.001)
-    if not ts > 0:
-        raise ConfigError(f"{label}study.ts = {ts} s; expected > 0")
     duration = study.get("duration", 0.0)
-    if duration < 0:
-        raise ConfigError(f"{label}study.duration = {duration} s; expected >= 0")
     q0 = study.get("q0")
     if q0 is not None:
         q0 = tuple(q0)
     find_eq = study.get("find_equilibrium", False)
     kernels = study.get("kernels", "auto")
-    if kernels not in KERNELS:
-        raise ConfigError(f"{label}study.kernels = {kernels!r}; expected one of {', '.join(KERNELS)}")
     reference = raw.get("reference", {})
     if not isinstance(reference, dict):
         raise ConfigError(f"{label}[reference] must be a table")

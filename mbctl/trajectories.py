@@ -29,11 +29,6 @@ def _vec(name: str, value) -> np.ndarray:
     return arr
 
 
-def _positive(name: str, value: float, unit: str = "s") -> None:
-    if not value > 0:
-        raise ConfigError(f"reference.{name} = {value} {unit}; expected > 0")
-
-
 def quintic_blend(tau: np.ndarray):
     """s(tau) = 10 tau^3 - 15 tau^4 + 6 tau^5 on [0, 1], with s' and s'' (rest to rest)."""
     t = np.clip(tau, 0.0, 1.0)
@@ -88,6 +83,8 @@ class Trajectory(ABC):
 
 @register_trajectory("quintic")
 @dataclass(frozen=True)
+@schema.bounded("reference", move_time=schema.above(0.0, unit="s"), rest_time=schema.at_least(0.0, unit="s"),
+                delay=schema.at_least(0.0, unit="s"))
 class Quintic(Trajectory):
     """The paper's pick-and-place: a 5th-degree polynomial from ``start`` to ``stop`` [m]
     in ``move_time`` [s], after ``delay`` [s] at rest, then ``rest_time`` [s] at rest.
@@ -106,9 +103,6 @@ class Quintic(Trajectory):
     delay: float = 0.0
 
     def __post_init__(self):
-        _positive("move_time", self.move_time)
-        if self.rest_time < 0 or self.delay < 0:
-            raise ConfigError("reference.rest_time and reference.delay must be >= 0 s")
         a, b = _vec("start", self.start), _vec("stop", self.stop)
         if a.shape != b.shape:
             raise ConfigError("reference.start and reference.stop must have the same length")
@@ -132,6 +126,7 @@ class Quintic(Trajectory):
 
 @register_trajectory("pick_place")
 @dataclass(frozen=True)
+@schema.bounded("reference", move_time=schema.above(0.0, unit="s"), rest_time=schema.at_least(0.0, unit="s"))
 class PickPlace(Trajectory):
     """Several pick-and-place moves through ``waypoints`` (a list of positions [m], or of
     lists for several outputs), each a quintic of ``move_time`` [s] followed by
@@ -148,9 +143,6 @@ class PickPlace(Trajectory):
     rest_time: float = 0.5
 
     def __post_init__(self):
-        _positive("move_time", self.move_time)
-        if self.rest_time < 0:
-            raise ConfigError("reference.rest_time must be >= 0 s")
         w = self._points()
         if w.shape[0] < 2:
             raise ConfigError("reference.waypoints needs at least two points")
@@ -190,6 +182,8 @@ class PickPlace(Trajectory):
 
 @register_trajectory("sine")
 @dataclass(frozen=True)
+@schema.bounded("reference", period=schema.above(0.0, unit="s"), cycles=schema.above(0.0),
+                rest_time=schema.at_least(0.0, unit="s"))
 class Sine(Trajectory):
     """A smooth periodic motion: p = center - amplitude cos(2 pi t / period + phase) [m]
     for ``cycles`` periods, then ``rest_time`` [s] holding the last value. With several
@@ -211,8 +205,6 @@ class Sine(Trajectory):
     rest_time: float = 0.0
 
     def __post_init__(self):
-        _positive("period", self.period)
-        _positive("cycles", self.cycles, "")
         sizes = {_vec(k, getattr(self, k)).size for k in ("center", "amplitude", "phase")}
         if len(sizes - {1}) > 1:
             raise ConfigError("reference.center, amplitude and phase must have matching lengths")

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from mbctl import docs
+from mbctl import docs, schema
 from mbctl.study import CORE_SECTIONS, STUDY_SCHEMA
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -24,10 +24,11 @@ def test_committed_study_reference_is_not_stale():
 def test_every_key_has_a_type_a_default_and_a_description(title, cls, kinds, defaults):
     rows = docs.section_rows(cls, kinds, defaults)
     assert [r[0] for r in rows] == list(kinds)
-    missing = [key for key, _kind, _default, text in rows if not text]
+    missing = [key for key, _kind, _range, _default, text in rows if not text]
     assert not missing, f"{title}: no `key: description` entry in {cls.__name__}'s docstring for {missing}"
-    for key, kind, default, _text in rows:
+    for key, kind, limit, default, _text in rows:
         assert kind and default, (title, key)
+        assert limit == schema.limit_text(kinds[key]), (title, key)  # the schema's range, printed
 
 
 def test_every_section_a_study_file_accepts_is_documented():

@@ -44,8 +44,9 @@ MPC_BOUNDS = [
     ("passive_weight", 0.0, -1e-9, "mpc.passive_weight = -1e-09; expected weights >= 0"),
     ("passive_rest_weight", 0.0, -1.0, "mpc.passive_rest_weight = -1.0; expected weights >= 0"),
     ("passive_rest_angle_weight", 0.0, -1.0, "mpc.passive_rest_angle_weight = -1.0; expected weights >= 0"),
+    ("passive_angle_weight", [0.0], [0.1, -1.0], "mpc.passive_angle_weight = [0.1, -1.0]; expected weights >= 0"),
     ("R", 1e-12, 0.0, "mpc.R = 0.0; expected weights > 0"),
-    ("eps_abs", 1e-300, 0.0, "mpc.eps_abs = 0.0; expected > 0"),
+    ("eps_abs", 1e-300, 0.0, "mpc.eps_abs = 0.0; expected a number > 0"),
     ("output", "linear", "lin", "mpc.output = 'lin'; expected 'kinematic' or 'linear'"),
     ("solver", "proxsuite", "osqp", "mpc.solver = 'osqp'; expected one of"),
 ]
@@ -65,12 +66,12 @@ def test_nc_may_equal_np_and_not_exceed_it():
 
 
 BAND_BOUNDS = [
-    ("band", 1e-12, 0.0, "bench2.band = 0.0 m; expected > 0"),
-    ("first_step", 1, 0, "bench2.first_step and bench2.stride must be >= 1"),
-    ("stride", 1, 0, "bench2.first_step and bench2.stride must be >= 1"),
-    ("last_step", 0, -1, "bench2.last_step >= 0"),
-    ("penalty", 1e-12, 0.0, "bench2.penalty and bench2.slack_weight must be > 0"),
-    ("slack_weight", 1e-12, 0.0, "bench2.penalty and bench2.slack_weight must be > 0"),
+    ("band", 1e-12, 0.0, "bench2.band = 0.0 m; expected a number > 0"),
+    ("first_step", 1, 0, "bench2.first_step = 0; expected an integer >= 1"),
+    ("stride", 1, 0, "bench2.stride = 0; expected an integer >= 1"),
+    ("last_step", 0, -1, "bench2.last_step = -1; expected an integer >= 0"),
+    ("penalty", 1e-12, 0.0, "bench2.penalty = 0.0; expected a number > 0"),
+    ("slack_weight", 1e-12, 0.0, "bench2.slack_weight = 0.0; expected a number > 0"),
     ("reference", "held", "both", "bench2.reference = 'both'; expected 'held' or 'plan'"),
     ("slack", "per_row", "none", "bench2.slack = 'none'; expected 'single' or 'per_row'"),
 ]

@@ -18,13 +18,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mbctl import schema
 from mbctl.costs import CostTerm, quadratic, register_cost
-from mbctl.errors import ConfigError
 
 __all__ = ["TipSpeed", "TipSpeedConfig"]
 
 
 @dataclass(frozen=True)
+@schema.bounded("tip_speed", weight=schema.at_least(0.0))
 class TipSpeedConfig:
     """The [tip_speed] section of a study.
 
@@ -34,9 +35,6 @@ class TipSpeedConfig:
 
     weight: float = 0.0
 
-    def __post_init__(self):
-        if not self.weight >= 0:
-            raise ConfigError(f"tip_speed.weight = {self.weight}; expected >= 0")
 
 
 @register_cost("tip_speed", config=TipSpeedConfig, summary="a penalty on the tip's predicted speed (plugin)")

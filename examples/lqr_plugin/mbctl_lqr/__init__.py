@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mbctl.controllers import ControllerContext, register
-from mbctl.errors import ConfigError
+from mbctl import schema
 from mbctl.feedback import Gains, LinearFeedback
 from mbctl.mpc import StepLog
 from mbctl.velocity import VelocityForm
@@ -31,6 +31,7 @@ __all__ = ["LQRConfig", "LQRController", "build"]
 
 
 @dataclass(frozen=True)
+@schema.bounded("lqr", Q=schema.above(0.0), R=schema.above(0.0), u_max=schema.above(0.0, unit="N m"))
 class LQRConfig:
     """The [lqr] section of a study.
 
@@ -42,13 +43,6 @@ class LQRConfig:
     R: float = 1.0
     u_max: float | None = None
 
-    def __post_init__(self):
-        if not self.Q > 0:
-            raise ConfigError(f"lqr.Q = {self.Q}; expected > 0")
-        if not self.R > 0:
-            raise ConfigError(f"lqr.R = {self.R}; expected > 0")
-        if self.u_max is not None and not self.u_max > 0:
-            raise ConfigError(f"lqr.u_max = {self.u_max}; expected > 0")
 
 
 class LQRController:
