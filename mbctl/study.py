@@ -272,13 +272,16 @@ def run_study(
         if record:
             _write(rundir.staging / f"{name}.rrd", lambda p: write_recording(res, p, config, plant_robot))
             recordings[name] = out_dir / f"{name}.rrd"
-        # what an interrupt or a kill keeps (mbctl.rundir): the controllers finished so far
-        finished[name] = res.metrics
-        partial = {**summary_of(dict(finished), res.t.size), "complete": False,
-                   "unfinished": [c for c in controllers if c not in finished]}
-        if len(finished) == 1:
+        # what an interrupt or a kill keeps (mbctl.rundir): the controllers finished so far.
+        # `finished` names a controller only once the summary on disk lists it, so an
+        # interrupt between the two writes keeps a partial result that says what it holds.
+        done = {**finished, name: res.metrics}
+        partial = {**summary_of(done, res.t.size), "complete": False,
+                   "unfinished": [c for c in controllers if c not in done]}
+        if not finished:
             _write(rundir.staging / "study.toml", lambda p: p.write_text(to_toml(config.to_dict())))
         _write(rundir.staging / "summary.json", lambda p: p.write_text(json.dumps(partial, indent=2)))
+        finished[name] = res.metrics
 
     with rundir:
         try:

@@ -320,17 +320,23 @@ def _default_sigint():
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT])
 def test_a_kill_in_the_middle_of_a_run_keeps_the_finished_run(tmp_path, sig):
     study, out, before = _finished_run(tmp_path)
-    # two controllers: std's results in the staging directory are the marker that the run is
+    # two controllers: std's summary in the staging directory is the marker that the run is
     # in its simulation loop (preview's), not setting up (a time to wait is not, under load)
     proc = _mbctl("study", study, "--set", "study.duration=8", "--set", "study.controllers=['std','preview']",
                   "--no-record", "-q", "--out", out, preexec_fn=_default_sigint)
-    _wait_for_staging(out.parent, holding="std.npz")
+    _wait_for_staging(out.parent, holding="summary.json")  # written once std has finished
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode != 0, "preview's run ended before the signal came"
     if sig == signal.SIGINT:
         assert proc.returncode == 130
-        assert _errors(err) == f"mbctl: interrupted; {out} is unfinished; nothing in it was changed"
+        # the finished run is unchanged, and the controller that finished is kept beside it
+        partial = out.parent / "x.partial"
+        assert _errors(err) == (f"mbctl: interrupted; {out} is unchanged; 1 finished controller (std), "
+                                f"kept in {partial}, marked unfinished")
+        assert (partial / "std.npz").is_file() and not (partial / "preview.npz").exists()
+        kept = json.loads((partial / "summary.json").read_text())
+        assert kept["complete"] is False and list(kept["controllers"]) == ["std"]
         assert not list(out.parent.glob(".x.tmp-*"))  # cleaned up on the way out
     else:
         assert proc.returncode == -signal.SIGKILL
