@@ -1,8 +1,10 @@
 """Stage 8: the nonlinear plant and its sensors (paper section 5, last paragraph).
 
 Plant: Pinocchio forward dynamics (ABA) with springs, viscous damping and rotor inertia,
-integrated by fixed-step RK4 over each control period under a zero-order-hold torque
-command. A first-order actuator lag and the effort limit sit between command and joint.
+integrated over each control period under a zero-order-hold torque command, by fixed-step
+RK4 (the reference) or, for arms whose fastest poles are far above the control bandwidth,
+by a four-stage Rosenbrock method on Pinocchio's ABA derivatives (``plant.integrator``).
+A first-order actuator lag and the effort limit sit between command and joint.
 
 Sensors: incremental encoders quantised at ``encoder_ppr`` pulses per revolution, with
 optional white noise, and a speed estimate that is the backward difference of the
@@ -25,15 +27,30 @@ DIVERGENCE_SPEED_FACTOR = 10.0  # a joint this many times over its URDF velocity
 # this far from its rest position [rad or m] or runs faster than this [rad/s or m/s].
 UNLIMITED_TRAVEL = 4 * np.pi
 UNLIMITED_SPEED = 1e3
+INTEGRATORS = ("auto", "rk4", "rosenbrock")
+RK4_TARGET = 0.1  # the reference RK4: |lambda_max| h <= this per substep
+# "auto" integrates with Rosenbrock once the reference RK4 would need this many substeps a
+# period: a Rosenbrock step costs about what two RK4 substeps cost (one pin.computeABADerivatives,
+# two pin.aba, one n x n inverse), and arms needing fewer substeps keep RK4, bit for bit
+ROSENBROCK_FROM_SUBSTEPS = 4
+# the Rosenbrock method is A-stable: its substeps only resolve the underdamped modes,
+# |lambda| h <= this for every pole with an imaginary part; the overdamped ones need nothing
+ROSENBROCK_TARGET = 2.0
 
 
 @dataclass(frozen=True)
 class PlantConfig:
     """The nonlinear plant.
 
-    substeps: RK4 steps per control period [-]; 0 (default) picks the fewest that keep
-        |lambda_max| h <= 0.1 for the fastest pole of the linearised arm (RK4 is then
-        accurate to ~1e-7 per step); for the paper's arm at Ts = 1 ms that is 1.
+    integrator: "rk4" (the reference: fixed-step classical Runge-Kutta), "rosenbrock"
+        (Shampine's four-stage, fourth-order, A-stable Rosenbrock method on Pinocchio's ABA
+        derivatives, with an embedded third-order error estimate) or "auto" (default): RK4
+        when it needs fewer than 4 substeps a period (every shipped study: unchanged), else
+        Rosenbrock. An explicit substeps count with "auto" means RK4.
+    substeps: integrator steps per control period [-]; 0 (default) picks the fewest that
+        keep |lambda_max| h <= 0.1 for the fastest pole of the linearised arm with RK4 (RK4
+        is then accurate to ~1e-7 per step; for the paper's arm at Ts = 1 ms that is 1),
+        and |lambda| h <= 2 for its fastest underdamped pole with Rosenbrock.
     actuator_tau: time constant of the first-order actuator lag [s]; 0 means ideal.
     payload_delta: extra tip mass of the plant over the controller's model [kg].
     payload_scale: factor on the mass of the output link (the payload) of the plant [-].
@@ -45,8 +62,11 @@ class PlantConfig:
     payload_delta: float = 0.0
     payload_scale: float = 1.0
     stiffness_scale: float = 1.0
+    integrator: str = "auto"
 
     def __post_init__(self):
+        if self.integrator not in INTEGRATORS:
+            raise ConfigError(f"plant.integrator = {self.integrator!r}; expected one of {', '.join(INTEGRATORS)}")
         if not isinstance(self.substeps, int) or self.substeps < 0:
             raise ConfigError(f"plant.substeps = {self.substeps!r}; expected an integer >= 0 (0: auto)")
         if self.actuator_tau < 0:
@@ -301,11 +321,13 @@ class Sensors:
         self._qp_list = qm
 
 
-def auto_substeps(robot: Robot, ts: float, target: float = 0.1) -> int:
-    """Fewest RK4 substeps with |lambda_max| * ts / substeps <= target (linearised at q0)."""
+def _poles(robot: Robot, ts: float) -> np.ndarray:
     from mbctl.linear import linearize
 
-    lam = np.abs(linearize(robot, robot.default_q0(), ts, find_equilibrium=True).poles()).max()
+    return linearize(robot, robot.default_q0(), ts, find_equilibrium=True).poles()
+
+
+def _substeps_for(robot: Robot, lam: float, ts: float, target: float) -> int:
     if not np.isfinite(lam) or lam * ts / target > 1e300:
         raise ConfigError(
             f"{robot.urdf_path.name}: the fastest pole of the linearised arm is {lam:g} rad/s, so no "
@@ -314,12 +336,41 @@ def auto_substeps(robot: Robot, ts: float, target: float = 0.1) -> int:
     return max(1, int(np.ceil(lam * ts / target)))
 
 
+def auto_substeps(robot: Robot, ts: float, target: float = RK4_TARGET, poles=None) -> int:
+    """Fewest RK4 substeps with |lambda_max| * ts / substeps <= target (linearised at q0)."""
+    lam = np.abs(_poles(robot, ts) if poles is None else poles).max()
+    return _substeps_for(robot, lam, ts, target)
+
+
+def rosenbrock_substeps(robot: Robot, ts: float, poles=None) -> int:
+    """Fewest Rosenbrock substeps with |lambda| * ts / substeps <= ROSENBROCK_TARGET for every
+    underdamped pole of the linearised arm (the method is A-stable: the overdamped poles,
+    however fast, need no substep)."""
+    p = _poles(robot, ts) if poles is None else np.asarray(poles)
+    osc = np.abs(p[np.abs(p.imag) > 1e-9 * np.maximum(1.0, np.abs(p))])
+    return _substeps_for(robot, float(osc.max()) if osc.size else 0.0, ts, ROSENBROCK_TARGET)
+
+
+def plant_scheme(robot: Robot, ts: float, config: PlantConfig) -> tuple[str, int]:
+    """(integrator, substeps) of ``config`` for ``robot``: "auto" and substeps = 0 resolved
+    (see :class:`PlantConfig`)."""
+    if config.integrator == "rk4" or (config.integrator == "auto" and config.substeps):
+        return "rk4", config.substeps or auto_substeps(robot, ts)
+    poles = _poles(robot, ts)
+    if config.integrator == "auto":
+        n_rk4 = auto_substeps(robot, ts, poles=poles)
+        if n_rk4 < ROSENBROCK_FROM_SUBSTEPS:
+            return "rk4", n_rk4
+    return "rosenbrock", config.substeps or rosenbrock_substeps(robot, ts, poles)
+
+
 class Plant:
     """The nonlinear arm, advanced one control period at a time.
 
     State: s = [q; q'] and the applied torque tau. Over a period the command u is held
     (ZOH); the first-order actuator lag tau' = (u - tau) / T is linear and independent of
-    the arm, so it is solved exactly, tau(t) = u + (tau0 - u) exp(-t / T), and RK4 only
+    the arm, so it is solved exactly, tau(t) = u + (tau0 - u) exp(-t / T), and the
+    integrator (``integrator``: "rk4" or "rosenbrock", see :class:`PlantConfig`) only
     integrates the mechanics, q'' = ABA(q, q', P tau - K (q - q_rest) - D q').
     """
 
@@ -334,7 +385,7 @@ class Plant:
         self.ts = ts
         n = robot.n
         self.n = n
-        self.substeps = config.substeps or auto_substeps(robot, ts)
+        self.integrator, self.substeps = plant_scheme(robot, ts, config)
         self.h = ts / self.substeps
         # RK4 work array: row i = [q_i | v_i | a_i] of stage i, so the stage derivative
         # k_i = [v_i; a_i] is one contiguous view and no stage copies its velocity. The
@@ -391,7 +442,13 @@ class Plant:
         self._B[ONE] = 1.0
         self._Z = self._B[ONE : L.u + n_in]
         self._u = self._B[L.u : L.u + n_in]  # the clipped command [N m]
-        self._substeps = self._stage_maps()
+        # the RK4 stage maps are built on the first numpy step (the compiled loop and the
+        # Rosenbrock method do not use them; a many-substep RK4 map is large)
+        self._substeps = None
+        self.error_estimate = 0.0  # Rosenbrock: the largest embedded estimate of the last period [rad]
+        if self.integrator == "rosenbrock":
+            self._rosenbrock_init()
+            self.step = self._rosenbrock_step  # the loops bind sim.step once
 
     def reset(self, q: np.ndarray, v: np.ndarray | None = None, tau: np.ndarray | None = None):
         self.q[:] = q
@@ -466,6 +523,8 @@ class Plant:
     def step(self, u_cmd: np.ndarray) -> None:
         """Advance one control period with the torque command ``u_cmd`` [N m] (ZOH): per RK4
         stage one matrix product and one ``pin.aba`` call (:meth:`_stage_maps`)."""
+        if self._substeps is None:
+            self._substeps = self._stage_maps()
         Z, dot, aba, model, data = self._Z, np.dot, self._aba, self.model, self.data
         # a handful of scalars: plain floats are cheaper than numpy's ufuncs
         self._u[:] = [min(max(x, -lim), lim) for x, lim in zip(u_cmd.tolist(), self._limit_list)]
@@ -479,11 +538,193 @@ class Plant:
         self.tau[:] = self._tau_next
         self._check()
 
+    # ------------------------------------------------------------------ Rosenbrock
+    # Shampine's four-stage Rosenbrock method (L. F. Shampine, "Implementation of Rosenbrock
+    # methods", ACM TOMS 8 (1982); the coefficients as in Numerical Recipes' ``stiff``):
+    # order 4, A-stable, an embedded order-3 solution for the error estimate, three
+    # evaluations of the dynamics and one Jacobian per step.
+    _ROS = {"gam": 0.5, "a21": 2.0, "a31": 48 / 25, "a32": 6 / 25, "c21": -8.0, "c31": 372 / 25,
+            "c32": 12 / 5, "c41": -112 / 125, "c42": -54 / 125, "c43": -2 / 5, "b1": 19 / 9,
+            "b2": 0.5, "b3": 25 / 108, "b4": 125 / 108, "e1": 17 / 54, "e2": 7 / 36, "e4": 125 / 108,
+            "c1x": 0.5, "c2x": -1.5, "c3x": 121 / 50, "c4x": 29 / 250, "a2x": 1.0, "a3x": 0.6}
+
+    def _rosenbrock_init(self) -> None:
+        """Work arrays of :meth:`_rosenbrock_step` (nothing is allocated per step)."""
+        import pinocchio as pin
+
+        n, robot = self.n, self.robot
+        K, D = robot.K, robot.D
+        if np.count_nonzero(K - np.diag(np.diag(K))) or np.count_nonzero(D - np.diag(np.diag(D))):
+            raise ConfigError(f"{robot.urdf_path.name}: plant.integrator = 'rosenbrock' needs diagonal "
+                              "joint stiffness and damping (one spring and damper per joint)")
+        self._abad = pin.computeABADerivatives
+        d = self.data
+        pin.computeABADerivatives(self.model, d, self.q, self.v, np.zeros(n))
+        # Pinocchio's own arrays, read after each call (views: no copy)
+        self._ddq, self._dq, self._dv, self._Minv = d.ddq, d.ddq_dq, d.ddq_dv, d.Minv
+        self._kd, self._dd = np.diag(K).copy(), np.diag(D).copy()
+        self._Jq, self._Jv, self._S, self._Si = (np.zeros((n, n)) for _ in range(4))
+        self._G = np.zeros((4, 2 * n))  # the stages' increments g_i = [g_q; g_v]
+        self._y = np.zeros(2 * n)  # a stage's state [q_i; v_i]
+        self._r = np.zeros(2 * n)  # a stage's right-hand side
+        self._fr = np.zeros(n)  # the generalised force of a stage
+        self._tmp, self._tmp2 = np.zeros(n), np.zeros(n)
+        self._dadt = np.zeros(n)
+        self._err = np.zeros(n)
+        self._al = 1.0 / (self._ROS["gam"] * self.h)
+        self._eye_al2 = np.eye(n) * self._al**2
+        self._Minv_act = np.zeros((n, len(self._act_list)))
+        self._tq = np.zeros(len(self._act_list))
+        self._tau0 = np.zeros(len(self._act_list))
+        self._w = np.zeros(2 * n)
+        T, h, c = self.config.actuator_tau, self.h, self._ROS
+        # e^{-t/T} at each substep's start, its stage 2 (t + h) and stage 3 (t + 0.6 h)
+        self._ros_decay = [tuple(float(np.exp(-t / T)) if T > 0 else 0.0
+                                 for t in (j * h, j * h + c["a2x"] * h, j * h + c["a3x"] * h))
+                           for j in range(self.substeps)]
+        self._ros_end = float(np.exp(-self.ts / T)) if T > 0 else 0.0
+
+    def _ros_force(self, q, v, e: float, tau0, u) -> np.ndarray:
+        """f = c + P tau(t) - K q - D v, with tau(t) = u + (tau0 - u) e, e = e^{-t/T}."""
+        fr, tq = self._fr, self._tq
+        np.multiply(self._kd, q, out=fr)
+        np.subtract(self._c, fr, out=fr)
+        np.multiply(self._dd, v, out=self._tmp)
+        fr -= self._tmp
+        np.subtract(tau0, u, out=tq)
+        tq *= e
+        tq += u
+        fr[self._act] += tq
+        return fr
+
+    def _ros_solve(self, r, g) -> None:
+        """g = (I / (gam h) - J)^{-1} r for J = [[0, I], [J_q, J_v]], by its n x n Schur
+        complement S = al^2 I - al J_v - J_q (al = 1 / (gam h)): g_q = S^{-1} (r_v + al r_q -
+        J_v r_q), g_v = al g_q - r_q."""
+        n, al = self.n, self._al
+        rq, rv = r[:n], r[n:]
+        t = self._tmp
+        np.dot(self._Jv, rq, out=t)
+        np.subtract(rv, t, out=t)
+        np.multiply(rq, al, out=self._tmp2)
+        t += self._tmp2
+        gq, gv = g[:n], g[n:]
+        np.dot(self._Si, t, out=gq)
+        np.multiply(gq, al, out=gv)
+        gv -= rq
+
+    def _rosenbrock_step(self, u_cmd: np.ndarray) -> None:
+        """Advance one control period with the torque command ``u_cmd`` [N m] (ZOH) by
+        Shampine's Rosenbrock method (see :class:`PlantConfig`); keeps the largest embedded
+        error estimate of the period's q in ``error_estimate`` [rad]."""
+        n, h, c = self.n, self.h, self._ROS
+        model, data, aba = self.model, self.data, self._aba
+        self._u[:] = [min(max(x, -lim), lim) for x, lim in zip(u_cmd.tolist(), self._limit_list)]
+        u = self._u
+        tau0 = self._tau0
+        tau0[:] = self.tau
+        w, wq = self._w, self._w[:n]  # scratch for the scaled sums (no allocation)
+        T = self.config.actuator_tau
+        s, q, v = self.s, self.q, self.v
+        G, y, r = self._G, self._y, self._r
+        yq, yv, rq, rv = y[:n], y[n:], r[:n], r[n:]
+        Jq, Jv, S, Minv = self._Jq, self._Jv, self._S, self._Minv
+        err = 0.0
+        for e0, e2, e3 in self._ros_decay:
+            f = self._ros_force(q, v, e0, tau0, u)
+            self._abad(model, data, q, v, f)
+            # the Jacobian of [v; a(q, v)]: a's own derivatives and the springs' and dampers'
+            np.multiply(Minv, self._kd, out=Jq)
+            np.subtract(self._dq, Jq, out=Jq)
+            np.multiply(Minv, self._dd, out=Jv)
+            np.subtract(self._dv, Jv, out=Jv)
+            np.multiply(Jv, self._al, out=S)
+            np.subtract(self._eye_al2, S, out=S)
+            S -= Jq
+            self._Si[...] = np.linalg.inv(S)
+            # d a / d t through the actuator lag: M^{-1} P tau'(t), tau' = -(tau0 - u) e / T
+            if T > 0:
+                self._Minv_act[...] = Minv[:, self._act]
+                np.subtract(tau0, u, out=self._tq)
+                self._tq *= -e0 / T
+                np.dot(self._Minv_act, self._tq, out=self._dadt)
+            dadt = self._dadt
+            # stage 1
+            rq[:] = v
+            np.multiply(dadt, h * c["c1x"], out=rv)
+            rv += self._ddq
+            self._ros_solve(r, G[0])
+            # stage 2
+            np.multiply(G[0], c["a21"], out=y)
+            y += s
+            a2 = aba(model, data, yq, yv, self._ros_force(yq, yv, e2, tau0, u))
+            np.multiply(G[0], c["c21"] / h, out=r)
+            rq += yv
+            rv += a2
+            np.multiply(dadt, h * c["c2x"], out=wq)
+            rv += wq
+            self._ros_solve(r, G[1])
+            # stage 3
+            np.multiply(G[0], c["a31"], out=y)
+            np.multiply(G[1], c["a32"], out=w)
+            y += w
+            y += s
+            a3 = aba(model, data, yq, yv, self._ros_force(yq, yv, e3, tau0, u))
+            np.multiply(G[0], c["c31"] / h, out=r)
+            np.multiply(G[1], (c["c32"] / h), out=w)
+            r += w
+            rq += yv
+            rv += a3
+            np.multiply(dadt, h * c["c3x"], out=wq)
+            rv += wq
+            self._ros_solve(r, G[2])
+            # stage 4: the dynamics of stage 3 again
+            np.multiply(G[0], c["c41"] / h, out=r)
+            np.multiply(G[1], (c["c42"] / h), out=w)
+            r += w
+            np.multiply(G[2], (c["c43"] / h), out=w)
+            r += w
+            rq += yv
+            rv += a3
+            np.multiply(dadt, h * c["c4x"], out=wq)
+            rv += wq
+            self._ros_solve(r, G[3])
+            # the step and its error estimate (order 4 against the embedded order 3)
+            np.multiply(G[0], c["b1"], out=w)
+            s += w
+            np.multiply(G[1], c["b2"], out=w)
+            s += w
+            np.multiply(G[2], c["b3"], out=w)
+            s += w
+            np.multiply(G[3], c["b4"], out=w)
+            s += w
+            e = self._err
+            np.multiply(G[0, :n], c["e1"], out=e)
+            np.multiply(G[1, :n], c["e2"], out=wq)
+            e += wq
+            np.multiply(G[3, :n], c["e4"], out=wq)
+            e += wq
+            err = max(err, float(np.abs(e).max()))
+        self.error_estimate = err
+        np.subtract(tau0, u, out=self._tq)
+        self._tq *= self._ros_end
+        np.add(u, self._tq, out=self.tau)
+        self._check()
+
     def compiled_advance(self):
         """``step`` with the arithmetic between the ``pin.aba`` calls in compiled calls
         (:mod:`mbctl.kernels`), which also write row k of the recordings of the command
         and the applied torque: ``advance(u_cmd, U, T, k)``. The same RK4, actuator lag and
         divergence test as :meth:`step`, to round-off."""
+        if self.integrator == "rosenbrock":  # numpy: its work is on n-vectors and n x n matrices
+            step, tau = self.step, self.tau
+
+            def advance_rosenbrock(u_cmd, U, T, k):
+                U[k] = u_cmd
+                T[k] = tau
+                step(u_cmd)
+
+            return advance_rosenbrock
         from mbctl.kernels import plant_begin, plant_final, plant_final_more, plant_stage0, plant_stage1, plant_stage2
 
         self._layout.fill_constants(self._B, self.config.actuator_tau != 0, *self._decay, self.h, self._KD,

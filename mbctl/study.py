@@ -10,7 +10,7 @@ value; an unknown key is an error that names it. Sections:
     [mpc]        Np, Nc, Q, R, S, u_max, u_min, fast_path, warm_start, eps_abs, max_iter,
                  output, passive_weight, passive_rest_weight, relinearize_every, solver
     [estimator]  kind = "differentiator" | "kalman", accel_noise, angle_noise
-    [plant]      substeps, actuator_tau, payload_delta, payload_scale, stiffness_scale
+    [plant]      integrator, substeps, actuator_tau, payload_delta, payload_scale, stiffness_scale
     [sensors]    encoder_ppr, angle_noise, speed_filter_hz, speed_filter_order, seed
     [record]     enabled, horizon_every, arm_every
 
@@ -526,7 +526,7 @@ def simulate(config: StudyConfig, controllers: list[str] | None = None, *, horiz
     from mbctl.controllers import make_controller
     from mbctl.simulate import run_closed_loop
 
-    from mbctl.plant import auto_substeps
+    from mbctl.plant import plant_scheme
 
     controllers = check_controllers(config, controllers)
     entry = None
@@ -540,10 +540,11 @@ def simulate(config: StudyConfig, controllers: list[str] | None = None, *, horiz
     check_work(config, controllers, model_robot, n_steps, horizon_every)
     # the plant's substeps are a property of the arm: resolved once, not per controller
     plant_config = config.plant
-    if not plant_config.substeps:
-        substeps = auto_substeps(plant_robot, config.ts)
-        limits.check_substeps(substeps, config.ts, n_steps, len(controllers))
-        plant_config = dataclasses.replace(plant_config, substeps=substeps)
+    if not plant_config.substeps or plant_config.integrator == "auto":
+        integrator, substeps = plant_scheme(plant_robot, config.ts, plant_config)
+        if not plant_config.substeps:
+            limits.check_substeps(substeps, config.ts, n_steps, len(controllers))
+        plant_config = dataclasses.replace(plant_config, integrator=integrator, substeps=substeps)
     if entry is not None:
         ctx = entry["ctx"] = entry["ctx"] or controller_context(config, prepared)
     else:

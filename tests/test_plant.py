@@ -3,6 +3,8 @@ energy balances, exact linear solutions and scipy's own filter analysis."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from scipy.signal import butter, freqz, lfilter_zi
@@ -47,14 +49,21 @@ def test_energy_conserved_without_damping_or_input(twolink):
 
 
 def test_auto_substeps_matches_hand_pole_bound(twolink, hand):
-    """substeps = 0 (auto): ceil(|lambda_max| ts / 0.1) with |lambda_max| = the hand
-    model's mode frequency w = sqrt(ks M11 / det M) (the other poles are 0)."""
+    """substeps = 0 (auto) with RK4: ceil(|lambda_max| ts / 0.1) with |lambda_max| = the hand
+    model's mode frequency w = sqrt(ks M11 / det M) (the other poles are 0); with Rosenbrock
+    ceil(w ts / 2) (w is the only underdamped pole)."""
     M = hand.M(np.zeros(2))
     w = np.sqrt(hand.ks * M[0, 0] / np.linalg.det(M))
-    for ts in (0.001, 0.01):
-        plant = Plant(twolink, PlantConfig(substeps=0), ts)
-        assert plant.substeps == max(1, int(np.ceil(w * ts / 0.1)))
+    for ts in (0.001, 0.01, 0.1):
+        plant = Plant(twolink, PlantConfig(substeps=0, integrator="rk4"), ts)
+        assert (plant.integrator, plant.substeps) == ("rk4", max(1, int(np.ceil(w * ts / 0.1))))
         assert plant.h == pytest.approx(ts / plant.substeps)
+        ros = Plant(twolink, PlantConfig(integrator="rosenbrock"), ts)
+        assert (ros.integrator, ros.substeps) == ("rosenbrock", max(1, int(np.ceil(w * ts / 2.0))))
+        # "auto": RK4 while it needs fewer than 4 substeps (the paper's arm at 1 ms: 1), then Rosenbrock
+        auto = Plant(twolink, PlantConfig(), ts)
+        assert auto.integrator == ("rk4" if plant.substeps < 4 else "rosenbrock")
+        assert auto.substeps == (plant.substeps if plant.substeps < 4 else ros.substeps)
 
 
 def test_energy_drift_shrinks_with_rk4_order(robots_dir):
@@ -69,6 +78,103 @@ def test_energy_drift_shrinks_with_rk4_order(robots_dir):
     # Global error O(h^4): halving h divides the drift by about 2^4 = 16.
     for a, b in ((2, 4), (4, 8)):
         assert 10.0 < drift[a] / drift[b] < 25.0, drift
+
+
+# ---------------------------------------------------------------------- Rosenbrock
+def _chain(tmp_path, n):
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from chains import write_chain
+
+    from mbctl.robot import Robot
+
+    return Robot.load(write_chain(tmp_path, n))
+
+
+def _drive(robot, config, steps=300, ts=0.001):
+    """An open-loop run under a sinusoidal torque with a step: q per period."""
+    plant = Plant(robot, config, ts)
+    plant.reset(np.zeros(robot.n))
+    Q, est = [], []
+    for k in range(steps):
+        plant.step(np.array([0.05 * np.sin(2 * np.pi * 2.0 * k * ts) + 0.02 * (k > 50)]))
+        Q.append(plant.q.copy())
+        est.append(plant.error_estimate)
+    return plant, np.array(Q), np.array(est)
+
+
+def test_rosenbrock_converges_at_fourth_order_to_rk4(tmp_path):
+    """On an 8-link chain (stiff damping: RK4 needs 7 substeps a period) Rosenbrock with 1,
+    2 and 4 substeps converges to a converged RK4 (28 substeps) at order 4 (the error
+    shrinks about 16x per halving of h; 3rd-order terms of the actuator lag allow a bit
+    less), and its embedded error estimate bounds the true error (measured: 7-15x above it)."""
+    robot = _chain(tmp_path, 8)
+    _, ref, _ = _drive(robot, PlantConfig(integrator="rk4", substeps=28))
+    err, est = {}, {}
+    for sub in (1, 2, 4):
+        plant, Q, e = _drive(robot, PlantConfig(integrator="rosenbrock", substeps=sub))
+        assert plant.integrator == "rosenbrock" and plant.substeps == sub
+        err[sub] = np.abs(Q - ref).max()
+        est[sub] = e.max()
+    assert err[1] < 1e-4  # rad, at h = 1 ms on poles up to 1.7e3 rad/s
+    assert err[1] / err[2] > 8 and err[2] / err[4] > 8, err
+    for sub in (1, 2, 4):  # the embedded (order-3) estimate is conservative: above the true error, not far
+        assert err[sub] < est[sub] < 30 * err[sub], (sub, est[sub], err[sub])
+
+
+def test_auto_integrator_takes_rosenbrock_on_a_stiff_chain(tmp_path):
+    """16 links: the reference RK4 needs 39 substeps a period (an overdamped pole at
+    -3.9e3 rad/s); "auto" takes Rosenbrock with 1, whose tip agrees with RK4 to 0.01 mm."""
+    robot = _chain(tmp_path, 16)
+    rk4 = Plant(robot, PlantConfig(integrator="rk4"), 0.001)
+    assert rk4.substeps == 39
+    plant, Q, _ = _drive(robot, PlantConfig(), steps=200)
+    assert (plant.integrator, plant.substeps) == ("rosenbrock", 1)
+    _, ref, _ = _drive(robot, PlantConfig(integrator="rk4"), steps=200)
+    tip = robot.outputs_along(Q)[:, 0]
+    tip_ref = robot.outputs_along(ref)[:, 0]
+    assert np.ptp(tip_ref) > 1e-3
+    assert np.abs(tip - tip_ref).max() < 1e-5  # m
+    # an explicit substep count with "auto" keeps RK4
+    assert Plant(robot, PlantConfig(substeps=3), 0.001).integrator == "rk4"
+
+
+@pytest.mark.parametrize("actuator_tau", [0.0, 0.0005])
+def test_rosenbrock_matches_rk4_on_the_paper_arm(twolink, actuator_tau):
+    """The paper's arm swinging hard (up to 17 rad/s), with the lag and without: Rosenbrock
+    at 1 ms against RK4 at 20 substeps over 0.5 s, within 5e-5 rad and 1e-3 rad/s (measured
+    1.3e-5 and 2.6e-5 rad; RK4 at 1 substep 1.3e-6 and 4.6e-5 rad), the torque at the end of
+    each period the same."""
+    ts = 0.001
+    a = Plant(twolink, PlantConfig(integrator="rosenbrock", actuator_tau=actuator_tau), ts)
+    b = Plant(twolink, PlantConfig(integrator="rk4", substeps=20, actuator_tau=actuator_tau), ts)
+    for p in (a, b):
+        p.reset(Q_START, V_START)
+    for k in range(500):
+        u = np.array([0.3 * np.sin(2 * np.pi * 3.0 * k * ts)])
+        a.step(u)
+        b.step(u)
+        np.testing.assert_allclose(a.tau, b.tau, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(a.q, b.q, atol=5e-5)
+    np.testing.assert_allclose(a.v, b.v, atol=1e-3)
+    assert np.abs(a.q - Q_START).max() > 0.1 and np.abs(a.v).max() > 10  # the arm moved
+
+
+def test_rosenbrock_compiled_advance_records_and_steps_the_same(twolink):
+    a = Plant(twolink, PlantConfig(integrator="rosenbrock"), 0.001)
+    b = Plant(twolink, PlantConfig(integrator="rosenbrock"), 0.001)
+    advance = b.compiled_advance()
+    U, T = np.zeros((5, 1)), np.zeros((5, 1))
+    for p in (a, b):
+        p.reset(Q_START, V_START)
+    for k in range(5):
+        u = np.array([0.1 * (k + 1)])
+        tau_before = b.tau.copy()
+        a.step(u)
+        advance(u, U, T, k)
+        assert U[k, 0] == u[0] and T[k, 0] == tau_before[0]
+        np.testing.assert_array_equal(a.s, b.s)
 
 
 def test_energy_decreases_monotonically_with_damping(twolink, hand):
@@ -187,6 +293,8 @@ def test_plant_config_rejects_bad_values():
         PlantConfig(substeps=2.5)
     with pytest.raises(ConfigError, match="actuator_tau"):
         PlantConfig(actuator_tau=-1.0)
+    with pytest.raises(ConfigError, match=r"plant.integrator = 'euler'; expected one of auto, rk4, rosenbrock"):
+        PlantConfig(integrator="euler")
 
 
 # ---------------------------------------------------------------------- quantiser
