@@ -28,6 +28,7 @@ SECTIONS = [
     ("box", "   QP solvers: the input-box QP (erd, Nc=10, saturating) and bench2 by [mpc] solver"),
     ("loop", "3a. Closed-loop step against its pin.aba calls (recording off)"),
     ("study", "3. Study throughput: twolink, quintic 2.5 s, erd, nonlinear plant"),
+    ("integrator", "3b. Plant integrators against a converged reference (paper_fig2, a 32-link chain)"),
     ("scaling", "4. Scaling"),
     ("sweep", "   Sweep (mbctl.sweep on a Dask LocalCluster)"),
     ("startup", "5. Start-up (whole processes, median)"),
@@ -167,13 +168,18 @@ def _section_notes(key: str, D: dict) -> list[str]:
         for r in d["Np"]:
             out.append(f"  {r['Np']:<5d}{r['median_us']:>14.2f}{r['p99_us']:>9.2f}{r['vs_first']:>10.2f}x"
                        f"{100 * r['fast_path_fraction']:>14.1f} %{r['fast_path_median_us']:>10.2f}{r['build_s']:>12.3f}")
-        out.append("  links  ctrl us  (vs 2)  fast path: share, us   plant us  (vs 2)  substeps  plant us/substep (vs 2)")
+        out.append("  links  ctrl us  (vs 2)   plant us  (vs 2)  integrator x substeps (RK4 rule)  sensors us  step us")
         for r in d["links"]:
             out.append(f"  {r['links']:<6d}{r['ctrl']['median_us']:>8.2f}{r['ctrl_vs_first']:>7.2f}x"
-                       f"{100 * r['fast_path_fraction']:>12.1f} %{r['ctrl_fast_path_median_us']:>7.2f}"
-                       f"{r['plant']['median_us']:>11.2f}{r['plant_vs_first']:>7.2f}x{r['substeps']:>9d}"
-                       f"{r['plant_per_substep_us']:>12.2f}{r['plant_substep_vs_first']:>8.2f}x")
+                       f"{r['plant']['median_us']:>11.2f}{r['plant_vs_first']:>7.2f}x"
+                       f"  {r['integrator']:>10s} x {r['substeps']:<3d} ({r['rk4_reference_substeps']:>4d})     "
+                       f"{r['sensors']['median_us']:>10.2f}{r['step_us']:>9.2f}")
         out.append(f"  ({d['reps']} reps; chains replay an open-loop run of {d['chain_steps']} steps)")
+        b = d.get("n32") or {}
+        if b:
+            out.append(f"  [chain{b['links']} study: {b['simulated_s']:.2f} simulated s in {b['wall_s']:.1f} s wall, "
+                       f"exit {b['exit_code']}, statuses {b['statuses']}, e_max {b['e_max_mm']} mm; "
+                       f"load {b['loadavg_start']} -> {b['loadavg_end']}]")
     elif key == "sweep":
         s = D["scaling"].get("sweep") or {}
         if s.get("available"):

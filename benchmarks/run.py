@@ -29,8 +29,11 @@ Sections:
    calls it cannot avoid, alternated (benchmarks/sections/loop.py).
 3. Study throughput (twolink, quintic 2.5 s, erd, nonlinear plant): simulated seconds per
    wall second with recording off and on, and where the time goes (pyinstrument).
+3b. Plant integrators (benchmarks/sections/integrator.py): RK4 and Rosenbrock against a
+   converged reference on the paper's study and on a 32-link chain, and their cost.
 4. Scaling: step cost against Np, and against the chain length (generated planar chains
-   of 2..7 links) for the controller and the plant step; sweep wall time against workers.
+   of 2..32 links: the closed-loop step's exponent), the 32-link chain's study speed,
+   memory, linearisation and derived defaults; sweep wall time against workers.
 5. Start-up: ``mbctl study ... --no-record`` as a process against ``import mbctl`` and
    against importing the heavy stack.
 6. Peers (benchmarks/sections/peers.py): the paper's step posed to qpmpc (solved with
@@ -53,6 +56,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))  # harness, sections, r
 from harness import T_START, Setup, _load, git_state, log, versions  # noqa: E402
 from render import render  # noqa: E402
 from sections.bench2 import bench_band  # noqa: E402
+from sections.integrator import bench_integrator  # noqa: E402
 from sections.loop import bench_loop  # noqa: E402
 from sections.peers import bench_peers  # noqa: E402
 from sections.micro import micro_breakdown  # noqa: E402
@@ -68,7 +72,7 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="tiny sizes; proves the suite runs (CI)")
     ap.add_argument("--json", action="store_true", help="print the figures as JSON on stdout")
     ap.add_argument("--profile", action="store_true", help="add a statement-level cost breakdown")
-    ap.add_argument("--only", default="", help="comma-separated sections: step,bench2,solvers,loop,study,scaling,startup,peers")
+    ap.add_argument("--only", default="", help="comma-separated sections: step,bench2,solvers,loop,study,integrator,scaling,startup,peers")
     args = ap.parse_args(argv)
     only = {s.strip() for s in args.only.split(",") if s.strip()}
 
@@ -85,6 +89,8 @@ def main(argv=None) -> int:
             ("solvers", "2b/5 QP solvers (proxsuite, piqp, daqp)", lambda: bench_solvers(S, args.quick)),
             ("loop", "3a/5 closed-loop step vs the pin.aba floor", lambda: bench_loop(S, args.quick)),
             ("study", "3/5 study throughput", lambda: bench_study(S, args.quick, tmp)),
+            ("integrator", "3b/5 plant integrators (rk4, rosenbrock) against a converged reference",
+             lambda: bench_integrator(args.quick, tmp)),
             ("scaling", "4/5 scaling (Np, links, sweep)", lambda: bench_scaling(S, args.quick, tmp)),
             ("startup", "5/5 start-up", lambda: bench_startup(args.quick, tmp)),
             ("peers", "6/6 peers: qpmpc + DAQP, do-mpc (the [peers] extra)", lambda: bench_peers(S, args.quick)),

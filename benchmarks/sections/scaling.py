@@ -1,5 +1,7 @@
 """Section 4, scaling: step cost against Np, and against the chain length (generated planar
-chains of 2..7 links) for the controller and the plant step; then the sweep figures.
+chains of n = 2, 4, 8, 16, 32 links: sensors, controller and plant of the closed-loop step,
+fitted as n^a); the 32-link chain's study speed, peak memory, linearisation and derived
+defaults; then the sweep figures.
 """
 
 from __future__ import annotations
@@ -10,8 +12,144 @@ from pathlib import Path
 
 import numpy as np
 
-from harness import Setup, TS, dist, figure, fit_exponent, make_ctrl, med, no_gc, pn, replay_step, us
+from harness import ROOT, Setup, TS, dist, figure, fit_exponent, log, make_ctrl, med, no_gc, pn, replay_step, us
 from sections.sweep import bench_sweep
+
+CHAIN_NS = (2, 4, 8, 16, 32)
+N_BIG = 32
+
+
+def _numba() -> bool:
+    try:
+        from mbctl.simulate import numba_available
+    except ImportError:  # pragma: no cover
+        return False
+    return numba_available()
+
+
+def chain_study(tmp: Path, n: int, design: dict | None = None, quick: bool = False) -> Path:
+    """A study TOML for the generated n-link chain: the derived defaults' reference and
+    tuning (``design``: the table :func:`mbctl.defaults.derive_study` gives), std and erd,
+    the compiled loop, and ideal encoders (with the default 4000 ppr the derived tuning's
+    quantisation torque is 10 % of the effort limit on 16 links and more on 32, and the
+    loop diverges: issue 19)."""
+    from chains import write_chain
+
+    urdf = write_chain(tmp / "chains", n)
+    t = dict(design or {})
+    study = {"robot": str(urdf), "controllers": ["std", "erd"], "name": f"chain{n}", "kernels": "auto"}
+    if quick:
+        study["duration"] = 0.2
+    lines = ["[study]"] + [f"{k} = {_toml(v)}" for k, v in study.items()]
+    for section, table in t.items():
+        if section == "study":
+            continue
+        table = dict(table)
+        if section == "sensors":
+            table["encoder_ppr"] = 0
+        lines += ["", f"[{section}]"] + [f"{k} = {_toml(v)}" for k, v in table.items()]
+    if "sensors" not in t:
+        lines += ["", "[sensors]", "encoder_ppr = 0"]
+    path = tmp / f"chain{n}_study.toml"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def _toml(v) -> str:
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "/") + '"'
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml(x) for x in v) + "]"
+    return repr(v)
+
+
+def bench_n32(tmp: Path, quick: bool) -> dict:
+    """The 32-link chain: linearisation [ms] (median of several), the derived defaults'
+    design search [s] (once, in process), and a whole ``mbctl study`` process on it (std
+    and erd, recording off, the compiled loop): simulated seconds per wall second and the
+    process's peak memory."""
+    import os
+    import subprocess
+    import sys
+
+    from chains import write_chain
+
+    from mbctl.defaults import derive_study
+    from mbctl.linear import linearize
+    from mbctl.robot import Robot
+
+    n = 8 if quick else N_BIG
+    urdf = write_chain(tmp / "chains", n)
+    robot = Robot.load(urdf)
+    lin = []
+    for _ in range(3 if quick else 7):
+        t0 = time.perf_counter()
+        linearize(robot, None, TS)
+        lin.append(time.perf_counter() - t0)
+    log(f"  chain{n}: linearise {1e3 * med(lin):.1f} ms; deriving the defaults (the design search) ...")
+    t0 = time.perf_counter()
+    design = derive_study(str(urdf), None)
+    derive_s = time.perf_counter() - t0
+    log(f"  chain{n}: derived in {derive_s:.1f} s; mbctl study (std, erd, --no-record) ...")
+    study = chain_study(tmp, n, design, quick)
+    out = tmp / f"run_chain{n}"
+    cmd = [sys.executable, "-c", "from mbctl.cli import main; main()", "study", str(study), "--no-record",
+           "-q", "--json", "-o", str(out)]
+    load0 = _loadavg()
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=str(tmp))
+    _, status, rusage = os.wait4(proc.pid, 0)
+    wall = time.perf_counter() - t0
+    stdout, stderr = proc.stdout.read().decode(), proc.stderr.read().decode()
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    statuses, e_max = {}, {}
+    import json
+
+    try:
+        summary = json.loads(stdout)
+        for name, m in summary.items():
+            statuses[name] = m.get("status")
+            e_max[name] = m.get("e_max_mm")
+    except (ValueError, AttributeError):
+        summary = None
+    sim_s = _simulated_seconds(out)
+    rss_mb = rusage.ru_maxrss / 1024.0  # Linux: kB
+    log(f"  chain{n} study: {wall:.1f} s wall for {sim_s:.2f} simulated s, peak RSS {rss_mb:.0f} MB, "
+        f"exit {proc.returncode}")
+    figs = {
+        f"scaling.study_realtime_n{N_BIG}": figure(
+            sim_s / wall if wall > 0 else math.nan, "x",
+            f"mbctl study of a {n}-link chain (std + erd, derived defaults, ideal encoders, --no-record, compiled "
+            "loop): simulated seconds (summed over controllers) / the process's wall seconds", op=">=", bound=1.0),
+        f"scaling.peak_rss_mb_n{N_BIG}": figure(rss_mb, "MB", "peak RSS of that study process", op="<=",
+                                                bound=500.0),
+        f"scaling.linearize_ms_n{N_BIG}": figure(1e3 * med(lin), "ms", f"linearize() of the {n}-link chain, median",
+                                                 op="<=", bound=50.0),
+        f"scaling.derive_s_n{N_BIG}": figure(derive_s, "s", f"the derived defaults' design search on the {n}-link "
+                                             "chain (mbctl.defaults.derive_study), in process", op="<=", bound=10.0),
+    }
+    return {"figures": figs, "links": n, "wall_s": wall, "simulated_s": sim_s, "exit_code": proc.returncode,
+            "statuses": statuses, "e_max_mm": e_max, "derived": design, "loadavg_start": load0,
+            "loadavg_end": _loadavg(), "stderr_tail": stderr[-600:]}
+
+
+def _loadavg() -> str:
+    import os
+
+    return "/".join(f"{x:.2f}" for x in os.getloadavg())
+
+
+def _simulated_seconds(out: Path) -> float:
+    """Simulated seconds summed over the controllers, from the run directory's time series."""
+    total = 0.0
+    for npz in sorted(out.glob("*.npz")):
+        with np.load(npz) as d:
+            if "t" in d:
+                t = d["t"]
+                total += float(t[-1] + (t[1] - t[0])) if t.size > 1 else 0.0
+    return total
 
 
 def bench_scaling(S: Setup, quick: bool, tmp: Path) -> dict:
@@ -19,7 +157,7 @@ def bench_scaling(S: Setup, quick: bool, tmp: Path) -> dict:
 
     from mbctl.linear import linearize
     from mbctl.mpc import FAST_PATH, MPCConfig
-    from mbctl.plant import Plant, PlantConfig, SensorConfig, Sensors
+    from mbctl.plant import Plant, PlantConfig, SensorConfig, Sensors, auto_substeps
     from mbctl.robot import Robot
 
     reps = 1 if quick else 4
@@ -50,9 +188,9 @@ def bench_scaling(S: Setup, quick: bool, tmp: Path) -> dict:
     a_np_fast = fit_exponent(nps, [r["fast_path_median_us"] for r in np_rows])
     a_np_build = fit_exponent(nps, [r["build_s"] for r in np_rows])
 
-    # -- chain length ----------------------------------------------------------------
-    links = (2, 3) if quick else (2, 3, 4, 5, 6, 7)
-    K = 200 if quick else 1000
+    # -- chain length: the closed-loop step of generated chains, n = 2 .. 32 ----------
+    links = (2, 4) if quick else CHAIN_NS
+    K = 100 if quick else 400
     chain_rows = []
     prepared = {}
     for nl in links:
@@ -75,61 +213,96 @@ def bench_scaling(S: Setup, quick: bool, tmp: Path) -> dict:
             Qm.append(sens.q_meas.copy())
             Ve.append(sens.v_est.copy())
             plant.step(u_seq[k])
-        prepared[nl] = (robot, lm, ctrl, plant, q0, u_seq, Qm, Ve)
+        prepared[nl] = (robot, lm, ctrl, plant, sens, q0, u_seq, Qm, Ve)
     tc = {nl: [] for nl in links}
     tp = {nl: [] for nl in links}
+    ts_ = {nl: [] for nl in links}
+    compiled = _numba()
 
     def plant_pass(plant, q0, u_seq):
+        """Per period [ns]: the compiled loop's plant advance (numpy for Rosenbrock)."""
         plant.reset(q0)
-        t = np.empty(len(u_seq), np.int64)
-        step = plant.step
-        for k in range(len(u_seq)):
+        n_k = len(u_seq)
+        U = np.empty((n_k, plant.robot.n_in))
+        T = np.empty((n_k, plant.robot.n_in))
+        advance = plant.compiled_advance() if compiled else None
+        t = np.empty(n_k, np.int64)
+        for k in range(n_k):
             u = u_seq[k]
             t0 = pn()
-            step(u)
+            if advance is None:
+                plant.step(u)
+            else:
+                advance(u, U, T, k)
             t[k] = pn() - t0
         return t
 
+    def sensor_pass(sens, plant, Qtrue):
+        sens.reset(Qtrue[0])
+        n_k = len(Qtrue)
+        X = np.empty((n_k, 2 * plant.n))
+        M = np.empty((n_k, 2 * plant.n))
+        measure = sens.compiled_measure() if compiled else None
+        t = np.empty(n_k, np.int64)
+        s = np.zeros(2 * plant.n)
+        for k in range(n_k):
+            q = Qtrue[k]
+            t0 = pn()
+            if measure is None:
+                sens.measure(q)
+            else:
+                measure(q, s, X, M, k)
+            t[k] = pn() - t0
+        return t
+
+    for nl in links:  # warm-up: compile or load the kernels, first calls
+        robot, lm, ctrl, plant, sens, q0, u_seq, Qm, Ve = prepared[nl]
+        replay_step(ctrl, Qm, Ve, lm.u0, 3, compiled=compiled)
+        plant_pass(plant, q0, u_seq[:3])
     with no_gc():
         for rep in range(reps):
             for nl in links:
-                robot, lm, ctrl, plant, q0, u_seq, Qm, Ve = prepared[nl]
-                tc[nl].append(replay_step(ctrl, Qm, Ve, lm.u0, K))
+                robot, lm, ctrl, plant, sens, q0, u_seq, Qm, Ve = prepared[nl]
+                tc[nl].append(replay_step(ctrl, Qm, Ve, lm.u0, K, compiled=compiled))
                 tp[nl].append(plant_pass(plant, q0, u_seq))
+                ts_[nl].append(sensor_pass(sens, plant, Qm))
     for nl in links:
         robot, lm, ctrl, plant, *_ = prepared[nl]
-        c, p = np.concatenate(tc[nl]), np.concatenate(tp[nl])
+        c, p, se = np.concatenate(tc[nl]), np.concatenate(tp[nl]), np.concatenate(ts_[nl])
         fp = np.tile(ctrl.log.status[:K] == FAST_PATH, reps)
         chain_rows.append({
-            "links": nl, "ctrl": dist(c), "plant": dist(p), "substeps": plant.substeps,
+            "links": nl, "ctrl": dist(c), "plant": dist(p), "sensors": dist(se),
+            "step_us": med(us(c)) + med(us(p)) + med(us(se)),
+            "integrator": plant.integrator, "substeps": plant.substeps,
+            "rk4_reference_substeps": auto_substeps(robot, TS),
             "plant_per_substep_us": med(us(p)) / plant.substeps,
             "fast_path_fraction": float(np.mean(fp)),
             "ctrl_fast_path_median_us": med(us(c[fp])) if fp.any() else math.nan,
         })
     c0 = chain_rows[0]["ctrl"]["median_us"]
     p0 = chain_rows[0]["plant"]["median_us"]
-    s0 = chain_rows[0]["plant_per_substep_us"]
     for row in chain_rows:
         row["ctrl_vs_first"] = row["ctrl"]["median_us"] / c0
         row["plant_vs_first"] = row["plant"]["median_us"] / p0
-        row["plant_substep_vs_first"] = row["plant_per_substep_us"] / s0
     a_ctrl = fit_exponent(links, [r["ctrl"]["median_us"] for r in chain_rows])
-    a_ctrl_fast = fit_exponent(links, [r["ctrl_fast_path_median_us"] for r in chain_rows])
     a_plant = fit_exponent(links, [r["plant"]["median_us"] for r in chain_rows])
-    a_sub = fit_exponent(links, [r["plant_per_substep_us"] for r in chain_rows])
+    a_step = fit_exponent(links, [r["step_us"] for r in chain_rows])
+    big = bench_n32(tmp, quick)
 
     figs = {
         "scaling.step_vs_Np_exponent": figure(a_np, "a", f"erd step cost ~ Np^a, Np in {list(nps)}"),
         "scaling.step_fast_path_vs_Np_exponent": figure(a_np_fast, "a", "erd step cost on fast-path steps ~ Np^a"),
         "scaling.build_vs_Np_exponent": figure(a_np_build, "a", "erd controller build time ~ Np^a"),
-        "scaling.ctrl_vs_links_exponent": figure(a_ctrl, "a", f"erd step cost ~ links^a, links in {list(links)}"),
-        "scaling.ctrl_fast_path_vs_links_exponent": figure(a_ctrl_fast, "a", "erd step cost on fast-path steps ~ links^a"),
-        "scaling.plant_vs_links_exponent": figure(a_plant, "a", "plant step (one control period) ~ links^a"),
-        "scaling.plant_substep_vs_links_exponent": figure(a_sub, "a", "plant cost per RK4 substep ~ links^a"),
         f"scaling.step_Np{nps[-1]}_vs_Np{nps[0]}": figure(np_rows[-1]["vs_first"], "x",
                                                           "erd step cost, largest / smallest Np"),
+        "scaling.step_exponent": figure(
+            a_step, "a", f"closed-loop step (sensors + erd step + plant period, {'compiled' if compiled else 'numpy'}"
+            f" loop, default integrator) ~ n^a, n in {list(links)} generated chains", op="<=", bound=1.5),
+        "scaling.ctrl_vs_links_exponent": figure(a_ctrl, "a", "erd step cost ~ n^a"),
+        "scaling.plant_vs_links_exponent": figure(a_plant, "a", "plant period (default integrator) ~ n^a"),
+        **big.pop("figures"),
     }
     figs.update(bench_sweep(quick))
-    details = {"Np": np_rows, "links": chain_rows, "reps": reps, "chain_steps": K,
+    details = {"Np": np_rows, "links": chain_rows, "reps": reps, "chain_steps": K, "n32": big,
                "sweep": figs.pop("_sweep_details", None)}
     return {"figures": figs, "details": details}
