@@ -165,6 +165,205 @@ def plant_final_more(B, a):
     return ok
 
 
+# ---------------------------------------------------------------------- plant (Rosenbrock)
+# Shampine's Rosenbrock method of Plant._rosenbrock_step, between the Pinocchio calls
+# (pin.computeABADerivatives, then two pin.aba). Its vectors live in one buffer W (layout:
+# _ros_offsets, filled by Plant._rosenbrock_init); Mx holds J_q, J_v and the LU factors of
+# the n x n Schur complement S = al^2 I - al J_v - J_q, piv its row pivots.
+_GAM, _A21, _A31, _A32 = 0.5, 2.0, 48.0 / 25.0, 6.0 / 25.0
+_C21, _C31, _C32 = -8.0, 372.0 / 25.0, 12.0 / 5.0
+_C41, _C42, _C43 = -112.0 / 125.0, -54.0 / 125.0, -2.0 / 5.0
+_B1, _B2, _B3, _B4 = 19.0 / 9.0, 0.5, 25.0 / 108.0, 125.0 / 108.0
+_E1, _E2, _E4 = 17.0 / 54.0, 7.0 / 36.0, 125.0 / 108.0
+_C1X, _C2X, _C3X, _C4X = 0.5, -1.5, 121.0 / 50.0, 29.0 / 250.0
+
+
+@njit(**_JIT)
+def _ros_offsets(W):
+    """W = [n, n_in, h, al, 1/T, substeps, e^{-Ts/T}, err | decay (3 per substep) | s (2n) |
+    y (2n) | r (2n) | G (4 x 2n) | f (n) | t (n) | dadt (n) | c (n) | kd (n) | dd (n) | lo (2n) |
+    hi (2n) | tau0 | u | tau | limit | act (n_in each)]."""
+    n = int(W[0])
+    n_in = int(W[1])
+    sub = int(W[5])
+    s = 8 + 3 * sub
+    y = s + 2 * n
+    r = y + 2 * n
+    G = r + 2 * n
+    f = G + 8 * n
+    t = f + n
+    dadt = t + n
+    c = dadt + n
+    kd = c + n
+    dd = kd + n
+    lo = dd + n
+    hi = lo + 2 * n
+    tau0 = hi + 2 * n
+    u = tau0 + n_in
+    tau = u + n_in
+    lim = tau + n_in
+    act = lim + n_in
+    return n, n_in, s, y, r, G, f, t, dadt, c, kd, dd, lo, hi, tau0, u, tau, lim, act
+
+
+@njit(**_JIT)
+def _ros_force(W, x, e):
+    """f = c - K q - D v + P tau(t) at the state at offset x, tau(t) = u + (tau0 - u) e."""
+    n, n_in, s, y, r, G, f, t, dadt, c, kd, dd, lo, hi, tau0, u, tau, lim, act = _ros_offsets(W)
+    for i in range(n):
+        W[f + i] = W[c + i] - W[kd + i] * W[x + i] - W[dd + i] * W[x + n + i]
+    for j in range(n_in):
+        W[f + int(W[act + j])] += W[u + j] + (W[tau0 + j] - W[u + j]) * e
+
+
+@njit(**_JIT)
+def _ros_solve(W, Mx, piv, g):
+    """G row g = (I / (gam h) - J)^{-1} r through the Schur complement (Plant._ros_solve):
+    g_q = S^{-1} (r_v + al r_q - J_v r_q), g_v = al g_q - r_q; S's LU factors in Mx[2]."""
+    n, n_in, s, y, r, G, f, t, dadt, c, kd, dd, lo, hi, tau0, u, tau, lim, act = _ros_offsets(W)
+    al = W[3]
+    Jv, LU = Mx[1], Mx[2]
+    for i in range(n):
+        acc = 0.0
+        for k in range(n):
+            acc += Jv[i, k] * W[r + k]
+        W[t + i] = W[r + n + i] + al * W[r + i] - acc
+    for i in range(n):  # the row pivots, then L (unit diagonal) forward, U back
+        p = piv[i]
+        tmp = W[t + i]
+        W[t + i] = W[t + p]
+        W[t + p] = tmp
+    for i in range(n):
+        acc = W[t + i]
+        for k in range(i):
+            acc -= LU[i, k] * W[t + k]
+        W[t + i] = acc
+    row = G + 2 * n * g
+    for i in range(n - 1, -1, -1):
+        acc = W[t + i]
+        for k in range(i + 1, n):
+            acc -= LU[i, k] * W[row + k]
+        W[row + i] = acc / LU[i, i]
+    for i in range(n):
+        W[row + n + i] = al * W[row + i] - W[r + i]
+
+
+@njit(**_JIT)
+def plant_ros_begin(W, u_cmd, U, T, k):
+    """Start control period k: record u_cmd and the applied torque in row k of U and T,
+    clip the command (ZOH), keep tau0 and the force of the first substep's first stage."""
+    n, n_in, s, y, r, G, f, t, dadt, c, kd, dd, lo, hi, tau0, u, tau, lim, act = _ros_offsets(W)
+    for j in range(n_in):
+        U[k, j] = u_cmd[j]
+        T[k, j] = W[tau + j]
+        L = W[lim + j]
+        W[u + j] = min(max(u_cmd[j], -L), L)
+        W[tau0 + j] = W[tau + j]
+    W[7] = 0.0
+    _ros_force(W, s, W[8])
+
+
+@njit(**_JIT)
+def plant_ros_stage1(W, Mx, piv, j, ddq, dq, dv, Minv):
+    """After pin.computeABADerivatives at the state of substep j: the Jacobian J = [[0, I],
+    [J_q, J_v]] (J_q = da/dq - M^{-1} K, J_v = da/dv - M^{-1} D), S's LU factors (partial
+    pivoting), d a / d t through the actuator lag, stage 1, and stage 2's state and force."""
+    n, n_in, s, y, r, G, f, t, dadt, c, kd, dd, lo, hi, tau0, u, tau, lim, act = _ros_offsets(W)
+    h, al, inv_T = W[2], W[3], W[4]
+    Jq, Jv, LU = Mx[0], Mx[1], Mx[2]
+    for a in range(n):
+        for b in range(n):
+            Jq[a, b] = dq[a, b] - Minv[a, b] * W[kd + b]
+            Jv[a, b] = dv[a, b] - Minv[a, b] * W[dd + b]
+            LU[a, b] = -al * Jv[a, b] - Jq[a, b]
+        LU[a, a] += al * al
+    for k in range(n):  # LU with partial pivoting, in place
+        p = k
+        big = abs(LU[k, k])
+        for i in range(k + 1, n):
+            if abs(LU[i, k]) > big:
+                big = abs(LU[i, k])
+                p = i
+        piv[k] = p
+        if p != k:
+            for b in range(n):
+                tmp = LU[k, b]
+                LU[k, b] = LU[p, b]
+                LU[p, b] = tmp
+        d = LU[k, k]
+        for i in range(k + 1, n):
+            m = LU[i, k] / d
+            LU[i, k] = m
+            for b in range(k + 1, n):
+                LU[i, b] -= m * LU[k, b]
+    e0 = W[8 + 3 * j]
+    for i in range(n):
+        acc = 0.0
+        for q in range(n_in):
+            acc += Minv[i, int(W[act + q])] * (-(W[tau0 + q] - W[u + q]) * e0 * inv_T)
+        W[dadt + i] = acc
+    for i in range(n):
+        W[r + i] = W[s + n + i]
+        W[r + n + i] = ddq[i] + h * _C1X * W[dadt + i]
+    _ros_solve(W, Mx, piv, 0)
+    for i in range(2 * n):
+        W[y + i] = W[s + i] + _A21 * W[G + i]
+    _ros_force(W, y, W[8 + 3 * j + 1])
+
+
+@njit(**_JIT)
+def plant_ros_stage2(W, Mx, piv, j, a2):
+    """After pin.aba at stage 2: stage 2, and stage 3's state and force."""
+    n, n_in, s, y, r, G, f, t, dadt, c, kd, dd, lo, hi, tau0, u, tau, lim, act = _ros_offsets(W)
+    h = W[2]
+    for i in range(n):
+        W[r + i] = W[y + n + i] + _C21 / h * W[G + i]
+        W[r + n + i] = a2[i] + h * _C2X * W[dadt + i] + _C21 / h * W[G + n + i]
+    _ros_solve(W, Mx, piv, 1)
+    g1, g2 = G, G + 2 * n
+    for i in range(2 * n):
+        W[y + i] = W[s + i] + _A31 * W[g1 + i] + _A32 * W[g2 + i]
+    _ros_force(W, y, W[8 + 3 * j + 2])
+
+
+@njit(**_JIT)
+def plant_ros_final(W, Mx, piv, j, a3):
+    """After pin.aba at stage 3: stages 3 and 4, the step s += sum b_i g_i and its error
+    estimate (the largest |sum e_i g_i| of q over the period in W[7]); then the next
+    substep's force, or, after the last, the torque at the end of the period. True while
+    every state is finite and within its bounds."""
+    n, n_in, s, y, r, G, f, t, dadt, c, kd, dd, lo, hi, tau0, u, tau, lim, act = _ros_offsets(W)
+    h = W[2]
+    g1, g2, g3, g4 = G, G + 2 * n, G + 4 * n, G + 6 * n
+    for i in range(n):
+        W[r + i] = W[y + n + i] + (_C31 * W[g1 + i] + _C32 * W[g2 + i]) / h
+        W[r + n + i] = a3[i] + h * _C3X * W[dadt + i] + (_C31 * W[g1 + n + i] + _C32 * W[g2 + n + i]) / h
+    _ros_solve(W, Mx, piv, 2)
+    for i in range(2 * n):
+        W[r + i] = (_C41 * W[g1 + i] + _C42 * W[g2 + i] + _C43 * W[g3 + i]) / h
+    for i in range(n):
+        W[r + i] += W[y + n + i]
+        W[r + n + i] += a3[i] + h * _C4X * W[dadt + i]
+    _ros_solve(W, Mx, piv, 3)
+    ok = True
+    err = W[7]
+    for i in range(2 * n):
+        W[s + i] += _B1 * W[g1 + i] + _B2 * W[g2 + i] + _B3 * W[g3 + i] + _B4 * W[g4 + i]
+        if not W[lo + i] <= W[s + i] <= W[hi + i]:  # NaN fails too
+            ok = False
+    for i in range(n):
+        e = abs(_E1 * W[g1 + i] + _E2 * W[g2 + i] + _E4 * W[g4 + i])
+        if e > err:
+            err = e
+    W[7] = err
+    if j + 1 < int(W[5]):
+        _ros_force(W, s, W[8 + 3 * (j + 1)])
+    else:
+        for q in range(n_in):
+            W[tau + q] = W[u + q] + (W[tau0 + q] - W[u + q]) * W[6]
+    return ok
+
+
 # ---------------------------------------------------------------------- sensors
 @njit(**_JIT)
 def sensors_measure(q, B, s, X, M, k):

@@ -445,7 +445,7 @@ class Plant:
         # the RK4 stage maps are built on the first numpy step (the compiled loop and the
         # Rosenbrock method do not use them; a many-substep RK4 map is large)
         self._substeps = None
-        self.error_estimate = 0.0  # Rosenbrock: the largest embedded estimate of the last period [rad]
+        self._RW = None
         if self.integrator == "rosenbrock":
             self._rosenbrock_init()
             self.step = self._rosenbrock_step  # the loops bind sim.step once
@@ -563,26 +563,56 @@ class Plant:
         # Pinocchio's own arrays, read after each call (views: no copy)
         self._ddq, self._dq, self._dv, self._Minv = d.ddq, d.ddq_dq, d.ddq_dv, d.Minv
         self._kd, self._dd = np.diag(K).copy(), np.diag(D).copy()
-        self._Jq, self._Jv, self._S, self._Si = (np.zeros((n, n)) for _ in range(4))
-        self._G = np.zeros((4, 2 * n))  # the stages' increments g_i = [g_q; g_v]
-        self._y = np.zeros(2 * n)  # a stage's state [q_i; v_i]
-        self._r = np.zeros(2 * n)  # a stage's right-hand side
-        self._fr = np.zeros(n)  # the generalised force of a stage
-        self._tmp, self._tmp2 = np.zeros(n), np.zeros(n)
-        self._dadt = np.zeros(n)
-        self._err = np.zeros(n)
-        self._al = 1.0 / (self._ROS["gam"] * self.h)
-        self._eye_al2 = np.eye(n) * self._al**2
-        self._Minv_act = np.zeros((n, len(self._act_list)))
-        self._tq = np.zeros(len(self._act_list))
-        self._tau0 = np.zeros(len(self._act_list))
-        self._w = np.zeros(2 * n)
+        n_in, sub = len(self._act_list), self.substeps
         T, h, c = self.config.actuator_tau, self.h, self._ROS
-        # e^{-t/T} at each substep's start, its stage 2 (t + h) and stage 3 (t + 0.6 h)
-        self._ros_decay = [tuple(float(np.exp(-t / T)) if T > 0 else 0.0
-                                 for t in (j * h, j * h + c["a2x"] * h, j * h + c["a3x"] * h))
-                           for j in range(self.substeps)]
-        self._ros_end = float(np.exp(-self.ts / T)) if T > 0 else 0.0
+        # One buffer for the numpy path and the compiled kernels (mbctl.kernels._ros_offsets):
+        # [n, n_in, h, al, 1/T, substeps, e^{-Ts/T}, err | decay (3 per substep) | s | y | r |
+        #  G (4 x 2n) | f | t | dadt | c | kd | dd | lo | hi | tau0 | u | tau | limit | act]
+        self._al = 1.0 / (c["gam"] * h)
+        decay = [float(np.exp(-t / T)) if T > 0 else 0.0
+                 for j in range(sub) for t in (j * h, j * h + c["a2x"] * h, j * h + c["a3x"] * h)]
+        head = [n, n_in, h, self._al, 1.0 / T if T > 0 else 0.0, sub,
+                float(np.exp(-self.ts / T)) if T > 0 else 0.0, 0.0]
+        o = 8 + 3 * sub
+        W = self._RW = np.zeros(o + 24 * n + 5 * n_in)
+        W[:o] = head + decay
+        views = {}
+        for name, width in (("s", 2 * n), ("y", 2 * n), ("r", 2 * n), ("G", 8 * n), ("f", n), ("t", n),
+                            ("dadt", n), ("c", n), ("kd", n), ("dd", n), ("lo", 2 * n), ("hi", 2 * n),
+                            ("tau0", n_in), ("u", n_in), ("tau", n_in), ("lim", n_in), ("act", n_in)):
+            views[name] = W[o : o + width]
+            o += width
+        assert o == W.size
+        views["s"][:] = self.s
+        views["tau"][:] = self.tau
+        views["c"][:] = self._c
+        views["kd"][:], views["dd"][:] = self._kd, self._dd
+        views["lo"][:], views["hi"][:] = self._s_lo_list, self._s_hi_list
+        views["lim"][:], views["act"][:] = self._limit_list, self._act_list
+        # the state, the torque and the command are these views from now on
+        self.s = views["s"]
+        self.q, self.v = self.s[:n], self.s[n:]
+        self.tau, self._u, self._tau0 = views["tau"], views["u"], views["tau0"]
+        self._y, self._r, self._fr, self._tmp, self._dadt = views["y"], views["r"], views["f"], views["t"], views["dadt"]
+        self._G = views["G"].reshape(4, 2 * n)
+        self._Mx = np.zeros((3, n, n))  # J_q, J_v and the compiled path's LU factors of S
+        self._piv = np.zeros(n, np.int64)
+        self._Jq, self._Jv = self._Mx[0], self._Mx[1]
+        self._S, self._Si = np.zeros((n, n)), np.zeros((n, n))
+        self._tmp2 = np.zeros(n)
+        self._err = np.zeros(n)
+        self._eye_al2 = np.eye(n) * self._al**2
+        self._Minv_act = np.zeros((n, n_in))
+        self._tq = np.zeros(n_in)
+        self._w = np.zeros(2 * n)
+        self._ros_decay = [tuple(decay[3 * j : 3 * j + 3]) for j in range(sub)]
+        self._ros_end = head[6]
+
+    @property
+    def error_estimate(self) -> float:
+        """Rosenbrock: the largest embedded (order-3) error estimate of q over the last
+        period [rad], an upper bound of the step's own error; 0 with RK4."""
+        return float(self._RW[7]) if self._RW is not None else 0.0
 
     def _ros_force(self, q, v, e: float, tau0, u) -> np.ndarray:
         """f = c + P tau(t) - K q - D v, with tau(t) = u + (tau0 - u) e, e = e^{-t/T}."""
@@ -705,7 +735,7 @@ class Plant:
             np.multiply(G[3, :n], c["e4"], out=wq)
             e += wq
             err = max(err, float(np.abs(e).max()))
-        self.error_estimate = err
+        self._RW[7] = err
         np.subtract(tau0, u, out=self._tq)
         self._tq *= self._ros_end
         np.add(u, self._tq, out=self.tau)
@@ -716,15 +746,8 @@ class Plant:
         (:mod:`mbctl.kernels`), which also write row k of the recordings of the command
         and the applied torque: ``advance(u_cmd, U, T, k)``. The same RK4, actuator lag and
         divergence test as :meth:`step`, to round-off."""
-        if self.integrator == "rosenbrock":  # numpy: its work is on n-vectors and n x n matrices
-            step, tau = self.step, self.tau
-
-            def advance_rosenbrock(u_cmd, U, T, k):
-                U[k] = u_cmd
-                T[k] = tau
-                step(u_cmd)
-
-            return advance_rosenbrock
+        if self.integrator == "rosenbrock":
+            return self._compiled_rosenbrock()
         from mbctl.kernels import plant_begin, plant_final, plant_final_more, plant_stage0, plant_stage1, plant_stage2
 
         self._layout.fill_constants(self._B, self.config.actuator_tau != 0, *self._decay, self.h, self._KD,
@@ -745,6 +768,31 @@ class Plant:
                 ok = final(B, aba(model, data, q3, v3, f))
             if not ok:
                 check()  # raises the SimulationError that names the joint
+
+        return advance
+
+    def _compiled_rosenbrock(self):
+        """The Rosenbrock step with its arithmetic in compiled calls (:mod:`mbctl.kernels`)
+        between pin.computeABADerivatives and the two pin.aba calls of each substep; the same
+        numbers as :meth:`_rosenbrock_step` to round-off (LU factors instead of the inverse)."""
+        from mbctl.kernels import plant_ros_begin, plant_ros_final, plant_ros_stage1, plant_ros_stage2
+
+        W, Mx, piv = self._RW, self._Mx, self._piv
+        abad, aba, model, data = self._abad, self._aba, self.model, self.data
+        q, v, f = self.q, self.v, self._fr
+        yq, yv = self._y[: self.n], self._y[self.n :]
+        ddq, dq, dv, Minv = self._ddq, self._dq, self._dv, self._Minv
+        subs, check = range(self.substeps), self._check
+
+        def advance(u_cmd, U, T, k):
+            plant_ros_begin(W, u_cmd, U, T, k)
+            for j in subs:
+                abad(model, data, q, v, f)
+                plant_ros_stage1(W, Mx, piv, j, ddq, dq, dv, Minv)
+                plant_ros_stage2(W, Mx, piv, j, aba(model, data, yq, yv, f))
+                ok = plant_ros_final(W, Mx, piv, j, aba(model, data, yq, yv, f))
+            if not ok:
+                check()
 
         return advance
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy.signal import butter, freqz, lfilter_zi
 
-from mbctl.errors import ConfigError
+from mbctl.errors import ConfigError, SimulationError
 from mbctl.linear import linearize
 from mbctl.plant import (
     LowPass, Plant, PlantConfig, SensorConfig, Sensors, butter_lowpass, lfilter_steady_state, quantize,
@@ -161,20 +161,49 @@ def test_rosenbrock_matches_rk4_on_the_paper_arm(twolink, actuator_tau):
     assert np.abs(a.q - Q_START).max() > 0.1 and np.abs(a.v).max() > 10  # the arm moved
 
 
-def test_rosenbrock_compiled_advance_records_and_steps_the_same(twolink):
-    a = Plant(twolink, PlantConfig(integrator="rosenbrock"), 0.001)
-    b = Plant(twolink, PlantConfig(integrator="rosenbrock"), 0.001)
+@pytest.mark.parametrize("actuator_tau", [0.0, 0.0005])
+def test_rosenbrock_compiled_advance_records_and_steps_the_same(tmp_path, actuator_tau):
+    """The compiled Rosenbrock (numba kernels between the Pinocchio calls, LU factors) and
+    the numpy one (the inverse) agree to round-off on a 6-link chain, 2 substeps, and the
+    kernels record the command and the torque applied at the start of each period."""
+    pytest.importorskip("numba")
+    robot = _chain(tmp_path, 6)
+    cfg = PlantConfig(integrator="rosenbrock", substeps=2, actuator_tau=actuator_tau)
+    a, b = Plant(robot, cfg, 0.001), Plant(robot, cfg, 0.001)
     advance = b.compiled_advance()
-    U, T = np.zeros((5, 1)), np.zeros((5, 1))
+    K = 200
+    U, T = np.zeros((K, 1)), np.zeros((K, 1))
     for p in (a, b):
-        p.reset(Q_START, V_START)
-    for k in range(5):
-        u = np.array([0.1 * (k + 1)])
+        p.reset(np.zeros(6))
+    for k in range(K):
+        u = np.array([0.05 * np.sin(2 * np.pi * 2.0 * k * 0.001) + 0.02 * (k > 50)])
         tau_before = b.tau.copy()
         a.step(u)
         advance(u, U, T, k)
         assert U[k, 0] == u[0] and T[k, 0] == tau_before[0]
-        np.testing.assert_array_equal(a.s, b.s)
+        np.testing.assert_allclose(b.s, a.s, rtol=0, atol=1e-11 * (1 + np.abs(a.s).max()))
+        np.testing.assert_allclose(b.tau, a.tau, rtol=1e-13, atol=1e-15)
+    assert np.abs(a.q).max() > 1e-3
+    assert b.error_estimate == pytest.approx(a.error_estimate, rel=1e-6)
+    assert 0 < a.error_estimate < 1e-4
+
+
+def test_rosenbrock_divergence_is_caught_in_both_paths(twolink):
+    for compiled in (False, True):
+        if compiled:
+            pytest.importorskip("numba")
+        plant = Plant(twolink, PlantConfig(integrator="rosenbrock"), 0.001)
+        plant.reset(np.zeros(2))
+        step = plant.step
+        if compiled:
+            adv = plant.compiled_advance()
+            U, T = np.zeros((3000, 1)), np.zeros((3000, 1))
+        with pytest.raises(SimulationError, match="simulation diverged"):
+            for k in range(3000):  # the effort limit, held: the arm spins out of its limits
+                if compiled:
+                    adv(np.array([3.2]), U, T, k)
+                else:
+                    step(np.array([3.2]))
 
 
 def test_energy_decreases_monotonically_with_damping(twolink, hand):

@@ -37,7 +37,7 @@ def chain_study(tmp: Path, n: int, design: dict | None = None, quick: bool = Fal
 
     urdf = write_chain(tmp / "chains", n)
     t = dict(design or {})
-    study = {"robot": str(urdf), "controllers": ["std", "erd"], "name": f"chain{n}", "kernels": "auto"}
+    study = {"robot": str(urdf), "controllers": ["std", "erd"], "name": f"chain{n}", "kernels": "numba"}
     if quick:
         study["duration"] = 0.2
     lines = ["[study]"] + [f"{k} = {_toml(v)}" for k, v in study.items()]
