@@ -67,13 +67,39 @@ def dist(ns) -> dict:
     return {"median_us": med(a), "p99_us": p99(a), "n": int(a.size)}
 
 
+def spread(values) -> float:
+    """(max - min) / median of per-repetition ratios: how far apart the repetitions are."""
+    a = np.asarray(values, float)
+    return float((a.max() - a.min()) / np.median(a)) if a.size else math.nan
+
+
+def repeat_until_steady(one_rep, ratio, *, min_reps: int = 5, max_reps: int = 15, tol: float = 0.10,
+                        quick: bool = False) -> dict:
+    """Run ``one_rep()`` (one interleaved pass of a figure's A and B) until the spread of the
+    per-repetition ratios ``ratio()`` (the figure recomputed on the last repetition alone)
+    is at most ``tol``, or ``max_reps``; records the load average at each repetition.
+    Returns {"reps", "ratios", "spread", "steady", "load1": [min, max]}."""
+    reps, ratios, loads = (1, 1) if quick else (min_reps, max_reps), [], []
+    lo, hi = reps
+    while True:
+        one_rep()
+        ratios.append(float(ratio()))
+        loads.append(os.getloadavg()[0])
+        if len(ratios) >= hi or (len(ratios) >= lo and spread(ratios) <= tol):
+            break
+    return {"reps": len(ratios), "ratios": ratios, "spread": spread(ratios), "steady": spread(ratios) <= tol,
+            "load1": [min(loads), max(loads)]}
+
+
 def fit_exponent(sizes, costs) -> float:
     """a in cost ~ size^a, least squares in log-log."""
     x, y = np.log(np.asarray(sizes, float)), np.log(np.asarray(costs, float))
     return float(np.polyfit(x, y, 1)[0])
 
 
-def figure(value, unit, what, *, p99=None, op=None, bound=None) -> dict:
+def figure(value, unit, what, *, p99=None, op=None, bound=None, steady=None) -> dict:
+    """A figure; ``steady``: the record of :func:`repeat_until_steady` behind it (its
+    repetitions, their spread and the load average while it was measured)."""
     met = None
     if op is not None and value is not None and math.isfinite(value):
         met = {"<=": value <= bound, "<": value < bound, ">=": value >= bound}[op]
@@ -85,6 +111,8 @@ def figure(value, unit, what, *, p99=None, op=None, bound=None) -> dict:
         "target": f"{op} {bound:g}" if op else None,
         "met": met,
         "what": what,
+        **({} if steady is None else {"reps": steady["reps"], "spread": steady["spread"],
+                                      "steady": steady["steady"], "load1": steady["load1"]}),
     }
 
 

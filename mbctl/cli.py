@@ -343,6 +343,8 @@ def speed_estimate_label(cfg) -> str:
 
 
 def format_summary(result) -> str:
+    from mbctl.qp import solver_label
+
     cfg = result.config
     rows = [
         ("controller", "status", "max|e| mm", "RMS e mm", "swing rad", "vib. mm", "max|tau| Nm", "RMS tau Nm",
@@ -359,7 +361,7 @@ def format_summary(result) -> str:
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     lines = [f"study {cfg.name}: {Path(cfg.robot).name}, Ts = {cfg.ts * 1e3:g} ms, "
              f"Np = {cfg.mpc.Np}, Nc = {cfg.mpc.Nc}, R = {cfg.mpc.R}, encoder {cfg.sensors.encoder_ppr} ppr, "
-             + speed_estimate_label(cfg)]
+             + speed_estimate_label(cfg) + ", " + solver_label(cfg.mpc.solver)]
     for i, r in enumerate(rows):
         lines.append("  ".join(c.rjust(w) if j else c.ljust(w) for j, (c, w) in enumerate(zip(r, widths))))
         if i == 0:

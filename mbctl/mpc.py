@@ -47,11 +47,12 @@ class MPCConfig:
         of bench2 has its own setting (bench2.warm_start).
     eps_abs: the QP solver's absolute tolerance on the scaled problem (H normalised to 1).
     max_iter: the QP solver's iteration limit per solve.
-    solver: the QP solver (see :mod:`mbctl.qp`): "proxsuite" (the default), or, with the
-        optional extra ``mbctl[solvers]``, "piqp" or "daqp". Measured on bench2's soft-band
-        QP (Nc = 10, 220 band rows) and on the saturating box QP, PIQP and DAQP are several
-        times faster than ProxSuite (``benchmarks/run.py``: bench2.mbctl_vs_fastest,
-        box.mbctl_vs_daqp).
+    solver: the QP solver (see :mod:`mbctl.qp`): "auto" (the default: DAQP when the
+        optional extra ``mbctl[solvers]`` is installed, with ProxSuite solving any step DAQP
+        does not, else ProxSuite; the run's header says which), "proxsuite", or, with the
+        extra, "piqp" or "daqp". Measured on bench2's soft-band QP (Nc = 10, 220 band rows)
+        and on the saturating box QP, DAQP is several times faster than ProxSuite
+        (``benchmarks/run.py``: bench2.mbctl_default_vs_fastest, box.mbctl_default_vs_daqp).
     output: how the controller measures y(k): "kinematic" (forward kinematics of the
         encoder angles, or of the estimated angles when a state estimator is used) or
         "linear" (y0 + Cd x_d).
@@ -101,7 +102,7 @@ class MPCConfig:
     passive_rest_weight: float | list = 0.0
     passive_rest_angle_weight: float | list = 0.0
     relinearize_every: int = 0
-    solver: str = "proxsuite"
+    solver: str = "auto"
 
     def __post_init__(self):
         if not isinstance(self.relinearize_every, int) or isinstance(self.relinearize_every, bool) \

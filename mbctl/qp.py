@@ -22,11 +22,13 @@ H and C are built once; :meth:`MPCQP.update` writes g, l and u in place (no allo
 and :meth:`MPCQP.solve` hands them to the solver. The views ``H, g, C, l, u`` are
 read-only: benchmarks and tests read the problem from there.
 
-Solvers (``[mpc] solver``): "proxsuite" (the default, ``proxqp.dense``), and, with the
-optional extra ``pip install mbctl[solvers]``, "piqp" (PIQP's dense interior-point
-solver) and "daqp" (DAQP's dual active-set solver). A solve that does not report success
-(or returns a non-finite point) is a failure: the controller falls back to the clipped
-unconstrained optimum and counts the step (status FALLBACK).
+Solvers (``[mpc] solver``): "proxsuite" (``proxqp.dense``), and, with the optional extra
+``pip install mbctl[solvers]``, "piqp" (PIQP's dense interior-point solver) and "daqp"
+(DAQP's dual active-set solver); "auto" (the default) is DAQP when it is installed, with
+ProxSuite solving any step DAQP does not (DAQP can cycle on the soft-band QP), else
+ProxSuite (:func:`resolve_solver`). A solve that does not report success (or returns a
+non-finite point) is a failure: the controller falls back to the clipped unconstrained
+optimum and counts the step (status FALLBACK).
 """
 
 from __future__ import annotations
@@ -54,7 +56,7 @@ class SolverSettings:
     PIQP, an interior-point method, always starts afresh).
     """
 
-    name: str = "proxsuite"
+    name: str = "auto"
     eps_abs: float = 1e-10
     max_iter: int = 1000
     warm_start: bool = True
@@ -360,6 +362,67 @@ class ProxSuiteSolver:
         self.x = res.x
         self.iterations = int(res.info.iter)
         return res.info.status == self._solved and bool(np.all(np.isfinite(self.x)))
+
+
+def resolve_solver(name: str) -> str:
+    """The solver a setting names: "auto" is "daqp" when DAQP (the ``[solvers]`` extra) is
+    installed, else "proxsuite"; any other name is itself."""
+    if name != "auto":
+        return name
+    import importlib.util
+
+    return "daqp" if importlib.util.find_spec("daqp") is not None else "proxsuite"
+
+
+def solver_label(name: str) -> str:
+    """What a run's header says about its QP solver."""
+    if name != "auto":
+        return f"QP solver {name}"
+    chosen = resolve_solver(name)
+    if chosen == "proxsuite":
+        return "QP solver auto: proxsuite (pip install 'mbctl[solvers]' for DAQP)"
+    return "QP solver auto: daqp, proxsuite on any step daqp does not solve"
+
+
+@register_solver("auto")
+class AutoSolver:
+    """``solver = "auto"``: DAQP when it is installed (measured the fastest on these QPs:
+    ``benchmarks/run.py``, box.* and bench2.*), with a ProxSuite of the same problem
+    solving every step DAQP reports unsolved, so every step is solved when either solver
+    can; ProxSuite alone without DAQP. ``name`` says which."""
+
+    def __init__(self, nz: int, n_rows: int, settings: SolverSettings):
+        chosen = resolve_solver("auto")
+        self.primary = SOLVERS[chosen](nz, n_rows, settings)
+        self.backup = ProxSuiteSolver(nz, n_rows, settings) if chosen != "proxsuite" else None
+        self.name = chosen if self.backup is None else f"{chosen}+proxsuite"
+        self.settings = self.primary.settings
+        self.x = self.primary.x
+        self.iterations = 0
+        self.backup_steps = 0  # steps the backup solved since the last reset
+
+    def init(self, H, g, C, l, u) -> None:
+        self.primary.init(H, g, C, l, u)
+        if self.backup is not None:
+            self.backup.init(H, g, C, l, u)
+
+    def reset(self) -> None:
+        self.primary.reset()
+        if self.backup is not None:
+            self.backup.reset()
+        self.backup_steps = 0
+
+    def solve(self, g, l, u) -> bool:
+        primary = self.primary
+        ok = primary.solve(g, l, u)
+        if ok or self.backup is None:
+            self.x, self.iterations = primary.x, primary.iterations
+            return ok
+        backup = self.backup
+        ok = backup.solve(g, l, u)
+        self.x, self.iterations = backup.x, primary.iterations + backup.iterations
+        self.backup_steps += 1
+        return ok
 
 
 def _import(module: str):

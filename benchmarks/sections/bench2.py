@@ -112,7 +112,7 @@ def _box_iterations(S: Setup, warm: bool, quick: bool) -> float:
     from mbctl.simulate import run_closed_loop
 
     n = min(S.n_steps, 300 if quick else 1500)
-    ctrl = make_ctrl("erd", S.lm, S.traj, n, MPCConfig(Nc=3, u_max=0.03, warm_start=warm))
+    ctrl = make_ctrl("erd", S.lm, S.traj, n, MPCConfig(Nc=3, u_max=0.03, warm_start=warm, solver="proxsuite"))
     res = run_closed_loop(ctrl, S.robot, S.r, TS, n, S.q_init)
     solved = res.log.status == QP_SOLVED
     return float(np.mean(res.log.iterations[solved])) if solved.any() else math.nan
@@ -154,7 +154,7 @@ def bench_band(S: Setup, quick: bool) -> dict:
     band_fields = {f.name for f in dataclasses.fields(BandConfig)}
     every = {k: v for k, v in (("first_step", 1), ("last_step", 0), ("stride", 1)) if k in band_fields}
     band_cfg = dataclasses.replace(BandConfig(), **every)
-    ctrl = make_ctrl("bench2", S.lm, S.traj, n, MPCConfig(Nc=10), bench2=band_cfg)
+    ctrl = make_ctrl("bench2", S.lm, S.traj, n, MPCConfig(Nc=10, solver="proxsuite"), bench2=band_cfg)
     # The QP as the controller built it: z = [dU; slack(s)], rows [box; band lo; band hi; s >= 0]
     init = (np.array(ctrl.qp.g), np.array(ctrl.qp.l), np.array(ctrl.qp.u))
     C, H = np.array(ctrl.qp.C), np.array(ctrl.qp.H)  # the QP's public, read-only view

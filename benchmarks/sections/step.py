@@ -18,7 +18,7 @@ def bench_step(S: Setup, quick: bool) -> dict:
     reps = 2 if quick else 12
     n = S.n_steps
     fast = make_ctrl("erd", S.lm, S.traj, n, MPCConfig())
-    slow = make_ctrl("erd", S.lm, S.traj, n, MPCConfig(fast_path=False))
+    slow = make_ctrl("erd", S.lm, S.traj, n, MPCConfig(fast_path=False, solver="proxsuite"))
 
     # One untimed pass records what the limit needs: x(k), z(k) and the box of du(k).
     fast.reset(S.Qm[0], S.Ve[0], u_prev=S.u0, n_steps=n)
