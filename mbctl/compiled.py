@@ -54,8 +54,11 @@ def sensors_measure(sen: Sensors):
 
 def plant_advance(sim: Plant):
     """``advance(u_cmd, U, T, k)``: one control period of the plant with the arithmetic
-    between the ``pin.aba`` calls compiled; writes U[k] = u_cmd and T[k] = the applied torque.
-    The same RK4, actuator lag and divergence test as :meth:`mbctl.plant.Plant.step`."""
+    between the Pinocchio calls compiled; writes U[k] = u_cmd and T[k] = the applied torque.
+    The same integrator (RK4, or Rosenbrock), actuator lag and divergence test as
+    :meth:`mbctl.plant.Plant.step`, to round-off."""
+    if sim.integrator == "rosenbrock":
+        return _plant_rosenbrock(sim)
     from mbctl.kernels import (  # lazy: numba, ~0.5 s to import with the cached kernels
         plant_begin, plant_final, plant_final_more, plant_stage0, plant_stage1, plant_stage2)
 
@@ -77,6 +80,34 @@ def plant_advance(sim: Plant):
             ok = final(B, aba(model, data, q3, v3, f))
         if not ok:
             check()  # raises the SimulationError that names the joint
+
+    return advance
+
+
+def _plant_rosenbrock(sim: Plant):
+    """The Rosenbrock step with its arithmetic in compiled calls (:mod:`mbctl.kernels`)
+    between pin.computeABADerivatives and the two pin.aba calls of each substep; the same
+    numbers as :meth:`mbctl.plant.Plant._rosenbrock_step` to round-off (LU factors instead of
+    the inverse)."""
+    from mbctl.kernels import (  # lazy: numba, ~0.5 s to import with the cached kernels
+        plant_ros_begin, plant_ros_final, plant_ros_stage1, plant_ros_stage2)
+
+    W, Mx, piv = sim._RW, sim._Mx, sim._piv
+    abad, aba, model, data = sim._abad, sim._aba, sim.model, sim.data
+    q, v, f = sim.q, sim.v, sim._fr
+    yq, yv = sim._y[: sim.n], sim._y[sim.n :]
+    ddq, dq, dv, Minv = sim._ddq, sim._dq, sim._dv, sim._Minv
+    subs, check = range(sim.substeps), sim._check
+
+    def advance(u_cmd, U, T, k):
+        plant_ros_begin(W, u_cmd, U, T, k)
+        for j in subs:
+            abad(model, data, q, v, f)
+            plant_ros_stage1(W, Mx, piv, j, ddq, dq, dv, Minv)
+            plant_ros_stage2(W, Mx, piv, j, aba(model, data, yq, yv, f))
+            ok = plant_ros_final(W, Mx, piv, j, aba(model, data, yq, yv, f))
+        if not ok:
+            check()
 
     return advance
 
