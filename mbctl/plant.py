@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mbctl import schema
 from mbctl.errors import ConfigError, SimulationError
 from mbctl.kernels_layout import ONE, plant_layout
 from mbctl.linear import linearize
@@ -41,6 +42,8 @@ ROSENBROCK_TARGET = 2.0
 
 
 @dataclass(frozen=True)
+@schema.bounded("plant", substeps=schema.at_least(0), actuator_tau=schema.at_least(0.0, unit="s"),
+                payload_scale=schema.at_least(0.0), stiffness_scale=schema.above(0.0), integrator=INTEGRATORS)
 class PlantConfig:
     """The nonlinear plant.
 
@@ -66,20 +69,11 @@ class PlantConfig:
     stiffness_scale: float = 1.0
     integrator: str = "auto"
 
-    def __post_init__(self):
-        if self.integrator not in INTEGRATORS:
-            raise ConfigError(f"plant.integrator = {self.integrator!r}; expected one of {', '.join(INTEGRATORS)}")
-        if not isinstance(self.substeps, int) or self.substeps < 0:
-            raise ConfigError(f"plant.substeps = {self.substeps!r}; expected an integer >= 0 (0: auto)")
-        if self.actuator_tau < 0:
-            raise ConfigError(f"plant.actuator_tau = {self.actuator_tau} s; expected >= 0")
-        if self.payload_scale < 0:
-            raise ConfigError(f"plant.payload_scale = {self.payload_scale}; expected >= 0")
-        if self.stiffness_scale <= 0:
-            raise ConfigError(f"plant.stiffness_scale = {self.stiffness_scale}; expected > 0")
-
 
 @dataclass(frozen=True)
+@schema.bounded("sensors", encoder_ppr=schema.at_least(0), linear_resolution=schema.at_least(0.0, unit="m"),
+                angle_noise=schema.at_least(0.0), speed_filter_hz=schema.at_least(0.0, unit="Hz"),
+                speed_filter_order=schema.between(1, 4), seed=schema.at_least(0))
 class SensorConfig:
     """Encoders and the speed estimate.
 
@@ -102,23 +96,6 @@ class SensorConfig:
     speed_filter_hz: float = 50.0
     speed_filter_order: int = 1
     seed: int = 0
-
-    def __post_init__(self):
-        if not isinstance(self.encoder_ppr, int) or self.encoder_ppr < 0:
-            raise ConfigError(f"sensors.encoder_ppr = {self.encoder_ppr!r}; expected an integer >= 0")
-        if not (np.isfinite(self.linear_resolution) and self.linear_resolution >= 0):
-            raise ConfigError(f"sensors.linear_resolution = {self.linear_resolution} m; expected a finite "
-                              "number >= 0 (one count of a prismatic joint's encoder; 0: not quantised)")
-        if self.angle_noise < 0:
-            raise ConfigError(f"sensors.angle_noise = {self.angle_noise} rad; expected >= 0")
-        if not isinstance(self.seed, int) or self.seed < 0:
-            raise ConfigError(f"sensors.seed = {self.seed!r}; expected an integer >= 0")
-        if self.speed_filter_hz < 0:
-            raise ConfigError(f"sensors.speed_filter_hz = {self.speed_filter_hz} Hz; expected >= 0")
-        if self.speed_filter_order not in (1, 2, 3, 4):
-            raise ConfigError(
-                f"sensors.speed_filter_order = {self.speed_filter_order!r}; expected 1, 2, 3 or 4"
-            )
 
     @property
     def resolution(self) -> float:
@@ -324,29 +301,6 @@ class Sensors:
         np.rint(out, out=out)
         out *= self._res_safe
         np.copyto(out, q, where=self._res_off)
-
-    def compiled_measure(self):
-        """``measure`` with its arithmetic in one compiled call (:mod:`mbctl.kernels`), which
-        also writes row k of the recordings: ``measure(q, s, X, M, k)`` with X[k] = s, the
-        true [q; v], and M[k] = [q_meas; v_est]. Same numbers as :meth:`measure`."""
-        from mbctl.kernels import sensors_measure  # lazy: numba, ~0.5 s to import with the cached kernels
-
-        B, noise, rng, noisy, draw = self._B, self.config.angle_noise, self.rng, self._noisy, self._draw
-        if self._scalar and not self.filter.passthrough:  # the scalar path keeps its own state
-            self._q_prev[:] = self._qp_list
-            self.filter.z[0] = self._z_list
-
-        if noise > 0:
-            def measure(q, s, X, M, k):
-                rng.standard_normal(out=draw)  # as measure() does
-                np.multiply(draw, noise, out=draw)
-                np.add(q, draw, out=noisy)
-                sensors_measure(noisy, B, s, X, M, k)
-        else:
-            def measure(q, s, X, M, k):
-                sensors_measure(q, B, s, X, M, k)
-
-        return measure
 
     def _measure_scalar(self, q: np.ndarray) -> None:
         # one pass over the joints on Python floats (a comprehension per quantity costs
@@ -790,63 +744,6 @@ class Plant:
         self._tq *= self._ros_end
         np.add(u, self._tq, out=self.tau)
         self._check()
-
-    def compiled_advance(self):
-        """``step`` with the arithmetic between the ``pin.aba`` calls in compiled calls
-        (:mod:`mbctl.kernels`), which also write row k of the recordings of the command
-        and the applied torque: ``advance(u_cmd, U, T, k)``. The same RK4, actuator lag and
-        divergence test as :meth:`step`, to round-off."""
-        if self.integrator == "rosenbrock":
-            return self._compiled_rosenbrock()
-        from mbctl.kernels import (  # lazy: numba, ~0.5 s to import with the cached kernels
-            plant_begin, plant_final, plant_final_more, plant_stage0, plant_stage1, plant_stage2)
-
-        self._layout.fill_constants(self._B, self.config.actuator_tau != 0, *self._decay, self.h, self._KD,
-                                    self._s_lo_list, self._s_hi_list, self._rk4_weights, self._limit_list,
-                                    self._c_act, self._act_list)
-        aba, model, data, B, f = self._aba, self.model, self.data, self._B, self._f
-        (_, q0, v0, _, _), (_, q1, v1, _, _), (_, q2, v2, _, _), (_, q3, v3, _, _) = self._stages
-        substeps, check = self.substeps, self._check
-        # every substep but the last ends by preparing the next one's force
-        finals = [plant_final_more] * (substeps - 1) + [plant_final]
-
-        def advance(u_cmd, U, T, k):
-            plant_begin(B, u_cmd, U, T, k)
-            for final in finals:
-                plant_stage0(B, aba(model, data, q0, v0, f))
-                plant_stage1(B, aba(model, data, q1, v1, f))
-                plant_stage2(B, aba(model, data, q2, v2, f))
-                ok = final(B, aba(model, data, q3, v3, f))
-            if not ok:
-                check()  # raises the SimulationError that names the joint
-
-        return advance
-
-    def _compiled_rosenbrock(self):
-        """The Rosenbrock step with its arithmetic in compiled calls (:mod:`mbctl.kernels`)
-        between pin.computeABADerivatives and the two pin.aba calls of each substep; the same
-        numbers as :meth:`_rosenbrock_step` to round-off (LU factors instead of the inverse)."""
-        from mbctl.kernels import (  # lazy: numba, ~0.5 s to import with the cached kernels
-            plant_ros_begin, plant_ros_final, plant_ros_stage1, plant_ros_stage2)
-
-        W, Mx, piv = self._RW, self._Mx, self._piv
-        abad, aba, model, data = self._abad, self._aba, self.model, self.data
-        q, v, f = self.q, self.v, self._fr
-        yq, yv = self._y[: self.n], self._y[self.n :]
-        ddq, dq, dv, Minv = self._ddq, self._dq, self._dv, self._Minv
-        subs, check = range(self.substeps), self._check
-
-        def advance(u_cmd, U, T, k):
-            plant_ros_begin(W, u_cmd, U, T, k)
-            for j in subs:
-                abad(model, data, q, v, f)
-                plant_ros_stage1(W, Mx, piv, j, ddq, dq, dv, Minv)
-                plant_ros_stage2(W, Mx, piv, j, aba(model, data, yq, yv, f))
-                ok = plant_ros_final(W, Mx, piv, j, aba(model, data, yq, yv, f))
-            if not ok:
-                check()
-
-        return advance
 
     def _check(self) -> None:
         """The loop has diverged when the state is not finite, a joint leaves its URDF

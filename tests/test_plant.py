@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from scipy.signal import butter, freqz, lfilter_zi
 
+from mbctl import compiled
 from mbctl.errors import ConfigError, SimulationError
 from mbctl.linear import linearize
 from mbctl.plant import (
@@ -170,7 +171,7 @@ def test_rosenbrock_compiled_advance_records_and_steps_the_same(tmp_path, actuat
     robot = _chain(tmp_path, 6)
     cfg = PlantConfig(integrator="rosenbrock", substeps=2, actuator_tau=actuator_tau)
     a, b = Plant(robot, cfg, 0.001), Plant(robot, cfg, 0.001)
-    advance = b.compiled_advance()
+    advance = compiled.plant_advance(b)
     K = 200
     U, T = np.zeros((K, 1)), np.zeros((K, 1))
     for p in (a, b):
@@ -189,18 +190,18 @@ def test_rosenbrock_compiled_advance_records_and_steps_the_same(tmp_path, actuat
 
 
 def test_rosenbrock_divergence_is_caught_in_both_paths(twolink):
-    for compiled in (False, True):
-        if compiled:
+    for in_kernels in (False, True):
+        if in_kernels:
             pytest.importorskip("numba")
         plant = Plant(twolink, PlantConfig(integrator="rosenbrock"), 0.001)
         plant.reset(np.zeros(2))
         step = plant.step
-        if compiled:
-            adv = plant.compiled_advance()
+        if in_kernels:
+            adv = compiled.plant_advance(plant)
             U, T = np.zeros((3000, 1)), np.zeros((3000, 1))
         with pytest.raises(SimulationError, match="simulation diverged"):
             for k in range(3000):  # the effort limit, held: the arm spins out of its limits
-                if compiled:
+                if in_kernels:
                     adv(np.array([3.2]), U, T, k)
                 else:
                     step(np.array([3.2]))

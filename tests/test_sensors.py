@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from mbctl import compiled
 from mbctl.preflight import analyze_study
 from mbctl.cli import app
 from mbctl.errors import RobotError
@@ -62,7 +63,7 @@ def test_each_joint_is_rounded_to_its_own_count(order):
     a.measure(q)
     np.testing.assert_array_equal(a.q_meas, expected)
     X, M = np.zeros((1, 6)), np.zeros((1, 6))
-    b.compiled_measure()(q, np.zeros(6), X, M, 0)
+    compiled.sensors_measure(b)(q, np.zeros(6), X, M, 0)
     np.testing.assert_array_equal(M[0], a.meas)  # the compiled kernel reads the same counts
     with pytest.raises(Exception, match="expected 3 finite numbers >= 0"):
         Sensors(cfg, 1e-3, 3, [1e-5, -1.0, 0.0])
