@@ -34,7 +34,7 @@ def test_each_segments_model_is_the_arm_linearised_half_a_horizon_ahead():
     ctx = ControllerContext(lm, Quintic(start=START, stop=STOP, move_time=MOVE), N_STEPS,
                             mpc=MPCConfig(Np=NP, Nc=3, R=1e-3, relinearize_every=EVERY))
     ctrl = make_controller("std", ctx)
-    models = [f[0] for f in ctrl.frozen_models()]
+    models = [g.lm for g in ctrl.linear_feedback().frozen]  # every distinct segment's law
     # the documented targets, in the order the segments first use them (equal ones shared)
     targets = []
     for j in range(N_STEPS // EVERY + 1):
