@@ -57,3 +57,45 @@ def test_doc_entries_parser_splits_sentences_and_shared_keys():
     assert summary == "Summary line."
     assert entries == {"a": "First [m].", "b": "Second continued [s].", "c": "Shared [-].", "d": "Shared [-]."}
     assert notes == ["A note that names a: but is no entry."]
+
+
+# ------------------------------------------------------------------------------ README
+README = ROOT / "README.md"
+
+
+def _code_blocks(text: str) -> list[str]:
+    import re
+
+    return [b.strip() for b in re.findall(r"^```[a-z]*\n(.*?)^```$", text, flags=re.S | re.M)]
+
+
+def test_readme_opens_with_what_mbctl_is_and_its_two_commands():
+    text = README.read_text()
+    assert len(text.encode()) <= 8192, f"README.md is {len(text.encode())} bytes; keep it under 8 kB"
+    blocks = _code_blocks(text)
+    assert blocks[:2] == ["pip install -e . && mbctl study robots/twolink.urdf --ctrl erd",
+                          'pip install -e ".[test]" && python -m pytest --all']
+    before = text[: text.index("```")]
+    assert "research framework" in before and "underactuated" in before  # says what it is first
+    # CI runs exactly the README's test command
+    ci = [line.strip() for line in (ROOT / ".ci" / "run").read_text().splitlines()
+          if line.strip() and not line.lstrip().startswith(("#", "set ", "cd "))]
+    assert ci == [blocks[1]]
+
+
+def test_readme_links_and_tour_commands_name_what_exists():
+    import re
+
+    text = README.read_text()
+    for target in re.findall(r"\]\(([^)#]+)\)", text):
+        if not target.startswith("http"):
+            assert (ROOT / target).exists(), target
+    from mbctl.cli import app
+
+    import typer.main
+
+    commands = set(typer.main.get_command(app).commands)
+    for line in _code_blocks(text)[2].splitlines():  # the tour
+        words = line.split("#")[0].split()
+        assert words[0] == "mbctl" and words[1] in commands, line
+        assert all((ROOT / w).exists() for w in words[2:] if w.endswith((".toml", ".urdf"))), line
