@@ -94,6 +94,48 @@ def _check_links(urdf_path: Path, model) -> None:
             raise RobotError(f"{urdf_path}: link {child!r} has mass {fr.inertia.mass:g} kg; expected >= 0")
 
 
+def _refuse_mimic(urdf_path: Path, urdf_text: str | None) -> None:
+    """A ``<mimic>`` joint is coupled to another; mbctl models every joint as independent,
+    so such a URDF is refused, naming the joint (not treated as independent in silence)."""
+    import xml.etree.ElementTree as ET
+
+    try:
+        text = urdf_text if urdf_text is not None else Path(urdf_path).read_text()
+        root = ET.fromstring(text)
+    except (OSError, ET.ParseError, UnicodeDecodeError):
+        return  # Pinocchio parsed it: nothing more to say here
+    for joint in root.iter("joint"):
+        mimic = joint.find("mimic")
+        if mimic is not None:
+            raise RobotError(
+                f"{urdf_path}: joint {joint.get('name')!r} mimics joint {mimic.get('joint')!r} (<mimic>); "
+                "mbctl models every joint as independent and does not support mimic joints: remove the "
+                "<mimic> element (an independent joint) or make the joint fixed"
+            )
+
+
+def _check_limits(urdf_path: Path, side, model, names, specs) -> None:
+    """Poses mbctl starts from lie inside the joints' limits: a spring's rest angle of a
+    passive joint, and the sidecar's linearization.q0."""
+    lo = np.array(model.lowerPositionLimit, float)
+    hi = np.array(model.upperPositionLimit, float)
+    unset = ~(lo < hi) | ~np.isfinite(lo) | ~np.isfinite(hi)  # "no limit" (lower = upper = 0)
+    lo[unset], hi[unset] = -np.inf, np.inf
+    for i, (name, spec) in enumerate(zip(names, specs)):
+        if not spec.actuated and not lo[i] <= spec.rest <= hi[i]:
+            raise RobotError(
+                f"{side.path}: joints.{name}.rest = {spec.rest:g} lies outside the joint's limits "
+                f"[{lo[i]:g}, {hi[i]:g}] in {urdf_path.name}; give a rest angle inside them"
+            )
+    if side.q0 is not None and len(side.q0) == len(names):
+        for i, name in enumerate(names):
+            if not lo[i] <= side.q0[i] <= hi[i]:
+                raise RobotError(
+                    f"{side.path}: linearization.q0 puts joint {name!r} at {side.q0[i]:g}, outside its "
+                    f"limits [{lo[i]:g}, {hi[i]:g}] in {urdf_path.name}"
+                )
+
+
 def _check_physical(urdf_path: Path, model, names, q) -> None:
     """A robot mbctl can simulate: every moving body (a link with the links fixed to it,
     and any payload) has a mass > 0 and a positive semi-definite rotational inertia, and
@@ -217,6 +259,7 @@ class Robot:
                   if "Error:" in line]
         if errors:
             raise RobotError(f"{urdf_path}: not a valid URDF ({errors[0]})")
+        _refuse_mimic(urdf_path, urdf_text)
         if not stiffness_scale > 0 or not np.isfinite(stiffness_scale):
             raise RobotError(f"stiffness_scale = {stiffness_scale}; expected a finite number > 0")
         for key, value in (("payload_delta", payload_delta), ("payload_scale", payload_scale)):
@@ -317,6 +360,7 @@ class Robot:
                     f"{urdf_path}: actuated joint {names[i]!r} has effort limit {effort[col]:g} in "
                     f"the URDF; give its torque limit as joints.{names[i]}.effort in {side.path}"
                 )
+        _check_limits(urdf_path, side, model, names, specs)
         q_check = np.array(side.q0) if side.q0 is not None and len(side.q0) == n else np.array(
             [s.rest for s in specs])
         _check_physical(urdf_path, model, names, q_check)
@@ -383,7 +427,26 @@ class Robot:
                     f"expected {self.n} ({', '.join(self.joint_names)})"
                 )
             return q0
-        return self.q_rest.copy()
+        # derived: the springs' rest; a joint without a spring whose rest (0) lies outside
+        # its limits starts at the middle of them (the plant refuses a pose outside)
+        q0 = self.q_rest.copy()
+        lo, hi = self.position_limits()
+        free = (np.diag(self.K) == 0) & ((q0 < lo) | (q0 > hi))
+        q0[free] = 0.5 * (lo[free] + hi[free])
+        return q0
+
+    def position_limits(self) -> tuple[np.ndarray, np.ndarray]:
+        """The joints' position limits [rad or m] (lower, upper), as the plant enforces
+        them: the URDF's, or for a joint without (lower = upper, as URDFs write "no
+        limit") the spring rest +- mbctl.plant.UNLIMITED_TRAVEL."""
+        from mbctl.plant import UNLIMITED_TRAVEL
+
+        lo = np.array(self.model.lowerPositionLimit, float)
+        hi = np.array(self.model.upperPositionLimit, float)
+        unset = ~(lo < hi) | ~np.isfinite(lo) | ~np.isfinite(hi)
+        lo[unset] = self.q_rest[unset] - UNLIMITED_TRAVEL
+        hi[unset] = self.q_rest[unset] + UNLIMITED_TRAVEL
+        return lo, hi
 
     # ------------------------------------------------------------------ dynamics (eq. 1)
     def mass_matrix(self, q, data=None) -> np.ndarray:
@@ -478,8 +541,8 @@ class Robot:
         rows = []
         for f, a in zip(self.output_frame_ids, self.output_axes):
             J = pin.getFrameJacobian(self.model, data, f, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
-            rows.append(J[a])
-        return np.array(rows)
+            rows.append(np.asarray(J).reshape(6, self.model.nv)[a])  # (6,) for a one-joint arm
+        return np.array(rows).reshape(len(rows), self.model.nv)
 
     # ------------------------------------------------------------------ statics (mbctl.statics)
     def static_residual(self, q, data=None) -> tuple[np.ndarray, np.ndarray]:

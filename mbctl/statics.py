@@ -60,18 +60,42 @@ def pose_for_output(robot, y, q_guess=None, *, tol: float = 1e-12, max_iter: int
     y = np.atleast_1d(np.asarray(y, float))
     data = robot.new_data()
     a, p = robot.actuated, robot.passive
+    lo, hi = robot.position_limits()
     for _ in range(max_iter):
         q = find_equilibrium(robot, q)
         err = robot.outputs(q, data) - y
         if np.max(np.abs(err)) < tol:
-            return q
+            return _inside_limits(robot, q, y)
         # Passive joints follow the actuated ones at equilibrium: dq_p = -Kpp^-1 Kpa dq_a.
         import pinocchio as pin
 
         Ks = pin.computeGeneralizedGravityDerivatives(robot.model, data, q) + robot.K
         S = np.eye(robot.n)[:, a]
-        if p.size:
-            S[p] = -np.linalg.solve(Ks[np.ix_(p, p)], Ks[np.ix_(p, a)])
+        if p.size:  # lstsq: a passive joint without spring or gravity (a free rigid mode) stays put
+            S[p] = -np.linalg.lstsq(Ks[np.ix_(p, p)], Ks[np.ix_(p, a)], rcond=None)[0]
         J = robot.output_jacobian(q, data) @ S
         q[a] -= np.linalg.lstsq(J, err, rcond=None)[0]
+        q[a] = np.clip(q[a], lo[a], hi[a])  # the search stays inside the joints' limits
     raise RobotError(f"output {y.tolist()} m is out of reach of {robot.urdf_path.name}")
+
+
+def _inside_limits(robot, q, y) -> np.ndarray:
+    """``q`` with each revolute angle moved by whole turns into the joint's limits (the
+    same pose); a pose that no turn brings inside them is an error naming the joint."""
+    lo, hi = robot.position_limits()
+    q = np.array(q, float)
+    two_pi = 2.0 * np.pi
+    for i in range(q.size):
+        if lo[i] <= q[i] <= hi[i]:
+            continue
+        if robot.model.joints[i + 1].shortname().startswith("JointModelR"):  # revolute (any axis)
+            turned = q[i] + two_pi * np.ceil((lo[i] - q[i]) / two_pi)
+            if turned <= hi[i]:
+                q[i] = turned
+                continue
+        raise RobotError(
+            f"the start pose for the output {np.round(y, 6).tolist()} m puts joint {robot.joint_names[i]!r} at "
+            f"{q[i]:.4g}, outside its limits [{lo[i]:.4g}, {hi[i]:.4g}]; start the reference inside the "
+            "arm's reach within its limits (reference.start), or widen the limits in the URDF"
+        )
+    return q
