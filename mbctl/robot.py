@@ -427,11 +427,14 @@ class Robot:
                     f"expected {self.n} ({', '.join(self.joint_names)})"
                 )
             return q0
-        # derived: the springs' rest; a joint without a spring whose rest (0) lies outside
-        # its limits starts at the middle of them (the plant refuses a pose outside)
+        # derived: the springs' rest; an actuated joint whose rest lies outside its limits
+        # starts at the middle of them (its motor holds it there; the plant refuses a pose
+        # outside the limits). A passive joint's rest is inside them (checked at load).
         q0 = self.q_rest.copy()
         lo, hi = self.position_limits()
-        free = (np.diag(self.K) == 0) & ((q0 < lo) | (q0 > hi))
+        free = np.zeros(self.n, bool)
+        free[self.actuated] = True
+        free &= (q0 < lo) | (q0 > hi)
         q0[free] = 0.5 * (lo[free] + hi[free])
         return q0
 
