@@ -45,7 +45,7 @@ def read_toml(path: Path, error: type[Exception], what: str, text: str | None = 
     """Parse the TOML file ``path`` (or ``text``, its contents read elsewhere); any failure
     is one ``error`` that names the file."""
     try:
-        return tomllib.loads(Path(path).read_text() if text is None else text)
+        return tomllib.loads(Path(path).read_text(encoding="utf-8") if text is None else text)  # TOML is UTF-8
     except FileNotFoundError:
         raise error(f"{path}: {what} not found") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:

@@ -915,6 +915,11 @@ def main() -> None:
     import gc
 
     gc.set_threshold(GC_THRESHOLD, 20, 10)
+    for stream in (sys.stdout, sys.stderr):  # a C/POSIX locale: print what ASCII lacks as \u escapes
+        encoding = (getattr(stream, "encoding", "") or "").lower().replace("-", "")
+        if encoding and encoding != "utf8":
+            with contextlib.suppress(AttributeError, ValueError):
+                stream.reconfigure(errors="backslashreplace")
     try:
         run_app(sys.argv[1:])
     except MbctlError as exc:  # pragma: no cover - commands catch their own

@@ -74,6 +74,28 @@ KERNEL_FILE_SYSTEMS = ("/proc", "/sys", "/dev")
 PARTIAL_SUFFIX = ".partial"
 
 
+def check_name_text(name: str, what: str) -> None:
+    """A name that names a file or directory, and is printed in messages: printable (no
+    newline, no terminal escape)."""
+    if not name.isprintable():
+        raise RunDirectoryError(f"{what} = {name!r} has a control character (a newline, a tab, an escape); "
+                                "expected a printable name on one line")
+
+
+def check_encodable(path: Path, shown) -> None:
+    """A path this locale can name: with a C/POSIX locale (ASCII file names) a non-ASCII
+    name cannot be created."""
+    import sys
+
+    try:
+        os.fsencode(path)
+    except UnicodeEncodeError:
+        raise RunDirectoryError(
+            f"{ascii(str(shown))}: cannot be a file name with this locale's {sys.getfilesystemencoding()} file "
+            "names; use a UTF-8 locale (LC_ALL=C.UTF-8) or PYTHONUTF8=1, or an ASCII name"
+        ) from None
+
+
 def _why(exc: OSError) -> str:
     return exc.strerror or str(exc)
 
@@ -138,6 +160,7 @@ class RunDirectory:
         absolute = Path(os.path.abspath(path))  # '..' folded, the last symlink not followed
         if absolute.name in ("", ".", ".."):
             raise RunDirectoryError(f"{path}: not usable as a run directory; give a directory name")
+        check_encodable(absolute, path)
         self.kind = RUN_KINDS[kind]
         self.path = absolute
         self.parent = absolute.parent

@@ -35,7 +35,18 @@ def resolve_urdf(spec: str | Path) -> Path:
     text = str(spec)
     if text.startswith(EXAMPLE_ROBOT_DATA_PREFIX):
         rel = text[len(EXAMPLE_ROBOT_DATA_PREFIX):]
-        path = example_robot_data_dir() / rel
+        root = example_robot_data_dir()
+        path = root / rel
+        # a name inside the package: relative, no '..', and (links followed) under its robots/
+        if not rel or Path(rel).is_absolute() or ".." in Path(rel).parts or "\0" in rel:
+            raise RobotError(
+                f"{text}: expected a path inside example-robot-data's robots/ folder (relative, without "
+                "'..'), e.g. example-robot-data:double_pendulum_description/urdf/double_pendulum.urdf"
+            )
+        from mbctl.rundir import is_inside
+
+        if path.exists() and not is_inside(path, root):
+            raise RobotError(f"{text}: links outside example-robot-data's robots/ folder")
         if not path.is_file():
             raise RobotError(
                 f"{text}: no such file in example-robot-data (looked at {path}); "

@@ -210,6 +210,9 @@ def check_run_name(name: str, what: str = "study.name") -> str:
             f"{what} = {name!r}; expected a plain name (no '/', not '.' or '..', at most 200 "
             "characters): the run directory is runs/<name> (use --out for another place)"
         )
+    from mbctl.rundir import check_name_text
+
+    check_name_text(name, what)  # printable, one line, a file name in this locale
     return name
 
 
