@@ -247,7 +247,8 @@ class RunDirectory:
             if copy and self.path.is_dir():
                 for entry in os.scandir(self.path):
                     if entry.is_file(follow_symlinks=False):
-                        _link_or_copy(Path(entry.path), self.staging / entry.name)
+                        _link_or_copy(Path(entry.path), self.staging / entry.name,
+                                      link=entry.name.endswith(LINKED_SUFFIXES))
         except OSError as exc:
             self.close()
             raise RunDirectoryError(f"{self.shown}: cannot create the run directory ({_why(exc)})") from None
@@ -390,12 +391,20 @@ def check_kind(path: Path, kind: RunKind, shown) -> None:
         )
 
 
-def _link_or_copy(src: Path, dst: Path) -> None:
-    """A hard link (a report's staging copy of a run costs no space), else a copy."""
-    try:
-        os.link(src, dst, follow_symlinks=False)
-    except OSError:
-        shutil.copy2(src, dst, follow_symlinks=False)
+# The time series and recordings that a command adding to a run (report) never writes:
+# hard-linked into its staging copy (no space, no time); every other file is copied, so a
+# writer that writes in place cannot reach the run through a shared inode.
+LINKED_SUFFIXES = (".npz", ".rrd")
+
+
+def _link_or_copy(src: Path, dst: Path, link: bool) -> None:
+    if link:
+        try:
+            os.link(src, dst, follow_symlinks=False)
+            return
+        except OSError:
+            pass
+    shutil.copy2(src, dst, follow_symlinks=False)
 
 
 def _umask() -> int:
