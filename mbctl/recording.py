@@ -34,6 +34,9 @@ from pathlib import Path
 
 import numpy as np
 
+from mbctl.errors import ConfigError
+from mbctl.trajectories import make_trajectory
+
 APPLICATION_ID = "mbctl"
 
 
@@ -156,8 +159,6 @@ def _log_horizon(rec, res, config) -> None:
     ahead_ms = np.arange(1, Np + 1) * ts * 1e3
     future = None
     if config is not None:
-        from mbctl.trajectories import make_trajectory
-
         traj = make_trajectory(config.reference)
         future = traj.sample(np.arange(res.t.size + Np + 1) * ts)[0]
     colors = {"reference": [40, 160, 60], "predicted": [230, 90, 30], "true_future": [150, 150, 150]}
@@ -228,8 +229,6 @@ def check_recording(path: Path) -> None:
     """Refuse, with one line naming the file, an ``.rrd`` that is not a whole Rerun
     recording (a foreign file, a truncated one): every chunk is read, as a viewer would."""
     import warnings
-
-    from mbctl.errors import ConfigError
 
     try:
         with warnings.catch_warnings():

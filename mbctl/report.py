@@ -25,7 +25,9 @@ from pathlib import Path
 import numpy as np
 
 from mbctl._util import atomic_write
+from mbctl.controllers import baseline
 from mbctl.errors import ConfigError, MbctlError
+from mbctl.rundir import RunDirectory, is_inside
 
 FIGSIZE = (10.0, 7.0)  # inches
 DPI = 120  # -> 1200 x 840 pixels
@@ -258,7 +260,6 @@ def load_run(run_dir: Path) -> Run:
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise _not_a_run(run_dir, f"summary.json is not readable JSON: {exc}") from None
     check_summary(summary, run_dir)
-    from mbctl.rundir import is_inside
 
     controllers = {}
     for name, metrics in summary["controllers"].items():
@@ -492,8 +493,6 @@ def improvements(run: Run) -> dict:
     """name -> (max, RMS) improvement of the error over the baseline controller (the
     registry's, std) in %, 100 (1 - e / e_std); empty when the baseline is not in the run.
     None where the baseline's error is 0 or missing."""
-    from mbctl.controllers import baseline
-
     base_name = baseline()
     if base_name not in run.controllers:
         return {}
@@ -569,8 +568,6 @@ def render_markdown(run: Run, figures: list[str]) -> str:
             lines.append(f"- hint: {hint}")
     imp = improvements(run)
     if imp:
-        from mbctl.controllers import baseline
-
         base = baseline()
         lines += ["", f"## Improvement over {base}", "",
                   f"100 (1 - e / e_{base}); positive is a smaller error than {base}.", "",
@@ -601,8 +598,6 @@ def write_report(run_dir: Path) -> list[Path]:
     report is written as a run is (:mod:`mbctl.rundir`): under the run's lock, into a copy
     of the run (hard links), swapped in when every figure is written, so a report that
     fails leaves the run as it was."""
-    from mbctl.rundir import RunDirectory
-
     run_dir = Path(run_dir)
     load_run(run_dir)  # every check, before the lock (a damaged run is refused at once)
     rundir = RunDirectory(run_dir, "study")

@@ -11,10 +11,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mbctl.controllers import ControllerFailed, _exc_text, plugin_of
 from mbctl.errors import ConfigError, SimulationError
 from mbctl.mpc import FALLBACK, QP_SOLVED, StepLog
 from mbctl.plant import Plant, PlantConfig, SensorConfig, Sensors
 from mbctl.robot import Robot
+from mbctl.studyconfig import KERNELS
 
 METRIC_KEYS = (
     "e_max_mm",
@@ -29,7 +31,6 @@ METRIC_KEYS = (
     "tip_vibration_mm",
 )
 NO_REST_WINDOW = 0.5  # [s]: the window of the rest metrics when the reference never rests
-KERNELS = ("auto", "python", "numba")
 # "auto" compiles a run of at least this many RK4 substeps (20 s at Ts = 1 ms): importing
 # numba and loading its cached kernels costs about 0.5 s, which the compiled loop (about
 # 20 us a step faster) wins back only on long runs (see docs/performance.md).
@@ -136,7 +137,7 @@ def run_closed_loop(
     """
     n, n_in = plant_robot.n, plant_robot.n_in
     sim = Plant(plant_robot, plant, ts)
-    sen = Sensors(sensors, ts, n)
+    sen = Sensors(sensors, ts, n, sensors.resolutions(plant_robot))
     sim.reset(q_init)
     sen.reset(sim.q)
     u0, _ = plant_robot.static_residual(q_init)
@@ -217,16 +218,12 @@ class ControllerFault(SimulationError):
 
 
 def _plugin_of(ctrl) -> str | None:
-    from mbctl.controllers import plugin_of
-
     name = getattr(ctrl, "name", None)
     return plugin_of(name) if isinstance(name, str) else None
 
 
 def _sandboxed(plugin: str, what: str, call, *args, **kwargs):
     """``call(*args, **kwargs)``; anything it raises but Ctrl-C is that plugin's failure."""
-    from mbctl.controllers import ControllerFailed, _exc_text
-
     try:
         return call(*args, **kwargs)
     except KeyboardInterrupt:
@@ -241,8 +238,6 @@ def guard_step(step, n_in: int, plugin: str, limit_s: float | None = None):
     or a step longer than ``limit_s`` [s] (PLUGIN_STEP_LIMIT_S). Returns a float array of
     shape (n_in,). Built-in controllers are not wrapped (no cost in their loop)."""
     import time as _time
-
-    from mbctl.controllers import _exc_text
 
     limit = PLUGIN_STEP_LIMIT_S if limit_s is None else limit_s
     clock = _time.perf_counter

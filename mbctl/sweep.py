@@ -32,9 +32,14 @@ from pathlib import Path
 
 import numpy as np
 
+from mbctl._localcluster import local_cluster
+from mbctl.controllers import CONTROLLERS
+from mbctl._util import atomic_write, tomllib
 from mbctl.errors import ConfigError, MbctlError
-
+from mbctl.robot import Robot
 from mbctl.simulate import METRIC_KEYS
+from mbctl.study import simulate
+from mbctl.studyconfig import controller_side_key, study_from_dict
 
 METRICS = (*METRIC_KEYS, "wall_s")
 BATCH_MAX = 16  # cases per task at most (progress and load balance)
@@ -58,8 +63,6 @@ def batch_sizes(n_cases: int, n_workers: int, most: int = BATCH_MAX) -> list[int
 def parse_value(text: str):
     """A TOML value: '3' -> 3, '0.5' -> 0.5, 'true' -> True, '[0.04, 0.32]' -> [0.04, 0.32],
     '"kalman"' -> 'kalman'; text that is no TOML value stays a string ('kalman')."""
-    from mbctl._util import tomllib
-
     stripped = text.strip()
     low = stripped.lower()
     if low in ("true", "false"):  # TOML is case-sensitive; accept True/False from shells too
@@ -126,8 +129,6 @@ def plan_sweep(raw_study: dict, vary: list[tuple[str, list]], samples: int = 0,
     rounded to the nearest integer, said in ``notes``). A key given twice, ``samples``
     without ``perturb`` (identical cases) and more than MAX_CASES cases without
     ``confirm`` are errors; ``estimate`` is added to the last ("about 3 h; ")."""
-    from mbctl.study import study_from_dict
-
     perturb = perturb or []
     for option, pairs in (("--vary", vary), ("--perturb", perturb)):
         seen: set = set()
@@ -183,9 +184,6 @@ def case_configs(raw_study: dict, source: str, plan: SweepPlan):
     """The resolved study of every case, each carrying its URDF and sidecar text, so a
     worker needs no file of this machine. Robots are checked (and read) once each."""
     import dataclasses
-
-    from mbctl.robot import Robot
-    from mbctl.study import study_from_dict
 
     path = Path(source) if source else None
     texts: dict = {}
@@ -248,8 +246,6 @@ def _reuse_cache() -> dict:
 def run_cases(batch: list, controllers: list[str]) -> list[dict]:
     """Several cases in one task: ``batch`` is [(config, case_id, overrides), ...]; the
     rows of every case, each case with its own outcomes (see :func:`run_case`)."""
-    from mbctl.controllers import CONTROLLERS
-
     missing = [c for c in controllers if c not in CONTROLLERS]
     if missing:  # a plugin installed where the sweep started, not on this worker
         where = _worker_address()
@@ -278,8 +274,6 @@ def _worker_address() -> str:
 
 
 def _run_case(config, case_id, overrides, controllers):
-    from mbctl.study import controller_side_key, simulate
-
     results: dict = {}
     errors: dict = {}
     analysis: list = []
@@ -528,8 +522,6 @@ def run_sweep(raw_study: dict, source: str, plan: SweepPlan, controllers: list[s
         if scheduler:
             address = scheduler
         else:
-            from mbctl._localcluster import local_cluster
-
             address = stack.enter_context(local_cluster(workers or os.cpu_count() or 1))
         try:
             client = Client(address, timeout=f"{timeout:g}s")
@@ -674,8 +666,6 @@ class SweepWriter:
         self._marker()
 
     def _marker(self) -> None:
-        from mbctl._util import atomic_write
-
         text = strict_json(self.meta)
         atomic_write(self.directory / "sweep.json", lambda p: p.write_text(text))
 

@@ -28,7 +28,11 @@ from typing import Callable, Protocol, runtime_checkable
 import numpy as np
 
 from mbctl._util import Registry
+from mbctl.costs import cost_sections, cost_terms
 from mbctl.errors import MbctlError, RegistryError
+from mbctl.estimators import EstimatorConfig, KalmanEstimator
+from mbctl.mpc import MPCConfig, MPCController
+from mbctl.references import make_reference
 
 
 @runtime_checkable
@@ -60,7 +64,7 @@ class ControllerContext:
 
     lm: the linear model (:class:`mbctl.linear.LinearModel`); trajectory: the planned
     reference; n_steps: control steps of the run; mpc: the shared [mpc] tuning; estimator:
-    the [estimator] settings; encoder_resolution: one encoder count [rad] (for the Kalman
+    the [estimator] settings; encoder_resolution: one encoder count per joint [rad or m] (for the Kalman
     filter); sections: the resolved study sections owned by controllers (name ->
     dataclass). A section not given is its dataclass's defaults. ``ctx.bench2`` reads
     as ``ctx.section("bench2")``.
@@ -68,21 +72,23 @@ class ControllerContext:
 
     def __init__(self, lm, trajectory, n_steps: int, mpc=None, estimator=None,
                  encoder_resolution: float = 0.0, sections: dict | None = None, **section_configs):
-        from mbctl.estimators import EstimatorConfig
-        from mbctl.mpc import MPCConfig
-
         self.lm, self.trajectory, self.n_steps = lm, trajectory, n_steps
         self.mpc = mpc if mpc is not None else MPCConfig()
         self.estimator = estimator if estimator is not None else EstimatorConfig()
         self.encoder_resolution = encoder_resolution
         self.sections = {**(sections or {}), **section_configs}
-        owned = controller_sections()
+        owned = {**controller_sections(), **cost_sections()}
         unknown = [key for key in self.sections if key not in owned]
         if unknown:
             raise RegistryError(
-                f"no controller owns the section [{unknown[0]}]; controller sections are "
+                f"no controller or cost term owns the section [{unknown[0]}]; their sections are "
                 f"{', '.join(sorted(owned)) or 'none'}"
             )
+
+    def cost_terms(self) -> list:
+        """The MPC's cost terms (:func:`mbctl.costs.cost_terms`): the [mpc] ones, and the
+        plugin terms whose sections switch them on."""
+        return cost_terms(self.mpc, self.sections)
 
     def section(self, name: str):
         """The resolved config dataclass of the controller section ``name``."""
@@ -91,7 +97,7 @@ class ControllerContext:
     def __getattr__(self, name: str):
         if name.startswith("_") or name == "sections":
             raise AttributeError(name)
-        if name in controller_sections():
+        if name in controller_sections() or name in cost_sections():
             return self.section(name)
         raise AttributeError(f"ControllerContext has no attribute {name!r}")
 
@@ -99,8 +105,6 @@ class ControllerContext:
 def make_estimator(ctx: ControllerContext):
     """The controller-side state estimator of ``ctx.estimator`` (None: the sensors')."""
     if ctx.estimator.kind == "kalman":
-        from mbctl.estimators import KalmanEstimator
-
         return KalmanEstimator(ctx.lm, ctx.estimator, ctx.encoder_resolution)
     return None
 
@@ -182,7 +186,7 @@ def resolve_section(name: str, given: dict, missing: str):
     controller owns. One lookup for the study and the controller context."""
     if name in given:
         return given[name]
-    owned = controller_sections()
+    owned = {**controller_sections(), **cost_sections()}  # plugin cost terms' sections too
     if name not in owned:
         raise RegistryError(missing)
     return owned[name]()
@@ -199,11 +203,8 @@ def baseline() -> str | None:
 
 def mpc_with_reference(ctx: ControllerContext, reference: str, **options):
     """The shared velocity-form MPC with the named reference model (see references.py)."""
-    from mbctl.mpc import MPCController
-    from mbctl.references import make_reference
-
     ref = make_reference(reference, ctx.trajectory, ctx.lm.ts, ctx.mpc.Np, ctx.n_steps, **options)
-    return MPCController(ctx.lm, ref, ctx.mpc, estimator=make_estimator(ctx))
+    return MPCController(ctx.lm, ref, ctx.mpc, estimator=make_estimator(ctx), terms=ctx.cost_terms())
 
 
 def names() -> list[str]:
