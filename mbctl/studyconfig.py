@@ -21,6 +21,7 @@ from mbctl.estimators import EstimatorConfig
 from mbctl.limits import check_steps
 from mbctl.mpc import MPCConfig
 from mbctl.plant import PlantConfig, SensorConfig
+from mbctl.rundir import check_name_text
 from mbctl.trajectories import make_trajectory
 
 KERNELS = ("auto", "python", "numba")  # study.kernels (see mbctl.simulate.resolve_kernels)
@@ -188,6 +189,7 @@ def check_run_name(name: str, what: str = "study.name") -> str:
             f"{what} = {name!r}; expected a plain name (no '/', not '.' or '..', at most 200 "
             "characters): the run directory is runs/<name> (use --out for another place)"
         )
+    check_name_text(name, what)  # printable, one line
     return name
 
 
