@@ -9,6 +9,7 @@ from __future__ import annotations
 import contextlib
 import json
 import math
+import os
 import sys
 from pathlib import Path
 from typing import Annotated, Optional
@@ -127,7 +128,9 @@ FindEquilibriumOption = Annotated[
 
 # Options and arguments that several commands share.
 UrdfArgument = Annotated[str, typer.Argument(help="URDF path, or example-robot-data:<dir>/urdf/<file>.urdf")]
-SidecarOption = Annotated[Optional[Path], typer.Option(help="Actuation sidecar [default: <urdf>.toml].")]
+SidecarOption = Annotated[Optional[Path], typer.Option(
+    help="Actuation sidecar [default: the study's study.sidecar, else <urdf>.toml beside the URDF "
+         "(beside the link, for a linked URDF)].")]
 RunDirArgument = Annotated[Path, typer.Argument(help="A run directory written by `mbctl study`.")]
 
 
@@ -135,9 +138,11 @@ def TsOption(what: str):  # noqa: N802 - an Annotated type, named like one
     return Annotated[float, typer.Option(help=f"Sample time {what} [s].")]
 
 
-def load_target(target: str, set_: list[str] | None, find_equilibrium: bool = False):
+def load_target(target: str, set_: list[str] | None, find_equilibrium: bool = False,
+                sidecar: Path | None = None):
     """The study of ``target``: a study TOML file, or a URDF with the arm's defaults
-    (see :func:`mbctl.study.study_for_urdf`), with the --set overrides applied."""
+    (see :func:`mbctl.study.study_for_urdf`), with the --set overrides applied, and the
+    --sidecar (the key study.sidecar) when given."""
     from mbctl.study import load_study, study_for_urdf
 
     overrides = {}
@@ -150,6 +155,8 @@ def load_target(target: str, set_: list[str] | None, find_equilibrium: bool = Fa
         overrides[key.strip()] = parse_value(value)
     if find_equilibrium:
         overrides["study.find_equilibrium"] = True
+    if sidecar is not None:
+        overrides["study.sidecar"] = os.path.abspath(sidecar)
     if is_study_file(target):
         return load_study(target, overrides)
     return study_for_urdf(target, overrides)
@@ -178,6 +185,7 @@ def study(
     ] = False,
     set_: SetOption = None,
     find_equilibrium: FindEquilibriumOption = False,
+    sidecar: SidecarOption = None,
 ):
     """Run a study: each controller on the same nonlinear plant and sensors.
 
@@ -197,7 +205,7 @@ def study(
         return f"{where} is unfinished; nothing in it was changed" if where else ""
 
     with reported(interrupted=unfinished):
-        config = load_target(target, set_, find_equilibrium)
+        config = load_target(target, set_, find_equilibrium, sidecar)
         result = run_study(config, ctrl, out, record=record, echo=Progress(not (quiet or as_json)))
     figures = []
     if report:
@@ -233,6 +241,7 @@ def analyze(
     set_: SetOption = None,
     find_equilibrium: FindEquilibriumOption = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print the analysis as JSON.")] = False,
+    sidecar: SidecarOption = None,
 ):
     """The closed loop on the linear model: poles, dominant mode, quantisation torque.
 
@@ -243,7 +252,7 @@ def analyze(
     from mbctl.study import check_controllers
 
     with reported():
-        config = load_target(target, set_, find_equilibrium)
+        config = load_target(target, set_, find_equilibrium, sidecar)
         if ctrl is not None:
             check_controllers(config, [ctrl])
         res = analyze_study(config, ctrl, hint=True)
@@ -439,6 +448,7 @@ def sweep(
     ] = 10.0,
     out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Output directory [default: runs/<study>-sweep].")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print every row as JSON (strict: null for missing values).")] = False,
+    sidecar: SidecarOption = None,
 ):
     """Run a grid or a Monte Carlo of variations of a study, for every controller, on Dask.
 
@@ -458,7 +468,7 @@ def sweep(
 
         if workers is not None and workers < 1:
             raise MbctlError(f"--workers {workers}; expected >= 1 (or leave it out: one per core)")
-        raw, source = _raw_study(target)
+        raw, source = _raw_study(target, sidecar)
         config = study_from_dict(raw, Path(source) if source else None)
         out_dir = out or Path("runs") / f"{config.name}-sweep"
         controllers = check_controllers(config, ctrl)
@@ -525,16 +535,21 @@ def _fmt_param(v) -> str:
     return f"{v:.4g}" if isinstance(v, float) else str(v)
 
 
-def _raw_study(target: str) -> tuple[dict, str]:
-    """The raw TOML of a study file (and its path), or a bare-URDF study."""
+def _raw_study(target: str, sidecar: Path | None = None) -> tuple[dict, str]:
+    """The raw TOML of a study file (and its path), or a bare-URDF study; ``sidecar``
+    (--sidecar) sets study.sidecar in either."""
     from mbctl.study import read_study_toml
 
     if is_study_file(target):
-        return read_study_toml(target), target
+        raw = read_study_toml(target)
+        if sidecar is not None:
+            raw = {**raw, "study": {**raw.get("study", {}), "sidecar": os.path.abspath(sidecar)}}
+        return raw, target
     from mbctl.study import study_for_urdf
 
     # the same study `mbctl study <urdf>` runs: the sidecar's default, or one derived from the arm
-    return study_for_urdf(target).to_dict(), ""
+    overrides = {} if sidecar is None else {"study.sidecar": os.path.abspath(sidecar)}
+    return study_for_urdf(target, overrides).to_dict(), ""
 
 
 def _with_source(raw: dict, source: str) -> dict:
@@ -575,6 +590,7 @@ def tune(
     ] = None,
     set_: SetOption = None,
     find_equilibrium: FindEquilibriumOption = False,
+    sidecar: SidecarOption = None,
 ):
     """Tune Np, R, Nc, the passive-joint damping weight and the speed estimate.
 
@@ -591,7 +607,7 @@ def tune(
     try:
         if workers is not None and workers < 1:
             raise MbctlError(f"--workers {workers}; expected >= 1 (or leave it out: one per core)")
-        config = load_target(target, set_, find_equilibrium)
+        config = load_target(target, set_, find_equilibrium, sidecar)
         fixed = {item.partition("=")[0].strip() for item in set_ or []}
         out_dir = out or Path("runs") / f"{config.name}-tune"
         out_dir.mkdir(parents=True, exist_ok=True)
