@@ -38,7 +38,9 @@ from mbctl.sources import (  # noqa: F401  (re-exported)
     _quiet_stderr,
     default_sidecar_path,
     example_robot_data_dir,
+    is_sdf,
     resolve_urdf,
+    urdf_error,
 )
 
 
@@ -277,6 +279,8 @@ class Robot:
         import pinocchio as pin
 
         urdf_path = resolve_urdf(urdf) if urdf_text is None else Path(str(urdf))
+        if is_sdf(urdf_path, urdf_text):  # before the sidecar: an SDF has none to look for
+            raise RobotError(f"{urdf_path}: SDF is not supported; convert it to URDF (mbctl reads URDF only)")
         if sidecar is None:
             sidecar_path = default_sidecar_path(urdf_path, urdf)
             if sidecar_text is None and not sidecar_path.is_file():
@@ -288,6 +292,7 @@ class Robot:
         else:
             sidecar_path = Path(sidecar)
         side = Sidecar.load(sidecar_path, sidecar_text)
+        stderr: list[str] = []
         try:
             with _quiet_stderr() as stderr:
                 if urdf_text is None:
@@ -295,14 +300,12 @@ class Robot:
                 else:
                     model = pin.buildModelFromXML(urdf_text)
         except Exception as exc:  # Pinocchio raises ValueError/RuntimeError by version
-            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            raise RobotError(f"{urdf_path}: not a valid URDF ({first})") from None
+            # urdfdom prints its reason on the C stderr; Pinocchio's exception only says "not valid"
+            raise RobotError(urdf_error(urdf_path, "".join(stderr), exc)) from None
         # urdfdom reports some errors (a mass that is not a number) only on stderr, and
         # Pinocchio then builds the link without it: refuse that URDF too.
-        errors = [line.split("Error:", 1)[1].strip() for line in "".join(stderr).splitlines()
-                  if "Error:" in line]
-        if errors:
-            raise RobotError(f"{urdf_path}: not a valid URDF ({errors[0]})")
+        if "Error:" in "".join(stderr):
+            raise RobotError(urdf_error(urdf_path, "".join(stderr)))
         model, notes = _unwrap_continuous(urdf_path, model, urdf_text)
         model, locked_notes = _lock_joints(urdf_path, side, model)
         notes += locked_notes

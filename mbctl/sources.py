@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import sys
 from pathlib import Path
 
@@ -56,6 +57,47 @@ def default_sidecar_path(urdf: Path, spec: str | Path | None = None) -> Path:
     if spec is not None and str(spec).startswith(EXAMPLE_ROBOT_DATA_PREFIX):
         return Path("robots") / f"{urdf.stem}.toml"
     return urdf.with_suffix(".toml")
+
+
+def is_sdf(path: Path, text: str | None = None) -> bool:
+    """An SDFormat file: named ``.sdf``, or its root element is ``<sdf>``."""
+    if Path(path).suffix.lower() == ".sdf":
+        return True
+    if text is None:
+        try:
+            with open(path, "rb") as f:
+                text = f.read(4096).decode("utf-8", "replace")
+        except OSError:
+            return False
+    head = re.sub(r"<\?.*?\?>|<!--.*?-->", "", text[:4096], flags=re.S).lstrip()
+    return head.startswith("<sdf")
+
+
+def urdf_error(path: Path, captured: str, exc: BaseException | None = None) -> str:
+    """One line for a URDF that urdfdom (Pinocchio's parser) rejects: urdfdom's own reason,
+    read from what it printed on stderr, and what to do about it."""
+    reasons = [line.split("Error:", 1)[1].strip() for line in captured.splitlines() if "Error:" in line]
+    reasons = [r for r in reasons if r]
+    if not reasons:
+        first = str(exc).strip().splitlines()[0] if exc is not None and str(exc).strip() else type(exc).__name__
+        return f"{path}: not a valid URDF ({first})"
+    reason = reasons[0]
+    xml = re.search(r"XML_ERROR_(\w+).*?Line number=(\d+)", reason)
+    if xml:
+        return (f"{path}: not a valid URDF: not well-formed XML near line {xml.group(2)} (urdfdom: "
+                f"XML_ERROR_{xml.group(1)}; an element left open is reported where it opens); fix the XML")
+    todo = "fix the URDF there (urdfdom's check_urdf shows the same)"
+    if "Could not find the 'robot' element" in reason:
+        todo = "a URDF's root element is <robot name=\"...\">"
+    elif "To fix this problem" in reason:  # urdfdom says what to do itself (a missing parent link)
+        todo = ""
+    elif m := re.search(r"child link \[(.+?)\] of joint \[(.+?)\] not found", reason):
+        todo = f"add <link name=\"{m.group(1)}\"/>, or make the <child> of joint {m.group(2)} a link that exists"
+    elif "has no known type" in reason:
+        todo = "a joint's type is revolute, prismatic, continuous or fixed"
+    elif "is not unique" in reason:
+        todo = "give each link and joint its own name"
+    return f"{path}: not a valid URDF: {reason.rstrip('.')}" + (f"; {todo}" if todo else "")
 
 
 @contextlib.contextmanager
