@@ -712,6 +712,7 @@ def info(
             "damping_ratios": [m.damping_ratio for m in modes],
             "rigid_body_poles": lm.rigid_body_modes(),
             "zeros": [[z.real, z.imag] for z in zeros],
+            "right_half_plane_zeros": [[z.real, z.imag] for z in _right_half_plane(zeros)],
             "channel_zeros": {k: [[z.real, z.imag] for z in v] for k, v in channels.items()},
             "non_minimum_phase": lm.non_minimum_phase(),
         }, indent=2))
@@ -742,11 +743,21 @@ def info(
     lines.append(f"  open-loop unstable poles [rad/s]: {_fmt_complex(unstable) if unstable else 'none'}")
     for k, m in enumerate(modes, 1):
         lines.append(f"  mode {k}: {m.freq_hz:.4f} Hz, damping ratio {m.damping_ratio:.4f}")
-    for ch, z in channels.items():
-        lines.append(f"  zeros {ch} [rad/s]: {_fmt_complex(z)}")
     nmp = lm.non_minimum_phase()
-    lines.append(f"  non-minimum phase: {'yes' if nmp else 'no'}"
-                 + (" (right-half-plane zero)" if nmp else ""))
+    rhp = _right_half_plane(zeros)
+    if robot.n_in == 1:  # one channel: its zeros are the transmission zeros
+        for ch, z in channels.items():
+            lines.append(f"  zeros {ch} [rad/s]: {_fmt_complex(z)}")
+        lines.append(f"  non-minimum phase: {'yes' if nmp else 'no'}"
+                     + (f" (right-half-plane zero {_fmt_complex(rhp)})" if nmp else ""))
+    else:  # MIMO: the transmission zeros of u -> y decide the phase, not each channel's
+        lines.append(f"  transmission zeros, all inputs -> all outputs [rad/s]: {_fmt_complex(zeros)}")
+        lines.append(f"  non-minimum phase: {'yes' if nmp else 'no'} (right-half-plane transmission zeros: "
+                     f"{_fmt_complex(rhp)})")
+        lines.append("  zeros of each input alone to each output (a channel's own, which do not decide "
+                     "the phase of the MIMO arm):")
+        for ch, z in channels.items():
+            lines.append(f"    {ch} [rad/s]: {_fmt_complex(z)}")
     typer.echo("\n".join(lines))
 
 
@@ -754,6 +765,14 @@ def _coordinate_units(robot) -> str:
     """"rad" when every coordinate is an angle, else the unit of each, "(m, rad)"."""
     units = [robot.unit(i, "q") for i in range(robot.n)]
     return units[0] if len(set(units)) == 1 else f"({', '.join(units)})"
+
+
+def _right_half_plane(z) -> list:
+    """The zeros in the open right half plane (the tolerance of LinearModel.non_minimum_phase)."""
+    import numpy as np
+
+    z = np.asarray(z)
+    return [x for x in z if x.real > 1e-9 * max(1.0, np.abs(z).max(initial=1.0))]
 
 
 def _fmt_complex(values) -> str:

@@ -88,3 +88,28 @@ def test_a_linked_urdf_finds_the_sidecar_beside_the_link(link, driven):
     robot = Robot.load(path)
     assert robot.sidecar.path == path.with_suffix(".toml")
     assert robot.joint_names[robot.actuated[0]] == driven
+
+
+def test_info_reports_mimo_zeros_consistently():
+    """A MIMO arm's phase is its transmission zeros' (printed), not each channel's."""
+    urdf, sidecar = shelf_arm("ur5_3in")
+    robot = Robot.load(urdf, sidecar)
+    lm = linearize(robot, robot.default_q0(), 0.001)
+    res = runner.invoke(app, ["info", urdf, "--sidecar", sidecar])
+    assert res.exit_code == 0, res.output
+    out = res.output
+    assert "transmission zeros, all inputs -> all outputs [rad/s]:" in out
+    # some single channels have right-half-plane zeros, the MIMO arm has none: both are said
+    assert any(np.any(lm.channel_zeros(i, j).real > 1e-6) for i in range(3) for j in range(3))
+    assert not lm.non_minimum_phase()
+    assert "non-minimum phase: no (right-half-plane transmission zeros: none)" in out
+    assert "which do not decide the phase of the MIMO arm" in out
+    # and where the MIMO arm has one, it is printed beside the yes
+    res = runner.invoke(app, ["info", str(ROOT / "robots" / "threelink_2in.urdf"), "--json"])
+    import json
+
+    d = json.loads(res.output)
+    assert d["non_minimum_phase"] and len(d["right_half_plane_zeros"]) == 1
+    text = runner.invoke(app, ["info", str(ROOT / "robots" / "threelink_2in.urdf")]).output
+    rhp = d["right_half_plane_zeros"][0][0]
+    assert f"non-minimum phase: yes (right-half-plane transmission zeros: {rhp:.4f})" in text
