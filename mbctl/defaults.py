@@ -11,7 +11,7 @@
   the first joint through every joint to the first output frame), shared equally among the
   outputs. It lasts ``MOVE_PERIODS`` periods of the slowest vibration mode (within
   ``MOVE_TIME_RANGE``), and is followed by a rest of ``REST_PERIODS`` such periods (at
-  least ``MIN_REST`` s), long enough to see a passive joint swing.
+  least ``MIN_REST`` s and at most ``MAX_REST`` s), long enough to see a passive joint swing.
 - **Horizon.** With Nc = 1 the gain is proportional to the horizon sum of the tip's step
   response; a non-minimum-phase arm's sum starts with the wrong sign. Np is one of
   ``NP_MARGINS`` times the step at which it takes its final sign (at least ``NP_MIN``),
@@ -34,6 +34,10 @@ MOVE_PERIODS = 10.0  # move time in periods of the slowest vibration mode [-]
 MOVE_TIME_RANGE = (1.0, 5.0)  # [s]
 REST_PERIODS = 5.0
 MIN_REST = 0.5  # [s]
+# An open-loop mode of the driven joints (no spring: the motors hold them in closed loop)
+# can be very slow: the UR5 with three inputs (robots/ur5_3in.toml) has one at 0.068 Hz,
+# which gave a 73 s rest. The passive swing shows within a few seconds of rest.
+MAX_REST = 5.0  # [s]
 NP_MARGINS = (1.5, 2.5, 4.0)
 NP_MIN = 20
 RHO_CANDIDATES = tuple(float(f"{v:.3g}") for v in np.logspace(-3, 3, 13))  # 2 a decade
@@ -64,7 +68,7 @@ def derived_reference(robot, lm) -> dict:
     period = 1.0 / f_slow
     lo, hi = MOVE_TIME_RANGE
     move = float(np.clip(MOVE_PERIODS * period, lo, hi))
-    rest = float(max(MIN_REST, REST_PERIODS * period))
+    rest = float(np.clip(REST_PERIODS * period, MIN_REST, MAX_REST))
     half = 0.5 * TRAVEL_FRACTION * reach(robot, lm.q0) / np.sqrt(lm.n_out)
     y0 = lm.y0
     start = [float(round(v, 6)) for v in y0 - half]

@@ -113,3 +113,14 @@ def test_info_reports_mimo_zeros_consistently():
     text = runner.invoke(app, ["info", str(ROOT / "robots" / "threelink_2in.urdf")]).output
     rhp = d["right_half_plane_zeros"][0][0]
     assert f"non-minimum phase: yes (right-half-plane transmission zeros: {rhp:.4f})" in text
+
+
+def test_derived_rest_times_stay_bounded_on_every_shelf_arm():
+    """A slow open-loop mode of the driven joints (UR5, three inputs: 0.068 Hz) gave a 73 s rest."""
+    from mbctl.defaults import MAX_REST, MIN_REST, derived_reference
+
+    urdf, sidecar = shelf_arm("ur5_3in")
+    robot = Robot.load(urdf, sidecar)
+    lm = linearize(robot, robot.default_q0(), 0.001)
+    assert lm.modes()[0].freq_hz < 0.1  # the slow mode is still there
+    assert MIN_REST <= derived_reference(robot, lm)["rest_time"] <= MAX_REST == 5.0
