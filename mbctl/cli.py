@@ -16,6 +16,10 @@ from typing import Annotated, Optional
 
 import typer
 
+# Lazy imports: each command imports its stage (study, sweep, tune, report) inside its
+# function, so that `mbctl --help` and argument errors load none of them: importing them at
+# the top measured 1.9-2.5 s against 0.7-1.0 s for mbctl.cli alone (3 runs each, load 14,
+# `python -c "import mbctl.study, mbctl.sweep, mbctl.tune, mbctl.report"`).
 from mbctl.errors import MbctlError
 
 app = typer.Typer(
@@ -55,8 +59,9 @@ def reported(interrupted=None, os_error=None):
         yield
     except MbctlError as exc:
         _fail(str(exc))
-    except KeyboardInterrupt:
-        _interrupted(interrupted() if interrupted is not None else "")
+    except KeyboardInterrupt as exc:
+        message = getattr(exc, "message", None)  # mbctl.rundir.RunInterrupted: what was kept, and where
+        _interrupted(message or (interrupted() if interrupted is not None else ""))
     except OSError as exc:
         if os_error is None:
             raise
@@ -221,13 +226,17 @@ def study(
         for path in figures:
             typer.echo(f"  wrote {path}")
         if spawn:
+            if not result.recordings:
+                _fail("--spawn: this run wrote no recordings (recording is off); run it without --no-record "
+                      "(or record.enabled = true)")
             _open_viewer(list(result.recordings.values()))
     from mbctl.simulate import any_diverged
 
     if any_diverged(result.results):
-        bad = [f"{n} ({r.metrics['message']})" for n, r in result.results.items()
+        bad = [(r.metrics.get("status"), f"{n} ({r.metrics['message']})") for n, r in result.results.items()
                if r.metrics.get("status") != "ok"]
-        typer.echo(f"mbctl: error: diverged: {'; '.join(bad)}; every controller's outcome is in "
+        kinds = " or ".join(sorted({k for k, _ in bad}))  # diverged, failed (a plugin that broke its contract)
+        typer.echo(f"mbctl: error: {kinds}: {'; '.join(t for _, t in bad)}; every controller's outcome is in "
                    f"{result.out_dir / 'summary.json'}", err=True)
         raise typer.Exit(code=1)
 
@@ -248,7 +257,7 @@ def analyze(
     Built from the study's own controller, sensors and actuator lag. std, erd and preview
     share their poles (only the feedforward differs). Active constraints (a saturated
     input box, bench2's output band) are outside this linear analysis."""
-    from mbctl.analysis import analyze_study
+    from mbctl.preflight import analyze_study
     from mbctl.study import check_controllers
 
     with reported():
@@ -297,15 +306,26 @@ def view(
     ctrl: Annotated[Optional[list[str]], typer.Option("--ctrl", "-c", help="Only these controllers.")] = None,
 ):
     """Open a past run's recordings in the Rerun viewer (needs a display)."""
+    from mbctl.recording import check_recording
+    from mbctl.report import load_run
     from mbctl.rundir import is_inside
 
-    # only recordings inside the run directory (a link to a file elsewhere is not opened)
-    paths = sorted(p for p in Path(run_dir).glob("*.rrd") if p.is_file() and is_inside(p, Path(run_dir)))
-    if ctrl:
-        paths = [p for p in paths if p.stem in ctrl]
-    if not paths:
-        _fail(f"{run_dir}: no .rrd recordings" + (f" for {', '.join(ctrl)}" if ctrl else "")
-              + "; run `mbctl study` with recording on")
+    with reported():
+        run = load_run(Path(run_dir))  # every field and array of the run, before anything opens
+        if ctrl:
+            unknown = [c for c in ctrl if c not in run.controllers]
+            if unknown:
+                raise MbctlError(f"{run_dir}: no controller {unknown[0]!r} in this run; it has "
+                                 f"{', '.join(run.controllers)}")
+        # only recordings of the run's controllers, inside the run directory (a link to a
+        # file elsewhere is not opened), each a whole Rerun recording
+        paths = [Path(run_dir) / f"{name}.rrd" for name in (ctrl or run.controllers)]
+        paths = [p for p in paths if p.is_file() and is_inside(p, Path(run_dir))]
+        if not paths:
+            raise MbctlError(f"{run_dir}: no .rrd recordings" + (f" for {', '.join(ctrl)}" if ctrl else "")
+                             + "; run `mbctl study` with recording on")
+        for path in paths:
+            check_recording(path)
     _open_viewer(paths)
 
 
@@ -360,11 +380,15 @@ def format_summary(result) -> str:
     ]
     for name, res in result.results.items():
         m = res.metrics
+
+        def num(key, spec):  # "-" for a controller that failed before its first step
+            return "-" if m.get(key) is None else format(m[key], spec)
+
         rows.append((
-            name, m.get("status", "ok"), f"{m['e_max_mm']:.2f}", f"{m['e_rms_mm']:.2f}",
-            f"{m['passive_swing_rad']:.3f}", f"{m['tip_vibration_mm']:.2f}", f"{m['tau_max_nm']:.3f}",
-            f"{m['tau_rms_nm']:.4f}", f"{m['solve_us_median']:.1f}", f"{m['solve_us_p99']:.1f}",
-            str(m["fallbacks"]), "-" if m["band_violations"] is None else str(m["band_violations"]),
+            name, m.get("status", "ok"), num("e_max_mm", ".2f"), num("e_rms_mm", ".2f"),
+            num("passive_swing_rad", ".3f"), num("tip_vibration_mm", ".2f"), num("tau_max_nm", ".3f"),
+            num("tau_rms_nm", ".4f"), num("solve_us_median", ".1f"), num("solve_us_p99", ".1f"),
+            num("fallbacks", "d"), num("band_violations", "d"),
         ))
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     lines = [f"study {cfg.name}: {Path(cfg.robot).name}, Ts = {cfg.ts * 1e3:g} ms, "
@@ -394,6 +418,8 @@ def format_summary(result) -> str:
         lines.append("per output (max|e| / RMS e, mm):")
         for name, res in result.results.items():
             m = res.metrics
+            if any(f"e_max_mm[{lab}]" not in m for lab in labels):
+                continue  # failed before its first step
             per = ", ".join(
                 f"{lab} {m[f'e_max_mm[{lab}]']:.2f} / {m[f'e_rms_mm[{lab}]']:.2f}" for lab in labels
             )
@@ -448,6 +474,8 @@ def sweep(
     ] = 10.0,
     out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Output directory [default: runs/<study>-sweep].")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print every row as JSON (strict: null for missing values).")] = False,
+    yes: Annotated[bool, typer.Option("--yes", help="Run a sweep of more cases than mbctl runs unasked "
+                                      "(mbctl.sweep.MAX_CASES).")] = False,
     sidecar: SidecarOption = None,
 ):
     """Run a grid or a Monte Carlo of variations of a study, for every controller, on Dask.
@@ -459,38 +487,62 @@ def sweep(
     sidecar text, so workers need no shared file system. The exit status is 1 when any
     (case, controller) failed or diverged; the CSV and the figure are written anyway.
     """
+    from mbctl.rundir import RunDirectory, RunInterrupted, keep_message
+
     out_dir = None
     with reported(interrupted=lambda: f"{out_dir or 'the sweep'} is unfinished",
                   os_error=lambda exc: f"{out_dir}: cannot write the sweep ({exc.strerror or exc})"):
         from mbctl.study import check_controllers, study_from_dict
-        from mbctl.sweep import (case_configs, parse_perturb, parse_vary, plan_sweep, plot_sweep,
-                                 run_sweep, strict_json, write_csv)
+        from mbctl.sweep import (SchedulerLost, SweepWriter, case_configs, parse_perturb, parse_vary,
+                                 plan_sweep, plot_sweep, run_sweep, strict_json)
 
         if workers is not None and workers < 1:
             raise MbctlError(f"--workers {workers}; expected >= 1 (or leave it out: one per core)")
         raw, source = _raw_study(target, sidecar)
         config = study_from_dict(raw, Path(source) if source else None)
         out_dir = out or Path("runs") / f"{config.name}-sweep"
+        rundir = RunDirectory(out_dir, "sweep")
+        rundir.check()  # before any work: a directory that is not a sweep's is refused
         controllers = check_controllers(config, ctrl)
         plan = plan_sweep(
             raw if not source else _with_source(raw, source),
             [parse_vary(v) for v in vary or []], samples, [parse_perturb(p) for p in perturb or []], seed,
+            confirm=yes, estimate=_sweep_estimate(config, vary, samples, controllers, scheduler, workers),
         )
         if not plan.keys:
             raise MbctlError("nothing to sweep: give --vary section.key=V1,V2 or --samples N --perturb ...")
+        for note in plan.notes:
+            typer.echo(f"mbctl: note: {note}", err=True)
         configs = case_configs(raw, source, plan)
-        from mbctl.study import prepare, preflight
+        from mbctl.build import prepare
+        from mbctl.preflight import preflight
 
         nominal = preflight(config, controllers, prepare(config))  # of the nominal study
         for line in nominal.warnings() if nominal is not None else []:
             typer.echo(f"mbctl: warning: pre-flight (nominal study): {line}", err=True)
-        out_dir.mkdir(parents=True, exist_ok=True)
         typer.echo(f"sweep: {len(plan.cases)} cases x {len(controllers)} controllers "
                    f"({', '.join(controllers)}) on {scheduler or 'a local cluster'}", err=True)
-        result = run_sweep(raw, source, plan, controllers, scheduler=scheduler, workers=workers,
-                           progress=_bar("cases"), configs=configs, timeout=timeout)
-        csv_path = write_csv(result, out_dir / "sweep.csv")
-        fig = plot_sweep(result, out_dir / "sweep.png")
+        with rundir:
+            writer = SweepWriter(rundir.open(), plan, controllers, source)
+            try:
+                result = run_sweep(raw, source, plan, controllers, scheduler=scheduler, workers=workers,
+                                   progress=_bar("cases"), configs=configs, timeout=timeout, on_rows=writer.add)
+            except KeyboardInterrupt:
+                done = writer.stop(controllers)
+                raise RunInterrupted(keep_message(rundir, f"{done} of {len(plan.cases)} cases done" if done
+                                                  else None)) from None
+            except SchedulerLost as exc:
+                done = writer.stop(controllers)
+                where = keep_message(rundir, "cases" if done else None, short=True)
+                raise MbctlError(f"{exc}" + (f", {where}" if where else "")) from None
+            except BaseException:
+                writer.close()
+                raise
+            csv_name = writer.finish(result).name
+            fig = plot_sweep(result, rundir.staging / "sweep.png")
+            rundir.commit()
+        csv_path = out_dir / csv_name
+        fig = out_dir / fig.name if fig is not None else None
     if as_json:
         typer.echo(strict_json(result.rows))
     else:
@@ -529,6 +581,27 @@ def format_sweep(result, plan, controllers, samples, csv_path, fig) -> str:
         lines.append(f"{row['status']}: case {row['case']} ({params}) {row['controller']}: {row['error']}")
     lines.append(f"wrote {csv_path}" + (f" and {fig}" if fig else ""))
     return "\n".join(lines)
+
+
+def _sweep_estimate(config, vary, samples, controllers, scheduler, workers) -> str:
+    """A rough wall time of a sweep, for the refusal of a very large one."""
+    import os
+
+    from mbctl.sweep import STEP_COST_S
+    from mbctl.trajectories import make_trajectory
+
+    try:
+        n_values = [len([v for v in spec.partition("=")[2].split(",") if v.strip()]) for spec in vary or []]
+        n_cases = math.prod(n_values) * max(1, samples)
+        n_steps = (config.duration or make_trajectory(config.reference).duration) / config.ts
+        n_workers = workers or (None if scheduler else os.cpu_count() or 1)
+        seconds = n_cases * len(controllers) * n_steps * STEP_COST_S / (n_workers or 1)
+    except Exception:  # noqa: BLE001 - an estimate only; the plan's own checks come next
+        return ""
+    when = f"{seconds / 3600:.1f} h" if seconds >= 3600 else f"{seconds / 60:.0f} min"
+    on = f"{n_workers} workers" if n_workers else "one worker (more divide it)"
+    return (f"{n_cases * len(controllers)} runs of {n_steps:.0f} steps, roughly {when} on {on} "
+            f"at {STEP_COST_S * 1e3:g} ms a step; ")
 
 
 def _fmt_param(v) -> str:
@@ -602,31 +675,55 @@ def tune(
     tuned.toml (run it with `mbctl study DIR/tuned.toml`), pareto.png and candidates.csv.
     Exit status 1 when no candidate meets every constraint."""
     from mbctl import tune as tn
+    from mbctl.rundir import RunDirectory
 
     out_dir = None
     try:
         if workers is not None and workers < 1:
             raise MbctlError(f"--workers {workers}; expected >= 1 (or leave it out: one per core)")
+        if not (math.isfinite(swing_bound) and swing_bound > 0):
+            raise MbctlError(f"--swing-bound {swing_bound:g} rad; expected a finite number > 0")
+        if not (math.isfinite(std_ratio) and std_ratio >= 0):
+            raise MbctlError(f"--std-ratio {std_ratio:g}; expected a finite number >= 0 (0 drops the check)")
         config = load_target(target, set_, find_equilibrium, sidecar)
         fixed = {item.partition("=")[0].strip() for item in set_ or []}
         out_dir = out or Path("runs") / f"{config.name}-tune"
-        out_dir.mkdir(parents=True, exist_ok=True)
+        # one run-directory discipline (mbctl.rundir): a directory that is not a tune's is
+        # refused before any work, and the results replace an earlier tune's as a whole
+        rundir = RunDirectory(out_dir, "tune")
+        rundir.check()
         result = tn.tune(config, ctrl, budget=budget, seeds=seeds, swing_bound=swing_bound, std_ratio=std_ratio,
                          fixed=fixed,
                          scheduler=scheduler, workers=workers, progress_linear=_bar("candidates (linear)"),
                          progress_plant=_bar("runs (plant)"), echo=lambda s: typer.echo(s, err=True))
-        csv_path = tn.write_candidates(result, out_dir / "candidates.csv")
-        fig = tn.plot_pareto(result, out_dir / "pareto.png") if result.kept else None
-        tuned = tn.write_tuned(result, out_dir / "tuned.toml") if result.chosen is not None else None
+        with rundir:
+            staging = rundir.open()
+            names = [tn.write_candidates(result, staging / "candidates.csv").name]
+            names.append(tn.plot_pareto(result, staging / "pareto.png").name if result.kept else None)
+            names.append(tn.write_tuned(result, staging / "tuned.toml").name if result.chosen is not None else None)
+            _write_tune_marker(staging, result)
+            rundir.commit()
+        csv_path, fig, tuned = (out_dir / n if n else None for n in names)
     except MbctlError as exc:
         _fail(str(exc))
     except KeyboardInterrupt:
-        _interrupted(f"{out_dir or 'the tune'} is unfinished")
+        _interrupted(f"{out_dir or 'the tune'} is unfinished; nothing in it was changed")
     except OSError as exc:
-        _fail(f"{out_dir}: cannot write the tune's results ({exc.strerror or exc})")
+        _fail(f"{out_dir}: cannot write the tune's results ({exc.strerror or exc}); nothing in it was changed")
     typer.echo(format_tune(result, csv_path, fig, tuned))
     if result.chosen is None:
         _fail(tn.failure_message(result) + f"; every candidate is in {csv_path}")
+
+
+def _write_tune_marker(directory: Path, result) -> None:
+    """tune.json, the marker of a tune's directory (mbctl.rundir)."""
+    from mbctl._util import atomic_write
+
+    meta = {"kind": "tune", "complete": True, "study": result.config.name, "controller": result.controller,
+            "candidates": len(result.candidates),
+            "chosen": result.chosen.id if result.chosen is not None else None}
+    text = json.dumps(meta, indent=2)
+    atomic_write(directory / "tune.json", lambda p: p.write_text(text))
 
 
 def format_tune(result, csv_path, fig, tuned) -> str:
