@@ -80,6 +80,6 @@ def test_a_linked_urdf_takes_the_sidecar_beside_the_link_in_every_command(tmp_pa
     assert res.exit_code == 0 and "(sidecar " + str(ROBOTS / "pendubot.toml") in res.output, res.output
     from mbctl.study import prepare
 
-    robot = prepare(config)[0]
+    robot = prepare(config).model_robot
     assert robot.sidecar.path == ROBOTS / "pendubot.toml"
     assert robot.joint_names[robot.actuated[0]] == "shoulder"
