@@ -573,15 +573,17 @@ class Plant:
         bad = ~(np.isfinite(q) & (q >= self._q_lo) & (q <= self._q_hi))
         if bad.any():
             i = int(np.argmax(bad))
+            unit = self.robot.unit(i, "q")  # rad, or m on a prismatic joint
             raise SimulationError(
-                f"simulation diverged: joint {names[i]!r} at {q[i]:.4g} rad left "
+                f"simulation diverged: joint {names[i]!r} at {q[i]:.4g} {unit} left "
                 + ("mbctl's travel bound (the URDF gives no limits) " if self._q_unset[i] else "its limits ")
-                + f"[{self._q_lo[i]:.4g}, {self._q_hi[i]:.4g}] rad", joint=names[i]
+                + f"[{self._q_lo[i]:.4g}, {self._q_hi[i]:.4g}] {unit}", joint=names[i]
             )
         i = int(np.argmax(~(np.abs(v) <= self._v_max)))
+        unit = self.robot.unit(i, "v")
         raise SimulationError(
-            f"simulation diverged: joint {names[i]!r} at {v[i]:.4g} rad/s, over its "
-            f"speed bound ({self._v_max[i]:g} rad/s)", joint=names[i]
+            f"simulation diverged: joint {names[i]!r} at {v[i]:.4g} {unit}, over its "
+            f"speed bound ({self._v_max[i]:g} {unit})", joint=names[i]
         )
 
     def energy(self) -> float:

@@ -114,3 +114,17 @@ def test_a_prismatic_joints_residual_is_a_force_in_newtons():
     robot.P[1, 0] = 1.0  # the pole driven, the cart passive
     with pytest.raises(RobotError, match=r"joint 'cart_slider' has a residual force of 0\.5 N that"):
         linearize(robot, np.array([0.1, 0.0]), 0.001)
+
+
+def test_a_prismatic_joints_divergence_is_in_metres():
+    from mbctl.errors import SimulationError
+    from mbctl.plant import Plant, PlantConfig
+
+    robot = Robot.load(CARTPOLE)
+    plant = Plant(robot, PlantConfig(substeps=1), 0.001)
+    plant.reset(np.array([2.5, 0.0]))  # the cart past its rail's end (URDF limits +-2.4 m)
+    with pytest.raises(SimulationError, match=r"joint 'cart_slider' at 2\.5 m left its limits \[-2\.4, 2\.4\] m$"):
+        plant.step(np.zeros(1))
+    plant.reset(np.array([0.0, 0.0]), v=np.array([60.0, 0.0]))  # 10x its 5 m/s velocity limit is 50 m/s
+    with pytest.raises(SimulationError, match=r"joint 'cart_slider' at \S+ m/s, over its speed bound \(50 m/s\)"):
+        plant.step(np.zeros(1))
