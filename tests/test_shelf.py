@@ -124,3 +124,10 @@ def test_derived_rest_times_stay_bounded_on_every_shelf_arm():
     lm = linearize(robot, robot.default_q0(), 0.001)
     assert lm.modes()[0].freq_hz < 0.1  # the slow mode is still there
     assert MIN_REST <= derived_reference(robot, lm)["rest_time"] <= MAX_REST == 5.0
+
+
+def test_docs_arms_lists_every_shelf_arm():
+    text = (ROOT / "docs" / "arms.md").read_text()
+    table = text[text.index("## The shelf"):]
+    for name in SHELF:
+        assert table.count(f"| `{name}` |") >= 2, name  # what it is, and what its study printed
