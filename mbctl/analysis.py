@@ -201,6 +201,7 @@ class Analysis:
             "horizon_s": num(self.horizon_s),
             "hints": list(self.hints),
             "notes": list(self.notes),
+            "effort_units": list(self.effort_units),
         }
 
     def warnings(self) -> list[str]:

@@ -374,8 +374,11 @@ def speed_estimate_label(cfg) -> str:
 
 def format_summary(result) -> str:
     cfg = result.config
+    # the inputs' effort unit: N m for motors on revolute joints, N for forces on prismatic ones
+    units = set(getattr(result.analysis, "effort_units", ()) or ("N m",))
+    tau = "N" if units == {"N"} else ("Nm" if units == {"N m"} else "Nm|N")
     rows = [
-        ("controller", "status", "max|e| mm", "RMS e mm", "swing rad", "vib. mm", "max|tau| Nm", "RMS tau Nm",
+        ("controller", "status", "max|e| mm", "RMS e mm", "swing rad", "vib. mm", f"max|tau| {tau}", f"RMS tau {tau}",
          "solve med us", "solve p99 us", "fallbacks", "band viol."),
     ]
     for name, res in result.results.items():

@@ -128,3 +128,16 @@ def test_a_prismatic_joints_divergence_is_in_metres():
     plant.reset(np.array([0.0, 0.0]), v=np.array([60.0, 0.0]))  # 10x its 5 m/s velocity limit is 50 m/s
     with pytest.raises(SimulationError, match=r"joint 'cart_slider' at \S+ m/s, over its speed bound \(50 m/s\)"):
         plant.step(np.zeros(1))
+
+
+def test_a_cart_studys_summary_gives_the_force_in_newtons(tmp_path):
+    res = runner.invoke(app, ["study", str(CARTPOLE), "--ctrl", "std", "--no-record", "-q", "--out",
+                              str(tmp_path / "run"), "--set", "study.duration=0.05", "--json"])
+    assert res.exit_code == 0, res.output
+    text = runner.invoke(app, ["study", str(CARTPOLE), "--ctrl", "std", "--no-record", "-q", "--out",
+                               str(tmp_path / "run2"), "--set", "study.duration=0.05"]).output
+    assert "max|tau| N  RMS tau N" in text and "Nm" not in text.splitlines()[1]
+    import json
+
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["analysis"]["effort_units"] == ["N"]
