@@ -149,6 +149,8 @@ def simulate(config: StudyConfig, controllers: list[str] | None = None, *, horiz
     if reuse is not None and entry is None:
         entry = reuse[key] = {"model": prepared, "ctrls": {}, "ctx": None}
     check_work(config, controllers, model_robot, n_steps, horizon_every)
+    for note in model_robot.notes if echo is not None else ():  # joints locked by default, ...
+        echo.warn(note)
     # the plant's substeps are a property of the arm: resolved once, not per controller
     plant_config = config.plant
     if not plant_config.substeps:

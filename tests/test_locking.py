@@ -128,3 +128,20 @@ def test_a_continuous_joint_is_read_as_revolute_with_a_note():
     la, lb = linearize(cont, ts=0.001), linearize(rev, ts=0.001)
     np.testing.assert_allclose(la.Ac, lb.Ac, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(la.Bc, lb.Bc, rtol=1e-12, atol=1e-12)
+
+
+def test_study_and_info_say_which_joints_were_locked_by_default(tmp_path):
+    from typer.testing import CliRunner
+
+    from mbctl.cli import app
+
+    side = tmp_path / "ur5.toml"
+    side.write_text(MOVING + "[linearization]\nq0 = [1.5707963267948966, 0.0, 0.0]\n")
+    runner = CliRunner()
+    res = runner.invoke(app, ["info", UR5, "--sidecar", str(side), "--find-equilibrium"])
+    assert res.exit_code == 0, res.output
+    assert "note: ur5.toml does not name shoulder_pan_joint, wrist_2_joint, wrist_3_joint: locked at 0" in res.output
+    res = runner.invoke(app, ["study", UR5, "--sidecar", str(side), "--ctrl", "std", "--no-record", "-q",
+                              "--find-equilibrium", "--out", str(tmp_path / "run"), "--set", "study.duration=0.02"])
+    assert res.exit_code == 0, res.output
+    assert "mbctl: warning: ur5.toml does not name shoulder_pan_joint, wrist_2_joint, wrist_3_joint" in res.output
