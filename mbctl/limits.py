@@ -26,7 +26,16 @@ MAX_RK4_STEPS = 100_000_000  # over all controllers: about 25 min at US_PER_RK4_
 MAX_MEMORY_BYTES = 4 * 2**30  # dense matrices of one controller + every time series
 
 US_PER_CONTROL_STEP = 60.0  # controller + sensors + bookkeeping, one period [us]
-US_PER_RK4_STEP = 15.0  # one RK4 step of the plant (four ABA calls) [us]
+US_PER_RK4_STEP = 15.0  # one RK4 step of the plant (four ABA calls) of a two-link arm [us]
+# An RK4 step of an n-joint chain costs about max(1, n / RK4_JOINTS_PER_UNIT) two-link
+# steps (ABA is linear in n, after a fixed per-step cost): measured side by side, 1.8x for
+# 8 joints, 2.1x for 16 and 8.4x for 32 (robots/chain*.urdf). The RK4 limit counts such units.
+RK4_JOINTS_PER_UNIT = 4.0
+
+
+def rk4_cost(n: int) -> float:
+    """An RK4 step of an ``n``-joint arm, in two-link RK4 steps [-]."""
+    return max(1.0, n / RK4_JOINTS_PER_UNIT)
 
 
 def _duration(seconds: float) -> str:
@@ -60,23 +69,25 @@ def check_steps(duration: float, ts: float, substeps: int, n_controllers: int, w
     return n_steps
 
 
-def _check_rk4(n_steps: float, substeps: float, n_controllers: int, what: str) -> None:
-    total = float(n_steps) * float(substeps) * max(1, n_controllers)
+def _check_rk4(n_steps: float, substeps: float, n_controllers: int, what: str, n: int = 2) -> None:
+    steps = float(n_steps) * float(substeps) * max(1, n_controllers)
+    total = steps * rk4_cost(n)  # in two-link RK4 steps
     if total > MAX_RK4_STEPS:
+        per = f" of the {n}-joint arm, {rk4_cost(n):.3g} two-link steps each," if rk4_cost(n) > 1 else ""
         raise ConfigError(
-            f"{what} gives {total:.3g} RK4 steps of the plant over {n_controllers} "
+            f"{what} gives {steps:.3g} RK4 steps of the plant{per} over {n_controllers} "
             f"controller(s) of {n_steps:.3g} steps (about {_duration(total * US_PER_RK4_STEP * 1e-6)}); "
-            f"the limit is {MAX_RK4_STEPS:.3g} (mbctl.limits.MAX_RK4_STEPS)"
+            f"the limit is {MAX_RK4_STEPS:.3g} two-link steps (mbctl.limits.MAX_RK4_STEPS)"
         )
 
 
-def check_substeps(substeps: int, ts: float, n_steps: int, n_controllers: int) -> None:
-    """The automatic substeps of the arm are within the RK4 limit (the automatic choice
-    keeps |lambda_max| ts / substeps <= 0.1, so lambda_max is about 0.1 substeps / ts)."""
+def check_substeps(substeps: int, ts: float, n_steps: int, n_controllers: int, n: int = 2) -> None:
+    """The automatic substeps of an ``n``-joint arm are within the RK4 limit (the automatic
+    choice keeps |lambda_max| ts / substeps <= 0.1, so lambda_max is about 0.1 substeps / ts)."""
     _check_rk4(n_steps, substeps, n_controllers,
                f"the automatic plant.substeps = {float(substeps):.3g} (the fastest pole of the arm is "
                f"about {0.1 * float(substeps) / ts:.3g} rad/s at study.ts = {ts:g} s: is a stiffness "
-               "or an inertia far off?)")
+               "or an inertia far off?)", n)
 
 
 def _ref_bytes(n_z: int, rows: int, nU: int, Np: int, n_out: int, n_steps: int) -> float:

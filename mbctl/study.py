@@ -155,7 +155,7 @@ def simulate(config: StudyConfig, controllers: list[str] | None = None, *, horiz
     plant_config = config.plant
     if not plant_config.substeps:
         substeps = auto_substeps(plant_robot, config.ts)
-        limits.check_substeps(substeps, config.ts, n_steps, len(controllers))
+        limits.check_substeps(substeps, config.ts, n_steps, len(controllers), plant_robot.n)
         plant_config = dataclasses.replace(plant_config, substeps=substeps)
     if entry is not None:
         ctx = entry["ctx"] = entry["ctx"] or controller_context(config, prepared)

@@ -131,3 +131,17 @@ def test_docs_arms_lists_every_shelf_arm():
     table = text[text.index("## The shelf"):]
     for name in SHELF:
         assert table.count(f"| `{name}` |") >= 2, name  # what it is, and what its study printed
+
+
+def test_the_rk4_limit_counts_a_long_chains_steps_at_their_cost():
+    from mbctl import limits
+    from mbctl.errors import ConfigError
+
+    assert limits.rk4_cost(2) == 1.0 and limits.rk4_cost(32) == 8.0
+    # chain32's automatic 407 substeps over 10 000 steps and 3 controllers: 12.2 M steps,
+    # 97.7 M two-link steps: under the limit; 4 controllers are over it
+    limits.check_substeps(407, 0.001, 10_000, 3, n=32)
+    with pytest.raises(ConfigError, match=r"1\.63e\+07 RK4 steps of the plant of the 32-joint arm, 8 two-link "
+                                          r"steps each, over 4 controller\(s\)"):
+        limits.check_substeps(407, 0.001, 10_000, 4, n=32)
+    limits.check_substeps(407, 0.001, 10_000, 4, n=2)  # the same steps of a two-link arm pass
