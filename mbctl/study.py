@@ -149,12 +149,14 @@ def simulate(config: StudyConfig, controllers: list[str] | None = None, *, horiz
     if reuse is not None and entry is None:
         entry = reuse[key] = {"model": prepared, "ctrls": {}, "ctx": None}
     check_work(config, controllers, model_robot, n_steps, horizon_every)
+    for note in model_robot.notes if echo is not None else ():  # joints locked by default, ...
+        echo.warn(note)
     # the plant's substeps are a property of the arm: resolved once, not per controller
     plant_config = config.plant
     if not plant_config.substeps or plant_config.integrator == "auto":
         integrator, substeps = plant_scheme(plant_robot, config.ts, plant_config)
         if not plant_config.substeps:
-            limits.check_substeps(substeps, config.ts, n_steps, len(controllers))
+            limits.check_substeps(substeps, config.ts, n_steps, len(controllers), plant_robot.n)
         plant_config = dataclasses.replace(plant_config, integrator=integrator, substeps=substeps)
     if entry is not None:
         ctx = entry["ctx"] = entry["ctx"] or controller_context(config, prepared)
