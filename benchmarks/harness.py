@@ -68,9 +68,13 @@ def dist(ns) -> dict:
 
 
 def spread(values) -> float:
-    """(max - min) / median of per-repetition ratios: how far apart the repetitions are."""
+    """The interquartile range / median of per-repetition ratios: how far apart the
+    repetitions are (one outlier repetition does not count)."""
     a = np.asarray(values, float)
-    return float((a.max() - a.min()) / np.median(a)) if a.size else math.nan
+    if not a.size:
+        return math.nan
+    q1, q3 = np.percentile(a, [25, 75])
+    return float((q3 - q1) / np.median(a))
 
 
 def repeat_until_steady(one_rep, ratio, *, min_reps: int = 5, max_reps: int = 15, tol: float = 0.10,

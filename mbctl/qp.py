@@ -25,8 +25,8 @@ read-only: benchmarks and tests read the problem from there.
 Solvers (``[mpc] solver``): "proxsuite" (``proxqp.dense``), and, with the optional extra
 ``pip install mbctl[solvers]``, "piqp" (PIQP's dense interior-point solver) and "daqp"
 (DAQP's dual active-set solver); "auto" (the default) is DAQP when it is installed, with
-ProxSuite solving any step DAQP does not (DAQP can cycle on the soft-band QP), else
-ProxSuite (:func:`resolve_solver`). A solve that does not report success (or returns a
+ProxSuite solving any step DAQP does not, for the input-box QP, and ProxSuite for
+bench2's band QP and whenever DAQP is not installed (:func:`resolve_solver`). A solve that does not report success (or returns a
 non-finite point) is a failure: the controller falls back to the clipped unconstrained
 optimum and counts the step (status FALLBACK).
 """
@@ -364,11 +364,19 @@ class ProxSuiteSolver:
         return res.info.status == self._solved and bool(np.all(np.isfinite(self.x)))
 
 
-def resolve_solver(name: str) -> str:
-    """The solver a setting names: "auto" is "daqp" when DAQP (the ``[solvers]`` extra) is
-    installed, else "proxsuite"; any other name is itself."""
+def resolve_solver(name: str, band: bool = False) -> str:
+    """The solver a setting names: "auto" is "daqp" for a QP of the input box alone when
+    DAQP (the ``[solvers]`` extra) is installed, else "proxsuite"; any other name is itself.
+
+    ``band``: the QP has rows beyond the input box (bench2's soft output band). DAQP does
+    not solve every step of that QP (on studies/paper_fig4.toml's closed loop it fails on
+    619 of 2500 steps, cycling, against ProxSuite's 4), and a different solver changes the
+    printed figures of that chaotic, saturating loop by millimetres, so "auto" keeps
+    ProxSuite there (docs/performance.md)."""
     if name != "auto":
         return name
+    if band:
+        return "proxsuite"
     import importlib.util
 
     return "daqp" if importlib.util.find_spec("daqp") is not None else "proxsuite"
@@ -378,41 +386,58 @@ def solver_label(name: str) -> str:
     """What a run's header says about its QP solver."""
     if name != "auto":
         return f"QP solver {name}"
-    chosen = resolve_solver(name)
-    if chosen == "proxsuite":
-        return "QP solver auto: proxsuite (pip install 'mbctl[solvers]' for DAQP)"
-    return "QP solver auto: daqp, proxsuite on any step daqp does not solve"
+    if resolve_solver(name) == "proxsuite":
+        return "QP solver auto: proxsuite (pip install 'mbctl[solvers]' for DAQP on the input box)"
+    return "QP solver auto: daqp on the input box (proxsuite on any step it does not solve), proxsuite on a band"
 
 
 @register_solver("auto")
 class AutoSolver:
-    """``solver = "auto"``: DAQP when it is installed (measured the fastest on these QPs:
-    ``benchmarks/run.py``, box.* and bench2.*), with a ProxSuite of the same problem
-    solving every step DAQP reports unsolved, so every step is solved when either solver
-    can; ProxSuite alone without DAQP. ``name`` says which."""
+    """``solver = "auto"``: for the input-box QP, DAQP when it is installed (measured the
+    fastest: ``benchmarks/run.py``, box.*), with a ProxSuite of the same problem solving
+    every step DAQP reports unsolved, so every step is solved when either solver can;
+    ProxSuite alone for a QP with band rows (more rows than variables: bench2) or without
+    DAQP (:func:`resolve_solver`). ``name`` says which. The solvers are built, set up
+    and reset at the first solve after ``init`` or ``reset`` (the same state, so the same
+    numbers as doing it at once): a run that never solves a QP (the fast path on every step)
+    does not pay for them."""
 
     def __init__(self, nz: int, n_rows: int, settings: SolverSettings):
-        chosen = resolve_solver("auto")
-        self.primary = SOLVERS[chosen](nz, n_rows, settings)
-        self.backup = ProxSuiteSolver(nz, n_rows, settings) if chosen != "proxsuite" else None
-        self.name = chosen if self.backup is None else f"{chosen}+proxsuite"
-        self.settings = self.primary.settings
-        self.x = self.primary.x
+        self._args = (nz, n_rows, settings)
+        self.chosen = resolve_solver("auto", band=n_rows > nz)  # the box alone has one row per variable
+        self.name = self.chosen if self.chosen == "proxsuite" else f"{self.chosen}+proxsuite"
+        self.primary = self.backup = None
+        self.settings = settings
+        self.x = np.zeros(nz)
         self.iterations = 0
         self.backup_steps = 0  # steps the backup solved since the last reset
+        self._problem = None
+        self._state = "init"  # "init": set the problem up; "reset": reset it; "": ready
 
     def init(self, H, g, C, l, u) -> None:
-        self.primary.init(H, g, C, l, u)
-        if self.backup is not None:
-            self.backup.init(H, g, C, l, u)
+        self._problem = (H, g.copy(), C, l.copy(), u.copy())
+        self._state = "init"
 
     def reset(self) -> None:
-        self.primary.reset()
-        if self.backup is not None:
-            self.backup.reset()
+        if self._state != "init":
+            self._state = "reset"
         self.backup_steps = 0
 
+    def _ready(self) -> None:
+        if self.primary is None:
+            self.primary = SOLVERS[self.chosen](*self._args)
+            self.backup = ProxSuiteSolver(*self._args) if self.chosen != "proxsuite" else None
+        solvers = [s for s in (self.primary, self.backup) if s is not None]
+        for s in solvers:
+            if self._state == "init":
+                s.init(*self._problem)
+            else:
+                s.reset()
+        self._state = ""
+
     def solve(self, g, l, u) -> bool:
+        if self._state:
+            self._ready()
         primary = self.primary
         ok = primary.solve(g, l, u)
         if ok or self.backup is None:

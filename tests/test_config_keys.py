@@ -65,7 +65,7 @@ PERTURB = {
     "mpc.R": 0.3,
     "mpc.S": 5.0,
     "mpc.u_max": 0.003,
-    "mpc.u_min": -0.002,
+    "mpc.u_min": 0.0035,  # binds: bench2's commands in the SATURATED run span 0.0030 .. 0.0040 N m
     "mpc.eps_abs": 1e-3,
     "mpc.max_iter": 1,
     "mpc.passive_weight": 1e-3,
@@ -114,10 +114,13 @@ CONTEXT = {
     "sensors.seed": ({"sensors.angle_noise": 1e-4}, "the seed draws the angle noise, which is off by default"),
     "estimator.accel_noise": ({"estimator.kind": "kalman"}, "a Kalman filter's noise; the default estimator is the differentiator"),
     "estimator.angle_noise": ({"estimator.kind": "kalman"}, "a Kalman filter's noise; the default estimator is the differentiator"),
-    "mpc.eps_abs": (SATURATED, "the QP tolerance matters only when the QP is solved (a binding box)"),
+    "mpc.eps_abs": ({**SATURATED, "mpc.solver": "proxsuite"},
+                    "the QP tolerance matters only when the QP is solved (a binding box), and only to "
+                    "ProxSuite and PIQP: DAQP (solver = auto's choice with the [solvers] extra) works to its own"),
     "mpc.max_iter": (SATURATED, "the iteration limit matters only when the QP is solved (a binding box)"),
     "mpc.u_max": ({"mpc.Nc": 3}, "the box must bind somewhere in the run"),
-    "mpc.u_min": ({**SATURATED}, "the lower bound must bind somewhere in the run"),
+    "mpc.u_min": ({**SATURATED}, "the lower bound must bind somewhere in the run (an exact QP solver such as "
+                                 "DAQP, the default with the [solvers] extra, ignores a bound that never binds)"),
     "mpc.relinearize_every": ({"study.controllers": ["std", "erd"]},
                               "bench2's band does not support a relinearised model (a ConfigError)"),
     "mpc.passive_rest_weight": ({"study.controllers": ["std", "erd"]},

@@ -145,7 +145,7 @@ def test_a_failing_solver_hands_the_step_to_the_fallback(lm, solver):
 def test_an_unknown_solver_lists_the_valid_ones():
     from mbctl.errors import ConfigError
 
-    with pytest.raises(ConfigError, match=r"mpc.solver = 'nope'; expected one of daqp, piqp, proxsuite"):
+    with pytest.raises(ConfigError, match=r"mpc.solver = 'nope'; expected one of auto, daqp, piqp, proxsuite"):
         MPCConfig(solver="nope")
 
 
@@ -297,7 +297,7 @@ def test_an_unknown_solver_name_given_to_the_qp_itself_lists_the_valid_ones():
     from mbctl.errors import ConfigError
     from mbctl.qp import MPCQP
 
-    with pytest.raises(ConfigError, match=r"mpc.solver = 'nope'; expected one of daqp, piqp, proxsuite"):
+    with pytest.raises(ConfigError, match=r"mpc.solver = 'nope'; expected one of auto, daqp, piqp, proxsuite"):
         MPCQP(np.eye(2), np.zeros((2, 1)), np.zeros((3, 2)), np.array([-1.0]), np.array([1.0]), 2,
               solver=SolverSettings("nope"))
 
