@@ -69,7 +69,13 @@ def render(report: dict) -> str:
         for k, f in rows:
             a, b = fmt_ratio(f)
             met = "-" if f["met"] is None else ("yes" if f["met"] else "NO")
-            lines.append(f"  {k.split('.', 1)[1]:<44s}{a:>11s}{b:>11s}{(f['target'] or '-'):>11s}{met:>6s}")
+            if f.get("status") == "not measurable":
+                a, met = "n/m", "n/m"
+            extra = ""
+            if f.get("reps"):
+                extra = (f"   [{f['reps']} passes, spread {f['spread']:.2f}, load {f['load1'][0]:.1f}-"
+                         f"{f['load1'][1]:.1f}]")
+            lines.append(f"  {k.split('.', 1)[1]:<44s}{a:>11s}{b:>11s}{(f['target'] or '-'):>11s}{met:>6s}{extra}")
         lines += _section_notes(key, report["details"])
         lines.append("")
     if report["details"].get("micro"):

@@ -30,6 +30,8 @@ FIGURES = [
     "bench2.warm_vs_cold_time",
     "bench2.du_max_diff_proxsuite",
     "bench2.du_max_diff_cvxpy",
+    "bench2.du_max_diff_exact",
+    "bench2.du_max_diff_cvxpy_defaults",
     # 3. study throughput
     "study.realtime_record_off",
     "study.realtime_record_on",
@@ -38,16 +40,24 @@ FIGURES = [
     "study.throughput_norecord",
     "study.throughput_record",
     "loop.step_vs_aba_floor",
+    # 3b. integrators
+    "integrator.paper_tip_err_mm_rk4",
+    "integrator.paper_tip_err_mm_rosenbrock",
+    "integrator.paper_printed_change_mm_auto",
     # 4. scaling
     "scaling.step_vs_Np_exponent",
     "scaling.step_fast_path_vs_Np_exponent",
     "scaling.build_vs_Np_exponent",
+    "scaling.step_exponent",
     "scaling.ctrl_vs_links_exponent",
-    "scaling.ctrl_fast_path_vs_links_exponent",
     "scaling.plant_vs_links_exponent",
-    "scaling.plant_substep_vs_links_exponent",
+    "scaling.study_realtime_n32",
+    "scaling.peak_rss_mb_n32",
+    "scaling.linearize_ms_n32",
+    "scaling.derive_s_n32",
     # 5. start-up
     "startup.study_vs_imports",
+    "startup.study_vs_imports_cpu",
     "startup.help_vs_typer",
     "startup.study_vs_import_stack",
     "startup.import_mbctl_vs_import_stack",
@@ -56,8 +66,8 @@ FIGURES = [
 ]
 SWEEP_FIGURES = ["sweep.wall_2_vs_1_workers", "sweep.wall_1_worker_vs_in_process", "sweep.2w_vs_1w"]
 # with the optional solvers (mbctl[solvers], in the test extra)
-SOLVER_FIGURES = ["bench2.mbctl_vs_fastest", "bench2.mbctl_default_vs_fastest", "box.mbctl_vs_daqp",
-                  "box.mbctl_default_vs_daqp"]
+SOLVER_FIGURES = ["bench2.mbctl_vs_fastest", "bench2.mbctl_default_vs_fastest", "bench2.mbctl_proxsuite_vs_fastest",
+                  "box.mbctl_vs_daqp", "box.mbctl_default_vs_daqp", "box.mbctl_proxsuite_vs_daqp"]
 
 
 @pytest.fixture(scope="module")

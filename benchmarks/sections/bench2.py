@@ -296,10 +296,12 @@ def bench_band(S: Setup, quick: bool) -> dict:
     opt_t = np.array([st == "optimal" for st in st_tight])
     dt = np.abs(du_m[:Wc] - x_tight).max(axis=1)
     both_t = (status[:Wc] == QP_SOLVED) & opt_t
+    if not both_t.any():  # (tiny windows) wherever OSQP returned something
+        both_t = (status[:Wc] == QP_SOLVED) & np.isfinite(dt)
     diff_cvx = float(np.max(dt[both_t])) if both_t.any() else math.nan
     both_e = (status == QP_SOLVED) & ok_exact
     diff_exact = float(np.max(np.abs(du_m[both_e] - x_exact[both_e]))) if both_e.any() else math.nan
-    ex_c = ok_exact[:Wc] & opt
+    ex_c = ok_exact[:Wc] & (opt if opt.any() else np.all(np.isfinite(x_cvx), axis=1))
     cvx_defaults_vs_exact = float(np.max(np.abs(x_cvx[ex_c] - x_exact[:Wc][ex_c]))) if ex_c.any() else math.nan
     tol_cvx = 1e-6
     tm_w = tm.reshape(reps, W)[:, :Wc].ravel()  # mbctl on the cvxpy steps

@@ -4,6 +4,8 @@ Carlo of issue 12 (sweep.2w_vs_1w).
 
 from __future__ import annotations
 
+import math
+import os
 import time
 
 from harness import TWOLINK, figure, log, med
@@ -64,6 +66,21 @@ def bench_monte_carlo(quick: bool, raw: dict) -> dict:
     seeds, draws, reps = (2, 2, 1) if quick else (20, 10, 2)
     plan = plan_sweep(raw, [("sensors.seed", list(range(seeds)))], samples=draws,
                       perturb=[("plant.payload_scale", 0.2)], seed=1)
+    what = (f"Monte Carlo of {len(plan.cases)} cases (seeds x payload), run_sweep wall time with 2 local workers / "
+            "1 worker (cluster start included)")
+    # Two workers can only beat one when two cores are free: measure that first (issue 19)
+    probe = parallel_probe()
+    free = free_cores(probe)
+    log(f"  parallel probe: two CPU-bound processes at once take {probe:.2f}x one alone: about {free:.1f} free "
+        f"cores, load {os.getloadavg()[0]:.2f}")
+    note = {"parallel_probe": probe, "free_cores": free, "parallel_probe_note": PROBE_NOTE,
+            "cases": len(plan.cases), "loadavg": os.getloadavg()[0]}
+    if free < MIN_FREE_CORES and not quick:
+        log(f"  Monte Carlo: not measurable ({free:.1f} free cores, fewer than 2); skipped")
+        fig = figure(math.nan, "x", what + f"; NOT MEASURABLE: {free:.1f} free cores (< 2) when it was to run",
+                     op="<=", bound=0.6)
+        fig["status"] = "not measurable"
+        return {"figures": {"sweep.2w_vs_1w": fig}, **note, "measured": False}
     walls, oks = {1: [], 2: []}, {1: [], 2: []}
     for rep in range(reps):
         for w in (1, 2):
@@ -73,18 +90,22 @@ def bench_monte_carlo(quick: bool, raw: dict) -> dict:
             oks[w].append(sum(1 for r in res.rows if r["status"] == "ok"))
             log(f"  Monte Carlo: {len(plan.cases)} cases, {w} worker(s): {walls[w][-1]:.2f} s")
     ratio = med(walls[2]) / med(walls[1])
-    probe = parallel_probe()
-    log(f"  parallel probe: two CPU-bound processes at once take {probe:.2f}x one alone (1.0: two free cores)")
+    probe_after = parallel_probe()
     return {
-        "figures": {"sweep.2w_vs_1w": figure(
-            ratio, "x", f"Monte Carlo of {len(plan.cases)} cases (seeds x payload), run_sweep wall time with "
-            "2 local workers / 1 worker (cluster start included)", op="<=", bound=0.6)},
-        "cases": len(plan.cases), "reps": reps, "parallel_probe": probe,
-        "parallel_probe_note": "wall of two CPU-bound processes run at once / one alone: 1.0 when two cores "
-                               "are free, 2.0 when the machine has one core's worth left; 2w/1w cannot beat "
-                               "probe / 2", "wall_s": {str(k): v for k, v in walls.items()},
+        "figures": {"sweep.2w_vs_1w": figure(ratio, "x", what, op="<=", bound=0.6)},
+        **note, "parallel_probe_after": probe_after, "free_cores_after": free_cores(probe_after), "reps": reps,
+        "measured": True, "wall_s": {str(k): v for k, v in walls.items()},
         "ok_rows": {str(k): v for k, v in oks.items()},
     }
+
+
+MIN_FREE_CORES = 1.8  # about two free cores (the probe's noise is about 0.1)
+PROBE_NOTE = ("wall of two CPU-bound processes run at once / one alone: 1.0 when two cores are free, 2.0 when the "
+              "machine has one core's worth left; free cores = 2 / probe; 2w/1w cannot beat probe / 2")
+
+
+def free_cores(probe: float) -> float:
+    return 2.0 / max(probe, 1.0)
 
 
 def parallel_probe(seconds: float = 1.0) -> float:
