@@ -214,6 +214,7 @@ def run_cases(batch: list, controllers: list[str]) -> list[dict]:
 def _run_case(config, case_id, overrides, controllers):
     from mbctl.study import controller_side_key, simulate
 
+    t_case = time.perf_counter()
     results: dict = {}
     errors: dict = {}
     analysis: list = []
@@ -241,6 +242,7 @@ def _run_case(config, case_id, overrides, controllers):
                 except Exception as exc_one:  # noqa: BLE001
                     errors[name] = _error_text(exc_one)
     base = {"case": case_id, **overrides}
+    base["case_wall_s"] = time.perf_counter() - t_case  # the whole case on its worker: set-up and every run
     a = analysis[0] if analysis else None  # the case's pre-flight closed-loop analysis
     base["stable"] = None if a is None else bool(a.stable)
     base["growth_rate_per_s"] = None if a is None else _finite_or_none(a.growth_rate_per_s)
@@ -466,7 +468,8 @@ def run_sweep(raw_study: dict, source: str, plan: SweepPlan, controllers: list[s
 
 
 def write_csv(result: SweepResult, path: Path) -> Path:
-    columns = ["case", *result.keys, "controller", "status", "stable", "growth_rate_per_s", *METRICS, "error"]
+    columns = ["case", *result.keys, "controller", "status", "stable", "growth_rate_per_s", *METRICS, "case_wall_s",
+               "error"]
     tmp = path.with_name(f".{path.name}.part")
     with open(tmp, "w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=columns, extrasaction="ignore")
