@@ -33,6 +33,7 @@ SECTIONS = [
     ("sweep", "   Sweep (mbctl.sweep on a Dask LocalCluster)"),
     ("startup", "5. Start-up (whole processes, median)"),
     ("peers", "6. Peers on the paper's step: qpmpc + DAQP, do-mpc (same x(k), r_J(k), u(k-1))"),
+    ("tune", "7. Tune: the linear pre-screen, and mbctl tune's wall (whole processes)"),
 ]
 
 

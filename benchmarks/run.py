@@ -40,6 +40,9 @@ Sections:
    DAQP) and to do-mpc, on mbctl's own x(k), r_J(k), u(k-1); time a step against
    ``ctrl.step``, alternated, and the first input against mbctl's. Needs the optional
    extra ``mbctl[peers]``; skipped with a note without it, and in ``--quick``.
+7. Tune (benchmarks/sections/tune.py): the linear pre-screen on forked processes against
+   the serial one, and the wall of a default-budget ``mbctl tune`` on the two-link arm and
+   the 16-link chain (whole processes, stopped at a cap).
 """
 
 from __future__ import annotations
@@ -65,6 +68,7 @@ from sections.solvers import bench_solvers  # noqa: E402
 from sections.startup import bench_startup  # noqa: E402
 from sections.step import bench_step  # noqa: E402
 from sections.study import bench_study  # noqa: E402
+from sections.tune import bench_tune  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -72,7 +76,7 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="tiny sizes; proves the suite runs (CI)")
     ap.add_argument("--json", action="store_true", help="print the figures as JSON on stdout")
     ap.add_argument("--profile", action="store_true", help="add a statement-level cost breakdown")
-    ap.add_argument("--only", default="", help="comma-separated sections: step,bench2,solvers,loop,study,integrator,scaling,startup,peers")
+    ap.add_argument("--only", default="", help="comma-separated sections: step,bench2,solvers,loop,study,integrator,scaling,startup,peers,tune")
     args = ap.parse_args(argv)
     only = {s.strip() for s in args.only.split(",") if s.strip()}
 
@@ -94,6 +98,7 @@ def main(argv=None) -> int:
             ("scaling", "4/5 scaling (Np, links, sweep)", lambda: bench_scaling(S, args.quick, tmp)),
             ("startup", "5/5 start-up", lambda: bench_startup(args.quick, tmp)),
             ("peers", "6/6 peers: qpmpc + DAQP, do-mpc (the [peers] extra)", lambda: bench_peers(S, args.quick)),
+            ("tune", "7 tune: the pre-screen and the wall of mbctl tune", lambda: bench_tune(args.quick, tmp)),
         ]
         for key, title, fn in plan:
             if only and key not in only:

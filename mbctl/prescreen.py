@@ -1,0 +1,69 @@
+"""`mbctl tune`'s linear first pass on several processes (issue 19 item 2).
+
+:func:`linear_pass_parallel` is :func:`mbctl.tune.linear_pass` (the closed-loop analysis
+of every candidate, :func:`mbctl.analysis.analyze_study`) with the candidates spread over
+``workers`` processes forked from this one: each child inherits the prepared model (the
+robot, its linear model and the reference, which are not picklable), screens its share
+and sends back only each candidate's ``linear`` dict and ``screen`` text. The candidates
+are independent, so the result is the serial pass's, candidate for candidate (tested).
+
+Where fork is not available, with one worker, or with few candidates, it runs the serial
+pass. The search itself (the grid, the selection, the plant pass) stays in
+:mod:`mbctl.tune`; its owner calls this in place of ``linear_pass``.
+"""
+
+from __future__ import annotations
+
+import os
+
+MIN_PER_WORKER = 16  # fewer candidates than this per worker: the serial pass (a fork costs ~50 ms)
+CHUNK = 8  # candidates per task: progress and load balance
+
+_STATE = None  # (raw, config, candidates, prepared, swing_bound), inherited by the forked children
+
+
+def default_workers() -> int:
+    """The cores this process may run on."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def _screen(indices: list[int]) -> list[tuple[int, dict, str]]:
+    from mbctl.tune import linear_pass
+
+    raw, config, candidates, prepared, swing_bound = _STATE
+    mine = [candidates[i] for i in indices]
+    linear_pass(raw, config, mine, prepared, swing_bound)
+    return [(i, c.linear, c.screen) for i, c in zip(indices, mine)]
+
+
+def linear_pass_parallel(raw: dict, config, candidates, prepared, swing_bound: float, progress=None,
+                         workers: int | None = None) -> None:
+    """Fill ``linear`` and ``screen`` of every candidate, as :func:`mbctl.tune.linear_pass`
+    does, on ``workers`` forked processes (default: the cores available)."""
+    import multiprocessing as mp
+
+    from mbctl.tune import linear_pass
+
+    workers = default_workers() if workers is None else int(workers)
+    if (workers <= 1 or len(candidates) < MIN_PER_WORKER * workers
+            or "fork" not in mp.get_all_start_methods()):
+        linear_pass(raw, config, candidates, prepared, swing_bound, progress)
+        return
+    global _STATE
+    _STATE = (raw, config, candidates, prepared, swing_bound)
+    chunks = [list(range(i, min(i + CHUNK, len(candidates)))) for i in range(0, len(candidates), CHUNK)]
+    done = 0
+    try:
+        with mp.get_context("fork").Pool(workers) as pool:
+            for results in pool.imap_unordered(_screen, chunks):
+                for i, linear, screen in results:
+                    candidates[i].linear = linear
+                    candidates[i].screen = screen
+                done += len(results)
+                if progress is not None:
+                    progress(done, len(candidates))
+    finally:
+        _STATE = None
