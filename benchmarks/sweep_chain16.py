@@ -76,7 +76,7 @@ def main(argv=None) -> int:
         base = client.run(_peak_rss_mb)
         cmd = [sys.executable, "-c", "from mbctl.cli import main; main()", "sweep", str(study),
                "--vary", "sensors.seed=" + ",".join(str(i) for i in range(args.seeds)),
-               "--samples", str(args.draws), "--perturb", "plant.payload_scale=±20", "--seed", "1",
+               "--samples", str(args.draws), "--perturb", "plant.payload_scale=±0.2", "--seed", "1",
                "--scheduler", cluster.scheduler_address, "-o", str(out / "sweep")]
         load0 = os.getloadavg()
         t0 = time.perf_counter()
@@ -88,7 +88,11 @@ def main(argv=None) -> int:
         cluster.close()
     import csv
 
-    rows = list(csv.DictReader(open(out / "sweep" / "sweep.csv")))
+    csv_path = out / "sweep" / "sweep.csv"
+    if not csv_path.exists():
+        print(f"mbctl sweep wrote no {csv_path} (exit {proc.returncode})", file=sys.stderr)
+        return 1
+    rows = list(csv.DictReader(open(csv_path)))
     walls = sorted(float(r["case_wall_s"]) for r in rows if r.get("case_wall_s"))
     statuses = {}
     for r in rows:
