@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -15,7 +16,12 @@ from mbctl.recording import has_blueprint, read_entities, read_scalars
 from mbctl.study import load_study, run_study, study_from_dict
 
 ROOT = Path(__file__).resolve().parents[1]
-ROBOTS = sorted((ROOT / "robots").glob("*.urdf"))
+# The shelf's long chains have a fast pole (chain16 ~ 3 900 rad/s, chain32 ~ 40 000 rad/s),
+# so the plant takes 39 and 407 RK4 substeps per control step: chain16 runs in the slow
+# suite, chain32 (about a minute per controller for 0.2 s) only in tests/test_shelf.py
+# (load, linearise, info) and the benchmarks.
+ROBOTS = [p if p.stem != "chain16" else pytest.param(p, marks=pytest.mark.slow)
+          for p in sorted((ROOT / "robots").glob("*.urdf")) if p.stem != "chain32"]
 EXAMPLE_PENDULUM = "example-robot-data:double_pendulum_description/urdf/double_pendulum.urdf"
 STUDIES = sorted((ROOT / "studies").glob("*.toml"))
 
@@ -86,7 +92,8 @@ def test_recording_holds_the_run_and_verifies(tmp_path):
     np.testing.assert_array_equal(q_b, res.q[:, 1])
     np.testing.assert_allclose(data["/error/tip.x"][1], 1e3 * (res.r - res.y)[:, 0])
     np.testing.assert_array_equal(data["/ctrl/tau/0"][1], res.tau[:, 0])
-    rerun = subprocess.run(["rerun", "rrd", "verify", str(path)], capture_output=True, text=True)
+    # rerun's checker as the module of this interpreter: the test needs no venv on PATH
+    rerun = subprocess.run([sys.executable, "-m", "rerun", "rrd", "verify", str(path)], capture_output=True, text=True)
     assert rerun.returncode == 0, rerun.stderr
     # the 3D arm, its markers, and the horizon as the controller saw it
     rows = read_entities(path)
