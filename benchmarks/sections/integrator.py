@@ -74,18 +74,31 @@ def _chain(tmp: Path, n: int, steps: int, reps: int) -> dict:
     times = {k: [] for k in plants}
     tips = {}
     est = {}
+    # the compiled loop's plant advance when numba is there (the numpy RK4's stage maps of
+    # 407 substeps would take half a gigabyte); the numpy step otherwise
+    try:
+        from mbctl.simulate import numba_available
+
+        compiled = numba_available()
+    except ImportError:  # pragma: no cover
+        compiled = False
+    Urec, Trec = np.empty((steps, robot.n_in)), np.empty((steps, robot.n_in))
     with no_gc():
         for rep in range(reps):
             for k, plant in plants.items():
                 if rep and k == "rk4_reference":
                     continue  # one pass: it is the slow one by far
                 plant.reset(np.zeros(n))
+                advance = plant.compiled_advance() if compiled else None
                 Q = np.empty((steps, n))
                 t = np.empty(steps, np.int64)
                 e = 0.0
                 for i, u in enumerate(u_seq):
                     t0 = pn()
-                    plant.step(u)
+                    if advance is None:
+                        plant.step(u)
+                    else:
+                        advance(u, Urec, Trec, i)
                     t[i] = pn() - t0
                     Q[i] = plant.q
                     e = max(e, plant.error_estimate)
@@ -100,6 +113,7 @@ def _chain(tmp: Path, n: int, steps: int, reps: int) -> dict:
                    "tip_err_mm": float(np.max(np.abs(tips[k] - ref))) * 1e3,
                    "error_estimate_rad": est[k] if plant.integrator == "rosenbrock" else None}
     rows["_tip_travel_mm"] = float(np.ptp(ref)) * 1e3
+    rows["_compiled"] = compiled
     return rows
 
 
