@@ -144,7 +144,7 @@ def TsOption(what: str):  # noqa: N802 - an Annotated type, named like one
 
 
 def load_target(target: str, set_: list[str] | None, find_equilibrium: bool = False,
-                sidecar: Path | None = None):
+                sidecar: Path | None = None, second_pass: bool = True):
     """The study of ``target``: a study TOML file, or a URDF with the arm's defaults
     (see :func:`mbctl.study.study_for_urdf`), with the --set overrides applied, and the
     --sidecar (the key study.sidecar) when given."""
@@ -164,7 +164,7 @@ def load_target(target: str, set_: list[str] | None, find_equilibrium: bool = Fa
         overrides["study.sidecar"] = os.path.abspath(sidecar)
     if is_study_file(target):
         return load_study(target, overrides)
-    return study_for_urdf(target, overrides)
+    return study_for_urdf(target, overrides, second_pass=second_pass)
 
 
 @app.command()
@@ -272,9 +272,7 @@ def analyze(
 
 
 def format_analysis(res, config) -> str:
-    verdict = "stable" if res.stable else "UNSTABLE"
-    if res.stable and res.marginal:
-        verdict = "marginal"
+    verdict = {"stable": "stable", "marginal": "marginal", "unstable": "UNSTABLE"}[res.status]
     lines = [
         f"closed loop of {res.controller} on {Path(config.robot).name}: Ts = {config.ts * 1e3:g} ms, "
         f"Np = {config.mpc.Np}, Nc = {config.mpc.Nc}, R = {config.mpc.R}, "
@@ -294,6 +292,8 @@ def format_analysis(res, config) -> str:
     horizon = f"Np Ts = {1e3 * res.horizon_s:.0f} ms" if math.isfinite(res.horizon_s) else "infinite"
     lines.append(f"  horizon {horizon}; the tip step response's horizon sum "
                  f"takes its final sign at {1e3 * res.final_sign_s:.0f} ms")
+    for d in res.diagnosis:
+        lines.append(f"  why: {d}")
     for h in res.hints:
         lines.append(f"  hint: {h}")
     for note in res.notes:
@@ -691,7 +691,8 @@ def tune(
             raise MbctlError(f"--swing-bound {swing_bound:g} rad; expected a finite number > 0")
         if not (math.isfinite(std_ratio) and std_ratio >= 0):
             raise MbctlError(f"--std-ratio {std_ratio:g}; expected a finite number >= 0 (0 drops the check)")
-        config = load_target(target, set_, find_equilibrium, sidecar)
+        # a derived design's second pass is tune's own grid: the first pass is the start
+        config = load_target(target, set_, find_equilibrium, sidecar, second_pass=False)
         fixed = {item.partition("=")[0].strip() for item in set_ or []}
         out_dir = out or Path("runs") / f"{config.name}-tune"
         # one run-directory discipline (mbctl.rundir): a directory that is not a tune's is
@@ -706,7 +707,10 @@ def tune(
             staging = rundir.open()
             names = [tn.write_candidates(result, staging / "candidates.csv").name]
             names.append(tn.plot_pareto(result, staging / "pareto.png").name if result.kept else None)
-            names.append(tn.write_tuned(result, staging / "tuned.toml").name if result.chosen is not None else None)
+            # the chosen candidate as tuned.toml; when none met every rule, the nearest as best.toml
+            names.append(tn.write_tuned(result, staging / ("tuned.toml" if result.chosen is not None
+                                                           else "best.toml")).name
+                         if result.tuned is not None else None)
             _write_tune_marker(staging, result)
             rundir.commit()
         csv_path, fig, tuned = (out_dir / n if n else None for n in names)
@@ -718,7 +722,9 @@ def tune(
         _fail(f"{out_dir}: cannot write the tune's results ({exc.strerror or exc}); nothing in it was changed")
     typer.echo(format_tune(result, csv_path, fig, tuned))
     if result.chosen is None:
-        _fail(tn.failure_message(result) + f"; every candidate is in {csv_path}")
+        typer.echo(tn.format_rule_table(result))
+        best = f"; the nearest candidate is in {tuned}" if tuned is not None else ""
+        _fail(tn.failure_message(result) + best + f"; every candidate is in {csv_path}")
 
 
 def _write_tune_marker(directory: Path, result) -> None:
@@ -769,7 +775,7 @@ def format_tune(result, csv_path, fig, tuned) -> str:
         keys = ", ".join(f"{k}={_fmt_param(v)}" for k, v in result.chosen.keys.items()) or "the study's own tuning"
         lines.append(f"chosen: candidate {result.chosen.id}: {keys}")
     lines.append("wrote " + ", ".join(str(p) for p in (tuned, fig, csv_path) if p is not None))
-    if tuned is not None:
+    if tuned is not None and result.chosen is not None:
         lines.append(f"run it: mbctl study {tuned} --ctrl std --ctrl {result.controller}")
     return "\n".join(lines)
 

@@ -45,7 +45,7 @@ from mbctl import limits
 from mbctl._util import atomic_write
 from mbctl.build import Prepared, check_controllers, check_work, controller_context, prepare
 from mbctl.controllers import ControllerFailed, make_controller
-from mbctl.defaults import derive_study
+from mbctl.defaults import derive_design, refusal
 from mbctl.errors import ConfigError, MbctlError
 from mbctl.plant import plant_scheme
 from mbctl.preflight import preflight
@@ -73,7 +73,7 @@ __all__ = ["Prepared", "StudyConfig", "StudyResult", "controller_context", "load
            "simulate", "study_for_urdf", "study_from_dict"]
 
 
-def study_for_urdf(robot: str, overrides: dict | None = None) -> StudyConfig:
+def study_for_urdf(robot: str, overrides: dict | None = None, second_pass: bool = True) -> StudyConfig:
     """The study `mbctl study <urdf>` runs: the one the arm's sidecar names in
     ``[defaults] study``, or else one derived from the arm (:mod:`mbctl.defaults`).
     ``overrides`` (section.key -> value) win over both."""
@@ -98,9 +98,11 @@ def study_for_urdf(robot: str, overrides: dict | None = None) -> StudyConfig:
         return study_from_dict(raw, side.default_study, overrides)
     if side is None:  # Robot.load gives the one-line error that says what to create
         Robot.load(robot, sidecar)
-    raw = derive_study(spec, str(Path(sidecar).resolve()) if sidecar else None, overrides)
+    design = derive_design(spec, str(Path(sidecar).resolve()) if sidecar else None, overrides,
+                           second_pass=second_pass)
+    raw = design.raw
     raw["study"]["name"] = name
-    return study_from_dict(raw, None, overrides)
+    return dataclasses.replace(study_from_dict(raw, None, overrides), design=design)
 
 
 
@@ -170,9 +172,10 @@ def simulate(config: StudyConfig, controllers: list[str] | None = None, *, horiz
         analysis = preflight(config, controllers, prepared, built, hint=False)
         if echo is not None and analysis is not None:
             for line in analysis.warnings():
-                more = ["`mbctl analyze` on this study suggests a concrete --set"] \
-                    if not analysis.stable or analysis.marginal else []
-                hint = "; ".join(analysis.hints + more)
+                # facts only; a change to try is `mbctl analyze`'s, which checks it first
+                more = ["`mbctl analyze` on this study searches for a --set that it checks"] \
+                    if analysis.status != "stable" else []
+                hint = "; ".join(analysis.diagnosis + analysis.hints + more)
                 echo.warn(f"pre-flight: {line}" + (f" ({hint})" if hint else ""))
         if on_analysis is not None:
             on_analysis(analysis)
@@ -240,6 +243,9 @@ def run_study(
     controllers = check_controllers(config, controllers)
     for name in controllers:  # each names files in the run directory
         check_run_name(name, "controller name")
+    why = refusal(config.design, config.design.robot_spec) if config.design is not None else None
+    if why:  # a derived design that meets no rule set does not run (mbctl.defaults)
+        raise ConfigError(why)
     record = config.record.enabled if record is None else record
     out_dir = Path(out_dir) if out_dir is not None else default_out_dir(config)
     rundir = RunDirectory(out_dir)

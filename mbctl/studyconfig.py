@@ -88,6 +88,9 @@ class StudyConfig:
     # workers that share no file system); None reads the files named by robot and sidecar.
     robot_text: str | None = field(default=None, repr=False, compare=False)
     sidecar_text: str | None = field(default=None, repr=False, compare=False)
+    # The derived design's verdict (mbctl.defaults.Design) of a bare URDF, else None: run_study
+    # refuses a derived design that meets no rule set (mbctl.defaults.refusal).
+    design: object = field(default=None, repr=False, compare=False)
     # the sections owned by controllers (erd, bench2, plugins'): name -> config dataclass
     controller_sections: dict = field(default_factory=dict)
 
