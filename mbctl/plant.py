@@ -25,6 +25,7 @@ DIVERGENCE_SPEED_FACTOR = 10.0  # a joint this many times over its URDF velocity
 # this far from its rest position [rad or m] or runs faster than this [rad/s or m/s].
 UNLIMITED_TRAVEL = 4 * np.pi
 UNLIMITED_SPEED = 1e3
+ENGINES = ("pinocchio", "mujoco")  # plant.engine: see make_plant
 
 
 @dataclass(frozen=True)
@@ -38,6 +39,9 @@ class PlantConfig:
     payload_delta: extra tip mass of the plant over the controller's model [kg].
     payload_scale: factor on the mass of the output link (the payload) of the plant [-].
     stiffness_scale: factor on the plant's spring stiffness over the model's [-].
+    engine: the simulator of the arm: "pinocchio" (ABA, RK4, the exact actuator lag) or
+        "mujoco" (the same URDF and sidecar compiled into MuJoCo, :mod:`mbctl.plant_mujoco`;
+        needs the optional extra mbctl[mujoco]). The controllers use Pinocchio's model.
     """
 
     substeps: int = 0
@@ -45,8 +49,11 @@ class PlantConfig:
     payload_delta: float = 0.0
     payload_scale: float = 1.0
     stiffness_scale: float = 1.0
+    engine: str = "pinocchio"
 
     def __post_init__(self):
+        if self.engine not in ENGINES:
+            raise ConfigError(f"plant.engine = {self.engine!r}; expected one of {', '.join(ENGINES)}")
         if not isinstance(self.substeps, int) or self.substeps < 0:
             raise ConfigError(f"plant.substeps = {self.substeps!r}; expected an integer >= 0 (0: auto)")
         if self.actuator_tau < 0:
@@ -541,3 +548,13 @@ class Plant:
         Vg = pin.computePotentialEnergy(self.model, self.data, self.q)
         dq = self.q - self.robot.q_rest
         return float(T + Vg + 0.5 * dq @ self.robot.K @ dq)
+
+
+def make_plant(robot: Robot, config: PlantConfig, ts: float) -> Plant:
+    """The simulated arm of ``config.engine``: :class:`Plant` (Pinocchio) or
+    :class:`mbctl.plant_mujoco.MujocoPlant` (the same interface)."""
+    if config.engine == "mujoco":
+        from mbctl.plant_mujoco import MujocoPlant
+
+        return MujocoPlant(robot, config, ts)
+    return Plant(robot, config, ts)

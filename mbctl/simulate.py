@@ -13,7 +13,7 @@ import numpy as np
 
 from mbctl.errors import ConfigError, SimulationError
 from mbctl.mpc import FALLBACK, QP_SOLVED, StepLog
-from mbctl.plant import Plant, PlantConfig, SensorConfig, Sensors
+from mbctl.plant import Plant, PlantConfig, SensorConfig, Sensors, make_plant
 from mbctl.robot import Robot
 
 METRIC_KEYS = (
@@ -132,7 +132,7 @@ def run_closed_loop(
     "numba" (:mod:`mbctl.kernels`) or "auto" (:func:`resolve_kernels`).
     """
     n, n_in = plant_robot.n, plant_robot.n_in
-    sim = Plant(plant_robot, plant, ts)
+    sim = make_plant(plant_robot, plant, ts)
     sen = Sensors(sensors, ts, n)
     sim.reset(q_init)
     sen.reset(sim.q)
@@ -144,7 +144,8 @@ def run_closed_loop(
     M = np.empty((n_steps, 2 * n))  # measured [q_meas; v_est]
     U = np.empty((n_steps, n_in))
     T = np.empty((n_steps, n_in))
-    loop = run_steps_compiled if resolve_kernels(kernels, n_steps * sim.substeps) == "numba" else run_steps
+    compiled = resolve_kernels(kernels, n_steps * sim.substeps) == "numba" and plant.engine == "pinocchio"
+    loop = run_steps_compiled if compiled else run_steps
     done, exc = loop(ctrl, sim, sen, n_steps, X, M, U, T, progress)
     diverged = None
     if exc is not None:

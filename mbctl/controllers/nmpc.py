@@ -1,0 +1,40 @@
+"""Nonlinear MPC on the multibody model (real-time iteration SQP, :mod:`mbctl.nmpc`), with
+the reference over the horizon from the same models as erd, std and preview."""
+
+from mbctl.controllers import ControllerContext, register
+from mbctl.nmpc import NMPCConfig
+
+
+def _build(ctx: ControllerContext, reference: str, **options):
+    import numpy as np
+
+    from mbctl.mpc import _weights
+    from mbctl.nmpc import NMPCController
+    from mbctl.references import make_reference
+    from mbctl.errors import ConfigError
+
+    config = ctx.section("nmpc")
+    lm = ctx.lm
+    ref = make_reference(reference, ctx.trajectory, lm.ts, config.horizon_steps, ctx.n_steps, **options)
+    robot = lm.robot
+    u_max = _weights(robot.effort_limit if ctx.mpc.u_max is None else ctx.mpc.u_max, lm.n_in, "u_max")
+    u_min = -u_max if ctx.mpc.u_min is None else _weights(ctx.mpc.u_min, lm.n_in, "u_min")
+    if np.any(u_min >= u_max):
+        raise ConfigError(f"mpc.u_min = {u_min.tolist()} must be below mpc.u_max = {u_max.tolist()}")
+    return NMPCController(lm, ref, config, u_min, u_max, ctx.estimator, ctx.encoder_resolution)
+
+
+@register("nmpc", "nonlinear MPC (RTI Gauss-Newton SQP on the Pinocchio model) with the DMD reference model of erd",
+          section="nmpc", config=NMPCConfig)
+def build_erd(ctx: ControllerContext):
+    return _build(ctx, "erd", config=ctx.section("erd"))
+
+
+@register("nmpc_std", "nonlinear MPC with the reference held over the horizon (as std)")
+def build_std(ctx: ControllerContext):
+    return _build(ctx, "std")
+
+
+@register("nmpc_preview", "nonlinear MPC with the true future reference (as preview, the oracle)")
+def build_preview(ctx: ControllerContext):
+    return _build(ctx, "preview")

@@ -1,0 +1,286 @@
+"""Compiled kernels of the nonlinear MPC (:mod:`mbctl.nmpc`): the linear algebra between
+the Pinocchio calls of one real-time iteration.
+
+Every model quantity comes from Pinocchio (``pin.computeABADerivatives``: the acceleration,
+its partial derivatives and M^-1 at each shooting node; the frame placements and
+Jacobians of the outputs). What these kernels do with them is small dense algebra on a
+few-element state: the discretisation of each interval, the condensing of the shooting
+nodes onto the control moves, the Gauss-Newton Hessian and gradient, a Cholesky solve,
+and the update and shift of the guess. As numpy calls each of these costs about 0.5-1 us
+of call overhead per node; here each stretch is one compiled call.
+
+Discretisation of interval j (length dt, linearised at the node (x_j, u_j)):
+
+    f_j = [v_j; a_j],  A_j = [[0, I], [da/dq - M^-1 K, da/dv - M^-1 D]],  B_j = [0; M^-1 P]
+    Psi_j = dt phi_1(A_j dt),  phi_1(Z) = sum_i Z^i / (i + 1)!   (Horner, to ``order``)
+    F(x_j, u_j) = x_j + Psi_j f_j,  Ad_j = I + Psi_j A_j,  Bd_j = Psi_j B_j
+
+(the exponential-Euler step: exact for a linear arm, and second order in dt otherwise).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+_JIT = {"cache": True, "nogil": True, "error_model": "numpy", "boundscheck": False}
+
+
+@njit(**_JIT)
+def nmpc_torques(X, Um, blk, dhat, act, K, D, c, TAU):
+    """TAU[j] = c - K q_j - D v_j + P (u_blk(j) + dhat): the generalised force that ABA
+    takes at node j (springs, damping, the move of interval j and the disturbance)."""
+    N = TAU.shape[0]
+    n = TAU.shape[1]
+    n_in = act.shape[0]
+    for j in range(N):
+        for r in range(n):
+            acc = c[r]
+            for s in range(n):
+                acc -= K[r, s] * X[j, s] + D[r, s] * X[j, n + s]
+            TAU[j, r] = acc
+        b = blk[j]
+        for i in range(n_in):
+            TAU[j, act[i]] += Um[b, i] + dhat[i]
+
+
+@njit(**_JIT)
+def discretise(x, acc, dq, dv, mi, act, K, D, dt, order, A, T, Psi, Ad, Bd, F):
+    """Psi, Ad, Bd and F = x + Psi f of one interval (see the module docstring); A, T work."""
+    nx = x.shape[0]
+    n = nx // 2
+    n_in = act.shape[0]
+    for r in range(nx):  # A = [[0, I], [dq - Minv K, dv - Minv D]]
+        for s in range(nx):
+            A[r, s] = 0.0
+    for r in range(n):
+        A[r, n + r] = 1.0
+        for s in range(n):
+            aq = dq[r, s]
+            av = dv[r, s]
+            for t in range(n):
+                aq -= mi[r, t] * K[t, s]
+                av -= mi[r, t] * D[t, s]
+            A[n + r, s] = aq
+            A[n + r, n + s] = av
+    for r in range(nx):  # Horner: T = I; T = I + (A dt / (i + 1)) T, i = order .. 1
+        for s in range(nx):
+            Psi[r, s] = 1.0 if r == s else 0.0
+    for i in range(order, 0, -1):
+        f = dt / (i + 1)
+        for r in range(nx):
+            for s in range(nx):
+                a = 0.0
+                for t in range(nx):
+                    a += A[r, t] * Psi[t, s]
+                T[r, s] = (1.0 if r == s else 0.0) + f * a
+        for r in range(nx):
+            for s in range(nx):
+                Psi[r, s] = T[r, s]
+    for r in range(nx):
+        for s in range(nx):
+            Psi[r, s] *= dt
+    for r in range(nx):  # Ad = I + Psi A, Bd = Psi[:, n:] Minv[:, act], F = x + Psi [v; acc]
+        for s in range(nx):
+            a = 1.0 if r == s else 0.0
+            for t in range(nx):
+                a += Psi[r, t] * A[t, s]
+            Ad[r, s] = a
+        for i in range(n_in):
+            a = 0.0
+            for t in range(n):
+                a += Psi[r, n + t] * mi[t, act[i]]
+            Bd[r, i] = a
+        a = x[r]
+        for t in range(n):
+            a += Psi[r, t] * x[n + t] + Psi[r, n + t] * acc[t]
+        F[r] = a
+
+
+@njit(**_JIT)
+def _row_term(H, g, srow, w, v0):
+    """H += w s s', g += w s v0 for one scalar residual v0 + s dU of weight w."""
+    nU = H.shape[0]
+    for a in range(nU):
+        sa = w * srow[a]
+        if sa == 0.0:
+            continue
+        g[a] += sa * v0
+        for b in range(nU):
+            H[a, b] += sa * srow[b]
+
+
+@njit(**_JIT)
+def nmpc_condense(X, Um, blk, ACC, DQ, DV, MI, Y, CJ, Rg, Qw, pas, Wp, Wq, q_rest, Rw, u_prev,
+                  act, K, D, dt, order, Xaff, S, H, g, A, T, Psi, Ad, Bd, F, grow):
+    """The Gauss-Newton QP of one real-time iteration, condensed onto the moves dU.
+
+    Shooting nodes X[0..N] (X[0] the estimate), moves Um (interval j uses move blk[j]);
+    per interval the Pinocchio results ACC, DQ, DV, MI; per node i = 1..N (row i - 1) the
+    outputs Y, their Jacobians CJ (dy/dq), the reference Rg and the weights Qw, Wp
+    (passive speeds), Wq (passive angles about q_rest). Writes the affine prediction
+    dX_i = Xaff[i] + S[i] dU (the linear model, with the gaps between the nodes) and the QP
+    1/2 dU' H dU + g' dU, with Rw on the increments of the moves from u_prev. grow: a
+    work row of nU."""
+    N = blk.shape[0]
+    nx = X.shape[1]
+    n = nx // 2
+    n_in = act.shape[0]
+    nU = H.shape[0]
+    n_out = Y.shape[1]
+    n_p = pas.shape[0]
+    for r in range(nx):
+        Xaff[0, r] = 0.0
+        for s in range(nU):
+            S[0, r, s] = 0.0
+    for j in range(N):
+        discretise(X[j], ACC[j], DQ[j], DV[j], MI[j], act, K, D, dt, order, A, T, Psi, Ad, Bd, F)
+        col = blk[j] * n_in
+        for r in range(nx):
+            a = F[r] - X[j + 1, r]  # the gap of interval j
+            for t in range(nx):
+                a += Ad[r, t] * Xaff[j, t]
+            Xaff[j + 1, r] = a
+            for s in range(nU):
+                a = 0.0
+                for t in range(nx):
+                    a += Ad[r, t] * S[j, t, s]
+                S[j + 1, r, s] = a
+            for i in range(n_in):
+                S[j + 1, r, col + i] += Bd[r, i]
+    for r in range(nU):
+        g[r] = 0.0
+        for s in range(nU):
+            H[r, s] = 0.0
+    for i in range(1, N + 1):
+        row = i - 1
+        for o in range(n_out):
+            w = Qw[row, o]
+            if w == 0.0:
+                continue
+            e0 = Y[row, o] - Rg[row, o]
+            for t in range(n):
+                e0 += CJ[row, o, t] * Xaff[i, t]
+            for s in range(nU):
+                a = 0.0
+                for t in range(n):
+                    a += CJ[row, o, t] * S[i, t, s]
+                grow[s] = a
+            _row_term(H, g, grow, w, e0)
+        for p in range(n_p):
+            jp = pas[p]
+            wv = Wp[row, p]
+            if wv != 0.0:
+                _row_term(H, g, S[i, n + jp], wv, X[i, n + jp] + Xaff[i, n + jp])
+            wa = Wq[row, p]
+            if wa != 0.0:
+                _row_term(H, g, S[i, jp], wa, X[i, jp] + Xaff[i, jp] - q_rest[p])
+    nM = nU // n_in
+    for b in range(nM):
+        for c in range(n_in):
+            idx = b * n_in + c
+            prev = u_prev[c] if b == 0 else Um[b - 1, c]
+            d0 = Um[b, c] - prev
+            w = Rw[c]
+            H[idx, idx] += w
+            g[idx] += w * d0
+            if b > 0:
+                H[idx, idx - n_in] -= w
+                H[idx - n_in, idx] -= w
+                H[idx - n_in, idx - n_in] += w
+                g[idx - n_in] -= w * d0
+
+
+@njit(**_JIT)
+def nmpc_newton(H, g, Lw, dU, lo, hi):
+    """dU = -H^-1 g by Cholesky (Lw: work, nU x nU). True when the step meets the box
+    lo <= dU <= hi (then it is the QP's solution: the problem is strictly convex)."""
+    nU = H.shape[0]
+    for j in range(nU):
+        s = H[j, j]
+        for k in range(j):
+            s -= Lw[j, k] * Lw[j, k]
+        if not s > 0.0:
+            return False
+        d = np.sqrt(s)
+        Lw[j, j] = d
+        for i in range(j + 1, nU):
+            s = H[i, j]
+            for k in range(j):
+                s -= Lw[i, k] * Lw[j, k]
+            Lw[i, j] = s / d
+    for i in range(nU):  # L z = -g
+        s = -g[i]
+        for k in range(i):
+            s -= Lw[i, k] * dU[k]
+        dU[i] = s / Lw[i, i]
+    for i in range(nU - 1, -1, -1):  # L' dU = z
+        s = dU[i]
+        for k in range(i + 1, nU):
+            s -= Lw[k, i] * dU[k]
+        dU[i] = s / Lw[i, i]
+    ok = True
+    for i in range(nU):
+        if not (lo[i] <= dU[i] <= hi[i]):
+            ok = False
+    return ok
+
+
+@njit(**_JIT)
+def nmpc_box(Um, u_min, u_max, lo, hi):
+    """The box on the moves as bounds on dU: u_min - Um <= dU <= u_max - Um."""
+    nM, n_in = Um.shape
+    for b in range(nM):
+        for c in range(n_in):
+            lo[b * n_in + c] = u_min[c] - Um[b, c]
+            hi[b * n_in + c] = u_max[c] - Um[b, c]
+
+
+@njit(**_JIT)
+def nmpc_update(X, Um, Xaff, S, dU, Y, CJ, Ypred):
+    """The full Gauss-Newton step: Um += dU, X_i += Xaff[i] + S[i] dU; Ypred[i - 1], the
+    predicted outputs at nodes 1..N (linearised about the old nodes)."""
+    N1, nx = X.shape
+    n = nx // 2
+    nM, n_in = Um.shape
+    nU = dU.shape[0]
+    n_out = Y.shape[1]
+    for i in range(N1):
+        for r in range(nx):
+            a = Xaff[i, r]
+            for s in range(nU):
+                a += S[i, r, s] * dU[s]
+            Xaff[i, r] = a  # now dX_i
+    for i in range(1, N1):
+        for o in range(n_out):
+            a = Y[i - 1, o]
+            for t in range(n):
+                a += CJ[i - 1, o, t] * Xaff[i, t]
+            Ypred[i - 1, o] = a
+    for i in range(N1):
+        for r in range(nx):
+            X[i, r] += Xaff[i, r]
+    for b in range(nM):
+        for c in range(n_in):
+            Um[b, c] += dU[b * n_in + c]
+
+
+@njit(**_JIT)
+def nmpc_shift(X, Um, alpha):
+    """Warm start of the next step, one control period later: the nodes and moves
+    interpolated a fraction alpha = Ts / dt of an interval ahead (the last ones held)."""
+    N1, nx = X.shape
+    for i in range(N1 - 1):
+        for r in range(nx):
+            X[i, r] += alpha * (X[i + 1, r] - X[i, r])
+    nM, n_in = Um.shape
+    for b in range(nM - 1):
+        for c in range(n_in):
+            Um[b, c] += alpha * (Um[b + 1, c] - Um[b, c])
+
+
+@njit(**_JIT)
+def nmpc_predict(x, acc, dq, dv, mi, act, K, D, dt, order, A, T, Psi, Ad, Bd, F):
+    """F = x + Psi f: one exponential-Euler step of the arm from x (the estimator's
+    prediction); Ad, Bd are written as well."""
+    discretise(x, acc, dq, dv, mi, act, K, D, dt, order, A, T, Psi, Ad, Bd, F)

@@ -1,0 +1,237 @@
+"""The nonlinear MPC (mbctl/nmpc.py): known answers and the SQP's derivatives.
+
+- About an equilibrium, with a small reference offset and no active constraint, the
+  real-time iteration's first move equals the linear velocity-form MPC's on the same
+  horizon, weights and reference (the nonlinear terms are second order in the offset).
+- The Gauss-Newton gradient of the condensed QP equals the gradient of the cost of a
+  nonlinear rollout of the same discretisation, by central finite differences, away
+  from the equilibrium (a moving arm, a passive-speed and a rest-angle term on).
+- The linear law of the pre-flight (``linear_law``) is the iteration's own derivative.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mbctl.errors import ConfigError
+from mbctl.estimators import EstimatorConfig
+from mbctl.linear import linearize
+from mbctl.mpc import MPCConfig, MPCController
+from mbctl.nmpc import NMPCConfig, NMPCController
+from mbctl.references import make_reference
+from mbctl.robot import Robot
+from mbctl.trajectories import make_trajectory
+
+ROBOTS = Path(__file__).resolve().parent.parent / "robots"
+
+
+@pytest.fixture(scope="module")
+def twolink():
+    robot = Robot.load(ROBOTS / "twolink.urdf")
+    return robot, linearize(robot, np.zeros(2), 1e-3)
+
+
+def _reference(lm, name, Np, n_steps, offset=2e-6, move=0.05):
+    y0 = float(lm.y0[0])
+    traj = make_trajectory({"kind": "quintic", "start": y0, "stop": y0 + offset, "move_time": move,
+                            "rest_time": 0.02})
+    return make_reference(name, traj, lm.ts, Np, n_steps)
+
+
+def _nmpc(lm, ref, cfg, estimator="differentiator"):
+    u_max = np.array([3.2])
+    return NMPCController(lm, ref, cfg, -u_max, u_max, EstimatorConfig(kind=estimator), 2 * np.pi / 4000)
+
+
+@pytest.mark.parametrize("reference", ["preview", "std", "erd"])
+def test_first_move_matches_linear_mpc_near_equilibrium(twolink, reference):
+    """interval_steps = 1, intervals = Np, moves = Nc: the same QP as the linear MPC's to
+    first order; the moves agree to 1e-5 relative (2 um reference offset, q at rest)."""
+    robot, lm = twolink
+    Np, Nc, k = 30, 4, 20
+    lin_cfg = MPCConfig(Np=Np, Nc=Nc, Q=1.0, R=1e-3, S=2.0, u_max=3.2)
+    lin = MPCController(lm, _reference(lm, reference, Np, 80), lin_cfg)
+    nl = _nmpc(lm, _reference(lm, reference, Np, 80),
+               NMPCConfig(intervals=Np, interval_steps=1, moves=Nc, Q=1.0, R=1e-3, S=2.0, order=12))
+    q0, v0 = lm.q0.copy(), np.zeros(2)
+    lin.reset(q0, v0, u_prev=lm.u0, n_steps=1)
+    nl.reset(q0, v0, u_prev=lm.u0, n_steps=1)
+    u_lin = lin.step(k, q0, v0).copy()
+    u_nl = nl.step(k, q0, v0).copy()
+    assert abs(u_lin[0] - lm.u0[0]) > 1e-7  # the reference offset asks for a move
+    np.testing.assert_allclose(u_nl - lm.u0, u_lin - lm.u0, rtol=1e-5)
+
+
+def _rollout_cost(c: NMPCController, x0, Um, ref, pin, psis=None):
+    """J(U) = 1/2 sum Qw (y - r)^2 + 1/2 sum Wp v_p^2 + 1/2 sum Wq (q_p - q_rest)^2
+    + 1/2 sum R (du)^2 of a nonlinear rollout of the controller's own discretisation
+    x+ = x + Psi(x, u) f(x, u); with ``psis``, each interval's Psi frozen at those values.
+    Returns (J, the Psi of each interval)."""
+    from mbctl.kernels_nmpc import discretise
+
+    n, N = c.n, c.N
+    model, data = c.model, c.model.createData()
+    x = x0.copy()
+    work = [np.zeros((2 * n, 2 * n)) for _ in range(4)] + [np.zeros((2 * n, c.n_in)), np.zeros(2 * n)]
+    J, used = 0.0, []
+    for j in range(N):
+        u = Um[c.blk[j]]
+        tau = c.c - c.K @ x[:n] - c.D @ x[n:]
+        tau[c.act] += u
+        if psis is None:
+            pin.computeABADerivatives(model, data, x[:n], x[n:], tau)
+            discretise(x, data.ddq, data.ddq_dq, data.ddq_dv, data.Minv, c.act, c.K, c.D, c.dt, c.config.order,
+                       *work)
+            used.append(work[2].copy())
+            x = work[5].copy()
+        else:
+            a = pin.aba(model, data, x[:n], x[n:], tau)
+            x = x + psis[j] @ np.concatenate([x[n:], a])
+        y = c.robot.outputs(x[:n])
+        J += 0.5 * np.sum(c.Qw[j] * (y - ref[j]) ** 2)
+        J += 0.5 * np.sum(c.Wp[j] * x[n + c.pas] ** 2)
+        J += 0.5 * np.sum(c.Wq[j] * (x[c.pas] - c.q_rest) ** 2)
+    prev = c.u_prev
+    for b in range(c.nM):
+        J += 0.5 * np.sum(c.Rw * (Um[b] - prev) ** 2)
+        prev = Um[b]
+    return J, used
+
+
+def test_gauss_newton_gradient_matches_finite_differences(twolink):
+    """On a moving arm with every cost term on: the condensed QP's gradient g equals the
+    central finite differences of the cost of a nonlinear rollout with each interval's
+    Psi held at the plan's (the derivative the RTI uses: Ad = I + Psi A, Bd = Psi B, the
+    exponential-Euler step's own dependence of Psi on the state left out), and H is
+    symmetric positive definite. Without holding Psi the gradient differs by the left-out
+    term, under 1 % here."""
+    import pinocchio as pin
+
+    robot, lm = twolink
+    cfg = NMPCConfig(intervals=8, interval_steps=5, moves=3, Q=3.0, R=2e-3, S=5.0, passive_weight=1e-4,
+                     passive_rest_angle_weight=1e-2)
+    c = _nmpc(lm, _reference(lm, "preview", 40, 200, offset=0.05, move=0.1), cfg)
+    c.reset(np.array([0.2, -0.05]), np.zeros(2), u_prev=np.array([0.01]), n_steps=1)
+    c.Wq[4:] = c._wa  # the rest-angle term on the last nodes
+    x0 = np.array([0.2, -0.05, 0.4, -0.7])
+    Um = np.array([[0.02], [-0.01], [0.03]])
+    ref = np.full((c.N, 1), float(lm.y0[0]) + 0.02)
+    # a consistent plan (no gaps): the rollout of Um from x0
+    _, psis = _rollout_cost(c, x0, Um, ref, pin)
+    c.Um[:] = Um
+    x = x0.copy()
+    c.X[0] = x
+    data = c.model.createData()
+    for j in range(c.N):
+        tau = c.c - c.K @ x[:2] - c.D @ x[2:]
+        tau[c.act] += Um[c.blk[j]]
+        x = x + psis[j] @ np.concatenate([x[2:], pin.aba(c.model, data, x[:2], x[2:], tau)])
+        c.X[j + 1] = x
+    c._evaluate()
+    A, T, Psi, Ad, Bd, F = c._work[0], c._work[1], c._work[2], c._work[3], c._work[5], c._work[6]
+    from mbctl.kernels_nmpc import nmpc_condense
+
+    nmpc_condense(c.X, c.Um, c.blk, c.ACC, c.DQ, c.DV, c.MI, c.Y, c.CJ, ref, c.Qw, c.pas, c.Wp, c.Wq, c.q_rest,
+                  c.Rw, c.u_prev, c.act, c.K, c.D, c.dt, cfg.order, c.Xaff, c.S, c.H, c.g, A, T, Psi, Ad, Bd, F,
+                  c._grow)
+    assert np.abs(c.Xaff).max() < 1e-12  # the plan is consistent: no gaps
+    eps = 1e-6
+
+    def fd(frozen):
+        out = np.zeros(c.nU)
+        for i in range(c.nU):
+            dU = np.zeros(c.nU)
+            dU[i] = eps
+            jp, _ = _rollout_cost(c, x0, Um + dU.reshape(Um.shape), ref, pin, frozen)
+            jm, _ = _rollout_cost(c, x0, Um - dU.reshape(Um.shape), ref, pin, frozen)
+            out[i] = (jp - jm) / (2 * eps)
+        return out
+
+    held = fd(psis)
+    np.testing.assert_allclose(c.g, held, rtol=1e-6, atol=1e-9 * np.abs(held).max())
+    full = fd(None)
+    assert np.max(np.abs(c.g - full)) < 0.01 * np.max(np.abs(full))
+    assert np.max(np.abs(c.g - full)) > 1e-8 * np.max(np.abs(full))  # the left-out term is there
+    np.testing.assert_allclose(c.H, c.H.T, atol=1e-12 * np.abs(c.H).max())
+    assert np.all(np.linalg.eigvalsh(c.H) > 0)
+
+
+def test_linear_law_is_the_iterations_derivative(twolink):
+    """linear_law's K_x predicts the first move for a small state offset at rest."""
+    robot, lm = twolink
+    cfg = NMPCConfig(intervals=10, interval_steps=5, moves=4, R=1e-3)
+    c = _nmpc(lm, _reference(lm, "std", 50, 100), cfg)
+    c.reset(lm.q0, np.zeros(2), u_prev=lm.u0, n_steps=1)
+    K_x, K_u, K_d = c.linear_law()
+    assert np.all(np.isfinite(K_x)) and abs(K_u[0, 0]) > 0
+    dx = np.array([2e-6, -1e-6, 3e-6, 1e-6])
+    c.X[:] = np.concatenate([lm.q0, np.zeros(2)])
+    c.X[0] += dx
+    c.Um[:] = lm.u0
+    c.u_prev[:] = lm.u0
+    c.dhat[:] = 0.0
+    c.iterate(0, np.tile(lm.y0, (c.N, 1)))
+    np.testing.assert_allclose(c.Um[0] - lm.u0, K_x @ dx, rtol=1e-5)
+
+
+def test_box_is_met_and_solved_by_proxsuite(twolink):
+    """A reference far away: the first moves saturate; the QP (ProxSuite) keeps the box."""
+    robot, lm = twolink
+    cfg = NMPCConfig(intervals=10, interval_steps=5, moves=4, R=1e-9, Q=1e3)
+    c = NMPCController(lm, _reference(lm, "std", 50, 100, offset=0.1), cfg, np.array([-0.005]),
+                       np.array([0.005]), EstimatorConfig(), 0.0)
+    c.reset(lm.q0, np.zeros(2), u_prev=lm.u0, n_steps=40)
+    for k in range(30, 35):
+        u = c.step(k, lm.q0, np.zeros(2))
+        assert -0.005 - 1e-9 <= u[0] <= 0.005 + 1e-9
+    assert np.any(c.log.status > 0)  # the QP ran
+    assert abs(u[0]) > 0.0049
+
+
+def test_config_errors():
+    with pytest.raises(ConfigError, match="nmpc.moves"):
+        NMPCConfig(intervals=5, moves=6)
+    with pytest.raises(ConfigError, match="nmpc.R"):
+        NMPCConfig(R=0.0)
+    with pytest.raises(ConfigError, match="nmpc.intervals"):
+        NMPCConfig(intervals=0)
+
+
+def test_nmpc_runs_in_a_study(tmp_path):
+    """A short study with nmpc and nmpc_preview: ok, finite, the [nmpc] section read, the
+    horizon recorded."""
+    from mbctl.study import load_study, simulate
+
+    study = tmp_path / "s.toml"
+    study.write_text(f"""
+[study]
+robot = "{ROBOTS / 'twolink.urdf'}"
+controllers = ["nmpc", "nmpc_preview"]
+duration = 0.3
+[reference]
+kind = "quintic"
+start = -0.137
+stop = -0.12
+move_time = 0.2
+rest_time = 0.1
+[estimator]
+kind = "kalman"
+accel_noise = 10.0
+[nmpc]
+intervals = 10
+interval_steps = 10
+moves = 4
+R = 1e-4
+""")
+    cfg = load_study(study)
+    assert cfg.section("nmpc").intervals == 10
+    results, _ = simulate(cfg, horizon_every=50)
+    for name, res in results.items():
+        m = res.metrics
+        assert m["status"] == "ok", (name, m)
+        assert m["e_max_mm"] < 2.0
+        assert np.all(np.isfinite(res.log.horizon_pred))
+        assert res.log.horizon_pred.shape[1] == 100
