@@ -34,6 +34,9 @@ from pathlib import Path
 
 import numpy as np
 
+from mbctl.errors import ConfigError
+from mbctl.trajectories import make_trajectory
+
 APPLICATION_ID = "mbctl"
 
 
@@ -156,8 +159,6 @@ def _log_horizon(rec, res, config) -> None:
     ahead_ms = np.arange(1, Np + 1) * ts * 1e3
     future = None
     if config is not None:
-        from mbctl.trajectories import make_trajectory
-
         traj = make_trajectory(config.reference)
         future = traj.sample(np.arange(res.t.size + Np + 1) * ts)[0]
     colors = {"reference": [40, 160, 60], "predicted": [230, 90, 30], "true_future": [150, 150, 150]}
@@ -222,3 +223,22 @@ def has_blueprint(path: Path) -> bool:
     from rerun.chunk import RrdReader
 
     return bool(RrdReader(str(path)).blueprints())
+
+
+def check_recording(path: Path) -> None:
+    """Refuse, with one line naming the file, an ``.rrd`` that is not a whole Rerun
+    recording (a foreign file, a truncated one): every chunk is read, as a viewer would."""
+    import warnings
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # "no footer/manifest": a truncated recording
+            from rerun.chunk import RrdReader
+
+            for _chunk in RrdReader(str(path)).stream():
+                pass
+    except Exception as exc:  # noqa: BLE001 - RuntimeError from the reader, a RerunWarning, OSError
+        why = " ".join(str(exc).split()).replace(f" at {path}", "")
+        if "footer" in why or "manifest" in why:
+            why = "it is truncated (no footer): the run that wrote it did not finish"
+        raise ConfigError(f"{path}: not a readable Rerun recording ({why})") from None

@@ -28,7 +28,11 @@ from typing import Callable, Protocol, runtime_checkable
 import numpy as np
 
 from mbctl._util import Registry
-from mbctl.errors import RegistryError
+from mbctl.costs import cost_sections, cost_terms
+from mbctl.errors import MbctlError, RegistryError
+from mbctl.estimators import EstimatorConfig, KalmanEstimator
+from mbctl.mpc import MPCConfig, MPCController
+from mbctl.references import make_reference
 
 
 @runtime_checkable
@@ -60,7 +64,7 @@ class ControllerContext:
 
     lm: the linear model (:class:`mbctl.linear.LinearModel`); trajectory: the planned
     reference; n_steps: control steps of the run; mpc: the shared [mpc] tuning; estimator:
-    the [estimator] settings; encoder_resolution: one encoder count [rad] (for the Kalman
+    the [estimator] settings; encoder_resolution: one encoder count per joint [rad or m] (for the Kalman
     filter); sections: the resolved study sections owned by controllers (name ->
     dataclass). A section not given is its dataclass's defaults. ``ctx.bench2`` reads
     as ``ctx.section("bench2")``.
@@ -68,21 +72,23 @@ class ControllerContext:
 
     def __init__(self, lm, trajectory, n_steps: int, mpc=None, estimator=None,
                  encoder_resolution: float = 0.0, sections: dict | None = None, **section_configs):
-        from mbctl.estimators import EstimatorConfig
-        from mbctl.mpc import MPCConfig
-
         self.lm, self.trajectory, self.n_steps = lm, trajectory, n_steps
         self.mpc = mpc if mpc is not None else MPCConfig()
         self.estimator = estimator if estimator is not None else EstimatorConfig()
         self.encoder_resolution = encoder_resolution
         self.sections = {**(sections or {}), **section_configs}
-        owned = controller_sections()
+        owned = {**controller_sections(), **cost_sections()}
         unknown = [key for key in self.sections if key not in owned]
         if unknown:
             raise RegistryError(
-                f"no controller owns the section [{unknown[0]}]; controller sections are "
+                f"no controller or cost term owns the section [{unknown[0]}]; their sections are "
                 f"{', '.join(sorted(owned)) or 'none'}"
             )
+
+    def cost_terms(self) -> list:
+        """The MPC's cost terms (:func:`mbctl.costs.cost_terms`): the [mpc] ones, and the
+        plugin terms whose sections switch them on."""
+        return cost_terms(self.mpc, self.sections)
 
     def section(self, name: str):
         """The resolved config dataclass of the controller section ``name``."""
@@ -91,7 +97,7 @@ class ControllerContext:
     def __getattr__(self, name: str):
         if name.startswith("_") or name == "sections":
             raise AttributeError(name)
-        if name in controller_sections():
+        if name in controller_sections() or name in cost_sections():
             return self.section(name)
         raise AttributeError(f"ControllerContext has no attribute {name!r}")
 
@@ -99,8 +105,6 @@ class ControllerContext:
 def make_estimator(ctx: ControllerContext):
     """The controller-side state estimator of ``ctx.estimator`` (None: the sensors')."""
     if ctx.estimator.kind == "kalman":
-        from mbctl.estimators import KalmanEstimator
-
         return KalmanEstimator(ctx.lm, ctx.estimator, ctx.encoder_resolution)
     return None
 
@@ -182,7 +186,7 @@ def resolve_section(name: str, given: dict, missing: str):
     controller owns. One lookup for the study and the controller context."""
     if name in given:
         return given[name]
-    owned = controller_sections()
+    owned = {**controller_sections(), **cost_sections()}  # plugin cost terms' sections too
     if name not in owned:
         raise RegistryError(missing)
     return owned[name]()
@@ -199,11 +203,8 @@ def baseline() -> str | None:
 
 def mpc_with_reference(ctx: ControllerContext, reference: str, **options):
     """The shared velocity-form MPC with the named reference model (see references.py)."""
-    from mbctl.mpc import MPCController
-    from mbctl.references import make_reference
-
     ref = make_reference(reference, ctx.trajectory, ctx.lm.ts, ctx.mpc.Np, ctx.n_steps, **options)
-    return MPCController(ctx.lm, ref, ctx.mpc, estimator=make_estimator(ctx))
+    return MPCController(ctx.lm, ref, ctx.mpc, estimator=make_estimator(ctx), terms=ctx.cost_terms())
 
 
 def names() -> list[str]:
@@ -214,18 +215,54 @@ def unknown_controller(name: str) -> str:
     return CONTROLLERS.unknown(name, f"unknown controller {name!r}; valid controllers are {', '.join(names())}")
 
 
+class ControllerFailed(MbctlError):
+    """A plugin controller broke its contract (its factory raised, or returned something
+    that is no controller): that controller's failed outcome, the plugin named."""
+
+
+def plugin_of(name: str) -> str | None:
+    """How to name the plugin behind controller ``name`` in a message ("plugin controller
+    'lqr' (entry point lqr = 'mbctl_lqr')"), or None for a controller of mbctl itself.
+    A plugin's controller runs sandboxed (see :func:`mbctl.simulate.guard_step`)."""
+    if name not in CONTROLLERS:
+        return None
+    origin = CONTROLLERS.origin.get(name)
+    module = getattr(CONTROLLERS[name].factory, "__module__", "") or ""
+    if origin is None and (module == "mbctl" or module.startswith("mbctl.")):
+        return None
+    return f"plugin controller {name!r} ({'entry point ' + origin if origin else 'module ' + module})"
+
+
 def make_controller(name: str, ctx: ControllerContext) -> Controller:
     if name not in CONTROLLERS:
         raise RegistryError(unknown_controller(name))
-    ctrl = CONTROLLERS[name].factory(ctx)
+    plugin = plugin_of(name)
+    if plugin is None:
+        ctrl = CONTROLLERS[name].factory(ctx)
+    else:
+        try:
+            ctrl = CONTROLLERS[name].factory(ctx)
+        except (KeyboardInterrupt, MbctlError):
+            raise
+        except BaseException as exc:  # noqa: BLE001 - a plugin's bug (or sys.exit) is its own outcome
+            raise ControllerFailed(f"{plugin}: its factory raised {_exc_text(exc)}") from None
     if not _has_contract(ctrl):
         missing = [m for m in ("reset", "step", "log") if not hasattr(ctrl, m)]
-        raise RegistryError(
-            f"controller {name!r}: its factory returned a {type(ctrl).__name__} without "
+        raise (ControllerFailed if plugin else RegistryError)(
+            f"{plugin or f'controller {name!r}'}: its factory returned a {type(ctrl).__name__} without "
             f"{', '.join(missing)}; a controller needs reset(), step() and log (mbctl.controllers.Controller)"
         )
-    ctrl.name = name
+    try:
+        ctrl.name = name
+    except Exception as exc:  # noqa: BLE001 - a read-only object
+        raise ControllerFailed(f"{plugin or f'controller {name!r}'}: cannot set its name ({_exc_text(exc)})") from None
     return ctrl
+
+
+def _exc_text(exc: BaseException) -> str:
+    if isinstance(exc, SystemExit):
+        return f"SystemExit (sys.exit({exc.code!r}))"
+    return " ".join(f"{type(exc).__name__}: {exc}".split())[:300]
 
 
 def _has_contract(ctrl) -> bool:
