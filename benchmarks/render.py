@@ -32,6 +32,7 @@ SECTIONS = [
     ("sweep", "   Sweep (mbctl.sweep on a Dask LocalCluster)"),
     ("startup", "5. Start-up (whole processes, median)"),
     ("peers", "6. Peers on the paper's step: qpmpc + DAQP, do-mpc (same x(k), r_J(k), u(k-1))"),
+    ("nmpc", "7. Nonlinear MPC: one nmpc step (paper_nmpc, RTI) against erd's, and Crocoddyl"),
 ]
 
 
@@ -180,6 +181,11 @@ def _section_notes(key: str, D: dict) -> list[str]:
             out.append(f"  [{s['cases']} cases: in process {s['in_process_s']:.2f} s, "
                        f"1 worker {s['wall_s']['1']:.2f} s, 2 workers {s['wall_s']['2']:.2f} s; "
                        f"ok rows {s['ok_rows']}]")
+    elif key == "nmpc":
+        d = D["nmpc"]
+        out.append(f"  [{d['steps']} steps; p99 wall {d['nmpc_wall_p99_us']:.0f} us, CPU {d['nmpc_cpu_p99_us']:.0f} us; "
+                   f"erd {d['erd_cpu_median_us']:.1f} us CPU]")
+        out.append(f"  Crocoddyl: {d['crocoddyl']}")
     elif key == "peers":
         d = D["peers"]
         for name, label in (("qpmpc_daqp", "qpmpc + DAQP"), ("qpmpc_qpsolvers_daqp", "qpmpc + qpsolvers/DAQP"),

@@ -37,6 +37,10 @@ Sections:
    DAQP) and to do-mpc, on mbctl's own x(k), r_J(k), u(k-1); time a step against
    ``ctrl.step``, alternated, and the first input against mbctl's. Needs the optional
    extra ``mbctl[peers]``; skipped with a note without it, and in ``--quick``.
+7. Nonlinear MPC (benchmarks/sections/nmpc.py): one nmpc step of studies/paper_nmpc.toml,
+   wall and CPU time, against the linear erd step of the same study, alternated; the
+   comparison with a bare Crocoddyl solve is skipped with a note when Crocoddyl does not
+   work beside the installed Pinocchio.
 """
 
 from __future__ import annotations
@@ -54,6 +58,7 @@ from harness import T_START, Setup, _load, git_state, log, versions  # noqa: E40
 from render import render  # noqa: E402
 from sections.bench2 import bench_band  # noqa: E402
 from sections.loop import bench_loop  # noqa: E402
+from sections.nmpc import bench_nmpc  # noqa: E402
 from sections.peers import bench_peers  # noqa: E402
 from sections.micro import micro_breakdown  # noqa: E402
 from sections.scaling import bench_scaling  # noqa: E402
@@ -68,7 +73,7 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="tiny sizes; proves the suite runs (CI)")
     ap.add_argument("--json", action="store_true", help="print the figures as JSON on stdout")
     ap.add_argument("--profile", action="store_true", help="add a statement-level cost breakdown")
-    ap.add_argument("--only", default="", help="comma-separated sections: step,bench2,solvers,loop,study,scaling,startup,peers")
+    ap.add_argument("--only", default="", help="comma-separated sections: step,bench2,solvers,loop,study,scaling,startup,peers,nmpc")
     args = ap.parse_args(argv)
     only = {s.strip() for s in args.only.split(",") if s.strip()}
 
@@ -88,6 +93,7 @@ def main(argv=None) -> int:
             ("scaling", "4/5 scaling (Np, links, sweep)", lambda: bench_scaling(S, args.quick, tmp)),
             ("startup", "5/5 start-up", lambda: bench_startup(args.quick, tmp)),
             ("peers", "6/6 peers: qpmpc + DAQP, do-mpc (the [peers] extra)", lambda: bench_peers(S, args.quick)),
+            ("nmpc", "7/7 nonlinear MPC step (paper_nmpc) vs erd, and Crocoddyl", lambda: bench_nmpc(S, args.quick)),
         ]
         for key, title, fn in plan:
             if only and key not in only:

@@ -63,6 +63,8 @@ def closed_loop(fb: LinearFeedback, sensors, actuator_tau: float, plant_lm=None,
     (plant.payload_scale, payload_delta, stiffness_scale); default the controller's own.
     gains: one law of ``fb.frozen`` (a scheduled controller): the loop frozen at that
     segment's operating point; default ``fb.gains``."""
+    if fb.loop is not None and gains is None:  # a law that builds its own loop (see LinearFeedback)
+        return fb.loop(sensors, actuator_tau, plant_lm)
     gains = fb.gains if gains is None else gains
     lm = gains.lm
     plm = lm if plant_lm is None else plant_lm
@@ -284,6 +286,7 @@ def analyze_loop(name: str, fb: LinearFeedback, sensors, actuator_tau: float, re
         "linear analysis about q0 with the input box inactive; saturation, bench2's output "
         "band and the arm's nonlinearity are outside it"
     ]
+    result.notes.extend(fb.notes)
     return result
 
 

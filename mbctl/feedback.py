@@ -58,13 +58,20 @@ class LinearFeedback:
     scheduled controller along the plan (empty: one law for the whole run). estimator: the
     controller-side state estimator, or None (the sensors' angles and speed estimate).
     u_max: the effort limit of each input [N m] (the quantisation figures are read against
-    it). Np: the prediction horizon [samples], None for an infinite-horizon law (LQR)."""
+    it). Np: the prediction horizon [samples], None for an infinite-horizon law (LQR).
+    loop: for a law that is not of the velocity form above (a state feedback with its own
+    estimator, as the nonlinear MPC's, linearised at q0): a callable
+    loop(sensors, actuator_tau, plant_lm) -> :class:`mbctl.analysis.ClosedLoop` that builds
+    the linear closed loop itself; ``gains`` then only name the model (lm) and K_x is unused.
+    notes: lines the analysis adds to its notes (e.g. how the law was linearised)."""
 
     gains: Gains
     u_max: np.ndarray
     estimator: object | None = None
     Np: int | None = None
     frozen: tuple = ()
+    loop: object | None = None
+    notes: tuple = ()
 
     @property
     def lm(self):

@@ -145,13 +145,15 @@ class NonlinearKalman:
         A[2 * n :, 2 * n :] = np.eye(n_in)
         C = np.zeros((n, na))
         C[:, :n] = np.eye(n)
-        sigma_q = estimator_config.angle_noise or max(resolution, 1e-9) / np.sqrt(12.0)
+        res = np.broadcast_to(np.asarray(resolution, float), (n,))  # one encoder count per joint, or one for all
+        sigma_q = np.full(n, estimator_config.angle_noise) if estimator_config.angle_noise \
+            else np.maximum(res, 1e-9) / np.sqrt(12.0)
         G = np.vstack([0.5 * ts**2 * np.eye(n), ts * np.eye(n)])
         W = np.zeros((na, na))
         W[: 2 * n, : 2 * n] = estimator_config.accel_noise**2 * (G @ G.T)
         W[2 * n :, 2 * n :] = (disturbance_noise**2 * ts) * np.eye(n_in)
         W += 1e-18 * np.eye(na)
-        V = sigma_q**2 * np.eye(n)
+        V = np.diag(sigma_q**2)
         P = solve_discrete_are(A.T, C.T, W, V)
         L = P @ C.T @ np.linalg.inv(C @ P @ C.T + V)
         self.L = L
@@ -372,6 +374,15 @@ class NMPCController:
         kn.nmpc_box(self.Um, self._u_min_c, self._u_max_c, self._lo, self._hi)
         status, iters = FAST_PATH, 0
         if not kn.nmpc_newton(self.H, self.g, self._Lw, self.dU, self._lo, self._hi):
+            if not (np.isfinite(self.H).all() and np.isfinite(self.g).all()):
+                # a plan gone non-finite (the arm far outside the model's reach): restart
+                # it from the estimate, holding u(k-1); never hand NaN to the QP solver
+                self.X[:] = self.X[0] if np.isfinite(self.X[0]).all() else 0.0
+                self.Um[:] = self.u_prev
+                self.dU[:] = 0.0
+                self.Xaff[:] = 0.0
+                self.S[:] = 0.0
+                return FALLBACK, 0
             status, iters = self._solve_qp()
         kn.nmpc_update(self.X, self.Um, self.Xaff, self.S, self.dU, self.Y, self.CJ, self.Ypred)
         return status, iters
@@ -525,6 +536,19 @@ class NMPCController:
             Bw[:, j], Du[:, j] = step(zero_s, e)
         Ct, Dt = (np.eye(ns)[idx["tau"]], np.zeros((m, n))) if lag else (Cu, Du)
         return ClosedLoop(A=A, Bw=Bw, Cu=Cu, Du=Du, Ct=Ct, Dt=Dt, q_rows=slice(0, n), ts=ts)
+
+    def linear_feedback(self):
+        """The pre-flight's view (:mod:`mbctl.feedback`): the law linearised at q0
+        (:meth:`linear_law`) in its own closed loop (:meth:`closed_loop`)."""
+        from mbctl.feedback import Gains, LinearFeedback
+
+        lm = self.lm
+        return LinearFeedback(
+            gains=Gains(lm, np.zeros((lm.n_in, 2 * lm.n + lm.n_out))), u_max=self.u_max,
+            estimator=None, Np=self.reference.Np, loop=self.closed_loop,
+            notes=(f"{self.name}: the real-time iteration linearised at q0 at rest (central differences "
+                   "of its own step), with its Kalman filter and disturbance state linearised there; "
+                   "the analysis does not see the arm's nonlinearity it predicts with",))
 
     # ------------------------------------------------------------------ API
     def reset(self, q_meas, v_est, u_prev=None, n_steps: int = 0, horizon_every: int = 0):

@@ -74,14 +74,85 @@ def _floor_inertia(body) -> None:
     body.fullinertia = [I[0, 0], I[1, 1], I[2, 2], I[0, 1], I[0, 2], I[1, 2]]
 
 
+def _body_inertia(mujoco, body) -> np.ndarray:
+    """The body's rotational inertia about its COM in the body frame (3 x 3)."""
+    full = np.asarray(body.fullinertia, float)
+    if np.all(np.isfinite(full)):
+        xx, yy, zz, xy, xz, yz = full
+        I = np.array([[xx, xy, xz], [xy, yy, yz], [xz, yz, zz]])
+    else:
+        I = np.diag(np.asarray(body.inertia, float))
+    R = np.zeros(9)
+    mujoco.mju_quat2Mat(R, np.asarray(body.iquat, float))
+    R = R.reshape(3, 3)
+    return R @ I @ R.T
+
+
+def _add_point_mass(mujoco, body, delta: float, at: np.ndarray) -> None:
+    """Add a point mass ``delta`` [kg] (negative too: a lighter payload) at ``at`` in the
+    body frame, as Pinocchio's plant adds it: the body's mass, COM and inertia combined."""
+    m, c = float(body.mass), np.asarray(body.ipos, float)
+    if not np.all(np.isfinite(c)):
+        c = np.zeros(3)
+    I = _body_inertia(mujoco, body) if m > 0 else np.zeros((3, 3))
+    total = m + delta
+    if not total > 0:
+        raise ConfigError(f"the payload change of {delta:g} kg leaves no mass on body {body.name!r}")
+    com = (m * c + delta * at) / total
+
+    def shift(mass, p):
+        d = p - com
+        return mass * (d @ d * np.eye(3) - np.outer(d, d))
+
+    J = I + shift(m, c) + shift(delta, at)
+    w, V = np.linalg.eigh(0.5 * (J + J.T))
+    J = (V * np.maximum(w, INERTIA_FLOOR)) @ V.T
+    body.mass = total
+    body.ipos = com
+    body.iquat = [1.0, 0.0, 0.0, 0.0]
+    body.fullinertia = [J[0, 0], J[1, 1], J[2, 2], J[0, 1], J[0, 2], J[1, 2]]
+    body.explicitinertial = True
+
+
+def _lock(mujoco, spec, robot) -> None:
+    """Weld the joints Pinocchio's model locks (the sidecar's ``locked = <position>``, 0 for
+    a joint it does not name): the child body turned (or moved) by the locked position
+    about (along) the joint's axis, and the joint removed."""
+    kept = set(robot.joint_names)
+    locked = getattr(robot.sidecar, "locked", {}) or {}
+    for j in list(spec.joints):
+        if j.name in kept:
+            continue
+        value = float(locked.get(j.name, 0.0))
+        body = j.parent
+        axis = np.asarray(j.axis, float)
+        axis = axis / np.linalg.norm(axis)
+        if value != 0.0:
+            if j.type == mujoco.mjtJoint.mjJNT_HINGE:
+                turn = np.r_[np.cos(value / 2), np.sin(value / 2) * axis]
+                quat = np.zeros(4)
+                mujoco.mju_mulQuat(quat, np.asarray(body.quat, float), turn)
+                body.quat = quat
+            elif j.type == mujoco.mjtJoint.mjJNT_SLIDE:
+                rot = np.zeros(9)
+                mujoco.mju_quat2Mat(rot, np.asarray(body.quat, float))
+                body.pos = np.asarray(body.pos, float) + rot.reshape(3, 3) @ (value * axis)
+            else:
+                raise ConfigError(f"{robot.urdf_path}: cannot lock joint {j.name!r} of MuJoCo type {j.type}")
+        spec.delete(j)
+
+
 def build_model(robot, ts: float, substeps: int, actuator_tau: float, payload_delta: float = 0.0,
                 payload_scale: float = 1.0):
     """(MjModel, joint qpos addresses in Pinocchio's joint order, actuator order) of the
     arm ``robot`` (its URDF and sidecar; the payload arguments as in ``Robot.load``),
     integrated by RK4 at ts / substeps."""
     mujoco = require_mujoco()
+    from mbctl.sources import _quiet_stderr
+
     try:
-        spec = mujoco.MjSpec.from_string(_urdf_text(robot))
+        with _quiet_stderr():  # MuJoCo warns on stderr of URDF limits it ignores (we use none)
+            spec = mujoco.MjSpec.from_string(_urdf_text(robot))
     except Exception as exc:  # noqa: BLE001 - MuJoCo's parser raises ValueError by version
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise ConfigError(f"{robot.urdf_path}: MuJoCo cannot read this URDF ({first})") from None
@@ -94,6 +165,7 @@ def build_model(robot, ts: float, substeps: int, actuator_tau: float, payload_de
         if body.name != "world" and body.explicitinertial:
             _floor_inertia(body)
     names = robot.joint_names
+    _lock(mujoco, spec, robot)
     joints = {j.name: j for j in spec.joints}
     missing = [n for n in names if n not in joints]
     if missing:
@@ -123,11 +195,7 @@ def build_model(robot, ts: float, substeps: int, actuator_tau: float, payload_de
                               "URDF link with a mass")
         delta += (payload_scale - 1.0) * parent.mass
     if delta != 0.0:
-        extra = parent.add_body(name="mbctl_payload", pos=offset)
-        extra.mass = delta
-        extra.ipos = [0.0, 0.0, 0.0]
-        extra.inertia = [INERTIA_FLOOR] * 3
-        extra.explicitinertial = True
+        _add_point_mass(mujoco, parent, delta, offset)
     # motors on the actuated joints, the lag as first-order filter dynamics
     for col, i in enumerate(robot.actuated):
         act = spec.add_actuator(name=f"motor_{names[i]}", target=names[i])
@@ -149,7 +217,8 @@ def build_model(robot, ts: float, substeps: int, actuator_tau: float, payload_de
     spec.option.gravity = np.asarray(robot.model.gravity.linear, float)
     spec.option.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT) | int(mujoco.mjtDisableBit.mjDSBL_LIMIT)
     try:
-        model = spec.compile()
+        with _quiet_stderr():
+            model = spec.compile()
     except Exception as exc:  # noqa: BLE001
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise ConfigError(f"{robot.urdf_path}: MuJoCo cannot compile this arm ({first})") from None

@@ -210,20 +210,20 @@ def test_nmpc_runs_in_a_study(tmp_path):
 [study]
 robot = "{ROBOTS / 'twolink.urdf'}"
 controllers = ["nmpc", "nmpc_preview"]
-duration = 0.3
+duration = 0.4
 [reference]
 kind = "quintic"
 start = -0.137
-stop = -0.12
-move_time = 0.2
-rest_time = 0.1
+stop = 0.137
+move_time = 2.0
+rest_time = 0.5
 [estimator]
 kind = "kalman"
 accel_noise = 10.0
 [nmpc]
 intervals = 10
-interval_steps = 10
-moves = 4
+interval_steps = 20
+moves = 8
 R = 1e-4
 """)
     cfg = load_study(study)
@@ -232,6 +232,6 @@ R = 1e-4
     for name, res in results.items():
         m = res.metrics
         assert m["status"] == "ok", (name, m)
-        assert m["e_max_mm"] < 2.0
+        assert m["e_max_mm"] < 1.0
         assert np.all(np.isfinite(res.log.horizon_pred))
-        assert res.log.horizon_pred.shape[1] == 100
+        assert res.log.horizon_pred.shape[1] == 200
