@@ -39,11 +39,13 @@ ROSENBROCK_FROM_SUBSTEPS = 4
 # the Rosenbrock method is A-stable: its substeps only resolve the underdamped modes,
 # |lambda| h <= this for every pole with an imaginary part; the overdamped ones need nothing
 ROSENBROCK_TARGET = 2.0
+ENGINES = ("pinocchio", "mujoco")  # plant.engine: see make_plant
 
 
 @dataclass(frozen=True)
 @schema.bounded("plant", substeps=schema.at_least(0), actuator_tau=schema.at_least(0.0, unit="s"),
-                payload_scale=schema.at_least(0.0), stiffness_scale=schema.above(0.0), integrator=INTEGRATORS)
+                payload_scale=schema.at_least(0.0), stiffness_scale=schema.above(0.0), integrator=INTEGRATORS,
+                engine=ENGINES)
 class PlantConfig:
     """The nonlinear plant.
 
@@ -60,6 +62,9 @@ class PlantConfig:
     payload_delta: extra tip mass of the plant over the controller's model [kg].
     payload_scale: factor on the mass of the output link (the payload) of the plant [-].
     stiffness_scale: factor on the plant's spring stiffness over the model's [-].
+    engine: the simulator of the arm: "pinocchio" (ABA, RK4, the exact actuator lag) or
+        "mujoco" (the same URDF and sidecar compiled into MuJoCo, :mod:`mbctl.plant_mujoco`;
+        needs the optional extra mbctl[mujoco]). The controllers use Pinocchio's model.
     """
 
     substeps: int = 0
@@ -68,6 +73,7 @@ class PlantConfig:
     payload_scale: float = 1.0
     stiffness_scale: float = 1.0
     integrator: str = "auto"
+    engine: str = "pinocchio"
 
 
 @dataclass(frozen=True)
@@ -781,3 +787,13 @@ class Plant:
         Vg = pin.computePotentialEnergy(self.model, self.data, self.q)
         dq = self.q - self.robot.q_rest
         return float(T + Vg + 0.5 * dq @ self.robot.K @ dq)
+
+
+def make_plant(robot: Robot, config: PlantConfig, ts: float) -> Plant:
+    """The simulated arm of ``config.engine``: :class:`Plant` (Pinocchio) or
+    :class:`mbctl.plant_mujoco.MujocoPlant` (the same interface)."""
+    if config.engine == "mujoco":
+        from mbctl.plant_mujoco import MujocoPlant
+
+        return MujocoPlant(robot, config, ts)
+    return Plant(robot, config, ts)
