@@ -45,7 +45,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from mbctl.errors import ConfigError
-from mbctl.mpc import FALLBACK, FAST_PATH, QP_SOLVED, StepLog, _weights
+from mbctl.analysis import ClosedLoop
+from mbctl.feedback import Gains, LinearFeedback
+from mbctl.linear import zoh
+from mbctl.mpc import FALLBACK, FAST_PATH, QP_SOLVED, MPCController, StepLog, _weights
 
 ESTIMATOR_ORDER = 4  # terms of the exponential-Euler series at Ts (the estimator's step)
 
@@ -182,7 +185,7 @@ class NonlinearKalman:
     def update(self, q_meas: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
         """One period: predict with u(k-1) + d, correct with q_meas(k); returns x_hat(k|k)
         (``self.d`` holds the disturbance estimate)."""
-        from mbctl.kernels_nmpc import nmpc_predict
+        from mbctl.kernels_nmpc import nmpc_predict  # lazy: numba, ~0.5 s to import with the cached kernels
 
         tau = self._tau
         np.dot(self.K, self._q, out=tau)
@@ -218,7 +221,7 @@ class NMPCController:
                  resolution: float = 0.0):
         import pinocchio as pin
 
-        from mbctl import kernels_nmpc as kn
+        from mbctl import kernels_nmpc as kn  # lazy: numba, ~0.5 s to import with the cached kernels
 
         robot = lm.robot
         self.lm, self.reference, self.config = lm, reference, config
@@ -257,8 +260,6 @@ class NMPCController:
             else np.zeros(0)
         self.Wq = np.zeros((N, n_p))
         self._angle_weighted = bool(np.any(self._wa > 0))
-        from mbctl.mpc import MPCController
-
         self._rest_start = MPCController.rest_start(reference)
         self.q_rest = robot.pose_for_output(reference.r[-1], lm.q0)[list(robot.passive)] if n_p else np.zeros(0)
         self.Rw = _weights(config.R, n_in, "R")
@@ -459,9 +460,6 @@ class NMPCController:
         speed estimate (the sensors' filtered derivative, or this controller's Kalman
         filter linearised: Ad, Bd of the model at q0, with the disturbance state) and
         :meth:`linear_law`."""
-        from mbctl.analysis import ClosedLoop
-        from mbctl.linear import zoh
-
         lm = self.lm
         plm = lm if plant_lm is None else plant_lm
         n, m, ts = lm.n, lm.n_in, lm.ts
@@ -540,8 +538,6 @@ class NMPCController:
     def linear_feedback(self):
         """The pre-flight's view (:mod:`mbctl.feedback`): the law linearised at q0
         (:meth:`linear_law`) in its own closed loop (:meth:`closed_loop`)."""
-        from mbctl.feedback import Gains, LinearFeedback
-
         lm = self.lm
         return LinearFeedback(
             gains=Gains(lm, np.zeros((lm.n_in, 2 * lm.n + lm.n_out))), u_max=self.u_max,

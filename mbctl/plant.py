@@ -23,13 +23,9 @@ from mbctl import schema
 from mbctl.errors import ConfigError, SimulationError
 from mbctl.kernels_layout import ONE, plant_layout
 from mbctl.linear import linearize
-from mbctl.robot import Robot
+from mbctl.robot import UNLIMITED_SPEED, UNLIMITED_TRAVEL, Robot  # noqa: F401 - re-exported
 
 DIVERGENCE_SPEED_FACTOR = 10.0  # a joint this many times over its URDF velocity limit: diverged
-# Where the URDF gives no limit (or zero limits), a joint has diverged when it is more than
-# this far from its rest position [rad or m] or runs faster than this [rad/s or m/s].
-UNLIMITED_TRAVEL = 4 * np.pi
-UNLIMITED_SPEED = 1e3
 INTEGRATORS = ("auto", "rk4", "rosenbrock")
 RK4_TARGET = 0.1  # the reference RK4: |lambda_max| h <= this per substep
 # "auto" integrates with Rosenbrock once the reference RK4 would need this many substeps a
@@ -788,12 +784,3 @@ class Plant:
         dq = self.q - self.robot.q_rest
         return float(T + Vg + 0.5 * dq @ self.robot.K @ dq)
 
-
-def make_plant(robot: Robot, config: PlantConfig, ts: float) -> Plant:
-    """The simulated arm of ``config.engine``: :class:`Plant` (Pinocchio) or
-    :class:`mbctl.plant_mujoco.MujocoPlant` (the same interface)."""
-    if config.engine == "mujoco":
-        from mbctl.plant_mujoco import MujocoPlant
-
-        return MujocoPlant(robot, config, ts)
-    return Plant(robot, config, ts)

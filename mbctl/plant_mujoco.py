@@ -26,6 +26,7 @@ import numpy as np
 
 from mbctl.errors import ConfigError
 from mbctl.plant import Plant, PlantConfig
+from mbctl.sources import _quiet_stderr
 
 INERTIA_FLOOR = 1e-12  # [kg m^2]: the smallest principal inertia given to MuJoCo
 LAG_STEPS_PER_TAU = 20  # RK4 substeps per actuator time constant
@@ -148,7 +149,6 @@ def build_model(robot, ts: float, substeps: int, actuator_tau: float, payload_de
     arm ``robot`` (its URDF and sidecar; the payload arguments as in ``Robot.load``),
     integrated by RK4 at ts / substeps."""
     mujoco = require_mujoco()
-    from mbctl.sources import _quiet_stderr
 
     try:
         with _quiet_stderr():  # MuJoCo warns on stderr of URDF limits it ignores (we use none)

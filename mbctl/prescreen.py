@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import os
 
+from mbctl.tune import linear_pass
+
 MIN_PER_WORKER = 16  # fewer candidates than this per worker: the serial pass (a fork costs ~50 ms)
 CHUNK = 8  # candidates per task: progress and load balance
 
@@ -31,8 +33,6 @@ def default_workers() -> int:
 
 
 def _screen(indices: list[int]) -> list[tuple[int, dict, str]]:
-    from mbctl.tune import linear_pass
-
     raw, config, candidates, prepared, swing_bound = _STATE
     mine = [candidates[i] for i in indices]
     linear_pass(raw, config, mine, prepared, swing_bound)
@@ -44,8 +44,6 @@ def linear_pass_parallel(raw: dict, config, candidates, prepared, swing_bound: f
     """Fill ``linear`` and ``screen`` of every candidate, as :func:`mbctl.tune.linear_pass`
     does, on ``workers`` forked processes (default: the cores available)."""
     import multiprocessing as mp
-
-    from mbctl.tune import linear_pass
 
     workers = default_workers() if workers is None else int(workers)
     if (workers <= 1 or len(candidates) < MIN_PER_WORKER * workers

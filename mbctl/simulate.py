@@ -15,7 +15,8 @@ from mbctl import compiled
 from mbctl.controllers import ControllerFailed, _exc_text, plugin_of
 from mbctl.errors import ConfigError, SimulationError
 from mbctl.mpc import FALLBACK, QP_SOLVED, StepLog
-from mbctl.plant import Plant, PlantConfig, SensorConfig, Sensors, make_plant
+from mbctl.plant import Plant, PlantConfig, SensorConfig, Sensors
+from mbctl.plant_mujoco import MujocoPlant  # mujoco itself is imported only when used
 from mbctl.robot import Robot
 from mbctl.studyconfig import KERNELS
 
@@ -396,3 +397,11 @@ def resolve_kernels(kernels: str, substeps: int) -> str:
 def any_diverged(results: dict) -> bool:
     """True if any run of ``results`` (name -> RunResult) ended in divergence."""
     return any(res.metrics.get("status") != "ok" for res in results.values())
+
+
+def make_plant(robot: Robot, config: PlantConfig, ts: float) -> Plant:
+    """The simulated arm of ``config.engine``: :class:`Plant` (Pinocchio) or
+    :class:`mbctl.plant_mujoco.MujocoPlant` (the same interface)."""
+    if config.engine == "mujoco":
+        return MujocoPlant(robot, config, ts)
+    return Plant(robot, config, ts)

@@ -1,18 +1,16 @@
 """Nonlinear MPC on the multibody model (real-time iteration SQP, :mod:`mbctl.nmpc`), with
 the reference over the horizon from the same models as erd, std and preview."""
 
+import numpy as np
+
 from mbctl.controllers import ControllerContext, register
-from mbctl.nmpc import NMPCConfig
+from mbctl.errors import ConfigError
+from mbctl.mpc import _weights
+from mbctl.nmpc import NMPCConfig, NMPCController
+from mbctl.references import make_reference
 
 
 def _build(ctx: ControllerContext, reference: str, **options):
-    import numpy as np
-
-    from mbctl.mpc import _weights
-    from mbctl.nmpc import NMPCController
-    from mbctl.references import make_reference
-    from mbctl.errors import ConfigError
-
     config = ctx.section("nmpc")
     lm = ctx.lm
     ref = make_reference(reference, ctx.trajectory, lm.ts, config.horizon_steps, ctx.n_steps, **options)
