@@ -57,7 +57,10 @@ MOVE_PERIODS = 10.0  # move time in periods of the slowest vibration mode [-]
 MOVE_TIME_RANGE = (1.0, 5.0)  # [s]
 REST_PERIODS = 5.0
 MIN_REST = 0.5  # [s]
-MAX_REST = 10.0  # [s]
+# An open-loop mode of the driven joints (no spring: the motors hold them in closed loop)
+# can be very slow: the UR5 with three inputs (robots/ur5_3in.toml) has one at 0.068 Hz,
+# which gave a 73 s rest. The passive swing shows within a few seconds of rest.
+MAX_REST = 5.0  # [s]
 SECOND_PASS_BUDGET_S = 90.0  # wall-time budget of the second pass [s]
 SECOND_NC = (4,)
 SECOND_RHO = (1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0)

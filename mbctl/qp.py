@@ -22,11 +22,13 @@ H and C are built once; :meth:`MPCQP.update` writes g, l and u in place (no allo
 and :meth:`MPCQP.solve` hands them to the solver. The views ``H, g, C, l, u`` are
 read-only: benchmarks and tests read the problem from there.
 
-Solvers (``[mpc] solver``): "proxsuite" (the default, ``proxqp.dense``), and, with the
-optional extra ``pip install mbctl[solvers]``, "piqp" (PIQP's dense interior-point
-solver) and "daqp" (DAQP's dual active-set solver). A solve that does not report success
-(or returns a non-finite point) is a failure: the controller falls back to the clipped
-unconstrained optimum and counts the step (status FALLBACK).
+Solvers (``[mpc] solver``): "proxsuite" (``proxqp.dense``), and, with the optional extra
+``pip install mbctl[solvers]``, "piqp" (PIQP's dense interior-point solver) and "daqp"
+(DAQP's dual active-set solver); "auto" (the default) is DAQP when it is installed, with
+ProxSuite solving any step DAQP does not, for the input-box QP, and ProxSuite for
+bench2's band QP and whenever DAQP is not installed (:func:`resolve_solver`). A solve that does not report success (or returns a
+non-finite point) is a failure: the controller falls back to the clipped unconstrained
+optimum and counts the step (status FALLBACK).
 """
 
 from __future__ import annotations
@@ -54,7 +56,7 @@ class SolverSettings:
     PIQP, an interior-point method, always starts afresh).
     """
 
-    name: str = "proxsuite"
+    name: str = "auto"
     eps_abs: float = 1e-10
     max_iter: int = 1000
     warm_start: bool = True
@@ -230,41 +232,6 @@ class MPCQP:
             np.subtract(eb, self._band_s, out=self._l_band)
             np.add(eb, self._band_s, out=self._u_band)
 
-    def compiled_update(self):
-        """:meth:`update` as one compiled call (:mod:`mbctl.kernels`): ``update(k, x,
-        u_prev)``; the same vectors to round-off. :meth:`update` itself for a model schedule."""
-        if self._every:
-            return self.update
-        from mbctl.kernels import qp_update  # lazy: numba, ~0.5 s to import with the cached kernels
-
-        G_x_s, GzZ_s, P = self._G_x_s, self._GzZ_s, self._P
-        F_s, NZ_s = self.compiled_band_rows()
-
-        def update(k, x, u_prev):
-            qp_update(G_x_s, F_s, GzZ_s, NZ_s, k, x, u_prev, P)
-
-        return update
-
-    def compiled_band_rows(self):
-        """(F_s, NZ_s) of the band rows for the kernels: empty without a band."""
-        if self.band is not None:
-            return self._F_s, self._NZ_s
-        return np.zeros((0, self._G_x_s.shape[1])), np.zeros((1, 0))
-
-    def compiled_accept(self, B: np.ndarray, tol: float = 1e-9 + 1e-6):
-        """For a controller whose buffer is B (mbctl.kernels_layout.MPCLayout): after a
-        successful :meth:`solve`, ``accept(z)`` writes dU and u(k) into B and returns
-        (:meth:`slack`, :meth:`band_active`), in one compiled call."""
-        from mbctl.kernels import mpc_qp_accept  # lazy: numba, ~0.5 s to import with the cached kernels
-
-        C_band = self._C_band if self.band is not None else np.zeros((0, self.nz))
-        P = self._P
-
-        def accept(z):
-            return mpc_qp_accept(z, B, C_band, P, tol)
-
-        return accept
-
     def solve(self) -> bool:
         """Solve the problem as last updated; True when the solver reports success."""
         ok = self.solver.solve(self._g, self._l, self._u)
@@ -360,6 +327,92 @@ class ProxSuiteSolver:
         self.x = res.x
         self.iterations = int(res.info.iter)
         return res.info.status == self._solved and bool(np.all(np.isfinite(self.x)))
+
+
+def resolve_solver(name: str, band: bool = False) -> str:
+    """The solver a setting names: "auto" is "daqp" for a QP of the input box alone when
+    DAQP (the ``[solvers]`` extra) is installed, else "proxsuite"; any other name is itself.
+
+    ``band``: the QP has rows beyond the input box (bench2's soft output band). DAQP does
+    not solve every step of that QP (on studies/paper_fig4.toml's closed loop it fails on
+    619 of 2500 steps, cycling, against ProxSuite's 4), and a different solver changes the
+    printed figures of that chaotic, saturating loop by millimetres, so "auto" keeps
+    ProxSuite there (docs/performance.md)."""
+    if name != "auto":
+        return name
+    if band:
+        return "proxsuite"
+    import importlib.util
+
+    return "daqp" if importlib.util.find_spec("daqp") is not None else "proxsuite"
+
+
+def solver_label(name: str) -> str:
+    """What a run's header says about its QP solver."""
+    if name != "auto":
+        return f"QP solver {name}"
+    if resolve_solver(name) == "proxsuite":
+        return "QP solver auto: proxsuite (pip install 'mbctl[solvers]' for DAQP on the input box)"
+    return "QP solver auto: daqp on the input box (proxsuite on any step it does not solve), proxsuite on a band"
+
+
+@register_solver("auto")
+class AutoSolver:
+    """``solver = "auto"``: for the input-box QP, DAQP when it is installed (measured the
+    fastest: ``benchmarks/run.py``, box.*), with a ProxSuite of the same problem solving
+    every step DAQP reports unsolved, so every step is solved when either solver can;
+    ProxSuite alone for a QP with band rows (more rows than variables: bench2) or without
+    DAQP (:func:`resolve_solver`). ``name`` says which. The solvers are built, set up
+    and reset at the first solve after ``init`` or ``reset`` (the same state, so the same
+    numbers as doing it at once): a run that never solves a QP (the fast path on every step)
+    does not pay for them."""
+
+    def __init__(self, nz: int, n_rows: int, settings: SolverSettings):
+        self._args = (nz, n_rows, settings)
+        self.chosen = resolve_solver("auto", band=n_rows > nz)  # the box alone has one row per variable
+        self.name = self.chosen if self.chosen == "proxsuite" else f"{self.chosen}+proxsuite"
+        self.primary = self.backup = None
+        self.settings = settings
+        self.x = np.zeros(nz)
+        self.iterations = 0
+        self.backup_steps = 0  # steps the backup solved since the last reset
+        self._problem = None
+        self._state = "init"  # "init": set the problem up; "reset": reset it; "": ready
+
+    def init(self, H, g, C, l, u) -> None:
+        self._problem = (H, g.copy(), C, l.copy(), u.copy())
+        self._state = "init"
+
+    def reset(self) -> None:
+        if self._state != "init":
+            self._state = "reset"
+        self.backup_steps = 0
+
+    def _ready(self) -> None:
+        if self.primary is None:
+            self.primary = SOLVERS[self.chosen](*self._args)
+            self.backup = ProxSuiteSolver(*self._args) if self.chosen != "proxsuite" else None
+        solvers = [s for s in (self.primary, self.backup) if s is not None]
+        for s in solvers:
+            if self._state == "init":
+                s.init(*self._problem)
+            else:
+                s.reset()
+        self._state = ""
+
+    def solve(self, g, l, u) -> bool:
+        if self._state:
+            self._ready()
+        primary = self.primary
+        ok = primary.solve(g, l, u)
+        if ok or self.backup is None:
+            self.x, self.iterations = primary.x, primary.iterations
+            return ok
+        backup = self.backup
+        ok = backup.solve(g, l, u)
+        self.x, self.iterations = backup.x, primary.iterations + backup.iterations
+        self.backup_steps += 1
+        return ok
 
 
 def _import(module: str):

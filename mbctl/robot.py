@@ -38,9 +38,17 @@ from mbctl.sources import (  # noqa: F401  (re-exported)
     _quiet_stderr,
     default_sidecar_path,
     example_robot_data_dir,
+    is_sdf,
     resolve_urdf,
+    urdf_error,
 )
 
+
+
+# Where the URDF gives no limit (or zero limits), a joint has diverged when it is more than
+# this far from its rest position [rad or m] or runs faster than this [rad/s or m/s].
+UNLIMITED_TRAVEL = 4 * np.pi
+UNLIMITED_SPEED = 1e3
 
 def _link_mass(model, frame_id: int) -> tuple[str, float]:
     """(name, mass [kg]) of the URDF link that is the frame ``frame_id`` (0 for a frame
@@ -92,6 +100,49 @@ def _check_links(urdf_path: Path, model) -> None:
             child = next((c.name for c in model.frames if c.parentFrame == model.getFrameId(fr.name)
                           and c.type == pin.FrameType.BODY), fr.name)
             raise RobotError(f"{urdf_path}: link {child!r} has mass {fr.inertia.mass:g} kg; expected >= 0")
+
+
+def _refuse_mimic(urdf_path: Path, urdf_text: str | None, movable: set) -> None:
+    """A ``<mimic>`` joint is coupled to another; mbctl models every joint as independent,
+    so a URDF whose mimic joint stays ``movable`` (not locked by the sidecar) is refused,
+    naming the joint (not treated as independent in silence)."""
+    import xml.etree.ElementTree as ET
+
+    try:
+        text = urdf_text if urdf_text is not None else Path(urdf_path).read_text()
+        root = ET.fromstring(text)
+    except (OSError, ET.ParseError, UnicodeDecodeError):
+        return  # Pinocchio parsed it: nothing more to say here
+    for joint in root.iter("joint"):
+        mimic = joint.find("mimic")
+        if mimic is not None and joint.get("name") in movable:
+            raise RobotError(
+                f"{urdf_path}: joint {joint.get('name')!r} mimics joint {mimic.get('joint')!r} (<mimic>); "
+                "mbctl models every joint as independent and does not support mimic joints: remove the "
+                "<mimic> element (an independent joint) or make the joint fixed"
+            )
+
+
+def _check_limits(urdf_path: Path, side, model, names, specs) -> None:
+    """Poses mbctl starts from lie inside the joints' limits: a spring's rest angle of a
+    passive joint, and the sidecar's linearization.q0."""
+    lo = np.array(model.lowerPositionLimit, float)
+    hi = np.array(model.upperPositionLimit, float)
+    unset = ~(lo < hi) | ~np.isfinite(lo) | ~np.isfinite(hi)  # "no limit" (lower = upper = 0)
+    lo[unset], hi[unset] = -np.inf, np.inf
+    for i, (name, spec) in enumerate(zip(names, specs)):
+        if not spec.actuated and not lo[i] <= spec.rest <= hi[i]:
+            raise RobotError(
+                f"{side.path}: joints.{name}.rest = {spec.rest:g} lies outside the joint's limits "
+                f"[{lo[i]:g}, {hi[i]:g}] in {urdf_path.name}; give a rest angle inside them"
+            )
+    if side.q0 is not None and len(side.q0) == len(names):
+        for i, name in enumerate(names):
+            if not lo[i] <= side.q0[i] <= hi[i]:
+                raise RobotError(
+                    f"{side.path}: linearization.q0 puts joint {name!r} at {side.q0[i]:g}, outside its "
+                    f"limits [{lo[i]:g}, {hi[i]:g}] in {urdf_path.name}"
+                )
 
 
 def _check_physical(urdf_path: Path, model, names, q) -> None:
@@ -277,6 +328,8 @@ class Robot:
         import pinocchio as pin
 
         urdf_path = resolve_urdf(urdf) if urdf_text is None else Path(str(urdf))
+        if is_sdf(urdf_path, urdf_text):  # before the sidecar: an SDF has none to look for
+            raise RobotError(f"{urdf_path}: SDF is not supported; convert it to URDF (mbctl reads URDF only)")
         if sidecar is None:
             sidecar_path = default_sidecar_path(urdf_path, urdf)
             if sidecar_text is None and not sidecar_path.is_file():
@@ -288,6 +341,7 @@ class Robot:
         else:
             sidecar_path = Path(sidecar)
         side = Sidecar.load(sidecar_path, sidecar_text)
+        stderr: list[str] = []
         try:
             with _quiet_stderr() as stderr:
                 if urdf_text is None:
@@ -295,17 +349,16 @@ class Robot:
                 else:
                     model = pin.buildModelFromXML(urdf_text)
         except Exception as exc:  # Pinocchio raises ValueError/RuntimeError by version
-            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            raise RobotError(f"{urdf_path}: not a valid URDF ({first})") from None
+            # urdfdom prints its reason on the C stderr; Pinocchio's exception only says "not valid"
+            raise RobotError(urdf_error(urdf_path, "".join(stderr), exc)) from None
         # urdfdom reports some errors (a mass that is not a number) only on stderr, and
         # Pinocchio then builds the link without it: refuse that URDF too.
-        errors = [line.split("Error:", 1)[1].strip() for line in "".join(stderr).splitlines()
-                  if "Error:" in line]
-        if errors:
-            raise RobotError(f"{urdf_path}: not a valid URDF ({errors[0]})")
+        if "Error:" in "".join(stderr):
+            raise RobotError(urdf_error(urdf_path, "".join(stderr)))
         model, notes = _unwrap_continuous(urdf_path, model, urdf_text)
         model, locked_notes = _lock_joints(urdf_path, side, model)
         notes += locked_notes
+        _refuse_mimic(urdf_path, urdf_text, set(model.names[1:]))
         if not stiffness_scale > 0 or not np.isfinite(stiffness_scale):
             raise RobotError(f"stiffness_scale = {stiffness_scale}; expected a finite number > 0")
         for key, value in (("payload_delta", payload_delta), ("payload_scale", payload_scale)):
@@ -408,6 +461,7 @@ class Robot:
                     f"{urdf_path}: actuated joint {names[i]!r} has effort limit {effort[col]:g} in "
                     f"the URDF; give its torque limit as joints.{names[i]}.effort in {side.path}"
                 )
+        _check_limits(urdf_path, side, model, names, specs)
         q_check = np.array(side.q0) if side.q0 is not None and len(side.q0) == n else np.array(
             [s.rest for s in specs])
         _check_physical(urdf_path, model, names, q_check)
@@ -481,7 +535,27 @@ class Robot:
                     f"expected {self.n} ({', '.join(self.joint_names)})"
                 )
             return q0
-        return self.q_rest.copy()
+        # derived: the springs' rest; an actuated joint whose rest lies outside its limits
+        # starts at the middle of them (its motor holds it there; the plant refuses a pose
+        # outside the limits). A passive joint's rest is inside them (checked at load).
+        q0 = self.q_rest.copy()
+        lo, hi = self.position_limits()
+        free = np.zeros(self.n, bool)
+        free[self.actuated] = True
+        free &= (q0 < lo) | (q0 > hi)
+        q0[free] = 0.5 * (lo[free] + hi[free])
+        return q0
+
+    def position_limits(self) -> tuple[np.ndarray, np.ndarray]:
+        """The joints' position limits [rad or m] (lower, upper), as the plant enforces
+        them: the URDF's, or for a joint without (lower = upper, as URDFs write "no
+        limit") the spring rest +- UNLIMITED_TRAVEL."""
+        lo = np.array(self.model.lowerPositionLimit, float)
+        hi = np.array(self.model.upperPositionLimit, float)
+        unset = ~(lo < hi) | ~np.isfinite(lo) | ~np.isfinite(hi)
+        lo[unset] = self.q_rest[unset] - UNLIMITED_TRAVEL
+        hi[unset] = self.q_rest[unset] + UNLIMITED_TRAVEL
+        return lo, hi
 
     # ------------------------------------------------------------------ dynamics (eq. 1)
     def mass_matrix(self, q, data=None) -> np.ndarray:
@@ -576,8 +650,8 @@ class Robot:
         rows = []
         for f, a in zip(self.output_frame_ids, self.output_axes):
             J = pin.getFrameJacobian(self.model, data, f, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
-            rows.append(J[a])
-        return np.array(rows)
+            rows.append(np.asarray(J).reshape(6, self.model.nv)[a])  # (6,) for a one-joint arm
+        return np.array(rows).reshape(len(rows), self.model.nv)
 
     # ------------------------------------------------------------------ statics (mbctl.statics)
     def static_residual(self, q, data=None) -> tuple[np.ndarray, np.ndarray]:

@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from mbctl.analysis import analyze_study
+from mbctl import compiled
+from mbctl.preflight import analyze_study
 from mbctl.cli import app
 from mbctl.errors import RobotError
 from mbctl.linear import linearize
@@ -62,7 +63,7 @@ def test_each_joint_is_rounded_to_its_own_count(order):
     a.measure(q)
     np.testing.assert_array_equal(a.q_meas, expected)
     X, M = np.zeros((1, 6)), np.zeros((1, 6))
-    b.compiled_measure()(q, np.zeros(6), X, M, 0)
+    compiled.sensors_measure(b)(q, np.zeros(6), X, M, 0)
     np.testing.assert_array_equal(M[0], a.meas)  # the compiled kernel reads the same counts
     with pytest.raises(Exception, match="expected 3 finite numbers >= 0"):
         Sensors(cfg, 1e-3, 3, [1e-5, -1.0, 0.0])
@@ -114,3 +115,30 @@ def test_a_prismatic_joints_residual_is_a_force_in_newtons():
     robot.P[1, 0] = 1.0  # the pole driven, the cart passive
     with pytest.raises(RobotError, match=r"joint 'cart_slider' has a residual force of 0\.5 N that"):
         linearize(robot, np.array([0.1, 0.0]), 0.001)
+
+
+def test_a_prismatic_joints_divergence_is_in_metres():
+    from mbctl.errors import SimulationError
+    from mbctl.plant import Plant, PlantConfig
+
+    robot = Robot.load(CARTPOLE)
+    plant = Plant(robot, PlantConfig(substeps=1), 0.001)
+    plant.reset(np.array([2.5, 0.0]))  # the cart past its rail's end (URDF limits +-2.4 m)
+    with pytest.raises(SimulationError, match=r"joint 'cart_slider' at 2\.5 m left its limits \[-2\.4, 2\.4\] m$"):
+        plant.step(np.zeros(1))
+    plant.reset(np.array([0.0, 0.0]), v=np.array([60.0, 0.0]))  # 10x its 5 m/s velocity limit is 50 m/s
+    with pytest.raises(SimulationError, match=r"joint 'cart_slider' at \S+ m/s, over its speed bound \(50 m/s\)"):
+        plant.step(np.zeros(1))
+
+
+def test_a_cart_studys_summary_gives_the_force_in_newtons(tmp_path):
+    res = runner.invoke(app, ["study", str(CARTPOLE), "--ctrl", "std", "--no-record", "-q", "--out",
+                              str(tmp_path / "run"), "--set", "study.duration=0.05", "--json"])
+    assert res.exit_code == 0, res.output
+    text = runner.invoke(app, ["study", str(CARTPOLE), "--ctrl", "std", "--no-record", "-q", "--out",
+                               str(tmp_path / "run2"), "--set", "study.duration=0.05"]).output
+    assert "max|tau| N  RMS tau N" in text and "Nm" not in text.splitlines()[1]
+    import json
+
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["analysis"]["effort_units"] == ["N"]

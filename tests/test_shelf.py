@@ -88,3 +88,60 @@ def test_a_linked_urdf_finds_the_sidecar_beside_the_link(link, driven):
     robot = Robot.load(path)
     assert robot.sidecar.path == path.with_suffix(".toml")
     assert robot.joint_names[robot.actuated[0]] == driven
+
+
+def test_info_reports_mimo_zeros_consistently():
+    """A MIMO arm's phase is its transmission zeros' (printed), not each channel's."""
+    urdf, sidecar = shelf_arm("ur5_3in")
+    robot = Robot.load(urdf, sidecar)
+    lm = linearize(robot, robot.default_q0(), 0.001)
+    res = runner.invoke(app, ["info", urdf, "--sidecar", sidecar])
+    assert res.exit_code == 0, res.output
+    out = res.output
+    assert "transmission zeros, all inputs -> all outputs [rad/s]:" in out
+    # some single channels have right-half-plane zeros, the MIMO arm has none: both are said
+    assert any(np.any(lm.channel_zeros(i, j).real > 1e-6) for i in range(3) for j in range(3))
+    assert not lm.non_minimum_phase()
+    assert "non-minimum phase: no (right-half-plane transmission zeros: none)" in out
+    assert "which do not decide the phase of the MIMO arm" in out
+    # and where the MIMO arm has one, it is printed beside the yes
+    res = runner.invoke(app, ["info", str(ROOT / "robots" / "threelink_2in.urdf"), "--json"])
+    import json
+
+    d = json.loads(res.output)
+    assert d["non_minimum_phase"] and len(d["right_half_plane_zeros"]) == 1
+    text = runner.invoke(app, ["info", str(ROOT / "robots" / "threelink_2in.urdf")]).output
+    rhp = d["right_half_plane_zeros"][0][0]
+    assert f"non-minimum phase: yes (right-half-plane transmission zeros: {rhp:.4f})" in text
+
+
+def test_derived_rest_times_stay_bounded_on_every_shelf_arm():
+    """A slow open-loop mode of the driven joints (UR5, three inputs: 0.068 Hz) gave a 73 s rest."""
+    from mbctl.defaults import MAX_REST, MIN_REST, derived_reference
+
+    urdf, sidecar = shelf_arm("ur5_3in")
+    robot = Robot.load(urdf, sidecar)
+    lm = linearize(robot, robot.default_q0(), 0.001)
+    assert lm.modes()[0].freq_hz < 0.1  # the slow mode is still there
+    assert MIN_REST <= derived_reference(robot, lm)["rest_time"] <= MAX_REST == 5.0
+
+
+def test_docs_arms_lists_every_shelf_arm():
+    text = (ROOT / "docs" / "arms.md").read_text()
+    table = text[text.index("## The shelf"):]
+    for name in SHELF:
+        assert table.count(f"| `{name}` |") >= 2, name  # what it is, and what its study printed
+
+
+def test_the_rk4_limit_counts_a_long_chains_steps_at_their_cost():
+    from mbctl import limits
+    from mbctl.errors import ConfigError
+
+    assert limits.rk4_cost(2) == 1.0 and limits.rk4_cost(32) == 8.0
+    # chain32's automatic 407 substeps over 10 000 steps and 3 controllers: 12.2 M steps,
+    # 97.7 M two-link steps: under the limit; 4 controllers are over it
+    limits.check_substeps(407, 0.001, 10_000, 3, n=32)
+    with pytest.raises(ConfigError, match=r"1\.63e\+07 RK4 steps of the plant of the 32-joint arm, 8 two-link "
+                                          r"steps each, over 4 controller\(s\)"):
+        limits.check_substeps(407, 0.001, 10_000, 4, n=32)
+    limits.check_substeps(407, 0.001, 10_000, 4, n=2)  # the same steps of a two-link arm pass
