@@ -43,7 +43,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mbctl import rules
-from mbctl.build import prepare
+from mbctl.build import controller_context, prepare
+from mbctl.controllers import make_controller
 from mbctl.errors import MbctlError
 from mbctl.linear import linearize
 from mbctl.mpc import MPCConfig
@@ -163,7 +164,7 @@ def derive_design(robot_spec: str, sidecar: str | None, overrides: dict | None =
     fixed_r = "mpc.R" in design
     has_angle = _has_key(MPCConfig, "passive_angle_weight")
     result = Design(raw=raw, robot_spec=robot_spec, overrides=overrides)
-    state = {"prepared": None, "best": None, "tried": 0}
+    state = {"prepared": None, "best": None, "tried": 0, "ctrls": {}}
     scales: dict = {}
 
     def trial_of(Np, Nc, rho, est, pw, pa) -> dict:
@@ -194,7 +195,7 @@ def derive_design(robot_spec: str, sidecar: str | None, overrides: dict | None =
             config = study_from_dict(trial, None, design)
             # the candidates differ only in the controller and the speed estimate
             state["prepared"] = state["prepared"] or prepare(config)
-            res = analyze_study(config, "std", state["prepared"])
+            res = analyze_candidate(config, state["prepared"], state["ctrls"])
         except (MbctlError, np.linalg.LinAlgError):  # a candidate that cannot be built
             return False
         score = rules.shortfall(res)
@@ -247,6 +248,19 @@ def derive_design(robot_spec: str, sidecar: str | None, overrides: dict | None =
         result.raw = trial_of(horizons[0], None, rhos[0], estimates[0], None, None)
         result.unmet = [rules.Unmet("stable", math.inf, 0.0)]
     return result
+
+
+def analyze_candidate(config, prepared, cache: dict):
+    """The pre-flight analysis of std in a candidate study, its controller reused from
+    ``cache`` when an earlier candidate had the same mpc and estimator sections (the
+    candidates that differ only in the speed filter share their gains)."""
+    key = (repr(config.mpc), repr(config.estimator))
+    ctrl = cache.get(key)
+    if ctrl is None:
+        if len(cache) > 64:  # a bounded cache: the candidates come grouped by horizon and weight
+            cache.clear()
+        ctrl = cache[key] = make_controller("std", controller_context(config, prepared))
+    return analyze_study(config, "std", prepared, ctrl=ctrl)
 
 
 def _stderr(line: str) -> None:

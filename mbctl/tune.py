@@ -41,7 +41,7 @@ the first pass again (its frozen loops included) before it runs. The fixed model
 limits erd on an arm that moves far from it: on threelink_2in the fixed-model candidates
 that meet the swing bound reach erd/std = 0.173 at best, their twins 0.043 (docs/results.md).
 
-**First pass, on the linear analysis** (:func:`mbctl.analysis.analyze_study`, the loop of
+**First pass, on the linear analysis** (:func:`mbctl.preflight.analyze_study`, the loop of
 the study's own controller, sensors and actuator lag; std, erd and preview share it).
 A candidate survives when it meets every acceptance rule of :func:`mbctl.rules.linear_unmet`
 (stable, decaying at ``MIN_DECAY`` /s or faster, applied quantisation torque at most
@@ -85,9 +85,9 @@ import numpy as np
 
 from mbctl import rules
 from mbctl.build import check_controllers, prepare
+from mbctl.defaults import analyze_candidate
 from mbctl.errors import ConfigError, MbctlError
 from mbctl.mpc import MPCConfig
-from mbctl.preflight import analyze_study
 from mbctl.robot import Robot
 from mbctl.study import to_toml
 from mbctl.studyconfig import study_from_dict
@@ -257,13 +257,14 @@ def linear_pass(raw: dict, config, candidates, prepared, swing_bound: float, pro
     import time
 
     t0 = time.perf_counter()
+    ctrls: dict = {}  # controllers shared by the candidates that differ only in the speed filter
     for i, cand in enumerate(candidates):
         if budget_s is not None and time.perf_counter() - t0 > budget_s:
             cand.screen = "budget"
         else:
             try:
                 cfg = study_from_dict(raw, None, cand.keys)
-                res = analyze_study(cfg, "std", prepared)
+                res = analyze_candidate(cfg, prepared, ctrls)
             except (MbctlError, np.linalg.LinAlgError) as exc:
                 cand.screen = "failed"
                 cand.linear = {"error": str(exc)}
