@@ -17,12 +17,13 @@
   :func:`mbctl.rules.horizons` (shortest first), for each the dimensionless weight rho of
   ``rules.RHO_CANDIDATES`` from the most aggressive, for each the speed estimates of
   ``rules.SPEED_ESTIMATES``; the first candidate that meets every acceptance rule of
-  :func:`mbctl.rules.linear_unmet` is taken.
+  :func:`mbctl.rules.linear_unmet` is taken (within ``FIRST_PASS_BUDGET_S`` s of wall time).
 - **When none does**, a second pass (a bounded automatic tune on the linear analysis, its
   budget ``SECOND_PASS_BUDGET_S`` s printed): Nc in ``SECOND_NC``, a coarser rho grid
   widened by ``R_ABSOLUTE_DECADES`` decades below it (the upright arms want R far below
   the squared horizon sum, which their unstable pole inflates), the passive-speed weight
-  and (when the build has it) the passive-angle weight at ``PASSIVE_FACTORS`` of their
+  and the passive-angle weight (first on an arm with an unstable open-loop pole, which it
+  balances as LQR does, last on the others) at ``PASSIVE_FACTORS`` of their
   arm scales (:func:`mbctl.rules.passive_weight_scale`,
   :func:`mbctl.rules.passive_angle_weight_scale`), and the speed estimates plus a
   low-noise Kalman filter. The first candidate meeting every rule is taken.
@@ -62,6 +63,7 @@ MIN_REST = 0.5  # [s]
 # can be very slow: the UR5 with three inputs (robots/ur5_3in.toml) has one at 0.068 Hz,
 # which gave a 73 s rest. The passive swing shows within a few seconds of rest.
 MAX_REST = 5.0  # [s]
+FIRST_PASS_BUDGET_S = 60.0  # wall-time budget of the first pass [s]
 SECOND_PASS_BUDGET_S = 90.0  # wall-time budget of the second pass [s]
 SECOND_NC = (4,)
 SECOND_RHO = (1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0)
@@ -208,6 +210,8 @@ def derive_design(robot_spec: str, sidecar: str | None, overrides: dict | None =
     first = [(Np, None, rho, est, None, None) for Np in horizons for rho in rhos for est in estimates]
     result.searched = not (fixed_np or fixed_r)  # a user who sets Np or R owns the design
     for cand in first:  # the shortest horizon first, then the most aggressive weight
+        if time.perf_counter() - t0 > FIRST_PASS_BUDGET_S:
+            break
         trial = trial_of(*cand)
         if judge(trial):
             result.raw, result.tried = trial, state["tried"]
@@ -222,9 +226,12 @@ def derive_design(robot_spec: str, sidecar: str | None, overrides: dict | None =
         pws = [None] if ("mpc.passive_weight" in design or len(robot.passive) == 0) else list(PASSIVE_FACTORS)
         pas = [None] if (not has_angle or "mpc.passive_angle_weight" in design or len(robot.passive) == 0) \
             else list(PASSIVE_FACTORS)
-        # the angle weight first (what balances an upright arm), then the longer horizons
-        second = [(Np, Nc, rho, est, pw, pa) for pa in reversed(pas) for Nc in ncs for Np in horizons
-                  for rho in rho2 for pw in pws for est in est2]
+        # on an arm with an unstable open-loop pole the angle weight first (what balances an
+        # upright arm, as LQR does), on the others last (what damps a hanging chain is the
+        # speed weight)
+        unstable = rules.unstable_time_constant(lm) is not None
+        second = [(Np, Nc, rho, est, pw, pa) for pa in (list(reversed(pas)) if unstable else pas) for Nc in ncs
+                  for Np in horizons for rho in rho2 for pw in pws for est in est2]
     if second:
         say = echo or _stderr
         say(f"mbctl: derived design: none of {state['tried']} first-pass candidates meets the rules; "

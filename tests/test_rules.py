@@ -162,3 +162,30 @@ def test_study_exits_1_rather_than_run_a_design_that_fails_the_rules(impossible,
     res = CliRunner().invoke(app, ["study", arm, "--ctrl", "std", "--no-record", "--out", str(tmp_path / "u"),
                                    "--set", "mpc.Np=180", "--set", "study.duration=0.5"])
     assert res.exit_code == 0, res.output
+
+
+def test_the_first_pass_is_bounded_in_time(monkeypatch):
+    monkeypatch.setattr(defaults, "FIRST_PASS_BUDGET_S", 0.0)
+    monkeypatch.setattr(defaults, "SECOND_PASS_BUDGET_S", 0.0)
+    d = defaults.derive_design(str(ROBOTS / "threelink.urdf"), None, {})
+    assert d.tried == 0 and d.unmet  # nothing analysed: refused, never run unchecked
+    assert "no derived design meets the rules" in defaults.refusal(d, "threelink")
+
+
+def test_tune_walks_every_horizon_coarse_to_fine():
+    from mbctl.build import prepare
+    from mbctl.study import study_for_urdf
+    from mbctl.tune import candidate_grid
+
+    config = study_for_urdf(str(ROBOTS / "threelink.urdf"))
+    prepared = prepare(config)
+    grid = candidate_grid(config, prepared, set())[1:]
+    horizons = sorted({c.keys["mpc.Np"] for c in grid})
+    assert horizons[-1] >= 2 * rules.slowest_period(prepared.lm) / config.ts  # long horizons are searched
+    first = grid[: len(horizons)]
+    assert sorted(c.keys["mpc.Np"] for c in first) == horizons  # one of each horizon first
+    n_coarse = len(horizons) * 2 * 10  # (Nc = 1: 7 rho, Nc = 4: 10 rho) per horizon, roughly
+    coarse = grid[: n_coarse // 2]
+    assert all(c.pw_factor in (0.0, None) and (c.pa_factor in (0.0, None)) for c in coarse)
+    assert all(c.keys.get("estimator.kind") == "differentiator" and c.keys["sensors.speed_filter_hz"] == 50.0
+               for c in coarse)
