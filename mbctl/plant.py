@@ -35,7 +35,7 @@ ROSENBROCK_FROM_SUBSTEPS = 4
 # the Rosenbrock method is A-stable: its substeps only resolve the underdamped modes,
 # |lambda| h <= this for every pole with an imaginary part; the overdamped ones need nothing
 ROSENBROCK_TARGET = 2.0
-ENGINES = ("pinocchio", "mujoco")  # plant.engine: see make_plant
+ENGINES = ("pinocchio", "mujoco")  # plant.engine: see mbctl.simulate.make_plant
 
 
 @dataclass(frozen=True)
