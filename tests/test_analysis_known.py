@@ -423,6 +423,7 @@ def test_to_dict_is_strict_json_of_every_field():
         "quantization_torque_applied_rms_nm": [None, 0.4], "quantization_torque_applied_pct_effort": [None, 4.0],
         "quantization_angle_rms_rad": {"a": None, "b": 1e-3},
         "horizon_final_sign_s": 0.05, "horizon_s": 0.1, "hints": ["h"], "diagnosis": ["d"], "notes": ["n"],
+        "effort_units": [],
     }
     assert _analysis(growth_rate_per_s=np.inf).to_dict()["growth_rate_per_s"] is None
     d = _analysis().to_dict()

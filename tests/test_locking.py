@@ -142,6 +142,9 @@ def test_study_and_info_say_which_joints_were_locked_by_default(tmp_path):
     assert res.exit_code == 0, res.output
     assert "note: ur5.toml does not name shoulder_pan_joint, wrist_2_joint, wrist_3_joint: locked at 0" in res.output
     res = runner.invoke(app, ["study", UR5, "--sidecar", str(side), "--ctrl", "std", "--no-record", "-q",
-                              "--find-equilibrium", "--out", str(tmp_path / "run"), "--set", "study.duration=0.02"])
+                              "--find-equilibrium", "--out", str(tmp_path / "run"), "--set", "study.duration=0.02",
+                              # a design of the user's (the derived one for this arm is refused: the
+                              # rules of mbctl.rules; this test is about the locking notes)
+                              "--set", "mpc.Np=200", "--set", "mpc.R=1.0"])
     assert res.exit_code == 0, res.output
     assert "mbctl: warning: ur5.toml does not name shoulder_pan_joint, wrist_2_joint, wrist_3_joint" in res.output
