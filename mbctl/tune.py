@@ -613,7 +613,7 @@ def _fmt(v) -> str:
     if isinstance(v, bool):
         return "1" if v else "0"
     if isinstance(v, float):
-        return "" if not math.isfinite(v) else f"{v:.6g}"
+        return "" if not math.isfinite(v) else f"{v:.10g}"  # (6 digits lost 1e-6 of an RMS error)
     if isinstance(v, list):
         return "[" + ", ".join(_fmt(x) for x in v) + "]"
     return str(v)

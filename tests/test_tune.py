@@ -104,8 +104,8 @@ def test_pareto_figure_and_csv_are_consistent(tuned):
     png = (out / "pareto.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
     assert len({r["id"] for r in rows}) == len(rows)
-    for r in rows:  # linear figures for every candidate, plant figures exactly for those run
-        assert r["stable"] in ("0", "1")
+    for r in rows:  # linear figures for every candidate analysed, plant figures exactly for those run
+        assert r["stable"] in ("0", "1") or r["screen"] in ("budget", "failed")
         assert (r["e_rms_mm"] != "") == (r["plant_run"] == "1")
 
 
