@@ -933,10 +933,17 @@ def linearize(
         typer.echo(json.dumps(d, indent=2))
         return
     np.set_printoptions(precision=6, suppress=False, linewidth=110)
-    typer.echo(f"{robot.urdf_path}: linearised at q0 = {lm.q0.tolist()} rad, ZOH at Ts = {lm.ts:g} s")
+    typer.echo(f"{robot.urdf_path}: linearised at q0 = {lm.q0.tolist()} {_coordinate_units(robot)}, "
+               f"ZOH at Ts = {lm.ts:g} s")
     typer.echo(f"  n = {lm.n}, n_in = {lm.n_in}, n_out = {lm.n_out}")
-    typer.echo(f"  Me [kg m^2] =\n{lm.Me}\n  De [N m s/rad] =\n{lm.De}\n  Ke [N m/rad] =\n{lm.Ke}")
-    typer.echo(f"  Cc [m/rad] = {lm.Cc[:, :lm.n].tolist()}")
+    if set(robot.joint_kinds) <= {"revolute"}:
+        typer.echo(f"  Me [kg m^2] =\n{lm.Me}\n  De [N m s/rad] =\n{lm.De}\n  Ke [N m/rad] =\n{lm.Ke}")
+        typer.echo(f"  Cc [m/rad] = {lm.Cc[:, :lm.n].tolist()}")
+    else:  # a prismatic joint's row and column are in m and N: SI units by joint
+        kinds = ", ".join(f"{name} {robot.unit(i, 'q')}" for i, name in enumerate(robot.joint_names))
+        typer.echo(f"  (coordinates: {kinds}; each matrix entry in the SI units of its row and column)")
+        typer.echo(f"  Me =\n{lm.Me}\n  De =\n{lm.De}\n  Ke =\n{lm.Ke}")
+        typer.echo(f"  Cc [m per coordinate unit] = {lm.Cc[:, :lm.n].tolist()}")
     typer.echo(f"  poles [rad/s]: {_fmt_complex(poles)}")
     typer.echo(f"  zeros [rad/s]: {_fmt_complex(zeros)}")
     typer.echo("  (use --json for every matrix)")

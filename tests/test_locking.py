@@ -141,7 +141,11 @@ def test_study_and_info_say_which_joints_were_locked_by_default(tmp_path):
     res = runner.invoke(app, ["info", UR5, "--sidecar", str(side), "--find-equilibrium"])
     assert res.exit_code == 0, res.output
     assert "note: ur5.toml does not name shoulder_pan_joint, wrist_2_joint, wrist_3_joint: locked at 0" in res.output
-    res = runner.invoke(app, ["study", UR5, "--sidecar", str(side), "--ctrl", "std", "--no-record", "-q",
-                              "--find-equilibrium", "--out", str(tmp_path / "run"), "--set", "study.duration=0.02"])
+    # a study file of its own (no derived design: the note is the loading's, not the rules')
+    study = tmp_path / "s.toml"
+    study.write_text(f'[study]\nrobot = "{UR5}"\nsidecar = "{side}"\nduration = 0.02\nfind_equilibrium = true\n'
+                     '[reference]\nstart = -0.0935\nstop = -0.0930\nmove_time = 0.02\nrest_time = 0.0\n'
+                     '[mpc]\nNp = 20\nR = 1.0\n')
+    res = runner.invoke(app, ["study", str(study), "--ctrl", "std", "--no-record", "-q", "--out", str(tmp_path / "run")])
     assert res.exit_code == 0, res.output
     assert "mbctl: warning: ur5.toml does not name shoulder_pan_joint, wrist_2_joint, wrist_3_joint" in res.output

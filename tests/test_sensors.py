@@ -142,3 +142,14 @@ def test_a_cart_studys_summary_gives_the_force_in_newtons(tmp_path):
 
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["analysis"]["effort_units"] == ["N"]
+
+
+def test_linearize_names_a_prismatic_joints_units():
+    text = runner.invoke(app, ["linearize", str(CARTPOLE)]).output
+    assert "linearised at q0 = [0.0, 0.0] (m, rad)" in text
+    assert "(coordinates: cart_slider m, pole_pivot rad;" in text and "Me [kg m^2]" not in text
+    # and the cart-pole's mass matrix is the textbook one: [[M + m, -m lc], [-m lc, I + m lc^2]]
+    m, lc, length = 0.1, 0.5, 1.0
+    lm = linearize(Robot.load(CARTPOLE), None, 0.001)
+    np.testing.assert_allclose(lm.Me, [[1.1, -m * lc], [-m * lc, m * length**2 / 12 + m * lc**2]], rtol=1e-3)
+    np.testing.assert_allclose(lm.Ke[1, 1], m * 9.81 * lc, rtol=1e-12)
