@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import subprocess
+import tomllib
 import sys
 from pathlib import Path
 
@@ -16,11 +17,12 @@ from mbctl.recording import has_blueprint, read_entities, read_scalars
 from mbctl.study import load_study, run_study, study_from_dict
 
 ROOT = Path(__file__).resolve().parents[1]
-# The shelf's long chains have a fast pole (chain16 ~ 3 900 rad/s, chain32 ~ 40 000 rad/s),
-# so the plant takes 39 and 407 RK4 substeps per control step: chain16 runs in the slow
-# suite, chain32 (about a minute per controller for 0.2 s) only in tests/test_shelf.py
-# (load, linearise, info) and the benchmarks.
-ROBOTS = [p if p.stem != "chain16" else pytest.param(p, marks=pytest.mark.slow)
+# The shelf's arms (robots/shelf.toml) run every controller in the slow suite (CI's
+# --all): each adds a study per controller, and tests/test_shelf.py loads, linearises and
+# describes every one in the fast run. chain32 (a 40 000 rad/s pole: 407 RK4 substeps a
+# step, about a minute per controller for 0.2 s) runs only there and in the benchmarks.
+SHELF_STEMS = {Path(a["urdf"]).stem for a in tomllib.loads((ROOT / "robots" / "shelf.toml").read_text())["arms"].values()}
+ROBOTS = [pytest.param(p, marks=pytest.mark.slow) if p.stem in SHELF_STEMS else p
           for p in sorted((ROOT / "robots").glob("*.urdf")) if p.stem != "chain32"]
 EXAMPLE_PENDULUM = "example-robot-data:double_pendulum_description/urdf/double_pendulum.urdf"
 STUDIES = sorted((ROOT / "studies").glob("*.toml"))
