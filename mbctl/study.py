@@ -38,6 +38,7 @@ import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -69,7 +70,7 @@ from mbctl.studyconfig import (  # noqa: F401 - re-exported: the study's config 
     study_from_dict,
 )
 
-__all__ = ["Prepared", "StudyConfig", "StudyResult", "controller_context", "load_study", "prepare", "run_study",
+__all__ = ["Prepared", "Simulation", "StudyConfig", "StudyResult", "controller_context", "load_study", "prepare", "run_study",
            "simulate", "study_for_urdf", "study_from_dict"]
 
 
@@ -105,6 +106,14 @@ def study_for_urdf(robot: str, overrides: dict | None = None) -> StudyConfig:
 
 
 # ------------------------------------------------------------------------------ running
+class Simulation(NamedTuple):
+    """What :func:`simulate` returns: ``results`` (controller name -> RunResult) and the
+    ``plant_robot`` they ran on (a named tuple: ``results, robot = simulate(...)`` reads it too)."""
+
+    results: dict
+    plant_robot: Robot
+
+
 @dataclass
 class StudyResult:
     config: StudyConfig
@@ -122,7 +131,7 @@ def simulate(config: StudyConfig, controllers: list[str] | None = None, *, horiz
              echo=None, on_result=None, on_prepared=None, on_analysis=None, reuse: dict | None = None):
     """Run every controller of a study on the same plant and sensors, in memory.
 
-    Returns (results, plant_robot): name -> RunResult. ``on_result(name, res, plant_robot)``
+    Returns a :class:`Simulation` (results: name -> RunResult, and the plant_robot). ``on_result(name, res, plant_robot)``
     is called as each controller finishes (the run directory writer uses it);
     ``on_prepared()`` once every input is validated, before the first controller runs.
     ``on_analysis(analysis)`` is called with the pre-flight closed-loop analysis
@@ -198,7 +207,7 @@ def simulate(config: StudyConfig, controllers: list[str] | None = None, *, horiz
         results[name] = res
         if on_result is not None:
             on_result(name, res, plant_robot)
-    return results, plant_robot
+    return Simulation(results, plant_robot)
 
 
 def default_out_dir(config: StudyConfig) -> Path:
@@ -286,10 +295,10 @@ def run_study(
 
     with rundir:
         try:
-            results, _ = simulate(
+            results = simulate(
                 config, controllers, horizon_every=config.record.horizon_every if record else 0,
                 echo=echo, on_result=write, on_prepared=rundir.open, on_analysis=analysis.append,
-            )
+            ).results
         except KeyboardInterrupt:
             raise interrupted(rundir, list(finished), "controller") from None
         n_steps = next(iter(results.values())).t.size
