@@ -23,13 +23,9 @@ from mbctl import schema
 from mbctl.errors import ConfigError, SimulationError
 from mbctl.kernels_layout import ONE, plant_layout
 from mbctl.linear import linearize
-from mbctl.robot import Robot
+from mbctl.robot import UNLIMITED_SPEED, UNLIMITED_TRAVEL, Robot  # noqa: F401 - re-exported
 
 DIVERGENCE_SPEED_FACTOR = 10.0  # a joint this many times over its URDF velocity limit: diverged
-# Where the URDF gives no limit (or zero limits), a joint has diverged when it is more than
-# this far from its rest position [rad or m] or runs faster than this [rad/s or m/s].
-UNLIMITED_TRAVEL = 4 * np.pi
-UNLIMITED_SPEED = 1e3
 INTEGRATORS = ("auto", "rk4", "rosenbrock")
 RK4_TARGET = 0.1  # the reference RK4: |lambda_max| h <= this per substep
 # "auto" integrates with Rosenbrock once the reference RK4 would need this many substeps a
@@ -39,11 +35,13 @@ ROSENBROCK_FROM_SUBSTEPS = 4
 # the Rosenbrock method is A-stable: its substeps only resolve the underdamped modes,
 # |lambda| h <= this for every pole with an imaginary part; the overdamped ones need nothing
 ROSENBROCK_TARGET = 2.0
+ENGINES = ("pinocchio", "mujoco")  # plant.engine: see make_plant
 
 
 @dataclass(frozen=True)
 @schema.bounded("plant", substeps=schema.at_least(0), actuator_tau=schema.at_least(0.0, unit="s"),
-                payload_scale=schema.at_least(0.0), stiffness_scale=schema.above(0.0), integrator=INTEGRATORS)
+                payload_scale=schema.at_least(0.0), stiffness_scale=schema.above(0.0), integrator=INTEGRATORS,
+                engine=ENGINES)
 class PlantConfig:
     """The nonlinear plant.
 
@@ -60,6 +58,9 @@ class PlantConfig:
     payload_delta: extra tip mass of the plant over the controller's model [kg].
     payload_scale: factor on the mass of the output link (the payload) of the plant [-].
     stiffness_scale: factor on the plant's spring stiffness over the model's [-].
+    engine: the simulator of the arm: "pinocchio" (ABA, RK4, the exact actuator lag) or
+        "mujoco" (the same URDF and sidecar compiled into MuJoCo, :mod:`mbctl.plant_mujoco`;
+        needs the optional extra mbctl[mujoco]). The controllers use Pinocchio's model.
     """
 
     substeps: int = 0
@@ -68,6 +69,7 @@ class PlantConfig:
     payload_scale: float = 1.0
     stiffness_scale: float = 1.0
     integrator: str = "auto"
+    engine: str = "pinocchio"
 
 
 @dataclass(frozen=True)
@@ -760,15 +762,17 @@ class Plant:
         bad = ~(np.isfinite(q) & (q >= self._q_lo) & (q <= self._q_hi))
         if bad.any():
             i = int(np.argmax(bad))
+            unit = self.robot.unit(i, "q")  # rad, or m on a prismatic joint
             raise SimulationError(
-                f"simulation diverged: joint {names[i]!r} at {q[i]:.4g} rad left "
+                f"simulation diverged: joint {names[i]!r} at {q[i]:.4g} {unit} left "
                 + ("mbctl's travel bound (the URDF gives no limits) " if self._q_unset[i] else "its limits ")
-                + f"[{self._q_lo[i]:.4g}, {self._q_hi[i]:.4g}] rad", joint=names[i]
+                + f"[{self._q_lo[i]:.4g}, {self._q_hi[i]:.4g}] {unit}", joint=names[i]
             )
         i = int(np.argmax(~(np.abs(v) <= self._v_max)))
+        unit = self.robot.unit(i, "v")
         raise SimulationError(
-            f"simulation diverged: joint {names[i]!r} at {v[i]:.4g} rad/s, over its "
-            f"speed bound ({self._v_max[i]:g} rad/s)", joint=names[i]
+            f"simulation diverged: joint {names[i]!r} at {v[i]:.4g} {unit}, over its "
+            f"speed bound ({self._v_max[i]:g} {unit})", joint=names[i]
         )
 
     def energy(self) -> float:
@@ -779,3 +783,4 @@ class Plant:
         Vg = pin.computePotentialEnergy(self.model, self.data, self.q)
         dq = self.q - self.robot.q_rest
         return float(T + Vg + 0.5 * dq @ self.robot.K @ dq)
+

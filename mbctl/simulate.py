@@ -16,6 +16,7 @@ from mbctl.controllers import ControllerFailed, _exc_text, plugin_of
 from mbctl.errors import ConfigError, SimulationError
 from mbctl.mpc import FALLBACK, QP_SOLVED, StepLog
 from mbctl.plant import Plant, PlantConfig, SensorConfig, Sensors
+from mbctl.plant_mujoco import MujocoPlant  # mujoco itself is imported only when used
 from mbctl.robot import Robot
 from mbctl.studyconfig import KERNELS
 
@@ -137,7 +138,7 @@ def run_closed_loop(
     "numba" (:mod:`mbctl.kernels`) or "auto" (:func:`resolve_kernels`).
     """
     n, n_in = plant_robot.n, plant_robot.n_in
-    sim = Plant(plant_robot, plant, ts)
+    sim = make_plant(plant_robot, plant, ts)
     sen = Sensors(sensors, ts, n, sensors.resolutions(plant_robot))
     sim.reset(q_init)
     sen.reset(sim.q)
@@ -156,7 +157,8 @@ def run_closed_loop(
     M = np.empty((n_steps, 2 * n))  # measured [q_meas; v_est]
     U = np.empty((n_steps, n_in))
     T = np.empty((n_steps, n_in))
-    loop = run_steps_compiled if resolve_kernels(kernels, n_steps * sim.substeps) == "numba" else run_steps
+    compiled = resolve_kernels(kernels, n_steps * sim.substeps) == "numba" and plant.engine == "pinocchio"
+    loop = run_steps_compiled if compiled else run_steps
     done, exc = loop(ctrl, sim, sen, n_steps, X, M, U, T, progress, step=step)
     diverged = None
     if exc is not None:
@@ -395,3 +397,11 @@ def resolve_kernels(kernels: str, substeps: int) -> str:
 def any_diverged(results: dict) -> bool:
     """True if any run of ``results`` (name -> RunResult) ended in divergence."""
     return any(res.metrics.get("status") != "ok" for res in results.values())
+
+
+def make_plant(robot: Robot, config: PlantConfig, ts: float) -> Plant:
+    """The simulated arm of ``config.engine``: :class:`Plant` (Pinocchio) or
+    :class:`mbctl.plant_mujoco.MujocoPlant` (the same interface)."""
+    if config.engine == "mujoco":
+        return MujocoPlant(robot, config, ts)
+    return Plant(robot, config, ts)

@@ -46,7 +46,7 @@ from mbctl import limits
 from mbctl._util import atomic_write
 from mbctl.build import Prepared, check_controllers, check_work, controller_context, prepare
 from mbctl.controllers import ControllerFailed, make_controller
-from mbctl.defaults import derive_study
+from mbctl.defaults import derive_design, refusal
 from mbctl.errors import ConfigError, MbctlError
 from mbctl.plant import plant_scheme
 from mbctl.preflight import preflight
@@ -74,7 +74,7 @@ __all__ = ["Prepared", "Simulation", "StudyConfig", "StudyResult", "controller_c
            "simulate", "study_for_urdf", "study_from_dict"]
 
 
-def study_for_urdf(robot: str, overrides: dict | None = None) -> StudyConfig:
+def study_for_urdf(robot: str, overrides: dict | None = None, second_pass: bool = True) -> StudyConfig:
     """The study `mbctl study <urdf>` runs: the one the arm's sidecar names in
     ``[defaults] study``, or else one derived from the arm (:mod:`mbctl.defaults`).
     ``overrides`` (section.key -> value) win over both."""
@@ -99,9 +99,11 @@ def study_for_urdf(robot: str, overrides: dict | None = None) -> StudyConfig:
         return study_from_dict(raw, side.default_study, overrides)
     if side is None:  # Robot.load gives the one-line error that says what to create
         Robot.load(robot, sidecar)
-    raw = derive_study(spec, str(Path(sidecar).resolve()) if sidecar else None, overrides)
+    design = derive_design(spec, str(Path(sidecar).resolve()) if sidecar else None, overrides,
+                           second_pass=second_pass)
+    raw = design.raw
     raw["study"]["name"] = name
-    return study_from_dict(raw, None, overrides)
+    return dataclasses.replace(study_from_dict(raw, None, overrides), design=design)
 
 
 
@@ -158,12 +160,14 @@ def simulate(config: StudyConfig, controllers: list[str] | None = None, *, horiz
     if reuse is not None and entry is None:
         entry = reuse[key] = {"model": prepared, "ctrls": {}, "ctx": None}
     check_work(config, controllers, model_robot, n_steps, horizon_every)
+    for note in model_robot.notes if echo is not None else ():  # joints locked by default, ...
+        echo.warn(note)
     # the plant's substeps are a property of the arm: resolved once, not per controller
     plant_config = config.plant
     if not plant_config.substeps or plant_config.integrator == "auto":
         integrator, substeps = plant_scheme(plant_robot, config.ts, plant_config)
         if not plant_config.substeps:
-            limits.check_substeps(substeps, config.ts, n_steps, len(controllers))
+            limits.check_substeps(substeps, config.ts, n_steps, len(controllers), plant_robot.n)
         plant_config = dataclasses.replace(plant_config, integrator=integrator, substeps=substeps)
     if entry is not None:
         ctx = entry["ctx"] = entry["ctx"] or controller_context(config, prepared)
@@ -177,9 +181,10 @@ def simulate(config: StudyConfig, controllers: list[str] | None = None, *, horiz
         analysis = preflight(config, controllers, prepared, built, hint=False)
         if echo is not None and analysis is not None:
             for line in analysis.warnings():
-                more = ["`mbctl analyze` on this study suggests a concrete --set"] \
-                    if not analysis.stable or analysis.marginal else []
-                hint = "; ".join(analysis.hints + more)
+                # facts only; a change to try is `mbctl analyze`'s, which checks it first
+                more = ["`mbctl analyze` on this study searches for a --set that it checks"] \
+                    if analysis.status != "stable" else []
+                hint = "; ".join(analysis.diagnosis + analysis.hints + more)
                 echo.warn(f"pre-flight: {line}" + (f" ({hint})" if hint else ""))
         if on_analysis is not None:
             on_analysis(analysis)
@@ -247,6 +252,9 @@ def run_study(
     controllers = check_controllers(config, controllers)
     for name in controllers:  # each names files in the run directory
         check_run_name(name, "controller name")
+    why = refusal(config.design, config.design.robot_spec) if config.design is not None else None
+    if why:  # a derived design that meets no rule set does not run (mbctl.defaults)
+        raise ConfigError(why)
     record = config.record.enabled if record is None else record
     out_dir = Path(out_dir) if out_dir is not None else default_out_dir(config)
     rundir = RunDirectory(out_dir)

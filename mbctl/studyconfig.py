@@ -21,6 +21,7 @@ from mbctl.estimators import EstimatorConfig
 from mbctl.limits import check_steps
 from mbctl.mpc import MPCConfig
 from mbctl.plant import PlantConfig, SensorConfig
+from mbctl.rundir import check_name_text
 from mbctl.trajectories import make_trajectory
 
 KERNELS = ("auto", "python", "numba")  # study.kernels (see mbctl.simulate.resolve_kernels)
@@ -87,6 +88,9 @@ class StudyConfig:
     # workers that share no file system); None reads the files named by robot and sidecar.
     robot_text: str | None = field(default=None, repr=False, compare=False)
     sidecar_text: str | None = field(default=None, repr=False, compare=False)
+    # The derived design's verdict (mbctl.defaults.Design) of a bare URDF, else None: run_study
+    # refuses a derived design that meets no rule set (mbctl.defaults.refusal).
+    design: object = field(default=None, repr=False, compare=False)
     # the sections owned by controllers (erd, bench2, plugins'): name -> config dataclass
     controller_sections: dict = field(default_factory=dict)
 
@@ -188,6 +192,7 @@ def check_run_name(name: str, what: str = "study.name") -> str:
             f"{what} = {name!r}; expected a plain name (no '/', not '.' or '..', at most 200 "
             "characters): the run directory is runs/<name> (use --out for another place)"
         )
+    check_name_text(name, what)  # printable, one line
     return name
 
 
