@@ -57,6 +57,9 @@ def plant_advance(sim: Plant):
     between the Pinocchio calls compiled; writes U[k] = u_cmd and T[k] = the applied torque.
     The same integrator (RK4, or Rosenbrock), actuator lag and divergence test as
     :meth:`mbctl.plant.Plant.step`, to round-off."""
+    if not sim.has_kernels:
+        raise NotImplementedError(f"the {type(sim).__name__} has no compiled kernels; run it with "
+                                  "study.kernels = 'python'")
     if sim.integrator == "rosenbrock":
         return _plant_rosenbrock(sim)
     from mbctl.kernels import (  # lazy: numba, ~0.5 s to import with the cached kernels

@@ -380,6 +380,8 @@ class Plant:
     integrates the mechanics, q'' = ABA(q, q', P tau - K (q - q_rest) - D q').
     """
 
+    has_kernels = True  # its period runs in compiled kernels too (mbctl.compiled.plant_advance)
+
     def __init__(self, robot: Robot, config: PlantConfig, ts: float):
         import pinocchio as pin
 

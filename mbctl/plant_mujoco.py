@@ -272,8 +272,7 @@ class MujocoPlant(Plant):
         self.tau[:] = d.act if self._lag else d.ctrl
         self._check()
 
-    def compiled_advance(self):
-        raise NotImplementedError("the MuJoCo plant has no compiled kernels; run it with study.kernels = 'python'")
+    has_kernels = False  # mbctl.compiled.plant_advance refuses it: run it with study.kernels = 'python'
 
     def linearize(self, q, u, eps: float = 1e-6):
         """MuJoCo's linearisation of the arm at (q, v = 0, applied torque u): the continuous

@@ -16,7 +16,8 @@ import pytest
 
 from mbctl.errors import ConfigError
 from mbctl.linear import linearize
-from mbctl.plant import Plant, PlantConfig, make_plant
+from mbctl.plant import Plant, PlantConfig
+from mbctl.simulate import make_plant
 from mbctl.robot import Robot
 
 mujoco = pytest.importorskip("mujoco")

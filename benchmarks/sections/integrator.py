@@ -55,6 +55,7 @@ def _paper(quick: bool) -> dict:
 def _chain(tmp: Path, n: int, steps: int, reps: int) -> dict:
     from chains import write_chain
 
+    from mbctl.compiled import plant_advance
     from mbctl.plant import Plant, PlantConfig, auto_substeps
     from mbctl.robot import Robot
 
@@ -89,7 +90,7 @@ def _chain(tmp: Path, n: int, steps: int, reps: int) -> dict:
                 if rep and k == "rk4_reference":
                     continue  # one pass: it is the slow one by far
                 plant.reset(np.zeros(n))
-                advance = plant.compiled_advance() if compiled else None
+                advance = plant_advance(plant) if compiled else None
                 Q = np.empty((steps, n))
                 t = np.empty(steps, np.int64)
                 e = 0.0
