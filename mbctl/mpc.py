@@ -1,11 +1,17 @@
-"""Stages 3-5: velocity form, prediction, cost and constraints; the controller's step.
+"""Stages 3-5: the MPC's settings and the controller's step.
+
+The stages it rests on live in their own modules: the velocity form and its state
+(:mod:`mbctl.velocity`), the cost as a sum of terms (:mod:`mbctl.costs`), the gains and
+their schedule (:mod:`mbctl.law`), the QP (:mod:`mbctl.qp`) and the compiled step
+(:mod:`mbctl.compiled`); their names used here are re-exported.
 
     x(k) = [dx_d(k); y(k)],  x(k+1) = A x(k) + B du(k),  y(k) = C x(k)         (eq. 4-5)
     Y = F x(k) + Phi dU,  J = (r_J - Y)' W_y (r_J - Y) + dU' W_du dU            (eq. 6-7)
     u_min <= u(k-1) + sum_{j<=i} du(k+j) <= u_max,  i = 0 .. Nc-1                (eq. 8)
 
-The QP in dU is  min 1/2 dU' H dU + g' dU  with H = Phi' W_y Phi + W_du and
-g = -Phi' W_y (r_J - F x) = -(G_z z - G_x x), since r_J = N z (see ``references``).
+The QP in dU is  min 1/2 dU' H dU + g' dU  with H = Phi' W_y Phi + W_du (+ the other cost
+terms' blocks) and g = -Phi' W_y (r_J - F x) = -(G_z z - G_x x), since r_J = N z (see
+``references``).
 H, G_z, G_x and the constraint matrix depend only on the model, so they are built once;
 each step updates only the vectors g, l, u of the QP (:class:`mbctl.qp.MPCQP`, which owns
 the box and band rows, the scaling and the solver), warm-started from the previous result.
