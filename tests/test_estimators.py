@@ -61,14 +61,14 @@ def test_kalman_at_a_gravity_loaded_pose_predicts_with_the_torque_about_u0():
     x = np.zeros(2 * n)
     est.reset(lm.q0 + x[:n])
     u = lm.u0.copy()  # u(k-1): the holding torque, then a swing about it
-    worst = 0.0
+    err = []
     for k in range(400):
         x = Ad @ x + Bd @ (u - lm.u0)
         xh = est.update(lm.q0 + x[:n], u)
-        worst = max(worst, np.abs(xh - x).max())
+        err.append(np.abs(xh - x).max())
         u = lm.u0 + 0.05 * np.sin(2 * np.pi * 3.0 * k * lm.ts)
     assert np.abs(x[n:]).max() > 0.05  # the arm moved
-    assert worst < 1e-9
+    assert np.all(np.array(err) < 1e-9)  # a NaN fails too
 
 
 def test_kalman_cuts_torque_chatter_in_closed_loop(tmp_path):
