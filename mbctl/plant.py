@@ -20,12 +20,12 @@ import numpy as np
 from mbctl.errors import ConfigError, SimulationError
 from mbctl.kernels_layout import ONE, plant_layout
 from mbctl.linear import linearize
-from mbctl.robot import Robot
+from mbctl.robot import UNLIMITED_TRAVEL, Robot
 
 DIVERGENCE_SPEED_FACTOR = 10.0  # a joint this many times over its URDF velocity limit: diverged
 # Where the URDF gives no limit (or zero limits), a joint has diverged when it is more than
 # this far from its rest position [rad or m] or runs faster than this [rad/s or m/s].
-UNLIMITED_TRAVEL = 4 * np.pi
+# UNLIMITED_TRAVEL (from mbctl.robot): the travel bound of a joint without URDF limits
 UNLIMITED_SPEED = 1e3
 
 

@@ -42,6 +42,11 @@ from mbctl.sources import (  # noqa: F401  (re-exported)
 )
 
 
+
+# [rad] or [m]: how far a joint without URDF limits (lower = upper) may travel from its
+# spring rest before the plant calls the run diverged (mbctl.plant)
+UNLIMITED_TRAVEL = 4 * np.pi
+
 def _link_mass(model, frame_id: int) -> tuple[str, float]:
     """(name, mass [kg]) of the URDF link that is the frame ``frame_id`` (0 for a frame
     that is not a link: a joint, or an operational frame of the sidecar).
@@ -540,9 +545,7 @@ class Robot:
     def position_limits(self) -> tuple[np.ndarray, np.ndarray]:
         """The joints' position limits [rad or m] (lower, upper), as the plant enforces
         them: the URDF's, or for a joint without (lower = upper, as URDFs write "no
-        limit") the spring rest +- mbctl.plant.UNLIMITED_TRAVEL."""
-        from mbctl.plant import UNLIMITED_TRAVEL
-
+        limit") the spring rest +- UNLIMITED_TRAVEL."""
         lo = np.array(self.model.lowerPositionLimit, float)
         hi = np.array(self.model.upperPositionLimit, float)
         unset = ~(lo < hi) | ~np.isfinite(lo) | ~np.isfinite(hi)

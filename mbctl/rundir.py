@@ -236,7 +236,7 @@ class RunDirectory:
         self._lock_fd = fd
         for stale in sorted(self.parent.glob(f".{self.name}.tmp-*")):  # left by a killed run
             marker = read_marker(stale, self.kind) if stale.is_dir() and not stale.is_symlink() else None
-            if marker is not None and marker.get("complete", True) is False:
+            if marker is not None and marker.get("complete", True) is False and marker.get("cases_done", 1):
                 self.staging = stale
                 self.keep_partial()  # its finished part, as an interrupt would have kept it
                 self.staging = None
@@ -286,6 +286,9 @@ class RunDirectory:
 
         if self.staging is None or self._lock_fd is None:
             return None
+        marker = read_marker(self.staging, self.kind)
+        if marker is None or marker.get("complete", True) is not False:
+            return None  # no marker yet (interrupted while writing it): nothing whole to keep
         target = self.path
         if os.path.lexists(target):
             try:

@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 from mbctl.errors import RobotError
+from mbctl.rundir import is_inside
 
 
 EXAMPLE_ROBOT_DATA_PREFIX = "example-robot-data:"
@@ -43,8 +44,6 @@ def resolve_urdf(spec: str | Path) -> Path:
                 f"{text}: expected a path inside example-robot-data's robots/ folder (relative, without "
                 "'..'), e.g. example-robot-data:double_pendulum_description/urdf/double_pendulum.urdf"
             )
-        from mbctl.rundir import is_inside
-
         if path.exists() and not is_inside(path, root):
             raise RobotError(f"{text}: links outside example-robot-data's robots/ folder")
         if not path.is_file():

@@ -320,27 +320,33 @@ def _default_sigint():
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT])
 def test_a_kill_in_the_middle_of_a_run_keeps_the_finished_run(tmp_path, sig):
     study, out, before = _finished_run(tmp_path)
-    # two controllers: std's results in the staging directory are the marker that the run is
+    # two controllers: std's results (npz, then the partial summary.json) in the staging directory are the marker that the run is
     # in its simulation loop (preview's), not setting up (a time to wait is not, under load)
     proc = _mbctl("study", study, "--set", "study.duration=8", "--set", "study.controllers=['std','preview']",
                   "--no-record", "-q", "--out", out, preexec_fn=_default_sigint)
-    _wait_for_staging(out.parent, holding="std.npz")
+    _wait_for_staging(out.parent, holding="summary.json")  # std's, written after std.npz
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode != 0, "preview's run ended before the signal came"
+    partial = out.parent / "x.partial"
     if sig == signal.SIGINT:
         assert proc.returncode == 130
-        assert _errors(err) == f"mbctl: interrupted; {out} is unfinished; nothing in it was changed"
+        # the finished run is unchanged; what the interrupted one finished is kept beside it
+        assert _errors(err) == (f"mbctl: interrupted; {out} is unchanged; 1 finished controller (std), kept in "
+                                f"{partial}, marked unfinished")
         assert not list(out.parent.glob(".x.tmp-*"))  # cleaned up on the way out
     else:
         assert proc.returncode == -signal.SIGKILL
     assert _digest(out) == before
-    # the next run removes what a killed run left, and replaces the directory as a whole
+    # the next run keeps what a killed run finished (x.partial) and removes the rest, and
+    # replaces the directory as a whole
     res = runner.invoke(app, ["study", str(study), "--no-record", "-q", "--out", str(out),
                               "--set", "sensors.seed=1"])
     assert res.exit_code == 0, res.output
     assert not list(out.parent.glob(".x.tmp-*"))
     assert set(_digest(out)) == set(before) and _digest(out) != before
+    kept = json.loads((partial / "summary.json").read_text())
+    assert kept["complete"] is False and list(kept["controllers"]) == ["std"] and kept["unfinished"] == ["preview"]
 
 
 def test_a_rerun_with_bad_input_keeps_the_finished_run(tmp_path):

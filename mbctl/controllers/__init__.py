@@ -215,7 +215,7 @@ def unknown_controller(name: str) -> str:
     return CONTROLLERS.unknown(name, f"unknown controller {name!r}; valid controllers are {', '.join(names())}")
 
 
-class ControllerFailed(MbctlError):
+class ControllerFailed(RegistryError):
     """A plugin controller broke its contract (its factory raised, or returned something
     that is no controller): that controller's failed outcome, the plugin named."""
 
