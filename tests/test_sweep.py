@@ -282,7 +282,7 @@ def test_ctrl_c_while_the_local_cluster_starts_is_one_line_and_130(tmp_path):
     os.killpg(proc.pid, signal.SIGINT)
     out, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
-    assert err.splitlines()[-1] == f"mbctl: interrupted; {tmp_path / 'o'} is unfinished"
+    assert err.splitlines()[-1] == f"mbctl: interrupted; {tmp_path / 'o'} is unfinished; nothing in it was changed"
     assert "Traceback" not in err and out == ""
     time.sleep(1)
     # the helper and every worker it started are gone (its session is killed; a zombie
