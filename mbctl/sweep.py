@@ -247,20 +247,21 @@ def run_cases(batch: list, controllers: list[str]) -> list[dict]:
     """Several cases in one task: ``batch`` is [(config, case_id, overrides), ...]; the
     rows of every case, each case with its own outcomes (see :func:`run_case`)."""
     missing = [c for c in controllers if c not in CONTROLLERS]
-    if missing:  # a plugin installed where the sweep started, not on this worker
+    present = [c for c in controllers if c not in missing]
+    why = {}
+    if missing:  # a plugin installed where the sweep started, not on this worker: its rows fail
         where = _worker_address()
-        rows = []
-        for _config, case_id, overrides in batch:
-            for name in controllers:
-                why = (f"controller {name!r} is not installed on the Dask worker {where}: install its "
-                       "plugin there (as where the sweep started) and restart the worker"
-                       if name in missing else "not run: another controller of the case is missing on the worker")
-                rows.append({"case": case_id, **overrides, "controller": name, "status": "failed", "error": why,
-                             **dict.fromkeys(METRICS)})
-        return rows
+        for name in missing:
+            broken = CONTROLLERS.broken.get(name)
+            why[name] = (f"controller {name!r} is not installed on the Dask worker {where}: install its plugin "
+                         "there (as where the sweep started) and restart the worker"
+                         + (f" (there, {broken})" if broken else ""))
     rows = []
     for config, case_id, overrides in batch:
-        rows.extend(run_case(config, case_id, overrides, controllers))
+        done = {r["controller"]: r for r in (run_case(config, case_id, overrides, present) if present else [])}
+        for name in controllers:
+            rows.append(done.get(name) or {"case": case_id, **overrides, "controller": name, "status": "failed",
+                                           "error": why.get(name, "no result"), **dict.fromkeys(METRICS)})
     return rows
 
 
@@ -482,6 +483,29 @@ class SchedulerLost(MbctlError):
 POLL_S = 1.0  # how often the wait asks the scheduler for its workers [s]
 
 
+def _connect(Client, address: str, timeout: float, where: str):
+    """``Client(address)`` within ``timeout`` s (plus a grace of 5 s), whatever the server
+    does: the connection runs in a daemon thread, and a handshake that never completes
+    (a server that answers the first message and stalls) is one line, not a hang."""
+    out: dict = {}
+
+    def connect():
+        try:
+            out["client"] = Client(address, timeout=f"{timeout:g}s")
+        except BaseException as exc:  # noqa: BLE001 - OSError, TimeoutError, a bad handshake, ...
+            out["error"] = exc
+
+    thread = threading.Thread(target=connect, name="mbctl-dask-connect", daemon=True)
+    thread.start()
+    thread.join(timeout + 5.0)
+    if thread.is_alive():
+        raise ConfigError(f"{where}: the Dask handshake did not complete within {timeout:g} s "
+                          "(not a Dask scheduler, or a stalled one)")
+    if "error" in out:
+        raise ConfigError(f"{where}: cannot reach a Dask scheduler ({_error_text(out['error'])})")
+    return out["client"]
+
+
 def _workers_of(client, timeout: float) -> dict:
     """The scheduler's workers (address -> threads), within ``timeout`` s; raises when the
     scheduler does not answer."""
@@ -523,11 +547,8 @@ def run_sweep(raw_study: dict, source: str, plan: SweepPlan, controllers: list[s
             address = scheduler
         else:
             address = stack.enter_context(local_cluster(workers or os.cpu_count() or 1))
-        try:
-            client = Client(address, timeout=f"{timeout:g}s")
-        except Exception as exc:  # noqa: BLE001 - OSError, TimeoutError, a bad handshake, ...
-            where = f"--scheduler {address}" if scheduler else f"the local Dask cluster at {address}"
-            raise ConfigError(f"{where}: cannot reach a Dask scheduler ({_error_text(exc)})") from None
+        where = f"--scheduler {address}" if scheduler else f"the local Dask cluster at {address}"
+        client = _connect(Client, address, timeout, where)
         stack.callback(_close_quietly, client)
         if not scheduler:
             client.wait_for_workers(workers or os.cpu_count() or 1, timeout=60)

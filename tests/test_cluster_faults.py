@@ -238,3 +238,22 @@ def test_a_stalled_handshake_times_out_at_the_timeout(tmp_path):
     assert len(lines) == 1 and f"within {TIMEOUT} s" in lines[0], proc.stderr
     assert elapsed < TIMEOUT + 30  # the process start-up and the study's checks, then the timeout
     assert not (tmp_path / "o").exists()
+
+
+def test_a_plugin_missing_on_a_worker_is_a_failed_row_naming_the_worker(cluster, tmp_path):
+    """The sweep's process has the plugin (tests/data/badplug on its path); the workers,
+    started without it, do not."""
+    plugins = ROOT / "tests" / "data" / "badplug"
+    study = _study(tmp_path)
+    env = {**_env(), "PYTHONPATH": os.pathsep.join([str(ROOT), str(plugins)])}
+    proc = subprocess.run(
+        [sys.executable, "-m", "mbctl.cli", "sweep", str(study), "--vary", "plant.payload_scale=0.9,1.1", "--ctrl",
+         "std", "--ctrl", "p_good", "--scheduler", cluster.address, "--timeout", str(TIMEOUT), "--out",
+         str(tmp_path / "o")], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
+    rows = _rows(tmp_path / "o" / "sweep.csv")
+    missing = [r for r in rows if r["controller"] == "p_good"]
+    assert len(missing) == 2 and all(r["status"] == "failed" for r in missing)
+    assert [r["status"] for r in rows if r["controller"] == "std"] == ["ok", "ok"]  # the others run
+    assert all("controller 'p_good' is not installed on the Dask worker tcp://127.0.0.1:" in r["error"]
+               for r in missing)
