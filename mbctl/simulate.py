@@ -241,13 +241,21 @@ def guard_step(step, n_in: int, plugin: str, limit_s: float | None = None):
 
     limit = PLUGIN_STEP_LIMIT_S if limit_s is None else limit_s
     clock = _time.perf_counter
+    alarm = _step_alarm(limit)  # in the main thread: a step that never returns is stopped too
 
     def guarded(k, q_meas, v_est):
         t0 = clock()
         try:
-            u = step(k, q_meas, v_est)
+            if alarm is not None:
+                with alarm:
+                    u = step(k, q_meas, v_est)
+            else:
+                u = step(k, q_meas, v_est)
         except KeyboardInterrupt:
             raise
+        except _StepTimeout:
+            raise ControllerFault(f"{plugin}: step {k} did not return within {limit:g} s, the time a step may "
+                                  "take (mbctl.simulate.PLUGIN_STEP_LIMIT_S)") from None
         except BaseException as exc:  # noqa: BLE001
             raise ControllerFault(f"{plugin}: step {k} raised {_exc_text(exc)}") from None
         took = clock() - t0
@@ -269,6 +277,51 @@ def guard_step(step, n_in: int, plugin: str, limit_s: float | None = None):
         return a
 
     return guarded
+
+
+class _StepTimeout(BaseException):
+    """Raised into a plugin's step by SIGALRM (a BaseException: a plugin's ``except
+    Exception`` does not swallow it)."""
+
+
+class _Alarm:
+    """``with alarm:`` arms SIGALRM for ``limit`` s (a one-shot real-time timer), and
+    disarms it on the way out; the handler raises :class:`_StepTimeout`."""
+
+    def __init__(self, limit: float):
+        import signal
+
+        self.limit, self._signal = limit, signal
+        self._previous = None
+
+    @staticmethod
+    def _fire(signum, frame):
+        raise _StepTimeout
+
+    def __enter__(self):
+        s = self._signal
+        self._previous = s.signal(s.SIGALRM, self._fire)
+        s.setitimer(s.ITIMER_REAL, self.limit)
+
+    def __exit__(self, *exc):
+        s = self._signal
+        s.setitimer(s.ITIMER_REAL, 0)
+        s.signal(s.SIGALRM, self._previous if self._previous is not None else s.SIG_DFL)
+        return False
+
+
+def _step_alarm(limit: float):
+    """An :class:`_Alarm` where one can work (the main thread of a POSIX process, no other
+    timer armed), else None (the limit is then checked when the step returns)."""
+    import signal
+    import threading
+
+    if not hasattr(signal, "setitimer") or threading.current_thread() is not threading.main_thread():
+        return None
+    if signal.getitimer(signal.ITIMER_REAL)[0] > 0 or signal.getsignal(signal.SIGALRM) not in (
+            signal.SIG_DFL, signal.SIG_IGN, None):
+        return None  # someone else's timer: left alone
+    return _Alarm(limit)
 
 
 def failed_run(name: str, message: str, robot: Robot, r: np.ndarray, ts: float) -> RunResult:

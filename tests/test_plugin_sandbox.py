@@ -10,6 +10,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import re
 import subprocess
 import sys
 import time
@@ -135,9 +136,22 @@ def test_a_step_longer_than_the_limit_fails_naming_the_plugin():
         time.sleep(0.05)
         return np.zeros(1)
 
-    step = guard_step(slow, 1, "plugin controller 'x' (module m)", limit_s=0.01)
-    with pytest.raises(ControllerFault, match=r"plugin controller 'x' \(module m\): step 3 took 0\.\d s, more than"):
-        step(3, None, None)
+    import threading
+
+    caught = []
+
+    def in_a_worker_thread():  # as on a Dask worker: no alarm there, the limit is checked on return
+        step = guard_step(slow, 1, "plugin controller 'x' (module m)", limit_s=0.01)
+        try:
+            step(3, None, None)
+        except ControllerFault as exc:
+            caught.append(str(exc))
+
+    thread = threading.Thread(target=in_a_worker_thread)
+    thread.start()
+    thread.join(10)
+    assert len(caught) == 1
+    assert re.match(r"plugin controller 'x' \(module m\): step 3 took 0\.\d s, more than", caught[0]), caught
 
 
 outputs = st.one_of(
@@ -160,3 +174,23 @@ def test_any_step_output_is_a_command_or_a_controller_fault(n_in, value):
         assert str(exc).startswith("plugin controller 'h' (module hyp): step 0 ")
         return
     assert isinstance(u, np.ndarray) and u.dtype == float and u.shape == (n_in,) and np.isfinite(u).all()
+
+
+def test_a_step_that_never_returns_is_stopped_at_the_limit():
+    """In the main thread a real-time alarm stops a step stuck in a loop (its own
+    ``except Exception`` does not swallow it)."""
+    def stuck(k, q, v):
+        while True:
+            try:
+                time.sleep(0.01)
+            except Exception:
+                pass
+
+    step = guard_step(stuck, 1, "plugin controller 's' (module m)", limit_s=0.2)
+    t0 = time.monotonic()
+    with pytest.raises(ControllerFault, match=r"step 0 did not return within 0\.2 s"):
+        step(0, None, None)
+    assert time.monotonic() - t0 < 5
+    import signal
+
+    assert signal.getitimer(signal.ITIMER_REAL)[0] == 0 and signal.getsignal(signal.SIGALRM) == signal.SIG_DFL
