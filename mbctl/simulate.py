@@ -11,10 +11,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mbctl import compiled
 from mbctl.controllers import ControllerFailed, _exc_text, plugin_of
 from mbctl.errors import ConfigError, SimulationError
 from mbctl.mpc import FALLBACK, QP_SOLVED, StepLog
 from mbctl.plant import Plant, PlantConfig, SensorConfig, Sensors
+from mbctl.plant_mujoco import MujocoPlant  # mujoco itself is imported only when used
 from mbctl.robot import Robot
 from mbctl.studyconfig import KERNELS
 
@@ -136,7 +138,7 @@ def run_closed_loop(
     "numba" (:mod:`mbctl.kernels`) or "auto" (:func:`resolve_kernels`).
     """
     n, n_in = plant_robot.n, plant_robot.n_in
-    sim = Plant(plant_robot, plant, ts)
+    sim = make_plant(plant_robot, plant, ts)
     sen = Sensors(sensors, ts, n, sensors.resolutions(plant_robot))
     sim.reset(q_init)
     sen.reset(sim.q)
@@ -155,7 +157,8 @@ def run_closed_loop(
     M = np.empty((n_steps, 2 * n))  # measured [q_meas; v_est]
     U = np.empty((n_steps, n_in))
     T = np.empty((n_steps, n_in))
-    loop = run_steps_compiled if resolve_kernels(kernels, n_steps * sim.substeps) == "numba" else run_steps
+    compiled = resolve_kernels(kernels, n_steps * sim.substeps) == "numba" and plant.engine == "pinocchio"
+    loop = run_steps_compiled if compiled else run_steps
     done, exc = loop(ctrl, sim, sen, n_steps, X, M, U, T, progress, step=step)
     diverged = None
     if exc is not None:
@@ -176,9 +179,10 @@ def run_closed_loop(
     Qm, Ve = np.ascontiguousarray(M[:, :n]), np.ascontiguousarray(M[:, n:])
     y = plant_robot.outputs_along(Q)
     y_meas = plant_robot.outputs_along(Qm)
-    band = getattr(getattr(ctrl, "band", None), "band", None)
+    # the output band of the run, if the controller has one (StepLog.band)
+    band = ctrl.log.band if plugin is None else _sandboxed(plugin, "log.band", lambda: ctrl.log.band)
     res = RunResult(
-        name=getattr(ctrl, "name", "ctrl"),
+        name=ctrl.name,
         t=np.arange(n_steps) * ts,
         q=Q,
         v=V,
@@ -371,13 +375,13 @@ def run_steps(ctrl, sim: Plant, sen: Sensors, n_steps: int, X, M, U, T, progress
 
 def run_steps_compiled(ctrl, sim: Plant, sen: Sensors, n_steps: int, X, M, U, T, progress=None,
                        every: int = 100, step=None):
-    """:func:`run_steps` with the sensors, the plant and (if it has ``compiled_step``)
-    the controller in compiled kernels (:mod:`mbctl.kernels`); the same contract. The
-    rows of X, M, U and T are written by the kernels."""
-    measure, advance = sen.compiled_measure(), sim.compiled_advance()
+    """:func:`run_steps` with the sensors, the plant and (an MPC controller's step) the
+    controller in compiled kernels (:mod:`mbctl.compiled`); the same contract. The rows of
+    X, M, U and T are written by the kernels. step: the controller's step to run (default
+    :func:`mbctl.compiled.controller_step`)."""
+    measure, advance = compiled.sensors_measure(sen), compiled.plant_advance(sim)
     if step is None:
-        compiled = getattr(ctrl, "compiled_step", None)
-        step = compiled() if compiled is not None else ctrl.step
+        step = compiled.controller_step(ctrl)
     q, s, q_meas, v_est = sim.q, sim.s, sen.q_meas, sen.v_est
 
     def run(k0: int, k1: int) -> None:
@@ -446,3 +450,11 @@ def resolve_kernels(kernels: str, substeps: int) -> str:
 def any_diverged(results: dict) -> bool:
     """True if any run of ``results`` (name -> RunResult) ended in divergence."""
     return any(res.metrics.get("status") != "ok" for res in results.values())
+
+
+def make_plant(robot: Robot, config: PlantConfig, ts: float) -> Plant:
+    """The simulated arm of ``config.engine``: :class:`Plant` (Pinocchio) or
+    :class:`mbctl.plant_mujoco.MujocoPlant` (the same interface)."""
+    if config.engine == "mujoco":
+        return MujocoPlant(robot, config, ts)
+    return Plant(robot, config, ts)

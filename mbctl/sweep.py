@@ -275,6 +275,7 @@ def _worker_address() -> str:
 
 
 def _run_case(config, case_id, overrides, controllers):
+    t_case = time.perf_counter()
     results: dict = {}
     errors: dict = {}
     analysis: list = []
@@ -302,6 +303,7 @@ def _run_case(config, case_id, overrides, controllers):
                 except Exception as exc_one:  # noqa: BLE001
                     errors[name] = _error_text(exc_one)
     base = {"case": case_id, **overrides}
+    base["case_wall_s"] = time.perf_counter() - t_case  # the whole case on its worker: set-up and every run
     a = analysis[0] if analysis else None  # the case's pre-flight closed-loop analysis
     base["stable"] = None if a is None else bool(a.stable)
     base["growth_rate_per_s"] = None if a is None else _finite_or_none(a.growth_rate_per_s)
@@ -647,7 +649,7 @@ def run_sweep(raw_study: dict, source: str, plan: SweepPlan, controllers: list[s
 
 
 def csv_columns(keys) -> list[str]:
-    return ["case", *keys, "controller", "status", "stable", "growth_rate_per_s", *METRICS, "error"]
+    return ["case", *keys, "controller", "status", "stable", "growth_rate_per_s", *METRICS, "case_wall_s", "error"]
 
 
 def _csv_cell(value):

@@ -320,20 +320,24 @@ def _default_sigint():
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT])
 def test_a_kill_in_the_middle_of_a_run_keeps_the_finished_run(tmp_path, sig):
     study, out, before = _finished_run(tmp_path)
-    # two controllers: std's results (npz, then the partial summary.json) in the staging directory are the marker that the run is
+    # two controllers: std's summary in the staging directory is the marker that the run is
     # in its simulation loop (preview's), not setting up (a time to wait is not, under load)
     proc = _mbctl("study", study, "--set", "study.duration=8", "--set", "study.controllers=['std','preview']",
                   "--no-record", "-q", "--out", out, preexec_fn=_default_sigint)
-    _wait_for_staging(out.parent, holding="summary.json")  # std's, written after std.npz
+    _wait_for_staging(out.parent, holding="summary.json")  # written once std has finished
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode != 0, "preview's run ended before the signal came"
     partial = out.parent / "x.partial"
     if sig == signal.SIGINT:
         assert proc.returncode == 130
-        # the finished run is unchanged; what the interrupted one finished is kept beside it
-        assert _errors(err) == (f"mbctl: interrupted; {out} is unchanged; 1 finished controller (std), kept in "
-                                f"{partial}, marked unfinished")
+        # the finished run is unchanged, and the controller that finished is kept beside it
+        partial = out.parent / "x.partial"
+        assert _errors(err) == (f"mbctl: interrupted; {out} is unchanged; 1 finished controller (std), "
+                                f"kept in {partial}, marked unfinished")
+        assert (partial / "std.npz").is_file() and not (partial / "preview.npz").exists()
+        kept = json.loads((partial / "summary.json").read_text())
+        assert kept["complete"] is False and list(kept["controllers"]) == ["std"]
         assert not list(out.parent.glob(".x.tmp-*"))  # cleaned up on the way out
     else:
         assert proc.returncode == -signal.SIGKILL
@@ -345,7 +349,8 @@ def test_a_kill_in_the_middle_of_a_run_keeps_the_finished_run(tmp_path, sig):
     assert res.exit_code == 0, res.output
     assert not list(out.parent.glob(".x.tmp-*"))
     assert set(_digest(out)) == set(before) and _digest(out) != before
-    kept = json.loads((partial / "summary.json").read_text())
+    # what the interrupted or killed run finished is in x.partial (a killed one's: kept by this run)
+    kept = json.loads((out.parent / "x.partial" / "summary.json").read_text())
     assert kept["complete"] is False and list(kept["controllers"]) == ["std"] and kept["unfinished"] == ["preview"]
 
 
