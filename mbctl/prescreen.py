@@ -9,7 +9,8 @@ are independent, so the result is the serial pass's, candidate for candidate (te
 
 Where fork is not available, with one worker, or with few candidates, it runs the serial
 pass. The search itself (the grid, the selection, the plant pass) stays in
-:mod:`mbctl.tune`; its owner calls this in place of ``linear_pass``.
+:mod:`mbctl.tune`, which calls this in place of its ``linear_pass`` and hands that function
+in (``serial=``): this module imports nothing of mbctl, so tune can import it at its top.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ import os
 MIN_PER_WORKER = 16  # fewer candidates than this per worker: the serial pass (a fork costs ~50 ms)
 CHUNK = 8  # candidates per task: progress and load balance
 
-_STATE = None  # (raw, config, candidates, prepared, swing_bound), inherited by the forked children
+_STATE = None  # (serial, raw, config, candidates, prepared, swing_bound), inherited by the forked children
 
 
 def default_workers() -> int:
@@ -31,29 +32,27 @@ def default_workers() -> int:
 
 
 def _screen(indices: list[int]) -> list[tuple[int, dict, str]]:
-    from mbctl.tune import linear_pass
-
-    raw, config, candidates, prepared, swing_bound = _STATE
+    serial, raw, config, candidates, prepared, swing_bound = _STATE
     mine = [candidates[i] for i in indices]
-    linear_pass(raw, config, mine, prepared, swing_bound)
+    serial(raw, config, mine, prepared, swing_bound)
     return [(i, c.linear, c.screen) for i, c in zip(indices, mine)]
 
 
 def linear_pass_parallel(raw: dict, config, candidates, prepared, swing_bound: float, progress=None,
-                         workers: int | None = None) -> None:
-    """Fill ``linear`` and ``screen`` of every candidate, as :func:`mbctl.tune.linear_pass`
-    does, on ``workers`` forked processes (default: the cores available)."""
+                         workers: int | None = None, *, serial) -> None:
+    """Fill ``linear`` and ``screen`` of every candidate, as ``serial`` (tune's
+    ``linear_pass(raw, config, candidates, prepared, swing_bound, progress)``) does, on
+    ``workers`` forked processes (default: the cores available)."""
     import multiprocessing as mp
 
-    from mbctl.tune import linear_pass
-
+    linear_pass = serial
     workers = default_workers() if workers is None else int(workers)
     if (workers <= 1 or len(candidates) < MIN_PER_WORKER * workers
             or "fork" not in mp.get_all_start_methods()):
         linear_pass(raw, config, candidates, prepared, swing_bound, progress)
         return
     global _STATE
-    _STATE = (raw, config, candidates, prepared, swing_bound)
+    _STATE = (serial, raw, config, candidates, prepared, swing_bound)
     chunks = [list(range(i, min(i + CHUNK, len(candidates)))) for i in range(0, len(candidates), CHUNK)]
     done = 0
     try:

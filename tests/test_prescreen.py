@@ -36,7 +36,7 @@ def test_the_parallel_pre_screen_equals_the_serial_one(monkeypatch):
     monkeypatch.setattr(prescreen, "MIN_PER_WORKER", 2)
     seen = []
     prescreen.linear_pass_parallel(raw, base, parallel, prepared, tune.SWING_BOUND, workers=2,
-                                   progress=lambda done, total: seen.append((done, total)))
+                                   progress=lambda done, total: seen.append((done, total)), serial=tune.linear_pass)
     assert seen and seen[-1] == (len(cands), len(cands))
     assert {c.screen for c in serial} - {""}  # the subset has screened-out candidates too
     for a, b in zip(serial, parallel):
@@ -49,17 +49,5 @@ def test_one_worker_is_the_serial_pass():
     from mbctl import prescreen
 
     calls = []
-
-    class Fake:
-        def __init__(self):
-            self.linear, self.screen = None, None
-
-    import mbctl.tune as tune
-
-    orig = tune.linear_pass
-    try:
-        tune.linear_pass = lambda *a, **k: calls.append(a)
-        prescreen.linear_pass_parallel({}, None, [Fake()], None, 0.1, workers=1)
-    finally:
-        tune.linear_pass = orig
-    assert len(calls) == 1
+    prescreen.linear_pass_parallel({}, None, [object()], None, 0.1, workers=1, serial=lambda *a: calls.append(a))
+    assert len(calls) == 1 and calls[0][2] and calls[0][4] == 0.1

@@ -38,7 +38,8 @@ def _prescreen(quick: bool) -> dict:
             if mode == "serial":
                 tune.linear_pass(raw, base, c, prepared, tune.SWING_BOUND)
             else:
-                prescreen.linear_pass_parallel(raw, base, c, prepared, tune.SWING_BOUND, workers=workers)
+                prescreen.linear_pass_parallel(raw, base, c, prepared, tune.SWING_BOUND, workers=workers,
+                                               serial=tune.linear_pass)
             walls[mode].append(time.perf_counter() - t0)
     return {"candidates": len(cands), "grid": len(grid), "workers": workers,
             "wall_s": walls, "per_candidate_ms": 1e3 * med(walls["serial"]) / len(cands),
