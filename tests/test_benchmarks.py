@@ -63,10 +63,8 @@ FIGURES = [
     "startup.import_mbctl_vs_import_stack",
     "startup.import_mbctl_vs_python",
     "startup.cli_help_vs_python",
-    # 7. tune
+    # 7. tune (the walls of whole tunes are not run in --quick)
     "tune.prescreen_parallel_vs_serial",
-    "tune.wall_s_twolink",
-    "tune.wall_s_n16",
 ]
 SWEEP_FIGURES = ["sweep.wall_2_vs_1_workers", "sweep.wall_1_worker_vs_in_process", "sweep.2w_vs_1w"]
 # with the optional solvers (mbctl[solvers], in the test extra)

@@ -69,9 +69,14 @@ def bench_tune(quick: bool, tmp: Path) -> dict:
     pre = _prescreen(quick)
     log(f"  tune: pre-screen {pre['candidates']} candidates: {pre['ratio']:.2f}x ({pre['workers']} workers)")
     walls = {}
-    chain16 = write_chain(tmp / "chains", 4 if quick else 16)
+    if quick:  # a tune takes minutes: --quick measures the pre-screen only
+        figs = {"tune.prescreen_parallel_vs_serial": figure(
+            pre["ratio"], "x", f"tune's linear pre-screen of {pre['candidates']} two-link candidates on "
+            f"{pre['workers']} forked processes / serial")}
+        return {"figures": figs, "details": {"prescreen": pre, "walls": "not run in --quick"}}
+    chain16 = write_chain(tmp / "chains", 16)
     for key, target in (("twolink", str(TWOLINK)), ("n16", str(chain16))):
-        cap = 60.0 if quick else WALL_CAPS[key]
+        cap = WALL_CAPS[key]
         log(f"  tune: mbctl tune {Path(target).name} (default budget, cap {cap:g} s) ...")
         walls[key] = _tune_wall(target, cap, tmp / key, quick)
         log(f"  tune: {key} {walls[key]['wall_s']:.1f} s (exit {walls[key]['exit_code']})")
