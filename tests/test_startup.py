@@ -32,7 +32,9 @@ def test_study_without_recording_imports_no_heavy_package(tmp_path):
         ["study", str(ROOT / "robots" / "twolink.urdf"), "--ctrl", "erd", "--no-record", "-q",
          "--set", "study.duration=0.05", "--out", str(tmp_path / "run")], tmp_path)
     assert proc.returncode == 0, proc.stderr
-    assert "pinocchio" in mods and "proxsuite" in mods  # it did run a study
+    assert "pinocchio" in mods and (tmp_path / "run" / "summary.json").exists()  # it did run a study
+    # (proxsuite is not a marker any more: solver = "auto" builds its solver at the first QP
+    # solve, and this study takes the fast path on every step)
     assert not [m for m in mods if m.split(".")[0] in HEAVY or m.startswith("scipy.signal")]
 
 
