@@ -48,6 +48,7 @@ from mbctl.errors import ConfigError
 from mbctl.mpc import FALLBACK, FAST_PATH, QP_SOLVED, StepLog, _weights
 
 ESTIMATOR_ORDER = 4  # terms of the exponential-Euler series at Ts (the estimator's step)
+PLAN_BOUND = 1e3  # [rad, rad/s, m, m/s]: a plan node beyond this has diverged (restarted)
 
 
 @dataclass(frozen=True)
@@ -72,7 +73,8 @@ class NMPCConfig:
     order: terms of the exponential-Euler series phi_1 per interval [-].
     disturbance_noise: random-walk intensity of the input disturbance in the Kalman filter
         [N m / sqrt(s)]; 0 estimates no disturbance (no offset-free action).
-    eps_abs, max_iter: ProxSuite's tolerance and iteration limit when the box is active.
+    eps_abs, max_iter: ProxSuite's tolerance (on the QP normalised by max diag H) and its
+        iteration limits (outer and inner) when the box is active.
     """
 
     intervals: int = 20
@@ -281,6 +283,7 @@ class NMPCController:
         self.S = np.zeros((N + 1, nx, nU))
         self.H = np.zeros((nU, nU))
         self.g = np.zeros(nU)
+        self._Hs, self._gs = np.zeros((nU, nU)), np.zeros(nU)  # the QP, scaled
         self.dU = np.zeros(nU)
         self._Lw = np.zeros((nU, nU))
         self._lo, self._hi = np.zeros(nU), np.zeros(nU)
@@ -374,9 +377,10 @@ class NMPCController:
         kn.nmpc_box(self.Um, self._u_min_c, self._u_max_c, self._lo, self._hi)
         status, iters = FAST_PATH, 0
         if not kn.nmpc_newton(self.H, self.g, self._Lw, self.dU, self._lo, self._hi):
-            if not (np.isfinite(self.H).all() and np.isfinite(self.g).all()):
-                # a plan gone non-finite (the arm far outside the model's reach): restart
-                # it from the estimate, holding u(k-1); never hand NaN to the QP solver
+            if not (np.isfinite(self.H).all() and np.isfinite(self.g).all()) or \
+                    np.abs(self.X).max() > PLAN_BOUND:
+                # a plan gone non-finite or out of any arm's reach: restart it from the
+                # estimate, holding u(k-1) (ProxSuite took 300 000 iterations on such a QP)
                 self.X[:] = self.X[0] if np.isfinite(self.X[0]).all() else 0.0
                 self.Um[:] = self.u_prev
                 self.dU[:] = 0.0
@@ -392,16 +396,21 @@ class NMPCController:
         import proxsuite
 
         qp = self._qp
+        # the cost normalised by max diag(H), as mbctl.qp does: eps_abs is on that scale
+        scale = 1.0 / max(float(np.max(np.diag(self.H))), 1e-300)
+        np.multiply(self.H, scale, out=self._Hs)
+        np.multiply(self.g, scale, out=self._gs)
         if qp is None:
             qp = self._qp = proxsuite.proxqp.dense.QP(self.nU, 0, 0, True)
             qp.settings.eps_abs = self.config.eps_abs
             qp.settings.eps_rel = 0.0
             qp.settings.max_iter = self.config.max_iter
+            qp.settings.max_iter_in = self.config.max_iter
             qp.settings.verbose = False
             qp.settings.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
-            qp.init(self.H, self.g, None, None, None, None, None, self._lo, self._hi)
+            qp.init(self._Hs, self._gs, None, None, None, None, None, self._lo, self._hi)
         else:
-            qp.update(H=self.H, g=self.g, l_box=self._lo, u_box=self._hi)
+            qp.update(H=self._Hs, g=self._gs, l_box=self._lo, u_box=self._hi)
         qp.solve()
         ok = qp.results.info.status == proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
         if not ok:

@@ -26,6 +26,13 @@ out of its axis):
 
 The study's own tuning is one more candidate (``source = "study"``).
 
+**The nonlinear MPC** (``--ctrl nmpc``, ``nmpc_std``, ``nmpc_preview``) has its own grid over
+its ``[nmpc]`` keys (:func:`nmpc_candidate_grid`): ``nmpc.R`` in ``NMPC_R_GRID``,
+``nmpc.passive_rest_angle_weight`` in ``NMPC_REST_GRID`` and ``nmpc.moves`` in
+``NMPC_MOVES_GRID``, with its Kalman estimator. Its first pass analyses the nonlinear MPC
+itself, linearised at q0 (:meth:`mbctl.nmpc.NMPCController.linear_feedback`); there are no
+relinearised twins (the controller predicts with the arm itself).
+
 **Relinearised twins.** When no candidate of the plant pass meets every constraint,
 up to ``RELIN_TWINS`` of them are run once more with the prediction model relinearised
 along the plan (``mpc.relinearize_every``, one model per ``1/RELIN_SEGMENTS`` of the move;
@@ -104,7 +111,14 @@ RELIN_SEGMENTS = 50  # models along the move of a relinearised twin [-]
 DEFAULT_BUDGET = 12
 DEFAULT_SEEDS = 3
 
+# The nonlinear MPC's own grid (its [nmpc] keys; the linear pass analyses it through its
+# linearisation at q0): R on the moves' increments, the rest-angle weight, the moves.
+NMPC_CONTROLLERS = ("nmpc", "nmpc_std", "nmpc_preview")
+NMPC_R_GRID = (1e-5, 1e-4, 1e-3)
+NMPC_REST_GRID = (0.0, 3e-3, 1e-2, 3e-2)
+NMPC_MOVES_GRID = (4, 8)
 SEARCH_KEYS = ("mpc.Np", "mpc.Nc", "mpc.R", "mpc.passive_weight", "estimator.kind",
+               "nmpc.R", "nmpc.passive_rest_angle_weight", "nmpc.moves",
                "sensors.speed_filter_hz", "estimator.accel_noise", "mpc.relinearize_every")
 
 
@@ -214,6 +228,28 @@ def candidate_grid(config, prepared, fixed: set) -> list[Candidate]:
     return out
 
 
+def nmpc_candidate_grid(config, fixed: set, has_passive: bool = True) -> list[Candidate]:
+    """The nonlinear MPC's grid: NMPC_R_GRID x NMPC_REST_GRID x NMPC_MOVES_GRID over its
+    [nmpc] keys (a key fixed with --set is taken out), with its Kalman estimator; the
+    study's own tuning first."""
+    rs = [None] if "nmpc.R" in fixed else list(NMPC_R_GRID)
+    rests = [None] if ("nmpc.passive_rest_angle_weight" in fixed or not has_passive) else list(NMPC_REST_GRID)
+    moves = [None] if "nmpc.moves" in fixed else [m for m in NMPC_MOVES_GRID if m <= config.section("nmpc").intervals]
+    out = [Candidate(0, {}, source="study")]
+    for R in rs:
+        for rest in rests:
+            for mv in moves:
+                keys = {} if any(k.startswith("estimator.") for k in fixed) else {"estimator.kind": "kalman"}
+                if R is not None:
+                    keys["nmpc.R"] = float(R)
+                if rest is not None:
+                    keys["nmpc.passive_rest_angle_weight"] = float(rest)
+                if mv is not None:
+                    keys["nmpc.moves"] = int(mv)
+                out.append(Candidate(len(out), keys))
+    return out
+
+
 def screen(res, swing_bound: float) -> str:
     """Why a candidate fails the first pass ("" when it passes)."""
     if not res.stable:
@@ -236,12 +272,14 @@ SCREEN_TEXT = {
 }
 
 
-def linear_pass(raw: dict, config, candidates, prepared, swing_bound: float, progress=None) -> None:
-    """Fill ``linear`` and ``screen`` of every candidate."""
+def linear_pass(raw: dict, config, candidates, prepared, swing_bound: float, progress=None,
+                analysed: str = "std") -> None:
+    """Fill ``linear`` and ``screen`` of every candidate; ``analysed``: the controller whose
+    loop is analysed (std, erd and preview share theirs; nmpc has its own)."""
     for i, cand in enumerate(candidates):
         try:
             cfg = study_from_dict(raw, None, cand.keys)
-            res = analyze_study(cfg, "std", prepared)
+            res = analyze_study(cfg, analysed, prepared)
         except MbctlError as exc:
             cand.screen = "failed"
             cand.linear = {"error": str(exc)}
@@ -410,10 +448,15 @@ def tune(config, controller: str = "erd", *, budget: int = DEFAULT_BUDGET, seeds
     prepared = prepare(base)
     robot = prepared.model_robot
     effort = effort_limit(base, robot)
-    candidates = candidate_grid(base, prepared, set(fixed or ()))
+    nonlinear = controller in NMPC_CONTROLLERS
+    if nonlinear:
+        candidates = nmpc_candidate_grid(base, set(fixed or ()), has_passive=bool(len(robot.passive)))
+    else:
+        candidates = candidate_grid(base, prepared, set(fixed or ()))
     if echo:
         echo(f"tune: first pass, {len(candidates)} candidates on the linear analysis")
-    linear_pass(raw, base, candidates, prepared, swing_bound, progress_linear)
+    linear_pass(raw, base, candidates, prepared, swing_bound, progress_linear,
+                analysed=controller if nonlinear else "std")
     kept = select(candidates, budget)
     result = TuneResult(base, controller, candidates, kept, None, None, seeds, swing_bound, effort)
     if not kept:
@@ -428,7 +471,8 @@ def tune(config, controller: str = "erd", *, budget: int = DEFAULT_BUDGET, seeds
                        workers=workers, progress=progress_plant)
     result.workers = sweep.workers
     feasible = [c for c in kept if not c.verdict and math.isfinite(c.objective)]
-    if not feasible and "mpc.relinearize_every" not in (fixed or ()) and base.mpc.relinearize_every == 0:
+    if not feasible and not nonlinear and "mpc.relinearize_every" not in (fixed or ()) \
+            and base.mpc.relinearize_every == 0:
         twins = relin_twins(kept, relin_every(prepared), len(candidates))
         if twins:
             candidates.extend(twins)

@@ -235,3 +235,23 @@ R = 1e-4
         assert m["e_max_mm"] < 1.0
         assert np.all(np.isfinite(res.log.horizon_pred))
         assert res.log.horizon_pred.shape[1] == 200
+
+
+def test_tune_grid_and_linear_pass_of_nmpc():
+    """mbctl tune --ctrl nmpc searches the [nmpc] keys and screens each candidate on the
+    nonlinear MPC's own linearised loop (not std's)."""
+    from mbctl.build import prepare
+    from mbctl.study import load_study
+    from mbctl.tune import NMPC_MOVES_GRID, NMPC_R_GRID, NMPC_REST_GRID, linear_pass, nmpc_candidate_grid, study_table
+
+    config = load_study(Path(__file__).resolve().parent.parent / "studies" / "paper_nmpc.toml")
+    grid = nmpc_candidate_grid(config, {"nmpc.moves"})
+    assert len(grid) == 1 + len(NMPC_R_GRID) * len(NMPC_REST_GRID)
+    assert all("nmpc.moves" not in c.keys for c in grid)
+    assert {c.keys.get("nmpc.R") for c in grid[1:]} == set(NMPC_R_GRID)
+    assert len(NMPC_MOVES_GRID) >= 2
+    picks = [grid[0], grid[1]]
+    linear_pass(study_table(config), config, picks, prepare(config), 0.05, analysed="nmpc")
+    for c in picks:
+        assert c.linear.get("stable") is not None, c.linear
+    assert picks[0].linear["growth_rate_per_s"] != picks[1].linear["growth_rate_per_s"]
