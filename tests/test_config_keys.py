@@ -4,7 +4,7 @@ The list of keys is generated from the schema (:func:`mbctl.docs.sections`: [stu
 built-in [reference] kind, the core sections and the built-in controllers' sections), so a
 new numeric key fails :func:`test_every_numeric_key_is_covered` until it gets a
 perturbation here. For each key, a short closed loop of the two-link arm (about 0.1 s; std
-and erd, or the key's own controller: see ``_controllers``) runs at a base study and at the
+and erd, or the key's own controller (bench2, erd, nmpc): see ``_controllers``) runs at a base study and at the
 base study with that one key changed;
 the fingerprint of a run is everything it produces: the plant's true trajectory (q, q'),
 the sensors' output (encoder angles, speed estimate, measured tip), the controllers'
@@ -94,6 +94,19 @@ PERTURB = {
     "bench2.stride": 3,
     "bench2.penalty": 0.5,
     "bench2.slack_weight": 1.0,
+    "nmpc.intervals": 10,
+    "nmpc.interval_steps": 5,
+    "nmpc.moves": 5,
+    "nmpc.Q": 3.0,
+    "nmpc.R": 1e-3,
+    "nmpc.S": 5.0,
+    "nmpc.passive_weight": 1e-4,
+    "nmpc.passive_rest_angle_weight": 1e-1,
+    "nmpc.iterations": 2,
+    "nmpc.order": 2,
+    "nmpc.disturbance_noise": 1.0,
+    "nmpc.eps_abs": 1e-3,
+    "nmpc.max_iter": 1,
     "reference[quintic].start": -0.03,
     "reference[quintic].stop": 0.03,
     "reference[quintic].move_time": 0.06,
@@ -118,6 +131,9 @@ CONTEXT = {
     "mpc.eps_abs": (SATURATED, "the QP tolerance matters only when the QP is solved (a binding box)"),
     "mpc.max_iter": (SATURATED, "the iteration limit matters only when the QP is solved (a binding box)"),
     "mpc.u_max": ({"mpc.Nc": 3}, "the box must bind somewhere in the run"),
+    "nmpc.disturbance_noise": ({"estimator.kind": "kalman"}, "the disturbance state is the Kalman filter's"),
+    "nmpc.eps_abs": (SATURATED, "the QP tolerance matters only when the QP is solved (a binding box)"),
+    "nmpc.max_iter": (SATURATED, "the iteration limit matters only when the QP is solved (a binding box)"),
     "mpc.u_min": ({**SATURATED}, "the lower bound must bind somewhere in the run"),
     "mpc.relinearize_every": ({"study.controllers": ["std", "erd"]},
                               "bench2's band does not support a relinearised model (a ConfigError)"),
@@ -241,7 +257,7 @@ def _controllers(key: str) -> list[str]:
     if key == "mpc.u_min":  # in the saturated base study only bench2's torque reaches the lower bound
         return ["bench2"]
     section = key.split(".", 1)[0]
-    return {"bench2": ["bench2"], "erd": ["erd"]}.get(section, ["std", "erd"])
+    return {"bench2": ["bench2"], "erd": ["erd"], "nmpc": ["nmpc"]}.get(section, ["std", "erd"])
 
 
 @pytest.mark.parametrize("key", [k for k in numeric_keys() if k in PERTURB])
