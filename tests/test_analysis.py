@@ -31,7 +31,7 @@ def test_table1_tuning_is_linearly_unstable_at_the_flexible_mode():
     assert 2.3 <= a.growth_rate_per_s <= 3.0
     assert 6.0 <= a.dominant_hz <= 6.7
     assert a.passive_share > 0.5  # it is the passive joint that swings
-    assert any("passive_weight" in h for h in a.hints)
+    assert any("mostly passive-joint motion" in d for d in a.diagnosis)
 
 
 def test_long_horizon_large_r_is_stable_with_the_known_quantisation_torque():
@@ -49,7 +49,7 @@ def test_threelink_short_horizon_has_a_real_unstable_pole_and_says_why():
     assert a.dominant_hz == pytest.approx(0.0, abs=1e-6)  # a real pole
     assert a.growth_rate_per_s == pytest.approx(15.6, abs=0.5)
     assert a.final_sign_s == pytest.approx(0.120, abs=0.002)
-    assert any("takes its final sign (120 ms); try Np >= 180" in h for h in a.hints)
+    assert any("takes its final sign (120 ms): the gain has the wrong sign" in d for d in a.diagnosis)
 
 
 # ------------------------------------------------- the same loop, simulated on the linear plant
@@ -107,6 +107,33 @@ def test_quantisation_torque_matches_a_simulation_with_white_angle_noise(estimat
     _, U = _linear_loop(config, 30000, noise=True)
     rms = float(np.sqrt(np.mean(U[3000:, 0] ** 2)))
     assert rms == pytest.approx(a.quantization_torque_rms_nm[0], rel=0.08)
+
+
+LARGE_QUANT = {"mpc.Np": 200, "mpc.R": 10.0}  # the paper's arm, a stiff weight: 15 % of the effort limit
+
+
+def test_a_large_quantisation_torque_matches_the_nonlinear_plant_with_its_quantising_encoder():
+    """Where the figure decides a design (15 % of the effort limit, not a few per mille), the
+    applied torque the analysis predicts from white angle noise is what the nonlinear arm,
+    with its real 4000-count encoders, does at rest after a small move."""
+    from mbctl.study import simulate
+
+    config = load_study(PAPER, {**LARGE_QUANT, "reference.start": -0.01, "reference.stop": 0.01,
+                                "reference.move_time": 1.0, "reference.rest_time": 6.0,
+                                "study.controllers": ["std"]})
+    a = analyze_study(config)
+    assert a.status == "stable"
+    assert 10.0 < a.quantization_torque_applied_pct[0] < 30.0  # large, and far from saturating the box
+    results, _ = simulate(config, ["std"])
+    res = results["std"]
+    rest = res.t > 3.0  # two seconds after the move, on to the end of the rest
+    tau = res.tau[rest, 0] - res.tau[rest, 0].mean()
+    u = res.u_cmd[rest, 0] - res.u_cmd[rest, 0].mean()
+    assert np.sqrt(np.mean(tau**2)) == pytest.approx(a.quantization_torque_applied_rms_nm[0], rel=0.15)
+    assert np.sqrt(np.mean(u**2)) == pytest.approx(a.quantization_torque_rms_nm[0], rel=0.15)
+    # and the same figure against the linear loop driven by white noise (the model's own oracle)
+    _, U = _linear_loop(load_study(PAPER, LARGE_QUANT), 30000, noise=True)
+    assert float(np.sqrt(np.mean(U[3000:, 0] ** 2))) == pytest.approx(a.quantization_torque_rms_nm[0], rel=0.08)
 
 
 def test_the_analysis_uses_the_speed_filter_and_the_actuator_lag_of_the_study():

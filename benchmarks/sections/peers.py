@@ -269,18 +269,22 @@ def _peer_pass(peer, rec, idx):
 
 
 def _compiled(ctrl):
-    """Whether mbctl's compiled step (``ctrl.compiled_step``, numba kernels) can be timed."""
+    """Whether mbctl's compiled step (``mbctl.compiled.controller_step``, numba kernels) can be timed."""
     try:
         from mbctl.simulate import numba_available
     except ImportError:  # before the compiled kernels
         return False
-    return hasattr(ctrl, "compiled_step") and numba_available()
+    from mbctl.mpc import MPCController
+
+    return isinstance(ctrl, MPCController) and numba_available()
 
 
 def replay_compiled(ctrl, S: Setup, n: int):
     """``replay_step`` with mbctl's compiled step: times [ns] and u(k) of steps 0 .. n-1."""
     ctrl.reset(S.Qm[0], S.Ve[0], u_prev=S.u0, n_steps=n)
-    step = ctrl.compiled_step()  # after reset: it binds the run's log
+    from mbctl.compiled import controller_step
+
+    step = controller_step(ctrl)  # after reset: it binds the run's log
     t = np.empty(n, np.int64)
     U = np.empty((n, ctrl.n_in))
     Qm, Ve = S.Qm, S.Ve
@@ -386,7 +390,7 @@ def bench_peers(S: Setup, quick: bool, n_qpmpc: int | None = None, n_dompc: int 
     if compiled:
         figs["peers.qpmpc_daqp_vs_mbctl_compiled"] = figure(
             med(t_pe) / med(t_cp), "x", "the same qpmpc + DAQP step / mbctl's compiled step "
-            "(ctrl.compiled_step, numba kernels, as long runs use)", p99=p99(t_pe) / p99(t_cp))
+            "(mbctl.compiled.controller_step, numba kernels, as long runs use)", p99=p99(t_pe) / p99(t_cp))
         details["mbctl_compiled_step"] = dist(t_cp)
         details["mbctl_compiled_vs_step_max_abs_diff_Nm"] = cp_diff
     details["qpmpc_daqp"] = {"steps": n_qpmpc, "mbctl_step": dist(t_mb), "peer_step": dist(t_pe),
@@ -424,7 +428,7 @@ def bench_peers(S: Setup, quick: bool, n_qpmpc: int | None = None, n_dompc: int 
     agreement("peers.dompc_first_input_diff", "do-mpc", diff)
     if compiled:
         figs["peers.dompc_vs_mbctl_compiled"] = figure(
-            med(t_pe) / med(t_cp), "x", "the same do-mpc step / mbctl's compiled step (ctrl.compiled_step)",
+            med(t_pe) / med(t_cp), "x", "the same do-mpc step / mbctl's compiled step (mbctl.compiled.controller_step)",
             p99=p99(t_pe) / p99(t_cp))
     details["dompc"] = {"steps": len(idx), "reps": reps_dompc, "first_step": first, "mbctl_step": dist(t_mb),
                         "peer_step": dist(t_pe), "nlp_variables": dpeer.n_vars, "ipopt_tol": DOMPC_TOL,
