@@ -149,6 +149,17 @@ def build_model(robot, ts: float, substeps: int, actuator_tau: float, payload_de
     arm ``robot`` (its URDF and sidecar; the payload arguments as in ``Robot.load``),
     integrated by RK4 at ts / substeps."""
     mujoco = require_mujoco()
+    # MuJoCo warns of URDF limits it ignores (the plant uses none) on stderr and into a
+    # MUJOCO_LOG.TXT in the working directory; a handler of our own keeps both quiet
+    previous = mujoco.get_mju_user_warning()
+    mujoco.set_mju_user_warning(lambda message: None)
+    try:
+        return _build_model(mujoco, robot, ts, substeps, actuator_tau, payload_delta, payload_scale)
+    finally:
+        mujoco.set_mju_user_warning(previous)
+
+
+def _build_model(mujoco, robot, ts, substeps, actuator_tau, payload_delta, payload_scale):
 
     try:
         with _quiet_stderr():  # MuJoCo warns on stderr of URDF limits it ignores (we use none)

@@ -110,5 +110,5 @@ engine = "mujoco"
 
 
 def test_unknown_engine_is_one_clear_error():
-    with pytest.raises(ConfigError, match=r"plant.engine = 'bullet'; expected one of pinocchio, mujoco"):
+    with pytest.raises(ConfigError, match=r"plant.engine = 'bullet'; expected 'pinocchio' or 'mujoco'"):
         PlantConfig(engine="bullet")
