@@ -67,7 +67,10 @@ class NMPCConfig:
     R: weight on each move's increment from the move before (the first from u(k-1))
         [1/(N m)^2].
     passive_weight: weight on the passive joints' predicted speeds per control period
-        [1/(rad/s)^2].
+        [1/(rad/s)^2]. The defaults (R = 1e-3, passive_weight = 1e-6) are the ones that ran
+        every arm of docs/results.md's table of arms nobody tuned for: with a tip-only cost
+        and a small R the passive joints' motion is nearly free, and nmpc diverged on two of
+        them (R = 1e-4, passive_weight = 0).
     passive_rest_angle_weight: weight on the passive joints' predicted angles about their
         static balance at the plan's final pose, on the nodes in the plan's final rest, per
         control period [1/rad^2].
@@ -84,9 +87,9 @@ class NMPCConfig:
     interval_steps: int = 10
     moves: int = 0
     Q: float | list = 1.0
-    R: float | list = 1e-4
+    R: float | list = 1e-3
     S: float | list = 1.0
-    passive_weight: float | list = 0.0
+    passive_weight: float | list = 1e-6
     passive_rest_angle_weight: float | list = 0.0
     iterations: int = 1
     order: int = 4

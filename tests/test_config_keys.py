@@ -98,9 +98,9 @@ PERTURB = {
     "nmpc.interval_steps": 5,
     "nmpc.moves": 5,
     "nmpc.Q": 3.0,
-    "nmpc.R": 1e-3,
+    "nmpc.R": 3e-3,
     "nmpc.S": 5.0,
-    "nmpc.passive_weight": 1e-4,
+    "nmpc.passive_weight": 1e-4,  # the default is 1e-6
     "nmpc.passive_rest_angle_weight": 1e-1,
     "nmpc.iterations": 2,
     "nmpc.order": 2,

@@ -55,7 +55,8 @@ def test_first_move_matches_linear_mpc_near_equilibrium(twolink, reference):
     lin_cfg = MPCConfig(Np=Np, Nc=Nc, Q=1.0, R=1e-3, S=2.0, u_max=3.2)
     lin = MPCController(lm, _reference(lm, reference, Np, 80), lin_cfg)
     nl = _nmpc(lm, _reference(lm, reference, Np, 80),
-               NMPCConfig(intervals=Np, interval_steps=1, moves=Nc, Q=1.0, R=1e-3, S=2.0, order=12))
+               NMPCConfig(intervals=Np, interval_steps=1, moves=Nc, Q=1.0, R=1e-3, S=2.0, order=12,
+                          passive_weight=0.0))
     q0, v0 = lm.q0.copy(), np.zeros(2)
     lin.reset(q0, v0, u_prev=lm.u0, n_steps=1)
     nl.reset(q0, v0, u_prev=lm.u0, n_steps=1)
