@@ -114,8 +114,17 @@ def bench_nmpc(S, quick: bool) -> dict:
                "run_metrics": {k: metrics[k] for k in ("e_max_mm", "e_rms_mm", "solve_us_median", "solve_us_p99")},
                "nmpc_cpu_p99_us": p99(us["cpu"]["nmpc"]), "nmpc_wall_p99_us": p99(us["wall"]["nmpc"]),
                "erd_cpu_median_us": med(us["cpu"]["erd"])}
-    if works:
-        details["crocoddyl_note"] = ("crocoddyl works here but the Box-FDDP comparison of the same problem is not "
-                                     "written yet")
+    if works:  # a bare Box-FDDP iteration of the same size, in a subprocess (one OpenMP thread)
+        import os
+
+        proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "crocoddyl_step.py")], capture_output=True,
+                              text=True, timeout=600, env={**os.environ, "OMP_NUM_THREADS": "1"})
+        line = next((ln for ln in proc.stdout.splitlines() if ln.startswith("CPU_MEDIAN_US")), "")
+        if line:
+            croc = float(line.split()[1])
+            figures["nmpc.step_vs_crocoddyl"] = figure(
+                med(us["cpu"]["nmpc"]) / croc, "x",
+                "one nmpc step / one bare Box-FDDP iteration of the same size (CPU medians; see crocoddyl_step.py)")
+            details["crocoddyl_cpu_median_us"] = croc
     log(f"  nmpc: {note}")
     return {"figures": figures, "details": details}
