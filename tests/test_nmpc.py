@@ -256,3 +256,16 @@ def test_tune_grid_and_linear_pass_of_nmpc():
     for c in picks:
         assert c.linear.get("stable") is not None, c.linear
     assert picks[0].linear["growth_rate_per_s"] != picks[1].linear["growth_rate_per_s"]
+
+
+def test_mujoco_engine_without_mujoco_is_one_clear_error(monkeypatch):
+    """plant.engine = "mujoco" where MuJoCo is not installed: one line naming the extra."""
+    import sys
+
+    from mbctl.plant import PlantConfig
+    from mbctl.simulate import make_plant
+
+    monkeypatch.setitem(sys.modules, "mujoco", None)  # import mujoco now raises ImportError
+    robot = Robot.load(ROBOTS / "twolink.urdf")
+    with pytest.raises(ConfigError, match=r'plant.engine = "mujoco" needs MuJoCo: pip install "mbctl\[mujoco\]"'):
+        make_plant(robot, PlantConfig(engine="mujoco"), 1e-3)
