@@ -51,6 +51,7 @@ from mbctl.linear import zoh
 from mbctl.mpc import FALLBACK, FAST_PATH, QP_SOLVED, MPCController, StepLog, _weights
 
 ESTIMATOR_ORDER = 4  # terms of the exponential-Euler series at Ts (the estimator's step)
+PLAN_BOUND = 1e3  # [rad, rad/s, m, m/s]: a plan node beyond this has diverged (restarted)
 
 
 @dataclass(frozen=True)
@@ -66,7 +67,10 @@ class NMPCConfig:
     R: weight on each move's increment from the move before (the first from u(k-1))
         [1/(N m)^2].
     passive_weight: weight on the passive joints' predicted speeds per control period
-        [1/(rad/s)^2].
+        [1/(rad/s)^2]. The defaults (R = 1e-3, passive_weight = 1e-6) are the ones that ran
+        every arm of docs/results.md's table of arms nobody tuned for: with a tip-only cost
+        and a small R the passive joints' motion is nearly free, and nmpc diverged on two of
+        them (R = 1e-4, passive_weight = 0).
     passive_rest_angle_weight: weight on the passive joints' predicted angles about their
         static balance at the plan's final pose, on the nodes in the plan's final rest, per
         control period [1/rad^2].
@@ -75,16 +79,17 @@ class NMPCConfig:
     order: terms of the exponential-Euler series phi_1 per interval [-].
     disturbance_noise: random-walk intensity of the input disturbance in the Kalman filter
         [N m / sqrt(s)]; 0 estimates no disturbance (no offset-free action).
-    eps_abs, max_iter: ProxSuite's tolerance and iteration limit when the box is active.
+    eps_abs, max_iter: ProxSuite's tolerance (on the QP normalised by max diag H) and its
+        iteration limits (outer and inner) when the box is active.
     """
 
     intervals: int = 20
     interval_steps: int = 10
     moves: int = 0
     Q: float | list = 1.0
-    R: float | list = 1e-4
+    R: float | list = 1e-3
     S: float | list = 1.0
-    passive_weight: float | list = 0.0
+    passive_weight: float | list = 1e-6
     passive_rest_angle_weight: float | list = 0.0
     iterations: int = 1
     order: int = 4
@@ -282,6 +287,7 @@ class NMPCController:
         self.S = np.zeros((N + 1, nx, nU))
         self.H = np.zeros((nU, nU))
         self.g = np.zeros(nU)
+        self._Hs, self._gs = np.zeros((nU, nU)), np.zeros(nU)  # the QP, scaled
         self.dU = np.zeros(nU)
         self._Lw = np.zeros((nU, nU))
         self._lo, self._hi = np.zeros(nU), np.zeros(nU)
@@ -375,9 +381,10 @@ class NMPCController:
         kn.nmpc_box(self.Um, self._u_min_c, self._u_max_c, self._lo, self._hi)
         status, iters = FAST_PATH, 0
         if not kn.nmpc_newton(self.H, self.g, self._Lw, self.dU, self._lo, self._hi):
-            if not (np.isfinite(self.H).all() and np.isfinite(self.g).all()):
-                # a plan gone non-finite (the arm far outside the model's reach): restart
-                # it from the estimate, holding u(k-1); never hand NaN to the QP solver
+            if not (np.isfinite(self.H).all() and np.isfinite(self.g).all()) or \
+                    np.abs(self.X).max() > PLAN_BOUND:
+                # a plan gone non-finite or out of any arm's reach: restart it from the
+                # estimate, holding u(k-1) (ProxSuite took 300 000 iterations on such a QP)
                 self.X[:] = self.X[0] if np.isfinite(self.X[0]).all() else 0.0
                 self.Um[:] = self.u_prev
                 self.dU[:] = 0.0
@@ -393,16 +400,21 @@ class NMPCController:
         import proxsuite
 
         qp = self._qp
+        # the cost normalised by max diag(H), as mbctl.qp does: eps_abs is on that scale
+        scale = 1.0 / max(float(np.max(np.diag(self.H))), 1e-300)
+        np.multiply(self.H, scale, out=self._Hs)
+        np.multiply(self.g, scale, out=self._gs)
         if qp is None:
             qp = self._qp = proxsuite.proxqp.dense.QP(self.nU, 0, 0, True)
             qp.settings.eps_abs = self.config.eps_abs
             qp.settings.eps_rel = 0.0
             qp.settings.max_iter = self.config.max_iter
+            qp.settings.max_iter_in = self.config.max_iter
             qp.settings.verbose = False
             qp.settings.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
-            qp.init(self.H, self.g, None, None, None, None, None, self._lo, self._hi)
+            qp.init(self._Hs, self._gs, None, None, None, None, None, self._lo, self._hi)
         else:
-            qp.update(H=self.H, g=self.g, l_box=self._lo, u_box=self._hi)
+            qp.update(H=self._Hs, g=self._gs, l_box=self._lo, u_box=self._hi)
         qp.solve()
         ok = qp.results.info.status == proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
         if not ok:

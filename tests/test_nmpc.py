@@ -55,7 +55,8 @@ def test_first_move_matches_linear_mpc_near_equilibrium(twolink, reference):
     lin_cfg = MPCConfig(Np=Np, Nc=Nc, Q=1.0, R=1e-3, S=2.0, u_max=3.2)
     lin = MPCController(lm, _reference(lm, reference, Np, 80), lin_cfg)
     nl = _nmpc(lm, _reference(lm, reference, Np, 80),
-               NMPCConfig(intervals=Np, interval_steps=1, moves=Nc, Q=1.0, R=1e-3, S=2.0, order=12))
+               NMPCConfig(intervals=Np, interval_steps=1, moves=Nc, Q=1.0, R=1e-3, S=2.0, order=12,
+                          passive_weight=0.0))
     q0, v0 = lm.q0.copy(), np.zeros(2)
     lin.reset(q0, v0, u_prev=lm.u0, n_steps=1)
     nl.reset(q0, v0, u_prev=lm.u0, n_steps=1)
@@ -235,3 +236,36 @@ R = 1e-4
         assert m["e_max_mm"] < 1.0
         assert np.all(np.isfinite(res.log.horizon_pred))
         assert res.log.horizon_pred.shape[1] == 200
+
+
+def test_tune_grid_and_linear_pass_of_nmpc():
+    """mbctl tune --ctrl nmpc searches the [nmpc] keys and screens each candidate on the
+    nonlinear MPC's own linearised loop (not std's)."""
+    from mbctl.build import prepare
+    from mbctl.study import load_study
+    from mbctl.tune import NMPC_MOVES_GRID, NMPC_R_GRID, NMPC_REST_GRID, linear_pass, nmpc_candidate_grid, study_table
+
+    config = load_study(Path(__file__).resolve().parent.parent / "studies" / "paper_nmpc.toml")
+    grid = nmpc_candidate_grid(config, {"nmpc.moves"})
+    assert len(grid) == 1 + len(NMPC_R_GRID) * len(NMPC_REST_GRID)
+    assert all("nmpc.moves" not in c.keys for c in grid)
+    assert {c.keys.get("nmpc.R") for c in grid[1:]} == set(NMPC_R_GRID)
+    assert len(NMPC_MOVES_GRID) >= 2
+    picks = [grid[0], grid[1]]
+    linear_pass(study_table(config), config, picks, prepare(config), 0.05, analysed="nmpc")
+    for c in picks:
+        assert c.linear.get("stable") is not None, c.linear
+    assert picks[0].linear["growth_rate_per_s"] != picks[1].linear["growth_rate_per_s"]
+
+
+def test_mujoco_engine_without_mujoco_is_one_clear_error(monkeypatch):
+    """plant.engine = "mujoco" where MuJoCo is not installed: one line naming the extra."""
+    import sys
+
+    from mbctl.plant import PlantConfig
+    from mbctl.simulate import make_plant
+
+    monkeypatch.setitem(sys.modules, "mujoco", None)  # import mujoco now raises ImportError
+    robot = Robot.load(ROBOTS / "twolink.urdf")
+    with pytest.raises(ConfigError, match=r'plant.engine = "mujoco" needs MuJoCo: pip install "mbctl\[mujoco\]"'):
+        make_plant(robot, PlantConfig(engine="mujoco"), 1e-3)
