@@ -35,7 +35,7 @@ ROSENBROCK_FROM_SUBSTEPS = 4
 # the Rosenbrock method is A-stable: its substeps only resolve the underdamped modes,
 # |lambda| h <= this for every pole with an imaginary part; the overdamped ones need nothing
 ROSENBROCK_TARGET = 2.0
-ENGINES = ("pinocchio", "mujoco")  # plant.engine: see make_plant
+ENGINES = ("pinocchio", "mujoco")  # plant.engine: see mbctl.simulate.make_plant
 
 
 @dataclass(frozen=True)
@@ -379,6 +379,8 @@ class Plant:
     integrator (``integrator``: "rk4" or "rosenbrock", see :class:`PlantConfig`) only
     integrates the mechanics, q'' = ABA(q, q', P tau - K (q - q_rest) - D q').
     """
+
+    has_kernels = True  # its period runs in compiled kernels too (mbctl.compiled.plant_advance)
 
     def __init__(self, robot: Robot, config: PlantConfig, ts: float):
         import pinocchio as pin

@@ -28,8 +28,16 @@ out of its axis):
 
 The study's own tuning is one more candidate (``source = "study"``). The grid is walked
 round-robin over the horizons (every horizon's first candidates before any horizon's
-later ones), within the linear pass's wall-time budget (``LINEAR_BUDGET_S``, printed);
+later ones), each horizon's coarse to fine (every (Nc, rho) with no passive weight and
+the first speed estimate, then the candidates one axis away from that, and so on), within the linear pass's wall-time budget (``LINEAR_BUDGET_S``, printed);
 candidates the budget leaves out are marked ``screen = "budget"``.
+
+**The nonlinear MPC** (``--ctrl nmpc``, ``nmpc_std``, ``nmpc_preview``) has its own grid over
+its ``[nmpc]`` keys (:func:`nmpc_candidate_grid`): ``nmpc.R`` in ``NMPC_R_GRID``,
+``nmpc.passive_rest_angle_weight`` in ``NMPC_REST_GRID`` and ``nmpc.moves`` in
+``NMPC_MOVES_GRID``, with its Kalman estimator. Its first pass analyses the nonlinear MPC
+itself, linearised at q0 (:meth:`mbctl.nmpc.NMPCController.linear_feedback`); there are no
+relinearised twins (the controller predicts with the arm itself).
 
 **Relinearised twins.** When no candidate of the plant pass meets every constraint,
 up to ``RELIN_TWINS`` of them are run once more with the prediction model relinearised
@@ -40,7 +48,7 @@ the first pass again (its frozen loops included) before it runs. The fixed model
 limits erd on an arm that moves far from it: on threelink_2in the fixed-model candidates
 that meet the swing bound reach erd/std = 0.173 at best, their twins 0.043 (docs/results.md).
 
-**First pass, on the linear analysis** (:func:`mbctl.analysis.analyze_study`, the loop of
+**First pass, on the linear analysis** (:func:`mbctl.preflight.analyze_study`, the loop of
 the study's own controller, sensors and actuator lag; std, erd and preview share it).
 A candidate survives when it meets every acceptance rule of :func:`mbctl.rules.linear_unmet`
 (stable, decaying at ``MIN_DECAY`` /s or faster, applied quantisation torque at most
@@ -84,9 +92,9 @@ import numpy as np
 
 from mbctl import rules
 from mbctl.build import check_controllers, prepare
+from mbctl.defaults import analyze_candidate
 from mbctl.errors import ConfigError, MbctlError
 from mbctl.mpc import MPCConfig
-from mbctl.preflight import analyze_study
 from mbctl.robot import Robot
 from mbctl.study import to_toml
 from mbctl.studyconfig import study_from_dict
@@ -110,7 +118,14 @@ RELIN_SEGMENTS = 50  # models along the move of a relinearised twin [-]
 DEFAULT_BUDGET = 12
 DEFAULT_SEEDS = 3
 
+# The nonlinear MPC's own grid (its [nmpc] keys; the linear pass analyses it through its
+# linearisation at q0): R on the moves' increments, the rest-angle weight, the moves.
+NMPC_CONTROLLERS = ("nmpc", "nmpc_std", "nmpc_preview")
+NMPC_R_GRID = (1e-5, 1e-4, 1e-3)
+NMPC_REST_GRID = (0.0, 3e-3, 1e-2, 3e-2)
+NMPC_MOVES_GRID = (4, 8)
 SEARCH_KEYS = ("mpc.Np", "mpc.Nc", "mpc.R", "mpc.passive_weight", "mpc.passive_angle_weight", "estimator.kind",
+               "nmpc.R", "nmpc.passive_rest_angle_weight", "nmpc.moves",
                "sensors.speed_filter_hz", "estimator.accel_noise", "mpc.relinearize_every")
 
 
@@ -201,9 +216,9 @@ def candidate_grid(config, prepared, fixed: set) -> list[Candidate]:
             rhos = [None] if "mpc.R" in fixed else (list(RHO_GRID) if (Nc or config.mpc.Nc) <= 1
                                                     else list(RHO_GRID_LOW) + list(RHO_GRID))
             for rho in rhos:
-                for pa in angle:
-                    for factor in factors:
-                        for est in estimates:
+                for ia, pa in enumerate(angle):
+                    for iw, factor in enumerate(factors):
+                        for ie, est in enumerate(estimates):
                             keys = {"mpc.Np": int(Np)}
                             if Nc is not None:
                                 keys["mpc.Nc"] = int(Nc)
@@ -215,15 +230,40 @@ def candidate_grid(config, prepared, fixed: set) -> list[Candidate]:
                                 keys["mpc.passive_angle_weight"] = _scalar_or_list(pa * a0) if pa else 0.0
                             if est is not None:
                                 keys.update(rules.estimate_keys(est))
-                            rows.append((keys, rho, factor, pa))
+                            rows.append((ia + iw + ie, len(rows), keys, rho, factor, pa))
+        # coarse to fine: every (Nc, rho) with no passive weight and the first estimate, then
+        # those one axis away from it, and so on (what a time budget cuts is the fine end)
+        rows.sort(key=lambda row: row[:2])
     out = [Candidate(0, {}, source="study")]
     depth = 0
     while any(len(rows) > depth for rows in per_np.values()):
         for Np in horizons:
             if len(per_np[Np]) > depth:
-                keys, rho, factor, pa = per_np[Np][depth]
+                _rank, _i, keys, rho, factor, pa = per_np[Np][depth]
                 out.append(Candidate(len(out), keys, rho=rho, pw_factor=factor, pa_factor=pa))
         depth += 1
+    return out
+
+
+def nmpc_candidate_grid(config, fixed: set, has_passive: bool = True) -> list[Candidate]:
+    """The nonlinear MPC's grid: NMPC_R_GRID x NMPC_REST_GRID x NMPC_MOVES_GRID over its
+    [nmpc] keys (a key fixed with --set is taken out), with its Kalman estimator; the
+    study's own tuning first."""
+    rs = [None] if "nmpc.R" in fixed else list(NMPC_R_GRID)
+    rests = [None] if ("nmpc.passive_rest_angle_weight" in fixed or not has_passive) else list(NMPC_REST_GRID)
+    moves = [None] if "nmpc.moves" in fixed else [m for m in NMPC_MOVES_GRID if m <= config.section("nmpc").intervals]
+    out = [Candidate(0, {}, source="study")]
+    for R in rs:
+        for rest in rests:
+            for mv in moves:
+                keys = {} if any(k.startswith("estimator.") for k in fixed) else {"estimator.kind": "kalman"}
+                if R is not None:
+                    keys["nmpc.R"] = float(R)
+                if rest is not None:
+                    keys["nmpc.passive_rest_angle_weight"] = float(rest)
+                if mv is not None:
+                    keys["nmpc.moves"] = int(mv)
+                out.append(Candidate(len(out), keys))
     return out
 
 
@@ -247,19 +287,21 @@ SCREEN_TEXT = {
 
 
 def linear_pass(raw: dict, config, candidates, prepared, swing_bound: float, progress=None,
-                budget_s: float | None = None) -> None:
+                budget_s: float | None = None, analysed: str = "std") -> None:
     """Fill ``linear``, ``unmet`` and ``screen`` of every candidate (within ``budget_s`` of
-    wall time: the rest get screen "budget")."""
+    wall time: the rest get screen "budget"); ``analysed``: the controller whose loop is
+    analysed (std, erd and preview share theirs; nmpc has its own)."""
     import time
 
     t0 = time.perf_counter()
+    ctrls: dict = {}  # controllers shared by the candidates that differ only in the speed filter
     for i, cand in enumerate(candidates):
         if budget_s is not None and time.perf_counter() - t0 > budget_s:
             cand.screen = "budget"
         else:
             try:
                 cfg = study_from_dict(raw, None, cand.keys)
-                res = analyze_study(cfg, "std", prepared)
+                res = analyze_candidate(cfg, prepared, ctrls, analysed)
             except (MbctlError, np.linalg.LinAlgError) as exc:
                 cand.screen = "failed"
                 cand.linear = {"error": str(exc)}
@@ -430,11 +472,16 @@ def tune(config, controller: str = "erd", *, budget: int = DEFAULT_BUDGET, seeds
     prepared = prepare(base)
     robot = prepared.model_robot
     effort = effort_limit(base, robot)
-    candidates = candidate_grid(base, prepared, set(fixed or ()))
+    nonlinear = controller in NMPC_CONTROLLERS
+    if nonlinear:
+        candidates = nmpc_candidate_grid(base, set(fixed or ()), has_passive=bool(len(robot.passive)))
+    else:
+        candidates = candidate_grid(base, prepared, set(fixed or ()))
     if echo:
         echo(f"tune: first pass, {len(candidates)} candidates on the linear analysis "
              f"(budget {linear_budget_s:g} s)")
-    linear_pass(raw, base, candidates, prepared, swing_bound, progress_linear, budget_s=linear_budget_s)
+    linear_pass(raw, base, candidates, prepared, swing_bound, progress_linear, budget_s=linear_budget_s,
+                analysed=controller if nonlinear else "std")
     kept = select(candidates, budget)
     result = TuneResult(base, controller, candidates, kept, None, None, seeds, swing_bound, effort, std_ratio)
     if not kept:
@@ -452,7 +499,8 @@ def tune(config, controller: str = "erd", *, budget: int = DEFAULT_BUDGET, seeds
                        workers=workers, progress=progress_plant)
     result.workers = sweep.workers
     feasible = [c for c in kept if not c.verdict and math.isfinite(c.objective)]
-    if not feasible and "mpc.relinearize_every" not in (fixed or ()) and base.mpc.relinearize_every == 0:
+    if not feasible and not nonlinear and "mpc.relinearize_every" not in (fixed or ()) \
+            and base.mpc.relinearize_every == 0:
         twins = relin_twins(kept, relin_every(prepared), len(candidates))
         if twins:
             candidates.extend(twins)
@@ -522,7 +570,8 @@ def failure_message(result: TuneResult) -> str:
             b = min(best, key=lambda c: c.linear["growth_rate_per_s"])
             tail = (f"; the fastest-decaying stable one decays at {b.linear['growth_rate_per_s']:+.2f} /s with "
                     f"{b.linear['quant_torque_pct']:.1f} % quantisation torque")
-        return (f"no candidate passed the linear first pass ({len(result.candidates)} tried): "
+        judged = sum(1 for c in result.candidates if c.screen != "budget")
+        return (f"no candidate passed the linear first pass ({judged} of {len(result.candidates)} analysed): "
                 + ", ".join(parts) + tail)
     from collections import Counter as C2
 

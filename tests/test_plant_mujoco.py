@@ -16,7 +16,8 @@ import pytest
 
 from mbctl.errors import ConfigError
 from mbctl.linear import linearize
-from mbctl.plant import Plant, PlantConfig, make_plant
+from mbctl.plant import Plant, PlantConfig
+from mbctl.simulate import make_plant
 from mbctl.robot import Robot
 
 mujoco = pytest.importorskip("mujoco")
@@ -109,5 +110,5 @@ engine = "mujoco"
 
 
 def test_unknown_engine_is_one_clear_error():
-    with pytest.raises(ConfigError, match=r"plant.engine = 'bullet'; expected one of pinocchio, mujoco"):
+    with pytest.raises(ConfigError, match=r"plant.engine = 'bullet'; expected 'pinocchio' or 'mujoco'"):
         PlantConfig(engine="bullet")
