@@ -41,7 +41,8 @@ def _urdf(tmp_path: Path, text: str, name: str = "arm.urdf") -> Path:
     ('<?xml version="1.0"?>\n<robo name="x"/>\n', "Could not find the 'robot' element in the xml file; "
      'a URDF\'s root element is <robot name="...">'),
     (TWOLINK.replace('<mass value="0.050"/>', '<mass value="nan"/>'), "Inertial: mass [nan] is not a float"),
-])
+], ids=["no-world-link", "no-child-link", "unknown-joint-type", "unclosed-robot", "not-xml", "no-robot-element",
+        "nan-mass"])
 def test_urdfdoms_reason_and_what_to_do(tmp_path, text, expected):
     path = _urdf(tmp_path, text)
     with pytest.raises(RobotError) as exc:
