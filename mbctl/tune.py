@@ -28,7 +28,8 @@ out of its axis):
 
 The study's own tuning is one more candidate (``source = "study"``). The grid is walked
 round-robin over the horizons (every horizon's first candidates before any horizon's
-later ones), within the linear pass's wall-time budget (``LINEAR_BUDGET_S``, printed);
+later ones), each horizon's coarse to fine (every (Nc, rho) with no passive weight and
+the first speed estimate, then the candidates one axis away from that, and so on), within the linear pass's wall-time budget (``LINEAR_BUDGET_S``, printed);
 candidates the budget leaves out are marked ``screen = "budget"``.
 
 **The nonlinear MPC** (``--ctrl nmpc``, ``nmpc_std``, ``nmpc_preview``) has its own grid over
@@ -47,7 +48,7 @@ the first pass again (its frozen loops included) before it runs. The fixed model
 limits erd on an arm that moves far from it: on threelink_2in the fixed-model candidates
 that meet the swing bound reach erd/std = 0.173 at best, their twins 0.043 (docs/results.md).
 
-**First pass, on the linear analysis** (:func:`mbctl.analysis.analyze_study`, the loop of
+**First pass, on the linear analysis** (:func:`mbctl.preflight.analyze_study`, the loop of
 the study's own controller, sensors and actuator lag; std, erd and preview share it).
 A candidate survives when it meets every acceptance rule of :func:`mbctl.rules.linear_unmet`
 (stable, decaying at ``MIN_DECAY`` /s or faster, applied quantisation torque at most
@@ -91,9 +92,9 @@ import numpy as np
 
 from mbctl import rules
 from mbctl.build import check_controllers, prepare
+from mbctl.defaults import analyze_candidate
 from mbctl.errors import ConfigError, MbctlError
 from mbctl.mpc import MPCConfig
-from mbctl.preflight import analyze_study
 from mbctl.robot import Robot
 from mbctl.study import to_toml
 from mbctl.studyconfig import study_from_dict
@@ -215,9 +216,9 @@ def candidate_grid(config, prepared, fixed: set) -> list[Candidate]:
             rhos = [None] if "mpc.R" in fixed else (list(RHO_GRID) if (Nc or config.mpc.Nc) <= 1
                                                     else list(RHO_GRID_LOW) + list(RHO_GRID))
             for rho in rhos:
-                for pa in angle:
-                    for factor in factors:
-                        for est in estimates:
+                for ia, pa in enumerate(angle):
+                    for iw, factor in enumerate(factors):
+                        for ie, est in enumerate(estimates):
                             keys = {"mpc.Np": int(Np)}
                             if Nc is not None:
                                 keys["mpc.Nc"] = int(Nc)
@@ -229,13 +230,16 @@ def candidate_grid(config, prepared, fixed: set) -> list[Candidate]:
                                 keys["mpc.passive_angle_weight"] = _scalar_or_list(pa * a0) if pa else 0.0
                             if est is not None:
                                 keys.update(rules.estimate_keys(est))
-                            rows.append((keys, rho, factor, pa))
+                            rows.append((ia + iw + ie, len(rows), keys, rho, factor, pa))
+        # coarse to fine: every (Nc, rho) with no passive weight and the first estimate, then
+        # those one axis away from it, and so on (what a time budget cuts is the fine end)
+        rows.sort(key=lambda row: row[:2])
     out = [Candidate(0, {}, source="study")]
     depth = 0
     while any(len(rows) > depth for rows in per_np.values()):
         for Np in horizons:
             if len(per_np[Np]) > depth:
-                keys, rho, factor, pa = per_np[Np][depth]
+                _rank, _i, keys, rho, factor, pa = per_np[Np][depth]
                 out.append(Candidate(len(out), keys, rho=rho, pw_factor=factor, pa_factor=pa))
         depth += 1
     return out
@@ -290,13 +294,14 @@ def linear_pass(raw: dict, config, candidates, prepared, swing_bound: float, pro
     import time
 
     t0 = time.perf_counter()
+    ctrls: dict = {}  # controllers shared by the candidates that differ only in the speed filter
     for i, cand in enumerate(candidates):
         if budget_s is not None and time.perf_counter() - t0 > budget_s:
             cand.screen = "budget"
         else:
             try:
                 cfg = study_from_dict(raw, None, cand.keys)
-                res = analyze_study(cfg, analysed, prepared)
+                res = analyze_candidate(cfg, prepared, ctrls, analysed)
             except (MbctlError, np.linalg.LinAlgError) as exc:
                 cand.screen = "failed"
                 cand.linear = {"error": str(exc)}
@@ -565,7 +570,8 @@ def failure_message(result: TuneResult) -> str:
             b = min(best, key=lambda c: c.linear["growth_rate_per_s"])
             tail = (f"; the fastest-decaying stable one decays at {b.linear['growth_rate_per_s']:+.2f} /s with "
                     f"{b.linear['quant_torque_pct']:.1f} % quantisation torque")
-        return (f"no candidate passed the linear first pass ({len(result.candidates)} tried): "
+        judged = sum(1 for c in result.candidates if c.screen != "budget")
+        return (f"no candidate passed the linear first pass ({judged} of {len(result.candidates)} analysed): "
                 + ", ".join(parts) + tail)
     from collections import Counter as C2
 
