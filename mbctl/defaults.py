@@ -257,10 +257,13 @@ def derive_design(robot_spec: str, sidecar: str | None, overrides: dict | None =
     return result
 
 
-def analyze_candidate(config, prepared, cache: dict):
+def analyze_candidate(config, prepared, cache: dict, name: str = "std"):
     """The pre-flight analysis of std in a candidate study, its controller reused from
     ``cache`` when an earlier candidate had the same mpc and estimator sections (the
-    candidates that differ only in the speed filter share their gains)."""
+    candidates that differ only in the speed filter share their gains). Another
+    controller ``name`` (nmpc's own grid) is built for each candidate."""
+    if name != "std":
+        return analyze_study(config, name, prepared)
     key = (repr(config.mpc), repr(config.estimator))
     ctrl = cache.get(key)
     if ctrl is None:
