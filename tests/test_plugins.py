@@ -46,7 +46,7 @@ def test_lqr_plugin_section_is_validated_by_the_shared_schema(lqr_plugin, tmp_pa
     last = proc.stderr.strip().splitlines()[-1]
     assert last.startswith("mbctl: error: ") and "unknown key lqr.nope; expected one of Q, R, u_max" in last
     proc = _mbctl("study", str(ROOT / "robots" / "twolink.urdf"), "--ctrl", "nope", "--no-record", cwd=tmp_path)
-    assert "valid controllers are bench2, erd, lqr, preview, std" in proc.stderr
+    assert "valid controllers are bench2, erd, lqr, nmpc, nmpc_preview, nmpc_std, preview, std" in proc.stderr
 
 
 def test_lqr_plugin_runs_a_two_case_sweep(lqr_plugin, tmp_path):
