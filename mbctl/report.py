@@ -558,7 +558,11 @@ def render_markdown(run: Run, figures: list[str]) -> str:
                      f"({', '.join(run.output_labels)}).")
     a = s.get("analysis")
     if isinstance(a, dict):
-        verdict = "stable" if a.get("stable") else "UNSTABLE"
+        # exactly one of stable / marginal / unstable (older runs have only "stable")
+        status = a.get("status") if a.get("status") in ("stable", "marginal", "unstable") \
+            else ("stable" if a.get("stable") else "unstable")
+        verdict = {"stable": "stable", "marginal": "marginal (stable, near the unit circle)",
+                   "unstable": "UNSTABLE"}[status]
         lines += ["", "## Closed-loop analysis (pre-flight)", "",
                   f"The linear closed loop of {a.get('controller')} is {verdict}: spectral radius "
                   f"{_fmt(a.get('spectral_radius'), '{:.5f}')}, dominant pole at "

@@ -305,7 +305,7 @@ def _run_case(config, case_id, overrides, controllers):
     base = {"case": case_id, **overrides}
     base["case_wall_s"] = time.perf_counter() - t_case  # the whole case on its worker: set-up and every run
     a = analysis[0] if analysis else None  # the case's pre-flight closed-loop analysis
-    base["stable"] = None if a is None else bool(a.stable)
+    base["stable"] = None if a is None else a.status == "stable"  # marginal is not stable
     base["growth_rate_per_s"] = None if a is None else _finite_or_none(a.growth_rate_per_s)
     rows = []
     for name in controllers:

@@ -208,3 +208,19 @@ def test_not_a_run_directory(tmp_path, paper_run):
 def test_import_does_not_load_matplotlib():
     code = "import sys, mbctl.report; assert 'matplotlib' not in sys.modules"
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+@pytest.mark.parametrize("status, stable, verdict", [
+    ("stable", True, "is stable:"),
+    ("marginal", True, "is marginal (stable, near the unit circle):"),
+    ("unstable", False, "is UNSTABLE:"),
+])
+def test_the_report_states_the_analysis_status_as_it_is(paper_run, tmp_path, status, stable, verdict):
+    run = tmp_path / "run"
+    shutil.copytree(paper_run, run)
+    summary = json.loads((run / "summary.json").read_text())
+    summary["analysis"] = {**summary["analysis"], "status": status, "stable": stable}
+    (run / "summary.json").write_text(json.dumps(summary, indent=2))
+    write_report(run)
+    md = (run / "report.md").read_text()
+    assert f"The linear closed loop of {summary['analysis']['controller']} {verdict}" in md
