@@ -11,6 +11,7 @@ import sys
 
 
 EVERY_S = 2.0  # off a terminal, a line at least this often while a bar is open [s]
+IDLE_S = 30.0  # a bar not updated for this long stops its lines (a step takes at most 10 s)
 
 
 class Bar:
@@ -40,7 +41,8 @@ class Bar:
         import time
 
         self._clock = time.monotonic
-        self._t0 = self._last = self._clock()
+        self._t0 = self._last = self._updated = self._clock()
+        self._stream = sys.stderr  # the stream of this bar (a bar left open never writes elsewhere)
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._beat, name="mbctl-progress", daemon=True)
@@ -50,16 +52,22 @@ class Bar:
         done = self._done
         pct = 100 * done // self.total
         elapsed = f", {self._clock() - self._t0:.0f} s" if clock else ""
-        sys.stderr.write(f"  {self.label}: {pct:3d}% ({done}/{self.total}{' ' + self.what if self.what else ''}"
-                         f"{elapsed})\n")
-        sys.stderr.flush()
+        self._stream.write(f"  {self.label}: {pct:3d}% ({done}/{self.total}{' ' + self.what if self.what else ''}"
+                           f"{elapsed})\n")
+        self._stream.flush()
         self._last = self._clock()
 
     def _beat(self) -> None:
         while not self._stop.wait(0.1):
             with self._lock:
-                if not self._stop.is_set() and self._clock() - self._last >= EVERY_S:
-                    self._line()
+                now = self._clock()
+                if now - self._updated > IDLE_S:  # left open (its loop ended by an error): quiet
+                    self._stop.set()
+                elif not self._stop.is_set() and now - self._last >= EVERY_S:
+                    try:
+                        self._line()
+                    except (OSError, ValueError):  # the stream was closed
+                        self._stop.set()
 
     def update(self, done: int) -> None:
         if self._rich is not None:
@@ -67,6 +75,7 @@ class Bar:
             return
         with self._lock:
             self._done = done
+            self._updated = self._clock()
             if self.lines and (done >= self._next_line or done >= self.total):
                 self._line(clock=False)
                 self._next_line = done + max(1, self.total // 10)
