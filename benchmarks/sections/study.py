@@ -39,12 +39,13 @@ def profile_study(cfg, out_dir: Path, S: Setup) -> dict:
     from mbctl.controllers import make_controller
     from mbctl.mpc import MPCController
     from mbctl.plant import Plant, Sensors
+    from mbctl.velocity import VelocityState
 
     cats = [
         ("plant step (Plant.step)", Plant.step),
         ("  divergence check (Plant._check)", Plant._check),
         ("controller step (MPCController.step)", MPCController.step),
-        ("  output forward kinematics (measure_output)", MPCController.measure_output),
+        ("  output forward kinematics (VelocityState.measure_output)", VelocityState.measure_output),
         ("  box test (MPCController._box_ok)", MPCController._box_ok),
         ("  QP (MPCController._solve_qp)", MPCController._solve_qp),
         ("sensors (Sensors.measure)", Sensors.measure),
