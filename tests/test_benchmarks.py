@@ -31,7 +31,7 @@ FIGURES = [
     "bench2.du_max_diff_proxsuite",
     "bench2.du_max_diff_cvxpy",
     "bench2.du_max_diff_exact",
-    "bench2.du_max_diff_cvxpy_defaults",
+    "bench2.cvxpy_defaults_vs_exact",
     # 3. study throughput
     "study.realtime_record_off",
     "study.realtime_record_on",

@@ -118,9 +118,6 @@ def _box_iterations(S: Setup, warm: bool, quick: bool) -> float:
     return float(np.mean(res.log.iterations[solved])) if solved.any() else math.nan
 
 
-OSQP_TIGHT = 1e-9  # OSQP's eps_abs = eps_rel for the agreement check (its defaults are 1e-5)
-
-
 def _exact_optimum(H, C, G, L, U, nU):
     """The optimum of each recorded QP by DAQP (dual active set: exact to round-off once it
     reports success, from a fresh start per problem, primal tolerance 1e-12 instead of its
@@ -266,24 +263,11 @@ def bench_band(S: Setup, quick: bool) -> dict:
                 break
     Wc = len(t_cvx)
     x_cvx = np.array(x_cvx)
-    # The same problems, untimed: OSQP through cvxpy at tight tolerances with polishing (its
-    # defaults, eps_abs = eps_rel = 1e-5 on OSQP's own scaling, leave du off the optimum by
-    # up to 5e-3 N m here: issue 19 item 5), and the exact optimum from an active-set solver
-    # (DAQP, where it reports success) on every recorded step.
-    x_tight, st_tight = [], []
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        for k in range(Wc):
-            g_p.value = G[k]
-            lo_p.value = L[k][:nU]
-            hi_p.value = U[k][:nU]
-            elo_p.value = L[k][nU : nU + m]
-            ehi_p.value = U[k][nU + m : nU + 2 * m]
-            prob.solve(solver=cp.OSQP, warm_start=True, eps_abs=OSQP_TIGHT, eps_rel=OSQP_TIGHT, polish=True,
-                       max_iter=200_000)
-            x_tight.append(np.full(nU, np.nan) if z.value is None else np.array(z.value[:nU]))
-            st_tight.append(prob.status)
-    x_tight = np.array(x_tight)
+    # The exact optimum from an active-set solver (DAQP, where it reports success) on every
+    # recorded step, to tell which side of the cvxpy comparison is off (issue 19 item 5):
+    # OSQP at cvxpy's defaults (eps_abs = eps_rel = 1e-5) stops 5e-3..9e-3 N m from it,
+    # mbctl within 1e-20; OSQP at eps 1e-9 does not converge on this QP (status
+    # user_limit after 200 000 iterations, objective 1.0 against the optimum's -2e-10).
     x_exact, ok_exact = _exact_optimum(H, C, G, L, U, nU)
     opt = np.array([st == "optimal" for st in st_cvx])
     dc = np.abs(du_m[:Wc] - x_cvx).max(axis=1)
@@ -292,18 +276,14 @@ def bench_band(S: Setup, quick: bool) -> dict:
     if not both_c.any():  # (tiny windows) compare wherever OSQP returned something
         both_c = (status[:Wc] == QP_SOLVED) & np.isfinite(dc)
         compared_on = "OSQP returned a point (none optimal)"
-    diff_cvx_defaults = float(np.max(dc[both_c])) if both_c.any() else math.nan
-    opt_t = np.array([st == "optimal" for st in st_tight])
-    dt = np.abs(du_m[:Wc] - x_tight).max(axis=1)
-    both_t = (status[:Wc] == QP_SOLVED) & opt_t
-    if not both_t.any():  # (tiny windows) wherever OSQP returned something
-        both_t = (status[:Wc] == QP_SOLVED) & np.isfinite(dt)
-    diff_cvx = float(np.max(dt[both_t])) if both_t.any() else math.nan
+    diff_cvx = float(np.max(dc[both_c])) if both_c.any() else math.nan
     both_e = (status == QP_SOLVED) & ok_exact
     diff_exact = float(np.max(np.abs(du_m[both_e] - x_exact[both_e]))) if both_e.any() else math.nan
-    ex_c = ok_exact[:Wc] & (opt if opt.any() else np.all(np.isfinite(x_cvx), axis=1))
+    ex_c = ok_exact[:Wc] & both_c
     cvx_defaults_vs_exact = float(np.max(np.abs(x_cvx[ex_c] - x_exact[:Wc][ex_c]))) if ex_c.any() else math.nan
-    tol_cvx = 1e-6
+    # mbctl may differ from cvxpy by cvxpy's own error and no more (the bound was 1e-3, below
+    # OSQP's default accuracy on this QP)
+    tol_cvx = cvx_defaults_vs_exact + 1e-6 if math.isfinite(cvx_defaults_vs_exact) else 1e-3
     tm_w = tm.reshape(reps, W)[:, :Wc].ravel()  # mbctl on the cvxpy steps
     figs = {
         "bench2.cvxpy_vs_mbctl": figure(
@@ -343,14 +323,12 @@ def bench_band(S: Setup, quick: bool) -> dict:
         "bench2.du_max_diff_proxsuite": figure(
             diff_bare, "N m", "max |du mbctl - du bare ProxSuite| where both solved", op="<=", bound=1e-6),
         "bench2.du_max_diff_cvxpy": figure(
-            diff_cvx, "N m", f"max |du mbctl - du cvxpy/OSQP at eps {OSQP_TIGHT:g}, polished| where both "
-            "report optimal", op="<=", bound=tol_cvx),
+            diff_cvx, "N m", "max |du mbctl - du cvxpy/OSQP at its defaults| where both report optimal; bound: "
+            "OSQP's own distance from the exact optimum (bench2.cvxpy_defaults_vs_exact) + 1e-6",
+            op="<=", bound=tol_cvx),
         "bench2.du_max_diff_exact": figure(
-            diff_exact, "N m", "max |du mbctl - the exact optimum (DAQP, an active-set solver)| where both "
-            "solved", op="<=", bound=1e-6),
-        "bench2.du_max_diff_cvxpy_defaults": figure(
-            diff_cvx_defaults, "N m", "max |du mbctl - du cvxpy/OSQP at its default tolerances| (the timed "
-            "runs; OSQP's own error, see bench2.cvxpy_defaults_vs_exact)"),
+            diff_exact, "N m", "max |du mbctl - the exact optimum (DAQP, an active-set solver, primal tolerance "
+            "1e-12)| where both solved", op="<=", bound=1e-6),
         "bench2.cvxpy_defaults_vs_exact": figure(
             cvx_defaults_vs_exact, "N m", "max |du cvxpy/OSQP at its defaults - the exact optimum (DAQP)|"),
     }
@@ -367,8 +345,7 @@ def bench_band(S: Setup, quick: bool) -> dict:
         "cvxpy_osqp_solve_time": {"median_us": med(np.array(osqp_s) * 1e6), "n": len(osqp_s)},
         "cvxpy_build_s": build_s,
         "cvxpy_status": {st: int(sum(1 for x in st_cvx if x == st)) for st in sorted(set(st_cvx))},
-        "cvxpy_steps_within_tol": int(np.sum(dt[opt_t] <= tol_cvx)), "cvxpy_tol_Nm": tol_cvx,
-        "cvxpy_tight_status": {st: int(sum(1 for x in st_tight if x == st)) for st in sorted(set(st_tight))},
+        "cvxpy_steps_within_tol": int(np.sum(dc <= tol_cvx)), "cvxpy_tol_Nm": tol_cvx,
         "exact_solved_steps": int(ok_exact.sum()),
         "mbctl_status": {"qp_solved": int(np.sum(status == QP_SOLVED)), "fallback": int(np.sum(status == 2))},
         "mbctl_iterations_mean": float(np.mean(iters_mbctl)),
