@@ -9,6 +9,7 @@ from __future__ import annotations
 import contextlib
 import json
 import math
+import os
 import sys
 from pathlib import Path
 from typing import Annotated, Optional
@@ -132,7 +133,9 @@ FindEquilibriumOption = Annotated[
 
 # Options and arguments that several commands share.
 UrdfArgument = Annotated[str, typer.Argument(help="URDF path, or example-robot-data:<dir>/urdf/<file>.urdf")]
-SidecarOption = Annotated[Optional[Path], typer.Option(help="Actuation sidecar [default: <urdf>.toml].")]
+SidecarOption = Annotated[Optional[Path], typer.Option(
+    help="Actuation sidecar [default: the study's study.sidecar, else <urdf>.toml beside the URDF "
+         "(beside the link, for a linked URDF)].")]
 RunDirArgument = Annotated[Path, typer.Argument(help="A run directory written by `mbctl study`.")]
 
 
@@ -140,9 +143,11 @@ def TsOption(what: str):  # noqa: N802 - an Annotated type, named like one
     return Annotated[float, typer.Option(help=f"Sample time {what} [s].")]
 
 
-def load_target(target: str, set_: list[str] | None, find_equilibrium: bool = False):
+def load_target(target: str, set_: list[str] | None, find_equilibrium: bool = False,
+                sidecar: Path | None = None, second_pass: bool = True):
     """The study of ``target``: a study TOML file, or a URDF with the arm's defaults
-    (see :func:`mbctl.study.study_for_urdf`), with the --set overrides applied."""
+    (see :func:`mbctl.study.study_for_urdf`), with the --set overrides applied, and the
+    --sidecar (the key study.sidecar) when given."""
     from mbctl.study import load_study, study_for_urdf
 
     overrides = {}
@@ -155,9 +160,11 @@ def load_target(target: str, set_: list[str] | None, find_equilibrium: bool = Fa
         overrides[key.strip()] = parse_value(value)
     if find_equilibrium:
         overrides["study.find_equilibrium"] = True
+    if sidecar is not None:
+        overrides["study.sidecar"] = os.path.abspath(sidecar)
     if is_study_file(target):
         return load_study(target, overrides)
-    return study_for_urdf(target, overrides)
+    return study_for_urdf(target, overrides, second_pass=second_pass)
 
 
 @app.command()
@@ -183,6 +190,7 @@ def study(
     ] = False,
     set_: SetOption = None,
     find_equilibrium: FindEquilibriumOption = False,
+    sidecar: SidecarOption = None,
 ):
     """Run a study: each controller on the same nonlinear plant and sensors.
 
@@ -202,7 +210,7 @@ def study(
         return f"{where} is unfinished; nothing in it was changed" if where else ""
 
     with reported(interrupted=unfinished):
-        config = load_target(target, set_, find_equilibrium)
+        config = load_target(target, set_, find_equilibrium, sidecar)
         result = run_study(config, ctrl, out, record=record, echo=Progress(not (quiet or as_json)))
     figures = []
     if report:
@@ -242,6 +250,7 @@ def analyze(
     set_: SetOption = None,
     find_equilibrium: FindEquilibriumOption = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print the analysis as JSON.")] = False,
+    sidecar: SidecarOption = None,
 ):
     """The closed loop on the linear model: poles, dominant mode, quantisation torque.
 
@@ -252,7 +261,7 @@ def analyze(
     from mbctl.study import check_controllers
 
     with reported():
-        config = load_target(target, set_, find_equilibrium)
+        config = load_target(target, set_, find_equilibrium, sidecar)
         if ctrl is not None:
             check_controllers(config, [ctrl])
         res = analyze_study(config, ctrl, hint=True)
@@ -263,9 +272,7 @@ def analyze(
 
 
 def format_analysis(res, config) -> str:
-    verdict = "stable" if res.stable else "UNSTABLE"
-    if res.stable and res.marginal:
-        verdict = "marginal"
+    verdict = {"stable": "stable", "marginal": "marginal", "unstable": "UNSTABLE"}[res.status]
     lines = [
         f"closed loop of {res.controller} on {Path(config.robot).name}: Ts = {config.ts * 1e3:g} ms, "
         f"Np = {config.mpc.Np}, Nc = {config.mpc.Nc}, R = {config.mpc.R}, "
@@ -282,8 +289,11 @@ def format_analysis(res, config) -> str:
                          f"({pct:.1f} % of the effort limit)")
         else:
             lines.append(f"  quantisation torque, input {i}: unbounded (the loop is unstable)")
-    lines.append(f"  horizon Np Ts = {1e3 * res.horizon_s:.0f} ms; the tip step response's horizon sum "
+    horizon = f"Np Ts = {1e3 * res.horizon_s:.0f} ms" if math.isfinite(res.horizon_s) else "infinite"
+    lines.append(f"  horizon {horizon}; the tip step response's horizon sum "
                  f"takes its final sign at {1e3 * res.final_sign_s:.0f} ms")
+    for d in res.diagnosis:
+        lines.append(f"  why: {d}")
     for h in res.hints:
         lines.append(f"  hint: {h}")
     for note in res.notes:
@@ -367,8 +377,11 @@ def format_summary(result) -> str:
     from mbctl.qp import solver_label
 
     cfg = result.config
+    # the inputs' effort unit: N m for motors on revolute joints, N for forces on prismatic ones
+    units = set(getattr(result.analysis, "effort_units", ()) or ("N m",))
+    tau = "N" if units == {"N"} else ("Nm" if units == {"N m"} else "Nm|N")
     rows = [
-        ("controller", "status", "max|e| mm", "RMS e mm", "swing rad", "vib. mm", "max|tau| Nm", "RMS tau Nm",
+        ("controller", "status", "max|e| mm", "RMS e mm", "swing rad", "vib. mm", f"max|tau| {tau}", f"RMS tau {tau}",
          "solve med us", "solve p99 us", "fallbacks", "band viol."),
     ]
     for name, res in result.results.items():
@@ -469,6 +482,7 @@ def sweep(
     as_json: Annotated[bool, typer.Option("--json", help="Print every row as JSON (strict: null for missing values).")] = False,
     yes: Annotated[bool, typer.Option("--yes", help="Run a sweep of more cases than mbctl runs unasked "
                                       "(mbctl.sweep.MAX_CASES).")] = False,
+    sidecar: SidecarOption = None,
 ):
     """Run a grid or a Monte Carlo of variations of a study, for every controller, on Dask.
 
@@ -490,7 +504,7 @@ def sweep(
 
         if workers is not None and workers < 1:
             raise MbctlError(f"--workers {workers}; expected >= 1 (or leave it out: one per core)")
-        raw, source = _raw_study(target)
+        raw, source = _raw_study(target, sidecar)
         config = study_from_dict(raw, Path(source) if source else None)
         out_dir = out or Path("runs") / f"{config.name}-sweep"
         rundir = RunDirectory(out_dir, "sweep")
@@ -600,16 +614,21 @@ def _fmt_param(v) -> str:
     return f"{v:.4g}" if isinstance(v, float) else str(v)
 
 
-def _raw_study(target: str) -> tuple[dict, str]:
-    """The raw TOML of a study file (and its path), or a bare-URDF study."""
+def _raw_study(target: str, sidecar: Path | None = None) -> tuple[dict, str]:
+    """The raw TOML of a study file (and its path), or a bare-URDF study; ``sidecar``
+    (--sidecar) sets study.sidecar in either."""
     from mbctl.study import read_study_toml
 
     if is_study_file(target):
-        return read_study_toml(target), target
+        raw = read_study_toml(target)
+        if sidecar is not None:
+            raw = {**raw, "study": {**raw.get("study", {}), "sidecar": os.path.abspath(sidecar)}}
+        return raw, target
     from mbctl.study import study_for_urdf
 
     # the same study `mbctl study <urdf>` runs: the sidecar's default, or one derived from the arm
-    return study_for_urdf(target).to_dict(), ""
+    overrides = {} if sidecar is None else {"study.sidecar": os.path.abspath(sidecar)}
+    return study_for_urdf(target, overrides).to_dict(), ""
 
 
 def _with_source(raw: dict, source: str) -> dict:
@@ -650,6 +669,7 @@ def tune(
     ] = None,
     set_: SetOption = None,
     find_equilibrium: FindEquilibriumOption = False,
+    sidecar: SidecarOption = None,
 ):
     """Tune Np, R, Nc, the passive-joint damping weight and the speed estimate.
 
@@ -671,7 +691,8 @@ def tune(
             raise MbctlError(f"--swing-bound {swing_bound:g} rad; expected a finite number > 0")
         if not (math.isfinite(std_ratio) and std_ratio >= 0):
             raise MbctlError(f"--std-ratio {std_ratio:g}; expected a finite number >= 0 (0 drops the check)")
-        config = load_target(target, set_, find_equilibrium)
+        # a derived design's second pass is tune's own grid: the first pass is the start
+        config = load_target(target, set_, find_equilibrium, sidecar, second_pass=False)
         fixed = {item.partition("=")[0].strip() for item in set_ or []}
         out_dir = out or Path("runs") / f"{config.name}-tune"
         # one run-directory discipline (mbctl.rundir): a directory that is not a tune's is
@@ -686,7 +707,10 @@ def tune(
             staging = rundir.open()
             names = [tn.write_candidates(result, staging / "candidates.csv").name]
             names.append(tn.plot_pareto(result, staging / "pareto.png").name if result.kept else None)
-            names.append(tn.write_tuned(result, staging / "tuned.toml").name if result.chosen is not None else None)
+            # the chosen candidate as tuned.toml; when none met every rule, the nearest as best.toml
+            names.append(tn.write_tuned(result, staging / ("tuned.toml" if result.chosen is not None
+                                                           else "best.toml")).name
+                         if result.tuned is not None else None)
             _write_tune_marker(staging, result)
             rundir.commit()
         csv_path, fig, tuned = (out_dir / n if n else None for n in names)
@@ -698,7 +722,9 @@ def tune(
         _fail(f"{out_dir}: cannot write the tune's results ({exc.strerror or exc}); nothing in it was changed")
     typer.echo(format_tune(result, csv_path, fig, tuned))
     if result.chosen is None:
-        _fail(tn.failure_message(result) + f"; every candidate is in {csv_path}")
+        typer.echo(tn.format_rule_table(result))
+        best = f"; the nearest candidate is in {tuned}" if tuned is not None else ""
+        _fail(tn.failure_message(result) + best + f"; every candidate is in {csv_path}")
 
 
 def _write_tune_marker(directory: Path, result) -> None:
@@ -749,7 +775,7 @@ def format_tune(result, csv_path, fig, tuned) -> str:
         keys = ", ".join(f"{k}={_fmt_param(v)}" for k, v in result.chosen.keys.items()) or "the study's own tuning"
         lines.append(f"chosen: candidate {result.chosen.id}: {keys}")
     lines.append("wrote " + ", ".join(str(p) for p in (tuned, fig, csv_path) if p is not None))
-    if tuned is not None:
+    if tuned is not None and result.chosen is not None:
         lines.append(f"run it: mbctl study {tuned} --ctrl std --ctrl {result.controller}")
     return "\n".join(lines)
 
@@ -795,6 +821,7 @@ def info(
             "damping_ratios": [m.damping_ratio for m in modes],
             "rigid_body_poles": lm.rigid_body_modes(),
             "zeros": [[z.real, z.imag] for z in zeros],
+            "right_half_plane_zeros": [[z.real, z.imag] for z in _right_half_plane(zeros)],
             "channel_zeros": {k: [[z.real, z.imag] for z in v] for k, v in channels.items()},
             "non_minimum_phase": lm.non_minimum_phase(),
         }, indent=2))
@@ -825,11 +852,21 @@ def info(
     lines.append(f"  open-loop unstable poles [rad/s]: {_fmt_complex(unstable) if unstable else 'none'}")
     for k, m in enumerate(modes, 1):
         lines.append(f"  mode {k}: {m.freq_hz:.4f} Hz, damping ratio {m.damping_ratio:.4f}")
-    for ch, z in channels.items():
-        lines.append(f"  zeros {ch} [rad/s]: {_fmt_complex(z)}")
     nmp = lm.non_minimum_phase()
-    lines.append(f"  non-minimum phase: {'yes' if nmp else 'no'}"
-                 + (" (right-half-plane zero)" if nmp else ""))
+    rhp = _right_half_plane(zeros)
+    if robot.n_in == 1:  # one channel: its zeros are the transmission zeros
+        for ch, z in channels.items():
+            lines.append(f"  zeros {ch} [rad/s]: {_fmt_complex(z)}")
+        lines.append(f"  non-minimum phase: {'yes' if nmp else 'no'}"
+                     + (f" (right-half-plane zero {_fmt_complex(rhp)})" if nmp else ""))
+    else:  # MIMO: the transmission zeros of u -> y decide the phase, not each channel's
+        lines.append(f"  transmission zeros, all inputs -> all outputs [rad/s]: {_fmt_complex(zeros)}")
+        lines.append(f"  non-minimum phase: {'yes' if nmp else 'no'} (right-half-plane transmission zeros: "
+                     f"{_fmt_complex(rhp)})")
+        lines.append("  zeros of each input alone to each output (a channel's own, which do not decide "
+                     "the phase of the MIMO arm):")
+        for ch, z in channels.items():
+            lines.append(f"    {ch} [rad/s]: {_fmt_complex(z)}")
     typer.echo("\n".join(lines))
 
 
@@ -837,6 +874,14 @@ def _coordinate_units(robot) -> str:
     """"rad" when every coordinate is an angle, else the unit of each, "(m, rad)"."""
     units = [robot.unit(i, "q") for i in range(robot.n)]
     return units[0] if len(set(units)) == 1 else f"({', '.join(units)})"
+
+
+def _right_half_plane(z) -> list:
+    """The zeros in the open right half plane (the tolerance of LinearModel.non_minimum_phase)."""
+    import numpy as np
+
+    z = np.asarray(z)
+    return [x for x in z if x.real > 1e-9 * max(1.0, np.abs(z).max(initial=1.0))]
 
 
 def _fmt_complex(values) -> str:
@@ -933,6 +978,11 @@ def main() -> None:
     import gc
 
     gc.set_threshold(GC_THRESHOLD, 20, 10)
+    for stream in (sys.stdout, sys.stderr):  # a C/POSIX locale: print what ASCII lacks as \u escapes
+        encoding = (getattr(stream, "encoding", "") or "").lower().replace("-", "")
+        if encoding and encoding != "utf8":
+            with contextlib.suppress(AttributeError, ValueError):
+                stream.reconfigure(errors="backslashreplace")
     try:
         run_app(sys.argv[1:])
     except MbctlError as exc:  # pragma: no cover - commands catch their own

@@ -19,16 +19,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mbctl import schema
 from mbctl.errors import ConfigError, SimulationError
 from mbctl.kernels_layout import ONE, plant_layout
 from mbctl.linear import linearize
-from mbctl.robot import Robot
+from mbctl.robot import UNLIMITED_SPEED, UNLIMITED_TRAVEL, Robot  # noqa: F401 - re-exported
 
 DIVERGENCE_SPEED_FACTOR = 10.0  # a joint this many times over its URDF velocity limit: diverged
-# Where the URDF gives no limit (or zero limits), a joint has diverged when it is more than
-# this far from its rest position [rad or m] or runs faster than this [rad/s or m/s].
-UNLIMITED_TRAVEL = 4 * np.pi
-UNLIMITED_SPEED = 1e3
 INTEGRATORS = ("auto", "rk4", "rosenbrock")
 RK4_TARGET = 0.1  # the reference RK4: |lambda_max| h <= this per substep
 # "auto" integrates with Rosenbrock once the reference RK4 would need this many substeps a
@@ -38,9 +35,13 @@ ROSENBROCK_FROM_SUBSTEPS = 4
 # the Rosenbrock method is A-stable: its substeps only resolve the underdamped modes,
 # |lambda| h <= this for every pole with an imaginary part; the overdamped ones need nothing
 ROSENBROCK_TARGET = 2.0
+ENGINES = ("pinocchio", "mujoco")  # plant.engine: see mbctl.simulate.make_plant
 
 
 @dataclass(frozen=True)
+@schema.bounded("plant", substeps=schema.at_least(0), actuator_tau=schema.at_least(0.0, unit="s"),
+                payload_scale=schema.at_least(0.0), stiffness_scale=schema.above(0.0), integrator=INTEGRATORS,
+                engine=ENGINES)
 class PlantConfig:
     """The nonlinear plant.
 
@@ -57,6 +58,9 @@ class PlantConfig:
     payload_delta: extra tip mass of the plant over the controller's model [kg].
     payload_scale: factor on the mass of the output link (the payload) of the plant [-].
     stiffness_scale: factor on the plant's spring stiffness over the model's [-].
+    engine: the simulator of the arm: "pinocchio" (ABA, RK4, the exact actuator lag) or
+        "mujoco" (the same URDF and sidecar compiled into MuJoCo, :mod:`mbctl.plant_mujoco`;
+        needs the optional extra mbctl[mujoco]). The controllers use Pinocchio's model.
     """
 
     substeps: int = 0
@@ -65,21 +69,13 @@ class PlantConfig:
     payload_scale: float = 1.0
     stiffness_scale: float = 1.0
     integrator: str = "auto"
-
-    def __post_init__(self):
-        if self.integrator not in INTEGRATORS:
-            raise ConfigError(f"plant.integrator = {self.integrator!r}; expected one of {', '.join(INTEGRATORS)}")
-        if not isinstance(self.substeps, int) or self.substeps < 0:
-            raise ConfigError(f"plant.substeps = {self.substeps!r}; expected an integer >= 0 (0: auto)")
-        if self.actuator_tau < 0:
-            raise ConfigError(f"plant.actuator_tau = {self.actuator_tau} s; expected >= 0")
-        if self.payload_scale < 0:
-            raise ConfigError(f"plant.payload_scale = {self.payload_scale}; expected >= 0")
-        if self.stiffness_scale <= 0:
-            raise ConfigError(f"plant.stiffness_scale = {self.stiffness_scale}; expected > 0")
+    engine: str = "pinocchio"
 
 
 @dataclass(frozen=True)
+@schema.bounded("sensors", encoder_ppr=schema.at_least(0), linear_resolution=schema.at_least(0.0, unit="m"),
+                angle_noise=schema.at_least(0.0), speed_filter_hz=schema.at_least(0.0, unit="Hz"),
+                speed_filter_order=schema.between(1, 4), seed=schema.at_least(0))
 class SensorConfig:
     """Encoders and the speed estimate.
 
@@ -102,23 +98,6 @@ class SensorConfig:
     speed_filter_hz: float = 50.0
     speed_filter_order: int = 1
     seed: int = 0
-
-    def __post_init__(self):
-        if not isinstance(self.encoder_ppr, int) or self.encoder_ppr < 0:
-            raise ConfigError(f"sensors.encoder_ppr = {self.encoder_ppr!r}; expected an integer >= 0")
-        if not (np.isfinite(self.linear_resolution) and self.linear_resolution >= 0):
-            raise ConfigError(f"sensors.linear_resolution = {self.linear_resolution} m; expected a finite "
-                              "number >= 0 (one count of a prismatic joint's encoder; 0: not quantised)")
-        if self.angle_noise < 0:
-            raise ConfigError(f"sensors.angle_noise = {self.angle_noise} rad; expected >= 0")
-        if not isinstance(self.seed, int) or self.seed < 0:
-            raise ConfigError(f"sensors.seed = {self.seed!r}; expected an integer >= 0")
-        if self.speed_filter_hz < 0:
-            raise ConfigError(f"sensors.speed_filter_hz = {self.speed_filter_hz} Hz; expected >= 0")
-        if self.speed_filter_order not in (1, 2, 3, 4):
-            raise ConfigError(
-                f"sensors.speed_filter_order = {self.speed_filter_order!r}; expected 1, 2, 3 or 4"
-            )
 
     @property
     def resolution(self) -> float:
@@ -325,29 +304,6 @@ class Sensors:
         out *= self._res_safe
         np.copyto(out, q, where=self._res_off)
 
-    def compiled_measure(self):
-        """``measure`` with its arithmetic in one compiled call (:mod:`mbctl.kernels`), which
-        also writes row k of the recordings: ``measure(q, s, X, M, k)`` with X[k] = s, the
-        true [q; v], and M[k] = [q_meas; v_est]. Same numbers as :meth:`measure`."""
-        from mbctl.kernels import sensors_measure  # lazy: numba, ~0.5 s to import with the cached kernels
-
-        B, noise, rng, noisy, draw = self._B, self.config.angle_noise, self.rng, self._noisy, self._draw
-        if self._scalar and not self.filter.passthrough:  # the scalar path keeps its own state
-            self._q_prev[:] = self._qp_list
-            self.filter.z[0] = self._z_list
-
-        if noise > 0:
-            def measure(q, s, X, M, k):
-                rng.standard_normal(out=draw)  # as measure() does
-                np.multiply(draw, noise, out=draw)
-                np.add(q, draw, out=noisy)
-                sensors_measure(noisy, B, s, X, M, k)
-        else:
-            def measure(q, s, X, M, k):
-                sensors_measure(q, B, s, X, M, k)
-
-        return measure
-
     def _measure_scalar(self, q: np.ndarray) -> None:
         # one pass over the joints on Python floats (a comprehension per quantity costs
         # twice as much): quantise, difference, filter
@@ -423,6 +379,8 @@ class Plant:
     integrator (``integrator``: "rk4" or "rosenbrock", see :class:`PlantConfig`) only
     integrates the mechanics, q'' = ABA(q, q', P tau - K (q - q_rest) - D q').
     """
+
+    has_kernels = True  # its period runs in compiled kernels too (mbctl.compiled.plant_advance)
 
     def __init__(self, robot: Robot, config: PlantConfig, ts: float):
         import pinocchio as pin
@@ -791,63 +749,6 @@ class Plant:
         np.add(u, self._tq, out=self.tau)
         self._check()
 
-    def compiled_advance(self):
-        """``step`` with the arithmetic between the ``pin.aba`` calls in compiled calls
-        (:mod:`mbctl.kernels`), which also write row k of the recordings of the command
-        and the applied torque: ``advance(u_cmd, U, T, k)``. The same RK4, actuator lag and
-        divergence test as :meth:`step`, to round-off."""
-        if self.integrator == "rosenbrock":
-            return self._compiled_rosenbrock()
-        from mbctl.kernels import (  # lazy: numba, ~0.5 s to import with the cached kernels
-            plant_begin, plant_final, plant_final_more, plant_stage0, plant_stage1, plant_stage2)
-
-        self._layout.fill_constants(self._B, self.config.actuator_tau != 0, *self._decay, self.h, self._KD,
-                                    self._s_lo_list, self._s_hi_list, self._rk4_weights, self._limit_list,
-                                    self._c_act, self._act_list)
-        aba, model, data, B, f = self._aba, self.model, self.data, self._B, self._f
-        (_, q0, v0, _, _), (_, q1, v1, _, _), (_, q2, v2, _, _), (_, q3, v3, _, _) = self._stages
-        substeps, check = self.substeps, self._check
-        # every substep but the last ends by preparing the next one's force
-        finals = [plant_final_more] * (substeps - 1) + [plant_final]
-
-        def advance(u_cmd, U, T, k):
-            plant_begin(B, u_cmd, U, T, k)
-            for final in finals:
-                plant_stage0(B, aba(model, data, q0, v0, f))
-                plant_stage1(B, aba(model, data, q1, v1, f))
-                plant_stage2(B, aba(model, data, q2, v2, f))
-                ok = final(B, aba(model, data, q3, v3, f))
-            if not ok:
-                check()  # raises the SimulationError that names the joint
-
-        return advance
-
-    def _compiled_rosenbrock(self):
-        """The Rosenbrock step with its arithmetic in compiled calls (:mod:`mbctl.kernels`)
-        between pin.computeABADerivatives and the two pin.aba calls of each substep; the same
-        numbers as :meth:`_rosenbrock_step` to round-off (LU factors instead of the inverse)."""
-        from mbctl.kernels import (  # lazy: numba, ~0.5 s to import with the cached kernels
-            plant_ros_begin, plant_ros_final, plant_ros_stage1, plant_ros_stage2)
-
-        W, Mx, piv = self._RW, self._Mx, self._piv
-        abad, aba, model, data = self._abad, self._aba, self.model, self.data
-        q, v, f = self.q, self.v, self._fr
-        yq, yv = self._y[: self.n], self._y[self.n :]
-        ddq, dq, dv, Minv = self._ddq, self._dq, self._dv, self._Minv
-        subs, check = range(self.substeps), self._check
-
-        def advance(u_cmd, U, T, k):
-            plant_ros_begin(W, u_cmd, U, T, k)
-            for j in subs:
-                abad(model, data, q, v, f)
-                plant_ros_stage1(W, Mx, piv, j, ddq, dq, dv, Minv)
-                plant_ros_stage2(W, Mx, piv, j, aba(model, data, yq, yv, f))
-                ok = plant_ros_final(W, Mx, piv, j, aba(model, data, yq, yv, f))
-            if not ok:
-                check()
-
-        return advance
-
     def _check(self) -> None:
         """The loop has diverged when the state is not finite, a joint leaves its URDF
         position limits, or it runs at more than 10x its URDF velocity limit. Where the URDF
@@ -863,15 +764,17 @@ class Plant:
         bad = ~(np.isfinite(q) & (q >= self._q_lo) & (q <= self._q_hi))
         if bad.any():
             i = int(np.argmax(bad))
+            unit = self.robot.unit(i, "q")  # rad, or m on a prismatic joint
             raise SimulationError(
-                f"simulation diverged: joint {names[i]!r} at {q[i]:.4g} rad left "
+                f"simulation diverged: joint {names[i]!r} at {q[i]:.4g} {unit} left "
                 + ("mbctl's travel bound (the URDF gives no limits) " if self._q_unset[i] else "its limits ")
-                + f"[{self._q_lo[i]:.4g}, {self._q_hi[i]:.4g}] rad", joint=names[i]
+                + f"[{self._q_lo[i]:.4g}, {self._q_hi[i]:.4g}] {unit}", joint=names[i]
             )
         i = int(np.argmax(~(np.abs(v) <= self._v_max)))
+        unit = self.robot.unit(i, "v")
         raise SimulationError(
-            f"simulation diverged: joint {names[i]!r} at {v[i]:.4g} rad/s, over its "
-            f"speed bound ({self._v_max[i]:g} rad/s)", joint=names[i]
+            f"simulation diverged: joint {names[i]!r} at {v[i]:.4g} {unit}, over its "
+            f"speed bound ({self._v_max[i]:g} {unit})", joint=names[i]
         )
 
     def energy(self) -> float:
@@ -882,3 +785,4 @@ class Plant:
         Vg = pin.computePotentialEnergy(self.model, self.data, self.q)
         dq = self.q - self.robot.q_rest
         return float(T + Vg + 0.5 * dq @ self.robot.K @ dq)
+

@@ -9,6 +9,7 @@ them from a study.
 
 from __future__ import annotations
 
+from mbctl import rules
 from mbctl.analysis import Analysis, analyze_feedback, suggest
 from mbctl.build import Prepared, controller_context, prepare
 from mbctl.controllers import make_controller
@@ -22,8 +23,8 @@ def analyze_study(config, controller: str | None = None, prepared: Prepared | No
                   ctrl=None) -> Analysis:
     """The analysis of ``controller`` (default: the study's first controller but bench2) in
     the study ``config``, built exactly as ``mbctl study`` builds it. ``hint`` (off by
-    default; ``mbctl analyze`` sets it): for an unstable or marginal loop, search a few
-    (Np, R) for a concrete suggestion (:func:`mbctl.analysis.suggest`). ``ctrl``: that
+    default; ``mbctl analyze`` sets it): for a loop that fails a rule of :mod:`mbctl.rules`,
+    search a concrete --set that meets them all (:func:`mbctl.analysis.suggest`). ``ctrl``: that
     controller already built from ``prepared`` (``mbctl study`` then runs the same object).
 
     The controller must implement the linear-feedback contract
@@ -54,10 +55,8 @@ def analyze_study(config, controller: str | None = None, prepared: Prepared | No
         res.notes.append("the plant part is the simulated arm (plant.* mismatch), the controller the nominal model")
     if name == "bench2":
         res.notes.append("bench2: the poles are those of std; its output band, when active, is outside this analysis")
-    if hint and (not res.stable or res.marginal):
-        concrete = suggest(config, prepared, name, _trial)
-        if concrete:
-            res.hints.append(concrete)
+    if hint and not rules.meets(res):  # a hint is a --set the analysis checked, or says none was found
+        res.hints.append(suggest(config, prepared, name, _trial))
     return res
 
 

@@ -74,6 +74,28 @@ KERNEL_FILE_SYSTEMS = ("/proc", "/sys", "/dev")
 PARTIAL_SUFFIX = ".partial"
 
 
+def check_name_text(name: str, what: str) -> None:
+    """A name that names a file or directory, and is printed in messages: printable (no
+    newline, no terminal escape)."""
+    if not name.isprintable():
+        raise RunDirectoryError(f"{what} = {name!r} has a control character (a newline, a tab, an escape); "
+                                "expected a printable name on one line")
+
+
+def check_encodable(path: Path, shown) -> None:
+    """A path this locale can name: with a C/POSIX locale (ASCII file names) a non-ASCII
+    name cannot be created."""
+    import sys
+
+    try:
+        os.fsencode(path)
+    except UnicodeEncodeError:
+        raise RunDirectoryError(
+            f"{ascii(str(shown))}: cannot be a file name with this locale's {sys.getfilesystemencoding()} file "
+            "names; use a UTF-8 locale (LC_ALL=C.UTF-8) or PYTHONUTF8=1, or an ASCII name"
+        ) from None
+
+
 def _why(exc: OSError) -> str:
     return exc.strerror or str(exc)
 
@@ -138,6 +160,7 @@ class RunDirectory:
         absolute = Path(os.path.abspath(path))  # '..' folded, the last symlink not followed
         if absolute.name in ("", ".", ".."):
             raise RunDirectoryError(f"{path}: not usable as a run directory; give a directory name")
+        check_encodable(absolute, path)
         self.kind = RUN_KINDS[kind]
         self.path = absolute
         self.parent = absolute.parent
@@ -213,7 +236,7 @@ class RunDirectory:
         self._lock_fd = fd
         for stale in sorted(self.parent.glob(f".{self.name}.tmp-*")):  # left by a killed run
             marker = read_marker(stale, self.kind) if stale.is_dir() and not stale.is_symlink() else None
-            if marker is not None and marker.get("complete", True) is False:
+            if marker is not None and marker.get("complete", True) is False and marker.get("cases_done", 1):
                 self.staging = stale
                 self.keep_partial()  # its finished part, as an interrupt would have kept it
                 self.staging = None
@@ -224,7 +247,8 @@ class RunDirectory:
             if copy and self.path.is_dir():
                 for entry in os.scandir(self.path):
                     if entry.is_file(follow_symlinks=False):
-                        _link_or_copy(Path(entry.path), self.staging / entry.name)
+                        _link_or_copy(Path(entry.path), self.staging / entry.name,
+                                      link=entry.name.endswith(LINKED_SUFFIXES))
         except OSError as exc:
             self.close()
             raise RunDirectoryError(f"{self.shown}: cannot create the run directory ({_why(exc)})") from None
@@ -262,6 +286,9 @@ class RunDirectory:
 
         if self.staging is None or self._lock_fd is None:
             return None
+        marker = read_marker(self.staging, self.kind)
+        if marker is None or marker.get("complete", True) is not False:
+            return None  # no marker yet (interrupted while writing it): nothing whole to keep
         target = self.path
         if os.path.lexists(target):
             try:
@@ -367,12 +394,20 @@ def check_kind(path: Path, kind: RunKind, shown) -> None:
         )
 
 
-def _link_or_copy(src: Path, dst: Path) -> None:
-    """A hard link (a report's staging copy of a run costs no space), else a copy."""
-    try:
-        os.link(src, dst, follow_symlinks=False)
-    except OSError:
-        shutil.copy2(src, dst, follow_symlinks=False)
+# The time series and recordings that a command adding to a run (report) never writes:
+# hard-linked into its staging copy (no space, no time); every other file is copied, so a
+# writer that writes in place cannot reach the run through a shared inode.
+LINKED_SUFFIXES = (".npz", ".rrd")
+
+
+def _link_or_copy(src: Path, dst: Path, link: bool) -> None:
+    if link:
+        try:
+            os.link(src, dst, follow_symlinks=False)
+            return
+        except OSError:
+            pass
+    shutil.copy2(src, dst, follow_symlinks=False)
 
 
 def _umask() -> int:

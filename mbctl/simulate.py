@@ -11,10 +11,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mbctl import compiled
 from mbctl.controllers import ControllerFailed, _exc_text, plugin_of
 from mbctl.errors import ConfigError, SimulationError
 from mbctl.mpc import FALLBACK, QP_SOLVED, StepLog
 from mbctl.plant import Plant, PlantConfig, SensorConfig, Sensors
+from mbctl.plant_mujoco import MujocoPlant  # mujoco itself is imported only when used
 from mbctl.robot import Robot
 from mbctl.studyconfig import KERNELS
 
@@ -136,7 +138,7 @@ def run_closed_loop(
     "numba" (:mod:`mbctl.kernels`) or "auto" (:func:`resolve_kernels`).
     """
     n, n_in = plant_robot.n, plant_robot.n_in
-    sim = Plant(plant_robot, plant, ts)
+    sim = make_plant(plant_robot, plant, ts)
     sen = Sensors(sensors, ts, n, sensors.resolutions(plant_robot))
     sim.reset(q_init)
     sen.reset(sim.q)
@@ -155,7 +157,8 @@ def run_closed_loop(
     M = np.empty((n_steps, 2 * n))  # measured [q_meas; v_est]
     U = np.empty((n_steps, n_in))
     T = np.empty((n_steps, n_in))
-    loop = run_steps_compiled if resolve_kernels(kernels, n_steps * sim.substeps) == "numba" else run_steps
+    compiled = resolve_kernels(kernels, n_steps * sim.substeps) == "numba" and plant.engine == "pinocchio"
+    loop = run_steps_compiled if compiled else run_steps
     done, exc = loop(ctrl, sim, sen, n_steps, X, M, U, T, progress, step=step)
     diverged = None
     if exc is not None:
@@ -176,9 +179,10 @@ def run_closed_loop(
     Qm, Ve = np.ascontiguousarray(M[:, :n]), np.ascontiguousarray(M[:, n:])
     y = plant_robot.outputs_along(Q)
     y_meas = plant_robot.outputs_along(Qm)
-    band = getattr(getattr(ctrl, "band", None), "band", None)
+    # the output band of the run, if the controller has one (StepLog.band)
+    band = ctrl.log.band if plugin is None else _sandboxed(plugin, "log.band", lambda: ctrl.log.band)
     res = RunResult(
-        name=getattr(ctrl, "name", "ctrl"),
+        name=ctrl.name,
         t=np.arange(n_steps) * ts,
         q=Q,
         v=V,
@@ -241,13 +245,21 @@ def guard_step(step, n_in: int, plugin: str, limit_s: float | None = None):
 
     limit = PLUGIN_STEP_LIMIT_S if limit_s is None else limit_s
     clock = _time.perf_counter
+    alarm = _step_alarm(limit)  # in the main thread: a step that never returns is stopped too
 
     def guarded(k, q_meas, v_est):
         t0 = clock()
         try:
-            u = step(k, q_meas, v_est)
+            if alarm is not None:
+                with alarm:
+                    u = step(k, q_meas, v_est)
+            else:
+                u = step(k, q_meas, v_est)
         except KeyboardInterrupt:
             raise
+        except _StepTimeout:
+            raise ControllerFault(f"{plugin}: step {k} did not return within {limit:g} s, the time a step may "
+                                  "take (mbctl.simulate.PLUGIN_STEP_LIMIT_S)") from None
         except BaseException as exc:  # noqa: BLE001
             raise ControllerFault(f"{plugin}: step {k} raised {_exc_text(exc)}") from None
         took = clock() - t0
@@ -269,6 +281,51 @@ def guard_step(step, n_in: int, plugin: str, limit_s: float | None = None):
         return a
 
     return guarded
+
+
+class _StepTimeout(BaseException):
+    """Raised into a plugin's step by SIGALRM (a BaseException: a plugin's ``except
+    Exception`` does not swallow it)."""
+
+
+class _Alarm:
+    """``with alarm:`` arms SIGALRM for ``limit`` s (a one-shot real-time timer), and
+    disarms it on the way out; the handler raises :class:`_StepTimeout`."""
+
+    def __init__(self, limit: float):
+        import signal
+
+        self.limit, self._signal = limit, signal
+        self._previous = None
+
+    @staticmethod
+    def _fire(signum, frame):
+        raise _StepTimeout
+
+    def __enter__(self):
+        s = self._signal
+        self._previous = s.signal(s.SIGALRM, self._fire)
+        s.setitimer(s.ITIMER_REAL, self.limit)
+
+    def __exit__(self, *exc):
+        s = self._signal
+        s.setitimer(s.ITIMER_REAL, 0)
+        s.signal(s.SIGALRM, self._previous if self._previous is not None else s.SIG_DFL)
+        return False
+
+
+def _step_alarm(limit: float):
+    """An :class:`_Alarm` where one can work (the main thread of a POSIX process, no other
+    timer armed), else None (the limit is then checked when the step returns)."""
+    import signal
+    import threading
+
+    if not hasattr(signal, "setitimer") or threading.current_thread() is not threading.main_thread():
+        return None
+    if signal.getitimer(signal.ITIMER_REAL)[0] > 0 or signal.getsignal(signal.SIGALRM) not in (
+            signal.SIG_DFL, signal.SIG_IGN, None):
+        return None  # someone else's timer: left alone
+    return _Alarm(limit)
 
 
 def failed_run(name: str, message: str, robot: Robot, r: np.ndarray, ts: float) -> RunResult:
@@ -318,13 +375,13 @@ def run_steps(ctrl, sim: Plant, sen: Sensors, n_steps: int, X, M, U, T, progress
 
 def run_steps_compiled(ctrl, sim: Plant, sen: Sensors, n_steps: int, X, M, U, T, progress=None,
                        every: int = 100, step=None):
-    """:func:`run_steps` with the sensors, the plant and (if it has ``compiled_step``)
-    the controller in compiled kernels (:mod:`mbctl.kernels`); the same contract. The
-    rows of X, M, U and T are written by the kernels."""
-    measure, advance = sen.compiled_measure(), sim.compiled_advance()
+    """:func:`run_steps` with the sensors, the plant and (an MPC controller's step) the
+    controller in compiled kernels (:mod:`mbctl.compiled`); the same contract. The rows of
+    X, M, U and T are written by the kernels. step: the controller's step to run (default
+    :func:`mbctl.compiled.controller_step`)."""
+    measure, advance = compiled.sensors_measure(sen), compiled.plant_advance(sim)
     if step is None:
-        compiled = getattr(ctrl, "compiled_step", None)
-        step = compiled() if compiled is not None else ctrl.step
+        step = compiled.controller_step(ctrl)
     q, s, q_meas, v_est = sim.q, sim.s, sen.q_meas, sen.v_est
 
     def run(k0: int, k1: int) -> None:
@@ -393,3 +450,11 @@ def resolve_kernels(kernels: str, substeps: int) -> str:
 def any_diverged(results: dict) -> bool:
     """True if any run of ``results`` (name -> RunResult) ended in divergence."""
     return any(res.metrics.get("status") != "ok" for res in results.values())
+
+
+def make_plant(robot: Robot, config: PlantConfig, ts: float) -> Plant:
+    """The simulated arm of ``config.engine``: :class:`Plant` (Pinocchio) or
+    :class:`mbctl.plant_mujoco.MujocoPlant` (the same interface)."""
+    if config.engine == "mujoco":
+        return MujocoPlant(robot, config, ts)
+    return Plant(robot, config, ts)

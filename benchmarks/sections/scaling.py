@@ -155,6 +155,7 @@ def _simulated_seconds(out: Path) -> float:
 def bench_scaling(S: Setup, quick: bool, tmp: Path) -> dict:
     from chains import write_chain
 
+    from mbctl.compiled import plant_advance, sensors_measure
     from mbctl.linear import linearize
     from mbctl.mpc import FAST_PATH, MPCConfig
     from mbctl.plant import Plant, PlantConfig, SensorConfig, Sensors, auto_substeps
@@ -225,7 +226,7 @@ def bench_scaling(S: Setup, quick: bool, tmp: Path) -> dict:
         n_k = len(u_seq)
         U = np.empty((n_k, plant.robot.n_in))
         T = np.empty((n_k, plant.robot.n_in))
-        advance = plant.compiled_advance() if compiled else None
+        advance = plant_advance(plant) if compiled else None
         t = np.empty(n_k, np.int64)
         for k in range(n_k):
             u = u_seq[k]
@@ -242,7 +243,7 @@ def bench_scaling(S: Setup, quick: bool, tmp: Path) -> dict:
         n_k = len(Qtrue)
         X = np.empty((n_k, 2 * plant.n))
         M = np.empty((n_k, 2 * plant.n))
-        measure = sens.compiled_measure() if compiled else None
+        measure = sensors_measure(sens) if compiled else None
         t = np.empty(n_k, np.int64)
         s = np.zeros(2 * plant.n)
         for k in range(n_k):
