@@ -61,6 +61,10 @@ def main(argv=None) -> int:
     ax2.legend(fontsize=8)
     ax2.grid(True, which="both", alpha=0.3)
     m = report["machine"]
+    from matplotlib.ticker import NullFormatter
+
+    for ax in (ax1, ax2):
+        ax.xaxis.set_minor_formatter(NullFormatter())
     fig.suptitle(f"generated chains (benchmarks/chains.py), mbctl at {m.get('git', '?')}, load "
                  f"{m['loadavg_start']} -> {m['loadavg_end']}", fontsize=9)
     fig.tight_layout()
