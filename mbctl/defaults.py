@@ -17,12 +17,13 @@
   :func:`mbctl.rules.horizons` (shortest first), for each the dimensionless weight rho of
   ``rules.RHO_CANDIDATES`` from the most aggressive, for each the speed estimates of
   ``rules.SPEED_ESTIMATES``; the first candidate that meets every acceptance rule of
-  :func:`mbctl.rules.linear_unmet` is taken.
+  :func:`mbctl.rules.linear_unmet` is taken (within ``FIRST_PASS_BUDGET_S`` s of wall time).
 - **When none does**, a second pass (a bounded automatic tune on the linear analysis, its
   budget ``SECOND_PASS_BUDGET_S`` s printed): Nc in ``SECOND_NC``, a coarser rho grid
   widened by ``R_ABSOLUTE_DECADES`` decades below it (the upright arms want R far below
   the squared horizon sum, which their unstable pole inflates), the passive-speed weight
-  and (when the build has it) the passive-angle weight at ``PASSIVE_FACTORS`` of their
+  and the passive-angle weight (first on an arm with an unstable open-loop pole, which it
+  balances as LQR does, last on the others) at ``PASSIVE_FACTORS`` of their
   arm scales (:func:`mbctl.rules.passive_weight_scale`,
   :func:`mbctl.rules.passive_angle_weight_scale`), and the speed estimates plus a
   low-noise Kalman filter. The first candidate meeting every rule is taken.
@@ -43,7 +44,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mbctl import rules
-from mbctl.build import prepare
+from mbctl.build import controller_context, prepare
+from mbctl.controllers import make_controller
 from mbctl.errors import MbctlError
 from mbctl.linear import linearize
 from mbctl.mpc import MPCConfig
@@ -61,6 +63,7 @@ MIN_REST = 0.5  # [s]
 # can be very slow: the UR5 with three inputs (robots/ur5_3in.toml) has one at 0.068 Hz,
 # which gave a 73 s rest. The passive swing shows within a few seconds of rest.
 MAX_REST = 5.0  # [s]
+FIRST_PASS_BUDGET_S = 60.0  # wall-time budget of the first pass [s]
 SECOND_PASS_BUDGET_S = 90.0  # wall-time budget of the second pass [s]
 SECOND_NC = (4,)
 SECOND_RHO = (1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0)
@@ -163,7 +166,7 @@ def derive_design(robot_spec: str, sidecar: str | None, overrides: dict | None =
     fixed_r = "mpc.R" in design
     has_angle = _has_key(MPCConfig, "passive_angle_weight")
     result = Design(raw=raw, robot_spec=robot_spec, overrides=overrides)
-    state = {"prepared": None, "best": None, "tried": 0}
+    state = {"prepared": None, "best": None, "tried": 0, "ctrls": {}}
     scales: dict = {}
 
     def trial_of(Np, Nc, rho, est, pw, pa) -> dict:
@@ -194,7 +197,7 @@ def derive_design(robot_spec: str, sidecar: str | None, overrides: dict | None =
             config = study_from_dict(trial, None, design)
             # the candidates differ only in the controller and the speed estimate
             state["prepared"] = state["prepared"] or prepare(config)
-            res = analyze_study(config, "std", state["prepared"])
+            res = analyze_candidate(config, state["prepared"], state["ctrls"])
         except (MbctlError, np.linalg.LinAlgError):  # a candidate that cannot be built
             return False
         score = rules.shortfall(res)
@@ -207,6 +210,8 @@ def derive_design(robot_spec: str, sidecar: str | None, overrides: dict | None =
     first = [(Np, None, rho, est, None, None) for Np in horizons for rho in rhos for est in estimates]
     result.searched = not (fixed_np or fixed_r)  # a user who sets Np or R owns the design
     for cand in first:  # the shortest horizon first, then the most aggressive weight
+        if time.perf_counter() - t0 > FIRST_PASS_BUDGET_S:
+            break
         trial = trial_of(*cand)
         if judge(trial):
             result.raw, result.tried = trial, state["tried"]
@@ -221,9 +226,12 @@ def derive_design(robot_spec: str, sidecar: str | None, overrides: dict | None =
         pws = [None] if ("mpc.passive_weight" in design or len(robot.passive) == 0) else list(PASSIVE_FACTORS)
         pas = [None] if (not has_angle or "mpc.passive_angle_weight" in design or len(robot.passive) == 0) \
             else list(PASSIVE_FACTORS)
-        # the angle weight first (what balances an upright arm), then the longer horizons
-        second = [(Np, Nc, rho, est, pw, pa) for pa in reversed(pas) for Nc in ncs for Np in horizons
-                  for rho in rho2 for pw in pws for est in est2]
+        # on an arm with an unstable open-loop pole the angle weight first (what balances an
+        # upright arm, as LQR does), on the others last (what damps a hanging chain is the
+        # speed weight)
+        unstable = rules.unstable_time_constant(lm) is not None
+        second = [(Np, Nc, rho, est, pw, pa) for pa in (list(reversed(pas)) if unstable else pas) for Nc in ncs
+                  for Np in horizons for rho in rho2 for pw in pws for est in est2]
     if second:
         say = echo or _stderr
         say(f"mbctl: derived design: none of {state['tried']} first-pass candidates meets the rules; "
@@ -247,6 +255,22 @@ def derive_design(robot_spec: str, sidecar: str | None, overrides: dict | None =
         result.raw = trial_of(horizons[0], None, rhos[0], estimates[0], None, None)
         result.unmet = [rules.Unmet("stable", math.inf, 0.0)]
     return result
+
+
+def analyze_candidate(config, prepared, cache: dict, name: str = "std"):
+    """The pre-flight analysis of std in a candidate study, its controller reused from
+    ``cache`` when an earlier candidate had the same mpc and estimator sections (the
+    candidates that differ only in the speed filter share their gains). Another
+    controller ``name`` (nmpc's own grid) is built for each candidate."""
+    if name != "std":
+        return analyze_study(config, name, prepared)
+    key = (repr(config.mpc), repr(config.estimator))
+    ctrl = cache.get(key)
+    if ctrl is None:
+        if len(cache) > 64:  # a bounded cache: the candidates come grouped by horizon and weight
+            cache.clear()
+        ctrl = cache[key] = make_controller("std", controller_context(config, prepared))
+    return analyze_study(config, "std", prepared, ctrl=ctrl)
 
 
 def _stderr(line: str) -> None:

@@ -328,6 +328,7 @@ def test_a_kill_in_the_middle_of_a_run_keeps_the_finished_run(tmp_path, sig):
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode != 0, "preview's run ended before the signal came"
+    partial = out.parent / "x.partial"
     if sig == signal.SIGINT:
         assert proc.returncode == 130
         # the finished run is unchanged, and the controller that finished is kept beside it
@@ -341,12 +342,16 @@ def test_a_kill_in_the_middle_of_a_run_keeps_the_finished_run(tmp_path, sig):
     else:
         assert proc.returncode == -signal.SIGKILL
     assert _digest(out) == before
-    # the next run removes what a killed run left, and replaces the directory as a whole
+    # the next run keeps what a killed run finished (x.partial) and removes the rest, and
+    # replaces the directory as a whole
     res = runner.invoke(app, ["study", str(study), "--no-record", "-q", "--out", str(out),
                               "--set", "sensors.seed=1"])
     assert res.exit_code == 0, res.output
     assert not list(out.parent.glob(".x.tmp-*"))
     assert set(_digest(out)) == set(before) and _digest(out) != before
+    # what the interrupted or killed run finished is in x.partial (a killed one's: kept by this run)
+    kept = json.loads((out.parent / "x.partial" / "summary.json").read_text())
+    assert kept["complete"] is False and list(kept["controllers"]) == ["std"] and kept["unfinished"] == ["preview"]
 
 
 def test_a_rerun_with_bad_input_keeps_the_finished_run(tmp_path):
