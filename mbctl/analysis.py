@@ -137,6 +137,14 @@ def closed_loop(fb: LinearFeedback, sensors, actuator_tau: float, plant_lm=None,
         nxt[idx["u_prev"]] = u
         return nxt, u
 
+    return tabulate_loop(step, ns, n, m, idx["tau"] if lag else None, ts)
+
+
+def tabulate_loop(step, ns: int, n: int, m: int, tau_rows, ts: float) -> ClosedLoop:
+    """The :class:`ClosedLoop` of a linear one-period map ``step(s, w) -> (s_next, u)`` on
+    ``ns`` loop states, ``n`` angle-noise inputs and ``m`` commands, read off column by
+    column. ``tau_rows``: the lagged torque's rows of s (the applied torque, sampled at k),
+    or None when the command itself is applied. The angles are the first n rows."""
     A = np.zeros((ns, ns))
     Cu = np.zeros((m, ns))
     zero_w, zero_s = np.zeros(n), np.zeros(ns)
@@ -150,8 +158,7 @@ def closed_loop(fb: LinearFeedback, sensors, actuator_tau: float, plant_lm=None,
         e = np.zeros(n)
         e[j] = 1.0
         Bw[:, j], Du[:, j] = step(zero_s, e)
-    # The applied torque is the lagged state (sampled at k), or the command itself.
-    Ct, Dt = (np.eye(ns)[idx["tau"]], np.zeros((m, n))) if lag else (Cu, Du)
+    Ct, Dt = (np.eye(ns)[tau_rows], np.zeros((m, n))) if tau_rows is not None else (Cu, Du)
     return ClosedLoop(A=A, Bw=Bw, Cu=Cu, Du=Du, Ct=Ct, Dt=Dt, q_rows=slice(0, n), ts=ts)
 
 

@@ -45,7 +45,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mbctl.errors import ConfigError
-from mbctl.analysis import ClosedLoop
+from mbctl.analysis import tabulate_loop
 from mbctl.feedback import Gains, LinearFeedback
 from mbctl.linear import zoh
 from mbctl.mpc import FALLBACK, FAST_PATH, QP_SOLVED, MPCController, StepLog, _weights
@@ -531,21 +531,7 @@ class NMPCController:
             nxt[idx["u_prev"]] = u
             return nxt, u
 
-        A = np.zeros((ns, ns))
-        Cu = np.zeros((m, ns))
-        zero_w, zero_s = np.zeros(n), np.zeros(ns)
-        for j in range(ns):
-            e = np.zeros(ns)
-            e[j] = 1.0
-            A[:, j], Cu[:, j] = step(e, zero_w)
-        Bw = np.zeros((ns, n))
-        Du = np.zeros((m, n))
-        for j in range(n):
-            e = np.zeros(n)
-            e[j] = 1.0
-            Bw[:, j], Du[:, j] = step(zero_s, e)
-        Ct, Dt = (np.eye(ns)[idx["tau"]], np.zeros((m, n))) if lag else (Cu, Du)
-        return ClosedLoop(A=A, Bw=Bw, Cu=Cu, Du=Du, Ct=Ct, Dt=Dt, q_rows=slice(0, n), ts=ts)
+        return tabulate_loop(step, ns, n, m, idx["tau"] if lag else None, ts)
 
     def linear_feedback(self):
         """The pre-flight's view (:mod:`mbctl.feedback`): the law linearised at q0
