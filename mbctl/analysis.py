@@ -107,19 +107,7 @@ def closed_loop(fb: LinearFeedback, sensors, actuator_tau: float, plant_lm=None,
         qm = xd_plant[:n] + w
         nxt = np.zeros(ns)
         if kalman is None:
-            diff = (qm - s[idx["q_prev"]]) * inv_ts
-            if nf:
-                z = s[idx["filter"]].reshape(nf, n)
-                v = b[0] * diff + z[0]
-                zn = np.zeros_like(z)
-                for i in range(nf - 1):
-                    zn[i] = b[i + 1] * diff - a[i + 1] * v + z[i + 1]
-                zn[nf - 1] = b[nf] * diff - a[nf] * v
-                nxt[idx["filter"]] = zn.ravel()
-            else:
-                v = diff
-            xd = np.concatenate([qm, v])
-            nxt[idx["q_prev"]] = qm
+            xd = np.concatenate([qm, filtered_difference(qm, s, nxt, idx, b, a, nf, inv_ts)])
         else:  # x(k|k) = pred + L (q_m - Cq pred), pred = Ad x(k-1) + Bd (u(k-1) - u0)
             pred = kalman.Ad @ s[idx["x_hat"]] + kalman.Bd @ s[idx["u_prev"]]
             xd = pred + kalman.L @ (qm - kalman.Cq @ pred)
@@ -139,6 +127,24 @@ def closed_loop(fb: LinearFeedback, sensors, actuator_tau: float, plant_lm=None,
 
     return tabulate_loop(step, ns, n, m, idx["tau"] if lag else None, ts)
 
+
+
+def filtered_difference(qm, s, nxt, idx, b, a, nf: int, inv_ts: float) -> np.ndarray:
+    """The sensors' speed estimate in a loop map: the backward difference of the measured
+    angles ``qm`` through the order-``nf`` filter (b, a) in transposed direct form, on the
+    loop state ``s``; the next filter state and q_prev go into ``nxt`` (rows ``idx``)."""
+    diff = (qm - s[idx["q_prev"]]) * inv_ts
+    nxt[idx["q_prev"]] = qm
+    if not nf:
+        return diff
+    z = s[idx["filter"]].reshape(nf, -1)
+    v = b[0] * diff + z[0]
+    zn = np.zeros_like(z)
+    for i in range(nf - 1):
+        zn[i] = b[i + 1] * diff - a[i + 1] * v + z[i + 1]
+    zn[nf - 1] = b[nf] * diff - a[nf] * v
+    nxt[idx["filter"]] = zn.ravel()
+    return v
 
 def tabulate_loop(step, ns: int, n: int, m: int, tau_rows, ts: float) -> ClosedLoop:
     """The :class:`ClosedLoop` of a linear one-period map ``step(s, w) -> (s_next, u)`` on

@@ -45,7 +45,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mbctl.errors import ConfigError
-from mbctl.analysis import tabulate_loop
+from mbctl.analysis import filtered_difference, tabulate_loop
 from mbctl.feedback import Gains, LinearFeedback
 from mbctl.linear import zoh
 from mbctl.mpc import FALLBACK, FAST_PATH, QP_SOLVED, MPCController, StepLog, _weights
@@ -502,19 +502,7 @@ class NMPCController:
             nxt = np.zeros(ns)
             d_hat = np.zeros(m)
             if kalman is None:
-                diff = (qm - s[idx["q_prev"]]) / ts
-                if nf:
-                    z = s[idx["filter"]].reshape(nf, n)
-                    v = b[0] * diff + z[0]
-                    zn = np.zeros_like(z)
-                    for i in range(nf - 1):
-                        zn[i] = b[i + 1] * diff - a[i + 1] * v + z[i + 1]
-                    zn[nf - 1] = b[nf] * diff - a[nf] * v
-                    nxt[idx["filter"]] = zn.ravel()
-                else:
-                    v = diff
-                xh = np.concatenate([qm, v])
-                nxt[idx["q_prev"]] = qm
+                xh = np.concatenate([qm, filtered_difference(qm, s, nxt, idx, b, a, nf, 1.0 / ts)])
             else:
                 pred = lm.Ad @ s[idx["x_hat"]] + lm.Bd @ (s[idx["u_prev"]] + s[idx["d_hat"]])
                 innov = qm - pred[:n]
