@@ -4,8 +4,14 @@
 of every candidate, :func:`mbctl.analysis.analyze_study`) with the candidates spread over
 ``workers`` processes forked from this one: each child inherits the prepared model (the
 robot, its linear model and the reference, which are not picklable), screens its share
-and sends back only each candidate's ``linear`` dict and ``screen`` text. The candidates
-are independent, so the result is the serial pass's, candidate for candidate (tested).
+and sends back only each candidate's ``linear`` dict, its unmet rules (``unmet``, a list
+of :class:`mbctl.rules.Unmet`) and its ``screen`` text. The candidates are independent, so
+the result is the serial pass's, candidate for candidate (tested).
+
+A wall-time budget (``budget_s``) is one deadline shared by every process: a candidate
+whose analysis would start after it is marked ``screen = "budget"``, as the serial pass
+does. The chunks go out in the grid's order (coarse to fine), so what the budget cuts is
+the fine end, as in the serial pass.
 
 Where fork is not available, with one worker, or with few candidates, it runs the serial
 pass. The search itself (the grid, the selection, the plant pass) stays in
@@ -16,11 +22,12 @@ in (``serial=``): this module imports nothing of mbctl, so tune can import it at
 from __future__ import annotations
 
 import os
+import time
 
 MIN_PER_WORKER = 16  # fewer candidates than this per worker: the serial pass (a fork costs ~50 ms)
-CHUNK = 8  # candidates per task: progress and load balance
+CHUNK = 4  # candidates per task: progress, load balance and the budget's granularity
 
-_STATE = None  # (serial, raw, config, candidates, prepared, swing_bound), inherited by the forked children
+_STATE = None  # (serial, raw, config, candidates, prepared, swing_bound, deadline, kwargs), inherited by the children
 
 
 def default_workers() -> int:
@@ -31,35 +38,38 @@ def default_workers() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-def _screen(indices: list[int]) -> list[tuple[int, dict, str]]:
-    serial, raw, config, candidates, prepared, swing_bound = _STATE
+def _screen(indices: list[int]) -> list[tuple[int, dict, list, str]]:
+    serial, raw, config, candidates, prepared, swing_bound, deadline, kwargs = _STATE
     mine = [candidates[i] for i in indices]
-    serial(raw, config, mine, prepared, swing_bound)
-    return [(i, c.linear, c.screen) for i, c in zip(indices, mine)]
+    budget = None if deadline is None else deadline - time.time()
+    serial(raw, config, mine, prepared, swing_bound, None, budget_s=budget, **kwargs)
+    return [(i, c.linear, c.unmet, c.screen) for i, c in zip(indices, mine)]
 
 
 def linear_pass_parallel(raw: dict, config, candidates, prepared, swing_bound: float, progress=None,
-                         workers: int | None = None, *, serial) -> None:
-    """Fill ``linear`` and ``screen`` of every candidate, as ``serial`` (tune's
-    ``linear_pass(raw, config, candidates, prepared, swing_bound, progress)``) does, on
-    ``workers`` forked processes (default: the cores available)."""
+                         workers: int | None = None, *, serial, budget_s: float | None = None, **kwargs) -> None:
+    """Fill ``linear``, ``unmet`` and ``screen`` of every candidate, as ``serial`` (tune's
+    ``linear_pass(raw, config, candidates, prepared, swing_bound, progress, budget_s=...,
+    **kwargs)``) does, on ``workers`` forked processes (default: the cores available),
+    within ``budget_s`` seconds of wall time in all."""
     import multiprocessing as mp
 
-    linear_pass = serial
     workers = default_workers() if workers is None else int(workers)
     if (workers <= 1 or len(candidates) < MIN_PER_WORKER * workers
             or "fork" not in mp.get_all_start_methods()):
-        linear_pass(raw, config, candidates, prepared, swing_bound, progress)
+        serial(raw, config, candidates, prepared, swing_bound, progress, budget_s=budget_s, **kwargs)
         return
     global _STATE
-    _STATE = (serial, raw, config, candidates, prepared, swing_bound)
+    deadline = None if budget_s is None else time.time() + budget_s
+    _STATE = (serial, raw, config, candidates, prepared, swing_bound, deadline, kwargs)
     chunks = [list(range(i, min(i + CHUNK, len(candidates)))) for i in range(0, len(candidates), CHUNK)]
     done = 0
     try:
         with mp.get_context("fork").Pool(workers) as pool:
             for results in pool.imap_unordered(_screen, chunks):
-                for i, linear, screen in results:
+                for i, linear, unmet, screen in results:
                     candidates[i].linear = linear
+                    candidates[i].unmet = unmet
                     candidates[i].screen = screen
                 done += len(results)
                 if progress is not None:

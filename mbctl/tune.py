@@ -90,7 +90,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mbctl import rules
+from mbctl import prescreen, rules
 from mbctl.build import check_controllers, prepare
 from mbctl.defaults import analyze_candidate
 from mbctl.errors import ConfigError, MbctlError
@@ -107,7 +107,12 @@ RHO_GRID = (1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0, 1000.0)  # R / sum s(i)^2 [-]
 RHO_GRID_LOW = (1e-6, 1e-5, 1e-4)  # further rho for Nc > 1 [-]
 PW_FACTORS = (0.0, 1e-2, 3e-2, 0.1, 0.3, 1.0, 3.0)  # passive_weight / w0 [-]
 PA_FACTORS = (0.0, 0.1, 1.0, 10.0)  # passive_angle_weight / a0 [-]
+# The refinement of the linear pass: Kalman bandwidths [rad/s] of the low-noise estimates
+# tried on the candidates that fail only a quantisation rule (see refinement_candidates)
+REFINE_BANDWIDTHS = (4.0, 1.5, 0.5)
+REFINE_SHARE = 0.3  # the refinement's share of the linear pass's wall-time budget [-]
 NC_GRID = (1, 4)
+MID_RATIO = 1.5  # neighbouring horizons further apart than this get their geometric mean between them
 LINEAR_BUDGET_S = 150.0  # wall-time budget of the linear pass [s]
 MAX_WEIGHT = 0.25  # weight of the max error in the objective [-]
 SEED_ANGLE_NOISE = 1e-5  # [rad]
@@ -190,6 +195,20 @@ def _has_angle_weight() -> bool:
     return any(f.name == "passive_angle_weight" for f in dataclasses.fields(MPCConfig))
 
 
+def with_midpoints(horizons, own: int) -> list[int]:
+    """The rules' horizons, the study's own, and the geometric mean of each neighbouring
+    pair more than ``MID_RATIO`` apart: the rules' multiples are a factor of two apart, and
+    on the upright pendubot Np 900 (between the rules' 673 and 1345) meets every linear
+    rule at rho 1e-5 where 673 needs four times the quantisation torque (4.2 % against
+    0.64 %) and 1345 tracks worse on the plant."""
+    hs = sorted(set(int(h) for h in horizons))
+    out = set(hs) | {int(own)}
+    for a, b in zip(hs, hs[1:]):
+        if b > MID_RATIO * a:
+            out.add(int(round(math.sqrt(a * b))))
+    return sorted(out)
+
+
 def candidate_grid(config, prepared, fixed: set) -> list[Candidate]:
     """The study's own tuning, then the grid of the module docstring, round-robin over the
     horizons."""
@@ -197,15 +216,26 @@ def candidate_grid(config, prepared, fixed: set) -> list[Candidate]:
     vf = VelocityForm(lm)
     ts = config.ts
     n_sign = final_sign_step(horizon_sum(vf, int(round(2.0 / ts))))
-    horizons = ([config.mpc.Np] if "mpc.Np" in fixed
-                else sorted(set(rules.horizons(lm, n_sign)) | {config.mpc.Np}))
+    horizons = [config.mpc.Np] if "mpc.Np" in fixed else with_midpoints(rules.horizons(lm, n_sign), config.mpc.Np)
     w0 = passive_weight_scale(config, lm)
     factors = [None] if ("mpc.passive_weight" in fixed or w0.size == 0) else list(PW_FACTORS)
     a0 = rules.passive_angle_weight_scale(config.mpc.Q, lm)
+    estimates = [None] if rules.user_estimate(fixed) else list(TUNE_SPEED_ESTIMATES)
     angle = [None] if ("mpc.passive_angle_weight" in fixed or a0.size == 0 or not _has_angle_weight()) \
         else list(PA_FACTORS)
-    estimates = [None] if rules.user_estimate(fixed) else list(TUNE_SPEED_ESTIMATES)
+    unstable = rules.unstable_time_constant(lm) is not None
+    if unstable:
+        # an upright arm: the angle weight is what balances it (as LQR does), so the grid
+        # starts from the strongest angle weight (on the others from none); and the
+        # encoder noise through a balancing gain is what decides its designs, so the grid
+        # starts from the Kalman estimates, the lowest process noise first
+        if angle != [None]:
+            angle = sorted(angle, reverse=True)
+        if estimates != [None]:
+            estimates = sorted(estimates, key=lambda e: (e[0] != "kalman", e[1] if e[0] == "kalman" else -e[1]))
     ncs = [None] if "mpc.Nc" in fixed else list(NC_GRID)
+    if unstable and ncs != [None]:
+        ncs = sorted(ncs, reverse=True)  # the designs nearest to the rules on every upright arm had Nc 4
     per_np: dict = {}
     for Np in horizons:
         sq = rules.r_scale(vf, Np)
@@ -264,6 +294,52 @@ def nmpc_candidate_grid(config, fixed: set, has_passive: bool = True) -> list[Ca
                 if mv is not None:
                     keys["nmpc.moves"] = int(mv)
                 out.append(Candidate(len(out), keys))
+    return out
+
+
+def kalman_noise_for(config, prepared, bandwidth: float) -> float:
+    """The Kalman process noise [rad/s^2] whose filter has about the ``bandwidth`` [rad/s]
+    on the arm's encoders: a = sigma_q w^2, sigma_q = one count / sqrt(12) of the passive
+    joints (the noisiest; every joint when none is passive). For a position-and-speed
+    Kalman filter of acceleration noise a and angle noise sigma the bandwidth is about
+    sqrt(a / sigma)."""
+    res = np.broadcast_to(np.asarray(config.sensors.resolutions(prepared.model_robot), float),
+                          (prepared.lm.n,))
+    passive = list(prepared.lm.robot.passive)
+    sigma = float(np.max(res[passive] if passive else res)) / math.sqrt(12.0)
+    return _round(max(sigma, 1e-12) * bandwidth**2, 3)
+
+
+QUANT_RULES = {"quant_torque", "quant_angle"}
+
+
+def refinement_candidates(candidates, config, prepared, fixed: set, first_id: int) -> list[Candidate]:
+    """The second stage of the linear pass: the candidates that fail only a quantisation
+    rule (stable, decaying fast enough), each once more with a Kalman estimate of lower
+    process noise (``REFINE_BANDWIDTHS``, :func:`kalman_noise_for`): with the model's own
+    Kalman filter the loop's poles are the controller's and the filter's (separation), and
+    a filter that trusts the model more passes on less encoder noise through a balancing
+    gain. On the upright pendubot (Np 600, Nc 4, R 1e-3, passive weight 1e-3): process noise
+    1, 0.1, 0.01, 0.001 rad/s^2 give 125, 17, 3.4 and 1.8 % quantisation torque at the same
+    decay (-0.96 /s). One new candidate per gain set (Np, Nc, R, the weights) and noise, the
+    nearest to the rules (by shortfall) first; none when the user fixed the estimate."""
+    if rules.user_estimate(fixed):
+        return []
+    near = sorted((c for c in candidates if c.unmet and c.linear.get("stable")
+                   and {u.rule for u in c.unmet} <= QUANT_RULES),
+                  key=lambda c: c.linear.get("shortfall", math.inf))
+    noises = [kalman_noise_for(config, prepared, w) for w in REFINE_BANDWIDTHS]
+    seen, out = set(), []
+    for c in near:
+        gains = {k: v for k, v in c.keys.items() if not k.startswith(("estimator.", "sensors."))}
+        sig = repr(sorted(gains.items()))
+        if sig in seen:
+            continue
+        seen.add(sig)
+        for a in noises:
+            keys = {**gains, "estimator.kind": "kalman", "estimator.accel_noise": a}
+            out.append(Candidate(first_id + len(out), keys, source="refine", rho=c.rho, pw_factor=c.pw_factor,
+                                 pa_factor=c.pa_factor))
     return out
 
 
@@ -477,11 +553,32 @@ def tune(config, controller: str = "erd", *, budget: int = DEFAULT_BUDGET, seeds
         candidates = nmpc_candidate_grid(base, set(fixed or ()), has_passive=bool(len(robot.passive)))
     else:
         candidates = candidate_grid(base, prepared, set(fixed or ()))
+    screen_workers = prescreen.default_workers() if workers is None else int(workers)
     if echo:
         echo(f"tune: first pass, {len(candidates)} candidates on the linear analysis "
-             f"(budget {linear_budget_s:g} s)")
-    linear_pass(raw, base, candidates, prepared, swing_bound, progress_linear, budget_s=linear_budget_s,
-                analysed=controller if nonlinear else "std")
+             f"(budget {linear_budget_s:g} s, {screen_workers} processes)")
+    analysed = controller if nonlinear else "std"
+    prescreen.linear_pass_parallel(raw, base, candidates, prepared, swing_bound, progress_linear,
+                                   workers=screen_workers, serial=linear_pass,
+                                   budget_s=linear_budget_s * (1.0 - REFINE_SHARE), analysed=analysed)
+    refine = [] if nonlinear else refinement_candidates(candidates, base, prepared, set(fixed or ()),
+                                                         len(candidates))
+    if refine:
+        left = max(0.0, linear_budget_s - (time.perf_counter() - t0))
+        if echo:
+            n_q = len({repr(sorted((k, v) for k, v in c.keys.items() if not k.startswith("estimator.")))
+                       for c in refine})
+            echo(f"tune: {n_q} gain sets fail only a quantisation rule; {len(refine)} candidates with a "
+                 f"lower-noise Kalman estimate (budget {left:.0f} s)")
+        candidates.extend(refine)
+        prescreen.linear_pass_parallel(raw, base, refine, prepared, swing_bound, progress_linear,
+                                       workers=screen_workers, serial=linear_pass, budget_s=left, analysed=analysed)
+    # what the budget left out of the grid gets the time the refinement did not use
+    rest = [c for c in candidates if c.screen == "budget" and c.source != "refine"]
+    left = linear_budget_s - (time.perf_counter() - t0)
+    if rest and left > 1.0:
+        prescreen.linear_pass_parallel(raw, base, rest, prepared, swing_bound, progress_linear,
+                                       workers=screen_workers, serial=linear_pass, budget_s=left, analysed=analysed)
     kept = select(candidates, budget)
     result = TuneResult(base, controller, candidates, kept, None, None, seeds, swing_bound, effort, std_ratio)
     if not kept:
@@ -507,7 +604,8 @@ def tune(config, controller: str = "erd", *, budget: int = DEFAULT_BUDGET, seeds
             if echo:
                 echo(f"tune: no candidate met every constraint; relinearised twins of {len(twins)} "
                      f"(mpc.relinearize_every = {twins[0].keys['mpc.relinearize_every']}) on the linear analysis")
-            linear_pass(raw, base, twins, prepared, swing_bound, progress_linear)
+            prescreen.linear_pass_parallel(raw, base, twins, prepared, swing_bound, progress_linear,
+                                           workers=screen_workers, serial=linear_pass)
             passed = [c for c in twins if not c.screen]
             if passed:
                 if echo:

@@ -40,7 +40,7 @@ def test_the_parallel_pre_screen_equals_the_serial_one(monkeypatch):
     assert seen and seen[-1] == (len(cands), len(cands))
     assert {c.screen for c in serial} - {""}  # the subset has screened-out candidates too
     for a, b in zip(serial, parallel):
-        assert a.screen == b.screen
+        assert a.screen == b.screen and a.unmet == b.unmet
         assert a.linear.keys() == b.linear.keys()
         assert all(_same(a.linear[k], b.linear[k]) for k in a.linear), (a.linear, b.linear)
 
@@ -49,5 +49,7 @@ def test_one_worker_is_the_serial_pass():
     from mbctl import prescreen
 
     calls = []
-    prescreen.linear_pass_parallel({}, None, [object()], None, 0.1, workers=1, serial=lambda *a: calls.append(a))
-    assert len(calls) == 1 and calls[0][2] and calls[0][4] == 0.1
+    prescreen.linear_pass_parallel({}, None, [object()], None, 0.1, workers=1, budget_s=7.0, analysed="nmpc",
+                                   serial=lambda *a, **k: calls.append((a, k)))
+    assert len(calls) == 1 and calls[0][0][2] and calls[0][0][4] == 0.1
+    assert calls[0][1] == {"budget_s": 7.0, "analysed": "nmpc"}  # the budget and the keywords reach it
