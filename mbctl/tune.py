@@ -7,7 +7,8 @@ out of its axis):
 
 - ``mpc.Np``: the horizons of the rules (:func:`mbctl.rules.horizons`: the sign-change
   rule, and multiples of the slowest mode's period and of the unstable pole's time
-  constant, up to ``rules.NP_MAX_S``), plus the study's own Np;
+  constant, up to ``rules.NP_MAX_S``), plus the study's own Np, plus the geometric mean of
+  neighbouring horizons more than ``MID_RATIO`` apart (:func:`with_midpoints`);
 - ``mpc.R``: dimensionless as in :mod:`mbctl.rules`, R = rho * sum_i s(i)^2 per input
   over the candidate's horizon, with rho in ``RHO_GRID`` (one a decade, down to 1e-6 for
   Nc > 1: an upright arm's unstable pole inflates the squared sum);
@@ -25,6 +26,10 @@ out of its axis):
   falls from 0.048 to 0.0007 rad and from 0.074 to 0.005 rad), and a Kalman filter that
   trusts the model more passes on less of it (measurements in docs/results.md);
 - ``mpc.Nc`` in ``NC_GRID``.
+
+On an arm with an unstable open-loop pole (an upright arm) the grid starts from Nc = 4 and
+the Kalman estimates, lowest process noise first (measured on the upright pendubot: no
+candidate with Nc = 1 or a differentiator was stable).
 
 The study's own tuning is one more candidate (``source = "study"``). The grid is walked
 round-robin over the horizons (every horizon's first candidates before any horizon's
@@ -49,7 +54,16 @@ limits erd on an arm that moves far from it: on threelink_2in the fixed-model ca
 that meet the swing bound reach erd/std = 0.173 at best, their twins 0.043 (docs/results.md).
 
 **First pass, on the linear analysis** (:func:`mbctl.preflight.analyze_study`, the loop of
-the study's own controller, sensors and actuator lag; std, erd and preview share it).
+the study's own controller, sensors and actuator lag; std, erd and preview share it), on
+the parallel pre-screen (:mod:`mbctl.prescreen`: forked processes, one per core or
+``--workers``, each candidate's figures and unmet rules sent back), in stages
+(:func:`screen_stages`): the grid, within 1 - ``REFINE_SHARE`` of ``LINEAR_BUDGET_S``; then
+the *refinement* (:func:`refinement_candidates`): every gain set that failed only a
+quantisation rule, again with Kalman estimates of lower process noise
+(``REFINE_BANDWIDTHS``, scaled to the encoder by :func:`kalman_noise_for`;
+``source = "refine"``); then what the budget left out of the grid, in the time left. The
+pass stops once ``ENOUGH_FACTOR`` times ``--budget`` distinct gain sets have passed (the
+rest: ``screen = "enough"``), so an arm with many good designs is tuned quickly.
 A candidate survives when it meets every acceptance rule of :func:`mbctl.rules.linear_unmet`
 (stable, decaying at ``MIN_DECAY`` /s or faster, applied quantisation torque at most
 ``QUANT_PCT`` % of every effort limit, quantisation-driven RMS joint angle at most
@@ -111,6 +125,7 @@ PA_FACTORS = (0.0, 0.1, 1.0, 10.0)  # passive_angle_weight / a0 [-]
 # tried on the candidates that fail only a quantisation rule (see refinement_candidates)
 REFINE_BANDWIDTHS = (4.0, 1.5, 0.5)
 REFINE_SHARE = 0.3  # the refinement's share of the linear pass's wall-time budget [-]
+ENOUGH_FACTOR = 4  # the linear pass stops when this many times --budget distinct gain sets passed [-]
 NC_GRID = (1, 4)
 MID_RATIO = 1.5  # neighbouring horizons further apart than this get their geometric mean between them
 LINEAR_BUDGET_S = 150.0  # wall-time budget of the linear pass [s]
@@ -225,12 +240,11 @@ def candidate_grid(config, prepared, fixed: set) -> list[Candidate]:
         else list(PA_FACTORS)
     unstable = rules.unstable_time_constant(lm) is not None
     if unstable:
-        # an upright arm: the angle weight is what balances it (as LQR does), so the grid
-        # starts from the strongest angle weight (on the others from none); and the
-        # encoder noise through a balancing gain is what decides its designs, so the grid
-        # starts from the Kalman estimates, the lowest process noise first
-        if angle != [None]:
-            angle = sorted(angle, reverse=True)
+        # an upright arm: the encoder noise through a balancing gain is what decides its
+        # designs, so the grid starts from the Kalman estimates, the lowest process noise
+        # first. (Not from the strongest angle weight: on the upright pendubot none of
+        # 1765 candidates with 1 or 10 a0 was stable, against 165 of 603 with 0 or 0.1 a0;
+        # nor with Nc 1: 0 of 701.)
         if estimates != [None]:
             estimates = sorted(estimates, key=lambda e: (e[0] != "kalman", e[1] if e[0] == "kalman" else -e[1]))
     ncs = [None] if "mpc.Nc" in fixed else list(NC_GRID)
@@ -359,20 +373,53 @@ SCREEN_TEXT = {
     "quant_angle": "quantisation-driven joint angle above {:.3g} rad RMS",
     "failed": "a controller that cannot be built",
     "budget": "left out by the linear pass's time budget",
+    "enough": "not analysed: the linear pass had found enough survivors",
 }
 
 
+def gain_signature(cand: Candidate) -> tuple:
+    """The controller's keys of a candidate (its speed estimate left out)."""
+    return tuple(str(cand.keys.get(k)) for k in ("mpc.Np", "mpc.Nc", "mpc.R", "mpc.passive_weight",
+                                                  "mpc.passive_angle_weight", "mpc.relinearize_every",
+                                                  "nmpc.R", "nmpc.passive_rest_angle_weight", "nmpc.moves"))
+
+
+def passed_gain_sets(candidates) -> int:
+    """How many distinct gain sets passed the linear pass."""
+    return len({gain_signature(c) for c in candidates if not c.screen and c.linear})
+
+
+def survivors_counter(budget: int, already=()):
+    """``enough(cand)`` for :func:`linear_pass`: True once ``ENOUGH_FACTOR * budget``
+    distinct gain sets (:func:`gain_signature`) have passed, counting ``already``."""
+    seen = {gain_signature(c) for c in already if not c.screen and c.linear}
+    need = ENOUGH_FACTOR * budget
+
+    def enough(cand: Candidate) -> bool:
+        if not cand.screen and cand.linear:
+            seen.add(gain_signature(cand))
+        return len(seen) >= need
+
+    return enough
+
+
 def linear_pass(raw: dict, config, candidates, prepared, swing_bound: float, progress=None,
-                budget_s: float | None = None, analysed: str = "std") -> None:
+                budget_s: float | None = None, analysed: str = "std", stop=None, enough=None) -> None:
     """Fill ``linear``, ``unmet`` and ``screen`` of every candidate (within ``budget_s`` of
     wall time: the rest get screen "budget"); ``analysed``: the controller whose loop is
-    analysed (std, erd and preview share theirs; nmpc has its own)."""
+    analysed (std, erd and preview share theirs; nmpc has its own). ``enough(cand)``,
+    called after each candidate, True when the pass has found enough (the rest get screen
+    "enough"); ``stop()`` the same without a candidate (mbctl.prescreen's shared flag)."""
     import time
 
     t0 = time.perf_counter()
     ctrls: dict = {}  # controllers shared by the candidates that differ only in the speed filter
+    done = False
     for i, cand in enumerate(candidates):
-        if budget_s is not None and time.perf_counter() - t0 > budget_s:
+        done = done or (stop is not None and stop())
+        if done:
+            cand.screen = "enough"
+        elif budget_s is not None and time.perf_counter() - t0 > budget_s:
             cand.screen = "budget"
         else:
             try:
@@ -392,8 +439,46 @@ def linear_pass(raw: dict, config, candidates, prepared, swing_bound: float, pro
                 }
                 cand.unmet = rules.linear_unmet(res, swing_bound)
                 cand.screen = screen(res, swing_bound)
+            done = enough is not None and enough(cand)
         if progress is not None:
             progress(i + 1, len(candidates))
+
+
+def screen_stages(raw, base, candidates, prepared, swing_bound: float, budget: int, t0: float,
+                  linear_budget_s: float, *, workers: int, analysed: str, fixed: set, progress=None,
+                  echo=None) -> None:
+    """The linear pass in its stages, on the parallel pre-screen (:mod:`mbctl.prescreen`),
+    within ``linear_budget_s`` from ``t0`` and until ``ENOUGH_FACTOR * budget`` distinct
+    gain sets passed: the grid (1 - ``REFINE_SHARE`` of the budget); the refinement of the
+    quantisation-only failures (:func:`refinement_candidates`); then the grid's candidates
+    that the budget left out, with the time that is left."""
+    import time
+
+    def run(cands, budget_s):
+        prescreen.linear_pass_parallel(raw, base, cands, prepared, swing_bound, progress, workers=workers,
+                                       serial=linear_pass, budget_s=budget_s, analysed=analysed,
+                                       enough=survivors_counter(budget, candidates))
+
+    need = ENOUGH_FACTOR * budget
+    run(candidates, linear_budget_s * (1.0 - REFINE_SHARE))
+    if passed_gain_sets(candidates) >= need:
+        return
+    refine = [] if analysed != "std" else refinement_candidates(candidates, base, prepared, fixed, len(candidates))
+    if refine:
+        left = max(0.0, linear_budget_s - (time.perf_counter() - t0))
+        if echo:
+            n_q = len({gain_signature(c) for c in refine})
+            echo(f"tune: {n_q} gain sets fail only a quantisation rule; {len(refine)} candidates with a "
+                 f"lower-noise Kalman estimate (budget {left:.0f} s)")
+        candidates.extend(refine)
+        run(refine, left)
+        if passed_gain_sets(candidates) >= need:
+            return
+    # what the budget left out of the grid gets the time the refinement did not use
+    rest = [c for c in candidates if c.screen == "budget" and c.source != "refine"]
+    left = linear_budget_s - (time.perf_counter() - t0)
+    if rest and left > 1.0:
+        run(rest, left)
 
 
 def select(candidates, budget: int) -> list[Candidate]:
@@ -556,29 +641,11 @@ def tune(config, controller: str = "erd", *, budget: int = DEFAULT_BUDGET, seeds
     screen_workers = prescreen.default_workers() if workers is None else int(workers)
     if echo:
         echo(f"tune: first pass, {len(candidates)} candidates on the linear analysis "
-             f"(budget {linear_budget_s:g} s, {screen_workers} processes)")
-    analysed = controller if nonlinear else "std"
-    prescreen.linear_pass_parallel(raw, base, candidates, prepared, swing_bound, progress_linear,
-                                   workers=screen_workers, serial=linear_pass,
-                                   budget_s=linear_budget_s * (1.0 - REFINE_SHARE), analysed=analysed)
-    refine = [] if nonlinear else refinement_candidates(candidates, base, prepared, set(fixed or ()),
-                                                         len(candidates))
-    if refine:
-        left = max(0.0, linear_budget_s - (time.perf_counter() - t0))
-        if echo:
-            n_q = len({repr(sorted((k, v) for k, v in c.keys.items() if not k.startswith("estimator.")))
-                       for c in refine})
-            echo(f"tune: {n_q} gain sets fail only a quantisation rule; {len(refine)} candidates with a "
-                 f"lower-noise Kalman estimate (budget {left:.0f} s)")
-        candidates.extend(refine)
-        prescreen.linear_pass_parallel(raw, base, refine, prepared, swing_bound, progress_linear,
-                                       workers=screen_workers, serial=linear_pass, budget_s=left, analysed=analysed)
-    # what the budget left out of the grid gets the time the refinement did not use
-    rest = [c for c in candidates if c.screen == "budget" and c.source != "refine"]
-    left = linear_budget_s - (time.perf_counter() - t0)
-    if rest and left > 1.0:
-        prescreen.linear_pass_parallel(raw, base, rest, prepared, swing_bound, progress_linear,
-                                       workers=screen_workers, serial=linear_pass, budget_s=left, analysed=analysed)
+             f"(budget {linear_budget_s:g} s, {screen_workers} processes; it stops at "
+             f"{ENOUGH_FACTOR * budget} passing gain sets)")
+    screen_stages(raw, base, candidates, prepared, swing_bound, budget, t0, linear_budget_s,
+                  workers=screen_workers, analysed=controller if nonlinear else "std", fixed=set(fixed or ()),
+                  progress=progress_linear, echo=echo)
     kept = select(candidates, budget)
     result = TuneResult(base, controller, candidates, kept, None, None, seeds, swing_bound, effort, std_ratio)
     if not kept:

@@ -52,4 +52,4 @@ def test_one_worker_is_the_serial_pass():
     prescreen.linear_pass_parallel({}, None, [object()], None, 0.1, workers=1, budget_s=7.0, analysed="nmpc",
                                    serial=lambda *a, **k: calls.append((a, k)))
     assert len(calls) == 1 and calls[0][0][2] and calls[0][0][4] == 0.1
-    assert calls[0][1] == {"budget_s": 7.0, "analysed": "nmpc"}  # the budget and the keywords reach it
+    assert calls[0][1] == {"budget_s": 7.0, "analysed": "nmpc", "enough": None}  # the budget and the keywords reach it

@@ -41,11 +41,13 @@ def test_an_upright_arm_s_grid_reaches_long_horizons_and_the_passive_angle_weigh
     a0 = rules.passive_angle_weight_scale(base.mpc.Q, lm)
     pas = {c.pa_factor for c in grid if c.source == "grid"}
     assert pas == set(tune.PA_FACTORS)
-    # the strongest angle weight, Nc 4 and a Kalman estimate come first on an upright arm
+    strongest = next(c for c in grid if c.pa_factor == max(tune.PA_FACTORS))
+    assert math.isclose(strongest.keys["mpc.passive_angle_weight"], max(tune.PA_FACTORS) * float(a0[0]),
+                        rel_tol=1e-3)
+    # Nc 4 and a Kalman estimate of the lowest grid noise come first on an upright arm
     first = grid[1]
-    assert first.pa_factor == max(tune.PA_FACTORS)
-    assert math.isclose(first.keys["mpc.passive_angle_weight"], max(tune.PA_FACTORS) * float(a0[0]), rel_tol=1e-3)
     assert first.keys["mpc.Nc"] == max(tune.NC_GRID) and first.keys["estimator.kind"] == "kalman"
+    assert first.keys["estimator.accel_noise"] == min(v for k, v in tune.TUNE_SPEED_ESTIMATES if k == "kalman")
     # a key the user fixes leaves its axis
     fixed = tune.candidate_grid(base, prepared, {"mpc.passive_angle_weight", "mpc.Nc"})
     assert all("mpc.passive_angle_weight" not in c.keys and "mpc.Nc" not in c.keys for c in fixed)
@@ -142,3 +144,32 @@ def test_tune_runs_its_linear_pass_on_the_pre_screen_and_tables_its_unmet_rules(
     assert judged and all(c.unmet and c.unmet[0].rule == "stable" for c in judged)
     row = next(r for r in tune.rule_table(result) if r["rule"] == "stable")
     assert row["failed"] == row["candidates"] == len(judged)
+
+
+def test_the_linear_pass_stops_when_enough_gain_sets_passed(upright, monkeypatch):
+    """survivors_counter(budget) stops the pass at ENOUGH_FACTOR * budget distinct passing
+    gain sets, serial and on the forked pre-screen alike; what is left is marked "enough"."""
+    import copy
+    import multiprocessing as mp
+
+    raw, base, prepared = upright
+    gains = {"mpc.Np": 900, "mpc.Nc": 4, "mpc.passive_weight": 0.0, "mpc.passive_angle_weight": 0.0,
+             "estimator.kind": "kalman", "estimator.accel_noise": 1e-4}
+    # 16 passing designs (rho 1e-5 at Np 900 meets every rule, and so do larger R nearby)
+    cands = [tune.Candidate(i, {**gains, "mpc.R": 0.01 * (1 + 0.05 * i)}) for i in range(16)]
+    serial = copy.deepcopy(cands)
+    tune.linear_pass(raw, base, serial, prepared, tune.SWING_BOUND, enough=tune.survivors_counter(1))
+    passed = [c for c in serial if not c.screen]
+    assert len(passed) == tune.ENOUGH_FACTOR and all(c.screen == "enough" for c in serial[tune.ENOUGH_FACTOR:])
+    assert all(not c.linear for c in serial if c.screen == "enough")
+    if "fork" not in mp.get_all_start_methods():
+        return
+    monkeypatch.setattr(prescreen, "MIN_PER_WORKER", 2)
+    monkeypatch.setattr(prescreen, "CHUNK", 1)
+    parallel = copy.deepcopy(cands)
+    prescreen.linear_pass_parallel(raw, base, parallel, prepared, tune.SWING_BOUND, workers=2,
+                                   serial=tune.linear_pass, enough=tune.survivors_counter(1))
+    n_pass = sum(1 for c in parallel if not c.screen)
+    # the children see the flag after the chunk in hand: a few more than needed may pass
+    assert tune.ENOUGH_FACTOR <= n_pass < len(cands)
+    assert sum(1 for c in parallel if c.screen == "enough") >= 1
