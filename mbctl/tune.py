@@ -144,6 +144,15 @@ NMPC_CONTROLLERS = ("nmpc", "nmpc_std", "nmpc_preview")
 NMPC_R_GRID = (1e-5, 1e-4, 1e-3)
 NMPC_REST_GRID = (0.0, 3e-3, 1e-2, 3e-2)
 NMPC_MOVES_GRID = (4, 8)
+# The rules the nonlinear MPC's linear pass leaves to its plant pass. Its analysis is of
+# the real-time iteration linearised at q0 without its rest-angle weight
+# (NMPCController.linear_law zeroes Wq), i.e. of the law of the move, while the
+# quantisation-angle rule is about holding the arm still at rest, where the weight is on.
+# Measured on studies/paper_nmpc.toml: the move's law gives 0.0209 rad RMS on joint_B
+# (the rule: 0.0083), the same law with the rest weight on every node 0.0022 rad RMS, and
+# the plant 0.014 rad peak to peak at rest (about 6 x 0.0022). The plant pass measures the
+# swing at rest itself (the swing bound), so that is where nmpc is judged on it.
+NMPC_PLANT_RULES = ("quant_angle",)
 SEARCH_KEYS = ("mpc.Np", "mpc.Nc", "mpc.R", "mpc.passive_weight", "mpc.passive_angle_weight", "estimator.kind",
                "nmpc.R", "nmpc.passive_rest_angle_weight", "nmpc.moves",
                "sensors.speed_filter_hz", "estimator.accel_noise", "mpc.relinearize_every")
@@ -438,7 +447,10 @@ def linear_pass(raw: dict, config, candidates, prepared, swing_bound: float, pro
                     "shortfall": rules.shortfall(res, swing_bound),
                 }
                 cand.unmet = rules.linear_unmet(res, swing_bound)
-                cand.screen = screen(res, swing_bound)
+                if analysed in NMPC_CONTROLLERS:  # see NMPC_PLANT_RULES
+                    cand.unmet = [u for u in cand.unmet if u.rule not in NMPC_PLANT_RULES]
+                cand.screen = "" if not cand.unmet else ("unstable" if cand.unmet[0].rule == "stable"
+                                                         else cand.unmet[0].rule)
             done = enough is not None and enough(cand)
         if progress is not None:
             progress(i + 1, len(candidates))

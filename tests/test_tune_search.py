@@ -173,3 +173,20 @@ def test_the_linear_pass_stops_when_enough_gain_sets_passed(upright, monkeypatch
     # the children see the flag after the chunk in hand: a few more than needed may pass
     assert tune.ENOUGH_FACTOR <= n_pass < len(cands)
     assert sum(1 for c in parallel if c.screen == "enough") >= 1
+
+
+def test_nmpc_is_judged_on_the_plant_for_the_quantisation_angle():
+    """The nonlinear MPC's linear pass analyses its law of the move (no rest-angle weight);
+    the quantisation-angle rule, about holding the arm still at rest, is left to the plant
+    pass's swing bound (tune.NMPC_PLANT_RULES). On paper_nmpc the move's law is above the
+    rule's 0.0083 rad, yet the candidate goes on to the plant."""
+    from mbctl.study import load_study
+
+    cfg = load_study(str(ROBOTS.parent / "studies" / "paper_nmpc.toml"))
+    raw = tune.study_table(cfg)
+    base = tune._config_of(raw)
+    prepared = prepare(base)
+    nmpc = tune.Candidate(0, {})
+    tune.linear_pass(raw, base, [nmpc], prepared, tune.SWING_BOUND, analysed="nmpc")
+    assert nmpc.linear["stable"] and nmpc.linear["quant_angle_rms_rad"] > rules.QUANT_ANGLE
+    assert nmpc.screen == "" and not nmpc.unmet
