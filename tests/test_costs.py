@@ -24,7 +24,7 @@ from mbctl.preflight import analyze_study
 from mbctl.robot import Robot
 from mbctl.study import controller_context, load_study, prepare
 from mbctl.trajectories import Quintic
-from oracles import fd_optimum
+from oracles import fd_optimum, first_move_from_a_swing, rolled_cost
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "studies" / "paper_fig2.toml"
@@ -35,22 +35,6 @@ def _hanging3():
     """Two passive joints under gravity, linearised off the symmetric point (u0 != 0)."""
     robot = Robot.load(ROOT / "robots" / "hanging3.urdf")
     return robot, linearize(robot, np.array([0.4, 0.0, 0.0]), 0.002, find_equilibrium=True)
-
-
-def _rolled_cost(vf, x0, r, dU, q_p0, q_ref, config):
-    """eq. 7 plus the passive-angle term, rolled forward one step at a time:
-    sum_i Q (r - y_i)^2 (S at i = Np) + w |q_p(k+i) - q_ref|^2 + R |dU|^2."""
-    x, J, q_p = x0.copy(), 0.0, q_p0.copy()
-    p = vf.passive
-    w = np.broadcast_to(np.asarray(config.passive_angle_weight, float), (len(p),))
-    for i in range(1, config.Np + 1):
-        du = dU[i - 1] if i <= config.Nc else 0.0
-        x = vf.A @ x + vf.B[:, 0] * du
-        e = r - (vf.C @ x)[0]
-        J += (config.S if i == config.Np else config.Q) * e * e
-        q_p = q_p + x[p]
-        J += float(np.sum(w * (q_p - q_ref) ** 2))
-    return J + config.R * float(dU @ dU)
 
 
 def test_the_sum_of_the_papers_terms_is_the_papers_qp():
@@ -101,17 +85,11 @@ def test_first_move_with_the_passive_angle_term_is_the_minimum_of_the_rolled_cos
     config = MPCConfig(Np=40, Nc=3, Q=1.0, S=4.0, R=0.05, u_max=100.0, passive_angle_weight=[3e-3, 1e-2])
     ctrl = make_controller("std", ControllerContext(lm, traj, 10, mpc=config))
     assert ctrl.schedule == []  # not scheduled: one law, an offset about q0's passive angles
-    rng = np.random.default_rng(8)
-    q_prev = lm.q0 + 0.02 * rng.standard_normal(robot.n)
-    v_prev = 0.05 * rng.standard_normal(robot.n)
-    q = q_prev + 0.002 * rng.standard_normal(robot.n)
-    v = v_prev + 0.1 * rng.standard_normal(robot.n)
-    ctrl.reset(q_prev, v_prev, n_steps=10)
-    u = ctrl.step(0, q, v).copy()
+    u, x0, (q_prev, v_prev, q, v) = first_move_from_a_swing(ctrl, robot, lm, seed=8)
     vf = VelocityForm(lm)
-    x0 = np.concatenate([q - q_prev, v - v_prev, robot.outputs(q)])
     p = robot.passive
-    dU = fd_optimum(lambda d: _rolled_cost(vf, x0, target, d, q[p], lm.q0[p], config), config.Nc)
+    dU = fd_optimum(lambda d: rolled_cost(vf, x0, target, d, q[p], config,
+                                          angle_weight=config.passive_angle_weight, q_ref=lm.q0[p]), config.Nc)
     np.testing.assert_allclose(u, lm.u0 + dU[:1], rtol=1e-6, atol=1e-9)
     # the QP path (fast path off) gives the same command: qp.extra_g carries the offset
     slow = make_controller("std", ControllerContext(lm, traj, 10, mpc=MPCConfig(

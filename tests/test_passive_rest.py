@@ -25,7 +25,7 @@ from mbctl.plant import Sensors
 from mbctl.robot import Robot
 from mbctl.study import controller_context, load_study, prepare
 from mbctl.trajectories import Quintic
-from oracles import fd_optimum
+from oracles import fd_optimum, first_move_from_a_swing, rolled_cost
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "studies" / "paper_fig2.toml"
@@ -78,23 +78,6 @@ def test_rest_rows_match_rolling_the_model_forward():
     np.testing.assert_array_equal(plain.rows("passive_weight")[2], np.full(Np, 2e-6))
 
 
-def _rolled_cost(vf, x0, r, dU, q_p0, q_rest, config):
-    """eq. 7 plus the rest terms, summed by rolling x(k+1) = A x + B du one step at a
-    time: every predicted step is at rest here (a plan at rest)."""
-    x, J, q_p = x0.copy(), 0.0, q_p0.copy()
-    p, ts = vf.passive, vf.ts
-    w_speed = config.passive_weight + config.passive_rest_weight
-    for i in range(1, config.Np + 1):
-        du = dU[i - 1] if i <= config.Nc else 0.0
-        x = vf.A @ x + vf.B[:, 0] * du
-        e = r - (vf.C @ x)[0]
-        J += (config.S if i == config.Np else config.Q) * e * e
-        J += w_speed * np.sum((x[p] / ts) ** 2)
-        q_p = q_p + x[p]
-        J += config.passive_rest_angle_weight * np.sum((q_p - q_rest) ** 2)
-    return J + config.R * float(dU @ dU)
-
-
 def test_first_move_at_rest_is_the_minimum_of_the_rolled_cost_with_the_rest_terms():
     """std at rest on a target off q0, from a swinging, deflected state: u(k) = u(k-1) +
     du*_0, du* the minimum of the rolled cost with the rest speed and angle terms, about
@@ -115,17 +98,12 @@ def test_first_move_at_rest_is_the_minimum_of_the_rolled_cost_with_the_rest_term
     np.testing.assert_allclose(q_rest, q_star[robot.passive], atol=1e-12)
     assert np.max(np.abs(q_rest - lm.q0[robot.passive])) > 1e-3  # the offset counts
 
-    rng = np.random.default_rng(5)
-    q_prev = lm.q0 + 0.02 * rng.standard_normal(robot.n)
-    v_prev = 0.05 * rng.standard_normal(robot.n)
-    q = q_prev + 0.002 * rng.standard_normal(robot.n)
-    v = v_prev + 0.1 * rng.standard_normal(robot.n)
-    ctrl.reset(q_prev, v_prev, n_steps=10)
-    u = ctrl.step(0, q, v).copy()
+    u, x0, (q_prev, v_prev, q, v) = first_move_from_a_swing(ctrl, robot, lm, seed=5)
     vf = VelocityForm(lm)
-    x0 = np.concatenate([q - q_prev, v - v_prev, robot.outputs(q)])
     p = robot.passive
-    dU = fd_optimum(lambda d: _rolled_cost(vf, x0, target, d, q[p], q_star[p], config), config.Nc)
+    dU = fd_optimum(lambda d: rolled_cost(
+        vf, x0, target, d, q[p], config, angle_weight=config.passive_rest_angle_weight, q_ref=q_star[p],
+        speed_weight=config.passive_weight + config.passive_rest_weight), config.Nc)
     np.testing.assert_allclose(u, lm.u0 + dU[:1], rtol=1e-6, atol=1e-9)
     # without the angle term the command differs: the term is in the optimum
     plain = make_controller("std", ControllerContext(lm, traj, 10, mpc=MPCConfig(

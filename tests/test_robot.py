@@ -228,29 +228,20 @@ def test_sidecar_missing_a_joint(tmp_path, robots_dir):
         Robot.load(robots_dir / "twolink.urdf", side)
 
 
-def test_negative_stiffness(tmp_path, robots_dir):
-    side = _sidecar_with(tmp_path, robots_dir, "stiffness = 0.1772", "stiffness = -0.1772")
+@pytest.mark.parametrize("old, new, expected", [
+    ("stiffness = 0.1772", "stiffness = -0.1772", ["joints.joint_B.stiffness = -0.1772 is negative"]),
+    ("stiffness = 0.1772", "stifness = 0.1772", ["unknown key joints.joint_B.stifness"]),
+    # the missing frame is named, and the frames that do exist are listed
+    ('frames = ["tip"]', 'frames = ["tool0"]', ["output frame 'tool0' does not exist in twolink.urdf", "tip"]),
+], ids=["negative-stiffness", "unknown-key", "missing-output-frame"])
+def test_a_bad_sidecar_value_is_named_with_its_file(tmp_path, robots_dir, old, new, expected):
+    side = _sidecar_with(tmp_path, robots_dir, old, new)
     with pytest.raises(RobotError) as exc:
         Robot.load(robots_dir / "twolink.urdf", side)
     msg = str(exc.value)
     assert str(side) in msg
-    assert "joints.joint_B.stiffness = -0.1772 is negative" in msg
-
-
-def test_unknown_sidecar_key(tmp_path, robots_dir):
-    side = _sidecar_with(tmp_path, robots_dir, "stiffness = 0.1772", "stifness = 0.1772")
-    with pytest.raises(RobotError, match=r"unknown key joints\.joint_B\.stifness"):
-        Robot.load(robots_dir / "twolink.urdf", side)
-
-
-def test_output_frame_does_not_exist(tmp_path, robots_dir):
-    side = _sidecar_with(tmp_path, robots_dir, 'frames = ["tip"]', 'frames = ["tool0"]')
-    with pytest.raises(RobotError) as exc:
-        Robot.load(robots_dir / "twolink.urdf", side)
-    msg = str(exc.value)
-    assert str(side) in msg
-    assert "output frame 'tool0' does not exist in twolink.urdf" in msg
-    assert "tip" in msg  # lists the frames that do exist
+    for part in expected:
+        assert part in msg
 
 
 def test_bad_output_axis(tmp_path, robots_dir):
