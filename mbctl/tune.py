@@ -434,7 +434,9 @@ def linear_pass(raw: dict, config, candidates, prepared, swing_bound: float, pro
             try:
                 cfg = study_from_dict(raw, None, cand.keys)
                 res = analyze_candidate(cfg, prepared, ctrls, analysed)
-            except (MbctlError, np.linalg.LinAlgError) as exc:
+            except (MbctlError, np.linalg.LinAlgError, ValueError) as exc:
+                # (scipy's Riccati solver raises ValueError on an ill-conditioned pair: a
+                # Kalman filter of very low process noise on the 16-link chain)
                 cand.screen = "failed"
                 cand.linear = {"error": str(exc)}
             else:

@@ -190,3 +190,16 @@ def test_nmpc_is_judged_on_the_plant_for_the_quantisation_angle():
     tune.linear_pass(raw, base, [nmpc], prepared, tune.SWING_BOUND, analysed="nmpc")
     assert nmpc.linear["stable"] and nmpc.linear["quant_angle_rms_rad"] > rules.QUANT_ANGLE
     assert nmpc.screen == "" and not nmpc.unmet
+
+
+def test_a_kalman_filter_the_riccati_solver_rejects_is_a_failed_candidate_not_a_crash():
+    """The refinement's lowest process noise on the 16-link chain (0.5 rad/s) makes scipy's
+    Riccati solver raise ValueError (ill-conditioned); tune's pass marks that candidate
+    "failed" with the reason and goes on (it crashed the whole tune)."""
+    raw, base, prepared = _setup("chain16")
+    low = tune.kalman_noise_for(base, prepared, min(tune.REFINE_BANDWIDTHS))
+    bad = tune.Candidate(0, {"estimator.kind": "kalman", "estimator.accel_noise": low})
+    fine = tune.Candidate(1, {"estimator.kind": "kalman", "estimator.accel_noise": 5.0})
+    tune.linear_pass(raw, base, [bad, fine], prepared, tune.SWING_BOUND)
+    assert bad.screen == "failed" and "error" in bad.linear
+    assert "growth_rate_per_s" in fine.linear  # the next candidate was analysed
