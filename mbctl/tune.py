@@ -221,10 +221,10 @@ def _has_angle_weight() -> bool:
 
 def with_midpoints(horizons, own: int) -> list[int]:
     """The rules' horizons, the study's own, and the geometric mean of each neighbouring
-    pair more than ``MID_RATIO`` apart: the rules' multiples are a factor of two apart, and
-    on the upright pendubot Np 900 (between the rules' 673 and 1345) meets every linear
-    rule at rho 1e-5 where 673 needs four times the quantisation torque (4.2 % against
-    0.64 %) and 1345 tracks worse on the plant."""
+    pair more than ``MID_RATIO`` apart: the rules' multiples are a factor of two apart. On
+    the upright pendubot (Nc 4, rho 1e-5, Kalman 1.1e-4) Np 900, between the rules' 673 and
+    1345, decays at 1.13 /s with 0.64 % quantisation torque, against 0.84 /s and 2.3 % at
+    673 (on the plant, though, the midpoint 951's candidates tracked worse than 673's)."""
     hs = sorted(set(int(h) for h in horizons))
     out = set(hs) | {int(own)}
     for a, b in zip(hs, hs[1:]):
@@ -926,7 +926,8 @@ def plot_pareto(result: TuneResult, path: Path) -> Path:
                         xytext=(3, 3), textcoords="offset points")
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
+        if ax.get_legend_handles_labels()[0]:  # (every candidate diverged: nothing to label)
+            ax.legend(fontsize=8)
     axes[1].set_xlabel("RMS torque [N m]")
     axes[0].set_title(f"mbctl tune {result.config.name}: {result.controller}, {len(run)} candidates x "
                       f"{result.seeds} seeds (means over seeds)")
