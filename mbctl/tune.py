@@ -132,7 +132,26 @@ LINEAR_BUDGET_S = 150.0  # wall-time budget of the linear pass [s]
 MAX_WEIGHT = 0.25  # weight of the max error in the objective [-]
 SEED_ANGLE_NOISE = 1e-5  # [rad]
 LOW_ACCEL_NOISE = 1.0  # the extra Kalman estimate's process noise [rad/s^2]
-TUNE_SPEED_ESTIMATES = tuple(SPEED_ESTIMATES) + (("kalman", LOW_ACCEL_NOISE),)
+
+
+def _interleaved(estimates) -> tuple:
+    """Differentiators (fastest filter first) and Kalman filters (lowest noise first), in
+    turn."""
+    diff = sorted((e for e in estimates if e[0] == "differentiator"), key=lambda e: -e[1])
+    kal = sorted((e for e in estimates if e[0] == "kalman"), key=lambda e: e[1])
+    out = []
+    for i in range(max(len(diff), len(kal))):
+        out += [x[i] for x in (diff, kal) if i < len(x)]
+    return tuple(out)
+
+
+# The rules' estimates and the low-noise Kalman filter, interleaved by kind (the 50 Hz
+# differentiator, the lowest-noise Kalman filter, the next differentiator, ...): the grid is
+# walked coarse to fine, one axis step at a time, and the linear pass may stop early
+# (ENOUGH_FACTOR), so the first step along this axis must reach a Kalman filter. In the
+# rules' order (the three differentiators first) the two-link arm's tune stopped with
+# differentiators only, and 15 of its 16 plant candidates swung at rest above the bound.
+TUNE_SPEED_ESTIMATES = _interleaved(tuple(SPEED_ESTIMATES) + (("kalman", LOW_ACCEL_NOISE),))
 RELIN_TWINS = 4  # relinearised twins of a plant pass with no feasible candidate
 RELIN_SEGMENTS = 50  # models along the move of a relinearised twin [-]
 DEFAULT_BUDGET = 12

@@ -59,6 +59,12 @@ def test_a_hanging_arm_s_grid_starts_without_the_angle_weight():
     grid = tune.candidate_grid(base, prepared, set())
     assert grid[1].pa_factor == 0.0 and grid[1].keys["mpc.passive_angle_weight"] == 0.0
     assert grid[1].keys["estimator.kind"] == tune.TUNE_SPEED_ESTIMATES[0][0]
+    # the first step along the estimate axis reaches a Kalman filter (the lowest noise): the
+    # linear pass may stop before the finer steps
+    kinds = [k for k, _ in tune.TUNE_SPEED_ESTIMATES]
+    assert kinds[:2] == ["differentiator", "kalman"] and sorted(kinds) == sorted(k for k, _ in
+                                                                                  (*rules.SPEED_ESTIMATES, ("kalman", 0)))
+    assert tune.TUNE_SPEED_ESTIMATES[1] == ("kalman", tune.LOW_ACCEL_NOISE)
 
 
 def test_kalman_noise_for_a_bandwidth_scales_with_the_encoder(upright):
