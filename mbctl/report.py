@@ -12,7 +12,8 @@
 
 Figures are drawn with matplotlib's Agg canvas on ``matplotlib.figure.Figure`` objects (no
 pyplot, no global state, no display needed). matplotlib is imported only when a report is
-written, so ``import mbctl`` stays light. Units: time s, outputs and errors mm, torque N m.
+written, so ``import mbctl`` stays light. Units: time s, outputs and errors mm, torque N m
+(a prismatic joint's force N, from summary.json's ``effort_units``).
 """
 
 from __future__ import annotations
@@ -96,6 +97,24 @@ class Run:
     def n_out(self) -> int:
         return len(self.output_labels)
 
+    def effort_unit(self, i: int) -> str:
+        """The unit of input ``i``: "N m" (a revolute joint's motor) or "N" (a prismatic
+        one's), from summary.json (older runs: the analysis' record, else "N m")."""
+        units = self.summary.get("effort_units") or (self.summary.get("analysis") or {}).get("effort_units") or []
+        return units[i] if i < len(units) else "N m"
+
+    def effort_label(self) -> str:
+        """The unit of the torque metrics (the largest over every input): "N m", "N", or
+        "N m or N" for an arm with both kinds of inputs."""
+        n_in = next(iter(self.controllers.values())).tau.shape[1]
+        units = {self.effort_unit(i) for i in range(n_in)} or {"N m"}
+        return units.pop() if len(units) == 1 else "N m or N"
+
+    def joint_unit(self, i: int) -> str:
+        """The unit of coordinate ``i``: "rad", or "m" on a prismatic joint."""
+        units = self.summary.get("joint_units") or []
+        return units[i] if i < len(units) else "rad"
+
 
 # ------------------------------------------------------------------------------ reading
 def _not_a_run(run_dir: Path, why: str) -> ConfigError:
@@ -113,6 +132,9 @@ def _output_labels(metrics: dict, n_out: int) -> tuple[str, ...]:
     if len(labels) == n_out:
         return tuple(labels)
     return ("y",) if n_out == 1 else tuple(f"y{j + 1}" for j in range(n_out))
+
+
+EFFORT_UNITS = ("N m", "N")  # a revolute joint's motor torque, a prismatic joint's force
 
 
 MAX_NAME_BYTES = 200  # a controller's name names its files: <name>.npz, <name>.rrd
@@ -146,6 +168,8 @@ _SUMMARY_FIELDS = {
     "complete": ("true or false", lambda v: isinstance(v, bool)),
     "unfinished": ("a list of names", lambda v: isinstance(v, list) and all(isinstance(x, str) for x in v)),
     "analysis": ("an object or null", lambda v: v is None or isinstance(v, dict)),
+    "effort_units": ('a list of "N m" or "N"', lambda v: isinstance(v, list) and all(x in EFFORT_UNITS for x in v)),
+    "joint_units": ('a list of "rad" or "m"', lambda v: isinstance(v, list) and all(x in ("rad", "m") for x in v)),
 }
 _ANALYSIS_FIELDS = {
     "controller": ("a string", lambda v: isinstance(v, str)),
@@ -155,6 +179,7 @@ _ANALYSIS_FIELDS = {
     "spectral_radius": ("a number or null", lambda v: v is None or _is_number(v)),
     "dominant_hz": ("a number or null", lambda v: v is None or _is_number(v)),
     "growth_rate_per_s": ("a number or null", lambda v: v is None or _is_number(v)),
+    "effort_units": ('a list of "N m" or "N"', lambda v: isinstance(v, list) and all(x in EFFORT_UNITS for x in v)),
 }
 
 
@@ -290,6 +315,11 @@ def load_run(run_dir: Path) -> Run:
         if (c.q is None) != (first.q is None) or (c.q is not None and c.q.shape[1] != first.q.shape[1]) \
                 or c.passive != first.passive:
             raise _not_a_run(run_dir, f"{name}.npz has other joints than {first.name}.npz")
+    for key, n in (("effort_units", first.tau.shape[1]), ("joint_units", None if first.q is None else first.q.shape[1])):
+        units = summary.get(key)
+        if units is not None and n is not None and len(units) != n:
+            raise _not_a_run(run_dir, f"summary.json {key} has {len(units)} units; the run has {n} "
+                             + ("inputs" if key == "effort_units" else "joints"))
     study = None
     study_path = run_dir / "study.toml"
     if study_path.is_file() and is_inside(study_path, run_dir):
@@ -389,7 +419,9 @@ def plot_torque(run: Run, path: Path) -> Path:
         for name, c in run.controllers.items():
             _plot_torque(ax, c, i, colours[name], name)
         ax.axhline(0.0, color="0.5", lw=0.8)
-        ax.set_ylabel("motor torque τ [N m]" if n_in == 1 else f"τ{i + 1} [N m]")
+        unit = run.effort_unit(i)
+        what = "motor torque τ" if unit == "N m" else "motor force F"
+        ax.set_ylabel(f"{what} [{unit}]" if n_in == 1 else f"{'τ' if unit == 'N m' else 'F'}{i + 1} [{unit}]")
         ax.grid(True, alpha=0.3)
         ax.legend(loc="best", fontsize=8)
     axes[0].set_title(_title(run, "applied motor torque"))
@@ -418,7 +450,7 @@ def plot_passive(run: Run, path: Path) -> Path:
         if isinstance(rest_s, (int, float)) and rest_s > 0:
             ax.axvspan(first.t[-1] - rest_s, first.t[-1], color="0.9", zorder=0)
         joint = first.joint_names[i] if i < len(first.joint_names) else f"q{i}"
-        ax.set_ylabel(f"{joint} [rad]")
+        ax.set_ylabel(f"{joint} [{run.joint_unit(i)}]")
         ax.grid(True, alpha=0.3)
         ax.legend(loc="best", fontsize=8)
     axes[0].set_title(_title(run, "passive joints (final rest shaded)"))
@@ -469,7 +501,7 @@ def plot_band(run: Run, path: Path) -> Path:
                          f"{name}: τ" if c.tau.shape[1] == 1 else f"τ{i + 1}")
         ax.axhline(0.0, color="0.5", lw=0.8)
         ax.set_title("applied motor torque")
-        ax.set_ylabel("motor torque τ [N m]")
+        ax.set_ylabel(f"motor torque τ [{run.effort_label()}]")
         ax.set_xlabel("time t [s]")
         ax.grid(True, alpha=0.3)
         ax.legend(loc="best", fontsize=8)
@@ -546,7 +578,8 @@ def render_markdown(run: Run, figures: list[str]) -> str:
     lines.append(f"- source: `{source}`" if source else
                  "- source: none recorded (a bare URDF or a study built in code)")
     lines += ["", "## Metrics", ""]
-    header = ["controller"] + [h for _, h, _ in TABLE_COLUMNS]
+    effort = run.effort_label()  # N m for motors on revolute joints, N for prismatic ones
+    header = ["controller"] + [h.replace("[N m]", f"[{effort}]") for _, h, _ in TABLE_COLUMNS]
     lines.append("| " + " | ".join(header) + " |")
     lines.append("|" + "|".join([":---"] + ["---:"] * len(TABLE_COLUMNS)) + "|")
     for name, c in run.controllers.items():

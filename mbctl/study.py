@@ -273,6 +273,7 @@ def run_study(
 
     analysis = []
     finished: dict = {}  # name -> metrics, as each controller finishes
+    units: dict = {}  # each input's effort unit and each joint's coordinate unit (for report)
 
     def summary_of(metrics: dict, n_steps: int) -> dict:
         return {
@@ -283,9 +284,13 @@ def run_study(
             "ts": config.ts,
             "controllers": metrics,
             "analysis": analysis[0].to_dict() if analysis and analysis[0] is not None else None,
+            **units,
         }
 
     def write(name, res, plant_robot):
+        if not units:  # N m and rad on a revolute joint, N and m on a prismatic one
+            units["effort_units"] = [plant_robot.unit(int(i), "effort") for i in plant_robot.actuated]
+            units["joint_units"] = [plant_robot.unit(i, "q") for i in range(plant_robot.n)]
         _write(rundir.staging / f"{name}.npz", lambda p: save_npz(res, p))
         if record:
             _write(rundir.staging / f"{name}.rrd", lambda p: write_recording(res, p, config, plant_robot))

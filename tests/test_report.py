@@ -17,7 +17,7 @@ import matplotlib  # noqa: F401, E402  (a dependency of mbctl: a missing one fai
 from PIL import Image  # noqa: E402  (installed with matplotlib)
 
 from mbctl.errors import ConfigError  # noqa: E402
-from mbctl.report import DPI, FIGSIZE, load_run, write_report  # noqa: E402
+from mbctl.report import DPI, FIGSIZE, load_run, render_markdown, write_report  # noqa: E402
 from mbctl.study import run_study, study_from_dict  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -224,3 +224,41 @@ def test_the_report_states_the_analysis_status_as_it_is(paper_run, tmp_path, sta
     write_report(run)
     md = (run / "report.md").read_text()
     assert f"The linear closed loop of {summary['analysis']['controller']} {verdict}" in md
+
+
+def test_a_prismatic_cart_s_force_is_labelled_in_newtons(tmp_path):
+    """Issue 20: report.md and the figures label a prismatic joint's input in N and its
+    coordinate in m (the units by joint kind of mbctl.robot.UNITS, kept in summary.json)."""
+    cart = ROOT / "robots" / "cartpole.urdf"
+    config = study_from_dict({"study": {"robot": str(cart), "duration": 0.1}}, None)
+    out = tmp_path / "cart"
+    run_study(config, ["std"], out, record=False)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["effort_units"] == ["N"] and summary["joint_units"] == ["m", "rad"]
+    write_report(out)
+    md = (out / "report.md").read_text()
+    assert "| max abs tau [N] | RMS tau [N] |" in md and "[N m]" not in md
+    run = load_run(out)
+    assert (run.effort_unit(0), run.effort_label(), run.joint_unit(0), run.joint_unit(1)) == ("N", "N", "m", "rad")
+    # a run of an older mbctl (no units in summary.json) keeps N m, or the analysis' record
+    del summary["effort_units"], summary["joint_units"]
+    (out / "summary.json").write_text(json.dumps(summary))
+    assert load_run(out).effort_label() == ("N" if (summary.get("analysis") or {}).get("effort_units") else "N m")
+    # a damaged unit list is refused, naming the field, before anything is written
+    for bad, why in ((["N m", "N"], "effort_units has 2 units; the run has 1 inputs"),
+                     (["furlongs"], 'effort_units = ["furlongs"]; expected a list of "N m" or "N"')):
+        (out / "summary.json").write_text(json.dumps({**summary, "effort_units": bad}))
+        with pytest.raises(ConfigError, match=re.escape(why)):
+            write_report(out)
+
+
+def test_a_two_input_arm_of_both_kinds_says_both_units(paper_run, tmp_path):
+    run_dir = tmp_path / "run"
+    shutil.copytree(paper_run, run_dir)
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["effort_units"] == ["N m"]
+    run = load_run(run_dir)
+    run.summary["effort_units"] = ["N m", "N"]
+    for c in run.controllers.values():
+        c.tau = np.column_stack([c.tau, c.tau])
+    assert run.effort_label() == "N m or N" and "| max abs tau [N m or N] |" in render_markdown(run, [])
