@@ -8,6 +8,7 @@ on first use (PEP 562 ``__getattr__``): ``mbctl.Robot`` imports :mod:`mbctl.robo
 from __future__ import annotations
 
 import importlib
+import importlib.util
 import os as _os
 import sys as _sys
 
@@ -63,7 +64,6 @@ _EXPORTS = {
     "load_study": "mbctl.study",
     "study_from_dict": "mbctl.study",
     "run_study": "mbctl.study",
-    "simulate": "mbctl.study",
     "prepare": "mbctl.build",
     "analyze_study": "mbctl.preflight",
     "run_sweep": "mbctl.sweep",
@@ -75,6 +75,11 @@ __all__ = ["__version__", *_EXPORTS]
 def __getattr__(name: str):
     module = _EXPORTS.get(name)
     if module is None:
+        # a submodule, imported on first use: ``mbctl.simulate`` is the module
+        # mbctl.simulate (the closed loop) before and after any ``import mbctl.simulate``,
+        # as the import system binds it (no export may share a submodule's name)
+        if not name.startswith("_") and importlib.util.find_spec(f"{__name__}.{name}") is not None:
+            return importlib.import_module(f"{__name__}.{name}")
         raise AttributeError(f"module 'mbctl' has no attribute {name!r}")
     value = getattr(importlib.import_module(module), name)
     globals()[name] = value  # later look-ups skip __getattr__

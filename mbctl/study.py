@@ -53,6 +53,7 @@ from mbctl.preflight import preflight
 from mbctl.recording import write_recording
 from mbctl.robot import Robot, Sidecar, default_sidecar_path, resolve_urdf
 from mbctl.rundir import RunDirectory, RunDirectoryError, interrupted
+from mbctl.simulate import failed_run, run_closed_loop
 from mbctl.studyconfig import (  # noqa: F401 - re-exported: the study's config stage
     CORE_SECTIONS,
     DEFAULT_CONTROLLERS,
@@ -146,10 +147,6 @@ def simulate(config: StudyConfig, controllers: list[str] | None = None, *, horiz
     start of every run, so a reused one runs exactly as a new one. Not thread-safe: one
     dict per thread.
     """
-    # lazy: importing the module mbctl.simulate binds the package attribute mbctl.simulate to
-    # it, which would hide this function, exported as mbctl.simulate (mbctl/__init__.py)
-    from mbctl.simulate import failed_run, run_closed_loop
-
     controllers = check_controllers(config, controllers)
     entry = None
     if reuse is not None:
