@@ -7,6 +7,11 @@ held (ZOH). The tracking error is e(k) = r(k) - y_true(k), on the true tip.
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
+import math
+import threading
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -149,8 +154,8 @@ def run_closed_loop(
     if plugin is None:
         ctrl.reset(sen.q_meas, sen.v_est, u_prev=u0, n_steps=n_steps, horizon_every=horizon_every)
     else:  # a plugin runs sandboxed: whatever it does is its own outcome
-        _sandboxed(plugin, "reset", ctrl.reset, sen.q_meas, sen.v_est, u_prev=u0, n_steps=n_steps,
-                   horizon_every=horizon_every)
+        _sandboxed(plugin, "reset", _watched(plugin, "reset", ctrl.reset), sen.q_meas, sen.v_est, u_prev=u0,
+                   n_steps=n_steps, horizon_every=horizon_every)
         step = guard_step(ctrl.step, n_in, plugin)
 
     X = np.empty((n_steps, 2 * n))  # true [q; v] per step
@@ -209,10 +214,124 @@ def run_closed_loop(
 
 
 # ------------------------------------------------------------------------------ plugins, sandboxed
-# A plugin's step may take this long [s] before its run is failed (checked when it
-# returns); slow plugins run, with progress at least every PROGRESS_EVERY_S.
+# A plugin's step (or reset) may take this long [s] before its run is failed; slow plugins
+# run, with progress at least every PROGRESS_EVERY_S. A sweep sends its own value to the
+# workers (step_limit).
 PLUGIN_STEP_LIMIT_S = 10.0
 PROGRESS_EVERY_S = 2.0
+# a step that ignores the stop (blocked outside Python) for this long after its limit is
+# abandoned by a sweep's worker (stuck_call) [s]
+STUCK_GRACE_S = 2.0
+
+_LIMIT = threading.local()  # this thread's step limit, when a sweep's task sets one
+
+
+def step_limit() -> float:
+    """The time a plugin's step may take in this thread [s]: PLUGIN_STEP_LIMIT_S, or what
+    :func:`limited` set (a sweep's task: the value of the process that started the sweep)."""
+    return getattr(_LIMIT, "value", None) or PLUGIN_STEP_LIMIT_S
+
+
+@contextlib.contextmanager
+def limited(seconds: float):
+    """Plugin steps in this thread may take ``seconds`` while the block runs."""
+    previous = getattr(_LIMIT, "value", None)
+    _LIMIT.value = seconds
+    try:
+        yield
+    finally:
+        _LIMIT.value = previous
+
+
+def _raise_in(ident: int, exc_type) -> None:
+    """Raise ``exc_type`` in thread ``ident`` at its next Python instruction (None: take
+    back one that is still pending)."""
+    ctypes.pythonapi.PyThreadState_SetAsyncExc(ctypes.c_ulong(ident),
+                                               ctypes.py_object(exc_type) if exc_type else None)
+
+
+class _Slot:
+    """One thread's plugin call under watch: ``what`` ("step 7") until ``deadline``."""
+
+    __slots__ = ("ident", "plugin", "what", "limit", "deadline", "fired", "next_fire")
+
+    def __init__(self, ident: int, plugin: str):
+        self.ident, self.plugin, self.what, self.limit = ident, plugin, "", 0.0
+        self.deadline, self.fired, self.next_fire = math.inf, 0.0, 0.0
+
+    def arm(self, what: str, limit: float) -> None:
+        self.what, self.limit, self.fired, self.next_fire = what, limit, 0.0, 0.0
+        self.deadline = time.monotonic() + limit
+
+    def disarm(self) -> None:
+        with _WATCHDOG.lock:  # the watchdog fires under this lock: none is pending after it
+            self.deadline = math.inf
+            if self.fired:
+                self.fired = 0.0
+                _raise_in(self.ident, None)
+
+
+class _Watchdog:
+    """One daemon thread per process, started by the first plugin that runs outside the
+    main thread (a Dask worker's thread has no SIGALRM): a plugin call past its deadline
+    gets :class:`_StepTimeout` raised into its thread, again every second while it
+    catches it."""
+
+    POLL_S = 0.05
+
+    def __init__(self):
+        self.lock = threading.Lock()
+        self.slots: dict = {}  # thread ident -> _Slot
+        self._thread = None
+
+    def slot(self, plugin: str) -> _Slot:
+        ident = threading.get_ident()
+        with self.lock:
+            slot = self.slots[ident] = _Slot(ident, plugin)
+            if self._thread is None or not self._thread.is_alive():
+                self._thread = threading.Thread(target=self._run, name="mbctl-plugin-watchdog", daemon=True)
+                self._thread.start()
+        return slot
+
+    def stuck(self, ident: int):
+        """(the plugin, what it is doing, its limit [s], seconds past the deadline) of
+        thread ``ident``'s plugin call past its deadline, or None."""
+        slot = self.slots.get(ident)
+        if slot is None or slot.deadline == math.inf:
+            return None
+        late = time.monotonic() - slot.deadline
+        return (slot.plugin, slot.what, slot.limit, late) if late > 0 else None
+
+    def _run(self) -> None:
+        while True:
+            time.sleep(self.POLL_S)
+            now = time.monotonic()
+            with self.lock:
+                alive = {t.ident for t in threading.enumerate()}
+                for ident in [i for i in self.slots if i not in alive]:
+                    del self.slots[ident]
+                for slot in self.slots.values():
+                    if now >= slot.deadline and now >= slot.next_fire:
+                        slot.fired = slot.fired or now
+                        slot.next_fire = now + 1.0
+                        _raise_in(slot.ident, _StepTimeout)
+
+
+_WATCHDOG = _Watchdog()
+
+
+def stuck_call(ident: int, grace_s: float | None = None):
+    """Why thread ``ident`` is to be given up: a plugin call that has ignored the stop
+    for ``grace_s`` (STUCK_GRACE_S) past its limit (blocked outside Python: a sleep, a
+    lock, a C library), as one line naming the plugin; else None."""
+    state = _WATCHDOG.stuck(ident)
+    grace = STUCK_GRACE_S if grace_s is None else grace_s
+    if state is None or state[3] < grace:
+        return None
+    plugin, what, limit, late = state
+    return (f"{plugin}: {what} did not return within {limit:g} s, the time a step may take "
+            f"(mbctl.simulate.PLUGIN_STEP_LIMIT_S), and ignored the stop for {late:.0f} s more "
+            "(blocked outside Python)")
 
 
 class ControllerFault(SimulationError):
@@ -230,22 +349,51 @@ def _sandboxed(plugin: str, what: str, call, *args, **kwargs):
     """``call(*args, **kwargs)``; anything it raises but Ctrl-C is that plugin's failure."""
     try:
         return call(*args, **kwargs)
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, ControllerFailed):
         raise
     except BaseException as exc:  # noqa: BLE001 - SystemExit too: a plugin cannot end mbctl
         raise ControllerFailed(f"{plugin}: {what} raised {_exc_text(exc)}") from None
 
 
+def _watched(plugin: str, what: str, call):
+    """``call`` under the step limit: outside the main thread, one that does not return
+    in time is stopped as a step is (its outcome says ``what`` did not return)."""
+    if threading.current_thread() is threading.main_thread():
+        return call  # a study: a reset that never returns is the user's Ctrl-C
+
+    def watched(*args, **kwargs):
+        slot = _WATCHDOG.slot(plugin)
+        try:
+            try:
+                slot.arm(what, step_limit())
+                return call(*args, **kwargs)
+            finally:
+                slot.disarm()
+        except _StepTimeout:
+            slot.disarm()
+            raise ControllerFailed(f"{plugin}: {what} did not return within {step_limit():g} s, the time a step "
+                                   "may take (mbctl.simulate.PLUGIN_STEP_LIMIT_S)") from None
+
+    return watched
+
+
 def guard_step(step, n_in: int, plugin: str, limit_s: float | None = None):
     """``step`` (a plugin's) wrapped so that a broken contract is a :class:`ControllerFault`
     naming ``plugin``: an exception, None, a command that is not ``n_in`` finite numbers,
-    or a step longer than ``limit_s`` [s] (PLUGIN_STEP_LIMIT_S). Returns a float array of
-    shape (n_in,). Built-in controllers are not wrapped (no cost in their loop)."""
+    or a step longer than ``limit_s`` [s] (:func:`step_limit`). Returns a float array of
+    shape (n_in,). Built-in controllers are not wrapped (no cost in their loop).
+
+    A step that does not return within the limit is stopped: in the main thread by a
+    real-time alarm (SIGALRM), in any other thread (a Dask worker's) by the
+    :class:`_Watchdog`, which raises the stop into the step's thread; a step blocked
+    outside Python, which neither can stop, is left to :func:`stuck_call` (a sweep's
+    worker abandons its thread and is restarted, see :func:`mbctl.sweep.run_cases`)."""
     import time as _time
 
-    limit = PLUGIN_STEP_LIMIT_S if limit_s is None else limit_s
+    limit = step_limit() if limit_s is None else limit_s
     clock = _time.perf_counter
     alarm = _step_alarm(limit)  # in the main thread: a step that never returns is stopped too
+    slot = None if alarm is not None else _WATCHDOG.slot(plugin)  # any other thread
 
     def guarded(k, q_meas, v_est):
         t0 = clock()
@@ -254,10 +402,16 @@ def guard_step(step, n_in: int, plugin: str, limit_s: float | None = None):
                 with alarm:
                     u = step(k, q_meas, v_est)
             else:
-                u = step(k, q_meas, v_est)
+                try:
+                    slot.arm(f"step {k}", limit)
+                    u = step(k, q_meas, v_est)
+                finally:
+                    slot.disarm()
         except KeyboardInterrupt:
             raise
         except _StepTimeout:
+            if slot is not None:
+                slot.disarm()  # (the stop may have come in the first disarm)
             raise ControllerFault(f"{plugin}: step {k} did not return within {limit:g} s, the time a step may "
                                   "take (mbctl.simulate.PLUGIN_STEP_LIMIT_S)") from None
         except BaseException as exc:  # noqa: BLE001

@@ -33,11 +33,12 @@ from pathlib import Path
 import numpy as np
 
 from mbctl._localcluster import local_cluster
-from mbctl.controllers import CONTROLLERS
+from mbctl import simulate as closed_loop
+from mbctl.controllers import CONTROLLERS, plugin_of
 from mbctl._util import atomic_write, tomllib
 from mbctl.errors import ConfigError, MbctlError
 from mbctl.robot import Robot
-from mbctl.simulate import METRIC_KEYS
+from mbctl.simulate import METRIC_KEYS, limited, stuck_call
 from mbctl.study import simulate
 from mbctl.studyconfig import controller_side_key, study_from_dict
 
@@ -218,15 +219,68 @@ def _task_error_text(exc: BaseException) -> str:
     return " ".join(text.split())
 
 
-def run_case(config, case_id: int, overrides: dict, controllers: list[str]) -> list[dict]:
+def run_case(config, case_id: int, overrides: dict, controllers: list[str], *, state: dict | None = None,
+             reuse: dict | None = None) -> list[dict]:
     """One case on a worker: a row per controller, each with its own outcome. Never raises.
 
     ``config`` is the case's resolved :class:`~mbctl.study.StudyConfig` with its robot text.
     A controller that cannot be built or run fails alone: the others keep their metrics.
     Output that C libraries print on the process's stdout (LAPACK's "On entry to ...")
-    goes to stderr, so the client's stdout stays clean when workers share it."""
+    goes to stderr, so the client's stdout stays clean when workers share it.
+    ``state`` (optional) is filled as the case runs (see :func:`_case_rows`); ``reuse``
+    is what consecutive cases share (default: this thread's)."""
+    state = _new_state() if state is None else state
     with _c_stdout_to_stderr():
-        return _run_case(config, case_id, overrides, controllers)
+        _run_case(config, controllers, state, _reuse_cache() if reuse is None else reuse)
+    return _case_rows(state, case_id, overrides, controllers)
+
+
+def _new_state() -> dict:
+    """What a case has so far: results (name -> RunResult), errors (name -> text), the
+    pre-flight analysis, and when it started."""
+    return {"results": {}, "errors": {}, "analysis": [], "t0": time.perf_counter()}
+
+
+def run_case_watched(config, case_id: int, overrides: dict, controllers: list[str],
+                     limit_s: float | None = None) -> tuple[list[dict], bool]:
+    """:func:`run_case` in a helper thread that this one watches (a Dask worker's task
+    with plugin controllers): a plugin call blocked outside Python past its limit, which
+    the watchdog cannot stop (:func:`mbctl.simulate.stuck_call`), is that controller's
+    failed outcome; its thread is abandoned, the controllers after it run in a new one.
+    Returns (rows, whether a thread was abandoned: the worker is to be restarted)."""
+    state, names, abandoned = _new_state(), list(controllers), False
+    reuse = _reuse_cache()
+    limit = limit_s or None
+    while names:
+        done = threading.Event()
+
+        def target(names=names, reuse=reuse):
+            try:
+                with limited(limit) if limit else contextlib.nullcontext():
+                    run_case(config, case_id, overrides, names, state=state, reuse=reuse)
+            finally:
+                done.set()
+
+        thread = threading.Thread(target=target, name=f"mbctl-case-{case_id}", daemon=True)
+        thread.start()
+        why = None
+        while not done.wait(0.1):
+            why = stuck_call(thread.ident)
+            if why:
+                break
+        if why is None:
+            break
+        # the thread is stuck in a plugin: given up (it dies with the worker's restart)
+        abandoned = True
+        current = next((n for n in names if n not in state["results"]), None)
+        if current is None:
+            break
+        state["errors"][current] = (f"{why}; its thread was abandoned and the Dask worker {_worker_address()} "
+                                    "is restarted")
+        names = [n for n in names if n not in state["results"] and n != current]
+        state = {**state, "results": dict(state["results"]), "errors": dict(state["errors"])}
+        reuse = _REUSE.cache = {}  # the stuck controller may be in it
+    return _case_rows(state, case_id, overrides, controllers), abandoned
 
 
 _REUSE = threading.local()  # per worker thread: what cases of the same controller side share
@@ -243,11 +297,20 @@ def _reuse_cache() -> dict:
     return cache
 
 
-def run_cases(batch: list, controllers: list[str]) -> list[dict]:
+RESTART = "_restart_worker"  # a row key: the worker that ran it is to be restarted
+
+
+def run_cases(batch: list, controllers: list[str], limit_s: float | None = None) -> list[dict]:
     """Several cases in one task: ``batch`` is [(config, case_id, overrides), ...]; the
-    rows of every case, each case with its own outcomes (see :func:`run_case`)."""
+    rows of every case, each case with its own outcomes (see :func:`run_case`).
+
+    With plugin controllers, off the main thread (a Dask worker), each case runs watched
+    (:func:`run_case_watched`; ``limit_s``: the time a plugin step may take, the sweeping
+    process's PLUGIN_STEP_LIMIT_S); a case whose plugin had to be abandoned marks its rows
+    with RESTART (the worker's address) for the client to restart that worker."""
     missing = [c for c in controllers if c not in CONTROLLERS]
     present = [c for c in controllers if c not in missing]
+    watch = any(plugin_of(c) for c in present) and threading.current_thread() is not threading.main_thread()
     why = {}
     if missing:  # a plugin installed where the sweep started, not on this worker: its rows fail
         where = _worker_address()
@@ -256,12 +319,22 @@ def run_cases(batch: list, controllers: list[str]) -> list[dict]:
             why[name] = (f"controller {name!r} is not installed on the Dask worker {where}: install its plugin "
                          "there (as where the sweep started) and restart the worker"
                          + (f" (there, {broken})" if broken else ""))
-    rows = []
+    rows, restart = [], False
     for config, case_id, overrides in batch:
-        done = {r["controller"]: r for r in (run_case(config, case_id, overrides, present) if present else [])}
+        if not present:
+            case_rows = []
+        elif watch:
+            case_rows, abandoned = run_case_watched(config, case_id, overrides, present, limit_s)
+            restart = restart or abandoned
+        else:
+            case_rows = run_case(config, case_id, overrides, present)
+        done = {r["controller"]: r for r in case_rows}
         for name in controllers:
             rows.append(done.get(name) or {"case": case_id, **overrides, "controller": name, "status": "failed",
                                            "error": why.get(name, "no result"), **dict.fromkeys(METRICS)})
+    if restart:
+        for row in rows:
+            row[RESTART] = _worker_address()
     return rows
 
 
@@ -274,22 +347,19 @@ def _worker_address() -> str:
         return "(this process)"
 
 
-def _run_case(config, case_id, overrides, controllers):
-    t_case = time.perf_counter()
-    results: dict = {}
-    errors: dict = {}
-    analysis: list = []
+def _run_case(config, controllers, state: dict, reuse: dict) -> None:
+    results, errors, analysis = state["results"], state["errors"], state["analysis"]
 
     def keep(name, res, _plant):
         results[name] = res
 
-    reuse = _reuse_cache()
     with contextlib.suppress(Exception):  # most recently used last (a bad config fails below)
         key = controller_side_key(config)
         if key in reuse:
             reuse[key] = reuse.pop(key)
     try:
-        simulate(config, controllers, on_result=keep, on_analysis=analysis.append, reuse=reuse)
+        simulate(config, controllers, on_result=keep, on_analysis=None if analysis else analysis.append,
+                 reuse=reuse)
     except BaseException as exc:  # noqa: BLE001 - a failing case must not take the sweep down
         if isinstance(exc, KeyboardInterrupt):
             raise
@@ -302,8 +372,13 @@ def _run_case(config, case_id, overrides, controllers):
                     simulate(config, [name], on_result=keep)
                 except Exception as exc_one:  # noqa: BLE001
                     errors[name] = _error_text(exc_one)
+
+
+def _case_rows(state: dict, case_id: int, overrides: dict, controllers: list[str]) -> list[dict]:
+    """A row per controller from what the case has (:func:`_new_state`)."""
+    results, errors, analysis = state["results"], state["errors"], state["analysis"]
     base = {"case": case_id, **overrides}
-    base["case_wall_s"] = time.perf_counter() - t_case  # the whole case on its worker: set-up and every run
+    base["case_wall_s"] = time.perf_counter() - state["t0"]  # the whole case on its worker: set-up and every run
     a = analysis[0] if analysis else None  # the case's pre-flight closed-loop analysis
     base["stable"] = None if a is None else a.status == "stable"  # marginal is not stable
     base["growth_rate_per_s"] = None if a is None else _finite_or_none(a.growth_rate_per_s)
@@ -457,6 +532,11 @@ def check_scheduler(address: str, timeout: float = 5.0) -> str:
     return f"tcp://{rest}"
 
 
+def _restart_quietly(client, address: str, timeout: float) -> None:
+    with contextlib.suppress(Exception):
+        client.restart_workers([address], timeout=max(timeout, 30.0), raise_for_error=False)
+
+
 def _close_quietly(client) -> None:
     with contextlib.suppress(Exception):
         client.close(timeout=5)
@@ -570,10 +650,11 @@ def run_sweep(raw_study: dict, source: str, plan: SweepPlan, controllers: list[s
         # consecutive cases of the same controller side share) that shrink towards the
         # end, so that the workers finish together (batch_sizes).
         items = [(cfg, i, case) for i, (cfg, case) in enumerate(zip(configs, plan.cases))]
+        limit = closed_loop.PLUGIN_STEP_LIMIT_S  # this process's, sent with every task
         futures, j = {}, 0
         for size in batch_sizes(len(items), n_workers):
             batch = items[j : j + size]
-            futures[client.submit(run_cases, batch, controllers, pure=False)] = [it[1] for it in batch]
+            futures[client.submit(run_cases, batch, controllers, limit, pure=False)] = [it[1] for it in batch]
             j += size
         rows = []
         done = 0
@@ -585,8 +666,23 @@ def run_sweep(raw_study: dict, source: str, plan: SweepPlan, controllers: list[s
 
         finished: set = set()
 
+        restarted: set = set()
+
+        def restart(address) -> None:
+            """A worker whose task had to abandon a thread stuck in a plugin: restarted
+            (by its nanny; one without a nanny is shut down), in the background."""
+            if address in restarted:
+                return
+            restarted.add(address)
+            threading.Thread(target=lambda: _restart_quietly(client, address, timeout), daemon=True,
+                             name="mbctl-dask-restart").start()
+
         def finish(fut, fut_rows) -> None:
             nonlocal done
+            for row in fut_rows:
+                address = row.pop(RESTART, None)
+                if address:
+                    restart(address)
             finished.add(fut)
             rows.extend(fut_rows)
             done += len(futures[fut])

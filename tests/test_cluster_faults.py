@@ -20,6 +20,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+PLUGINS = ROOT / "tests" / "data" / "badplug"
 pytestmark = pytest.mark.slow
 TIMEOUT = 4  # the sweeps' --timeout [s]
 
@@ -37,7 +38,10 @@ def _env() -> dict:
 class Cluster:
     """A scheduler and ``n`` workers without nanny, on 127.0.0.1, in ``where``."""
 
-    def __init__(self, where: Path, n: int = 2):
+    def __init__(self, where: Path, n: int = 2, extra_path: Path | None = None):
+        env = _env()
+        if extra_path is not None:  # plugins the workers have
+            env["PYTHONPATH"] = os.pathsep.join([env["PYTHONPATH"], str(extra_path)])
         self.port = _free_port()
         self.address = f"tcp://127.0.0.1:{self.port}"
         self.scheduler = subprocess.Popen(
@@ -46,7 +50,7 @@ class Cluster:
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
         self.workers = [subprocess.Popen(
             [sys.executable, "-m", "distributed.cli.dask_worker", self.address, "--nthreads", "1", "--no-nanny",
-             "--no-dashboard", "--host", "127.0.0.1"], cwd=where, env=_env(),
+             "--no-dashboard", "--host", "127.0.0.1"], cwd=where, env=env,
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True) for _ in range(n)]
         self._wait_for(n)
 
@@ -243,9 +247,8 @@ def test_a_stalled_handshake_times_out_at_the_timeout(tmp_path):
 def test_a_plugin_missing_on_a_worker_is_a_failed_row_naming_the_worker(cluster, tmp_path):
     """The sweep's process has the plugin (tests/data/badplug on its path); the workers,
     started without it, do not."""
-    plugins = ROOT / "tests" / "data" / "badplug"
     study = _study(tmp_path)
-    env = {**_env(), "PYTHONPATH": os.pathsep.join([str(ROOT), str(plugins)])}
+    env = {**_env(), "PYTHONPATH": os.pathsep.join([str(ROOT), str(PLUGINS)])}
     proc = subprocess.run(
         [sys.executable, "-m", "mbctl.cli", "sweep", str(study), "--vary", "plant.payload_scale=0.9,1.1", "--ctrl",
          "std", "--ctrl", "p_good", "--scheduler", cluster.address, "--timeout", str(TIMEOUT), "--out",
@@ -257,3 +260,43 @@ def test_a_plugin_missing_on_a_worker_is_a_failed_row_naming_the_worker(cluster,
     assert [r["status"] for r in rows if r["controller"] == "std"] == ["ok", "ok"]  # the others run
     assert all("controller 'p_good' is not installed on the Dask worker tcp://127.0.0.1:" in r["error"]
                for r in missing)
+
+
+@pytest.fixture
+def plugin_cluster(tmp_path):
+    """Two workers without nanny that have the broken plugins of tests/data/badplug."""
+    where = tmp_path / "cluster"
+    where.mkdir()
+    c = Cluster(where, extra_path=PLUGINS)
+    yield c
+    c.stop()
+
+
+def test_a_plugin_step_that_never_returns_on_a_worker_is_a_failed_row(plugin_cluster, tmp_path):
+    """p_hangs loops in Python for ever (the watchdog stops it at the limit, in its worker's
+    thread); p_blocks waits on a lock for ever (its thread is given up after the grace and
+    its worker restarted: without a nanny, shut down). Every row comes back: std ok,
+    the two plugins failed, named."""
+    env = {**_env(), "PYTHONPATH": os.pathsep.join([str(ROOT), str(PLUGINS)])}
+    t0 = time.monotonic()
+    proc = subprocess.run(
+        [sys.executable, "-m", "mbctl.cli", "sweep", str(_study(tmp_path)), "--vary", "plant.payload_scale=0.9,1.1",
+         "--ctrl", "std", "--ctrl", "p_hangs", "--ctrl", "p_blocks", "--ctrl", "p_good", "--scheduler",
+         plugin_cluster.address, "--timeout", str(TIMEOUT), "--out", str(tmp_path / "o")],
+        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=400)
+    elapsed = time.monotonic() - t0
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
+    rows = _rows(tmp_path / "o" / "sweep.csv")
+    status = {(r["case"], r["controller"]): r["status"] for r in rows}
+    assert status == {(c, n): ("ok" if n in ("std", "p_good") else "failed") for c in ("0", "1")
+                      for n in ("std", "p_hangs", "p_blocks", "p_good")}, rows
+    by = {(r["case"], r["controller"]): r["error"] for r in rows}
+    for case in ("0", "1"):
+        assert by[case, "p_hangs"].startswith("plugin controller 'p_hangs' (entry point p_hangs = 'badplug:hangs'): "
+                                              "step 5 did not return within 10 s"), by[case, "p_hangs"]
+        blocked = by[case, "p_blocks"]
+        assert blocked.startswith("plugin controller 'p_blocks' (entry point p_blocks = 'badplug:blocks'): "
+                                  "step 5 did not return within 10 s"), blocked
+        assert "blocked outside Python" in blocked and "the Dask worker tcp://127.0.0.1:" in blocked
+    assert json.loads((tmp_path / "o" / "sweep.json").read_text())["complete"] is True
+    assert elapsed < 200

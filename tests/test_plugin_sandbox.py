@@ -194,3 +194,73 @@ def test_a_step_that_never_returns_is_stopped_at_the_limit():
     import signal
 
     assert signal.getitimer(signal.ITIMER_REAL)[0] == 0 and signal.getsignal(signal.SIGALRM) == signal.SIG_DFL
+
+
+def _in_a_thread(fn):
+    """fn() in a thread that is not the main one (as a Dask worker's), its outcome back."""
+    import threading
+
+    out = {}
+
+    def run():
+        try:
+            out["value"] = fn()
+        except BaseException as exc:  # noqa: BLE001
+            out["exc"] = exc
+
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    return thread, out
+
+
+def test_a_step_that_never_returns_in_a_worker_thread_is_stopped_at_the_limit():
+    """No SIGALRM outside the main thread: the watchdog raises the stop into the step's
+    thread, which its own ``except Exception`` does not swallow."""
+    def stuck(k, q, v):
+        while True:
+            try:
+                time.sleep(0.01)
+            except Exception:
+                pass
+
+    thread, out = _in_a_thread(lambda: guard_step(stuck, 1, "plugin controller 's' (module m)",
+                                                  limit_s=0.3)(2, None, None))
+    t0 = time.monotonic()
+    thread.join(10)
+    assert not thread.is_alive() and time.monotonic() - t0 < 5
+    assert isinstance(out.get("exc"), ControllerFault), out
+    assert re.match(r"plugin controller 's' \(module m\): step 2 did not return within 0\.3 s", str(out["exc"]))
+    # the thread goes on without a stop left pending: mbctl's own code after the step is safe
+    thread, out = _in_a_thread(lambda: [guard_step(lambda k, q, v: np.zeros(1), 1, "p", limit_s=0.3)(k, 0, 0)
+                                        for k in range(3)] and time.sleep(1.5) or "fine")
+    thread.join(10)
+    assert out == {"value": "fine"}
+
+
+def test_a_step_blocked_outside_python_is_reported_stuck_for_its_thread_to_be_abandoned():
+    """A step blocked in C (a lock) cannot be stopped in its thread: stuck_call says so,
+    naming the plugin, once the grace after the limit is over (a sweep's worker then gives
+    the thread up and is restarted)."""
+    import threading
+
+    from mbctl.simulate import stuck_call
+
+    release = threading.Event()
+
+    def blocked(k, q, v):
+        release.wait()
+        return np.zeros(1)
+
+    thread, out = _in_a_thread(lambda: guard_step(blocked, 1, "plugin controller 'b' (module m)",
+                                                  limit_s=0.2)(7, None, None))
+    deadline = time.monotonic() + 10
+    why = None
+    while why is None and time.monotonic() < deadline:
+        why = stuck_call(thread.ident, grace_s=0.3)
+        time.sleep(0.05)
+    assert why is not None and why.startswith("plugin controller 'b' (module m): step 7 did not return within 0.2 s")
+    assert "blocked outside Python" in why
+    release.set()  # once it returns, the pending stop ends the step as a fault
+    thread.join(10)
+    assert isinstance(out.get("exc"), ControllerFault), out
+    assert stuck_call(thread.ident) is None

@@ -1,7 +1,7 @@
 """Plugin controllers that break the contract in every way (tests/test_plugin_sandbox.py):
 found through badplug-0.1.dist-info/entry_points.txt when this folder is on sys.path."""
 
-import sys, time
+import sys, threading, time
 import numpy as np
 from mbctl.mpc import StepLog
 
@@ -23,6 +23,29 @@ class Ctrl:
             if m == "none": return None
             if m == "nan": return np.full(self.n_in, np.nan)
             if m == "exits": sys.exit(4)
+            if m == "hangs":  # a Python loop that never ends (its own except Exception swallows nothing of mbctl's)
+                while True:
+                    try:
+                        time.sleep(0.01)
+                    except Exception:
+                        pass
+            if m == "blocks":  # blocked outside Python for ever (a lock, a C call)
+                threading.Event().wait()
+            if m == "swallows":  # catches everything, even the stop, and loops on
+                while True:
+                    try:
+                        time.sleep(0.01)
+                    except BaseException:
+                        pass
+            if m == "interrupt": raise KeyboardInterrupt
+            if m == "huge": return np.zeros(10**7)
+            if m == "generator": return (x for x in self.u)
+            if m == "strings": return ["1.0"] * self.n_in
+            if m == "complex": return self.u + 1j
+            if m == "prints":
+                print("plugin says hello on stdout", k)
+            if m == "threads":
+                threading.Thread(target=time.sleep, args=(30,), daemon=False).start()
         if m == "slow": time.sleep(0.3)
         return self.u
 
@@ -33,5 +56,15 @@ def nan(ctx): return Ctrl(ctx, "nan")
 def exits(ctx): return Ctrl(ctx, "exits")
 def slow(ctx): return Ctrl(ctx, "slow")
 def good(ctx): return Ctrl(ctx, "good")
+def hangs(ctx): return Ctrl(ctx, "hangs")
+def blocks(ctx): return Ctrl(ctx, "blocks")
+def swallows(ctx): return Ctrl(ctx, "swallows")
+def interrupt(ctx): return Ctrl(ctx, "interrupt")
+def huge(ctx): return Ctrl(ctx, "huge")
+def generator(ctx): return Ctrl(ctx, "generator")
+def strings(ctx): return Ctrl(ctx, "strings")
+def complex_(ctx): return Ctrl(ctx, "complex")
+def prints(ctx): return Ctrl(ctx, "prints")
+def threads(ctx): return Ctrl(ctx, "threads")
 def factory_raises(ctx): raise RuntimeError("no factory today")
 NOT_CALLABLE = 42
