@@ -513,7 +513,8 @@ def sweep(
         plan = plan_sweep(
             raw if not source else _with_source(raw, source),
             [parse_vary(v) for v in vary or []], samples, [parse_perturb(p) for p in perturb or []], seed,
-            confirm=yes, estimate=_sweep_estimate(config, vary, samples, controllers, scheduler, workers),
+            confirm=yes, estimate=_sweep_estimate(config, [v.partition("=")[0].strip() for v in vary or []],
+                                                  controllers, scheduler, workers),
         )
         if not plan.keys:
             raise MbctlError("nothing to sweep: give --vary section.key=V1,V2 or --samples N --perturb ...")
@@ -589,25 +590,16 @@ def format_sweep(result, plan, controllers, samples, csv_path, fig) -> str:
     return "\n".join(lines)
 
 
-def _sweep_estimate(config, vary, samples, controllers, scheduler, workers) -> str:
-    """A rough wall time of a sweep, for the refusal of a very large one."""
+def _sweep_estimate(config, keys, controllers, scheduler, workers):
+    """The estimate of a sweep too large to run unasked, measured on the nominal study
+    (mbctl.sweep.estimate_wall), as a function of the case count: called only then."""
     import os
 
-    from mbctl.sweep import STEP_COST_S
-    from mbctl.trajectories import make_trajectory
+    from mbctl.sweep import changes_controllers, estimate_wall
 
-    try:
-        n_values = [len([v for v in spec.partition("=")[2].split(",") if v.strip()]) for spec in vary or []]
-        n_cases = math.prod(n_values) * max(1, samples)
-        n_steps = (config.duration or make_trajectory(config.reference).duration) / config.ts
-        n_workers = workers or (None if scheduler else os.cpu_count() or 1)
-        seconds = n_cases * len(controllers) * n_steps * STEP_COST_S / (n_workers or 1)
-    except Exception:  # noqa: BLE001 - an estimate only; the plan's own checks come next
-        return ""
-    when = f"{seconds / 3600:.1f} h" if seconds >= 3600 else f"{seconds / 60:.0f} min"
-    on = f"{n_workers} workers" if n_workers else "one worker (more divide it)"
-    return (f"{n_cases * len(controllers)} runs of {n_steps:.0f} steps, roughly {when} on {on} "
-            f"at {STEP_COST_S * 1e3:g} ms a step; ")
+    n_workers = workers or (None if scheduler else os.cpu_count() or 1)
+    side = any(changes_controllers(key) for key in keys)
+    return lambda n_cases: estimate_wall(config, controllers, n_cases, side, n_workers)
 
 
 def _fmt_param(v) -> str:

@@ -105,7 +105,55 @@ def parse_perturb(spec: str) -> tuple[str, float]:
 
 
 MAX_CASES = 2000  # a larger sweep runs only with --yes (confirm=True)
-STEP_COST_S = 2e-4  # a rough cost of one control step of one controller on one worker [s]
+CALIBRATION_STEPS = 100  # control steps of the nominal study timed for a large sweep's estimate
+
+
+def changes_controllers(key: str) -> bool:
+    """Whether a sweep key changes the controllers (each case then builds its own): every
+    key but plant.*, record.* and sensors.* other than sensors.encoder_ppr (as
+    :func:`mbctl.studyconfig.controller_side_key`)."""
+    section = key.partition(".")[0]
+    return section not in ("plant", "record", "sensors") or key == "sensors.encoder_ppr"
+
+
+def estimate_wall(config, controllers: list[str], n_cases: int, controller_side: bool,
+                  n_workers: int | None) -> str:
+    """The wall time of a sweep of ``n_cases`` cases, measured: the nominal study
+    (``config``) is built and run for CALIBRATION_STEPS steps here, twice (the second run
+    reuses what the first built, so it times the steps alone), each controller's step cost
+    and the build time scaled to the sweep. ``controller_side``: the cases change the
+    controllers (each case builds them; else each worker builds them once). Returns the
+    estimate with its basis, e.g. "about 2.1 h on 2 workers (measured here: 0.2 ms a step
+    of std, 0.9 s to build a case, load 3.1); ", or why there is none."""
+    import dataclasses
+
+    from mbctl.trajectories import make_trajectory
+
+    try:
+        n_steps = max(1, round((config.duration or make_trajectory(config.reference).duration) / config.ts))
+        short = dataclasses.replace(config, duration=min(n_steps, CALIBRATION_STEPS) * config.ts)
+        steps = max(1, round(short.duration / config.ts))
+        reuse: dict = {}
+        t0 = time.perf_counter()
+        with _c_stdout_to_stderr():
+            simulate(short, controllers, reuse=reuse, on_analysis=lambda a: None)  # a case's pre-flight too
+            build_s = time.perf_counter() - t0
+            timed = simulate(short, controllers, reuse=reuse).results
+        per_step = {name: res.metrics["wall_s"] / steps for name, res in timed.items()}
+        build_s = max(0.0, build_s - sum(res.metrics["wall_s"] for res in timed.values()))
+    except Exception as exc:  # noqa: BLE001 - an estimate only; the sweep's own checks come next
+        return f"no time estimate (the nominal study did not run: {_error_text(exc)}); "
+    workers = n_workers or 1
+    builds = n_cases if controller_side else workers
+    seconds = (n_cases * n_steps * sum(per_step.values()) + builds * build_s) / workers
+    when = (f"{seconds / 3600:.1f} h" if seconds >= 3600 else f"{seconds / 60:.0f} min" if seconds >= 60
+            else f"{seconds:.0f} s")
+    on = f"{workers} workers" if n_workers else "one worker (more divide it)"
+    costs = ", ".join(f"{v * 1e3:.2g} ms a step of {k}" for k, v in per_step.items())
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    return (f"{n_cases * len(controllers)} runs of {n_steps} steps, about {when} on {on} (measured here on the "
+            f"nominal study: {costs}, {build_s:.1f} s to build "
+            f"{'a case' if controller_side else 'on each worker'}, at load {load:.1f}); ")
 
 
 class NeedsConfirmation(ConfigError):
@@ -124,12 +172,13 @@ class SweepPlan:
 
 def plan_sweep(raw_study: dict, vary: list[tuple[str, list]], samples: int = 0,
                perturb: list[tuple[str, float]] | None = None, seed: int = 0, *, confirm: bool = False,
-               estimate: str = "") -> SweepPlan:
+               estimate="") -> SweepPlan:
     """The grid of ``vary`` values; with ``samples`` > 0, that many Monte Carlo draws per
     grid point, each ``perturb`` key uniform in nominal * (1 ± fraction) (an integer key
     rounded to the nearest integer, said in ``notes``). A key given twice, ``samples``
     without ``perturb`` (identical cases) and more than MAX_CASES cases without
-    ``confirm`` are errors; ``estimate`` is added to the last ("about 3 h; ")."""
+    ``confirm`` are errors; ``estimate`` (a text, or a function of the case count called
+    only then: :func:`estimate_wall`) is added to the last ("about 3 h ...; ")."""
     perturb = perturb or []
     for option, pairs in (("--vary", vary), ("--perturb", perturb)):
         seen: set = set()
@@ -148,8 +197,9 @@ def plan_sweep(raw_study: dict, vary: list[tuple[str, list]], samples: int = 0,
                           "give --perturb section.key=±PCT")
     n_cases = math.prod(len(vals) for _, vals in vary) * max(1, samples)
     if n_cases > MAX_CASES and not confirm:
+        text = estimate(n_cases) if callable(estimate) else estimate
         raise NeedsConfirmation(
-            f"the sweep has {n_cases} cases (more than {MAX_CASES}); {estimate or ''}add --yes to run it")
+            f"the sweep has {n_cases} cases (more than {MAX_CASES}); {text or ''}add --yes to run it")
     grid = list(itertools.product(*[vals for _, vals in vary])) if vary else [()]
     rng = np.random.default_rng(seed)
     integer_keys: set = set()

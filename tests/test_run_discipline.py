@@ -8,6 +8,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -372,8 +373,31 @@ def test_a_large_grid_asks_for_yes_with_its_size_and_an_estimate(tmp_path):
     res = runner.invoke(app, ["sweep", str(study), "--vary", "mpc.R=" + ",".join(str(1 + i) for i in range(900)),
                               "--vary", "mpc.Np=" + ",".join(str(10 + i) for i in range(900)),
                               "--out", str(tmp_path / "o")])
-    line = _one_line_error(res, "the sweep has 810000 cases", "roughly", "add --yes to run it")
-    assert time.monotonic() - t0 < 10 and not (tmp_path / "o").exists(), line
+    line = _one_line_error(res, "the sweep has 810000 cases", "about", "add --yes to run it")
+    assert time.monotonic() - t0 < 20 and not (tmp_path / "o").exists(), line
+    # the estimate is measured on the nominal study, and says its basis (issue 20)
+    m = re.search(r"(\d+) runs of (\d+) steps, about ([\d.]+) (h|min|s) on (\d+) workers \(measured here on the "
+                  r"nominal study: ([\d.e-]+) ms a step of std, .*?([\d.]+) s to build a case, at load [\d.]+\)", line)
+    assert m, line
+    assert int(m[1]) == 810000 and float(m[6]) > 0  # one controller (std)
+
+
+def test_the_estimate_scales_what_it_measured(tmp_path):
+    """estimate_wall's figure is its measured step cost and build time scaled to the
+    sweep: (cases x steps x step cost + builds x build time) / workers."""
+    from mbctl.study import study_from_dict
+    from mbctl.sweep import changes_controllers, estimate_wall
+
+    config = study_from_dict({"study": {"robot": str(TWOLINK), "duration": 0.05}}, None)
+    text = estimate_wall(config, ["std"], 10**6, False, 2)
+    m = re.search(r"1000000 runs of 50 steps, about ([\d.]+) (h|min|s) on 2 workers \(measured here on the nominal "
+                  r"study: ([\d.e-]+) ms a step of std, ([\d.]+) s to build on each worker", text)
+    assert m, text
+    seconds = float(m[1]) * {"h": 3600, "min": 60, "s": 1}[m[2]]
+    expected = (10**6 * 50 * float(m[3]) * 1e-3 + 2 * float(m[4])) / 2
+    assert abs(seconds - expected) <= 0.15 * expected + 60, (seconds, expected, text)
+    assert [changes_controllers(k) for k in ("plant.payload_scale", "sensors.encoder_ppr", "sensors.speed_filter_hz",
+                                              "mpc.Np", "study.q0")] == [False, True, False, True, True]
 
 
 @pytest.mark.parametrize("option", [["--swing-bound", "inf"], ["--swing-bound", "nan"], ["--std-ratio", "-1"]])
