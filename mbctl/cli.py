@@ -941,6 +941,24 @@ def linearize(
     typer.echo("  (use --json for every matrix)")
 
 
+def _exit_past_plugin_threads(code) -> None:
+    """Exit now, with one warning, when threads that a plugin controller started still run:
+    Python would wait for them at exit (for ever, for a thread that never ends)."""
+    module = sys.modules.get("mbctl.simulate")
+    left = module.plugin_threads() if module is not None else []
+    if not left:
+        return
+    names = sorted({t.name for t in left})
+    names = ", ".join(names[:3]) + (f" and {len(names) - 3} more" if len(names) > 3 else "")
+    typer.echo(f"mbctl: warning: {len(left)} thread(s) that plugin controllers started still run ({names}); "
+               "mbctl exits without waiting for them", err=True)
+    with contextlib.suppress(Exception):
+        sys.stdout.flush()
+        sys.stderr.flush()
+    status = code if isinstance(code, int) else (0 if code is None else 1)
+    os._exit(status)
+
+
 def run_app(argv: list[str]) -> None:
     """Run the command line on ``argv`` (without the program name).
 
@@ -983,7 +1001,12 @@ def main() -> None:
             with contextlib.suppress(AttributeError, ValueError):
                 stream.reconfigure(errors="backslashreplace")
     try:
-        run_app(sys.argv[1:])
+        try:
+            run_app(sys.argv[1:])
+        except SystemExit as exc:
+            _exit_past_plugin_threads(exc.code)
+            raise
+        _exit_past_plugin_threads(0)
     except MbctlError as exc:  # pragma: no cover - commands catch their own
         typer.echo(f"mbctl: error: {exc}", err=True)
         sys.exit(1)

@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import os
 import math
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -154,6 +156,7 @@ def run_closed_loop(
     if plugin is None:
         ctrl.reset(sen.q_meas, sen.v_est, u_prev=u0, n_steps=n_steps, horizon_every=horizon_every)
     else:  # a plugin runs sandboxed: whatever it does is its own outcome
+        threads_before = set(threading.enumerate())
         _sandboxed(plugin, "reset", _watched(plugin, "reset", ctrl.reset), sen.q_meas, sen.v_est, u_prev=u0,
                    n_steps=n_steps, horizon_every=horizon_every)
         step = guard_step(ctrl.step, n_in, plugin)
@@ -165,6 +168,9 @@ def run_closed_loop(
     compiled = resolve_kernels(kernels, n_steps * sim.substeps) == "numba" and plant.engine == "pinocchio"
     loop = run_steps_compiled if compiled else run_steps
     done, exc = loop(ctrl, sim, sen, n_steps, X, M, U, T, progress, step=step)
+    if plugin is not None:  # threads it started and left running: mbctl does not wait for them at exit
+        _PLUGIN_THREADS.extend(t for t in threading.enumerate()
+                               if t not in threads_before and not t.daemon and t.is_alive())
     diverged = None
     if exc is not None:
         # The run ends here: keep what was simulated, and say how it ended.
@@ -347,10 +353,17 @@ def _plugin_of(ctrl) -> str | None:
 
 def _sandboxed(plugin: str, what: str, call, *args, **kwargs):
     """``call(*args, **kwargs)``; anything it raises but Ctrl-C is that plugin's failure."""
+    sigints = _count_sigints()
+    seen = sigints[0] if sigints is not None else -1
     try:
         return call(*args, **kwargs)
-    except (KeyboardInterrupt, ControllerFailed):
+    except ControllerFailed:
         raise
+    except KeyboardInterrupt:
+        if sigints is None or sigints[0] != seen:  # the user's Ctrl-C
+            raise
+        raise ControllerFailed(f"{plugin}: {what} raised KeyboardInterrupt (no Ctrl-C came: the plugin's "
+                               "own)") from None
     except BaseException as exc:  # noqa: BLE001 - SystemExit too: a plugin cannot end mbctl
         raise ControllerFailed(f"{plugin}: {what} raised {_exc_text(exc)}") from None
 
@@ -358,19 +371,22 @@ def _sandboxed(plugin: str, what: str, call, *args, **kwargs):
 def _watched(plugin: str, what: str, call):
     """``call`` under the step limit: outside the main thread, one that does not return
     in time is stopped as a step is (its outcome says ``what`` did not return)."""
-    if threading.current_thread() is threading.main_thread():
-        return call  # a study: a reset that never returns is the user's Ctrl-C
-
     def watched(*args, **kwargs):
-        slot = _WATCHDOG.slot(plugin)
+        limit = step_limit()
+        alarm = _step_alarm(limit)  # the main thread's real-time alarm, else the watchdog
+        slot = None if alarm is not None else _WATCHDOG.slot(plugin)
         try:
+            if alarm is not None:
+                with alarm:
+                    return call(*args, **kwargs)
             try:
-                slot.arm(what, step_limit())
+                slot.arm(what, limit)
                 return call(*args, **kwargs)
             finally:
                 slot.disarm()
         except _StepTimeout:
-            slot.disarm()
+            if slot is not None:
+                slot.disarm()
             raise ControllerFailed(f"{plugin}: {what} did not return within {step_limit():g} s, the time a step "
                                    "may take (mbctl.simulate.PLUGIN_STEP_LIMIT_S)") from None
 
@@ -394,9 +410,20 @@ def guard_step(step, n_in: int, plugin: str, limit_s: float | None = None):
     clock = _time.perf_counter
     alarm = _step_alarm(limit)  # in the main thread: a step that never returns is stopped too
     slot = None if alarm is not None else _WATCHDOG.slot(plugin)  # any other thread
+    sigints = _count_sigints()  # a Ctrl-C is the user's; a KeyboardInterrupt raised by the step is its own
+
+    views = [None, None, None, None]  # the sensors' buffers and read-only views of them
+
+    def read_only(q_meas, v_est):
+        """The step sees the sensors' values, not their buffers (a write is its error)."""
+        if views[0] is not q_meas or views[1] is not v_est:
+            views[:] = [q_meas, v_est, *(_frozen(a) for a in (q_meas, v_est))]
+        return views[2], views[3]
 
     def guarded(k, q_meas, v_est):
         t0 = clock()
+        seen = sigints[0] if sigints is not None else -1
+        q_meas, v_est = read_only(q_meas, v_est)
         try:
             if alarm is not None:
                 with alarm:
@@ -408,7 +435,10 @@ def guard_step(step, n_in: int, plugin: str, limit_s: float | None = None):
                 finally:
                     slot.disarm()
         except KeyboardInterrupt:
-            raise
+            if sigints is None or sigints[0] != seen:  # a real Ctrl-C came during the step
+                raise
+            raise ControllerFault(f"{plugin}: step {k} raised KeyboardInterrupt (no Ctrl-C came: the plugin's "
+                                  "own)") from None
         except _StepTimeout:
             if slot is not None:
                 slot.disarm()  # (the stop may have come in the first disarm)
@@ -423,10 +453,14 @@ def guard_step(step, n_in: int, plugin: str, limit_s: float | None = None):
         if u is None:
             raise ControllerFault(f"{plugin}: step {k} returned None; expected {n_in} torques [N m]")
         try:
-            a = np.asarray(u, dtype=float)
+            a = np.asarray(u)
         except (TypeError, ValueError):
-            raise ControllerFault(f"{plugin}: step {k} returned a {type(u).__name__}; expected {n_in} "
-                                  "torques [N m]") from None
+            a = np.empty(0, object)
+        if a.dtype.kind not in "iuf":  # text, complex, booleans, objects: not a torque
+            raise ControllerFault(f"{plugin}: step {k} returned a {type(u).__name__}"
+                                  + (f" of dtype {a.dtype}" if a.dtype.kind != "O" else "")
+                                  + f"; expected {n_in} real torques (N m, or N on a prismatic joint)")
+        a = a.astype(float, copy=False)
         if a.shape != (n_in,):
             raise ControllerFault(f"{plugin}: step {k} returned shape {a.shape}; expected ({n_in},), "
                                   f"one torque per input")
@@ -435,6 +469,15 @@ def guard_step(step, n_in: int, plugin: str, limit_s: float | None = None):
         return a
 
     return guarded
+
+
+def _frozen(a):
+    """A read-only view of array ``a`` (anything else as it is)."""
+    if not isinstance(a, np.ndarray):
+        return a
+    view = a.view()
+    view.flags.writeable = False
+    return view
 
 
 class _StepTimeout(BaseException):
@@ -480,6 +523,84 @@ def _step_alarm(limit: float):
             signal.SIG_DFL, signal.SIG_IGN, None):
         return None  # someone else's timer: left alone
     return _Alarm(limit)
+
+
+_SIGINTS = [0]  # Ctrl-Cs this process has received (counted once a plugin runs in the main thread)
+
+
+def _counted_sigint(signum, frame):
+    _SIGINTS[0] += 1
+    import signal
+
+    signal.default_int_handler(signum, frame)  # raises KeyboardInterrupt, as Python's own does
+
+
+def _count_sigints() -> list | None:
+    """[n]: the SIGINTs received so far, counted by a handler that then does what Python's
+    default one does. Installed in the main thread over the default handler only (None
+    when another handler is there: every KeyboardInterrupt is then taken as a Ctrl-C).
+    Outside the main thread no Ctrl-C reaches the step, so a KeyboardInterrupt there is
+    the plugin's own."""
+    import signal
+
+    if threading.current_thread() is not threading.main_thread():
+        return _SIGINTS
+    handler = signal.getsignal(signal.SIGINT)
+    if handler is signal.default_int_handler:
+        signal.signal(signal.SIGINT, _counted_sigint)
+    elif handler is not _counted_sigint:
+        return None
+    return _SIGINTS
+
+
+_PLUGIN_THREADS: list = []  # threads that plugin controllers started and left running (non-daemon)
+
+
+def plugin_threads() -> list:
+    """The non-daemon threads that plugin controllers started and that still run: a
+    process waits for them at exit (mbctl's command line does not: mbctl.cli.main)."""
+    return [t for t in _PLUGIN_THREADS if t.is_alive()]
+
+
+_redirect_lock = threading.Lock()
+_redirect_depth = 0
+_redirect_saved: int | None = None
+
+
+def _flush_c_stdio() -> None:
+    with contextlib.suppress(Exception):
+        import ctypes
+
+        ctypes.CDLL(None).fflush(None)
+
+
+@contextlib.contextmanager
+def stdout_to_stderr():
+    """Point file descriptor 1 (and sys.stdout) at 2 while the block runs (thread-safe,
+    nestable): what a plugin or a C library prints never reaches mbctl's stdout (a
+    table, --json). A sweep's case runs in it, and a study's plugin controller."""
+    global _redirect_depth, _redirect_saved
+    with _redirect_lock:
+        if _redirect_depth == 0:
+            try:
+                sys.stdout.flush()
+                _redirect_saved = os.dup(1)
+                os.dup2(2, 1)
+            except (OSError, ValueError, AttributeError):  # no real fds: nothing to guard
+                _redirect_saved = None
+        _redirect_depth += 1
+    try:
+        yield
+    finally:
+        with _redirect_lock:
+            _redirect_depth -= 1
+            if _redirect_depth == 0 and _redirect_saved is not None:
+                with contextlib.suppress(OSError, ValueError, AttributeError):
+                    sys.stdout.flush()
+                _flush_c_stdio()  # C's buffered printf output leaves while fd 1 is still fd 2
+                os.dup2(_redirect_saved, 1)
+                os.close(_redirect_saved)
+                _redirect_saved = None
 
 
 def failed_run(name: str, message: str, robot: Robot, r: np.ndarray, ts: float) -> RunResult:

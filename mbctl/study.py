@@ -31,6 +31,7 @@ first two are re-exported here.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
@@ -45,7 +46,7 @@ import numpy as np
 from mbctl import limits
 from mbctl._util import atomic_write
 from mbctl.build import Prepared, check_controllers, check_work, controller_context, prepare
-from mbctl.controllers import ControllerFailed, make_controller
+from mbctl.controllers import ControllerFailed, make_controller, plugin_of
 from mbctl.defaults import derive_design, refusal
 from mbctl.errors import ConfigError, MbctlError
 from mbctl.plant import plant_scheme
@@ -53,7 +54,7 @@ from mbctl.preflight import preflight
 from mbctl.recording import write_recording
 from mbctl.robot import Robot, Sidecar, default_sidecar_path, resolve_urdf
 from mbctl.rundir import RunDirectory, RunDirectoryError, interrupted
-from mbctl.simulate import failed_run, run_closed_loop
+from mbctl.simulate import failed_run, run_closed_loop, stdout_to_stderr
 from mbctl.studyconfig import (  # noqa: F401 - re-exported: the study's config stage
     CORE_SECTIONS,
     DEFAULT_CONTROLLERS,
@@ -192,15 +193,18 @@ def simulate(config: StudyConfig, controllers: list[str] | None = None, *, horiz
         t0 = time.perf_counter()
         ctrl = built.get(name) if entry is not None else built.pop(name, None)
         progress = echo.progress(name, n_steps) if echo is not None else None
+        # what a plugin prints goes to stderr: mbctl's stdout is its table or its JSON
+        quiet = stdout_to_stderr() if plugin_of(name) else contextlib.nullcontext()
         try:
-            if ctrl is None:
-                ctrl = make_controller(name, ctx)
-                if entry is not None:
-                    built[name] = ctrl
-            res = run_closed_loop(
-                ctrl, plant_robot, prepared.r, config.ts, n_steps, prepared.q_init, plant_config, config.sensors,
-                progress=progress, horizon_every=horizon_every, kernels=config.kernels,
-            )
+            with quiet:
+                if ctrl is None:
+                    ctrl = make_controller(name, ctx)
+                    if entry is not None:
+                        built[name] = ctrl
+                res = run_closed_loop(
+                    ctrl, plant_robot, prepared.r, config.ts, n_steps, prepared.q_init, plant_config,
+                    config.sensors, progress=progress, horizon_every=horizon_every, kernels=config.kernels,
+                )
         except ControllerFailed as exc:  # a plugin that broke its contract: its own outcome
             res = failed_run(name, str(exc), plant_robot, prepared.r, config.ts)
         if echo is not None:

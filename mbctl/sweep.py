@@ -39,6 +39,7 @@ from mbctl._util import atomic_write, tomllib
 from mbctl.errors import ConfigError, MbctlError
 from mbctl.robot import Robot
 from mbctl.simulate import METRIC_KEYS, limited, stuck_call
+from mbctl.simulate import stdout_to_stderr as _c_stdout_to_stderr
 from mbctl.study import simulate
 from mbctl.studyconfig import controller_side_key, study_from_dict
 
@@ -187,6 +188,13 @@ def plan_sweep(raw_study: dict, vary: list[tuple[str, list]], samples: int = 0,
                 raise ConfigError(f"{option} {key} is given twice; give each key once"
                                   + (f", with all its values ({key}=V1,V2,...)" if option == "--vary" else ""))
             seen.add(key)
+    for key, values in vary:
+        seen_values: list = []
+        for v in values:
+            if any(v == w and isinstance(v, bool) == isinstance(w, bool) for w in seen_values):  # 1 and 1.0 too
+                raise ConfigError(f"--vary {key}: the value {v!r} is given twice (two identical cases); "
+                                  "give each value once")
+            seen_values.append(v)
     keys = [k for k, _ in vary] + [k for k, _ in perturb if k not in dict(vary)]
     if samples < 0:
         raise ConfigError(f"--samples {samples}; expected >= 0")
@@ -209,14 +217,20 @@ def plan_sweep(raw_study: dict, vary: list[tuple[str, list]], samples: int = 0,
         if not samples:
             cases.append(base)
             continue
-        nominal = study_from_dict(raw_study, None, base)
+        nominal = study_from_dict(raw_study, None, base).to_dict()  # every key, as study files spell it
         for _ in range(samples):
             case = dict(base)
             for key, frac in perturb:
                 section, _, name = key.partition(".")
-                value = getattr(getattr(nominal, section, None), name, None)
+                table = nominal.get(section)
+                if not isinstance(table, dict) or name not in table:
+                    known = (f"{section} has {', '.join(table)}" if isinstance(table, dict)
+                             else f"the sections are {', '.join(nominal)}")
+                    raise ConfigError(f"--perturb {key}: no such study key ({known})")
+                value = table[name]
                 if not isinstance(value, (int, float)) or isinstance(value, bool):
-                    raise ConfigError(f"--perturb {key}: not a numeric study key")
+                    raise ConfigError(f"--perturb {key} = {value!r}: not a number; only a numeric key can be "
+                                      "perturbed (give its values with --vary)")
                 drawn = float(value) * (1.0 + rng.uniform(-frac, frac))
                 if isinstance(value, int):  # an integer key (mpc.Np): the nearest integer
                     integer_keys.add(key)
@@ -226,8 +240,15 @@ def plan_sweep(raw_study: dict, vary: list[tuple[str, list]], samples: int = 0,
     notes = [f"--perturb {key}: an integer key, each draw rounded to the nearest integer" for key in
              sorted(integer_keys)]
     # Validate every case now: a bad key fails before any work is sent out.
-    for case in cases:
-        study_from_dict(raw_study, None, case)
+    for i, case in enumerate(cases):
+        try:
+            study_from_dict(raw_study, None, case)
+        except ConfigError as exc:
+            if not perturb:
+                raise
+            drawn = ", ".join(f"{k}={case[k]:.6g}" for k, _ in perturb)
+            raise ConfigError(f"{exc} (case {i}, drawn by --perturb: {drawn}; a smaller percentage keeps the "
+                              "draws valid)") from None
     return SweepPlan(keys=keys, cases=cases, grid_keys=[k for k, _ in vary], notes=notes)
 
 
@@ -466,45 +487,6 @@ def _finite_or_none(value):
     if isinstance(value, np.integer):
         return int(value)
     return value
-
-
-_redirect_lock = threading.Lock()
-_redirect_depth = 0
-_redirect_saved: int | None = None
-
-
-def _flush_c_stdio() -> None:
-    with contextlib.suppress(Exception):
-        import ctypes
-
-        ctypes.CDLL(None).fflush(None)
-
-
-@contextlib.contextmanager
-def _c_stdout_to_stderr():
-    """Point file descriptor 1 at 2 while a case runs (thread-safe, nestable)."""
-    global _redirect_depth, _redirect_saved
-    with _redirect_lock:
-        if _redirect_depth == 0:
-            try:
-                sys.stdout.flush()
-                _redirect_saved = os.dup(1)
-                os.dup2(2, 1)
-            except (OSError, ValueError, AttributeError):  # no real fds: nothing to guard
-                _redirect_saved = None
-        _redirect_depth += 1
-    try:
-        yield
-    finally:
-        with _redirect_lock:
-            _redirect_depth -= 1
-            if _redirect_depth == 0 and _redirect_saved is not None:
-                with contextlib.suppress(OSError, ValueError, AttributeError):
-                    sys.stdout.flush()
-                _flush_c_stdio()  # C's buffered printf output leaves while fd 1 is still fd 2
-                os.dup2(_redirect_saved, 1)
-                os.close(_redirect_saved)
-                _redirect_saved = None
 
 
 @dataclass

@@ -131,17 +131,22 @@ def test_a_slow_plugin_shows_progress_every_two_seconds_off_a_terminal(tmp_path)
     assert elapsed > 9  # (30 steps of 0.3 s really ran)
 
 
-def test_a_step_longer_than_the_limit_fails_naming_the_plugin():
-    def slow(k, q, v):
-        time.sleep(0.05)
-        return np.zeros(1)
-
+def test_a_step_longer_than_the_limit_fails_naming_the_plugin(monkeypatch):
+    """A step that returns, but later than the limit (before any stop reached it), fails
+    too. The step's clock is made to say 1.5 s per step (the stop itself, on the real
+    clock, never comes within this 0.01 s step)."""
     import threading
+
+    ticks = iter([0.0, 1.5])
+    monkeypatch.setattr(time, "perf_counter", lambda: next(ticks))
+
+    def slow(k, q, v):
+        return np.zeros(1)
 
     caught = []
 
-    def in_a_worker_thread():  # as on a Dask worker: no alarm there, the limit is checked on return
-        step = guard_step(slow, 1, "plugin controller 'x' (module m)", limit_s=0.01)
+    def in_a_worker_thread():  # as on a Dask worker: no alarm there
+        step = guard_step(slow, 1, "plugin controller 'x' (module m)", limit_s=1.0)
         try:
             step(3, None, None)
         except ControllerFault as exc:
@@ -151,7 +156,7 @@ def test_a_step_longer_than_the_limit_fails_naming_the_plugin():
     thread.start()
     thread.join(10)
     assert len(caught) == 1
-    assert re.match(r"plugin controller 'x' \(module m\): step 3 took 0\.\d s, more than", caught[0]), caught
+    assert re.match(r"plugin controller 'x' \(module m\): step 3 took 1\.5 s, more than the 1 s", caught[0]), caught
 
 
 outputs = st.one_of(
@@ -264,3 +269,83 @@ def test_a_step_blocked_outside_python_is_reported_stuck_for_its_thread_to_be_ab
     thread.join(10)
     assert isinstance(out.get("exc"), ControllerFault), out
     assert stuck_call(thread.ident) is None
+
+
+SECOND_SET = {  # issue 20's second set: more ways a step breaks its contract (each at its step 5)
+    "p_interrupt": "step 5 raised KeyboardInterrupt (no Ctrl-C came: the plugin's own)",
+    "p_strings": "step 5 returned a list of dtype <U3; expected 1 real torques",
+    "p_complex": "step 5 returned a ndarray of dtype complex128; expected 1 real torques",
+    "p_huge": "step 5 returned shape (10000000,); expected (1,)",
+    "p_generator": "step 5 returned a generator; expected 1 real torques",
+    "p_writes": "step 5 raised ValueError: assignment destination is read-only",
+}
+
+
+def test_a_second_set_of_broken_steps_are_failed_outcomes_and_stdout_stays_clean(tmp_path):
+    """A KeyboardInterrupt the plugin raises itself is not a Ctrl-C; text or complex
+    numbers are not torques (numpy would have converted the one and dropped the other's
+    imaginary part); a step cannot write into mbctl's sensor buffers; what a plugin
+    prints goes to stderr, so --json stays JSON."""
+    out = tmp_path / "run"
+    names = ["std", *SECOND_SET, "p_prints"]
+    proc = _mbctl("study", TWOLINK, "--set", "study.duration=0.05", "--no-record", "--json",
+                  *[a for n in names for a in ("--ctrl", n)], "--out", out, cwd=tmp_path)
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
+    json.loads(proc.stdout)  # nothing but the JSON on stdout
+    assert "plugin says hello on stdout" in proc.stderr
+    m = json.loads((out / "summary.json").read_text())["controllers"]
+    assert m["std"]["status"] == "ok" and m["p_prints"]["status"] == "ok"
+    for name, why in SECOND_SET.items():
+        assert m[name]["status"] == "failed" and why in m[name]["message"], (name, m[name])
+        assert m[name]["message"].startswith(f"plugin controller {name!r} (entry point {name} = 'badplug:")
+
+
+def test_threads_a_plugin_leaves_running_do_not_hold_mbctl_at_exit(tmp_path):
+    """p_threads starts a 30 s non-daemon thread at every step from step 5: Python would
+    wait for them at exit; mbctl warns once and exits."""
+    t0 = time.monotonic()
+    proc = _mbctl("study", TWOLINK, "--set", "study.duration=0.05", "--no-record", "-q", "--ctrl", "p_threads",
+                  "--out", tmp_path / "run", cwd=tmp_path)
+    assert time.monotonic() - t0 < 25, proc.stderr
+    assert proc.returncode == 0, proc.stderr
+    [line] = [ln for ln in proc.stderr.splitlines() if "still run" in ln]
+    assert line.startswith("mbctl: warning: 45 thread(s) that plugin controllers started still run (")
+    assert line.endswith("mbctl exits without waiting for them")
+
+
+def test_a_ctrl_c_during_a_plugin_step_is_still_an_interrupt(tmp_path):
+    """The user's Ctrl-C in a plugin's step (p_slow: 0.3 s a step) is an interrupt (exit
+    130), not the plugin's failure."""
+    import signal
+
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), str(PLUGINS)])}
+    proc = subprocess.Popen([sys.executable, "-m", "mbctl.cli", "study", str(TWOLINK), "--set", "study.ts=0.01",
+                             "--set", "study.duration=3", "--set", "sensors.speed_filter_hz=20", "--no-record",
+                             "--ctrl", "p_slow", "--out", str(tmp_path / "run")], cwd=tmp_path, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and not list(tmp_path.glob(".run.tmp-*")):
+        time.sleep(0.05)
+    time.sleep(1.0)  # well inside the run of p_slow
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert "interrupted" in err.splitlines()[-1] and "KeyboardInterrupt" not in err
+
+
+def test_a_reset_that_never_returns_in_a_worker_thread_is_the_controller_s_failure():
+    from mbctl.controllers import ControllerFailed
+    from mbctl.simulate import _watched, limited
+
+    def stuck(*args, **kwargs):
+        while True:
+            time.sleep(0.01)
+
+    def run():
+        with limited(0.3):
+            return _watched("plugin controller 'r' (module m)", "reset", stuck)()
+
+    thread, out = _in_a_thread(run)
+    thread.join(10)
+    assert isinstance(out.get("exc"), ControllerFailed), out
+    assert str(out["exc"]).startswith("plugin controller 'r' (module m): reset did not return within 0.3 s")

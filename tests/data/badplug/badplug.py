@@ -44,6 +44,7 @@ class Ctrl:
             if m == "complex": return self.u + 1j
             if m == "prints":
                 print("plugin says hello on stdout", k)
+            if m == "writes": q_meas[0] = 0.0  # into mbctl's sensor buffer
             if m == "threads":
                 threading.Thread(target=time.sleep, args=(30,), daemon=False).start()
         if m == "slow": time.sleep(0.3)
@@ -66,5 +67,6 @@ def strings(ctx): return Ctrl(ctx, "strings")
 def complex_(ctx): return Ctrl(ctx, "complex")
 def prints(ctx): return Ctrl(ctx, "prints")
 def threads(ctx): return Ctrl(ctx, "threads")
+def writes(ctx): return Ctrl(ctx, "writes")
 def factory_raises(ctx): raise RuntimeError("no factory today")
 NOT_CALLABLE = 42
