@@ -160,7 +160,7 @@ def _is_number(v) -> bool:
 
 # summary.json: key -> (what it must be, a check); a missing key is allowed (older runs)
 _SUMMARY_FIELDS = {
-    "study": ("a string", lambda v: isinstance(v, str)),
+    "study": ("a printable one-line name", lambda v: isinstance(v, str) and v.isprintable()),
     "source": ("a string or null", lambda v: v is None or isinstance(v, str)),
     "robot": ("a string or null", lambda v: v is None or isinstance(v, str)),
     "n_steps": ("an integer >= 0", lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 0),
@@ -173,6 +173,7 @@ _SUMMARY_FIELDS = {
 }
 _ANALYSIS_FIELDS = {
     "controller": ("a string", lambda v: isinstance(v, str)),
+    "status": ('"stable", "marginal" or "unstable"', lambda v: v in ("stable", "marginal", "unstable")),
     "stable": ("true or false", lambda v: isinstance(v, bool)),
     "marginal": ("true or false", lambda v: isinstance(v, bool)),
     "hints": ("a list of strings", lambda v: isinstance(v, list) and all(isinstance(x, str) for x in v)),
@@ -181,6 +182,10 @@ _ANALYSIS_FIELDS = {
     "growth_rate_per_s": ("a number or null", lambda v: v is None or _is_number(v)),
     "effort_units": ('a list of "N m" or "N"', lambda v: isinstance(v, list) and all(x in EFFORT_UNITS for x in v)),
 }
+
+
+# the metrics the report reads (its table, the rest window): numbers or null, nothing else
+_READ_METRICS = {key for key, _, _ in TABLE_COLUMNS} | {"rest_s"}
 
 
 def check_summary(summary, run_dir: Path) -> None:
@@ -194,7 +199,10 @@ def check_summary(summary, run_dir: Path) -> None:
             if key in table and not ok(table[key]):
                 raise _not_a_run(run_dir, f"summary.json {where}{key} = {_short(table[key])}; expected {what}")
     controllers = summary.get("controllers")
-    if not isinstance(controllers, dict) or not controllers:
+    if controllers is not None and not isinstance(controllers, dict):
+        raise _not_a_run(run_dir, f"summary.json controllers = {_short(controllers)}; expected an object of "
+                         "controller name -> metrics")
+    if not controllers:
         raise _not_a_run(run_dir, "summary.json lists no controllers")
     for name, metrics in controllers.items():
         why = check_file_name(name, "summary.json names a controller")
@@ -207,7 +215,8 @@ def check_summary(summary, run_dir: Path) -> None:
                 if value is not None and not isinstance(value, str):
                     raise _not_a_run(run_dir, f"summary.json controllers.{name}.{key} = {_short(value)}; "
                                      "expected a string")
-            elif value is not None and not _is_number(value) and not isinstance(value, (bool, str)):
+            elif value is not None and not _is_number(value) and (
+                    key in _READ_METRICS or key.startswith(("e_max_mm[", "e_rms_mm[")) or not isinstance(value, (bool, str))):
                 raise _not_a_run(run_dir, f"summary.json controllers.{name}.{key} = {_short(value)}; "
                                  "expected a number or null")
 
@@ -248,6 +257,8 @@ def _read_npz(path: Path, name: str, run_dir: Path) -> dict:
     except Exception as exc:  # a truncated or foreign file: zipfile, OSError, ValueError...
         raise _not_a_run(run_dir, f"{name}.npz is not readable: {exc}") from None
     n = t.shape[0]
+    if not np.isfinite(t).all() or (n > 1 and not np.all(np.diff(t) > 0)):
+        raise _not_a_run(run_dir, f"{name}.npz t is not finite and increasing (the time of each step)")
     for key in ("r", "y", "tau", "q"):
         if key in data and data[key].shape[0] != n:
             raise _not_a_run(run_dir, f"{name}.npz {key} has {data[key].shape[0]} rows; t has {n}")
@@ -279,7 +290,7 @@ def load_run(run_dir: Path) -> Run:
         raise _not_a_run(run_dir, "not a directory")
     summary_path = run_dir / "summary.json"
     if not summary_path.is_file():
-        raise _not_a_run(run_dir, "no summary.json")
+        raise _not_a_run(run_dir, "summary.json is not a file" if summary_path.exists() else "no summary.json")
     try:
         summary = json.loads(summary_path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
@@ -290,7 +301,7 @@ def load_run(run_dir: Path) -> Run:
     for name, metrics in summary["controllers"].items():
         path = run_dir / f"{name}.npz"
         if not path.is_file():
-            raise _not_a_run(run_dir, f"{name}.npz is missing")
+            raise _not_a_run(run_dir, f"{name}.npz is not a file" if path.exists() else f"{name}.npz is missing")
         if not is_inside(path, run_dir):
             raise _not_a_run(run_dir, f"{name}.npz links outside the run directory")
         data = _read_npz(path, name, run_dir)
@@ -447,7 +458,7 @@ def plot_passive(run: Run, path: Path) -> Path:
             swing = c.metrics.get("passive_swing_rad")
             label = name + (f" (swing {swing:.3f} rad)" if isinstance(swing, (int, float)) and row == 0 else "")
             ax.plot(c.t, c.q[:, i], color=colours[name], lw=1.0, label=label)
-        if isinstance(rest_s, (int, float)) and rest_s > 0:
+        if isinstance(rest_s, (int, float)) and rest_s > 0 and first.t.size:
             ax.axvspan(first.t[-1] - rest_s, first.t[-1], color="0.9", zorder=0)
         joint = first.joint_names[i] if i < len(first.joint_names) else f"q{i}"
         ax.set_ylabel(f"{joint} [{run.joint_unit(i)}]")

@@ -44,7 +44,8 @@ def _one_line_error(res, *needles):
 
 
 def _digest(d: Path) -> dict:
-    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(d.iterdir())}
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() if p.is_file() else "a folder"
+            for p in sorted(d.iterdir())}
 
 
 def _study_file(tmp: Path, controllers=("std",), duration=0.05) -> Path:
@@ -181,7 +182,9 @@ def test_a_report_that_fails_half_way_leaves_the_run_whole(finished, tmp_path, m
     assert not list(tmp_path.glob(".run.tmp-*"))
 
 
-def _damage(out: Path, summary=None, arrays=None, name="std"):
+def _damage(out: Path, summary=None, arrays=None, name="std", files=None):
+    if files is not None:
+        files(out)
     if summary is not None:
         s = json.loads((out / "summary.json").read_text())
         summary(s)
@@ -203,12 +206,37 @@ DAMAGES = [
      "of 300 characters; expected at most 200 bytes"),
     (dict(summary=lambda s: s["controllers"].update({"a\nb": s["controllers"]["std"]})), "control character"),
     (dict(summary=lambda s: s["controllers"]["std"].update(e_rms_mm=[1, 2])), "controllers.std.e_rms_mm = [1, 2]"),
-    (dict(summary=lambda s: s.update(controllers=[])), "lists no controllers"),
+    (dict(summary=lambda s: s.update(controllers={})), "lists no controllers"),
     (dict(arrays=lambda d: d.update(t=d["t"][:-5])), "std.npz r has 50 rows; t has 45"),
     (dict(arrays=lambda d: d.update(r=np.zeros((50, 1, 2)))), "std.npz r has shape (50, 1, 2)"),
     (dict(arrays=lambda d: d.update(y=np.array(["a"] * 50))), "std.npz y has shape (50,) and dtype <U1"),
     (dict(arrays=lambda d: d.update(passive=np.array([7]))), "std.npz passive [7] names joints outside"),
     (dict(arrays=lambda d: d.update(tau=np.zeros((50, 3)))), "erd.npz has 1 inputs; std.npz has 3"),
+]
+
+
+def _replace_by_a_folder(path: Path) -> None:
+    path.unlink()
+    path.mkdir()
+
+
+# Issue 20's second set: other damaged fields of the same kinds (types, shapes, names)
+DAMAGES_2 = [
+    (dict(summary=lambda s: s.update(controllers=["std", "erd"])),
+     'controllers = ["std", "erd"]; expected an object of controller name -> metrics'),
+    (dict(summary=lambda s: s["controllers"]["std"].update(status=3)), "controllers.std.status = 3; expected a string"),
+    (dict(summary=lambda s: s.update(analysis={"status": 5})), 'analysis.status = 5; expected "stable", "marginal"'),
+    (dict(summary=lambda s: s.update(study="\u202eevil")), "summary.json study = '\\u202eevil'; expected a printable"),
+    (dict(summary=lambda s: s["controllers"]["std"].update(rest_s="long")), "controllers.std.rest_s = 'long'"),
+    (dict(summary=lambda s: s["controllers"]["std"].update(passive_swing_rad="x")), "passive_swing_rad = 'x'"),
+    (dict(summary=lambda s: s.update(effort_units=["N m", "N"])), "effort_units has 2 units; the run has 1 inputs"),
+    (dict(summary=lambda s: s.update(joint_units="rad")), "summary.json joint_units = 'rad'"),
+    (dict(arrays=lambda d: d["t"].__setitem__(3, np.nan)), "std.npz t is not finite and increasing"),
+    (dict(arrays=lambda d: d.update(t=d["t"][::-1].copy())), "std.npz t is not finite and increasing"),
+    (dict(arrays=lambda d: d.update(band=np.array([np.nan, 1.0]))), "std.npz band has 2 values; expected one"),
+    (dict(arrays=lambda d: d.update(joint_names=np.array(["a"]))), "std.npz joint_names has 1 names; q has 2"),
+    (dict(files=lambda out: _replace_by_a_folder(out / "std.npz")), "std.npz is not a file"),
+    (dict(files=lambda out: _replace_by_a_folder(out / "summary.json")), "summary.json is not a file"),
 ]
 
 
@@ -220,6 +248,23 @@ def test_report_and_view_refuse_a_damaged_run_naming_the_field_before_writing(fi
     for cmd in ("report", "view"):
         _one_line_error(runner.invoke(app, [cmd, str(out)]), str(out), needle)
         assert _digest(out) == before, cmd
+
+
+@pytest.mark.parametrize("damage, needle", DAMAGES_2)
+def test_report_and_view_refuse_a_second_set_of_damages(finished, tmp_path, damage, needle):
+    test_report_and_view_refuse_a_damaged_run_naming_the_field_before_writing(finished, tmp_path, damage, needle)
+
+
+def test_a_run_with_no_step_and_a_rest_window_is_reported(finished, tmp_path):
+    """Every controller failed before its first step (t empty), yet the metrics name a
+    rest window: the report is written, no traceback (it was an IndexError)."""
+    out = _copy(finished, tmp_path)
+    for name in ("std", "erd"):
+        _damage(out, arrays=lambda d: d.update({k: d[k][:0] for k in ("t", "r", "y", "tau", "q", "y_meas", "u_cmd",
+                                                                         "q_meas", "v", "v_est")}), name=name)
+    res = runner.invoke(app, ["report", str(out)])
+    assert res.exit_code == 0 and "Traceback" not in res.output, res.output
+    assert (out / "report.md").is_file()
 
 
 json_values = st.one_of(st.none(), st.booleans(), st.integers(-3, 10**6), st.floats(allow_nan=False),
