@@ -564,6 +564,62 @@ def check_scheduler(address: str, timeout: float = 5.0) -> str:
     return f"tcp://{rest}"
 
 
+FROZEN_MIN_S = 30.0  # a worker silent this long (or 3 --timeout, if longer) is removed [s]
+
+
+class _FrozenWorkers:
+    """Workers that stopped answering the scheduler (no heartbeat: a process stopped with
+    SIGSTOP, or a plugin's step holding the interpreter in C code) while holding cases.
+    Dask itself would wait its worker-ttl (5 min) for each; a worker whose ``last_seen``
+    has not moved for FROZEN_MIN_S (or 3 ``timeout``) of this process's clock is removed
+    from the scheduler, and Dask runs its cases on the other workers (a case that freezes
+    every worker it runs on fails, naming the last one)."""
+
+    def __init__(self, client, timeout: float):
+        self.client, self.timeout = client, timeout
+        self.after = max(FROZEN_MIN_S, 3 * timeout)
+        self.last: dict = {}  # address -> (last_seen as the scheduler says, when it last moved here)
+        self.removed: set = set()
+        self.next = 0.0
+
+    def check(self, now: float) -> None:
+        if now < self.next:
+            return
+        self.next = now + max(POLL_S, self.after / 10)
+        try:  # a bounded question (the scheduler answered the one before it)
+            info = self.client.sync(self.client._update_scheduler_info, n_workers=-1, callback_timeout=self.timeout)
+        except Exception:  # noqa: BLE001 - the next poll's own question names a lost scheduler
+            return
+        try:
+            workers = dict(info["workers"])  # a SchedulerInfo (a mapping)
+        except (KeyError, TypeError):
+            return
+        for address, w in workers.items():
+            seen = w.get("last_seen")
+            old = self.last.get(address)
+            if old is None or old[0] != seen:
+                self.last[address] = (seen, now)
+            elif now - old[1] > self.after and address not in self.removed:
+                self.removed.add(address)
+                self._remove(address)
+        for address in [a for a in self.last if a not in workers]:
+            del self.last[address]
+
+    def _remove(self, address: str) -> None:
+        async def remove(address, dask_scheduler=None):  # runs on the scheduler (pickled by value)
+            import inspect
+
+            out = dask_scheduler.remove_worker(address, stimulus_id="mbctl-frozen-worker", close=True)
+            return await out if inspect.isawaitable(out) else out
+
+        threading.Thread(target=lambda: self._quietly(remove, address), daemon=True,
+                         name="mbctl-dask-remove").start()
+
+    def _quietly(self, fn, address) -> None:
+        with contextlib.suppress(Exception):
+            self.client.run_on_scheduler(fn, address)
+
+
 def _restart_quietly(client, address: str, timeout: float) -> None:
     with contextlib.suppress(Exception):
         client.restart_workers([address], timeout=max(timeout, 30.0), raise_for_error=False)
@@ -727,6 +783,8 @@ def run_sweep(raw_study: dict, source: str, plan: SweepPlan, controllers: list[s
             return [{"case": i, **plan.cases[i], "controller": c, "status": "failed", "error": text}
                     for i in futures[fut] for c in controllers]
 
+        frozen = _FrozenWorkers(client, timeout)
+
         while not pending.is_empty():
             # polled, so that a Ctrl-C stops the wait at once (a blocking wait defers it),
             # and so that every wait has a deadline: a scheduler that stops answering, or a
@@ -758,6 +816,7 @@ def run_sweep(raw_study: dict, source: str, plan: SweepPlan, controllers: list[s
             if workers:
                 seen |= set(workers)
                 alone_since = None
+                frozen.check(now)
                 continue
             alone_since = alone_since or now
             if now - alone_since < max(timeout, 2 * POLL_S):

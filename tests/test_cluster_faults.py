@@ -300,3 +300,23 @@ def test_a_plugin_step_that_never_returns_on_a_worker_is_a_failed_row(plugin_clu
         assert "blocked outside Python" in blocked and "the Dask worker tcp://127.0.0.1:" in blocked
     assert json.loads((tmp_path / "o" / "sweep.json").read_text())["complete"] is True
     assert elapsed < 200
+
+
+def test_a_frozen_worker_s_cases_are_run_by_the_other(cluster, tmp_path):
+    """A worker stopped with SIGSTOP (as one whose plugin holds the interpreter in C
+    code) sends no heartbeat: Dask alone would wait 5 minutes for it. mbctl removes it
+    after mbctl.sweep.FROZEN_MIN_S (30 s) and its cases run on the other worker."""
+    out = tmp_path / "o"
+    proc = _sweep(tmp_path, cluster.address, out)
+    _cases_done(out, proc)
+    cluster.workers[0].send_signal(signal.SIGSTOP)
+    t0 = time.monotonic()
+    try:
+        _, err = proc.communicate(timeout=240)
+    finally:
+        cluster.workers[0].send_signal(signal.SIGCONT)
+    assert time.monotonic() - t0 < 150, err
+    assert proc.returncode == 0 and "Traceback" not in err, err
+    rows = _rows(out / "sweep.csv")
+    assert sorted(int(r["case"]) for r in rows) == list(range(CASES))
+    assert {r["status"] for r in rows} == {"ok"}
