@@ -289,6 +289,10 @@ def load_run(run_dir: Path) -> Run:
     if not run_dir.is_dir():
         raise _not_a_run(run_dir, "not a directory")
     summary_path = run_dir / "summary.json"
+    for marker, kind in (("sweep.json", "sweep"), ("tune.json", "tune")):
+        if not summary_path.exists() and (run_dir / marker).is_file():
+            raise _not_a_run(run_dir, f"it holds a {kind} run ({marker}), not a study's; its figure is "
+                             f"{'sweep.png' if kind == 'sweep' else 'pareto.png'}")
     if not summary_path.is_file():
         raise _not_a_run(run_dir, "summary.json is not a file" if summary_path.exists() else "no summary.json")
     try:

@@ -186,9 +186,9 @@ class RunDirectory:
             if text == root or text.startswith(root + "/"):
                 raise RunDirectoryError(f"{self.shown}: lies under {root}, a kernel file system; "
                                         "choose another --out")
-        if self.path.is_symlink() and not self.path.is_dir():
-            pass  # a dangling or file symlink: replaced, never followed
-        elif self.path.exists() and not self.path.is_dir():
+        if self.path.is_symlink():  # a run replaces its directory as a whole: it would replace the link
+            raise RunDirectoryError(self._link_refusal())
+        if self.path.exists() and not self.path.is_dir():
             raise RunDirectoryError(f"{self.shown}: exists and is a file; expected a directory for the run")
         for ancestor in self.path.parents:
             try:
@@ -204,10 +204,23 @@ class RunDirectory:
             check_kind(self.path, self.kind, self.shown)
             self.had_run = is_finished(self.path, self.kind)
 
+    def _link_refusal(self) -> str:
+        try:
+            target = os.readlink(self.path)
+        except OSError:
+            target = "?"
+        points = (f"to {target}, which does not exist" if not os.path.exists(self.path)
+                  else f"to {target}, a directory: give that directory" if os.path.isdir(self.path)
+                  else f"to {target}, a file")
+        return (f"{self.shown}: is a symbolic link ({points}); a run replaces its directory as a whole, "
+                "which would replace the link: choose a directory")
+
     def check_existing(self) -> None:
         """For a command that adds to a run (report): the directory must be a finished
         run of this kind."""
-        if self.path.is_symlink() or not self.path.is_dir():
+        if self.path.is_symlink():
+            raise RunDirectoryError(self._link_refusal())
+        if not self.path.is_dir():
             raise RunDirectoryError(f"{self.shown}: not a finished {self.kind.name} run directory "
                                     "(no such directory)")
         self.check()

@@ -316,6 +316,30 @@ def test_a_symlink_loop_is_named(tmp_path):
                                         "--out", str(loop / "x")]), "symbolic link loop")
 
 
+@pytest.mark.parametrize("target", ["nowhere", "a_file", "a_run"])
+def test_an_out_that_is_a_symbolic_link_is_refused_and_left_as_it_is(finished, tmp_path, target):
+    """Issue 20's second set: --out (or report's run) a symbolic link, dangling, to a file
+    or to a run: a run replaces its directory as a whole, which would have replaced the
+    link (a dangling one was replaced by a new run without a word)."""
+    link = tmp_path / "link"
+    to = {"nowhere": tmp_path / "missing" / "x", "a_file": _study_file(tmp_path), "a_run": finished}[target]
+    link.symlink_to(to)
+    for args in (["study", str(_study_file(tmp_path)), "--no-record", "-q", "--out", str(link)],
+                 ["sweep", str(_study_file(tmp_path)), "--vary", "plant.payload_scale=1", "--out", str(link)],
+                 ["tune", str(_study_file(tmp_path)), "--out", str(link)],
+                 *([["report", str(link)]] if target == "a_run" else [])):
+        _one_line_error(runner.invoke(app, args), f"{link}: is a symbolic link (to {to}", "choose a directory")
+        assert link.is_symlink() and os.readlink(link) == str(to)
+    assert not (tmp_path / "missing").exists()
+
+
+def test_report_on_a_sweep_run_says_what_it_holds(tmp_path):
+    out = tmp_path / "sw"
+    out.mkdir()
+    (out / "sweep.json").write_text('{"kind": "sweep", "complete": true}')
+    _one_line_error(runner.invoke(app, ["report", str(out)]), "it holds a sweep run (sweep.json), not a study's")
+
+
 # ------------------------------------------------------------------ interrupted studies (issue 17)
 def _mbctl(*args, **kw):
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
