@@ -12,11 +12,11 @@ from __future__ import annotations
 from mbctl import rules
 from mbctl.analysis import Analysis, analyze_feedback, suggest
 from mbctl.build import Prepared, controller_context, prepare
-from mbctl.controllers import make_controller
 from mbctl.errors import ConfigError, MbctlError
 from mbctl.feedback import LinearController
 from mbctl.linear import linearize
 from mbctl.plant import Sensors
+from mbctl.simulate import build_controller
 
 
 def analyze_study(config, controller: str | None = None, prepared: Prepared | None = None, hint: bool = False,
@@ -34,7 +34,7 @@ def analyze_study(config, controller: str | None = None, prepared: Prepared | No
     names = [controller] if controller else list(config.controllers)
     name = next((c for c in names if c != "bench2"), names[0])
     if ctrl is None:
-        ctrl = make_controller(name, ctx)
+        ctrl = build_controller(name, ctx)  # a plugin's factory under the step limit
     if not isinstance(ctrl, LinearController):
         raise ConfigError(f"controller {name!r} exposes no linear feedback (linear_feedback(), see "
                           "mbctl.feedback); mbctl analyze cannot model it")
@@ -77,7 +77,7 @@ def preflight(config, controllers: list[str], prepared: Prepared, built: dict | 
             ctrl = None
             if built is not None:
                 ctrl = built.get(name) or built.setdefault(
-                    name, make_controller(name, controller_context(config, prepared)))
+                    name, build_controller(name, controller_context(config, prepared)))
             return analyze_study(config, name, prepared, hint=hint, ctrl=ctrl)
         except MbctlError:
             continue

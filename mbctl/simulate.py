@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mbctl import compiled
-from mbctl.controllers import ControllerFailed, _exc_text, plugin_of
+from mbctl.controllers import ControllerFailed, _exc_text, make_controller, plugin_of
 from mbctl.errors import ConfigError, SimulationError
 from mbctl.mpc import FALLBACK, QP_SOLVED, StepLog
 from mbctl.plant import Plant, PlantConfig, SensorConfig, Sensors
@@ -157,7 +157,7 @@ def run_closed_loop(
         ctrl.reset(sen.q_meas, sen.v_est, u_prev=u0, n_steps=n_steps, horizon_every=horizon_every)
     else:  # a plugin runs sandboxed: whatever it does is its own outcome
         threads_before = set(threading.enumerate())
-        _sandboxed(plugin, "reset", _watched(plugin, "reset", ctrl.reset), sen.q_meas, sen.v_est, u_prev=u0,
+        _sandboxed(plugin, "reset", watched(plugin, "reset", ctrl.reset), sen.q_meas, sen.v_est, u_prev=u0,
                    n_steps=n_steps, horizon_every=horizon_every)
         step = guard_step(ctrl.step, n_in, plugin)
 
@@ -269,12 +269,15 @@ class _Slot:
         self.what, self.limit, self.fired, self.next_fire = what, limit, 0.0, 0.0
         self.deadline = time.monotonic() + limit
 
-    def disarm(self) -> None:
-        with _WATCHDOG.lock:  # the watchdog fires under this lock: none is pending after it
+    def disarm(self) -> bool:
+        """Whether the stop had been raised into the thread (none is pending after this)."""
+        with _WATCHDOG.lock:  # the watchdog fires under this lock
             self.deadline = math.inf
-            if self.fired:
+            fired = bool(self.fired)
+            if fired:
                 self.fired = 0.0
                 _raise_in(self.ident, None)
+        return fired
 
 
 class _Watchdog:
@@ -368,13 +371,15 @@ def _sandboxed(plugin: str, what: str, call, *args, **kwargs):
         raise ControllerFailed(f"{plugin}: {what} raised {_exc_text(exc)}") from None
 
 
-def _watched(plugin: str, what: str, call):
-    """``call`` under the step limit: outside the main thread, one that does not return
-    in time is stopped as a step is (its outcome says ``what`` did not return)."""
+def watched(plugin: str, what: str, call):
+    """``call`` (a plugin's reset or factory) under the step limit, stopped as a step is:
+    its failure then says ``what`` did not return in time (also when the plugin's caller,
+    make_controller, turned the stop into its own failure)."""
     def watched(*args, **kwargs):
         limit = step_limit()
         alarm = _step_alarm(limit)  # the main thread's real-time alarm, else the watchdog
         slot = None if alarm is not None else _WATCHDOG.slot(plugin)
+        fired = False
         try:
             if alarm is not None:
                 with alarm:
@@ -383,14 +388,23 @@ def _watched(plugin: str, what: str, call):
                 slot.arm(what, limit)
                 return call(*args, **kwargs)
             finally:
-                slot.disarm()
-        except _StepTimeout:
+                fired = slot.disarm()
+        except (_StepTimeout, ControllerFailed) as exc:
             if slot is not None:
-                slot.disarm()
-            raise ControllerFailed(f"{plugin}: {what} did not return within {step_limit():g} s, the time a step "
+                fired = slot.disarm() or fired
+            if isinstance(exc, ControllerFailed) and not (fired or (alarm is not None and alarm.fired)):
+                raise
+            raise ControllerFailed(f"{plugin}: {what} did not return within {limit:g} s, the time a step "
                                    "may take (mbctl.simulate.PLUGIN_STEP_LIMIT_S)") from None
 
     return watched
+
+
+def build_controller(name: str, ctx):
+    """:func:`mbctl.controllers.make_controller`, a plugin's factory under the step limit
+    (:func:`watched`): one that never returns is that controller's failure."""
+    plugin = plugin_of(name)
+    return (watched(plugin, "its factory", make_controller) if plugin else make_controller)(name, ctx)
 
 
 def guard_step(step, n_in: int, plugin: str, limit_s: float | None = None):
@@ -494,9 +508,10 @@ class _Alarm:
 
         self.limit, self._signal = limit, signal
         self._previous = None
+        self.fired = False
 
-    @staticmethod
-    def _fire(signum, frame):
+    def _fire(self, signum, frame):
+        self.fired = True
         raise _StepTimeout
 
     def __enter__(self):

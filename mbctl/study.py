@@ -54,7 +54,7 @@ from mbctl.preflight import preflight
 from mbctl.recording import write_recording
 from mbctl.robot import Robot, Sidecar, default_sidecar_path, resolve_urdf
 from mbctl.rundir import RunDirectory, RunDirectoryError, interrupted
-from mbctl.simulate import failed_run, run_closed_loop, stdout_to_stderr
+from mbctl.simulate import build_controller, failed_run, run_closed_loop, stdout_to_stderr
 from mbctl.studyconfig import (  # noqa: F401 - re-exported: the study's config stage
     CORE_SECTIONS,
     DEFAULT_CONTROLLERS,
@@ -197,8 +197,8 @@ def simulate(config: StudyConfig, controllers: list[str] | None = None, *, horiz
         quiet = stdout_to_stderr() if plugin_of(name) else contextlib.nullcontext()
         try:
             with quiet:
-                if ctrl is None:
-                    ctrl = make_controller(name, ctx)
+                if ctrl is None:  # a plugin's factory under the step limit too
+                    ctrl = build_controller(name, ctx)
                     if entry is not None:
                         built[name] = ctrl
                 res = run_closed_loop(

@@ -42,6 +42,7 @@ from mbctl.simulate import METRIC_KEYS, limited, stuck_call
 from mbctl.simulate import stdout_to_stderr as _c_stdout_to_stderr
 from mbctl.study import simulate
 from mbctl.studyconfig import controller_side_key, study_from_dict
+from mbctl.trajectories import make_trajectory
 
 METRICS = (*METRIC_KEYS, "wall_s")
 BATCH_MAX = 16  # cases per task at most (progress and load balance)
@@ -127,8 +128,6 @@ def estimate_wall(config, controllers: list[str], n_cases: int, controller_side:
     estimate with its basis, e.g. "about 2.1 h on 2 workers (measured here: 0.2 ms a step
     of std, 0.9 s to build a case, load 3.1); ", or why there is none."""
     import dataclasses
-
-    from mbctl.trajectories import make_trajectory
 
     try:
         n_steps = max(1, round((config.duration or make_trajectory(config.reference).duration) / config.ts))

@@ -335,7 +335,7 @@ def test_a_ctrl_c_during_a_plugin_step_is_still_an_interrupt(tmp_path):
 
 def test_a_reset_that_never_returns_in_a_worker_thread_is_the_controller_s_failure():
     from mbctl.controllers import ControllerFailed
-    from mbctl.simulate import _watched, limited
+    from mbctl.simulate import limited, watched
 
     def stuck(*args, **kwargs):
         while True:
@@ -343,9 +343,37 @@ def test_a_reset_that_never_returns_in_a_worker_thread_is_the_controller_s_failu
 
     def run():
         with limited(0.3):
-            return _watched("plugin controller 'r' (module m)", "reset", stuck)()
+            return watched("plugin controller 'r' (module m)", "reset", stuck)()
 
     thread, out = _in_a_thread(run)
     thread.join(10)
     assert isinstance(out.get("exc"), ControllerFailed), out
     assert str(out["exc"]).startswith("plugin controller 'r' (module m): reset did not return within 0.3 s")
+
+
+def test_a_factory_that_never_returns_is_the_controller_s_failure():
+    """In a worker thread (the watchdog) and in the main thread (the alarm): the factory
+    is stopped at the limit and its failure says so (make_controller, which turns any
+    exception of a factory into "its factory raised ...", does not hide it)."""
+    from mbctl.controllers import CONTROLLERS, ControllerFailed, register
+    from mbctl.simulate import build_controller, limited
+
+    @register("t_factory_hangs", "a factory stuck in a Python loop")
+    def factory(ctx):
+        while True:
+            time.sleep(0.01)
+
+    try:
+        def run():
+            with limited(0.3):
+                return build_controller("t_factory_hangs", None)
+
+        thread, out = _in_a_thread(run)
+        thread.join(10)
+        assert isinstance(out.get("exc"), ControllerFailed), out
+        assert re.match(r"plugin controller 't_factory_hangs' \(module [\w.]+\): its factory did not return within "
+                        r"0\.3 s", str(out["exc"])), out
+        with pytest.raises(ControllerFailed, match="its factory did not return within 0.3 s"):
+            run()  # the main thread: SIGALRM
+    finally:
+        CONTROLLERS.table.pop("t_factory_hangs", None)

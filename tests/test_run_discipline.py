@@ -429,6 +429,30 @@ def test_plans_that_make_no_sense_are_refused(call, needle):
     assert needle in str(info.value) and "\n" not in str(info.value)
 
 
+@pytest.mark.parametrize("call, needle", [  # issue 20's second set of plans
+    (lambda: plan_sweep(RAW, [parse_vary("plant.payload_scale=1,1.0")]),
+     "--vary plant.payload_scale: the value 1.0 is given twice (two identical cases)"),
+    (lambda: plan_sweep(RAW, [parse_vary("mpc.solver=daqp,proxsuite,daqp")]), "the value 'daqp' is given twice"),
+    (lambda: plan_sweep(RAW, [], samples=2, perturb=[parse_perturb("mpc.band=±10%")]),
+     "--perturb mpc.band: no such study key (mpc has Np, Nc, "),
+    (lambda: plan_sweep(RAW, [], samples=2, perturb=[parse_perturb("nope.x=±10%")]),
+     "--perturb nope.x: no such study key (the sections are study, "),
+    (lambda: plan_sweep(RAW, [], samples=2, perturb=[parse_perturb("mpc.solver=±10%")]),
+     "--perturb mpc.solver = 'auto': not a number"),
+    (lambda: plan_sweep(RAW, [], samples=4, perturb=[parse_perturb("study.ts=±300%")], seed=0),
+     "drawn by --perturb: study.ts="),
+])
+def test_a_second_set_of_plans_that_make_no_sense(call, needle):
+    test_plans_that_make_no_sense_are_refused(call, needle)
+
+
+def test_study_ts_can_be_perturbed():
+    """study.ts had been "not a numeric study key" (looked up as config.study.ts)."""
+    plan = plan_sweep(RAW, [], samples=3, perturb=[parse_perturb("study.ts=±20%")], seed=2)
+    assert len({c["study.ts"] for c in plan.cases}) == 3
+    assert all(0.0008 <= c["study.ts"] <= 0.0012 for c in plan.cases)
+
+
 def test_an_integer_key_perturbed_is_rounded_and_said_so():
     plan = plan_sweep(RAW, [], samples=6, perturb=[parse_perturb("mpc.Np=±10%")], seed=1)
     values = [c["mpc.Np"] for c in plan.cases]
