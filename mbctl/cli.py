@@ -524,7 +524,11 @@ def sweep(
         from mbctl.build import prepare
         from mbctl.preflight import preflight
 
-        nominal = preflight(config, controllers, prepare(config))  # of the nominal study
+        prepared = prepare(config)
+        nominal = preflight(config, controllers, prepared)  # of the nominal study
+        robot = prepared.plant_robot  # the inputs' unit, for the figure: N m, or N on a prismatic joint
+        efforts = {robot.unit(int(i), "effort") for i in robot.actuated}
+        effort = efforts.pop() if len(efforts) == 1 else "N m or N"
         for line in nominal.warnings() if nominal is not None else []:
             typer.echo(f"mbctl: warning: pre-flight (nominal study): {line}", err=True)
         typer.echo(f"sweep: {len(plan.cases)} cases x {len(controllers)} controllers "
@@ -546,7 +550,7 @@ def sweep(
                 writer.close()
                 raise
             csv_name = writer.finish(result).name
-            fig = plot_sweep(result, rundir.staging / "sweep.png")
+            fig = plot_sweep(result, rundir.staging / "sweep.png", effort=effort)
             rundir.commit()
         csv_path = out_dir / csv_name
         fig = out_dir / fig.name if fig is not None else None

@@ -929,9 +929,11 @@ def summarize(result: SweepResult, metric: str = "e_rms_mm") -> list[tuple]:
     return out
 
 
-def plot_sweep(result: SweepResult, path: Path, metrics=("e_max_mm", "e_rms_mm", "tau_rms_nm")) -> Path | None:
+def plot_sweep(result: SweepResult, path: Path, metrics=("e_max_mm", "e_rms_mm", "tau_rms_nm"),
+               effort: str = "N m") -> Path | None:
     """Each metric against the first varied key, one line per controller (Monte Carlo
-    draws are shown as points)."""
+    draws are shown as points). ``effort``: the inputs' unit (N m, or N for a prismatic
+    joint's force) that the torque metrics are in."""
     if not result.keys:
         return None
     from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -961,7 +963,7 @@ def plot_sweep(result: SweepResult, path: Path, metrics=("e_max_mm", "e_rms_mm",
             (line,) = ax.plot(ux, means, marker="o", label=ctrl)
             if ux.size < xs.size:
                 ax.plot(xs[order], ys[order], ".", alpha=0.35, color=line.get_color())
-        ax.set_ylabel(metric.replace("_mm", " [mm]").replace("_nm", " [N m]"))
+        ax.set_ylabel(metric.replace("_mm", " [mm]").replace("_nm", f" [{effort}]"))
         ax.grid(alpha=0.3)
         if ax.get_legend_handles_labels()[0]:  # no line when every case failed
             ax.legend()

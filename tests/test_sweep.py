@@ -307,3 +307,26 @@ def test_batches_cover_every_case_once_and_shrink_to_single_cases(n_cases, n_wor
         assert sizes[-n_workers:] == [1] * n_workers
     if n_cases >= 2 * n_workers * BATCH_MAX:
         assert sizes[0] == BATCH_MAX  # few tasks while many cases are left
+
+
+def test_the_sweep_figure_labels_a_cart_s_force_in_newtons(tmp_path, monkeypatch):
+    """plot_sweep labels the torque metrics in the inputs' unit (N for a prismatic joint)."""
+    from matplotlib.figure import Figure
+
+    from mbctl.sweep import SweepResult, plot_sweep
+
+    rows = [{"case": i, "plant.payload_scale": v, "controller": "std", "status": "ok", "e_max_mm": 1.0 + i,
+             "e_rms_mm": 0.5, "tau_rms_nm": 0.1} for i, v in enumerate((0.9, 1.1))]
+    result = SweepResult(rows, ["plant.payload_scale"], ["std"], 1.0, 1, ["plant.payload_scale"])
+    labels = {}
+    real = Figure.savefig
+
+    def keep(fig, path, *args, **kwargs):
+        labels["y"] = [ax.get_ylabel() for ax in fig.axes]
+        return real(fig, path, *args, **kwargs)
+
+    monkeypatch.setattr(Figure, "savefig", keep)
+    plot_sweep(result, tmp_path / "s.png", effort="N")
+    assert labels["y"] == ["e_max [mm]", "e_rms [mm]", "tau_rms [N]"]
+    plot_sweep(result, tmp_path / "s.png")
+    assert labels["y"][-1] == "tau_rms [N m]"
