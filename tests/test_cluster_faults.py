@@ -320,3 +320,24 @@ def test_a_frozen_worker_s_cases_are_run_by_the_other(cluster, tmp_path):
     rows = _rows(out / "sweep.csv")
     assert sorted(int(r["case"]) for r in rows) == list(range(CASES))
     assert {r["status"] for r in rows} == {"ok"}
+
+
+def test_a_scheduler_that_freezes_mid_sweep_is_one_line_within_the_timeout(cluster, tmp_path):
+    """The second set: the scheduler stopped (SIGSTOP), not killed: its connection stays
+    open and silent. The next question to it times out at --timeout: one line, the
+    finished cases kept."""
+    out = tmp_path / "o"
+    proc = _sweep(tmp_path, cluster.address, out)
+    _cases_done(out, proc)
+    cluster.scheduler.send_signal(signal.SIGSTOP)
+    t0 = time.monotonic()
+    try:
+        _, err = proc.communicate(timeout=180)
+    finally:
+        cluster.scheduler.send_signal(signal.SIGCONT)
+    assert time.monotonic() - t0 < TIMEOUT + 40, err
+    assert proc.returncode == 1 and "Traceback" not in err, err
+    lines = _mbctl_lines(err)
+    assert len(lines) == 1 and lines[0].startswith(f"mbctl: error: the scheduler at {cluster.address} went away; "), err
+    marker = json.loads((out / "sweep.json").read_text())
+    assert marker["complete"] is False and len(_rows(out / "sweep.csv")) == marker["cases_done"] > 0
