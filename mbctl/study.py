@@ -46,7 +46,7 @@ import numpy as np
 from mbctl import limits
 from mbctl._util import atomic_write
 from mbctl.build import Prepared, check_controllers, check_work, controller_context, prepare
-from mbctl.controllers import ControllerFailed, make_controller, plugin_of
+from mbctl.controllers import ControllerFailed, plugin_of
 from mbctl.defaults import derive_design, refusal
 from mbctl.errors import ConfigError, MbctlError
 from mbctl.plant import plant_scheme

@@ -24,7 +24,6 @@ import csv
 import itertools
 import math
 import os
-import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -342,7 +341,8 @@ def run_case_watched(config, case_id: int, overrides: dict, controllers: list[st
             break
         # the thread is stuck in a plugin: given up (it dies with the worker's restart)
         abandoned = True
-        current = next((n for n in names if n not in state["results"]), None)
+        current = next((n for n in names if plugin_of(n) and why.startswith(f"{plugin_of(n)}:")), None) or \
+            next((n for n in names if n not in state["results"]), None)  # the plugin the stuck call is of
         if current is None:
             break
         state["errors"][current] = (f"{why}; its thread was abandoned and the Dask worker {_worker_address()} "
@@ -568,7 +568,7 @@ FROZEN_MIN_S = 30.0  # a worker silent this long (or 3 --timeout, if longer) is 
 
 class _FrozenWorkers:
     """Workers that stopped answering the scheduler (no heartbeat: a process stopped with
-    SIGSTOP, or a plugin's step holding the interpreter in C code) while holding cases.
+    SIGSTOP, or a plugin's step holding the interpreter in C code).
     Dask itself would wait its worker-ttl (5 min) for each; a worker whose ``last_seen``
     has not moved for FROZEN_MIN_S (or 3 ``timeout``) of this process's clock is removed
     from the scheduler, and Dask runs its cases on the other workers (a case that freezes
