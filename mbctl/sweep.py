@@ -31,8 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mbctl._localcluster import local_cluster
 from mbctl import simulate as closed_loop
+from mbctl._localcluster import local_cluster
 from mbctl.controllers import CONTROLLERS, plugin_of
 from mbctl._util import atomic_write, tomllib
 from mbctl.errors import ConfigError, MbctlError
