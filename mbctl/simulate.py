@@ -257,7 +257,8 @@ def _raise_in(ident: int, exc_type) -> None:
 
 
 class _Slot:
-    """One thread's plugin call under watch: ``what`` ("step 7") until ``deadline``."""
+    """One thread's plugin call under watch: ``what`` (a step's index, or "reset") until
+    ``deadline``."""
 
     __slots__ = ("ident", "plugin", "what", "limit", "deadline", "fired", "next_fire")
 
@@ -265,7 +266,7 @@ class _Slot:
         self.ident, self.plugin, self.what, self.limit = ident, plugin, "", 0.0
         self.deadline, self.fired, self.next_fire = math.inf, 0.0, 0.0
 
-    def arm(self, what: str, limit: float) -> None:
+    def arm(self, what, limit: float) -> None:
         self.what, self.limit, self.fired, self.next_fire = what, limit, 0.0, 0.0
         self.deadline = time.monotonic() + limit
 
@@ -309,7 +310,8 @@ class _Watchdog:
         if slot is None or slot.deadline == math.inf:
             return None
         late = time.monotonic() - slot.deadline
-        return (slot.plugin, slot.what, slot.limit, late) if late > 0 else None
+        what = f"step {slot.what}" if isinstance(slot.what, int) else slot.what
+        return (slot.plugin, what, slot.limit, late) if late > 0 else None
 
     def _run(self) -> None:
         while True:
@@ -444,7 +446,7 @@ def guard_step(step, n_in: int, plugin: str, limit_s: float | None = None):
                     u = step(k, q_meas, v_est)
             else:
                 try:
-                    slot.arm(f"step {k}", limit)
+                    slot.arm(k, limit)  # the step index: no text made per step
                     u = step(k, q_meas, v_est)
                 finally:
                     slot.disarm()
