@@ -99,40 +99,50 @@ def discretise(x, acc, dq, dv, mi, act, K, D, dt, order, A, T, Psi, Ad, Bd, F):
 
 @njit(**_JIT)
 def _row_term(H, g, srow, w, v0):
-    """H += w s s', g += w s v0 for one scalar residual v0 + s dU of weight w."""
-    nU = H.shape[0]
+    """H += w s[:nU] s', g += w s[:nU] v0 for one scalar residual v0 + s z of weight w
+    (z = [dU; dx0; dd]: only the rows of dU are kept, H is nU x nZ)."""
+    nU, nZ = H.shape
     for a in range(nU):
         sa = w * srow[a]
         if sa == 0.0:
             continue
         g[a] += sa * v0
-        for b in range(nU):
+        for b in range(nZ):
             H[a, b] += sa * srow[b]
 
 
 @njit(**_JIT)
 def nmpc_condense(X, Um, blk, ACC, DQ, DV, MI, Y, CJ, Rg, Qw, pas, Wp, Wq, q_rest, Rw, u_prev,
                   act, K, D, dt, order, Xaff, S, H, g, A, T, Psi, Ad, Bd, F, grow):
-    """The Gauss-Newton QP of one real-time iteration, condensed onto the moves dU.
+    """The Gauss-Newton QP of one real-time iteration, condensed onto the moves dU, with
+    its dependence on the feedback's correction of the first node and of the disturbance.
 
-    Shooting nodes X[0..N] (X[0] the estimate), moves Um (interval j uses move blk[j]);
-    per interval the Pinocchio results ACC, DQ, DV, MI; per node i = 1..N (row i - 1) the
-    outputs Y, their Jacobians CJ (dy/dq), the reference Rg and the weights Qw, Wp
-    (passive speeds), Wq (passive angles about q_rest). Writes the affine prediction
-    dX_i = Xaff[i] + S[i] dU (the linear model, with the gaps between the nodes) and the QP
-    1/2 dU' H dU + g' dU, with Rw on the increments of the moves from u_prev. grow: a
-    work row of nU."""
+    Shooting nodes X[0..N] (X[0] the predicted state), moves Um (interval j uses move
+    blk[j]); per interval the Pinocchio results ACC, DQ, DV, MI; per node i = 1..N (row
+    i - 1) the outputs Y, their Jacobians CJ (dy/dq), the reference Rg and the weights Qw,
+    Wp (passive speeds), Wq (passive angles about q_rest). The variables are
+    z = [dU; dx0; dd] (nZ = nU + nx + n_in): the moves' increments, the correction of X[0]
+    and of the input disturbance that the measurement brings. Writes the affine
+    prediction dX_i = Xaff[i] + S[i] z (the linear model, with the gaps between the nodes;
+    S[0] = [0, I, 0]) and the QP in dU at the given (dx0, dd)
+
+        1/2 dU' H[:, :nU] dU + (g + H[:, nU:] [dx0; dd])' dU
+
+    with Rw on the increments of the moves from u_prev. H is nU x nZ; grow: a work row of
+    nZ."""
     N = blk.shape[0]
     nx = X.shape[1]
     n = nx // 2
     n_in = act.shape[0]
-    nU = H.shape[0]
+    nU, nZ = H.shape
     n_out = Y.shape[1]
     n_p = pas.shape[0]
     for r in range(nx):
         Xaff[0, r] = 0.0
-        for s in range(nU):
+        for s in range(nZ):
             S[0, r, s] = 0.0
+        S[0, r, nU + r] = 1.0
+    cd = nU + nx  # the disturbance's columns: an input on every interval
     for j in range(N):
         discretise(X[j], ACC[j], DQ[j], DV[j], MI[j], act, K, D, dt, order, A, T, Psi, Ad, Bd, F)
         col = blk[j] * n_in
@@ -141,16 +151,17 @@ def nmpc_condense(X, Um, blk, ACC, DQ, DV, MI, Y, CJ, Rg, Qw, pas, Wp, Wq, q_res
             for t in range(nx):
                 a += Ad[r, t] * Xaff[j, t]
             Xaff[j + 1, r] = a
-            for s in range(nU):
+            for s in range(nZ):
                 a = 0.0
                 for t in range(nx):
                     a += Ad[r, t] * S[j, t, s]
                 S[j + 1, r, s] = a
             for i in range(n_in):
                 S[j + 1, r, col + i] += Bd[r, i]
+                S[j + 1, r, cd + i] += Bd[r, i]
     for r in range(nU):
         g[r] = 0.0
-        for s in range(nU):
+        for s in range(nZ):
             H[r, s] = 0.0
     for i in range(1, N + 1):
         row = i - 1
@@ -161,7 +172,7 @@ def nmpc_condense(X, Um, blk, ACC, DQ, DV, MI, Y, CJ, Rg, Qw, pas, Wp, Wq, q_res
             e0 = Y[row, o] - Rg[row, o]
             for t in range(n):
                 e0 += CJ[row, o, t] * Xaff[i, t]
-            for s in range(nU):
+            for s in range(nZ):
                 a = 0.0
                 for t in range(n):
                     a += CJ[row, o, t] * S[i, t, s]
@@ -192,10 +203,10 @@ def nmpc_condense(X, Um, blk, ACC, DQ, DV, MI, Y, CJ, Rg, Qw, pas, Wp, Wq, q_res
 
 
 @njit(**_JIT)
-def nmpc_newton(H, g, Lw, dU, lo, hi):
-    """dU = -H^-1 g by Cholesky (Lw: work, nU x nU). True when the step meets the box
-    lo <= dU <= hi (then it is the QP's solution: the problem is strictly convex)."""
-    nU = H.shape[0]
+def nmpc_factor(H, Lw):
+    """The Cholesky factor Lw of H[:, :nU] (the preparation phase); False when H is not
+    positive definite (or not finite)."""
+    nU = Lw.shape[0]
     for j in range(nU):
         s = H[j, j]
         for k in range(j):
@@ -209,19 +220,34 @@ def nmpc_newton(H, g, Lw, dU, lo, hi):
             for k in range(j):
                 s -= Lw[i, k] * Lw[j, k]
             Lw[i, j] = s / d
-    for i in range(nU):  # L z = -g
-        s = -g[i]
+    return True
+
+
+@njit(**_JIT)
+def nmpc_feedback(H, g, Lw, z, gf, lo, hi):
+    """The feedback phase: with z[nU:] = [dx0; dd] given, gf = g + H[:, nU:] z[nU:] (the
+    gradient at the measured state) and z[:nU] = dU = -H^-1 gf by the factor Lw. True when
+    dU meets the box lo <= dU <= hi (then it is the QP's solution: the problem is strictly
+    convex)."""
+    nU, nZ = H.shape
+    for i in range(nU):
+        a = g[i]
+        for s in range(nU, nZ):
+            a += H[i, s] * z[s]
+        gf[i] = a
+    for i in range(nU):  # L w = -gf
+        s = -gf[i]
         for k in range(i):
-            s -= Lw[i, k] * dU[k]
-        dU[i] = s / Lw[i, i]
-    for i in range(nU - 1, -1, -1):  # L' dU = z
-        s = dU[i]
+            s -= Lw[i, k] * z[k]
+        z[i] = s / Lw[i, i]
+    for i in range(nU - 1, -1, -1):  # L' dU = w
+        s = z[i]
         for k in range(i + 1, nU):
-            s -= Lw[k, i] * dU[k]
-        dU[i] = s / Lw[i, i]
+            s -= Lw[k, i] * z[k]
+        z[i] = s / Lw[i, i]
     ok = True
     for i in range(nU):
-        if not (lo[i] <= dU[i] <= hi[i]):
+        if not (lo[i] <= z[i] <= hi[i]):
             ok = False
     return ok
 
@@ -237,19 +263,20 @@ def nmpc_box(Um, u_min, u_max, lo, hi):
 
 
 @njit(**_JIT)
-def nmpc_update(X, Um, Xaff, S, dU, Y, CJ, Ypred):
-    """The full Gauss-Newton step: Um += dU, X_i += Xaff[i] + S[i] dU; Ypred[i - 1], the
-    predicted outputs at nodes 1..N (linearised about the old nodes)."""
+def nmpc_update(X, Um, Xaff, S, z, Y, CJ, Ypred):
+    """The full Gauss-Newton step, z = [dU; dx0; dd]: Um += dU, X_i += Xaff[i] + S[i] z
+    (X[0] += dx0); Ypred[i - 1], the predicted outputs at nodes 1..N (linearised about
+    the old nodes)."""
     N1, nx = X.shape
     n = nx // 2
     nM, n_in = Um.shape
-    nU = dU.shape[0]
+    nZ = z.shape[0]
     n_out = Y.shape[1]
     for i in range(N1):
         for r in range(nx):
             a = Xaff[i, r]
-            for s in range(nU):
-                a += S[i, r, s] * dU[s]
+            for s in range(nZ):
+                a += S[i, r, s] * z[s]
             Xaff[i, r] = a  # now dX_i
     for i in range(1, N1):
         for o in range(n_out):
@@ -262,7 +289,7 @@ def nmpc_update(X, Um, Xaff, S, dU, Y, CJ, Ypred):
             X[i, r] += Xaff[i, r]
     for b in range(nM):
         for c in range(n_in):
-            Um[b, c] += dU[b * n_in + c]
+            Um[b, c] += z[b * n_in + c]
 
 
 @njit(**_JIT)

@@ -116,6 +116,7 @@ def test_gauss_newton_gradient_matches_finite_differences(twolink):
                      passive_rest_angle_weight=1e-2)
     c = _nmpc(lm, _reference(lm, "preview", 40, 200, offset=0.05, move=0.1), cfg)
     c.reset(np.array([0.2, -0.05]), np.zeros(2), u_prev=np.array([0.01]), n_steps=1)
+    c = c.horizon
     c.Wq[4:] = c._wa  # the rest-angle term on the last nodes
     x0 = np.array([0.2, -0.05, 0.4, -0.7])
     Um = np.array([[0.02], [-0.01], [0.03]])
@@ -131,7 +132,7 @@ def test_gauss_newton_gradient_matches_finite_differences(twolink):
         tau[c.act] += Um[c.blk[j]]
         x = x + psis[j] @ np.concatenate([x[2:], pin.aba(c.model, data, x[:2], x[2:], tau)])
         c.X[j + 1] = x
-    c._evaluate()
+    c.evaluate()
     A, T, Psi, Ad, Bd, F = c._work[0], c._work[1], c._work[2], c._work[3], c._work[5], c._work[6]
     from mbctl.kernels_nmpc import nmpc_condense
 
@@ -156,8 +157,9 @@ def test_gauss_newton_gradient_matches_finite_differences(twolink):
     full = fd(None)
     assert np.max(np.abs(c.g - full)) < 0.01 * np.max(np.abs(full))
     assert np.max(np.abs(c.g - full)) > 1e-8 * np.max(np.abs(full))  # the left-out term is there
-    np.testing.assert_allclose(c.H, c.H.T, atol=1e-12 * np.abs(c.H).max())
-    assert np.all(np.linalg.eigvalsh(c.H) > 0)
+    Hu = c.H[:, : c.nU]
+    np.testing.assert_allclose(Hu, Hu.T, atol=1e-12 * np.abs(Hu).max())
+    assert np.all(np.linalg.eigvalsh(Hu) > 0)
 
 
 def test_linear_law_is_the_iterations_derivative(twolink):
@@ -169,13 +171,69 @@ def test_linear_law_is_the_iterations_derivative(twolink):
     K_x, K_u, K_d = c.linear_law()
     assert np.all(np.isfinite(K_x)) and abs(K_u[0, 0]) > 0
     dx = np.array([2e-6, -1e-6, 3e-6, 1e-6])
-    c.X[:] = np.concatenate([lm.q0, np.zeros(2)])
-    c.X[0] += dx
-    c.Um[:] = lm.u0
-    c.u_prev[:] = lm.u0
-    c.dhat[:] = 0.0
-    c.iterate(0, np.tile(lm.y0, (c.N, 1)))
-    np.testing.assert_allclose(c.Um[0] - lm.u0, K_x @ dx, rtol=1e-5)
+    h = c.horizon
+    h.X[:] = np.concatenate([lm.q0, np.zeros(2)])
+    h.X[0] += dx
+    h.Um[:] = lm.u0
+    h.u_prev[:] = lm.u0
+    h.dhat[:] = 0.0
+    h.iterate(0, np.tile(lm.y0, (c.N, 1)))  # the whole iteration about the offset state
+    np.testing.assert_allclose(h.Um[0] - lm.u0, K_x @ dx, rtol=1e-5)
+
+
+def test_split_feedback_is_the_iteration_linearised_in_the_correction(twolink):
+    """The split RTI: preparing about a predicted first node and disturbance, then feeding
+    back the corrections dx0 and dd linearly (through S's columns of each), gives the move
+    of the whole iteration prepared at the corrected values, up to the Gauss-Newton
+    model's own approximation (Ad = I + Psi A leaves out Psi's dependence on the state:
+    a few 1e-5 of the correction's effect here)."""
+    robot, lm = twolink
+    cfg = NMPCConfig(intervals=10, interval_steps=5, moves=4, R=1e-3, passive_weight=1e-4)
+    c = _nmpc(lm, _reference(lm, "std", 50, 100), cfg)
+    c.reset(lm.q0, np.zeros(2), u_prev=lm.u0, n_steps=1)
+    h = c.horizon
+    rng = np.random.default_rng(3)
+    X = np.concatenate([lm.q0, np.zeros(2)]) + 1e-3 * rng.standard_normal((h.N + 1, 4))
+    Um = lm.u0 + 1e-3 * rng.standard_normal(h.Um.shape)
+    ref = np.tile(lm.y0 + 1e-3, (h.N, 1))
+    for dx, dd in ((1e-4 * rng.standard_normal(4), np.zeros(1)), (np.zeros(4), np.array([1e-4]))):
+        h.X[:], h.Um[:], h.dhat[:] = X, Um, 1e-3
+        h.X[0] += dx
+        h.dhat += dd
+        h.prepare(0, ref)
+        h.feedback(np.zeros(4), np.zeros(1))
+        whole = h.Um[0] + h.dU[:1]
+        h.X[:], h.Um[:], h.dhat[:] = X, Um, 1e-3
+        h.prepare(0, ref)
+        h.feedback(np.zeros(4), np.zeros(1))
+        uncorrected = h.Um[0] + h.dU[:1]
+        h.feedback(dx, dd)
+        split = h.Um[0] + h.dU[:1]
+        moved = abs(whole - uncorrected)[0]
+        assert moved > 1e-6  # the correction moves u
+        assert abs(split - whole)[0] < 1e-3 * moved
+
+
+@pytest.mark.parametrize("estimator", ["kalman", "differentiator"])
+def test_split_and_unsplit_steps_agree_closely_at_rest(twolink, estimator):
+    """nmpc.split = true and false, stepping the same measurements near rest with a small
+    reference move: the same moves to within a small fraction (they differ at second
+    order in the estimate's correction), and more than one iteration runs."""
+    robot, lm = twolink
+    out = {}
+    for split in (False, True):
+        cfg = NMPCConfig(intervals=10, interval_steps=5, moves=4, R=1e-3, split=split, iterations=2)
+        c = _nmpc(lm, _reference(lm, "erd", 50, 100, offset=1e-4, move=0.05), cfg, estimator)
+        c.reset(lm.q0, np.zeros(2), u_prev=lm.u0, n_steps=60)
+        us = []
+        for k in range(60):
+            q = lm.q0 + np.array([1e-5 * np.sin(0.3 * k), 0.0])
+            us.append(c.step(k, q, np.zeros(2)).copy())
+        out[split] = np.array(us)
+        assert np.all(c.log.status == 0)
+    scale = np.abs(out[False] - lm.u0).max()
+    assert scale > 1e-6
+    assert np.abs(out[True] - out[False]).max() < 0.05 * scale
 
 
 def test_box_is_met_and_solved_by_proxsuite(twolink):
@@ -197,6 +255,8 @@ def test_config_errors():
         NMPCConfig(intervals=5, moves=6)
     with pytest.raises(ConfigError, match="nmpc.R"):
         NMPCConfig(R=0.0)
+    with pytest.raises(ConfigError, match="nmpc.split"):
+        NMPCConfig(split="yes")
     with pytest.raises(ConfigError, match="nmpc.intervals"):
         NMPCConfig(intervals=0)
 

@@ -1,0 +1,101 @@
+"""The ``[nmpc]`` section (:class:`NMPCConfig`) and the arm's terms that every part of the
+nonlinear MPC shares (:mod:`mbctl.nmpc`)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mbctl.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class NMPCConfig:
+    """Tuning of the nonlinear MPC (the ``[nmpc]`` section; see :mod:`mbctl.nmpc`).
+
+    intervals: shooting intervals N over the horizon [-].
+    interval_steps: control periods per interval [-]: dt = interval_steps Ts, and the
+        horizon is intervals * interval_steps periods.
+    moves: distinct control moves (move blocking) [-]: interval j uses move min(j, moves - 1);
+        0 means one move per interval.
+    Q, S: weights on the tip error per control period and on the last node [1/m^2].
+    R: weight on each move's increment from the move before (the first from u(k-1))
+        [1/(N m)^2].
+    passive_weight: weight on the passive joints' predicted speeds per control period
+        [1/(rad/s)^2]. The defaults (R = 1e-3, passive_weight = 1e-6) are the ones that ran
+        every arm of docs/results.md's table of arms nobody tuned for: with a tip-only cost
+        and a small R the passive joints' motion is nearly free, and nmpc diverged on two of
+        them (R = 1e-4, passive_weight = 0).
+    passive_rest_angle_weight: weight on the passive joints' predicted angles about their
+        static balance at the plan's final pose, on the nodes in the plan's final rest, per
+        control period [1/rad^2].
+    iterations: Gauss-Newton (SQP) iterations per control step [-]; 1 is the real-time
+        iteration.
+    order: terms of the exponential-Euler series phi_1 per interval [-].
+    disturbance_noise: random-walk intensity of the input disturbance in the Kalman filter
+        [N m / sqrt(s)]; 0 estimates no disturbance (no offset-free action).
+    split: the real-time iteration split into a preparation phase before the measurement
+        (linearised about the Kalman filter's prediction x(k|k-1)) and a short feedback
+        phase after it (the correction entering the QP linearly): :mod:`mbctl.nmpc_horizon`.
+        false (the default): the whole iteration after the measurement, linearised at
+        x_hat(k|k). The split changes the figures at second order in the correction; on the
+        paper's arm at R = 1e-4 that is not small (docs/results.md, "Nonlinear MPC").
+    eps_abs, max_iter: ProxSuite's tolerance (on the QP normalised by max diag H) and its
+        iteration limits (outer and inner) when the box is active.
+    """
+
+    intervals: int = 20
+    interval_steps: int = 10
+    moves: int = 0
+    Q: float | list = 1.0
+    R: float | list = 1e-3
+    S: float | list = 1.0
+    passive_weight: float | list = 1e-6
+    passive_rest_angle_weight: float | list = 0.0
+    iterations: int = 1
+    order: int = 4
+    disturbance_noise: float = 0.1
+    eps_abs: float = 1e-9
+    max_iter: int = 200
+    split: bool = False
+
+    def __post_init__(self):
+        for key in ("intervals", "interval_steps", "iterations", "order", "max_iter"):
+            value = getattr(self, key)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ConfigError(f"nmpc.{key} = {value!r}; expected an integer >= 1")
+        if not isinstance(self.moves, int) or isinstance(self.moves, bool) or not 0 <= self.moves <= self.intervals:
+            raise ConfigError(f"nmpc.moves = {self.moves!r}; expected an integer in 0 .. nmpc.intervals "
+                              f"({self.intervals}); 0 means one move per interval")
+        for key in ("Q", "S", "passive_weight", "passive_rest_angle_weight"):
+            if np.any(np.asarray(getattr(self, key), float) < 0):
+                raise ConfigError(f"nmpc.{key} = {getattr(self, key)}; expected weights >= 0")
+        if np.any(np.asarray(self.R, float) <= 0):
+            raise ConfigError(f"nmpc.R = {self.R}; expected weights > 0 (the QP must be strictly convex)")
+        if self.disturbance_noise < 0:
+            raise ConfigError(f"nmpc.disturbance_noise = {self.disturbance_noise}; expected >= 0")
+        if not isinstance(self.split, bool):
+            raise ConfigError(f"nmpc.split = {self.split!r}; expected true or false")
+        if not self.eps_abs > 0:
+            raise ConfigError(f"nmpc.eps_abs = {self.eps_abs}; expected > 0")
+
+    @property
+    def horizon_steps(self) -> int:
+        """The horizon in control periods."""
+        return self.intervals * self.interval_steps
+
+    def describe(self, ts: float) -> str:
+        """The study header's words for the design: the horizon, the moves and the weights."""
+        dt_ms = self.interval_steps * ts * 1e3
+        moves = f"{self.moves} moves" if self.moves else "one move per interval"
+        its = "1 Gauss-Newton iteration" if self.iterations == 1 else f"{self.iterations} Gauss-Newton iterations"
+        return (f"{self.intervals} intervals x {dt_ms:g} ms (horizon {self.horizon_steps * ts * 1e3:g} ms), "
+                f"{moves}, Q = {self.Q}, R = {self.R}, S = {self.S}, {its} per step")
+
+
+def model_terms(robot):
+    """(act, K, D, c): the actuated joints' indices, the springs, the damping and
+    c = K q_rest of the generalised force c + P u - K q - D v."""
+    act = np.array(robot.actuated, dtype=np.int64)
+    return act, np.ascontiguousarray(robot.K), np.ascontiguousarray(robot.D), np.ascontiguousarray(robot.K @ robot.q_rest)

@@ -1,0 +1,113 @@
+"""The nonlinear MPC linearised at q0 (:mod:`mbctl.nmpc`): its law read off by central
+differences of its own real-time iteration, and that law's closed loop with the plant,
+the actuator lag, the encoders and the speed estimate (the pre-flight's and the
+analysis's view, :mod:`mbctl.feedback`)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mbctl.analysis import filtered_difference, tabulate_loop
+from mbctl.linear import zoh
+
+
+def linear_law(ctrl, eps: float = 1e-6):
+    """(K_x, K_u, K_d): the real-time iteration at rest at q0, linearised,
+
+        u(k) - u0 = K_x (x_hat(k) - x0) + K_u (u(k-1) - u0) + K_d d_hat(k)
+
+    with the reference held at y0 (its part is a feedforward outside the loop) and the
+    plan at rest. Read off by central differences of the preparation and feedback phases
+    themselves (the state and disturbance enter as the feedback's corrections, u(k-1) in
+    the preparation): about an equilibrium the plan enters only at second order, so this
+    is the controller's linearisation, the box inactive."""
+    hz = ctrl.horizon
+    lm, n, n_in, nU = ctrl.lm, hz.n, hz.n_in, hz.nU
+    saved = (hz.X.copy(), hz.Um.copy(), hz.u_prev.copy(), hz.dhat.copy(), hz.Wq.copy())
+    x0 = np.concatenate([lm.q0, np.zeros(n)])
+    ref = np.tile(lm.y0, (hz.N, 1))
+    hz.Wq[:] = 0.0
+
+    def u_of(dx, du, dd):
+        hz.X[:] = x0
+        hz.Um[:] = lm.u0
+        hz.u_prev[:] = lm.u0 + du
+        hz.dhat[:] = 0.0
+        hz.prepare(0, ref)
+        hz.feedback(dx, dd)
+        return hz.Um[0] + hz.z[:n_in]
+
+    zx, zu = np.zeros(2 * n), np.zeros(n_in)
+    K_x = np.zeros((n_in, 2 * n))
+    K_u = np.zeros((n_in, n_in))
+    K_d = np.zeros((n_in, n_in))
+    try:
+        for i in range(2 * n):
+            e = np.zeros(2 * n)
+            e[i] = eps
+            K_x[:, i] = (u_of(e, zu, zu) - u_of(-e, zu, zu)) / (2 * eps)
+        for i in range(n_in):
+            e = np.zeros(n_in)
+            e[i] = eps
+            K_u[:, i] = (u_of(zx, e, zu) - u_of(zx, -e, zu)) / (2 * eps)
+            K_d[:, i] = (u_of(zx, zu, e) - u_of(zx, zu, -e)) / (2 * eps)
+    finally:
+        hz.X[:], hz.Um[:], hz.u_prev[:], hz.dhat[:], hz.Wq[:] = saved
+        hz.z[:nU] = 0.0
+    return K_x, K_u, K_d
+
+
+def closed_loop(ctrl, sensors, actuator_tau: float, plant_lm=None):
+    """The linear closed loop at q0 (an :class:`mbctl.analysis.ClosedLoop`): the plant
+    (``plant_lm``, default the model at q0) with the actuator lag, the encoders, the
+    speed estimate (the sensors' filtered derivative, or the controller's Kalman filter
+    linearised: Ad, Bd of the model at q0, with the disturbance state) and
+    :func:`linear_law`."""
+    lm = ctrl.lm
+    plm = lm if plant_lm is None else plant_lm
+    n, m, ts = lm.n, lm.n_in, lm.ts
+    K_x, K_u, K_d = linear_law(ctrl)
+    kalman = ctrl.estimator
+    filt = sensors.filter
+    lag = actuator_tau > 0
+    if lag:
+        Ap = np.block([[plm.Ac, plm.Bc], [np.zeros((m, 2 * n)), -np.eye(m) / actuator_tau]])
+        Bp = np.vstack([np.zeros((2 * n, m)), np.eye(m) / actuator_tau])
+        Phi, Gam = zoh(Ap, Bp, ts)
+    else:
+        Phi, Gam = plm.Ad, plm.Bd
+    nf = 0 if (kalman is not None or filt.passthrough) else filt.z.shape[0]
+    sizes = [("x_d", 2 * n), ("tau", m if lag else 0), ("q_prev", n if kalman is None else 0),
+             ("filter", nf * n), ("x_hat", 2 * n if kalman is not None else 0),
+             ("d_hat", m if kalman is not None else 0), ("u_prev", m)]
+    idx, start = {}, 0
+    for key, size in sizes:
+        idx[key] = slice(start, start + size)
+        start += size
+    ns = start
+    b, a = filt.b, filt.a
+
+    def step(s, w):
+        xd_plant = s[idx["x_d"]]
+        qm = xd_plant[:n] + w
+        nxt = np.zeros(ns)
+        d_hat = np.zeros(m)
+        if kalman is None:
+            xh = np.concatenate([qm, filtered_difference(qm, s, nxt, idx, b, a, nf, 1.0 / ts)])
+        else:
+            pred = lm.Ad @ s[idx["x_hat"]] + lm.Bd @ (s[idx["u_prev"]] + s[idx["d_hat"]])
+            innov = qm - pred[:n]
+            xh = pred + kalman.Lx @ innov
+            d_hat = s[idx["d_hat"]] + kalman.Ld @ innov
+            nxt[idx["x_hat"]] = xh
+            nxt[idx["d_hat"]] = d_hat
+        u = K_x @ xh + K_u @ s[idx["u_prev"]] + K_d @ d_hat
+        plant = np.concatenate([xd_plant, s[idx["tau"]]]) if lag else xd_plant
+        plant_next = Phi @ plant + Gam @ u
+        nxt[idx["x_d"]] = plant_next[: 2 * n]
+        if lag:
+            nxt[idx["tau"]] = plant_next[2 * n :]
+        nxt[idx["u_prev"]] = u
+        return nxt, u
+
+    return tabulate_loop(step, ns, n, m, idx["tau"] if lag else None, ts)
