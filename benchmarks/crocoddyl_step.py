@@ -1,6 +1,6 @@
 """A bare Crocoddyl Box-FDDP iteration on the nmpc problem's size (run by
-benchmarks/sections/nmpc.py in a subprocess when Crocoddyl works beside Pinocchio; or by
-hand in an environment where it does, e.g. pin 4.0.0): : twolink, 20 intervals of 10 ms (Euler),
+benchmarks/sections/nmpc.py in a subprocess, with an interpreter whose Crocoddyl works:
+the installed one, or the pinned environment that section creates): twolink, 20 intervals of 10 ms (Euler),
 tip-x tracking + control cost, box |u| <= 3.2, warm-started from the shifted previous solution,
 one iteration per call (as the RTI), timed by CPU time and wall time.
 The differences from nmpc's problem: Crocoddyl's free forward dynamics has no joint
