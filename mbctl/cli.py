@@ -397,9 +397,18 @@ def format_summary(result) -> str:
             num("fallbacks", "d"), num("band_violations", "d"),
         ))
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    from mbctl.nmpc_config import NMPC_CONTROLLERS
+
+    nonlinear = [name for name in result.results if name in NMPC_CONTROLLERS]
+    linear = [name for name in result.results if name not in NMPC_CONTROLLERS]
+    mpc_keys = f"Np = {cfg.mpc.Np}, Nc = {cfg.mpc.Nc}, R = {cfg.mpc.R}, "
+    if nonlinear:  # [mpc]'s keys are the linear rows'; the nmpc rows' design is [nmpc]'s
+        mpc_keys = f"{', '.join(linear)}: {mpc_keys}" if linear else ""
     lines = [f"study {cfg.name}: {Path(cfg.robot).name}, Ts = {cfg.ts * 1e3:g} ms, "
-             f"Np = {cfg.mpc.Np}, Nc = {cfg.mpc.Nc}, R = {cfg.mpc.R}, encoder {cfg.sensors.encoder_ppr} ppr, "
-             + speed_estimate_label(cfg) + ", " + solver_label(cfg.mpc.solver)]
+             f"{mpc_keys}encoder {cfg.sensors.encoder_ppr} ppr, "
+             + speed_estimate_label(cfg) + (", " + solver_label(cfg.mpc.solver) if linear else "")]
+    if nonlinear:
+        lines.append(f"{', '.join(nonlinear)}: [nmpc] {cfg.section('nmpc').describe(cfg.ts)}")
     for i, r in enumerate(rows):
         lines.append("  ".join(c.rjust(w) if j else c.ljust(w) for j, (c, w) in enumerate(zip(r, widths))))
         if i == 0:

@@ -9,6 +9,7 @@ import numpy as np
 
 from mbctl.errors import ConfigError
 
+NMPC_CONTROLLERS = ("nmpc", "nmpc_std", "nmpc_preview")  # the controllers that read [nmpc]
 
 @dataclass(frozen=True)
 class NMPCConfig:
@@ -91,7 +92,8 @@ class NMPCConfig:
         moves = f"{self.moves} moves" if self.moves else "one move per interval"
         its = "1 Gauss-Newton iteration" if self.iterations == 1 else f"{self.iterations} Gauss-Newton iterations"
         return (f"{self.intervals} intervals x {dt_ms:g} ms (horizon {self.horizon_steps * ts * 1e3:g} ms), "
-                f"{moves}, Q = {self.Q}, R = {self.R}, S = {self.S}, {its} per step")
+                f"{moves}, Q = {self.Q}, R = {self.R}, S = {self.S}, {its} per step"
+                + (", split into preparation and feedback" if self.split else ""))
 
 
 def model_terms(robot):

@@ -297,6 +297,22 @@ R = 1e-4
         assert np.all(np.isfinite(res.log.horizon_pred))
         assert res.log.horizon_pred.shape[1] == 200
 
+    # the study's header names [nmpc]'s design for the nmpc rows, and [mpc]'s for the others only
+    from typer.testing import CliRunner
+
+    from mbctl.cli import app
+
+    text = study.read_text().replace("duration = 0.4", "duration = 0.05").replace(
+        'controllers = ["nmpc", "nmpc_preview"]', 'controllers = ["nmpc", "std"]')
+    study.write_text(text)
+    res = CliRunner().invoke(app, ["study", str(study), "--no-record", "--out", str(tmp_path / "r")])
+    assert res.exit_code == 0, res.output
+    lines = res.output.splitlines()
+    head = next(i for i, ln in enumerate(lines) if ln.startswith("study "))
+    assert "std: Np = " in lines[head] and "nmpc" not in lines[head].split(":")[1]
+    assert lines[head + 1].startswith("nmpc: [nmpc] 10 intervals x 20 ms (horizon 200 ms), 8 moves")
+    assert "R = 0.0001" in lines[head + 1]
+
 
 def test_tune_grid_and_linear_pass_of_nmpc():
     """mbctl tune --ctrl nmpc searches the [nmpc] keys and screens each candidate on the

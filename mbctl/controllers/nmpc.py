@@ -7,6 +7,7 @@ from mbctl.controllers import ControllerContext, register
 from mbctl.errors import ConfigError
 from mbctl.mpc import _weights
 from mbctl.nmpc import NMPCConfig, NMPCController
+from mbctl.nmpc_config import NMPC_CONTROLLERS
 from mbctl.references import make_reference
 
 
@@ -22,17 +23,17 @@ def _build(ctx: ControllerContext, reference: str, **options):
     return NMPCController(lm, ref, config, u_min, u_max, ctx.estimator, ctx.encoder_resolution)
 
 
-@register("nmpc", "nonlinear MPC (RTI Gauss-Newton SQP on the Pinocchio model) with the DMD reference model of erd",
+@register(NMPC_CONTROLLERS[0], "nonlinear MPC (RTI Gauss-Newton SQP on the Pinocchio model) with the DMD reference model of erd",
           section="nmpc", config=NMPCConfig)
 def build_erd(ctx: ControllerContext):
     return _build(ctx, "erd", config=ctx.section("erd"))
 
 
-@register("nmpc_std", "nonlinear MPC with the reference held over the horizon (as std)")
+@register(NMPC_CONTROLLERS[1], "nonlinear MPC with the reference held over the horizon (as std)")
 def build_std(ctx: ControllerContext):
     return _build(ctx, "std")
 
 
-@register("nmpc_preview", "nonlinear MPC with the true future reference (as preview, the oracle)")
+@register(NMPC_CONTROLLERS[2], "nonlinear MPC with the true future reference (as preview, the oracle)")
 def build_preview(ctx: ControllerContext):
     return _build(ctx, "preview")
