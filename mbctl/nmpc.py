@@ -57,14 +57,15 @@ import time
 
 import numpy as np
 
+from mbctl.errors import ConfigError
 from mbctl.feedback import Gains, LinearFeedback
 from mbctl.mpc import StepLog
 from mbctl.nmpc_config import NMPCConfig, model_terms
-from mbctl.nmpc_horizon import PLAN_BOUND, Horizon
+from mbctl.nmpc_horizon import PLAN_BOUND, PLAN_SPEED_LIMIT, Horizon
 from mbctl.nmpc_kalman import ESTIMATOR_ORDER, NonlinearKalman
 from mbctl import nmpc_linear
 
-__all__ = ["ESTIMATOR_ORDER", "PLAN_BOUND", "NMPCConfig", "NMPCController", "NonlinearKalman", "model_terms"]
+__all__ = ["ESTIMATOR_ORDER", "PLAN_BOUND", "PLAN_SPEED_LIMIT", "NMPCConfig", "NMPCController", "NonlinearKalman", "model_terms"]
 
 
 class NMPCController:
@@ -86,6 +87,15 @@ class NMPCController:
         self.horizon = hz = Horizon(lm, reference, config, u_min, u_max)
         self.n, self.n_in, self.n_out, self.N, self.m = hz.n, hz.n_in, hz.n_out, hz.N, hz.m
         self.u_max, self.u_min = hz.u_max, hz.u_min
+        tip_only = not (np.any(np.asarray(config.passive_weight, float) > 0)
+                        or np.any(np.asarray(config.passive_rest_angle_weight, float) > 0))
+        speed, joint = hz.plan_speed() if tip_only else (0.0, -1)
+        if speed > PLAN_SPEED_LIMIT:  # a tip-only cost leaves the passive joints' motion nearly free
+            raise ConfigError(
+                f"nmpc.R = {config.R} with nmpc.passive_weight = 0 and nmpc.passive_rest_angle_weight = 0: the "
+                f"first plan at q0 swings {self.robot.joint_names[joint]} at {speed:.3g} rad/s per mm of tip error, "
+                f"expected <= {PLAN_SPEED_LIMIT:g} with a tip-only cost; raise nmpc.R (1e-3) or give "
+                f"nmpc.passive_weight (1e-6)")
         self.estimator = None
         if estimator_config.kind == "kalman":
             self.estimator = NonlinearKalman(lm, estimator_config, resolution, config.disturbance_noise)

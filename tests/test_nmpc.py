@@ -257,6 +257,21 @@ def test_config_errors():
         NMPCConfig(R=0.0)
     with pytest.raises(ConfigError, match="nmpc.split"):
         NMPCConfig(split="yes")
+
+
+def test_tip_only_cost_that_swings_the_passive_joint_is_refused(twolink):
+    """R = 1e-5 with no passive-joint term on the paper's arm: its first plan asks ~10 rad/s
+    of joint_B per mm (measured to swing 0.09 rad at rest); refused in one line naming the
+    keys. The same R with the rest-angle term, or the defaults, are built."""
+    robot, lm = twolink
+    ref = _reference(lm, "std", 200, 10)
+    args = (-np.array([3.2]), np.array([3.2]), EstimatorConfig(kind="kalman"), 2 * np.pi / 4000)
+    cfg = NMPCConfig(moves=8, R=1e-5, passive_weight=0.0)
+    with pytest.raises(ConfigError, match=r"nmpc.R = 1e-05 with nmpc.passive_weight = 0 .* joint_B at .* rad/s per mm"):
+        NMPCController(lm, ref, cfg, *args)
+    NMPCController(lm, ref, NMPCConfig(moves=8, R=1e-5, passive_weight=0.0, passive_rest_angle_weight=1e-2), *args)
+    c = NMPCController(lm, ref, NMPCConfig(moves=8, R=1e-3, passive_weight=0.0), *args)  # probed, passes
+    assert np.all(c.horizon.X == np.concatenate([lm.q0, np.zeros(2)])) and np.all(c.horizon.z == 0.0)
     with pytest.raises(ConfigError, match="nmpc.intervals"):
         NMPCConfig(intervals=0)
 
@@ -327,7 +342,11 @@ def test_tune_grid_and_linear_pass_of_nmpc():
     assert all("nmpc.moves" not in c.keys for c in grid)
     assert {c.keys.get("nmpc.R") for c in grid[1:]} == set(NMPC_R_GRID)
     assert len(NMPC_MOVES_GRID) >= 2
-    picks = [grid[0], grid[1]]
+    tip_only = next(c for c in grid[1:] if c.keys.get("nmpc.passive_rest_angle_weight") == 0.0
+                    and c.keys.get("nmpc.R") == min(NMPC_R_GRID))
+    picks = [grid[0], next(c for c in grid[1:] if c.keys.get("nmpc.passive_rest_angle_weight", 0) > 0)]
+    linear_pass(study_table(config), config, [tip_only], prepare(config), 0.05, analysed="nmpc")
+    assert "rad/s per mm of tip error" in tip_only.linear.get("error", ""), tip_only.linear  # refused
     linear_pass(study_table(config), config, picks, prepare(config), 0.05, analysed="nmpc")
     for c in picks:
         assert c.linear.get("stable") is not None, c.linear
