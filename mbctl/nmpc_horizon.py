@@ -33,6 +33,11 @@ PLAN_BOUND = 1e3  # [rad, rad/s, m, m/s]: a plan node beyond this has diverged (
 # 0.28 rad; paper_nmpc at R = 1e-5 10.2: swung 0.092 rad at rest); the defaults ask for
 # 0.3-0.5, paper_nmpc 4.8 (R = 1e-4) and 10.2 (R = 1e-5, both with its rest-angle term).
 PLAN_SPEED_LIMIT = 8.0
+# [-]: the largest |lambda| dt (the fastest pole of the arm at q0 times the interval) the
+# exponential-Euler series takes. Measured: every arm of docs/results.md's tables ran at
+# <= 1.35 (double_pendulum_simple 1.35, fourlink 1.33); chain8 at 6.95 (695 rad/s, 10 ms)
+# gave a Hessian with entries of 1e76 and nmpc never moved.
+STIFFNESS_LIMIT = 2.0
 
 
 class Horizon:
@@ -59,6 +64,14 @@ class Horizon:
         nZ = nU + nx + n_in
         self.nU, self.nZ = nU, nZ
         self.dt = m * lm.ts
+        fastest = float(np.abs(np.linalg.eigvals(lm.Ac)).max())
+        if fastest * self.dt > STIFFNESS_LIMIT:
+            fit = int(STIFFNESS_LIMIT / (fastest * lm.ts))
+            raise ConfigError(
+                f"nmpc.interval_steps = {m}: an interval of {self.dt * 1e3:g} ms is {fastest * self.dt:.3g} times the "
+                f"arm's fastest time constant (a pole of {fastest:.4g} rad/s at q0), expected <= {STIFFNESS_LIMIT:g}; "
+                + (f"use nmpc.interval_steps <= {fit} (and more nmpc.intervals for the same horizon)" if fit >= 1
+                   else f"even one period ({lm.ts * 1e3:g} ms) is too long for this arm's nonlinear MPC"))
         self._kn = kn
         self.act, self.K, self.D, self.c = model_terms(robot)
         self.blk = np.minimum(np.arange(N), nM - 1).astype(np.int64)

@@ -364,3 +364,14 @@ def test_mujoco_engine_without_mujoco_is_one_clear_error(monkeypatch):
     robot = Robot.load(ROBOTS / "twolink.urdf")
     with pytest.raises(ConfigError, match=r'plant.engine = "mujoco" needs MuJoCo: pip install "mbctl\[mujoco\]"'):
         make_plant(robot, PlantConfig(engine="mujoco"), 1e-3)
+
+
+def test_interval_longer_than_the_fastest_mode_allows_is_refused():
+    """chain8 (a 695 rad/s pole at q0): 10 ms intervals are refused in one line naming
+    nmpc.interval_steps and the longest that fits (2 periods here); 2 periods are built."""
+    robot = Robot.load(ROBOTS / "chain8.urdf")
+    lm = linearize(robot, np.zeros(robot.n), 1e-3)
+    args = (-np.array([3.2]), np.array([3.2]), EstimatorConfig(kind="differentiator"), 2 * np.pi / 4000)
+    with pytest.raises(ConfigError, match=r"nmpc.interval_steps = 10: .* use nmpc.interval_steps <= 2 "):
+        NMPCController(lm, _reference(lm, "std", 200, 10), NMPCConfig(), *args)
+    NMPCController(lm, _reference(lm, "std", 40, 10), NMPCConfig(interval_steps=2), *args)
