@@ -17,7 +17,10 @@ class NMPCConfig:
 
     intervals: shooting intervals N over the horizon [-].
     interval_steps: control periods per interval [-]: dt = interval_steps Ts, and the
-        horizon is intervals * interval_steps periods.
+        horizon is intervals * interval_steps periods. 0 (the default) derives it from the
+        arm (:func:`derived_interval_steps`): a horizon of twice [mpc] Np (the linear
+        design's, derived from the arm's slowest mode for a URDF target), at least 10
+        periods an interval, and no longer than the arm's fastest mode allows.
     moves: distinct control moves (move blocking) [-]: interval j uses move min(j, moves - 1);
         0 means one move per interval.
     Q, S: weights on the tip error per control period and on the last node [1/m^2].
@@ -47,7 +50,7 @@ class NMPCConfig:
     """
 
     intervals: int = 20
-    interval_steps: int = 10
+    interval_steps: int = 0
     moves: int = 0
     Q: float | list = 1.0
     R: float | list = 1e-3
@@ -62,10 +65,13 @@ class NMPCConfig:
     split: bool = False
 
     def __post_init__(self):
-        for key in ("intervals", "interval_steps", "iterations", "order", "max_iter"):
+        for key in ("intervals", "iterations", "order", "max_iter"):
             value = getattr(self, key)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ConfigError(f"nmpc.{key} = {value!r}; expected an integer >= 1")
+        value = self.interval_steps
+        if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+            raise ConfigError(f"nmpc.interval_steps = {value!r}; expected an integer >= 1, or 0 to derive it")
         if not isinstance(self.moves, int) or isinstance(self.moves, bool) or not 0 <= self.moves <= self.intervals:
             raise ConfigError(f"nmpc.moves = {self.moves!r}; expected an integer in 0 .. nmpc.intervals "
                               f"({self.intervals}); 0 means one move per interval")
@@ -88,12 +94,31 @@ class NMPCConfig:
 
     def describe(self, ts: float) -> str:
         """The study header's words for the design: the horizon, the moves and the weights."""
-        dt_ms = self.interval_steps * ts * 1e3
         moves = f"{self.moves} moves" if self.moves else "one move per interval"
         its = "1 Gauss-Newton iteration" if self.iterations == 1 else f"{self.iterations} Gauss-Newton iterations"
-        return (f"{self.intervals} intervals x {dt_ms:g} ms (horizon {self.horizon_steps * ts * 1e3:g} ms), "
+        grid = (f"{self.intervals} intervals x {self.interval_steps * ts * 1e3:g} ms "
+                f"(horizon {self.horizon_steps * ts * 1e3:g} ms)") if self.interval_steps else \
+            f"{self.intervals} intervals of a derived length (a horizon of 2 [mpc] Np)"
+        return (f"{grid}, "
                 f"{moves}, Q = {self.Q}, R = {self.R}, S = {self.S}, {its} per step"
                 + (", split into preparation and feedback" if self.split else ""))
+
+
+MIN_INTERVAL_STEPS = 10  # [periods]: the shortest derived interval (paper_nmpc's 10 ms)
+STIFFNESS_LIMIT = 2.0  # [-]: the largest |lambda|max dt the exponential-Euler series takes (mbctl.nmpc_horizon)
+
+
+def derived_interval_steps(intervals: int, Np: int, fastest: float, ts: float) -> int:
+    """nmpc.interval_steps = 0 resolved: a horizon of 2 Np periods over ``intervals``, at
+    least MIN_INTERVAL_STEPS periods an interval, at most what the arm's fastest pole
+    ``fastest`` [rad/s] allows (|lambda| dt <= STIFFNESS_LIMIT), and at least 1.
+
+    Measured (docs/results.md, "Nonlinear MPC"): the fixed 200 ms horizon diverged on the
+    hanging cart-pole and pendubot, whose slowest modes are ~1 s (derived Np 1097 and
+    1116); 20 intervals of 100 ms gave 0.90 and 3.72 mm RMS against std's 36.6 and 119."""
+    want = max(MIN_INTERVAL_STEPS, -(-2 * int(Np) // int(intervals)))
+    cap = int(STIFFNESS_LIMIT / (fastest * ts)) if fastest > 0 else want
+    return max(1, min(want, cap))
 
 
 def model_terms(robot):

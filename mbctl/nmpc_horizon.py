@@ -23,7 +23,7 @@ import numpy as np
 
 from mbctl.errors import ConfigError
 from mbctl.mpc import FALLBACK, FAST_PATH, QP_SOLVED, MPCController, _weights
-from mbctl.nmpc_config import model_terms
+from mbctl.nmpc_config import STIFFNESS_LIMIT, model_terms
 
 PLAN_BOUND = 1e3  # [rad, rad/s, m, m/s]: a plan node beyond this has diverged (restarted)
 # [rad/s per mm of tip error]: with no passive-joint term in the cost (passive_weight and
@@ -33,11 +33,10 @@ PLAN_BOUND = 1e3  # [rad, rad/s, m, m/s]: a plan node beyond this has diverged (
 # 0.28 rad; paper_nmpc at R = 1e-5 10.2: swung 0.092 rad at rest); the defaults ask for
 # 0.3-0.5, paper_nmpc 4.8 (R = 1e-4) and 10.2 (R = 1e-5, both with its rest-angle term).
 PLAN_SPEED_LIMIT = 8.0
-# [-]: the largest |lambda| dt (the fastest pole of the arm at q0 times the interval) the
-# exponential-Euler series takes. Measured: every arm of docs/results.md's tables ran at
-# <= 1.35 (double_pendulum_simple 1.35, fourlink 1.33); chain8 at 6.95 (695 rad/s, 10 ms)
-# gave a Hessian with entries of 1e76 and nmpc never moved.
-STIFFNESS_LIMIT = 2.0
+# STIFFNESS_LIMIT [-] (mbctl.nmpc_config): the largest |lambda| dt (the fastest pole of the
+# arm at q0 times the interval) the exponential-Euler series takes. Measured: every arm of
+# docs/results.md's tables ran at <= 1.35 (double_pendulum_simple 1.35, fourlink 1.33);
+# chain8 at 6.95 (695 rad/s, 10 ms) gave a Hessian with entries of 1e76 and nmpc never moved.
 
 
 class Horizon:
@@ -56,6 +55,9 @@ class Horizon:
         n, n_in, n_out = lm.n, lm.n_in, lm.n_out
         N, m = config.intervals, config.interval_steps
         nM = config.moves or N
+        if m == 0:
+            raise ConfigError("nmpc.interval_steps = 0 (derived from the arm) is resolved by the controller's "
+                              "factory (mbctl.controllers.nmpc); give it explicitly to build the controller directly")
         if reference.Np != N * m:
             raise ConfigError(f"the reference model has Np = {reference.Np}; the nmpc horizon is "
                               f"{N} x {m} = {N * m} periods")

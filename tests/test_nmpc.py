@@ -266,11 +266,11 @@ def test_tip_only_cost_that_swings_the_passive_joint_is_refused(twolink):
     robot, lm = twolink
     ref = _reference(lm, "std", 200, 10)
     args = (-np.array([3.2]), np.array([3.2]), EstimatorConfig(kind="kalman"), 2 * np.pi / 4000)
-    cfg = NMPCConfig(moves=8, R=1e-5, passive_weight=0.0)
+    cfg = NMPCConfig(interval_steps=10, moves=8, R=1e-5, passive_weight=0.0)
     with pytest.raises(ConfigError, match=r"nmpc.R = 1e-05 with nmpc.passive_weight = 0 .* joint_B at .* rad/s per mm"):
         NMPCController(lm, ref, cfg, *args)
-    NMPCController(lm, ref, NMPCConfig(moves=8, R=1e-5, passive_weight=0.0, passive_rest_angle_weight=1e-2), *args)
-    c = NMPCController(lm, ref, NMPCConfig(moves=8, R=1e-3, passive_weight=0.0), *args)  # probed, passes
+    NMPCController(lm, ref, NMPCConfig(interval_steps=10, moves=8, R=1e-5, passive_weight=0.0, passive_rest_angle_weight=1e-2), *args)
+    c = NMPCController(lm, ref, NMPCConfig(interval_steps=10, moves=8, R=1e-3, passive_weight=0.0), *args)  # probed, passes
     assert np.all(c.horizon.X == np.concatenate([lm.q0, np.zeros(2)])) and np.all(c.horizon.z == 0.0)
     with pytest.raises(ConfigError, match="nmpc.intervals"):
         NMPCConfig(intervals=0)
@@ -373,5 +373,5 @@ def test_interval_longer_than_the_fastest_mode_allows_is_refused():
     lm = linearize(robot, np.zeros(robot.n), 1e-3)
     args = (-np.array([3.2]), np.array([3.2]), EstimatorConfig(kind="differentiator"), 2 * np.pi / 4000)
     with pytest.raises(ConfigError, match=r"nmpc.interval_steps = 10: .* use nmpc.interval_steps <= 2 "):
-        NMPCController(lm, _reference(lm, "std", 200, 10), NMPCConfig(), *args)
+        NMPCController(lm, _reference(lm, "std", 200, 10), NMPCConfig(interval_steps=10), *args)
     NMPCController(lm, _reference(lm, "std", 40, 10), NMPCConfig(interval_steps=2), *args)

@@ -1,19 +1,25 @@
 """Nonlinear MPC on the multibody model (real-time iteration SQP, :mod:`mbctl.nmpc`), with
 the reference over the horizon from the same models as erd, std and preview."""
 
+import dataclasses
+
 import numpy as np
 
 from mbctl.controllers import ControllerContext, register
 from mbctl.errors import ConfigError
 from mbctl.mpc import _weights
 from mbctl.nmpc import NMPCConfig, NMPCController
-from mbctl.nmpc_config import NMPC_CONTROLLERS
+from mbctl.nmpc_config import NMPC_CONTROLLERS, derived_interval_steps
 from mbctl.references import make_reference
 
 
 def _build(ctx: ControllerContext, reference: str, **options):
     config = ctx.section("nmpc")
     lm = ctx.lm
+    if config.interval_steps == 0:  # derived from the arm: a horizon of 2 [mpc] Np
+        fastest = float(np.abs(np.linalg.eigvals(lm.Ac)).max())
+        steps = derived_interval_steps(config.intervals, ctx.mpc.Np, fastest, lm.ts)
+        config = dataclasses.replace(config, interval_steps=steps)
     ref = make_reference(reference, ctx.trajectory, lm.ts, config.horizon_steps, ctx.n_steps, **options)
     robot = lm.robot
     u_max = _weights(robot.effort_limit if ctx.mpc.u_max is None else ctx.mpc.u_max, lm.n_in, "u_max")
