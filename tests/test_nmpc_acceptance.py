@@ -37,3 +37,18 @@ def test_paper_nmpc_holds_at_other_payloads(scale):
     assert m["status"] == "ok", m
     assert m["e_rms_mm"] <= 0.40, m
     assert m["passive_swing_rad"] <= 0.02, m
+
+
+def test_paper_nmpc_on_the_mujoco_plant_matches_pinocchio():
+    """The same study on MuJoCo's plant (the controllers keep Pinocchio's model): erd's
+    RMS within 5 % of the Pinocchio plant's, nmpc still within its targets."""
+    pytest.importorskip("mujoco")
+    out = {}
+    for engine in ("pinocchio", "mujoco"):
+        res, _ = simulate(load_study(STUDY, {"plant.engine": engine}), ["erd", "nmpc"])
+        out[engine] = {name: r.metrics for name, r in res.items()}
+    pin_erd, mj_erd = out["pinocchio"]["erd"], out["mujoco"]["erd"]
+    assert abs(mj_erd["e_rms_mm"] - pin_erd["e_rms_mm"]) <= 0.05 * pin_erd["e_rms_mm"], (pin_erd, mj_erd)
+    nm = out["mujoco"]["nmpc"]
+    assert nm["status"] == "ok" and nm["e_max_mm"] <= 0.60 and nm["e_rms_mm"] <= 0.25, nm
+    assert nm["passive_swing_rad"] <= 0.02, nm
