@@ -273,10 +273,13 @@ def analyze(
 
 def format_analysis(res, config) -> str:
     verdict = {"stable": "stable", "marginal": "marginal", "unstable": "UNSTABLE"}[res.status]
+    from mbctl.nmpc_config import NMPC_CONTROLLERS
+
+    design = (f"[nmpc] {config.section('nmpc').describe(config.ts)}, " if res.controller in NMPC_CONTROLLERS
+              else f"Np = {config.mpc.Np}, Nc = {config.mpc.Nc}, R = {config.mpc.R}, ")
     lines = [
         f"closed loop of {res.controller} on {Path(config.robot).name}: Ts = {config.ts * 1e3:g} ms, "
-        f"Np = {config.mpc.Np}, Nc = {config.mpc.Nc}, R = {config.mpc.R}, "
-        + speed_estimate_label(config) + f", actuator lag {config.plant.actuator_tau * 1e3:g} ms",
+        + design + speed_estimate_label(config) + f", actuator lag {config.plant.actuator_tau * 1e3:g} ms",
         f"  {verdict}: spectral radius {res.spectral_radius:.6f}",
         f"  dominant pole: {res.dominant_hz:.3f} Hz, growth rate {res.growth_rate_per_s:+.3f} /s",
         "  dominant mode (relative joint amplitude): "

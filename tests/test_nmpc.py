@@ -327,6 +327,10 @@ R = 1e-4
     assert "std: Np = " in lines[head] and "nmpc" not in lines[head].split(":")[1]
     assert lines[head + 1].startswith("nmpc: [nmpc] 10 intervals x 20 ms (horizon 200 ms), 8 moves")
     assert "R = 0.0001" in lines[head + 1]
+    res = CliRunner().invoke(app, ["analyze", str(study), "--ctrl", "nmpc"])
+    assert res.exit_code == 0, res.output
+    first = res.output.splitlines()[0]
+    assert "[nmpc] 10 intervals x 20 ms" in first and "Nc = " not in first, first
 
 
 def test_tune_grid_and_linear_pass_of_nmpc():
