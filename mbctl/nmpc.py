@@ -61,9 +61,10 @@ from mbctl.errors import ConfigError
 from mbctl.feedback import Gains, LinearFeedback
 from mbctl.mpc import StepLog
 from mbctl.nmpc_config import NMPCConfig, model_terms
-from mbctl.nmpc_horizon import PLAN_BOUND, PLAN_SPEED_LIMIT, Horizon
+from mbctl.nmpc_horizon import PLAN_BOUND, Horizon
 from mbctl.nmpc_kalman import ESTIMATOR_ORDER, NonlinearKalman
 from mbctl import nmpc_linear
+from mbctl.nmpc_linear import PLAN_SPEED_LIMIT
 
 __all__ = ["ESTIMATOR_ORDER", "PLAN_BOUND", "PLAN_SPEED_LIMIT", "NMPCConfig", "NMPCController", "NonlinearKalman", "model_terms"]
 
@@ -89,7 +90,7 @@ class NMPCController:
         self.u_max, self.u_min = hz.u_max, hz.u_min
         tip_only = not (np.any(np.asarray(config.passive_weight, float) > 0)
                         or np.any(np.asarray(config.passive_rest_angle_weight, float) > 0))
-        speed, joint = hz.plan_speed() if tip_only else (0.0, -1)
+        speed, joint = nmpc_linear.plan_speed(hz) if tip_only else (0.0, -1)
         if speed > PLAN_SPEED_LIMIT:  # a tip-only cost leaves the passive joints' motion nearly free
             raise ConfigError(
                 f"nmpc.R = {config.R} with nmpc.passive_weight = 0 and nmpc.passive_rest_angle_weight = 0: the "

@@ -105,7 +105,11 @@ class NMPCConfig:
 
 
 MIN_INTERVAL_STEPS = 10  # [periods]: the shortest derived interval (paper_nmpc's 10 ms)
-STIFFNESS_LIMIT = 2.0  # [-]: the largest |lambda|max dt the exponential-Euler series takes (mbctl.nmpc_horizon)
+# [-]: the largest |lambda| dt (the fastest pole of the arm at q0 times the interval) the
+# exponential-Euler series takes (checked in mbctl.nmpc_horizon). Measured: every arm of
+# docs/results.md's tables ran at <= 1.35 (double_pendulum_simple 1.35, fourlink 1.33);
+# chain8 at 6.95 (695 rad/s, 10 ms) gave a Hessian with entries of 1e76 and nmpc never moved.
+STIFFNESS_LIMIT = 2.0
 
 
 def derived_interval_steps(intervals: int, Np: int, fastest: float, ts: float) -> int:

@@ -26,17 +26,6 @@ from mbctl.mpc import FALLBACK, FAST_PATH, QP_SOLVED, MPCController, _weights
 from mbctl.nmpc_config import STIFFNESS_LIMIT, model_terms
 
 PLAN_BOUND = 1e3  # [rad, rad/s, m, m/s]: a plan node beyond this has diverged (restarted)
-# [rad/s per mm of tip error]: with no passive-joint term in the cost (passive_weight and
-# passive_rest_angle_weight both 0), the largest passive-joint speed the first plan at q0
-# may ask for. Measured (docs/results.md, "Nonlinear MPC"): above it every design diverged
-# or swung (hanging3 11.2 and fourlink 25.1 at R = 1e-4: diverged; threelink 15.3: swung
-# 0.28 rad; paper_nmpc at R = 1e-5 10.2: swung 0.092 rad at rest); the defaults ask for
-# 0.3-0.5, paper_nmpc 4.8 (R = 1e-4) and 10.2 (R = 1e-5, both with its rest-angle term).
-PLAN_SPEED_LIMIT = 8.0
-# STIFFNESS_LIMIT [-] (mbctl.nmpc_config): the largest |lambda| dt (the fastest pole of the
-# arm at q0 times the interval) the exponential-Euler series takes. Measured: every arm of
-# docs/results.md's tables ran at <= 1.35 (double_pendulum_simple 1.35, fourlink 1.33);
-# chain8 at 6.95 (695 rad/s, 10 ms) gave a Hessian with entries of 1e76 and nmpc never moved.
 
 
 class Horizon:
@@ -256,27 +245,6 @@ class Horizon:
     def shift(self) -> None:
         """Warm start of the next step, one control period ahead."""
         self._kn.nmpc_shift(self.X, self.Um, 1.0 / self.m)
-
-    def plan_speed(self) -> tuple[float, int]:
-        """(speed, joint index): the largest passive-joint speed in the first plan at rest at
-        q0 for a 1 mm offset of every output's reference [rad/s per mm], the state left
-        at rest."""
-        lm, n = self.lm, self.n
-        if self.pas.size == 0:
-            return 0.0, -1
-        self.X[:] = np.concatenate([lm.q0, np.zeros(n)])
-        self.Um[:] = lm.u0
-        self.u_prev[:] = lm.u0
-        self.dhat[:] = 0.0
-        self.Wq[:] = 0.0
-        self.iterate(0, np.tile(lm.y0 + 1e-3, (self.N, 1)))
-        speeds = np.abs(self.X[:, n + self.pas]).max(axis=0)
-        self.X[:] = np.concatenate([lm.q0, np.zeros(n)])
-        self.Um[:] = lm.u0
-        self.z[:] = 0.0
-        self.qp = None
-        i = int(np.argmax(speeds))
-        return float(speeds[i]), int(self.pas[i])
 
     def iterate(self, k: int, reference: np.ndarray | None = None) -> tuple[int, int]:
         """One whole Gauss-Newton iteration about the plan as it is (X[0] already the

@@ -1,7 +1,8 @@
 """The nonlinear MPC linearised at q0 (:mod:`mbctl.nmpc`): its law read off by central
 differences of its own real-time iteration, and that law's closed loop with the plant,
 the actuator lag, the encoders and the speed estimate (the pre-flight's and the
-analysis's view, :mod:`mbctl.feedback`)."""
+analysis's view, :mod:`mbctl.feedback`); and the first plan's passive-joint speed at q0,
+which screens out a tip-only cost that swings the arm (:data:`PLAN_SPEED_LIMIT`)."""
 
 from __future__ import annotations
 
@@ -9,6 +10,14 @@ import numpy as np
 
 from mbctl.analysis import filtered_difference, tabulate_loop
 from mbctl.linear import zoh
+
+# [rad/s per mm of tip error]: with no passive-joint term in the cost (passive_weight and
+# passive_rest_angle_weight both 0), the largest passive-joint speed the first plan at q0
+# may ask for. Measured (docs/results.md, "Nonlinear MPC"): above it every design diverged
+# or swung (hanging3 11.2 and fourlink 25.1 at R = 1e-4: diverged; threelink 15.3: swung
+# 0.28 rad; paper_nmpc at R = 1e-5 10.2: swung 0.092 rad at rest); the defaults ask for
+# 0.3-0.5, paper_nmpc 4.8 (R = 1e-4) and 10.2 (R = 1e-5, both with its rest-angle term).
+PLAN_SPEED_LIMIT = 8.0
 
 
 def linear_law(ctrl, eps: float = 1e-6):
@@ -111,3 +120,25 @@ def closed_loop(ctrl, sensors, actuator_tau: float, plant_lm=None):
         return nxt, u
 
     return tabulate_loop(step, ns, n, m, idx["tau"] if lag else None, ts)
+
+
+def plan_speed(hz) -> tuple[float, int]:
+    """(speed, joint index): the largest passive-joint speed in the first plan of the
+    horizon problem ``hz`` at rest at q0 for a 1 mm offset of every output's reference
+    [rad/s per mm]; the plan is left at rest."""
+    lm, n = hz.lm, hz.n
+    if hz.pas.size == 0:
+        return 0.0, -1
+    hz.X[:] = np.concatenate([lm.q0, np.zeros(n)])
+    hz.Um[:] = lm.u0
+    hz.u_prev[:] = lm.u0
+    hz.dhat[:] = 0.0
+    hz.Wq[:] = 0.0
+    hz.iterate(0, np.tile(lm.y0 + 1e-3, (hz.N, 1)))
+    speeds = np.abs(hz.X[:, n + hz.pas]).max(axis=0)
+    hz.X[:] = np.concatenate([lm.q0, np.zeros(n)])
+    hz.Um[:] = lm.u0
+    hz.z[:] = 0.0
+    hz.qp = None
+    i = int(np.argmax(speeds))
+    return float(speeds[i]), int(hz.pas[i])
