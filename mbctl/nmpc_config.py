@@ -1,0 +1,132 @@
+"""The ``[nmpc]`` section (:class:`NMPCConfig`) and the arm's terms that every part of the
+nonlinear MPC shares (:mod:`mbctl.nmpc`)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mbctl.errors import ConfigError
+
+NMPC_CONTROLLERS = ("nmpc", "nmpc_std", "nmpc_preview")  # the controllers that read [nmpc]
+
+@dataclass(frozen=True)
+class NMPCConfig:
+    """Tuning of the nonlinear MPC (the ``[nmpc]`` section; see :mod:`mbctl.nmpc`).
+
+    intervals: shooting intervals N over the horizon [-].
+    interval_steps: control periods per interval [-]: dt = interval_steps Ts, and the
+        horizon is intervals * interval_steps periods. 0 (the default) derives it from the
+        arm (:func:`derived_interval_steps`): a horizon of twice [mpc] Np (the linear
+        design's, derived from the arm's slowest mode for a URDF target), at least 10
+        periods an interval, and no longer than the arm's fastest mode allows.
+    moves: distinct control moves (move blocking) [-]: interval j uses move min(j, moves - 1);
+        0 means one move per interval.
+    Q, S: weights on the tip error per control period and on the last node [1/m^2].
+    R: weight on each move's increment from the move before (the first from u(k-1))
+        [1/(N m)^2].
+    passive_weight: weight on the passive joints' predicted speeds per control period
+        [1/(rad/s)^2]. The defaults (R = 1e-3, passive_weight = 1e-6) are the ones that ran
+        every arm of docs/results.md's table of arms nobody tuned for: with a tip-only cost
+        and a small R the passive joints' motion is nearly free, and nmpc diverged on two of
+        them (R = 1e-4, passive_weight = 0).
+    passive_rest_angle_weight: weight on the passive joints' predicted angles about their
+        static balance at the plan's final pose, on the nodes in the plan's final rest, per
+        control period [1/rad^2].
+    iterations: Gauss-Newton (SQP) iterations per control step [-]; 1 is the real-time
+        iteration.
+    order: terms of the exponential-Euler series phi_1 per interval [-].
+    disturbance_noise: random-walk intensity of the input disturbance in the Kalman filter
+        [N m / sqrt(s)]; 0 estimates no disturbance (no offset-free action).
+    split: the real-time iteration split into a preparation phase before the measurement
+        (linearised about the Kalman filter's prediction x(k|k-1)) and a short feedback
+        phase after it (the correction entering the QP linearly): :mod:`mbctl.nmpc_horizon`.
+        false (the default): the whole iteration after the measurement, linearised at
+        x_hat(k|k). The split changes the figures at second order in the correction; on the
+        paper's arm at R = 1e-4 that is not small (docs/results.md, "Nonlinear MPC").
+    eps_abs, max_iter: ProxSuite's tolerance (on the QP normalised by max diag H) and its
+        iteration limits (outer and inner) when the box is active.
+    """
+
+    intervals: int = 20
+    interval_steps: int = 0
+    moves: int = 0
+    Q: float | list = 1.0
+    R: float | list = 1e-3
+    S: float | list = 1.0
+    passive_weight: float | list = 1e-6
+    passive_rest_angle_weight: float | list = 0.0
+    iterations: int = 1
+    order: int = 4
+    disturbance_noise: float = 0.1
+    eps_abs: float = 1e-9
+    max_iter: int = 200
+    split: bool = False
+
+    def __post_init__(self):
+        for key in ("intervals", "iterations", "order", "max_iter"):
+            value = getattr(self, key)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ConfigError(f"nmpc.{key} = {value!r}; expected an integer >= 1")
+        value = self.interval_steps
+        if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+            raise ConfigError(f"nmpc.interval_steps = {value!r}; expected an integer >= 1, or 0 to derive it")
+        if not isinstance(self.moves, int) or isinstance(self.moves, bool) or not 0 <= self.moves <= self.intervals:
+            raise ConfigError(f"nmpc.moves = {self.moves!r}; expected an integer in 0 .. nmpc.intervals "
+                              f"({self.intervals}); 0 means one move per interval")
+        for key in ("Q", "S", "passive_weight", "passive_rest_angle_weight"):
+            if np.any(np.asarray(getattr(self, key), float) < 0):
+                raise ConfigError(f"nmpc.{key} = {getattr(self, key)}; expected weights >= 0")
+        if np.any(np.asarray(self.R, float) <= 0):
+            raise ConfigError(f"nmpc.R = {self.R}; expected weights > 0 (the QP must be strictly convex)")
+        if self.disturbance_noise < 0:
+            raise ConfigError(f"nmpc.disturbance_noise = {self.disturbance_noise}; expected >= 0")
+        if not isinstance(self.split, bool):
+            raise ConfigError(f"nmpc.split = {self.split!r}; expected true or false")
+        if not self.eps_abs > 0:
+            raise ConfigError(f"nmpc.eps_abs = {self.eps_abs}; expected > 0")
+
+    @property
+    def horizon_steps(self) -> int:
+        """The horizon in control periods."""
+        return self.intervals * self.interval_steps
+
+    def describe(self, ts: float) -> str:
+        """The study header's words for the design: the horizon, the moves and the weights."""
+        moves = f"{self.moves} moves" if self.moves else "one move per interval"
+        its = "1 Gauss-Newton iteration" if self.iterations == 1 else f"{self.iterations} Gauss-Newton iterations"
+        grid = (f"{self.intervals} intervals x {self.interval_steps * ts * 1e3:g} ms "
+                f"(horizon {self.horizon_steps * ts * 1e3:g} ms)") if self.interval_steps else \
+            f"{self.intervals} intervals of a derived length (a horizon of 2 [mpc] Np)"
+        return (f"{grid}, "
+                f"{moves}, Q = {self.Q}, R = {self.R}, S = {self.S}, {its} per step"
+                + (", split into preparation and feedback" if self.split else ""))
+
+
+MIN_INTERVAL_STEPS = 10  # [periods]: the shortest derived interval (paper_nmpc's 10 ms)
+# [-]: the largest |lambda| dt (the fastest pole of the arm at q0 times the interval) the
+# exponential-Euler series takes (checked in mbctl.nmpc_horizon). Measured: every arm of
+# docs/results.md's tables ran at <= 1.35 (double_pendulum_simple 1.35, fourlink 1.33);
+# chain8 at 6.95 (695 rad/s, 10 ms) gave a Hessian with entries of 1e76 and nmpc never moved.
+STIFFNESS_LIMIT = 2.0
+
+
+def derived_interval_steps(intervals: int, Np: int, fastest: float, ts: float) -> int:
+    """nmpc.interval_steps = 0 resolved: a horizon of 2 Np periods over ``intervals``, at
+    least MIN_INTERVAL_STEPS periods an interval, at most what the arm's fastest pole
+    ``fastest`` [rad/s] allows (|lambda| dt <= STIFFNESS_LIMIT), and at least 1.
+
+    Measured (docs/results.md, "Nonlinear MPC"): the fixed 200 ms horizon diverged on the
+    hanging cart-pole and pendubot, whose slowest modes are ~1 s (derived Np 1097 and
+    1116); 20 intervals of 100 ms gave 0.90 and 3.72 mm RMS against std's 36.6 and 119."""
+    want = max(MIN_INTERVAL_STEPS, -(-2 * int(Np) // int(intervals)))
+    cap = int(STIFFNESS_LIMIT / (fastest * ts)) if fastest > 0 else want
+    return max(1, min(want, cap))
+
+
+def model_terms(robot):
+    """(act, K, D, c): the actuated joints' indices, the springs, the damping and
+    c = K q_rest of the generalised force c + P u - K q - D v."""
+    act = np.array(robot.actuated, dtype=np.int64)
+    return act, np.ascontiguousarray(robot.K), np.ascontiguousarray(robot.D), np.ascontiguousarray(robot.K @ robot.q_rest)
