@@ -12,7 +12,8 @@
 
 Figures are drawn with matplotlib's Agg canvas on ``matplotlib.figure.Figure`` objects (no
 pyplot, no global state, no display needed). matplotlib is imported only when a report is
-written, so ``import mbctl`` stays light. Units: time s, outputs and errors mm, torque N m.
+written, so ``import mbctl`` stays light. Units: time s, outputs and errors mm, torque N m
+(a prismatic joint's force N, from summary.json's ``effort_units``).
 """
 
 from __future__ import annotations
@@ -96,6 +97,24 @@ class Run:
     def n_out(self) -> int:
         return len(self.output_labels)
 
+    def effort_unit(self, i: int) -> str:
+        """The unit of input ``i``: "N m" (a revolute joint's motor) or "N" (a prismatic
+        one's), from summary.json (older runs: the analysis' record, else "N m")."""
+        units = self.summary.get("effort_units") or (self.summary.get("analysis") or {}).get("effort_units") or []
+        return units[i] if i < len(units) else "N m"
+
+    def effort_label(self) -> str:
+        """The unit of the torque metrics (the largest over every input): "N m", "N", or
+        "N m or N" for an arm with both kinds of inputs."""
+        n_in = next(iter(self.controllers.values())).tau.shape[1]
+        units = {self.effort_unit(i) for i in range(n_in)} or {"N m"}
+        return units.pop() if len(units) == 1 else "N m or N"
+
+    def joint_unit(self, i: int) -> str:
+        """The unit of coordinate ``i``: "rad", or "m" on a prismatic joint."""
+        units = self.summary.get("joint_units") or []
+        return units[i] if i < len(units) else "rad"
+
 
 # ------------------------------------------------------------------------------ reading
 def _not_a_run(run_dir: Path, why: str) -> ConfigError:
@@ -113,6 +132,9 @@ def _output_labels(metrics: dict, n_out: int) -> tuple[str, ...]:
     if len(labels) == n_out:
         return tuple(labels)
     return ("y",) if n_out == 1 else tuple(f"y{j + 1}" for j in range(n_out))
+
+
+EFFORT_UNITS = ("N m", "N")  # a revolute joint's motor torque, a prismatic joint's force
 
 
 MAX_NAME_BYTES = 200  # a controller's name names its files: <name>.npz, <name>.rrd
@@ -138,7 +160,7 @@ def _is_number(v) -> bool:
 
 # summary.json: key -> (what it must be, a check); a missing key is allowed (older runs)
 _SUMMARY_FIELDS = {
-    "study": ("a string", lambda v: isinstance(v, str)),
+    "study": ("a printable one-line name", lambda v: isinstance(v, str) and v.isprintable()),
     "source": ("a string or null", lambda v: v is None or isinstance(v, str)),
     "robot": ("a string or null", lambda v: v is None or isinstance(v, str)),
     "n_steps": ("an integer >= 0", lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 0),
@@ -146,16 +168,24 @@ _SUMMARY_FIELDS = {
     "complete": ("true or false", lambda v: isinstance(v, bool)),
     "unfinished": ("a list of names", lambda v: isinstance(v, list) and all(isinstance(x, str) for x in v)),
     "analysis": ("an object or null", lambda v: v is None or isinstance(v, dict)),
+    "effort_units": ('a list of "N m" or "N"', lambda v: isinstance(v, list) and all(x in EFFORT_UNITS for x in v)),
+    "joint_units": ('a list of "rad" or "m"', lambda v: isinstance(v, list) and all(x in ("rad", "m") for x in v)),
 }
 _ANALYSIS_FIELDS = {
     "controller": ("a string", lambda v: isinstance(v, str)),
+    "status": ('"stable", "marginal" or "unstable"', lambda v: v in ("stable", "marginal", "unstable")),
     "stable": ("true or false", lambda v: isinstance(v, bool)),
     "marginal": ("true or false", lambda v: isinstance(v, bool)),
     "hints": ("a list of strings", lambda v: isinstance(v, list) and all(isinstance(x, str) for x in v)),
     "spectral_radius": ("a number or null", lambda v: v is None or _is_number(v)),
     "dominant_hz": ("a number or null", lambda v: v is None or _is_number(v)),
     "growth_rate_per_s": ("a number or null", lambda v: v is None or _is_number(v)),
+    "effort_units": ('a list of "N m" or "N"', lambda v: isinstance(v, list) and all(x in EFFORT_UNITS for x in v)),
 }
+
+
+# the metrics the report reads (its table, the rest window): numbers or null, nothing else
+_READ_METRICS = {key for key, _, _ in TABLE_COLUMNS} | {"rest_s"}
 
 
 def check_summary(summary, run_dir: Path) -> None:
@@ -169,7 +199,10 @@ def check_summary(summary, run_dir: Path) -> None:
             if key in table and not ok(table[key]):
                 raise _not_a_run(run_dir, f"summary.json {where}{key} = {_short(table[key])}; expected {what}")
     controllers = summary.get("controllers")
-    if not isinstance(controllers, dict) or not controllers:
+    if controllers is not None and not isinstance(controllers, dict):
+        raise _not_a_run(run_dir, f"summary.json controllers = {_short(controllers)}; expected an object of "
+                         "controller name -> metrics")
+    if not controllers:
         raise _not_a_run(run_dir, "summary.json lists no controllers")
     for name, metrics in controllers.items():
         why = check_file_name(name, "summary.json names a controller")
@@ -182,7 +215,8 @@ def check_summary(summary, run_dir: Path) -> None:
                 if value is not None and not isinstance(value, str):
                     raise _not_a_run(run_dir, f"summary.json controllers.{name}.{key} = {_short(value)}; "
                                      "expected a string")
-            elif value is not None and not _is_number(value) and not isinstance(value, (bool, str)):
+            elif value is not None and not _is_number(value) and (
+                    key in _READ_METRICS or key.startswith(("e_max_mm[", "e_rms_mm[")) or not isinstance(value, (bool, str))):
                 raise _not_a_run(run_dir, f"summary.json controllers.{name}.{key} = {_short(value)}; "
                                  "expected a number or null")
 
@@ -223,6 +257,8 @@ def _read_npz(path: Path, name: str, run_dir: Path) -> dict:
     except Exception as exc:  # a truncated or foreign file: zipfile, OSError, ValueError...
         raise _not_a_run(run_dir, f"{name}.npz is not readable: {exc}") from None
     n = t.shape[0]
+    if not np.isfinite(t).all() or (n > 1 and not np.all(np.diff(t) > 0)):
+        raise _not_a_run(run_dir, f"{name}.npz t is not finite and increasing (the time of each step)")
     for key in ("r", "y", "tau", "q"):
         if key in data and data[key].shape[0] != n:
             raise _not_a_run(run_dir, f"{name}.npz {key} has {data[key].shape[0]} rows; t has {n}")
@@ -253,8 +289,12 @@ def load_run(run_dir: Path) -> Run:
     if not run_dir.is_dir():
         raise _not_a_run(run_dir, "not a directory")
     summary_path = run_dir / "summary.json"
+    for marker, kind in (("sweep.json", "sweep"), ("tune.json", "tune")):
+        if not summary_path.exists() and (run_dir / marker).is_file():
+            raise _not_a_run(run_dir, f"it holds a {kind} run ({marker}), not a study's; its figure is "
+                             f"{'sweep.png' if kind == 'sweep' else 'pareto.png'}")
     if not summary_path.is_file():
-        raise _not_a_run(run_dir, "no summary.json")
+        raise _not_a_run(run_dir, "summary.json is not a file" if summary_path.exists() else "no summary.json")
     try:
         summary = json.loads(summary_path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
@@ -265,7 +305,7 @@ def load_run(run_dir: Path) -> Run:
     for name, metrics in summary["controllers"].items():
         path = run_dir / f"{name}.npz"
         if not path.is_file():
-            raise _not_a_run(run_dir, f"{name}.npz is missing")
+            raise _not_a_run(run_dir, f"{name}.npz is not a file" if path.exists() else f"{name}.npz is missing")
         if not is_inside(path, run_dir):
             raise _not_a_run(run_dir, f"{name}.npz links outside the run directory")
         data = _read_npz(path, name, run_dir)
@@ -290,6 +330,11 @@ def load_run(run_dir: Path) -> Run:
         if (c.q is None) != (first.q is None) or (c.q is not None and c.q.shape[1] != first.q.shape[1]) \
                 or c.passive != first.passive:
             raise _not_a_run(run_dir, f"{name}.npz has other joints than {first.name}.npz")
+    for key, n in (("effort_units", first.tau.shape[1]), ("joint_units", None if first.q is None else first.q.shape[1])):
+        units = summary.get(key)
+        if units is not None and n is not None and len(units) != n:
+            raise _not_a_run(run_dir, f"summary.json {key} has {len(units)} units; the run has {n} "
+                             + ("inputs" if key == "effort_units" else "joints"))
     study = None
     study_path = run_dir / "study.toml"
     if study_path.is_file() and is_inside(study_path, run_dir):
@@ -389,7 +434,9 @@ def plot_torque(run: Run, path: Path) -> Path:
         for name, c in run.controllers.items():
             _plot_torque(ax, c, i, colours[name], name)
         ax.axhline(0.0, color="0.5", lw=0.8)
-        ax.set_ylabel("motor torque τ [N m]" if n_in == 1 else f"τ{i + 1} [N m]")
+        unit = run.effort_unit(i)
+        what = "motor torque τ" if unit == "N m" else "motor force F"
+        ax.set_ylabel(f"{what} [{unit}]" if n_in == 1 else f"{'τ' if unit == 'N m' else 'F'}{i + 1} [{unit}]")
         ax.grid(True, alpha=0.3)
         ax.legend(loc="best", fontsize=8)
     axes[0].set_title(_title(run, "applied motor torque"))
@@ -415,10 +462,10 @@ def plot_passive(run: Run, path: Path) -> Path:
             swing = c.metrics.get("passive_swing_rad")
             label = name + (f" (swing {swing:.3f} rad)" if isinstance(swing, (int, float)) and row == 0 else "")
             ax.plot(c.t, c.q[:, i], color=colours[name], lw=1.0, label=label)
-        if isinstance(rest_s, (int, float)) and rest_s > 0:
+        if isinstance(rest_s, (int, float)) and rest_s > 0 and first.t.size:
             ax.axvspan(first.t[-1] - rest_s, first.t[-1], color="0.9", zorder=0)
         joint = first.joint_names[i] if i < len(first.joint_names) else f"q{i}"
-        ax.set_ylabel(f"{joint} [rad]")
+        ax.set_ylabel(f"{joint} [{run.joint_unit(i)}]")
         ax.grid(True, alpha=0.3)
         ax.legend(loc="best", fontsize=8)
     axes[0].set_title(_title(run, "passive joints (final rest shaded)"))
@@ -469,7 +516,7 @@ def plot_band(run: Run, path: Path) -> Path:
                          f"{name}: τ" if c.tau.shape[1] == 1 else f"τ{i + 1}")
         ax.axhline(0.0, color="0.5", lw=0.8)
         ax.set_title("applied motor torque")
-        ax.set_ylabel("motor torque τ [N m]")
+        ax.set_ylabel(f"motor torque τ [{run.effort_label()}]")
         ax.set_xlabel("time t [s]")
         ax.grid(True, alpha=0.3)
         ax.legend(loc="best", fontsize=8)
@@ -546,7 +593,8 @@ def render_markdown(run: Run, figures: list[str]) -> str:
     lines.append(f"- source: `{source}`" if source else
                  "- source: none recorded (a bare URDF or a study built in code)")
     lines += ["", "## Metrics", ""]
-    header = ["controller"] + [h for _, h, _ in TABLE_COLUMNS]
+    effort = run.effort_label()  # N m for motors on revolute joints, N for prismatic ones
+    header = ["controller"] + [h.replace("[N m]", f"[{effort}]") for _, h, _ in TABLE_COLUMNS]
     lines.append("| " + " | ".join(header) + " |")
     lines.append("|" + "|".join([":---"] + ["---:"] * len(TABLE_COLUMNS)) + "|")
     for name, c in run.controllers.items():

@@ -116,6 +116,7 @@ def test_gauss_newton_gradient_matches_finite_differences(twolink):
                      passive_rest_angle_weight=1e-2)
     c = _nmpc(lm, _reference(lm, "preview", 40, 200, offset=0.05, move=0.1), cfg)
     c.reset(np.array([0.2, -0.05]), np.zeros(2), u_prev=np.array([0.01]), n_steps=1)
+    c = c.horizon
     c.Wq[4:] = c._wa  # the rest-angle term on the last nodes
     x0 = np.array([0.2, -0.05, 0.4, -0.7])
     Um = np.array([[0.02], [-0.01], [0.03]])
@@ -131,7 +132,7 @@ def test_gauss_newton_gradient_matches_finite_differences(twolink):
         tau[c.act] += Um[c.blk[j]]
         x = x + psis[j] @ np.concatenate([x[2:], pin.aba(c.model, data, x[:2], x[2:], tau)])
         c.X[j + 1] = x
-    c._evaluate()
+    c.evaluate()
     A, T, Psi, Ad, Bd, F = c._work[0], c._work[1], c._work[2], c._work[3], c._work[5], c._work[6]
     from mbctl.kernels_nmpc import nmpc_condense
 
@@ -156,8 +157,9 @@ def test_gauss_newton_gradient_matches_finite_differences(twolink):
     full = fd(None)
     assert np.max(np.abs(c.g - full)) < 0.01 * np.max(np.abs(full))
     assert np.max(np.abs(c.g - full)) > 1e-8 * np.max(np.abs(full))  # the left-out term is there
-    np.testing.assert_allclose(c.H, c.H.T, atol=1e-12 * np.abs(c.H).max())
-    assert np.all(np.linalg.eigvalsh(c.H) > 0)
+    Hu = c.H[:, : c.nU]
+    np.testing.assert_allclose(Hu, Hu.T, atol=1e-12 * np.abs(Hu).max())
+    assert np.all(np.linalg.eigvalsh(Hu) > 0)
 
 
 def test_linear_law_is_the_iterations_derivative(twolink):
@@ -169,13 +171,69 @@ def test_linear_law_is_the_iterations_derivative(twolink):
     K_x, K_u, K_d = c.linear_law()
     assert np.all(np.isfinite(K_x)) and abs(K_u[0, 0]) > 0
     dx = np.array([2e-6, -1e-6, 3e-6, 1e-6])
-    c.X[:] = np.concatenate([lm.q0, np.zeros(2)])
-    c.X[0] += dx
-    c.Um[:] = lm.u0
-    c.u_prev[:] = lm.u0
-    c.dhat[:] = 0.0
-    c.iterate(0, np.tile(lm.y0, (c.N, 1)))
-    np.testing.assert_allclose(c.Um[0] - lm.u0, K_x @ dx, rtol=1e-5)
+    h = c.horizon
+    h.X[:] = np.concatenate([lm.q0, np.zeros(2)])
+    h.X[0] += dx
+    h.Um[:] = lm.u0
+    h.u_prev[:] = lm.u0
+    h.dhat[:] = 0.0
+    h.iterate(0, np.tile(lm.y0, (c.N, 1)))  # the whole iteration about the offset state
+    np.testing.assert_allclose(h.Um[0] - lm.u0, K_x @ dx, rtol=1e-5)
+
+
+def test_split_feedback_is_the_iteration_linearised_in_the_correction(twolink):
+    """The split RTI: preparing about a predicted first node and disturbance, then feeding
+    back the corrections dx0 and dd linearly (through S's columns of each), gives the move
+    of the whole iteration prepared at the corrected values, up to the Gauss-Newton
+    model's own approximation (Ad = I + Psi A leaves out Psi's dependence on the state:
+    a few 1e-5 of the correction's effect here)."""
+    robot, lm = twolink
+    cfg = NMPCConfig(intervals=10, interval_steps=5, moves=4, R=1e-3, passive_weight=1e-4)
+    c = _nmpc(lm, _reference(lm, "std", 50, 100), cfg)
+    c.reset(lm.q0, np.zeros(2), u_prev=lm.u0, n_steps=1)
+    h = c.horizon
+    rng = np.random.default_rng(3)
+    X = np.concatenate([lm.q0, np.zeros(2)]) + 1e-3 * rng.standard_normal((h.N + 1, 4))
+    Um = lm.u0 + 1e-3 * rng.standard_normal(h.Um.shape)
+    ref = np.tile(lm.y0 + 1e-3, (h.N, 1))
+    for dx, dd in ((1e-4 * rng.standard_normal(4), np.zeros(1)), (np.zeros(4), np.array([1e-4]))):
+        h.X[:], h.Um[:], h.dhat[:] = X, Um, 1e-3
+        h.X[0] += dx
+        h.dhat += dd
+        h.prepare(0, ref)
+        h.feedback(np.zeros(4), np.zeros(1))
+        whole = h.Um[0] + h.dU[:1]
+        h.X[:], h.Um[:], h.dhat[:] = X, Um, 1e-3
+        h.prepare(0, ref)
+        h.feedback(np.zeros(4), np.zeros(1))
+        uncorrected = h.Um[0] + h.dU[:1]
+        h.feedback(dx, dd)
+        split = h.Um[0] + h.dU[:1]
+        moved = abs(whole - uncorrected)[0]
+        assert moved > 1e-6  # the correction moves u
+        assert abs(split - whole)[0] < 1e-3 * moved
+
+
+@pytest.mark.parametrize("estimator", ["kalman", "differentiator"])
+def test_split_and_unsplit_steps_agree_closely_at_rest(twolink, estimator):
+    """nmpc.split = true and false, stepping the same measurements near rest with a small
+    reference move: the same moves to within a small fraction (they differ at second
+    order in the estimate's correction), and more than one iteration runs."""
+    robot, lm = twolink
+    out = {}
+    for split in (False, True):
+        cfg = NMPCConfig(intervals=10, interval_steps=5, moves=4, R=1e-3, split=split, iterations=2)
+        c = _nmpc(lm, _reference(lm, "erd", 50, 100, offset=1e-4, move=0.05), cfg, estimator)
+        c.reset(lm.q0, np.zeros(2), u_prev=lm.u0, n_steps=60)
+        us = []
+        for k in range(60):
+            q = lm.q0 + np.array([1e-5 * np.sin(0.3 * k), 0.0])
+            us.append(c.step(k, q, np.zeros(2)).copy())
+        out[split] = np.array(us)
+        assert np.all(c.log.status == 0)
+    scale = np.abs(out[False] - lm.u0).max()
+    assert scale > 1e-6
+    assert np.abs(out[True] - out[False]).max() < 0.05 * scale
 
 
 def test_box_is_met_and_solved_by_proxsuite(twolink):
@@ -197,6 +255,23 @@ def test_config_errors():
         NMPCConfig(intervals=5, moves=6)
     with pytest.raises(ConfigError, match="nmpc.R"):
         NMPCConfig(R=0.0)
+    with pytest.raises(ConfigError, match="nmpc.split"):
+        NMPCConfig(split="yes")
+
+
+def test_tip_only_cost_that_swings_the_passive_joint_is_refused(twolink):
+    """R = 1e-5 with no passive-joint term on the paper's arm: its first plan asks ~10 rad/s
+    of joint_B per mm (measured to swing 0.09 rad at rest); refused in one line naming the
+    keys. The same R with the rest-angle term, or the defaults, are built."""
+    robot, lm = twolink
+    ref = _reference(lm, "std", 200, 10)
+    args = (-np.array([3.2]), np.array([3.2]), EstimatorConfig(kind="kalman"), 2 * np.pi / 4000)
+    cfg = NMPCConfig(interval_steps=10, moves=8, R=1e-5, passive_weight=0.0)
+    with pytest.raises(ConfigError, match=r"nmpc.R = 1e-05 with nmpc.passive_weight = 0 .* joint_B at .* rad/s per mm"):
+        NMPCController(lm, ref, cfg, *args)
+    NMPCController(lm, ref, NMPCConfig(interval_steps=10, moves=8, R=1e-5, passive_weight=0.0, passive_rest_angle_weight=1e-2), *args)
+    c = NMPCController(lm, ref, NMPCConfig(interval_steps=10, moves=8, R=1e-3, passive_weight=0.0), *args)  # probed, passes
+    assert np.all(c.horizon.X == np.concatenate([lm.q0, np.zeros(2)])) and np.all(c.horizon.z == 0.0)
     with pytest.raises(ConfigError, match="nmpc.intervals"):
         NMPCConfig(intervals=0)
 
@@ -237,6 +312,26 @@ R = 1e-4
         assert np.all(np.isfinite(res.log.horizon_pred))
         assert res.log.horizon_pred.shape[1] == 200
 
+    # the study's header names [nmpc]'s design for the nmpc rows, and [mpc]'s for the others only
+    from typer.testing import CliRunner
+
+    from mbctl.cli import app
+
+    text = study.read_text().replace("duration = 0.4", "duration = 0.05").replace(
+        'controllers = ["nmpc", "nmpc_preview"]', 'controllers = ["nmpc", "std"]')
+    study.write_text(text)
+    res = CliRunner().invoke(app, ["study", str(study), "--no-record", "--out", str(tmp_path / "r")])
+    assert res.exit_code == 0, res.output
+    lines = res.output.splitlines()
+    head = next(i for i, ln in enumerate(lines) if ln.startswith("study "))
+    assert "std: Np = " in lines[head] and "nmpc" not in lines[head].split(":")[1]
+    assert lines[head + 1].startswith("nmpc: [nmpc] 10 intervals x 20 ms (horizon 200 ms), 8 moves")
+    assert "R = 0.0001" in lines[head + 1]
+    res = CliRunner().invoke(app, ["analyze", str(study), "--ctrl", "nmpc"])
+    assert res.exit_code == 0, res.output
+    first = res.output.splitlines()[0]
+    assert "[nmpc] 10 intervals x 20 ms" in first and "Nc = " not in first, first
+
 
 def test_tune_grid_and_linear_pass_of_nmpc():
     """mbctl tune --ctrl nmpc searches the [nmpc] keys and screens each candidate on the
@@ -251,7 +346,11 @@ def test_tune_grid_and_linear_pass_of_nmpc():
     assert all("nmpc.moves" not in c.keys for c in grid)
     assert {c.keys.get("nmpc.R") for c in grid[1:]} == set(NMPC_R_GRID)
     assert len(NMPC_MOVES_GRID) >= 2
-    picks = [grid[0], grid[1]]
+    tip_only = next(c for c in grid[1:] if c.keys.get("nmpc.passive_rest_angle_weight") == 0.0
+                    and c.keys.get("nmpc.R") == min(NMPC_R_GRID))
+    picks = [grid[0], next(c for c in grid[1:] if c.keys.get("nmpc.passive_rest_angle_weight", 0) > 0)]
+    linear_pass(study_table(config), config, [tip_only], prepare(config), 0.05, analysed="nmpc")
+    assert "rad/s per mm of tip error" in tip_only.linear.get("error", ""), tip_only.linear  # refused
     linear_pass(study_table(config), config, picks, prepare(config), 0.05, analysed="nmpc")
     for c in picks:
         assert c.linear.get("stable") is not None, c.linear
@@ -269,3 +368,14 @@ def test_mujoco_engine_without_mujoco_is_one_clear_error(monkeypatch):
     robot = Robot.load(ROBOTS / "twolink.urdf")
     with pytest.raises(ConfigError, match=r'plant.engine = "mujoco" needs MuJoCo: pip install "mbctl\[mujoco\]"'):
         make_plant(robot, PlantConfig(engine="mujoco"), 1e-3)
+
+
+def test_interval_longer_than_the_fastest_mode_allows_is_refused():
+    """chain8 (a 695 rad/s pole at q0): 10 ms intervals are refused in one line naming
+    nmpc.interval_steps and the longest that fits (2 periods here); 2 periods are built."""
+    robot = Robot.load(ROBOTS / "chain8.urdf")
+    lm = linearize(robot, np.zeros(robot.n), 1e-3)
+    args = (-np.array([3.2]), np.array([3.2]), EstimatorConfig(kind="differentiator"), 2 * np.pi / 4000)
+    with pytest.raises(ConfigError, match=r"nmpc.interval_steps = 10: .* use nmpc.interval_steps <= 2 "):
+        NMPCController(lm, _reference(lm, "std", 200, 10), NMPCConfig(interval_steps=10), *args)
+    NMPCController(lm, _reference(lm, "std", 40, 10), NMPCConfig(interval_steps=2), *args)
