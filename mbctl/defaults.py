@@ -9,7 +9,8 @@
 - **Reference.** A quintic rest-to-rest move of every output, centred on the outputs at
   q0, of total travel ``TRAVEL_FRACTION`` of the arm's reach (the summed distances from
   the first joint through every joint to the first output frame), shared equally among the
-  outputs. It lasts ``MOVE_PERIODS`` periods of the slowest vibration mode (within
+  outputs, shrunk if needed so that holding either end needs at most ``HOLD_FRACTION`` of
+  the effort limit (gravity on an upright or a hanging arm). It lasts ``MOVE_PERIODS`` periods of the slowest vibration mode (within
   ``MOVE_TIME_RANGE``), and is followed by a rest of ``REST_PERIODS`` such periods (at
   least ``MIN_REST`` s, at most ``MAX_REST`` s), long enough to see a passive joint swing.
 - **The design** (:mod:`mbctl.rules`: the horizon rule, the weight scaling, the speed
@@ -19,14 +20,17 @@
   ``rules.SPEED_ESTIMATES``; the first candidate that meets every acceptance rule of
   :func:`mbctl.rules.linear_unmet` is taken (within ``FIRST_PASS_BUDGET_S`` s of wall time).
 - **When none does**, a second pass (a bounded automatic tune on the linear analysis, its
-  budget ``SECOND_PASS_BUDGET_S`` s printed): Nc in ``SECOND_NC``, a coarser rho grid
-  widened by ``R_ABSOLUTE_DECADES`` decades below it (the upright arms want R far below
-  the squared horizon sum, which their unstable pole inflates), the passive-speed weight
-  and the passive-angle weight (first on an arm with an unstable open-loop pole, which it
-  balances as LQR does, last on the others) at ``PASSIVE_FACTORS`` of their
-  arm scales (:func:`mbctl.rules.passive_weight_scale`,
-  :func:`mbctl.rules.passive_angle_weight_scale`), and the speed estimates plus a
-  low-noise Kalman filter. The first candidate meeting every rule is taken.
+  budget ``SECOND_PASS_BUDGET_S`` s printed): Nc of :func:`mbctl.rules.control_horizons`
+  (on an arm with an unstable open-loop pole, a fraction of that pole's time constant), a
+  coarser rho grid widened by ``R_ABSOLUTE_DECADES`` decades below it, the passive-speed
+  weight and the passive-angle weight at ``PASSIVE_FACTORS`` of their arm scales
+  (:func:`mbctl.rules.passive_weight_scale`, :func:`mbctl.rules.passive_angle_weight_scale`),
+  and ``rules.SECOND_ESTIMATES``. On an arm with an unstable open-loop pole the search
+  balances first: the longest horizons first, the low-noise Kalman filter
+  (``rules.BALANCE_ESTIMATE``) first, rho from ``SECOND_RHO`` up before the decades below.
+  The passive-angle weight comes last everywhere: in the velocity form it is fed back
+  integrated (u(k) = u(k-1) - K_o q_p - ...), and on the upright pendubot every design with
+  it grew at +1.4 to +2.1 /s. The first candidate meeting every rule is taken.
 - **When no candidate meets the rules**, the design returned is the one nearest to them
   (:func:`mbctl.rules.shortfall`), marked as failing: ``mbctl study`` then stops with exit
   status 1 and one message naming each unmet rule, the best value found and the command to
@@ -58,6 +62,12 @@ TRAVEL_FRACTION = 0.2  # total travel of the outputs / reach [-]
 MOVE_PERIODS = 10.0  # move time in periods of the slowest vibration mode [-]
 MOVE_TIME_RANGE = (1.0, 5.0)  # [s]
 REST_PERIODS = 5.0
+# Holding either end of the move may need at most this share of the effort limit, above
+# the torque that holds q0: a fifth is the torque RMS bound of issue 17's rules, and half
+# of it stays for the move and the balance. Measured on the upright pendubot: 20 % of the
+# reach (0.6 m) needs 4.4 N m (22 % of its 20 N m) to hold each end, and every design
+# found ran at 19.5-20.6 % RMS torque.
+HOLD_FRACTION = 0.1
 MIN_REST = 0.5  # [s]
 # An open-loop mode of the driven joints (no spring: the motors hold them in closed loop)
 # can be very slow: the UR5 with three inputs (robots/ur5_3in.toml) has one at 0.068 Hz,
@@ -65,11 +75,9 @@ MIN_REST = 0.5  # [s]
 MAX_REST = 5.0  # [s]
 FIRST_PASS_BUDGET_S = 60.0  # wall-time budget of the first pass [s]
 SECOND_PASS_BUDGET_S = 90.0  # wall-time budget of the second pass [s]
-SECOND_NC = (4,)
 SECOND_RHO = (1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0)
 R_ABSOLUTE_DECADES = 6  # the second pass also tries rho down to 10^-6 of SECOND_RHO[0]
 PASSIVE_FACTORS = (0.0, 0.1, 1.0)
-SECOND_ESTIMATES = (("kalman", 5.0), ("kalman", 1.0), ("differentiator", 20.0))
 # kept for the names other modules import
 MIN_DECAY = rules.MIN_DECAY
 QUANT_PCT = rules.QUANT_PCT
@@ -110,7 +118,7 @@ def derived_reference(robot, lm) -> dict:
     lo, hi = MOVE_TIME_RANGE
     move = float(np.clip(MOVE_PERIODS * period, lo, hi))
     rest = float(np.clip(REST_PERIODS * period, MIN_REST, MAX_REST))
-    half = 0.5 * TRAVEL_FRACTION * reach(robot, lm.q0) / np.sqrt(lm.n_out)
+    half = hold_limited_half_travel(robot, lm, 0.5 * TRAVEL_FRACTION * reach(robot, lm.q0) / np.sqrt(lm.n_out))
     y0 = lm.y0
     start = [float(round(v, 6)) for v in y0 - half]
     stop = [float(round(v, 6)) for v in y0 + half]
@@ -121,6 +129,34 @@ def derived_reference(robot, lm) -> dict:
         "move_time": round(move, 3),
         "rest_time": round(rest, 3),
     }
+
+
+def hold_torque_share(robot, lm, half: float) -> float:
+    """The largest share of an effort limit [-] that holding the outputs at y0 -+ ``half``
+    (static poses, passive joints in balance) needs above the torque that holds q0."""
+    effort = np.asarray(robot.effort_limit, float)
+    u_q0, _ = robot.static_residual(lm.q0)
+    share = 0.0
+    for sign in (-1.0, 1.0):
+        q = robot.pose_for_output(lm.y0 + sign * half, lm.q0)
+        u, _ = robot.static_residual(q)
+        share = max(share, float(np.max(np.abs(u - u_q0) / effort)))
+    return share
+
+
+def hold_limited_half_travel(robot, lm, half: float) -> float:
+    """``half`` [m], shrunk (if needed) until holding either end needs at most
+    ``HOLD_FRACTION`` of the effort limit (:func:`hold_torque_share`); an end that no
+    static pose reaches is left to the study's own check."""
+    for _ in range(4):
+        try:
+            share = hold_torque_share(robot, lm, half)
+        except MbctlError:
+            return half
+        if share <= HOLD_FRACTION * (1 + 1e-3):
+            return half
+        half *= 0.98 * HOLD_FRACTION / share  # the holding torque is nearly linear in the travel
+    return half
 
 
 def derive_study(robot_spec: str, sidecar: str | None, overrides: dict | None = None) -> dict:
@@ -220,18 +256,28 @@ def derive_design(robot_spec: str, sidecar: str | None, overrides: dict | None =
     second = []
     if result.searched and second_pass:
         lo = SECOND_RHO[0]
-        rho2 = [None] if fixed_r else sorted({*SECOND_RHO, *(lo * 10.0**-k for k in range(1, R_ABSOLUTE_DECADES + 1))})
-        ncs = [None] if "mpc.Nc" in design else list(SECOND_NC)
-        est2 = [None] if fixed_est else list(SECOND_ESTIMATES)
+        low = [lo * 10.0**-k for k in range(1, R_ABSOLUTE_DECADES + 1)]
+        # an arm with an unstable open-loop pole (upright): Nc spans the pole's growth
+        # (rules.control_horizons), the longest horizons first (the prediction must see the
+        # pole grow and be countered), the balancing estimate first, rho from SECOND_RHO's
+        # lowest up before the decades below it, and the angle weight last (in the velocity
+        # form it is fed back integrated: measured on the upright pendubot, every design with
+        # it grew at +1.4 to +2.1 /s)
+        unstable = rules.unstable_time_constant(lm) is not None
+        if unstable:
+            rho2 = [None] if fixed_r else [*SECOND_RHO, *low]
+        else:
+            rho2 = [None] if fixed_r else sorted({*SECOND_RHO, *low})
+        ncs = [None] if "mpc.Nc" in design else rules.control_horizons(lm)
+        est2 = [None] if fixed_est else list(rules.SECOND_ESTIMATES)
+        if unstable and not fixed_est:
+            est2.sort(key=lambda e: e != rules.BALANCE_ESTIMATE)
         pws = [None] if ("mpc.passive_weight" in design or len(robot.passive) == 0) else list(PASSIVE_FACTORS)
         pas = [None] if (not has_angle or "mpc.passive_angle_weight" in design or len(robot.passive) == 0) \
             else list(PASSIVE_FACTORS)
-        # on an arm with an unstable open-loop pole the angle weight first (what balances an
-        # upright arm, as LQR does), on the others last (what damps a hanging chain is the
-        # speed weight)
-        unstable = rules.unstable_time_constant(lm) is not None
-        second = [(Np, Nc, rho, est, pw, pa) for pa in (list(reversed(pas)) if unstable else pas) for Nc in ncs
-                  for Np in horizons for rho in rho2 for pw in pws for est in est2]
+        nps = sorted(horizons, reverse=True) if unstable else horizons
+        second = [(Np, Nc, rho, est, pw, pa) for pa in pas for Nc in ncs
+                  for Np in nps for rho in rho2 for pw in pws for est in est2]
     if second:
         say = echo or _stderr
         say(f"mbctl: derived design: none of {state['tried']} first-pass candidates meets the rules; "

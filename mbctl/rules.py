@@ -33,6 +33,15 @@ step, ``PERIOD_MULTIPLES`` periods and ``TIME_CONSTANT_MULTIPLES`` time constant
 upright pendubot, by hand: 600 ms, three time constants of its 5 /s pole), shortest
 first, at most ``NP_MAX_S`` s.
 
+**The control horizon** (:func:`control_horizons`, the second pass). An arm with an unstable
+open-loop pole needs moves that span the pole's growth: with Nc moves and the input held
+after them, the prediction of an upright arm diverges for the rest of the horizon, and the
+few moves that must undo it get gains whose quantisation torque is 8 to 80 times the
+effort limit (the upright pendubot, Nc = 4, Np 600). Nc is ``NC_TIME_CONSTANTS`` of the
+fastest unstable pole's time constant (44 and 131 samples on the upright pendubot, whose
+fastest pole is +5.7 /s), else ``NC_STABLE``. With them the upright pendubot and
+cart-pole balance under the rules (docs/arms.md).
+
 **The weights.** R is dimensionless against the tracking part of the Hessian:
 R = rho * sum_i |s(i)|^2 per input over the candidate's horizon, s(i) the tip's response to
 one held increment (:func:`r_scale`), so the same rho means the same balance on any arm, in
@@ -42,7 +51,11 @@ with (:func:`passive_weight_scale`), ``mpc.passive_angle_weight`` likewise
 
 **The speed estimate.** ``SPEED_ESTIMATES``: the differentiator's low-pass filter at a few
 cut-offs, then a Kalman filter at two process noises (:func:`estimate_keys` turns one into
-study keys).
+study keys). The second pass's ``SECOND_ESTIMATES`` add ``BALANCE_ESTIMATE`` (first on an upright arm), a
+Kalman filter of low process noise (0.2 rad/s^2): a balancing loop's gain on the passive
+angles is high, and it is the estimator's bandwidth that decides how much of the encoder's
+noise reaches the motor (upright pendubot, Np 1000, Nc 50: 7.5 % of the effort limit with
+1 rad/s^2, 2.4 % with 0.2).
 """
 
 from __future__ import annotations
@@ -73,12 +86,19 @@ MIN_TIME_CONSTANTS = 0.5  # .. and this many time constants of the slowest unsta
 PERIOD_MULTIPLES = (0.5, 1.0, 2.0)  # further candidates [periods of the slowest mode]
 TIME_CONSTANT_MULTIPLES = (1.5, 3.0, 6.0)  # [time constants of the slowest unstable pole]
 NP_MAX_S = 2.0  # the longest horizon searched [s]
+# --- the control horizon of the second pass
+NC_STABLE = (4,)  # an arm without an unstable open-loop pole [samples]
+NC_TIME_CONSTANTS = (0.25, 0.75)  # an upright arm: Nc in time constants of its fastest unstable pole
 
 # --- the weights and the speed estimate
 RHO_CANDIDATES = tuple(float(f"{v:.3g}") for v in np.logspace(-3, 3, 13))  # 2 a decade [-]
 # (estimator kind, speed filter cut-off [Hz] or Kalman process noise [rad/s^2])
 SPEED_ESTIMATES = (("differentiator", 50.0), ("differentiator", 30.0), ("differentiator", 20.0),
                    ("kalman", 20.0), ("kalman", 5.0))
+# the second pass's: Kalman filters of lower process noise, and the balancing one (first on
+# an arm with an unstable open-loop pole, last on the others)
+BALANCE_ESTIMATE = ("kalman", 0.2)
+SECOND_ESTIMATES = (("kalman", 5.0), ("kalman", 1.0), ("differentiator", 20.0), BALANCE_ESTIMATE)
 
 
 # ------------------------------------------------------------------------------ acceptance
@@ -161,6 +181,24 @@ def unstable_time_constant(lm) -> float | None:
     scale = max(1.0, float(np.abs(p).max(initial=1.0)))
     re = p.real[p.real > 1e-9 * scale]
     return 1.0 / float(re.min()) if re.size else None
+
+
+def fastest_unstable_time_constant(lm) -> float | None:
+    """The time constant 1 / Re(p) of the fastest unstable open-loop pole [s], or None."""
+    p = lm.poles()
+    scale = max(1.0, float(np.abs(p).max(initial=1.0)))
+    re = p.real[p.real > 1e-9 * scale]
+    return 1.0 / float(re.max()) if re.size else None
+
+
+def control_horizons(lm) -> list[int]:
+    """The Nc candidates of the second pass [samples] (see the module docstring): on an arm
+    with an unstable open-loop pole, ``NC_TIME_CONSTANTS`` of its fastest unstable pole's
+    time constant; on the others ``NC_STABLE``."""
+    tau = fastest_unstable_time_constant(lm)
+    if tau is None:
+        return list(NC_STABLE)
+    return sorted({max(NC_STABLE[0], int(math.ceil(f * tau / lm.ts))) for f in NC_TIME_CONSTANTS})
 
 
 def horizon_floor(lm, n_sign: int) -> int:
