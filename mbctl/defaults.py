@@ -77,7 +77,12 @@ FIRST_PASS_BUDGET_S = 60.0  # wall-time budget of the first pass [s]
 SECOND_PASS_BUDGET_S = 90.0  # wall-time budget of the second pass [s]
 SECOND_RHO = (1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0)
 R_ABSOLUTE_DECADES = 6  # the second pass also tries rho down to 10^-6 of SECOND_RHO[0]
-PASSIVE_FACTORS = (0.0, 0.1, 1.0)
+# the passive-speed weight / its arm scale: up to 100, what the UR5's stiff elbow needed
+# (Np 875, Nc 20: -0.54 /s; at 10 it decayed at 0.35 /s at best)
+PASSIVE_FACTORS = (0.0, 0.1, 1.0, 10.0, 100.0)
+ANGLE_FACTORS = (0.0, 0.1, 1.0)  # the passive-angle weight / its arm scale
+# the second pass's coordinate search: one key at a time, in this order
+SEARCH_AXES = ("Nc", "pw", "est", "rho", "Np", "pa")
 # kept for the names other modules import
 MIN_DECAY = rules.MIN_DECAY
 QUANT_PCT = rules.QUANT_PCT
@@ -226,8 +231,12 @@ def derive_design(robot_spec: str, sidecar: str | None, overrides: dict | None =
                 trial.setdefault(section, {}).update(table)
         return trial
 
-    def judge(trial) -> bool:
+    def judge(trial, cand=None) -> bool:
         """Analyse one candidate; True when it meets every rule."""
+        return score_of(trial, cand) == 0.0
+
+    def score_of(trial, cand=None) -> float:
+        """The candidate's rules.shortfall (0: it meets every rule; inf: it cannot be built)."""
         state["tried"] += 1
         try:
             config = study_from_dict(trial, None, design)
@@ -235,11 +244,12 @@ def derive_design(robot_spec: str, sidecar: str | None, overrides: dict | None =
             state["prepared"] = state["prepared"] or prepare(config)
             res = analyze_candidate(config, state["prepared"], state["ctrls"])
         except (MbctlError, np.linalg.LinAlgError):  # a candidate that cannot be built
-            return False
+            return math.inf
         score = rules.shortfall(res)
         if state["best"] is None or score < state["best"][0]:
             state["best"] = (score, trial, rules.linear_unmet(res))
-        return score == 0.0
+            state["best_cand"] = cand
+        return score
 
     rhos = [None] if fixed_r else list(rules.RHO_CANDIDATES)
     estimates = [None] if fixed_est else list(rules.SPEED_ESTIMATES)
@@ -249,49 +259,17 @@ def derive_design(robot_spec: str, sidecar: str | None, overrides: dict | None =
         if time.perf_counter() - t0 > FIRST_PASS_BUDGET_S:
             break
         trial = trial_of(*cand)
-        if judge(trial):
+        if judge(trial, cand):
             result.raw, result.tried = trial, state["tried"]
             result.wall_s = time.perf_counter() - t0
             return result
-    second = []
     if result.searched and second_pass:
-        lo = SECOND_RHO[0]
-        low = [lo * 10.0**-k for k in range(1, R_ABSOLUTE_DECADES + 1)]
-        # an arm with an unstable open-loop pole (upright): Nc spans the pole's growth
-        # (rules.control_horizons), the longest horizons first (the prediction must see the
-        # pole grow and be countered), the balancing estimate first, rho from SECOND_RHO's
-        # lowest up before the decades below it, and the angle weight last (in the velocity
-        # form it is fed back integrated: measured on the upright pendubot, every design with
-        # it grew at +1.4 to +2.1 /s)
-        unstable = rules.unstable_time_constant(lm) is not None
-        if unstable:
-            rho2 = [None] if fixed_r else [*SECOND_RHO, *low]
-        else:
-            rho2 = [None] if fixed_r else sorted({*SECOND_RHO, *low})
-        ncs = [None] if "mpc.Nc" in design else rules.control_horizons(lm)
-        est2 = [None] if fixed_est else list(rules.SECOND_ESTIMATES)
-        if unstable and not fixed_est:
-            est2.sort(key=lambda e: e != rules.BALANCE_ESTIMATE)
-        pws = [None] if ("mpc.passive_weight" in design or len(robot.passive) == 0) else list(PASSIVE_FACTORS)
-        pas = [None] if (not has_angle or "mpc.passive_angle_weight" in design or len(robot.passive) == 0) \
-            else list(PASSIVE_FACTORS)
-        nps = sorted(horizons, reverse=True) if unstable else horizons
-        second = [(Np, Nc, rho, est, pw, pa) for pa in pas for Nc in ncs
-                  for Np in nps for rho in rho2 for pw in pws for est in est2]
-    if second:
-        say = echo or _stderr
-        say(f"mbctl: derived design: none of {state['tried']} first-pass candidates meets the rules; "
-            f"second pass over {len(second)} candidates (Nc, wider R, passive weights, estimates), "
-            f"budget {SECOND_PASS_BUDGET_S:g} s")
-        t1 = time.perf_counter()
-        for cand in second:
-            if time.perf_counter() - t1 > SECOND_PASS_BUDGET_S:
-                break
-            trial = trial_of(*cand)
-            if judge(trial):
-                result.raw, result.tried = trial, state["tried"]
-                result.wall_s = time.perf_counter() - t0
-                return result
+        found = _second_pass(lm, robot, design, horizons, fixed_r, fixed_est, has_angle, state, trial_of,
+                             score_of, echo or _stderr)
+        if found is not None:
+            result.raw, result.tried = found, state["tried"]
+            result.wall_s = time.perf_counter() - t0
+            return result
     result.tried = state["tried"]
     result.wall_s = time.perf_counter() - t0
     if state["best"] is not None:
@@ -301,6 +279,70 @@ def derive_design(robot_spec: str, sidecar: str | None, overrides: dict | None =
         result.raw = trial_of(horizons[0], None, rhos[0], estimates[0], None, None)
         result.unmet = [rules.Unmet("stable", math.inf, 0.0)]
     return result
+
+
+def _second_pass(lm, robot, design, horizons, fixed_r, fixed_est, has_angle, state, trial_of, score_of, say):
+    """The second pass (see the module docstring): a coordinate search from the nearest
+    first-pass candidate (and, on an arm with an unstable open-loop pole, from the
+    balancing seed); the raw study of the first candidate meeting every rule, or None."""
+    unstable = rules.unstable_time_constant(lm) is not None
+    lo = SECOND_RHO[0]
+    axes = {  # the values each searched key takes; None: the key is the user's
+        "Nc": [None] if "mpc.Nc" in design else [1, *rules.control_horizons(lm)],
+        "pw": [None] if ("mpc.passive_weight" in design or len(robot.passive) == 0) else list(PASSIVE_FACTORS),
+        "est": [None] if fixed_est else list(dict.fromkeys([*rules.SPEED_ESTIMATES, *rules.SECOND_ESTIMATES])),
+        "rho": [None] if fixed_r else sorted({*SECOND_RHO, *(lo * 10.0**-k for k in range(1, R_ABSOLUTE_DECADES + 1))}),
+        "Np": list(horizons),
+        "pa": [None] if (not has_angle or "mpc.passive_angle_weight" in design or len(robot.passive) == 0)
+        else list(ANGLE_FACTORS),
+    }
+    order = ("Np", "Nc", "rho", "est", "pw", "pa")  # the tuple of trial_of
+    seeds = []
+    if state.get("best_cand") is not None:
+        first = dict(zip(order, state["best_cand"]))
+        seeds.append({k: (first[k] if first[k] is not None else axes[k][0]) for k in order})
+    if unstable:  # balance first: the longest horizon, moves spanning the pole, low-noise Kalman
+        seeds.insert(0, {"Np": max(horizons), "Nc": axes["Nc"][1] if len(axes["Nc"]) > 1 else axes["Nc"][0],
+                         "rho": lo if not fixed_r else None, "est": rules.BALANCE_ESTIMATE if not fixed_est else None,
+                         "pw": axes["pw"][0], "pa": axes["pa"][0]})
+    if not seeds:
+        return None
+    size = int(np.prod([len(v) for v in axes.values()]))
+    say(f"mbctl: derived design: none of {state['tried']} first-pass candidates meets the rules; "
+        f"second pass: a coordinate search over {size} candidates (Np, Nc, R, passive weights, estimates), "
+        f"budget {SECOND_PASS_BUDGET_S:g} s")
+    t1 = time.perf_counter()
+    seen: dict = {}
+
+    def score(c) -> float:
+        key = tuple(c[k] for k in order)
+        if key not in seen:
+            seen[key] = score_of(trial_of(*key), key)
+        return seen[key]
+
+    for seed in seeds:
+        if time.perf_counter() - t1 > SECOND_PASS_BUDGET_S:
+            return None
+        current, current_score = seed, score(seed)
+        if current_score == 0.0:
+            return trial_of(*(current[k] for k in order))
+        while time.perf_counter() - t1 <= SECOND_PASS_BUDGET_S:
+            moved = False
+            for axis in SEARCH_AXES:  # one key at a time, the best value kept
+                for v in axes[axis]:
+                    if time.perf_counter() - t1 > SECOND_PASS_BUDGET_S:
+                        return None
+                    if v == current[axis]:
+                        continue
+                    cand = {**current, axis: v}
+                    s = score(cand)
+                    if s == 0.0:
+                        return trial_of(*(cand[k] for k in order))
+                    if s < current_score:
+                        current, current_score, moved = cand, s, True
+            if not moved:
+                break
+    return None
 
 
 def analyze_candidate(config, prepared, cache: dict, name: str = "std"):

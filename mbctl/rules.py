@@ -87,7 +87,7 @@ PERIOD_MULTIPLES = (0.5, 1.0, 2.0)  # further candidates [periods of the slowest
 TIME_CONSTANT_MULTIPLES = (1.5, 3.0, 6.0)  # [time constants of the slowest unstable pole]
 NP_MAX_S = 2.0  # the longest horizon searched [s]
 # --- the control horizon of the second pass
-NC_STABLE = (4,)  # an arm without an unstable open-loop pole [samples]
+NC_STABLE = (4, 20)  # an arm without an unstable open-loop pole [samples]
 NC_TIME_CONSTANTS = (0.25, 0.75)  # an upright arm: Nc in time constants of its fastest unstable pole
 
 # --- the weights and the speed estimate

@@ -106,15 +106,15 @@ def predict_rows(A: np.ndarray, B: np.ndarray, C: np.ndarray, Np: int, Nc: int):
     p, n_in = C.shape[0], B.shape[1]
     F = np.zeros((p * Np, A.shape[0]))
     CAB = np.zeros((Np, p, n_in))  # C A^i B, i = 0 .. Np-1
-    Ak = np.eye(A.shape[0])
+    G = np.array(C, float)  # C A^i, propagated row-wise: O(Np p n^2), not O(Np n^3)
     for i in range(Np):
-        CAB[i] = C @ Ak @ B
-        Ak = A @ Ak
-        F[i * p : (i + 1) * p] = C @ Ak
+        CAB[i] = G @ B
+        G = G @ A
+        F[i * p : (i + 1) * p] = G
     Phi = np.zeros((p * Np, n_in * Nc))
-    for i in range(Np):
-        for j in range(min(i + 1, Nc)):
-            Phi[i * p : (i + 1) * p, j * n_in : (j + 1) * n_in] = CAB[i - j]
+    cab = CAB.reshape(Np * p, n_in)
+    for j in range(min(Nc, Np)):  # move j acts from step j + 1 on: block column j
+        Phi[j * p :, j * n_in : (j + 1) * n_in] = cab[: (Np - j) * p]
     return F, Phi
 
 
