@@ -65,6 +65,53 @@ def test_an_arm_whose_sum_has_its_sign_at_once_gets_the_unstable_poles_time_cons
     assert rules.unstable_time_constant(_lm(ROBOTS / "threelink.urdf")) is None  # a stable arm
 
 
+def test_an_upright_arms_control_horizon_spans_its_fastest_unstable_pole():
+    """The upright pendubot's open-loop poles (eigenvalues of Ac, by numpy): +2.23 and
+    +5.73 /s; Nc is NC_TIME_CONSTANTS of the fastest one's time constant (44 and 131
+    samples at 1 ms); a stable arm gets NC_STABLE."""
+    lm = _lm(ROBOTS / "pendubot_upright.urdf")
+    ev = np.linalg.eigvals(lm.Ac)
+    fastest = float(ev.real.max())
+    assert fastest == pytest.approx(5.73, abs=0.01)
+    assert rules.fastest_unstable_time_constant(lm) == pytest.approx(1.0 / fastest)
+    assert rules.unstable_time_constant(lm) == pytest.approx(1.0 / min(ev.real[ev.real > 1e-6]))
+    assert rules.control_horizons(lm) == [math.ceil(f / fastest / lm.ts) for f in rules.NC_TIME_CONSTANTS] == [44, 131]
+    assert rules.control_horizons(_lm(ROBOTS / "threelink.urdf")) == list(rules.NC_STABLE)
+    assert rules.fastest_unstable_time_constant(_lm(ROBOTS / "threelink.urdf")) is None
+
+
+def test_prediction_rows_are_the_model_rolled_forward():
+    """predict_rows against rolling x(k+1) = A x + B du (moves j < Nc, then held at 0
+    increments) on a random system, for each initial state and each move."""
+    from mbctl.velocity import predict_rows
+
+    rng = np.random.default_rng(7)
+    n, m, p, Np, Nc = 6, 2, 3, 25, 4
+    A = rng.normal(size=(n, n)) * 0.4
+    B, C = rng.normal(size=(n, m)), rng.normal(size=(p, n))
+    F, Phi = predict_rows(A, B, C, Np, Nc)
+    x0, dU = rng.normal(size=n), rng.normal(size=m * Nc)
+    x, rolled = x0.copy(), []
+    for i in range(Np):
+        du = dU[i * m:(i + 1) * m] if i < Nc else np.zeros(m)
+        x = A @ x + B @ du
+        rolled.append(C @ x)
+    np.testing.assert_allclose(F @ x0 + Phi @ dU, np.concatenate(rolled), rtol=1e-10, atol=1e-10)
+    F1, Phi1 = predict_rows(A, B, C, 3, 5)  # Nc > Np: the moves past the horizon see nothing
+    np.testing.assert_allclose(Phi1[:, 3 * m:], 0.0)
+
+
+@pytest.mark.slow
+def test_the_upright_cart_pole_gets_a_balancing_design_that_meets_every_rule():
+    """The second pass on an open-loop unstable arm: the derived design meets the rules,
+    with Nc spanning its unstable pole and the low-noise Kalman filter."""
+    d = defaults.derive_design(str(ROBOTS / "cartpole_upright.urdf"), None, {}, echo=lambda line: None)
+    assert not d.unmet, [u.text() for u in d.unmet]
+    lm = _lm(ROBOTS / "cartpole_upright.urdf")
+    assert d.raw["mpc"]["Nc"] in rules.control_horizons(lm)
+    assert d.raw["estimator"] == {"kind": "kalman", "accel_noise": rules.BALANCE_ESTIMATE[1]}
+
+
 # ------------------------------------------------------------------------------ the weights
 def test_r_scale_is_the_squared_sum_of_the_held_increment_response():
     vf = VelocityForm(_lm(ROBOTS / "threelink_2in.urdf"))
