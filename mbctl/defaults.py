@@ -83,6 +83,12 @@ PASSIVE_FACTORS = (0.0, 0.1, 1.0, 10.0, 100.0)
 ANGLE_FACTORS = (0.0, 0.1, 1.0)  # the passive-angle weight / its arm scale
 # the second pass's coordinate search: one key at a time, in this order
 SEARCH_AXES = ("Nc", "pw", "est", "rho", "Np", "pa")
+SEARCH_ORDER = ("Np", "Nc", "rho", "est", "pw", "pa")  # a candidate's keys, as trial_of takes them
+# the polish of a design that meets the rules: the keys it varies, its budget, and the
+# relative gain in decay rate a move must bring
+POLISH_AXES = ("Nc", "est", "rho", "pw")
+POLISH_BUDGET_S = 20.0
+POLISH_GAIN = 0.05
 # kept for the names other modules import
 MIN_DECAY = rules.MIN_DECAY
 QUANT_PCT = rules.QUANT_PCT
@@ -246,6 +252,7 @@ def derive_design(robot_spec: str, sidecar: str | None, overrides: dict | None =
         except (MbctlError, np.linalg.LinAlgError):  # a candidate that cannot be built
             return math.inf
         score = rules.shortfall(res)
+        state["growth"] = res.growth_rate_per_s
         if state["best"] is None or score < state["best"][0]:
             state["best"] = (score, trial, rules.linear_unmet(res))
             state["best_cand"] = cand
@@ -260,6 +267,9 @@ def derive_design(robot_spec: str, sidecar: str | None, overrides: dict | None =
             break
         trial = trial_of(*cand)
         if judge(trial, cand):
+            if result.searched and second_pass:
+                axes = _axes(lm, robot, design, horizons, fixed_r, fixed_est, has_angle)
+                trial = _polish(dict(zip(SEARCH_ORDER, cand)), axes, state, trial_of, score_of)
             result.raw, result.tried = trial, state["tried"]
             result.wall_s = time.perf_counter() - t0
             return result
@@ -267,6 +277,8 @@ def derive_design(robot_spec: str, sidecar: str | None, overrides: dict | None =
         found = _second_pass(lm, robot, design, horizons, fixed_r, fixed_est, has_angle, state, trial_of,
                              score_of, echo or _stderr)
         if found is not None:
+            axes = _axes(lm, robot, design, horizons, fixed_r, fixed_est, has_angle)
+            found = _polish(found, axes, state, trial_of, score_of)
             result.raw, result.tried = found, state["tried"]
             result.wall_s = time.perf_counter() - t0
             return result
@@ -281,13 +293,10 @@ def derive_design(robot_spec: str, sidecar: str | None, overrides: dict | None =
     return result
 
 
-def _second_pass(lm, robot, design, horizons, fixed_r, fixed_est, has_angle, state, trial_of, score_of, say):
-    """The second pass (see the module docstring): a coordinate search from the nearest
-    first-pass candidate (and, on an arm with an unstable open-loop pole, from the
-    balancing seed); the raw study of the first candidate meeting every rule, or None."""
-    unstable = rules.unstable_time_constant(lm) is not None
+def _axes(lm, robot, design, horizons, fixed_r, fixed_est, has_angle) -> dict:
+    """The values each key of the second pass and the polish takes ([None]: the user's)."""
     lo = SECOND_RHO[0]
-    axes = {  # the values each searched key takes; None: the key is the user's
+    return {
         "Nc": [None] if "mpc.Nc" in design else [1, *rules.control_horizons(lm)],
         "pw": [None] if ("mpc.passive_weight" in design or len(robot.passive) == 0) else list(PASSIVE_FACTORS),
         "est": [None] if fixed_est else list(dict.fromkeys([*rules.SPEED_ESTIMATES, *rules.SECOND_ESTIMATES])),
@@ -296,7 +305,16 @@ def _second_pass(lm, robot, design, horizons, fixed_r, fixed_est, has_angle, sta
         "pa": [None] if (not has_angle or "mpc.passive_angle_weight" in design or len(robot.passive) == 0)
         else list(ANGLE_FACTORS),
     }
-    order = ("Np", "Nc", "rho", "est", "pw", "pa")  # the tuple of trial_of
+
+
+def _second_pass(lm, robot, design, horizons, fixed_r, fixed_est, has_angle, state, trial_of, score_of, say):
+    """The second pass (see the module docstring): a coordinate search from the nearest
+    first-pass candidate (and, on an arm with an unstable open-loop pole, from the
+    balancing seed); the first candidate meeting every rule (its keys), or None."""
+    unstable = rules.unstable_time_constant(lm) is not None
+    lo = SECOND_RHO[0]
+    axes = _axes(lm, robot, design, horizons, fixed_r, fixed_est, has_angle)
+    order = SEARCH_ORDER
     seeds = []
     if state.get("best_cand") is not None:
         first = dict(zip(order, state["best_cand"]))
@@ -325,7 +343,7 @@ def _second_pass(lm, robot, design, horizons, fixed_r, fixed_est, has_angle, sta
             return None
         current, current_score = seed, score(seed)
         if current_score == 0.0:
-            return trial_of(*(current[k] for k in order))
+            return current
         while time.perf_counter() - t1 <= SECOND_PASS_BUDGET_S:
             moved = False
             for axis in SEARCH_AXES:  # one key at a time, the best value kept
@@ -337,12 +355,45 @@ def _second_pass(lm, robot, design, horizons, fixed_r, fixed_est, has_angle, sta
                     cand = {**current, axis: v}
                     s = score(cand)
                     if s == 0.0:
-                        return trial_of(*(cand[k] for k in order))
+                        return cand
                     if s < current_score:
                         current, current_score, moved = cand, s, True
             if not moved:
                 break
     return None
+
+
+def _polish(start: dict, axes: dict, state, trial_of, score_of) -> dict:
+    """From a candidate that meets every rule, a coordinate search for the one that meets
+    them all and decays fastest (within ``POLISH_BUDGET_S`` s): the first candidate found is
+    the least aggressive that passes (its decay near ``rules.MIN_DECAY``), and a loop that
+    settles faster tracks better (finger_edu: -0.62 /s, erd/std 0.30 on the plant; a
+    neighbour at -5.7 /s, 0.14). Returns the raw study of the design kept."""
+    t0 = time.perf_counter()
+    start = {k: (start[k] if start[k] is not None else axes[k][0]) for k in SEARCH_ORDER}
+    seen: dict = {}
+
+    def decay(c) -> float:  # its decay rate [1/s] if it meets every rule, else -inf
+        key = tuple(c[k] for k in SEARCH_ORDER)
+        if key not in seen:
+            seen[key] = -state["growth"] if score_of(trial_of(*key), key) == 0.0 else -math.inf
+        return seen[key]
+
+    current, best = start, decay(start)
+    moved = True
+    while moved and time.perf_counter() - t0 <= POLISH_BUDGET_S:
+        moved = False
+        for axis in POLISH_AXES:
+            for v in axes[axis]:
+                if time.perf_counter() - t0 > POLISH_BUDGET_S:
+                    break
+                if v == current[axis]:
+                    continue
+                cand = {**current, axis: v}
+                d = decay(cand)
+                if d > best * (1.0 + POLISH_GAIN):
+                    current, best, moved = cand, d, True
+    return trial_of(*(current[k] for k in SEARCH_ORDER))
 
 
 def analyze_candidate(config, prepared, cache: dict, name: str = "std"):
