@@ -20,17 +20,26 @@
   ``rules.SPEED_ESTIMATES``; the first candidate that meets every acceptance rule of
   :func:`mbctl.rules.linear_unmet` is taken (within ``FIRST_PASS_BUDGET_S`` s of wall time).
 - **When none does**, a second pass (a bounded automatic tune on the linear analysis, its
-  budget ``SECOND_PASS_BUDGET_S`` s printed): Nc of :func:`mbctl.rules.control_horizons`
-  (on an arm with an unstable open-loop pole, a fraction of that pole's time constant), a
-  coarser rho grid widened by ``R_ABSOLUTE_DECADES`` decades below it, the passive-speed
-  weight and the passive-angle weight at ``PASSIVE_FACTORS`` of their arm scales
-  (:func:`mbctl.rules.passive_weight_scale`, :func:`mbctl.rules.passive_angle_weight_scale`),
-  and ``rules.SECOND_ESTIMATES``. On an arm with an unstable open-loop pole the search
-  balances first: the longest horizons first, the low-noise Kalman filter
-  (``rules.BALANCE_ESTIMATE``) first, rho from ``SECOND_RHO`` up before the decades below.
-  The passive-angle weight comes last everywhere: in the velocity form it is fed back
-  integrated (u(k) = u(k-1) - K_o q_p - ...), and on the upright pendubot every design with
-  it grew at +1.4 to +2.1 /s. The first candidate meeting every rule is taken.
+  budget ``SECOND_PASS_BUDGET_S`` s printed): a coordinate search (one key at a time, in
+  the order ``SEARCH_AXES``, each key's best value kept, until a candidate meets every rule
+  or no key improves :func:`mbctl.rules.shortfall`). It starts from the nearest first-pass
+  candidate and, on an arm with an unstable open-loop pole, first from a balancing seed: the
+  longest horizon, Nc the first of :func:`mbctl.rules.control_horizons` (a fraction of that
+  pole's time constant) and the low-noise Kalman filter ``rules.BALANCE_ESTIMATE``. The
+  keys: Np of the rules' horizons; Nc 1 or :func:`mbctl.rules.control_horizons`; rho of
+  ``SECOND_RHO`` and ``R_ABSOLUTE_DECADES`` decades below it; the passive-speed weight at
+  ``PASSIVE_FACTORS`` (up to 100) of its arm scale (:func:`mbctl.rules.passive_weight_scale`);
+  the passive-angle weight at ``ANGLE_FACTORS`` of its own
+  (:func:`mbctl.rules.passive_angle_weight_scale`; in the velocity form it is fed back
+  integrated, u(k) = u(k-1) - K_o q_p - ..., and on the upright pendubot every design with
+  it grew at +1.4 to +2.1 /s, so it is searched last); every speed estimate of
+  ``rules.SPEED_ESTIMATES`` and ``rules.SECOND_ESTIMATES``.
+- **The polish.** The first candidate that meets the rules is the least aggressive one that
+  does (its decay near ``rules.MIN_DECAY``). From it, a coordinate search over
+  ``POLISH_AXES`` (within ``POLISH_BUDGET_S`` s) keeps the design that meets every rule and
+  decays fastest (each move at least ``POLISH_GAIN`` faster): a loop that settles faster
+  tracks better (finger_edu: -0.62 /s and erd/std 0.30 before, -6.5 /s and 0.09 after, on
+  the plant). ``mbctl tune``, which searches that space itself, gets the design unpolished.
 - **When no candidate meets the rules**, the design returned is the one nearest to them
   (:func:`mbctl.rules.shortfall`), marked as failing: ``mbctl study`` then stops with exit
   status 1 and one message naming each unmet rule, the best value found and the command to
