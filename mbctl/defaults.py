@@ -250,8 +250,25 @@ def derive_design(robot_spec: str, sidecar: str | None, overrides: dict | None =
         """Analyse one candidate; True when it meets every rule."""
         return score_of(trial, cand) == 0.0
 
+    effort = np.asarray(robot.effort_limit, float)
+    resolution = base.sensors.resolutions(robot)
+
+    def below_floor(trial) -> bool:
+        """True when every input's R is under rules.r_floor (a one-count tip error alone
+        would ask for moves above the quantisation rule): not worth an analysis."""
+        mpc = trial.get("mpc", {})
+        if fixed_r or "R" not in mpc:
+            return False
+        Np, Nc = mpc.get("Np", base.mpc.Np), mpc.get("Nc", 1)
+        floor = rules.r_floor(lm, resolution, effort, base.mpc.Q, Np, Nc)
+        return bool(np.all(np.broadcast_to(np.asarray(mpc["R"], float), floor.shape) < floor))
+
     def score_of(trial, cand=None) -> float:
-        """The candidate's rules.shortfall (0: it meets every rule; inf: it cannot be built)."""
+        """The candidate's rules.shortfall (0: it meets every rule; inf: it cannot be built,
+        or its R is under the floor)."""
+        if below_floor(trial):
+            state["skipped"] = state.get("skipped", 0) + 1
+            return math.inf
         state["tried"] += 1
         try:
             config = study_from_dict(trial, None, design)
@@ -303,12 +320,18 @@ def derive_design(robot_spec: str, sidecar: str | None, overrides: dict | None =
 
 
 def _axes(lm, robot, design, horizons, fixed_r, fixed_est, has_angle) -> dict:
-    """The values each key of the second pass and the polish takes ([None]: the user's)."""
+    """The values each key of the second pass and the polish takes ([None]: the user's).
+    The balancing estimate only on an arm with an unstable open-loop pole: on the 16-link
+    chain a design with it that the analysis found stable (-0.71 /s, quantisation 0.01 %)
+    diverged on the plant within 1 s, and ran with an ideal encoder: with so slow an
+    estimator the quantisation error is no longer the white noise the analysis models."""
     lo = SECOND_RHO[0]
+    unstable = rules.unstable_time_constant(lm) is not None
     return {
         "Nc": [None] if "mpc.Nc" in design else [1, *rules.control_horizons(lm)],
         "pw": [None] if ("mpc.passive_weight" in design or len(robot.passive) == 0) else list(PASSIVE_FACTORS),
-        "est": [None] if fixed_est else list(dict.fromkeys([*rules.SPEED_ESTIMATES, *rules.SECOND_ESTIMATES])),
+        "est": [None] if fixed_est else [e for e in dict.fromkeys([*rules.SPEED_ESTIMATES, *rules.SECOND_ESTIMATES])
+                                         if unstable or e != rules.BALANCE_ESTIMATE],
         "rho": [None] if fixed_r else sorted({*SECOND_RHO, *(lo * 10.0**-k for k in range(1, R_ABSOLUTE_DECADES + 1))}),
         "Np": list(horizons),
         "pa": [None] if (not has_angle or "mpc.passive_angle_weight" in design or len(robot.passive) == 0)

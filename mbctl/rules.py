@@ -49,9 +49,13 @@ any units, at any Np. ``mpc.passive_weight`` is measured against the tip cost it
 with (:func:`passive_weight_scale`), ``mpc.passive_angle_weight`` likewise
 (:func:`passive_angle_weight_scale`).
 
+**R's floor** (:func:`r_floor`): explicit in the effort limit and the encoder resolution.
+Below it a tip error of one encoder count alone asks for moves above ``QUANT_PCT`` % of
+the effort limit; the searches skip such candidates (they fail the quantisation rule).
+
 **The speed estimate.** ``SPEED_ESTIMATES``: the differentiator's low-pass filter at a few
 cut-offs, then a Kalman filter at two process noises (:func:`estimate_keys` turns one into
-study keys). The second pass's ``SECOND_ESTIMATES`` add ``BALANCE_ESTIMATE`` (first on an upright arm), a
+study keys). The second pass's ``SECOND_ESTIMATES`` add, on an arm with an unstable open-loop pole, ``BALANCE_ESTIMATE`` (first), a
 Kalman filter of low process noise (0.2 rad/s^2): a balancing loop's gain on the passive
 angles is high, and it is the estimator's bandwidth that decides how much of the encoder's
 noise reaches the motor (upright pendubot, Np 1000, Nc 50: 7.5 % of the effort limit with
@@ -95,8 +99,8 @@ RHO_CANDIDATES = tuple(float(f"{v:.3g}") for v in np.logspace(-3, 3, 13))  # 2 a
 # (estimator kind, speed filter cut-off [Hz] or Kalman process noise [rad/s^2])
 SPEED_ESTIMATES = (("differentiator", 50.0), ("differentiator", 30.0), ("differentiator", 20.0),
                    ("kalman", 20.0), ("kalman", 5.0))
-# the second pass's: Kalman filters of lower process noise, and the balancing one (first on
-# an arm with an unstable open-loop pole, last on the others)
+# the second pass's: Kalman filters of lower process noise, and on an arm with an unstable
+# open-loop pole the balancing one (first)
 BALANCE_ESTIMATE = ("kalman", 0.2)
 SECOND_ESTIMATES = (("kalman", 5.0), ("kalman", 1.0), ("differentiator", 20.0), BALANCE_ESTIMATE)
 
@@ -237,6 +241,25 @@ def r_scale(vf, Np: int) -> np.ndarray:
     H = horizon_sum(vf, Np)
     steps = np.diff(np.concatenate([np.zeros((1, *H.shape[1:])), H]), axis=0)  # s(i)
     return np.einsum("ioj,ioj->j", steps, steps)
+
+
+def tip_count(lm, resolution, Q) -> float:
+    """The tip error [m] (weighted by Q) of one encoder count on every joint at once, summed
+    in quadrature: sqrt(sum_j sum_o Q_o (dy_o/dq_j)^2 res_j^2), res_j in rad or m."""
+    res = np.broadcast_to(np.asarray(resolution, float), (lm.n,))
+    return float(np.sqrt(np.sum(tip_sensitivity2(lm, Q) * res**2)))
+
+
+def r_floor(lm, resolution, effort, Q, Np: int, Nc: int) -> np.ndarray:
+    """The smallest R worth searching, per input [1/(N m)^2 or 1/N^2]: explicit in the
+    effort limit and the encoder resolution (Bryson's rule on one count). A tip error of one
+    encoder count (:func:`tip_count`) held over the Np rows costs Np e^2; Nc moves of
+    QUANT_PCT % of the effort limit cost Nc R du^2. Below R = Np e^2 / (Nc du^2) a one-count
+    error alone is worth moves larger than the quantisation rule allows, so the search
+    skips it (a candidate with every input under its floor is not analysed)."""
+    e = tip_count(lm, resolution, Q)
+    du = QUANT_PCT / 100.0 * np.asarray(effort, float)
+    return Np * e**2 / (max(int(Nc), 1) * du**2)
 
 
 def scalar_or_list(values, digits: int = 4):
