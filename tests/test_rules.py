@@ -113,6 +113,53 @@ def test_the_upright_cart_pole_gets_a_balancing_design_that_meets_every_rule():
 
 
 # ------------------------------------------------------------------------------ the weights
+def test_r_floor_is_one_counts_tip_error_against_moves_of_the_quantisation_bound():
+    """By hand on the paper's two-link arm at q0 = 0 (link 1 = 0.15 m, tip 0.15 m along
+    link 2, the tip's x): dx/dq1 = -0.3 m/rad, dx/dq2 = -0.15 m/rad; one count of a
+    4000-count encoder is 2 pi / 4000 rad; the floor is Np e^2 / (Nc (QUANT_PCT % of the
+    limit)^2), so it scales with the encoder's resolution squared and the inverse square
+    of the effort limit."""
+    robot = Robot.load(ROBOTS / "twolink.urdf")
+    lm = linearize(robot, None, 0.001)
+    Cy = lm.Cd[:, :lm.n]
+    res = 2 * np.pi / 4000
+    e_hand = math.hypot(Cy[0, 0], Cy[0, 1]) * res
+    assert rules.tip_count(lm, res, 1.0) == pytest.approx(e_hand, rel=1e-12)
+    effort = float(robot.effort_limit[0])
+    floor = rules.r_floor(lm, res, [effort], 1.0, 200, 4)
+    assert floor[0] == pytest.approx(200 * e_hand**2 / (4 * (rules.QUANT_PCT / 100 * effort) ** 2), rel=1e-12)
+    assert rules.r_floor(lm, 2 * res, [effort], 1.0, 200, 4)[0] == pytest.approx(4 * floor[0])
+    assert rules.r_floor(lm, res, [2 * effort], 1.0, 200, 4)[0] == pytest.approx(floor[0] / 4)
+
+
+def test_the_derived_search_skips_r_under_its_floor_and_keeps_the_shipped_design(monkeypatch):
+    """Every candidate under R's floor fails the quantisation rule (checked on threelink's
+    first pass); skipping them leaves the design found unchanged."""
+    arm = str(ROBOTS / "threelink.urdf")
+    d = defaults.derive_design(arm, None, {}, second_pass=False)
+    monkeypatch.setattr(rules, "r_floor", lambda *a, **k: np.zeros(1))  # no floor
+    d0 = defaults.derive_design(arm, None, {}, second_pass=False)
+    assert d.raw["mpc"] == d0.raw["mpc"] and d.tried < d0.tried
+    assert d.raw["mpc"]["Np"] == 262 and d.raw["mpc"]["R"] == 2029.0  # the shipped design
+
+
+@pytest.mark.slow
+def test_the_polish_keeps_a_design_that_meets_every_rule_and_decays_faster():
+    """finger_edu: the first candidate meeting the rules decays near MIN_DECAY; the polished
+    design meets every rule too and decays several times faster."""
+    from mbctl.preflight import analyze_study
+    from mbctl.studyconfig import study_from_dict
+
+    arm = "example-robot-data:finger_edu_description/robots/finger_edu.urdf"
+    side = str(ROBOTS / "finger_edu.toml")
+    first = defaults.derive_design(arm, side, {}, second_pass=False)
+    polished = defaults.derive_design(arm, side, {}, echo=lambda line: None)
+    assert not first.unmet and not polished.unmet
+    res = [analyze_study(study_from_dict(d.raw, None, {})) for d in (first, polished)]
+    assert rules.meets(res[1])
+    assert -res[1].growth_rate_per_s > 3 * -res[0].growth_rate_per_s
+
+
 def test_r_scale_is_the_squared_sum_of_the_held_increment_response():
     vf = VelocityForm(_lm(ROBOTS / "threelink_2in.urdf"))
     Np = 50
