@@ -50,6 +50,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 import time
 from dataclasses import dataclass, field
@@ -392,6 +393,22 @@ def _second_pass(lm, robot, design, horizons, fixed_r, fixed_est, has_angle, sta
                         current, current_score, moved = cand, s, True
             if not moved:
                 break
+    # the search stalled (every neighbour as far from the rules): the rest of the grid, in
+    # the seed's order of preference, for the remaining budget (the upright acrobot: every
+    # neighbour of its seed is unstable, a design two keys away balances)
+    first = (lambda v: v in SECOND_RHO) if unstable else (lambda v: True)  # SECOND_RHO before the decades below
+    grid_order = {"Np": sorted(axes["Np"], reverse=unstable),
+                  "Nc": [*axes["Nc"][1:], *axes["Nc"][:1]] if unstable else axes["Nc"],
+                  "rho": sorted(axes["rho"], key=lambda v: v is not None and not first(v)),
+                  "est": sorted(axes["est"], key=lambda e: unstable and e != rules.BALANCE_ESTIMATE),
+                  "pw": axes["pw"], "pa": axes["pa"]}
+    for pa, Nc, Np, rho, pw, est in itertools.product(grid_order["pa"], grid_order["Nc"], grid_order["Np"],
+                                                      grid_order["rho"], grid_order["pw"], grid_order["est"]):
+        if time.perf_counter() - t1 > SECOND_PASS_BUDGET_S:
+            return None
+        cand = {"Np": Np, "Nc": Nc, "rho": rho, "est": est, "pw": pw, "pa": pa}
+        if score(cand) == 0.0:
+            return cand
     return None
 
 
