@@ -215,6 +215,11 @@ def derive_design(robot_spec: str, sidecar: str | None, overrides: dict | None =
     lm = linearize(robot, base.q0, base.ts, find_equilibrium=base.find_equilibrium)
     if overrides.get("reference.kind", "quintic") == "quintic":  # --set reference.* applies on top
         raw["reference"] = derived_reference(robot, lm)
+    stuck = rules.unstabilisable_poles(lm)
+    if stuck and not ("mpc.Np" in design or "mpc.R" in design):  # no design can: say so at once
+        d = Design(raw=raw, robot_spec=robot_spec, overrides=overrides, wall_s=time.perf_counter() - t0)
+        d.unmet = [rules.Unmet("stabilisable", max(p.real for p in stuck), 0.0)]
+        return d
     vf = VelocityForm(lm)
     n_sign = final_sign_step(horizon_sum(vf, int(round(2.0 / base.ts))))
     fixed_np = "mpc.Np" in design
@@ -478,6 +483,8 @@ def refusal(design: Design, target: str) -> str | None:
     keys.update({f"sensors.{k}": v for k, v in design.raw.get("sensors", {}).items()})
     best = ", ".join(f"{k}={v}" for k, v in keys.items())
     unmet = "; ".join(u.text() for u in design.unmet)
+    if any(u.rule == "stabilisable" for u in design.unmet):  # decided before any search
+        return f"{target}: no derived design: {unmet}. Next: `mbctl info {target}` shows its modes"
     return (f"{target}: no derived design meets the rules ({design.tried} candidates on the linear analysis, "
             f"{design.wall_s:.0f} s); the nearest ({best}) fails: {unmet}. Next: `mbctl tune {target}` "
             f"(a search on the nonlinear plant), or `mbctl analyze {target} --set ...` to try a design by hand")

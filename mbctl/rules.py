@@ -124,6 +124,10 @@ class Unmet:
         if self.rule == "quant_torque":
             return (f"quantisation torque {self.value:.3g} % of the effort limit, above {self.bound:g} %"
                     if math.isfinite(self.value) else "quantisation torque unbounded")
+        if self.rule == "stabilisable":  # value: the real part of the mode's open-loop pole
+            return (f"the arm has a mode that no input moves (open-loop pole {self.value:+.3g} /s, at rest or "
+                    f"growing): no design can stabilise it (a passive joint with neither spring nor gravity? "
+                    f"give it a stiffness, or drive it)")
         if self.rule == "quant_angle":
             return f"quantisation-driven joint angle {self.value:.3g} rad RMS, above {self.bound:.3g} rad"
         return f"{self.rule} {self.value:.3g} (bound {self.bound:g})"
@@ -170,6 +174,23 @@ def shortfall(res, swing_bound: float = SWING_BOUND) -> float:
         else:
             total += 1e3
     return total
+
+
+def unstabilisable_poles(lm, tol: float = 1e-8) -> list[complex]:
+    """The open-loop poles (of Ac) with Re >= 0 that the inputs cannot move (the PBH test:
+    [Ac - p I, Bc] loses rank), e.g. the free rigid mode of a passive joint with neither
+    spring nor gravity. No feedback moves such a pole, so no design meets ``stable``."""
+    A, B = np.asarray(lm.Ac, float), np.asarray(lm.Bc, float)
+    n = A.shape[0]
+    scale = max(1.0, float(np.linalg.norm(A, 2)), float(np.linalg.norm(B, 2)))
+    out = []
+    for p in np.linalg.eigvals(A):
+        if p.real < -1e-9 * scale:
+            continue
+        sv = np.linalg.svd(np.hstack([A - p * np.eye(n), B]), compute_uv=False)
+        if sv[-1] < tol * scale:
+            out.append(complex(p))
+    return out
 
 
 # ------------------------------------------------------------------------------ the horizon

@@ -283,3 +283,22 @@ def test_tune_walks_every_horizon_coarse_to_fine():
     assert all(c.pw_factor in (0.0, None) and (c.pa_factor in (0.0, None)) for c in coarse)
     assert all(c.keys.get("estimator.kind") == "differentiator" and c.keys["sensors.speed_filter_hz"] == 50.0
                for c in coarse)
+
+
+def test_an_arm_with_a_mode_no_input_moves_is_refused_at_once(tmp_path):
+    """The paper's arm with joint_B's spring removed, in the horizontal plane: the rigid
+    mode z = q_B + (M_BA / M_BB) q_A has z'' = 0 whatever the motor does (M q'' = [u, 0],
+    by hand), so no design is stable. The derived search says so before searching (it
+    took 57-67 s to find nothing)."""
+    urdf = (ROBOTS / "twolink.urdf").read_text()
+    side = (ROBOTS / "twolink.toml").read_text().split("[defaults]")[0]
+    (tmp_path / "zero.urdf").write_text(urdf)
+    (tmp_path / "zero.toml").write_text(side.replace("stiffness = 0.1772", "stiffness = 0.0"))
+    lm = _lm(tmp_path / "zero.urdf")
+    assert rules.unstabilisable_poles(lm) and all(abs(p) < 1e-9 for p in rules.unstabilisable_poles(lm))
+    assert not rules.unstabilisable_poles(_lm(ROBOTS / "twolink.urdf"))  # with its spring
+    assert not rules.unstabilisable_poles(_lm(ROBOTS / "cartpole_upright.urdf"))  # a driven rigid mode
+    d = defaults.derive_design(str(tmp_path / "zero.urdf"), None, {})
+    assert d.tried == 0 and [u.rule for u in d.unmet] == ["stabilisable"]
+    res = CliRunner().invoke(app, ["study", str(tmp_path / "zero.urdf"), "--no-record", "--out", str(tmp_path / "r")])
+    assert res.exit_code == 1 and "no input moves" in res.output and "Traceback" not in res.output
