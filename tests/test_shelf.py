@@ -145,3 +145,24 @@ def test_the_rk4_limit_counts_a_long_chains_steps_at_their_cost():
                                           r"steps each, over 4 controller\(s\)"):
         limits.check_substeps(407, 0.001, 10_000, 4, n=32)
     limits.check_substeps(407, 0.001, 10_000, 4, n=2)  # the same steps of a two-link arm pass
+
+
+@pytest.mark.slow
+def test_the_upright_cart_pole_balances_and_tracks_with_the_derived_design(tmp_path):
+    """Issue 17's balancing case, on the plant: the derived design (no --set) runs every
+    controller "ok", with the passive pole's swing at rest small, the force well inside
+    its limit, and erd's RMS error at most a fifth of std's."""
+    import json
+
+    urdf, sidecar = shelf_arm("cartpole_upright")
+    res = runner.invoke(app, ["study", urdf, "--ctrl", "std", "--ctrl", "erd", "--no-record", "-q",
+                              "--out", str(tmp_path / "run")])
+    assert res.exit_code == 0, res.output
+    s = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert s["analysis"]["status"] == "stable" and -s["analysis"]["growth_rate_per_s"] >= 0.5
+    c = s["controllers"]
+    assert {v["status"] for v in c.values()} == {"ok"}
+    assert c["erd"]["e_rms_mm"] <= c["std"]["e_rms_mm"] / 5
+    limit = float(Robot.load(urdf, sidecar).effort_limit[0])
+    assert max(v["tau_rms_nm"] for v in c.values()) <= 0.2 * limit
+    assert max(v["passive_swing_rad"] for v in c.values()) <= 0.05
