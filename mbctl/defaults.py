@@ -37,7 +37,8 @@
 - **The polish.** The first candidate that meets the rules is the least aggressive one that
   does (its decay near ``rules.MIN_DECAY``). From it, a coordinate search over
   ``POLISH_AXES`` (within ``POLISH_BUDGET_S`` s) keeps the design that meets every rule and
-  decays fastest (each move at least ``POLISH_GAIN`` faster): a loop that settles faster
+  decays fastest (each move at least ``POLISH_GAIN`` faster, its quantisation torque and
+  angle at most the start's or ``POLISH_QUANT_SHARE`` of their bounds): a loop that settles faster
   tracks better (finger_edu: -0.62 /s and erd/std 0.30 before, -6.5 /s and 0.09 after, on
   the plant). ``mbctl tune``, which searches that space itself, gets the design unpolished.
 - **When no candidate meets the rules**, the design returned is the one nearest to them
@@ -99,6 +100,10 @@ SEARCH_ORDER = ("Np", "Nc", "rho", "est", "pw", "pa")  # a candidate's keys, as 
 POLISH_AXES = ("Nc", "est", "rho", "pw")
 POLISH_BUDGET_S = 20.0
 POLISH_GAIN = 0.05
+# a move of the polish keeps the quantisation torque and angle at most the start's, or this
+# share of their bounds: faster decay bought with encoder noise tracked worse on the plant
+# (the upright pendubot: -1.36 -> -1.45 /s, quantisation 0.8 -> 2.8 %, erd/std 0.27 -> 0.37)
+POLISH_QUANT_SHARE = 0.5
 # kept for the names other modules import
 MIN_DECAY = rules.MIN_DECAY
 QUANT_PCT = rules.QUANT_PCT
@@ -285,6 +290,8 @@ def derive_design(robot_spec: str, sidecar: str | None, overrides: dict | None =
             return math.inf
         score = rules.shortfall(res)
         state["growth"] = res.growth_rate_per_s
+        state["quant"] = (max(res.quantization_torque_applied_pct, default=0.0),
+                          max(res.quantization_angle_rms_rad.values(), default=0.0))
         if state["best"] is None or score < state["best"][0]:
             state["best"] = (score, trial, rules.linear_unmet(res))
             state["best_cand"] = cand
@@ -427,13 +434,20 @@ def _polish(start: dict, axes: dict, state, trial_of, score_of) -> dict:
     start = {k: (start[k] if start[k] is not None else axes[k][0]) for k in SEARCH_ORDER}
     seen: dict = {}
 
-    def decay(c) -> float:  # its decay rate [1/s] if it meets every rule, else -inf
+    limits = [math.inf, math.inf]  # the quantisation figures a move may not exceed
+
+    def decay(c) -> float:  # its decay rate [1/s] if it meets every rule and the limits, else -inf
         key = tuple(c[k] for k in SEARCH_ORDER)
         if key not in seen:
-            seen[key] = -state["growth"] if score_of(trial_of(*key), key) == 0.0 else -math.inf
+            ok = score_of(trial_of(*key), key) == 0.0
+            q, a = state["quant"] if ok else (math.inf, math.inf)
+            seen[key] = -state["growth"] if ok and q <= limits[0] and a <= limits[1] else -math.inf
         return seen[key]
 
     current, best = start, decay(start)
+    if best > -math.inf:  # no move may raise the noise above the start's, or half its bound
+        q, a = state["quant"]
+        limits[:] = [max(q, POLISH_QUANT_SHARE * rules.QUANT_PCT), max(a, POLISH_QUANT_SHARE * rules.QUANT_ANGLE)]
     moved = True
     while moved and time.perf_counter() - t0 <= POLISH_BUDGET_S:
         moved = False
