@@ -302,3 +302,15 @@ def test_an_arm_with_a_mode_no_input_moves_is_refused_at_once(tmp_path):
     assert d.tried == 0 and [u.rule for u in d.unmet] == ["stabilisable"]
     res = CliRunner().invoke(app, ["study", str(tmp_path / "zero.urdf"), "--no-record", "--out", str(tmp_path / "r")])
     assert res.exit_code == 1 and "no input moves" in res.output and "Traceback" not in res.output
+
+
+def test_the_balancing_estimate_is_searched_only_on_an_open_loop_unstable_arm():
+    """On the 16-link chain a design with it diverged on the plant under quantisation (and
+    ran with an ideal encoder): a stable arm's search leaves it out, an upright arm's keeps it."""
+    def est_axis(urdf):
+        lm = _lm(urdf)
+        return defaults._axes(lm, lm.robot, {}, [100], False, False, True)["est"]
+
+    assert rules.BALANCE_ESTIMATE not in est_axis(ROBOTS / "chain8.urdf")
+    assert rules.BALANCE_ESTIMATE in est_axis(ROBOTS / "pendubot_upright.urdf")
+    assert set(rules.SPEED_ESTIMATES) <= set(est_axis(ROBOTS / "chain8.urdf"))
