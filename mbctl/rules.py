@@ -40,7 +40,7 @@ few moves that must undo it get gains whose quantisation torque is 8 to 80 times
 effort limit (the upright pendubot, Nc = 4, Np 600). Nc is ``NC_TIME_CONSTANTS`` of the
 fastest unstable pole's time constant (44 and 131 samples on the upright pendubot, whose
 fastest pole is +5.7 /s), else ``NC_STABLE``. With them the upright pendubot and
-cart-pole balance under the rules (docs/arms.md).
+cart-pole balance, and their loops meet the linear rules (docs/arms.md).
 
 **The weights.** R is dimensionless against the tracking part of the Hessian:
 R = rho * sum_i |s(i)|^2 per input over the candidate's horizon, s(i) the tip's response to
