@@ -273,10 +273,13 @@ def analyze(
 
 def format_analysis(res, config) -> str:
     verdict = {"stable": "stable", "marginal": "marginal", "unstable": "UNSTABLE"}[res.status]
+    from mbctl.nmpc_config import NMPC_CONTROLLERS
+
+    design = (f"[nmpc] {config.section('nmpc').describe(config.ts)}, " if res.controller in NMPC_CONTROLLERS
+              else f"Np = {config.mpc.Np}, Nc = {config.mpc.Nc}, R = {config.mpc.R}, ")
     lines = [
         f"closed loop of {res.controller} on {Path(config.robot).name}: Ts = {config.ts * 1e3:g} ms, "
-        f"Np = {config.mpc.Np}, Nc = {config.mpc.Nc}, R = {config.mpc.R}, "
-        + speed_estimate_label(config) + f", actuator lag {config.plant.actuator_tau * 1e3:g} ms",
+        + design + speed_estimate_label(config) + f", actuator lag {config.plant.actuator_tau * 1e3:g} ms",
         f"  {verdict}: spectral radius {res.spectral_radius:.6f}",
         f"  dominant pole: {res.dominant_hz:.3f} Hz, growth rate {res.growth_rate_per_s:+.3f} /s",
         "  dominant mode (relative joint amplitude): "
@@ -397,9 +400,18 @@ def format_summary(result) -> str:
             num("fallbacks", "d"), num("band_violations", "d"),
         ))
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    from mbctl.nmpc_config import NMPC_CONTROLLERS
+
+    nonlinear = [name for name in result.results if name in NMPC_CONTROLLERS]
+    linear = [name for name in result.results if name not in NMPC_CONTROLLERS]
+    mpc_keys = f"Np = {cfg.mpc.Np}, Nc = {cfg.mpc.Nc}, R = {cfg.mpc.R}, "
+    if nonlinear:  # [mpc]'s keys are the linear rows'; the nmpc rows' design is [nmpc]'s
+        mpc_keys = f"{', '.join(linear)}: {mpc_keys}" if linear else ""
     lines = [f"study {cfg.name}: {Path(cfg.robot).name}, Ts = {cfg.ts * 1e3:g} ms, "
-             f"Np = {cfg.mpc.Np}, Nc = {cfg.mpc.Nc}, R = {cfg.mpc.R}, encoder {cfg.sensors.encoder_ppr} ppr, "
-             + speed_estimate_label(cfg) + ", " + solver_label(cfg.mpc.solver)]
+             f"{mpc_keys}encoder {cfg.sensors.encoder_ppr} ppr, "
+             + speed_estimate_label(cfg) + (", " + solver_label(cfg.mpc.solver) if linear else "")]
+    if nonlinear:
+        lines.append(f"{', '.join(nonlinear)}: [nmpc] {cfg.section('nmpc').describe(cfg.ts)}")
     for i, r in enumerate(rows):
         lines.append("  ".join(c.rjust(w) if j else c.ljust(w) for j, (c, w) in enumerate(zip(r, widths))))
         if i == 0:
@@ -513,7 +525,8 @@ def sweep(
         plan = plan_sweep(
             raw if not source else _with_source(raw, source),
             [parse_vary(v) for v in vary or []], samples, [parse_perturb(p) for p in perturb or []], seed,
-            confirm=yes, estimate=_sweep_estimate(config, vary, samples, controllers, scheduler, workers),
+            confirm=yes, estimate=_sweep_estimate(config, [v.partition("=")[0].strip() for v in vary or []],
+                                                  controllers, scheduler, workers),
         )
         if not plan.keys:
             raise MbctlError("nothing to sweep: give --vary section.key=V1,V2 or --samples N --perturb ...")
@@ -523,7 +536,11 @@ def sweep(
         from mbctl.build import prepare
         from mbctl.preflight import preflight
 
-        nominal = preflight(config, controllers, prepare(config))  # of the nominal study
+        prepared = prepare(config)
+        nominal = preflight(config, controllers, prepared)  # of the nominal study
+        robot = prepared.plant_robot  # the inputs' unit, for the figure: N m, or N on a prismatic joint
+        efforts = {robot.unit(int(i), "effort") for i in robot.actuated}
+        effort = efforts.pop() if len(efforts) == 1 else "N m or N"
         for line in nominal.warnings() if nominal is not None else []:
             typer.echo(f"mbctl: warning: pre-flight (nominal study): {line}", err=True)
         typer.echo(f"sweep: {len(plan.cases)} cases x {len(controllers)} controllers "
@@ -545,7 +562,7 @@ def sweep(
                 writer.close()
                 raise
             csv_name = writer.finish(result).name
-            fig = plot_sweep(result, rundir.staging / "sweep.png")
+            fig = plot_sweep(result, rundir.staging / "sweep.png", effort=effort)
             rundir.commit()
         csv_path = out_dir / csv_name
         fig = out_dir / fig.name if fig is not None else None
@@ -589,25 +606,16 @@ def format_sweep(result, plan, controllers, samples, csv_path, fig) -> str:
     return "\n".join(lines)
 
 
-def _sweep_estimate(config, vary, samples, controllers, scheduler, workers) -> str:
-    """A rough wall time of a sweep, for the refusal of a very large one."""
+def _sweep_estimate(config, keys, controllers, scheduler, workers):
+    """The estimate of a sweep too large to run unasked, measured on the nominal study
+    (mbctl.sweep.estimate_wall), as a function of the case count: called only then."""
     import os
 
-    from mbctl.sweep import STEP_COST_S
-    from mbctl.trajectories import make_trajectory
+    from mbctl.sweep import changes_controllers, estimate_wall
 
-    try:
-        n_values = [len([v for v in spec.partition("=")[2].split(",") if v.strip()]) for spec in vary or []]
-        n_cases = math.prod(n_values) * max(1, samples)
-        n_steps = (config.duration or make_trajectory(config.reference).duration) / config.ts
-        n_workers = workers or (None if scheduler else os.cpu_count() or 1)
-        seconds = n_cases * len(controllers) * n_steps * STEP_COST_S / (n_workers or 1)
-    except Exception:  # noqa: BLE001 - an estimate only; the plan's own checks come next
-        return ""
-    when = f"{seconds / 3600:.1f} h" if seconds >= 3600 else f"{seconds / 60:.0f} min"
-    on = f"{n_workers} workers" if n_workers else "one worker (more divide it)"
-    return (f"{n_cases * len(controllers)} runs of {n_steps:.0f} steps, roughly {when} on {on} "
-            f"at {STEP_COST_S * 1e3:g} ms a step; ")
+    n_workers = workers or (None if scheduler else os.cpu_count() or 1)
+    side = any(changes_controllers(key) for key in keys)
+    return lambda n_cases: estimate_wall(config, controllers, n_cases, side, n_workers)
 
 
 def _fmt_param(v) -> str:
@@ -949,6 +957,24 @@ def linearize(
     typer.echo("  (use --json for every matrix)")
 
 
+def _exit_past_plugin_threads(code) -> None:
+    """Exit now, with one warning, when threads that a plugin controller started still run:
+    Python would wait for them at exit (for ever, for a thread that never ends)."""
+    module = sys.modules.get("mbctl.simulate")
+    left = module.plugin_threads() if module is not None else []
+    if not left:
+        return
+    names = sorted({t.name for t in left})
+    names = ", ".join(names[:3]) + (f" and {len(names) - 3} more" if len(names) > 3 else "")
+    typer.echo(f"mbctl: warning: {len(left)} thread(s) that plugin controllers started still run ({names}); "
+               "mbctl exits without waiting for them", err=True)
+    with contextlib.suppress(Exception):
+        sys.stdout.flush()
+        sys.stderr.flush()
+    status = code if isinstance(code, int) else (0 if code is None else 1)
+    os._exit(status)
+
+
 def run_app(argv: list[str]) -> None:
     """Run the command line on ``argv`` (without the program name).
 
@@ -991,7 +1017,12 @@ def main() -> None:
             with contextlib.suppress(AttributeError, ValueError):
                 stream.reconfigure(errors="backslashreplace")
     try:
-        run_app(sys.argv[1:])
+        try:
+            run_app(sys.argv[1:])
+        except SystemExit as exc:
+            _exit_past_plugin_threads(exc.code)
+            raise
+        _exit_past_plugin_threads(0)
     except MbctlError as exc:  # pragma: no cover - commands catch their own
         typer.echo(f"mbctl: error: {exc}", err=True)
         sys.exit(1)
