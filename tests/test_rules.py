@@ -65,7 +65,101 @@ def test_an_arm_whose_sum_has_its_sign_at_once_gets_the_unstable_poles_time_cons
     assert rules.unstable_time_constant(_lm(ROBOTS / "threelink.urdf")) is None  # a stable arm
 
 
+def test_an_upright_arms_control_horizon_spans_its_fastest_unstable_pole():
+    """The upright pendubot's open-loop poles (eigenvalues of Ac, by numpy): +2.23 and
+    +5.73 /s; Nc is NC_TIME_CONSTANTS of the fastest one's time constant (44 and 131
+    samples at 1 ms); a stable arm gets NC_STABLE."""
+    lm = _lm(ROBOTS / "pendubot_upright.urdf")
+    ev = np.linalg.eigvals(lm.Ac)
+    fastest = float(ev.real.max())
+    assert fastest == pytest.approx(5.73, abs=0.01)
+    assert rules.fastest_unstable_time_constant(lm) == pytest.approx(1.0 / fastest)
+    assert rules.unstable_time_constant(lm) == pytest.approx(1.0 / min(ev.real[ev.real > 1e-6]))
+    assert rules.control_horizons(lm) == [math.ceil(f / fastest / lm.ts) for f in rules.NC_TIME_CONSTANTS] == [44, 131]
+    assert rules.control_horizons(_lm(ROBOTS / "threelink.urdf")) == list(rules.NC_STABLE)
+    assert rules.fastest_unstable_time_constant(_lm(ROBOTS / "threelink.urdf")) is None
+
+
+def test_prediction_rows_are_the_model_rolled_forward():
+    """predict_rows against rolling x(k+1) = A x + B du (moves j < Nc, then held at 0
+    increments) on a random system, for each initial state and each move."""
+    from mbctl.velocity import predict_rows
+
+    rng = np.random.default_rng(7)
+    n, m, p, Np, Nc = 6, 2, 3, 25, 4
+    A = rng.normal(size=(n, n)) * 0.4
+    B, C = rng.normal(size=(n, m)), rng.normal(size=(p, n))
+    F, Phi = predict_rows(A, B, C, Np, Nc)
+    x0, dU = rng.normal(size=n), rng.normal(size=m * Nc)
+    x, rolled = x0.copy(), []
+    for i in range(Np):
+        du = dU[i * m:(i + 1) * m] if i < Nc else np.zeros(m)
+        x = A @ x + B @ du
+        rolled.append(C @ x)
+    np.testing.assert_allclose(F @ x0 + Phi @ dU, np.concatenate(rolled), rtol=1e-10, atol=1e-10)
+    F1, Phi1 = predict_rows(A, B, C, 3, 5)  # Nc > Np: the moves past the horizon see nothing
+    np.testing.assert_allclose(Phi1[:, 3 * m:], 0.0)
+
+
+@pytest.mark.slow
+def test_the_upright_cart_pole_gets_a_balancing_design_that_meets_every_rule():
+    """The second pass on an open-loop unstable arm: the derived design meets the rules,
+    with Nc spanning its unstable pole and the low-noise Kalman filter."""
+    d = defaults.derive_design(str(ROBOTS / "cartpole_upright.urdf"), None, {}, echo=lambda line: None)
+    assert not d.unmet, [u.text() for u in d.unmet]
+    lm = _lm(ROBOTS / "cartpole_upright.urdf")
+    assert d.raw["mpc"]["Nc"] in rules.control_horizons(lm)
+    assert d.raw["estimator"] == {"kind": "kalman", "accel_noise": rules.BALANCE_ESTIMATE[1]}
+
+
 # ------------------------------------------------------------------------------ the weights
+def test_r_floor_is_one_counts_tip_error_against_moves_of_the_quantisation_bound():
+    """By hand on the paper's two-link arm at q0 = 0 (link 1 = 0.15 m, tip 0.15 m along
+    link 2, the tip's x): dx/dq1 = -0.3 m/rad, dx/dq2 = -0.15 m/rad; one count of a
+    4000-count encoder is 2 pi / 4000 rad; the floor is Np e^2 / (Nc (QUANT_PCT % of the
+    limit)^2), so it scales with the encoder's resolution squared and the inverse square
+    of the effort limit."""
+    robot = Robot.load(ROBOTS / "twolink.urdf")
+    lm = linearize(robot, None, 0.001)
+    Cy = lm.Cd[:, :lm.n]
+    res = 2 * np.pi / 4000
+    e_hand = math.hypot(Cy[0, 0], Cy[0, 1]) * res
+    assert rules.tip_count(lm, res, 1.0) == pytest.approx(e_hand, rel=1e-12)
+    effort = float(robot.effort_limit[0])
+    floor = rules.r_floor(lm, res, [effort], 1.0, 200, 4)
+    assert floor[0] == pytest.approx(200 * e_hand**2 / (4 * (rules.QUANT_PCT / 100 * effort) ** 2), rel=1e-12)
+    assert rules.r_floor(lm, 2 * res, [effort], 1.0, 200, 4)[0] == pytest.approx(4 * floor[0])
+    assert rules.r_floor(lm, res, [2 * effort], 1.0, 200, 4)[0] == pytest.approx(floor[0] / 4)
+
+
+def test_the_derived_search_skips_r_under_its_floor_and_keeps_the_shipped_design(monkeypatch):
+    """Every candidate under R's floor fails the quantisation rule (checked on threelink's
+    first pass); skipping them leaves the design found unchanged."""
+    arm = str(ROBOTS / "threelink.urdf")
+    d = defaults.derive_design(arm, None, {}, second_pass=False)
+    monkeypatch.setattr(rules, "r_floor", lambda *a, **k: np.zeros(1))  # no floor
+    d0 = defaults.derive_design(arm, None, {}, second_pass=False)
+    assert d.raw["mpc"] == d0.raw["mpc"] and d.tried < d0.tried
+    assert d.raw["mpc"]["Np"] == 262 and d.raw["mpc"]["R"] == 2029.0  # the shipped design
+
+
+@pytest.mark.slow
+def test_the_polish_keeps_a_design_that_meets_every_rule_and_decays_faster():
+    """finger_edu: the first candidate meeting the rules decays near MIN_DECAY; the polished
+    design meets every rule too and decays several times faster."""
+    from mbctl.preflight import analyze_study
+    from mbctl.studyconfig import study_from_dict
+
+    arm = "example-robot-data:finger_edu_description/robots/finger_edu.urdf"
+    side = str(ROBOTS / "finger_edu.toml")
+    first = defaults.derive_design(arm, side, {}, second_pass=False)
+    polished = defaults.derive_design(arm, side, {}, echo=lambda line: None)
+    assert not first.unmet and not polished.unmet
+    res = [analyze_study(study_from_dict(d.raw, None, {})) for d in (first, polished)]
+    assert rules.meets(res[1])
+    assert -res[1].growth_rate_per_s > 3 * -res[0].growth_rate_per_s
+
+
 def test_r_scale_is_the_squared_sum_of_the_held_increment_response():
     vf = VelocityForm(_lm(ROBOTS / "threelink_2in.urdf"))
     Np = 50
@@ -189,3 +283,34 @@ def test_tune_walks_every_horizon_coarse_to_fine():
     assert all(c.pw_factor in (0.0, None) and (c.pa_factor in (0.0, None)) for c in coarse)
     assert all(c.keys.get("estimator.kind") == "differentiator" and c.keys["sensors.speed_filter_hz"] == 50.0
                for c in coarse)
+
+
+def test_an_arm_with_a_mode_no_input_moves_is_refused_at_once(tmp_path):
+    """The paper's arm with joint_B's spring removed, in the horizontal plane: the rigid
+    mode z = q_B + (M_BA / M_BB) q_A has z'' = 0 whatever the motor does (M q'' = [u, 0],
+    by hand), so no design is stable. The derived search says so before searching (it
+    took 57-67 s to find nothing)."""
+    urdf = (ROBOTS / "twolink.urdf").read_text()
+    side = (ROBOTS / "twolink.toml").read_text().split("[defaults]")[0]
+    (tmp_path / "zero.urdf").write_text(urdf)
+    (tmp_path / "zero.toml").write_text(side.replace("stiffness = 0.1772", "stiffness = 0.0"))
+    lm = _lm(tmp_path / "zero.urdf")
+    assert rules.unstabilisable_poles(lm) and all(abs(p) < 1e-9 for p in rules.unstabilisable_poles(lm))
+    assert not rules.unstabilisable_poles(_lm(ROBOTS / "twolink.urdf"))  # with its spring
+    assert not rules.unstabilisable_poles(_lm(ROBOTS / "cartpole_upright.urdf"))  # a driven rigid mode
+    d = defaults.derive_design(str(tmp_path / "zero.urdf"), None, {})
+    assert d.tried == 0 and [u.rule for u in d.unmet] == ["stabilisable"]
+    res = CliRunner().invoke(app, ["study", str(tmp_path / "zero.urdf"), "--no-record", "--out", str(tmp_path / "r")])
+    assert res.exit_code == 1 and "no input moves" in res.output and "Traceback" not in res.output
+
+
+def test_the_balancing_estimate_is_searched_only_on_an_open_loop_unstable_arm():
+    """On the 16-link chain a design with it diverged on the plant under quantisation (and
+    ran with an ideal encoder): a stable arm's search leaves it out, an upright arm's keeps it."""
+    def est_axis(urdf):
+        lm = _lm(urdf)
+        return defaults._axes(lm, lm.robot, {}, [100], False, False, True)["est"]
+
+    assert rules.BALANCE_ESTIMATE not in est_axis(ROBOTS / "chain8.urdf")
+    assert rules.BALANCE_ESTIMATE in est_axis(ROBOTS / "pendubot_upright.urdf")
+    assert set(rules.SPEED_ESTIMATES) <= set(est_axis(ROBOTS / "chain8.urdf"))
