@@ -236,6 +236,7 @@ class Horizon:
             np.clip(self.dU, self._lo, self._hi, out=self.dU)  # the Newton step, clipped to the box
             return FALLBACK, int(qp.results.info.iter)
         self.dU[:] = qp.results.x
+        exact_on_active_set(self._Hs, self._gs, self._lo, self._hi, self.dU, qp.results.z)
         return QP_SOLVED, int(qp.results.info.iter)
 
     def commit(self) -> None:
@@ -256,3 +257,37 @@ class Horizon:
             return status, 0
         self.commit()
         return status, iters
+
+
+def exact_on_active_set(H: np.ndarray, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, x: np.ndarray,
+                        z: np.ndarray | None = None) -> bool:
+    """ProxSuite's box-QP answer x (and its box multipliers z, > 0 on an upper bound, < 0
+    on a lower one), made the exact minimiser of 1/2 x'Hx + g'x on the box for the active
+    set they show (in place; False, x unchanged, where the exact point of that set does not
+    meet the KKT conditions). ProxSuite stops within eps_abs, which on a poorly conditioned
+    H leaves x 1e-5 inside a bound, and its last digits differ between identical solves
+    (seen: 7.8e-16 on bit-identical QPs, then 5e-3 N m after 40 saturated steps of
+    nmpc_std): the exact point depends on the QP alone. Only on the steps that leave the
+    box (the others are Cholesky's)."""
+    width = np.maximum(hi - lo, 1e-300)
+    scale = max(1.0, float(np.max(np.abs(g))), float(np.max(np.abs(np.diag(H)))))
+    tol = 1e-9 * scale
+    pushed_hi = pushed_lo = np.zeros(len(x), bool)
+    if z is not None and len(z) == len(x):
+        pushed_hi, pushed_lo = z > 1e-7 * scale, z < -1e-7 * scale
+    for near in (1e-6, 1e-4):  # how near a bound counts as on it, in box widths
+        at_lo = (x - lo <= near * width) | pushed_lo
+        at_hi = ((hi - x <= near * width) | pushed_hi) & ~at_lo
+        free = ~(at_lo | at_hi)
+        xa = np.where(at_lo, lo, np.where(at_hi, hi, x))
+        if free.any():
+            try:
+                xa[free] = np.linalg.solve(H[np.ix_(free, free)], -(g[free] + H[np.ix_(free, ~free)] @ xa[~free]))
+            except np.linalg.LinAlgError:
+                return False
+        grad = H @ xa + g
+        if (np.all(xa >= lo - 1e-12 * width) and np.all(xa <= hi + 1e-12 * width)
+                and np.all(grad[at_lo] >= -tol) and np.all(grad[at_hi] <= tol)):
+            np.clip(xa, lo, hi, out=x)
+            return True
+    return False
