@@ -277,10 +277,7 @@ def candidate_grid(config, prepared, fixed: set) -> list[Candidate]:
             estimates = sorted(estimates, key=lambda e: (e[0] != "kalman", e[1] if e[0] == "kalman" else -e[1]))
     ncs = [None] if "mpc.Nc" in fixed else list(NC_GRID)
     if unstable and ncs != [None]:
-        # the rules' control horizons of an upright arm (rules.control_horizons: fractions of
-        # the fastest unstable pole's time constant; with Nc 4 the prediction diverges after
-        # four moves) first, then 4 and 1
-        ncs = [n for n in rules.control_horizons(lm) if n not in NC_GRID] + sorted(NC_GRID, reverse=True)
+        ncs = sorted(ncs, reverse=True)  # the designs nearest to the rules on every upright arm had Nc 4
     per_np: dict = {}
     for Np in horizons:
         sq = rules.r_scale(vf, Np)

@@ -44,11 +44,9 @@ def test_an_upright_arm_s_grid_reaches_long_horizons_and_the_passive_angle_weigh
     strongest = next(c for c in grid if c.pa_factor == max(tune.PA_FACTORS))
     assert math.isclose(strongest.keys["mpc.passive_angle_weight"], max(tune.PA_FACTORS) * float(a0[0]),
                         rel_tol=1e-3)
-    # the rules' control horizon and a Kalman estimate of the lowest grid noise come first on
-    # an upright arm, and Nc 4 and 1 are searched too
+    # Nc 4 and a Kalman estimate of the lowest grid noise come first on an upright arm
     first = grid[1]
-    assert first.keys["mpc.Nc"] == rules.control_horizons(lm)[0] and first.keys["estimator.kind"] == "kalman"
-    assert {c.keys["mpc.Nc"] for c in grid if c.source == "grid"} == set(rules.control_horizons(lm)) | set(tune.NC_GRID)
+    assert first.keys["mpc.Nc"] == max(tune.NC_GRID) and first.keys["estimator.kind"] == "kalman"
     assert first.keys["estimator.accel_noise"] == min(v for k, v in tune.TUNE_SPEED_ESTIMATES if k == "kalman")
     # a key the user fixes leaves its axis
     fixed = tune.candidate_grid(base, prepared, {"mpc.passive_angle_weight", "mpc.Nc"})
