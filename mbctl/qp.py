@@ -25,10 +25,11 @@ read-only: benchmarks and tests read the problem from there.
 Solvers (``[mpc] solver``): "proxsuite" (``proxqp.dense``), and, with the optional extra
 ``pip install mbctl[solvers]``, "piqp" (PIQP's dense interior-point solver) and "daqp"
 (DAQP's dual active-set solver); "auto" (the default) is DAQP when it is installed, with
-ProxSuite solving any step DAQP does not, for the input-box QP, and ProxSuite for
-bench2's band QP and whenever DAQP is not installed (:func:`resolve_solver`). A solve that does not report success (or returns a
-non-finite point) is a failure: the controller falls back to the clipped unconstrained
-optimum and counts the step (status FALLBACK).
+ProxSuite solving any step DAQP does not (on a band QP also any step whose DAQP point
+leaves a row by more than 1e-9), and ProxSuite alone without DAQP (:func:`resolve_solver`,
+:class:`AutoSolver`). A solve that does not report success (or returns a non-finite point)
+is a failure: the controller falls back to the clipped unconstrained optimum and counts
+the step (status FALLBACK).
 """
 
 from __future__ import annotations
@@ -300,7 +301,10 @@ class ProxSuiteSolver:
         qp.settings.eps_duality_gap_rel = 0.0
         guess = proxsuite.proxqp.InitialGuess
         self._initial_guess = guess.WARM_START_WITH_PREVIOUS_RESULT if settings.warm_start else guess.NO_INITIAL_GUESS
+        self._no_guess, self._warm = guess.NO_INITIAL_GUESS, settings.warm_start
         qp.settings.initial_guess = self._initial_guess
+        self._Cx, self._d = np.zeros(n_rows), np.zeros(n_rows)
+        self.resolved = 0  # warm-started steps solved again from no initial guess (_signs_ok)
         self.qp = qp
         self.settings = qp.settings
         self._solved = proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
@@ -316,33 +320,62 @@ class ProxSuiteSolver:
 
     def reset(self) -> None:
         H, g, C, l, u = self._init
+        self.resolved = 0
         self.qp.init(H, g, None, None, C, l, u)
         self.qp.solve(self._zero, None, None)
         self.qp.settings.initial_guess = self._initial_guess
 
     def solve(self, g, l, u) -> bool:
-        self.qp.update(g=g, l=l, u=u, update_preconditioner=False)
-        self.qp.solve()
-        res = self.qp.results
+        qp = self.qp
+        qp.update(g=g, l=l, u=u, update_preconditioner=False)
+        qp.solve()
+        res = qp.results
+        ok = res.info.status == self._solved
+        iters = int(res.info.iter)
+        if ok and self._warm and not self._signs_ok(res.x, res.z, l, u):
+            # A warm start can stop at a wrong active set that meets every residual and the
+            # duality gap (measured: box QP of erd, Nc = 10, |u| <= 0.03 N m, 1 step in
+            # 1442 at 3.2e-4 N m off the exact optimum, a row held at its upper bound by a
+            # negative multiplier). That step is solved again from no initial guess.
+            guess = qp.settings.initial_guess
+            qp.settings.initial_guess = self._no_guess
+            qp.solve()
+            qp.settings.initial_guess = guess
+            res = qp.results
+            ok = res.info.status == self._solved
+            iters += int(res.info.iter)
+            self.resolved += 1
         self.x = res.x
-        self.iterations = int(res.info.iter)
-        return res.info.status == self._solved and bool(np.all(np.isfinite(self.x)))
+        self.iterations = iters
+        return ok and bool(np.all(np.isfinite(self.x)))
+
+    def _signs_ok(self, x, z, l, u, tol: float = 1e-8) -> bool:
+        """The KKT sign condition: a row's multiplier pushes from the side where it binds
+        (z > 0 at u, z < 0 at l, within ``tol`` of the scaled problem)."""
+        c, d = self._Cx, self._d
+        np.dot(self._init[2], x, out=c)
+        np.subtract(u, c, out=d)  # slack to the upper bound
+        if np.any((z > tol) & (d > tol)):
+            return False
+        np.subtract(c, l, out=d)  # slack to the lower bound
+        return not np.any((z < -tol) & (d > tol))
 
 
 def resolve_solver(name: str, band: bool = False) -> str:
-    """The solver a setting names: "auto" is "daqp" for a QP of the input box alone when
-    DAQP (the ``[solvers]`` extra) is installed, else "proxsuite"; any other name is itself.
+    """The solver a setting names: "auto" is "daqp" when DAQP (the ``[solvers]`` extra) is
+    installed, else "proxsuite"; any other name is itself.
 
-    ``band``: the QP has rows beyond the input box (bench2's soft output band). DAQP does
-    not solve every step of that QP (on studies/paper_fig4.toml's closed loop it fails on
-    619 of 2500 steps, cycling, against ProxSuite's 4), and a different solver changes the
-    printed figures of that chaotic, saturating loop by millimetres, so "auto" keeps
-    ProxSuite there (docs/performance.md)."""
+    ``band``: the QP has rows beyond the input box (bench2's soft output band). DAQP is the
+    fastest solver there too (benchmarks/run.py, bench2.*), but it does not solve every
+    step of every band QP: on studies/paper_fig4.toml's closed loop (Nc = 1, 102 nearly
+    parallel band rows) it cycles on 827 of 2500 steps and returns points up to 1.2e-5 band
+    units outside a row on 4 more; :class:`AutoSolver` hands those steps to ProxSuite. That
+    loop saturates and swings its passive joint by 2 rad, so the round-off difference
+    between the two solvers moves its figures by millimetres: the shipped studies with a
+    band name ``solver = "proxsuite"`` (docs/performance.md)."""
     if name != "auto":
         return name
-    if band:
-        return "proxsuite"
-    import importlib.util
+    import importlib.util  # lazy: only "auto" asks whether the extra is installed
 
     return "daqp" if importlib.util.find_spec("daqp") is not None else "proxsuite"
 
@@ -352,24 +385,30 @@ def solver_label(name: str) -> str:
     if name != "auto":
         return f"QP solver {name}"
     if resolve_solver(name) == "proxsuite":
-        return "QP solver auto: proxsuite (pip install 'mbctl[solvers]' for DAQP on the input box)"
-    return "QP solver auto: daqp on the input box (proxsuite on any step it does not solve), proxsuite on a band"
+        return "QP solver auto: proxsuite (pip install 'mbctl[solvers]' for DAQP)"
+    return "QP solver auto: daqp (proxsuite on any step it does not solve)"
 
 
 @register_solver("auto")
 class AutoSolver:
-    """``solver = "auto"``: for the input-box QP, DAQP when it is installed (measured the
-    fastest: ``benchmarks/run.py``, box.*), with a ProxSuite of the same problem solving
-    every step DAQP reports unsolved, so every step is solved when either solver can;
-    ProxSuite alone for a QP with band rows (more rows than variables: bench2) or without
-    DAQP (:func:`resolve_solver`). ``name`` says which. The solvers are built, set up
-    and reset at the first solve after ``init`` or ``reset`` (the same state, so the same
+    """``solver = "auto"``: DAQP when it is installed (measured the fastest on the box and
+    on the band QP: ``benchmarks/run.py``, box.* and bench2.*), with a ProxSuite of the same
+    problem solving every step DAQP reports unsolved, so every step is solved when either
+    solver can; on a QP with band rows (more rows than variables) also every step whose DAQP
+    point leaves a row by more than ``BAND_FEASIBILITY`` (DAQP reports success at 1e-6 of its
+    own primal tolerance, and beyond it on degenerate band QPs: :func:`resolve_solver`).
+    ProxSuite alone without DAQP. ``name`` says which. The solvers are built, set up and
+    reset at the first solve after ``init`` or ``reset`` (the same state, so the same
     numbers as doing it at once): a run that never solves a QP (the fast path on every step)
     does not pay for them."""
 
+    BAND_FEASIBILITY = 1e-9  # [band units]: ProxSuite's residual is within 1e-10
+
     def __init__(self, nz: int, n_rows: int, settings: SolverSettings):
         self._args = (nz, n_rows, settings)
-        self.chosen = resolve_solver("auto", band=n_rows > nz)  # the box alone has one row per variable
+        self.band = n_rows > nz  # the box alone has one row per variable
+        self.chosen = resolve_solver("auto", band=self.band)
+        self._Cx, self._Cd = np.zeros(n_rows), np.zeros(n_rows)
         self.name = self.chosen if self.chosen == "proxsuite" else f"{self.chosen}+proxsuite"
         self.primary = self.backup = None
         self.settings = settings
@@ -388,6 +427,16 @@ class AutoSolver:
             self._state = "reset"
         self.backup_steps = 0
 
+    def _feasible(self, x, l, u) -> bool:
+        """Whether C x is within [l, u] to BAND_FEASIBILITY (a reused buffer, no allocation)."""
+        c, d, tol = self._Cx, self._Cd, self.BAND_FEASIBILITY
+        np.dot(self._problem[2], x, out=c)
+        np.subtract(c, l, out=d)  # (the infinite bounds give infinities, never NaN)
+        if not d.min() >= -tol:
+            return False
+        np.subtract(c, u, out=d)
+        return bool(d.max() <= tol)
+
     def _ready(self) -> None:
         if self.primary is None:
             self.primary = SOLVERS[self.chosen](*self._args)
@@ -405,6 +454,8 @@ class AutoSolver:
             self._ready()
         primary = self.primary
         ok = primary.solve(g, l, u)
+        if ok and self.band:
+            ok = self._feasible(primary.x, l, u)
         if ok or self.backup is None:
             self.x, self.iterations = primary.x, primary.iterations
             return ok

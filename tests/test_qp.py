@@ -104,6 +104,42 @@ def test_box_qp_solvers_agree_with_the_exact_solution(lm, solver):
     assert worst <= TOL_NM, f"{solver}: {worst:.2e} N m off"
 
 
+def _certified_optimum(H, g, C, l, u, tol=1e-9):
+    """The exact minimiser, certified by the KKT conditions: DAQP (primal tolerance 1e-12)
+    proposes an active set, numpy solves its equality-constrained KKT system, and the point
+    is kept only when it is feasible and every multiplier pushes from its bound's side."""
+    import daqp
+
+    x, _f, flag, _ = daqp.solve(np.array(H), g.copy(), np.array(C), u.copy(), l.copy(),
+                                np.zeros(C.shape[0], np.int32), primal_tol=1e-12)
+    assert flag > 0
+    c = C @ x
+    at_u, at_l = np.abs(c - u) <= tol, np.abs(c - l) <= tol
+    act = np.where(at_u | at_l)[0]
+    A, b = C[act], np.where(at_u[act], u[act], l[act])
+    n = H.shape[0]
+    K = np.block([[H, A.T], [A, np.zeros((act.size, act.size))]])
+    sol = np.linalg.solve(K, np.concatenate([-g, b]))
+    z, lam = sol[:n], sol[n:]  # H z + g + A' lam = 0: lam > 0 pushes down from u
+    assert np.all(C @ z >= l - 1e-12) and np.all(C @ z <= u + 1e-12)
+    assert np.all(lam[at_u[act]] >= -1e-12) and np.all(lam[at_l[act] & ~at_u[act]] <= 1e-12)
+    return z
+
+
+def test_proxsuite_warm_started_box_steps_are_the_certified_optimum(lm):
+    """The default ProxSuite setup (warm start, eps_abs 1e-10) on the box QP of erd with
+    Nc = 10 and |u| <= 0.03 N m, in its own closed loop: every solved step's du equals the
+    KKT-certified optimum to 1e-6 N m. A warm start used to stop at a wrong active set (a
+    row held at its upper bound by a negative multiplier), 2.7e-4 N m off, reported solved;
+    such a step is now solved again from no initial guess (ProxSuiteSolver._signs_ok)."""
+    ctrl, seen = _problems(lm, "erd", 2500, MPCConfig(Nc=10, u_max=0.03, solver="proxsuite"))
+    assert len(seen) > 2000
+    H, C = np.array(ctrl.qp.H), np.array(ctrl.qp.C)
+    worst = max(float(np.max(np.abs(du - _certified_optimum(H, p["g"], C, p["l"], p["u"])[: ctrl.nU])))
+                for p, du, ok in seen if ok)
+    assert worst <= TOL_NM, f"{worst:.2e} N m off the certified optimum"
+
+
 @pytest.mark.parametrize("solver", ["piqp", "daqp"])
 def test_band_qp_solvers_agree_with_proxsuite(lm, solver):
     """bench2's soft-band QP: where both solve, du agrees with ProxSuite to 1e-6 N m. PIQP
