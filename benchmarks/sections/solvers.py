@@ -145,14 +145,16 @@ def bench_solvers(S: Setup, quick: bool) -> dict:
              for name in ("proxsuite", "daqp", "auto")}
     G, L, U = _record_qp(ctrls["proxsuite"], S, n)
     q_us = {k: [] for k in ctrls}
+    q_py = {k: [] for k in ctrls}  # the numpy step's, for the details
     t_bare = {k: [] for k in ("proxsuite", "daqp")}
 
     def rep_box():
         with no_gc():
             for name, ctrl in ctrls.items():
-                replay_step(ctrl, S.Qm, S.Ve, S.u0, n)
-                solved = ctrl.log.status[:n] == QP_SOLVED
-                q_us[name].append(np.array(ctrl.log.solve_us[:n][solved]) * 1e3)  # [ns]
+                for sink, comp in ((q_py, False), (q_us, True)) if compiled else ((q_us, False),):
+                    replay_step(ctrl, S.Qm, S.Ve, S.u0, n, compiled=comp)
+                    solved = ctrl.log.status[:n] == QP_SOLVED
+                    sink[name].append(np.array(ctrl.log.solve_us[:n][solved]) * 1e3)  # [ns]
                 if name in t_bare:
                     t, ok, _ = _bare_solver(name, ctrl, G, L, U)
                     t_bare[name].append(t)
@@ -164,8 +166,8 @@ def bench_solvers(S: Setup, quick: bool) -> dict:
     t_barec = {k: np.concatenate(v) for k, v in t_bare.items()}
     figs["box.mbctl_vs_daqp"] = figure(
         med(per_rep["daqp"]), "x",
-        "input-box QP step of erd (Nc=10, |u| <= 0.03 N m) with [mpc] solver = daqp (the timed QP part of "
-        f"ctrl.step) / bare DAQP update+solve on the same vectors; median of {steady['reps']} interleaved passes",
+        f"input-box QP step of erd (Nc=10, |u| <= 0.03 N m) with [mpc] solver = daqp (the timed QP part of "
+        f"{which}) / bare DAQP update+solve on the same vectors; median of {steady['reps']} interleaved passes",
         p99=p99(q_usc["daqp"]) / p99(t_barec["daqp"]), op="<=", bound=2.0, steady=steady)
     figs["box.mbctl_default_vs_daqp"] = figure(
         med(per_rep["auto"]), "x",
@@ -175,6 +177,7 @@ def bench_solvers(S: Setup, quick: bool) -> dict:
         med(per_rep["proxsuite"]), "x",
         "the same QP step with solver = proxsuite (the default without the [solvers] extra) / bare DAQP")
     details["box"] = {"steps": n, "qp_steps": len(G), "mbctl_qp_step": {k: dist(v) for k, v in q_usc.items()},
+                      "mbctl_qp_step_numpy": {k: dist(np.concatenate(v)) for k, v in q_py.items() if v},
                       "bare": {k: dist(v) for k, v in t_barec.items()}, "per_pass_ratios": per_rep,
                       "steady": steady}
     details["proxsuite_options"] = proxsuite_options(S, quick)
