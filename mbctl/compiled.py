@@ -90,17 +90,18 @@ def plant_advance(sim: Plant):
 def _plant_rosenbrock(sim: Plant):
     """The Rosenbrock step with its arithmetic in compiled calls (:mod:`mbctl.kernels`)
     between pin.computeABADerivatives and the two pin.aba calls of each substep; the same
-    numbers as :meth:`mbctl.plant.Plant._rosenbrock_step` to round-off (LU factors instead of
+    numbers as :meth:`mbctl.integrators.Rosenbrock.step` to round-off (LU factors instead of
     the inverse)."""
     from mbctl.kernels import (  # lazy: numba, ~0.5 s to import with the cached kernels
         plant_ros_begin, plant_ros_final, plant_ros_stage1, plant_ros_stage2)
 
-    W, Mx, piv = sim._RW, sim._Mx, sim._piv
-    abad, aba, model, data = sim._abad, sim._aba, sim.model, sim.data
-    q, v, f = sim.q, sim.v, sim._fr
-    yq, yv = sim._y[: sim.n], sim._y[sim.n :]
-    ddq, dq, dv, Minv = sim._ddq, sim._dq, sim._dv, sim._Minv
-    subs, check = range(sim.substeps), sim._check
+    ros = sim.scheme  # mbctl.integrators.Rosenbrock: its buffer holds the plant's state
+    W, Mx, piv = ros._RW, ros._Mx, ros._piv
+    abad, aba, model, data = ros._abad, ros._aba, ros.model, ros.data
+    q, v, f = ros.q, ros.v, ros._fr
+    yq, yv = ros._y[: ros.n], ros._y[ros.n :]
+    ddq, dq, dv, Minv = ros._ddq, ros._dq, ros._dv, ros._Minv
+    subs, check = range(ros.substeps), sim._check
 
     def advance(u_cmd, U, T, k):
         plant_ros_begin(W, u_cmd, U, T, k)

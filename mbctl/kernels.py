@@ -166,9 +166,9 @@ def plant_final_more(B, a):
 
 
 # ---------------------------------------------------------------------- plant (Rosenbrock)
-# Shampine's Rosenbrock method of Plant._rosenbrock_step, between the Pinocchio calls
+# Shampine's Rosenbrock method of integrators.Rosenbrock.step, between the Pinocchio calls
 # (pin.computeABADerivatives, then two pin.aba). Its vectors live in one buffer W (layout:
-# _ros_offsets, filled by Plant._rosenbrock_init); Mx holds J_q, J_v and the LU factors of
+# _ros_offsets, filled by integrators.Rosenbrock.__init__); Mx holds J_q, J_v and the LU factors of
 # the n x n Schur complement S = al^2 I - al J_v - J_q, piv its row pivots.
 _GAM, _A21, _A31, _A32 = 0.5, 2.0, 48.0 / 25.0, 6.0 / 25.0
 _C21, _C31, _C32 = -8.0, 372.0 / 25.0, 12.0 / 5.0
@@ -218,7 +218,7 @@ def _ros_force(W, x, e):
 
 @njit(**_JIT)
 def _ros_solve(W, Mx, piv, g):
-    """G row g = (I / (gam h) - J)^{-1} r through the Schur complement (Plant._ros_solve):
+    """G row g = (I / (gam h) - J)^{-1} r through the Schur complement (Rosenbrock._ros_solve):
     g_q = S^{-1} (r_v + al r_q - J_v r_q), g_v = al g_q - r_q; S's LU factors in Mx[2]."""
     n, n_in, s, y, r, G, f, t, dadt, c, kd, dd, lo, hi, tau0, u, tau, lim, act = _ros_offsets(W)
     al = W[3]
