@@ -95,6 +95,33 @@ def repeat_until_steady(one_rep, ratio, *, min_reps: int = 5, max_reps: int = 15
             "load1": [min(loads), max(loads)]}
 
 
+def time_loop(n: int, call, record=None) -> np.ndarray:
+    """Times [ns] of ``call(k)`` for k = 0 .. n-1, each timed alone; ``record(k)`` (not
+    timed) after each."""
+    t = np.empty(n, np.int64)
+    for k in range(n):
+        t0 = pn()
+        call(k)
+        t[k] = pn() - t0
+        if record is not None:
+            record(k)
+    return t
+
+
+def plant_times(plant, u_seq, compiled: bool, record=None) -> np.ndarray:
+    """Per period [ns]: ``plant.step(u)`` or, ``compiled``, the compiled loop's plant
+    advance (:func:`mbctl.compiled.plant_advance`) on the commands ``u_seq``."""
+    n_k, n_in = len(u_seq), plant.robot.n_in
+    if not compiled:
+        step = plant.step
+        return time_loop(n_k, lambda k: step(u_seq[k]), record)
+    from mbctl.compiled import plant_advance
+
+    U, T = np.empty((n_k, n_in)), np.empty((n_k, n_in))
+    advance = plant_advance(plant)
+    return time_loop(n_k, lambda k: advance(u_seq[k], U, T, k), record)
+
+
 def fit_exponent(sizes, costs) -> float:
     """a in cost ~ size^a, least squares in log-log."""
     x, y = np.log(np.asarray(sizes, float)), np.log(np.asarray(costs, float))

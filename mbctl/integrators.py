@@ -233,6 +233,27 @@ class Rosenbrock:
         np.multiply(gq, al, out=gv)
         gv -= rq
 
+    def _combine(self, out, G, coeffs, into: bool = False) -> None:
+        """out = sum_i coeffs[i] G[i] (``into``: out += that), term by term in order,
+        through the scratch row (no allocation)."""
+        w = self._w
+        for i, ci in enumerate(coeffs):
+            if i == 0 and not into:
+                np.multiply(G[0], ci, out=out)
+            else:
+                np.multiply(G[i], ci, out=w)
+                out += w
+
+    def _stage_solve(self, r, a, dadt, cx: float, g) -> None:
+        """A stage's right-hand side r += [y_v; a + cx dadt] and its solve into g."""
+        n = self.n
+        wq = self._w[:n]
+        r[:n] += self._y[n:]
+        r[n:] += a
+        np.multiply(dadt, cx, out=wq)
+        r[n:] += wq
+        self._ros_solve(r, g)
+
     def step(self, u_cmd: np.ndarray) -> None:
         """Advance one control period with the torque command ``u_cmd`` [N m] (ZOH) by
         Shampine's Rosenbrock method (see :class:`mbctl.plant.PlantConfig`); keeps the largest embedded
@@ -275,49 +296,22 @@ class Rosenbrock:
             rv += self._ddq
             self._ros_solve(r, G[0])
             # stage 2
-            np.multiply(G[0], c["a21"], out=y)
+            self._combine(y, G, (c["a21"],))
             y += s
             a2 = aba(model, data, yq, yv, self._ros_force(yq, yv, e2, tau0, u))
-            np.multiply(G[0], c["c21"] / h, out=r)
-            rq += yv
-            rv += a2
-            np.multiply(dadt, h * c["c2x"], out=wq)
-            rv += wq
-            self._ros_solve(r, G[1])
+            self._combine(r, G, (c["c21"] / h,))
+            self._stage_solve(r, a2, dadt, h * c["c2x"], G[1])
             # stage 3
-            np.multiply(G[0], c["a31"], out=y)
-            np.multiply(G[1], c["a32"], out=w)
-            y += w
+            self._combine(y, G, (c["a31"], c["a32"]))
             y += s
             a3 = aba(model, data, yq, yv, self._ros_force(yq, yv, e3, tau0, u))
-            np.multiply(G[0], c["c31"] / h, out=r)
-            np.multiply(G[1], (c["c32"] / h), out=w)
-            r += w
-            rq += yv
-            rv += a3
-            np.multiply(dadt, h * c["c3x"], out=wq)
-            rv += wq
-            self._ros_solve(r, G[2])
+            self._combine(r, G, (c["c31"] / h, c["c32"] / h))
+            self._stage_solve(r, a3, dadt, h * c["c3x"], G[2])
             # stage 4: the dynamics of stage 3 again
-            np.multiply(G[0], c["c41"] / h, out=r)
-            np.multiply(G[1], (c["c42"] / h), out=w)
-            r += w
-            np.multiply(G[2], (c["c43"] / h), out=w)
-            r += w
-            rq += yv
-            rv += a3
-            np.multiply(dadt, h * c["c4x"], out=wq)
-            rv += wq
-            self._ros_solve(r, G[3])
+            self._combine(r, G, (c["c41"] / h, c["c42"] / h, c["c43"] / h))
+            self._stage_solve(r, a3, dadt, h * c["c4x"], G[3])
             # the step and its error estimate (order 4 against the embedded order 3)
-            np.multiply(G[0], c["b1"], out=w)
-            s += w
-            np.multiply(G[1], c["b2"], out=w)
-            s += w
-            np.multiply(G[2], c["b3"], out=w)
-            s += w
-            np.multiply(G[3], c["b4"], out=w)
-            s += w
+            self._combine(s, G, (c["b1"], c["b2"], c["b3"], c["b4"]), into=True)
             e = self._err
             np.multiply(G[0, :n], c["e1"], out=e)
             np.multiply(G[1, :n], c["e2"], out=wq)

@@ -240,28 +240,10 @@ def joint_kind(model, jid: int) -> str:
     return "prismatic" if short.startswith("JointModelP") else "revolute"
 
 
-def load(
-    cls,
-    urdf: str | Path,
-    sidecar: str | Path | None = None,
-    *,
-    payload_delta: float = 0.0,
-    payload_scale: float = 1.0,
-    stiffness_scale: float = 1.0,
-    urdf_text: str | None = None,
-    sidecar_text: str | None = None,
-):
-    """``cls`` (a :class:`mbctl.robot.Robot`) from ``urdf`` and its sidecar (default: same name, ``.toml``).
-
-    urdf_text, sidecar_text: the contents of the files, read elsewhere (a sweep ships
-        them to workers that do not share the file system); ``urdf`` and ``sidecar``
-        then only name them in messages and nothing is read from disk.
-
-    payload_delta: extra point mass [kg] on the first output frame (model mismatch).
-    payload_scale: factor on the URDF mass of the first output frame's link (the
-        payload), applied as a point mass at that frame (model mismatch).
-    stiffness_scale: factor on every spring stiffness (model mismatch), > 0.
-    """
+def load(cls, urdf, sidecar, *, payload_delta: float, payload_scale: float, stiffness_scale: float,
+         urdf_text: str | None, sidecar_text: str | None):
+    """``cls`` (a :class:`mbctl.robot.Robot`) from ``urdf`` and its sidecar (default: same
+    name, ``.toml``), every file checked: the arguments are :meth:`mbctl.robot.Robot.load`'s."""
     import pinocchio as pin
 
     urdf_path = resolve_urdf(urdf) if urdf_text is None else Path(str(urdf))

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from harness import ROOT, TS, figure, log, med, no_gc, pn, us
+from harness import ROOT, TS, figure, log, med, no_gc, plant_times, pn, us
 
 RK4_LIMIT = 2.5  # |lambda_max| h of "RK4 at the stability limit" (the real-axis limit is 2.785)
 
@@ -55,7 +55,6 @@ def _paper(quick: bool) -> dict:
 def _chain(tmp: Path, n: int, steps: int, reps: int) -> dict:
     from chains import write_chain
 
-    from mbctl.compiled import plant_advance
     from mbctl.plant import Plant, PlantConfig, auto_substeps
     from mbctl.robot import Robot
 
@@ -83,29 +82,23 @@ def _chain(tmp: Path, n: int, steps: int, reps: int) -> dict:
         compiled = numba_available()
     except ImportError:  # pragma: no cover
         compiled = False
-    Urec, Trec = np.empty((steps, robot.n_in)), np.empty((steps, robot.n_in))
     with no_gc():
         for rep in range(reps):
             for k, plant in plants.items():
                 if rep and k == "rk4_reference":
                     continue  # one pass: it is the slow one by far
                 plant.reset(np.zeros(n))
-                advance = plant_advance(plant) if compiled else None
                 Q = np.empty((steps, n))
-                t = np.empty(steps, np.int64)
-                e = 0.0
-                for i, u in enumerate(u_seq):
-                    t0 = pn()
-                    if advance is None:
-                        plant.step(u)
-                    else:
-                        advance(u, Urec, Trec, i)
-                    t[i] = pn() - t0
+                e = [0.0]
+
+                def record(i, plant=plant, Q=Q, e=e):
                     Q[i] = plant.q
-                    e = max(e, plant.error_estimate)
+                    e[0] = max(e[0], plant.error_estimate)
+
+                t = plant_times(plant, u_seq, compiled, record)
                 times[k].append(t)
                 tips[k] = robot.outputs_along(Q)
-                est[k] = e
+                est[k] = e[0]
     ref = tips["rk4_reference"]
     rows = {}
     for k, plant in plants.items():

@@ -12,7 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from harness import ROOT, Setup, TS, dist, figure, fit_exponent, log, make_ctrl, med, no_gc, pn, replay_step, us
+from harness import (ROOT, Setup, TS, dist, figure, fit_exponent, log, make_ctrl, med, no_gc, plant_times, pn, replay_step,
+                     time_loop, us)
 from sections.sweep import bench_sweep
 
 CHAIN_NS = (2, 4, 8, 16, 32)
@@ -155,7 +156,7 @@ def _simulated_seconds(out: Path) -> float:
 def bench_scaling(S: Setup, quick: bool, tmp: Path) -> dict:
     from chains import write_chain
 
-    from mbctl.compiled import plant_advance, sensors_measure
+    from mbctl.compiled import sensors_measure
     from mbctl.linear import linearize
     from mbctl.mpc import FAST_PATH, MPCConfig
     from mbctl.plant import Plant, PlantConfig, SensorConfig, Sensors, auto_substeps
@@ -223,38 +224,16 @@ def bench_scaling(S: Setup, quick: bool, tmp: Path) -> dict:
     def plant_pass(plant, q0, u_seq):
         """Per period [ns]: the compiled loop's plant advance (numpy for Rosenbrock)."""
         plant.reset(q0)
-        n_k = len(u_seq)
-        U = np.empty((n_k, plant.robot.n_in))
-        T = np.empty((n_k, plant.robot.n_in))
-        advance = plant_advance(plant) if compiled else None
-        t = np.empty(n_k, np.int64)
-        for k in range(n_k):
-            u = u_seq[k]
-            t0 = pn()
-            if advance is None:
-                plant.step(u)
-            else:
-                advance(u, U, T, k)
-            t[k] = pn() - t0
-        return t
+        return plant_times(plant, u_seq, compiled)
 
     def sensor_pass(sens, plant, Qtrue):
         sens.reset(Qtrue[0])
         n_k = len(Qtrue)
-        X = np.empty((n_k, 2 * plant.n))
-        M = np.empty((n_k, 2 * plant.n))
-        measure = sensors_measure(sens) if compiled else None
-        t = np.empty(n_k, np.int64)
-        s = np.zeros(2 * plant.n)
-        for k in range(n_k):
-            q = Qtrue[k]
-            t0 = pn()
-            if measure is None:
-                sens.measure(q)
-            else:
-                measure(q, s, X, M, k)
-            t[k] = pn() - t0
-        return t
+        if not compiled:
+            return time_loop(n_k, lambda k: sens.measure(Qtrue[k]))
+        X, M = np.empty((n_k, 2 * plant.n)), np.empty((n_k, 2 * plant.n))
+        measure, s = sensors_measure(sens), np.zeros(2 * plant.n)
+        return time_loop(n_k, lambda k: measure(Qtrue[k], s, X, M, k))
 
     for nl in links:  # warm-up: compile or load the kernels, first calls
         robot, lm, ctrl, plant, sens, q0, u_seq, Qm, Ve = prepared[nl]

@@ -192,21 +192,13 @@ def _fastest(t_bare, ok_bare) -> str:
 # ProxSuite's own options on these QPs (issue 19 item 4): initial guess, dense backend,
 # tolerance and the duality-gap test, each against the exact optimum (DAQP, primal tolerance
 # 1e-12), timed in interleaved passes.
-PROX_OPTIONS = [
-    # (initial guess, backend, eps_abs, duality-gap check)
-    ("WARM_START_WITH_PREVIOUS_RESULT", "Automatic", 1e-10, True),
-    ("NO_INITIAL_GUESS", "Automatic", 1e-10, True),
-    ("COLD_START_WITH_PREVIOUS_RESULT", "Automatic", 1e-10, True),
-    ("EQUALITY_CONSTRAINED_INITIAL_GUESS", "Automatic", 1e-10, True),
-    ("WARM_START_WITH_PREVIOUS_RESULT", "PrimalLDLT", 1e-10, True),
-    ("NO_INITIAL_GUESS", "PrimalLDLT", 1e-10, True),
-    ("WARM_START_WITH_PREVIOUS_RESULT", "PrimalDualLDLT", 1e-10, True),
-    ("NO_INITIAL_GUESS", "PrimalDualLDLT", 1e-10, True),
-    ("WARM_START_WITH_PREVIOUS_RESULT", "Automatic", 1e-8, True),
-    ("NO_INITIAL_GUESS", "Automatic", 1e-8, True),
-    ("WARM_START_WITH_PREVIOUS_RESULT", "Automatic", 1e-10, False),
-    ("NO_INITIAL_GUESS", "Automatic", 1e-10, False),
-]
+_WARM, _NO = "WARM_START_WITH_PREVIOUS_RESULT", "NO_INITIAL_GUESS"
+PROX_OPTIONS = (  # (initial guess, backend, eps_abs, duality-gap check)
+    [(g, "Automatic", 1e-10, True) for g in (_WARM, _NO, "COLD_START_WITH_PREVIOUS_RESULT",
+                                              "EQUALITY_CONSTRAINED_INITIAL_GUESS")]
+    + [(g, backend, 1e-10, True) for backend in ("PrimalLDLT", "PrimalDualLDLT") for g in (_WARM, _NO)]
+    + [(g, "Automatic", eps, gap) for eps, gap in ((1e-8, True), (1e-10, False)) for g in (_WARM, _NO)]
+)
 
 
 def _prox_pass(H, C, G, L, U, nU, guess, backend, eps, gap):
