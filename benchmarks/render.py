@@ -49,6 +49,14 @@ def render(report: dict) -> str:
         f"  total benchmark wall time {report['wall_s']:.1f} s",
         "",
     ]
+    rule = report.get("rule")
+    if rule and rule["figures"]:
+        lines.append(f"  rule: {rule['condition']}{' (CPU burner on)' if rule['burner'] else ''}: "
+                     + ("holds" if rule["holds"] else "does NOT hold in this run"))
+        for k, r in rule["figures"].items():
+            load = "-" if r["load1"] is None else f"{r['load1'][0]:.1f}-{r['load1'][1]:.1f}"
+            lines.append(f"    {k:<40s} {r['value']:.3g} ({r['target']}, met: {r['met']}) at load {load}")
+        lines.append("")
     figs = report["figures"]
     head = f"  {'figure':<44s}{'median':>11s}{'p99':>11s}{'target':>11s}{'met':>6s}"
     for key, title in SECTIONS:

@@ -7,6 +7,10 @@
                                         its numbers mean nothing and nothing asserts on them
     python benchmarks/run.py --profile  adds a statement-by-statement cost breakdown of the
                                         controller step, the plant step and the sensors
+    python benchmarks/run.py --burner   runs a CPU burner on one core beside the suite (the
+                                        rule's "full run at load about 2" on a quiet 2-core
+                                        machine); the report's "rule" block says, for the QP and
+                                        start-up figures, the load each was measured at
 
 Absolute times on a shared machine with two cores are noise, so every figure is a ratio
 of two things timed in the same run, in alternation (A, B, A, B, ...), on the same inputs.
@@ -76,11 +80,41 @@ from sections.study import bench_study  # noqa: E402
 from sections.tune import bench_tune  # noqa: E402
 
 
+# The figures the rule "meet their targets in a full run at load about 2" is about.
+RULE_FIGURES = ("bench2.mbctl_vs_fastest", "bench2.mbctl_default_vs_fastest", "box.mbctl_vs_daqp",
+                "box.mbctl_default_vs_daqp", "startup.study_vs_imports")
+RULE_LOAD = 2.5  # the highest 1-minute load average that still counts as "about 2" on 2 cores
+
+
+def start_burner():
+    """A process that spins one core until killed (``--burner``)."""
+    import subprocess
+
+    return subprocess.Popen([sys.executable, "-c", "while True: pass"])
+
+
+def rule_block(figures: dict, burner: bool) -> dict:
+    """For each figure of RULE_FIGURES in this run: its value, whether it met its target,
+    the load average while it was measured, and whether that load is the rule's (<= RULE_LOAD)."""
+    rows = {}
+    for key in RULE_FIGURES:
+        f = figures.get(key)
+        if f is None:
+            continue
+        load = f.get("load1")
+        rows[key] = {"value": f["value"], "target": f["target"], "met": f["met"], "load1": load,
+                     "at_rule_load": None if load is None else bool(load[1] <= RULE_LOAD)}
+    return {"condition": f"a full run at a 1-minute load average of about 2 (<= {RULE_LOAD}) on 2 cores",
+            "burner": burner, "figures": rows,
+            "holds": bool(rows) and all(r["met"] and r["at_rule_load"] for r in rows.values())}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="tiny sizes; proves the suite runs (CI)")
     ap.add_argument("--json", action="store_true", help="print the figures as JSON on stdout")
     ap.add_argument("--profile", action="store_true", help="add a statement-level cost breakdown")
+    ap.add_argument("--burner", action="store_true", help="a CPU burner on one core beside the run (load about 2)")
     ap.add_argument("--only", default="", help="comma-separated sections: step,bench2,solvers,loop,study,integrator,scaling,startup,peers,tune,nmpc")
     args = ap.parse_args(argv)
     only = {s.strip() for s in args.only.split(",") if s.strip()}
@@ -88,6 +122,8 @@ def main(argv=None) -> int:
     report = {"schema": 1, "quick": args.quick, "machine": versions(), "figures": {}, "details": {}}
     report["machine"]["loadavg_start"] = _load()
     report["machine"]["git"] = git_state()
+    burner = start_burner() if args.burner else None
+    report["machine"]["burner"] = burner is not None
     with tempfile.TemporaryDirectory(prefix="mbctl-bench-") as tmpdir:
         tmp = Path(tmpdir)
         log(f"set-up: twolink, erd closed loop ({'quick' if args.quick else 'full'})")
@@ -116,7 +152,11 @@ def main(argv=None) -> int:
         if args.profile:
             log("statement-level breakdown (--profile)")
             report["details"]["micro"] = micro_breakdown(S)
+    if burner is not None:
+        burner.kill()
+        burner.wait()
     report["machine"]["loadavg_end"] = _load()
+    report["rule"] = rule_block(report["figures"], burner is not None)
     report["wall_s"] = time.perf_counter() - T_START
     log(f"done in {report['wall_s']:.1f} s")
     if args.json:

@@ -185,7 +185,7 @@ def controller_step(ctrl):
     from mbctl.kernels import mpc_fast, mpc_optimum, mpc_state  # lazy: numba, ~0.5 s to import with the cached kernels
 
     B, u, KzZ = ctrl._B, ctrl.u, ctrl._KzZ
-    measure_output, perf = ctrl.measure_output, ctrl._perf
+    measure_output, perf = ctrl.state.output_writer(), ctrl._perf
     always_qp = ctrl._always_qp
     qp = ctrl.qp
     prepare = None

@@ -240,6 +240,29 @@ class Robot:
                 out[j] = t[a]
         return out
 
+    def output_writer(self, data, out: np.ndarray):
+        """``write(q)``: :meth:`outputs` of the angles ``q`` (an array) into ``out``, with
+        the Pinocchio calls and the frames bound once (the control loop's per-step call);
+        the same numbers."""
+        import pinocchio as pin
+
+        model, fk, place = self.model, pin.forwardKinematics, pin.updateFramePlacement
+        frames = self._output_frames
+        if len(frames) == 1 and len(frames[0][1]) == 1:  # one output axis: no loops
+            f, ((j, a),) = frames[0]
+
+            def write(q):
+                fk(model, data, q)
+                out[j] = place(model, data, f).translation[a]
+        else:
+            def write(q):
+                fk(model, data, q)
+                for f, pairs in frames:
+                    t = place(model, data, f).translation
+                    for j, a in pairs:
+                        out[j] = t[a]
+        return write
+
     def outputs_along(self, Q: np.ndarray) -> np.ndarray:
         """y(q) for every row of ``Q`` (steps x n) [m]: :meth:`outputs`, row by row."""
         import pinocchio as pin

@@ -89,6 +89,13 @@ class VelocityState:
         self.measure_output(q_out)
         return q_out
 
+    def output_writer(self):
+        """``measure(q_meas)``: :meth:`measure_output` with its calls bound once (the
+        compiled loop's per-step call), the same numbers; it returns nothing."""
+        if self.linear_output:
+            return self.measure_output
+        return self._robot.output_writer(self._data, self.y)
+
     def measure_output(self, q_meas: np.ndarray) -> np.ndarray:
         """y(k) [m] from the joint angles, written into the state x(k)."""
         y = self.y
