@@ -66,13 +66,29 @@ def _toml(v) -> str:
     return repr(v)
 
 
+def _timed_process(cmd, cwd: Path) -> dict:
+    """Run ``cmd`` to its end: wall [s], its own peak RSS [MB] (os.wait4's rusage of that
+    child alone), exit code, stdout and stderr (through files: nothing blocks on a pipe)."""
+    import os
+    import subprocess
+    import tempfile
+
+    with tempfile.TemporaryFile() as out, tempfile.TemporaryFile() as err:
+        t0 = time.perf_counter()
+        proc = subprocess.Popen(cmd, stdout=out, stderr=err, cwd=str(cwd))
+        _, status, rusage = os.wait4(proc.pid, 0)
+        wall = time.perf_counter() - t0
+        proc.returncode = os.waitstatus_to_exitcode(status)
+        out.seek(0), err.seek(0)
+        return {"wall_s": wall, "rss_mb": rusage.ru_maxrss / 1024.0, "returncode": proc.returncode,
+                "stdout": out.read().decode(), "stderr": err.read().decode()}
+
+
 def bench_n32(tmp: Path, quick: bool) -> dict:
     """The 32-link chain: linearisation [ms] (median of several), the derived defaults'
     design search [s] (once, in process), and a whole ``mbctl study`` process on it (std
     and erd, recording off, the compiled loop): simulated seconds per wall second and the
     process's peak memory."""
-    import os
-    import subprocess
     import sys
 
     from chains import write_chain
@@ -98,13 +114,14 @@ def bench_n32(tmp: Path, quick: bool) -> dict:
     out = tmp / f"run_chain{n}"
     cmd = [sys.executable, "-c", "from mbctl.cli import main; main()", "study", str(study), "--no-record",
            "-q", "--json", "-o", str(out)]
+
+    # The first process may compile numba's kernels (a fresh install, or kernels.py edited):
+    # its wall and memory are kept apart; the figures are the second's, as every later run's.
+    first = _timed_process(cmd, tmp)
+    log(f"  chain{n} study, first process: {first['wall_s']:.1f} s wall, peak RSS {first['rss_mb']:.0f} MB")
     load0 = _loadavg()
-    t0 = time.perf_counter()
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=str(tmp))
-    _, status, rusage = os.wait4(proc.pid, 0)
-    wall = time.perf_counter() - t0
-    stdout, stderr = proc.stdout.read().decode(), proc.stderr.read().decode()
-    proc.returncode = os.waitstatus_to_exitcode(status)
+    run = _timed_process(cmd, tmp)
+    wall, stdout, stderr, rss_mb = run["wall_s"], run["stdout"], run["stderr"], run["rss_mb"]
     statuses, e_max = {}, {}
     import json
 
@@ -116,9 +133,8 @@ def bench_n32(tmp: Path, quick: bool) -> dict:
     except (ValueError, AttributeError):
         summary = None
     sim_s = _simulated_seconds(out)
-    rss_mb = rusage.ru_maxrss / 1024.0  # Linux: kB
     log(f"  chain{n} study: {wall:.1f} s wall for {sim_s:.2f} simulated s, peak RSS {rss_mb:.0f} MB, "
-        f"exit {proc.returncode}")
+        f"exit {run['returncode']}")
     figs = {
         f"scaling.study_realtime_n{N_BIG}": figure(
             sim_s / wall if wall > 0 else math.nan, "x",
@@ -131,7 +147,8 @@ def bench_n32(tmp: Path, quick: bool) -> dict:
         f"scaling.derive_s_n{N_BIG}": figure(derive_s, "s", f"the derived defaults' design search on the {n}-link "
                                              "chain (mbctl.defaults.derive_study), in process", op="<=", bound=10.0),
     }
-    return {"figures": figs, "links": n, "wall_s": wall, "simulated_s": sim_s, "exit_code": proc.returncode,
+    return {"figures": figs, "links": n, "wall_s": wall, "simulated_s": sim_s, "exit_code": run["returncode"],
+            "first_process": {k: first[k] for k in ("wall_s", "rss_mb", "returncode")},
             "statuses": statuses, "e_max_mm": e_max, "derived": design, "loadavg_start": load0,
             "loadavg_end": _loadavg(), "stderr_tail": stderr[-600:]}
 
