@@ -263,6 +263,14 @@ def proxsuite_options(S: Setup, quick: bool) -> dict:
                          "median_us": med(us(np.concatenate(times[o]))), "iterations_mean": float(np.mean(it)),
                          "solved": int(ok.sum()), "steps": len(G),
                          "max_du_vs_exact_Nm": float(np.max(np.abs(Xo[both] - X[both]))) if both.any() else math.nan})
+        # mbctl's own ProxSuite setup (mbctl.qp.ProxSuiteSolver: warm start as the QP's
+        # settings say, a step whose multipliers have the wrong sign solved again cold)
+        T, ok, Xm = _bare_solver("proxsuite", ctrl, G, L, U, warm_start=ctrl.qp.settings.warm_start)
+        both = ok & okx
+        rows.append({"initial_guess": "mbctl ProxSuiteSolver", "backend": "Automatic",
+                     "eps_abs": ctrl.qp.settings.eps_abs, "duality_gap_check": True, "median_us": med(us(T)),
+                     "iterations_mean": math.nan, "solved": int(ok.sum()), "steps": len(G),
+                     "max_du_vs_exact_Nm": float(np.max(np.abs(Xm[both] - X[both]))) if both.any() else math.nan})
         rows.sort(key=lambda r: r["median_us"])
         out[label] = {"exact_solved": int(okx.sum()), "rows": rows}
     return out
