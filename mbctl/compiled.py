@@ -139,14 +139,21 @@ def qp_update(qp: MPCQP):
     return update
 
 
-def qp_accept(qp: MPCQP, B: np.ndarray, tol: float = 1e-9 + 1e-6):
+BAND_TOL = 1e-9 + 1e-6  # a band row binds within this many band units (MPCQP.band_active)
+
+
+def _band_matrix(qp: MPCQP) -> np.ndarray:
+    """The QP's band rows of C for the kernels: none without a band."""
+    return qp._C_band if qp.band is not None else np.zeros((0, qp.nz))
+
+
+def qp_accept(qp: MPCQP, B: np.ndarray, tol: float = BAND_TOL):
     """For a controller whose buffer is B (:class:`mbctl.kernels_layout.MPCLayout`): after a
     successful solve, ``accept(z)`` writes dU and u(k) into B and returns (the largest
     slack, whether a band row binds within ``tol``), in one compiled call."""
     from mbctl.kernels import mpc_qp_accept  # lazy: numba, ~0.5 s to import with the cached kernels
 
-    C_band = qp._C_band if qp.band is not None else np.zeros((0, qp.nz))
-    P = qp._P
+    C_band, P = _band_matrix(qp), qp._P
 
     def accept(z):
         return mpc_qp_accept(z, B, C_band, P, tol)
@@ -158,8 +165,11 @@ def _solve_qp(ctrl: MPCController, updated: bool = False):
     """The controller's QP step and u(k) = u(k-1) + dU_0, with the QP's update, the copy of
     its solution, the slack and the band test compiled; ``updated``: the step has written
     the QP's vectors already (mbctl.kernels.mpc_qp_prepare)."""
+    from mbctl.kernels import mpc_qp_accept  # lazy: numba, ~0.5 s to import with the cached kernels
+
     qp, clip, u, dU_first = ctrl.qp, ctrl._clip_to_box, ctrl.u, ctrl._dU_first
-    update, accept, x, u_prev = qp_update(qp), qp_accept(qp, ctrl._B), ctrl.x, ctrl.u_prev
+    update, x, u_prev, B = qp_update(qp), ctrl.x, ctrl.u_prev, ctrl._B
+    C_band, P, tol = _band_matrix(qp), qp._P, BAND_TOL  # (qp_accept's call, without its closure)
 
     def solve_qp(k):
         if not updated:
@@ -169,7 +179,7 @@ def _solve_qp(ctrl: MPCController, updated: bool = False):
             np.add(u_prev, dU_first, out=u)
             u_prev[:] = u
             return FALLBACK, qp.iterations, 0.0, False
-        slack, active = accept(qp.solver.x)
+        slack, active = mpc_qp_accept(qp.solver.x, B, C_band, P, tol)
         return QP_SOLVED, qp.iterations, slack, active
 
     return solve_qp
@@ -191,9 +201,14 @@ def controller_step(ctrl):
     prepare = None
     if always_qp and not ctrl._every and not qp._every:
         from mbctl.kernels import mpc_qp_prepare as prepare  # lazy: numba, ~0.5 s to import with the cached kernels
+        from mbctl.kernels import mpc_state_qp_prepare  # lazy: as above
 
         F_s, NZ_s = qp_band_rows(qp)
         qp_args = (qp._G_x_s, F_s, qp._GzZ_s, NZ_s, qp._P)
+        G_x_s, GzZ_s, P = qp_args[0], qp_args[2], qp_args[4]
+    # the state and the QP's vectors in one call when the output is the angles' kinematics
+    # (measured before the state: it reads the angles only, and writes y into x)
+    fused = prepare is not None and not ctrl.state.linear_output
     solve_qp = _solve_qp(ctrl, updated=prepare is not None)
     every = ctrl._every
     neg_K_x = ctrl._neg_K_x
@@ -203,15 +218,21 @@ def controller_step(ctrl):
     n_log, horizon_every, snapshot = status_log.size, ctrl._horizon_every, ctrl._snapshot
 
     def step(k, q_meas, v_est):
-        mpc_state(q_meas, v_est, B)
-        measure_output(q_meas)
-        ctrl._k = k
-        t0 = perf()
-        if always_qp:
-            if prepare is not None:  # the optimum and the QP's vectors in one call
-                prepare(neg_K_x, KzZ, k, B, *qp_args)
-            else:
-                mpc_optimum(views[segs[k // every]] if every else neg_K_x, KzZ, k, B)
+        if fused:
+            measure_output(q_meas)
+            ctrl._k = k
+            t0 = perf()
+            mpc_state_qp_prepare(q_meas, v_est, neg_K_x, KzZ, k, B, G_x_s, F_s, GzZ_s, NZ_s, P)
+        else:
+            mpc_state(q_meas, v_est, B)
+            measure_output(q_meas)
+            ctrl._k = k
+            t0 = perf()
+            if always_qp:
+                if prepare is not None:  # the optimum and the QP's vectors in one call
+                    prepare(neg_K_x, KzZ, k, B, *qp_args)
+                else:
+                    mpc_optimum(views[segs[k // every]] if every else neg_K_x, KzZ, k, B)
         if not always_qp and mpc_fast(views[segs[k // every]] if every else neg_K_x, KzZ, k, B):
             t1 = perf()
             status, iters, slack, active = FAST_PATH, 0, 0.0, False

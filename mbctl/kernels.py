@@ -523,6 +523,13 @@ def mpc_qp_prepare(neg_K_x, KzZ, k, B, G_x_s, F_s, GzZ_s, NZ_s, P):
 
 
 @njit(**_JIT)
+def mpc_state_qp_prepare(q_meas, v_est, neg_K_x, KzZ, k, B, G_x_s, F_s, GzZ_s, NZ_s, P):
+    """mpc_state, then mpc_qp_prepare, in one call (the output y is in x already)."""
+    mpc_state(q_meas, v_est, B)
+    mpc_qp_prepare(neg_K_x, KzZ, k, B, G_x_s, F_s, GzZ_s, NZ_s, P)
+
+
+@njit(**_JIT)
 def mpc_qp_accept(z, B, C_band, P, tol):
     """A step whose QP was solved (MPCController._solve_qp and the step's end): dU = the
     first nU entries of the solution z and u(k) = u(k-1) + dU_0 into the controller's
