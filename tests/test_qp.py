@@ -441,3 +441,41 @@ def test_a_qp_solves_before_any_reset(name):
     code = _SOLVE_BEFORE_RESET.format(urdf=str(ROOT / "robots" / "twolink.urdf"), name=name, solver="proxsuite")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0 and "solved" in proc.stdout, proc.stderr[-1500:]
+
+
+def test_auto_takes_daqp_on_the_band_and_proxsuite_where_daqp_fails_or_leaves_a_row(lm):
+    """solver = "auto" on bench2's band QP (paper_fig4's tuning: Nc = 1, band rows on
+    horizon steps 60..Np, where DAQP cycles on many steps): DAQP first, ProxSuite on every
+    step DAQP does not solve or whose point leaves a row by more than 1e-9; so every step
+    is solved and every accepted point is feasible to 1e-9."""
+    _require("daqp")
+    from mbctl.qp import AutoSolver
+
+    ctrl, seen = _problems(lm, "bench2", 800, MPCConfig(), bench2=BandConfig())
+    solver = ctrl.qp.solver
+    assert isinstance(solver, AutoSolver) and solver.chosen == "daqp" and solver.band
+    assert len(seen) == 800
+    assert solver.backup_steps > 0  # DAQP did fail here, and ProxSuite took those steps
+    failed = [p for p, _du, ok in seen if not ok]
+    assert len(failed) < 10
+    prox = SOLVERS["proxsuite"](ctrl.qp.nz, ctrl.qp.C.shape[0], SolverSettings("proxsuite", warm_start=False))
+    prox.init(ctrl.qp.H, seen[0][0]["g"], ctrl.qp.C, seen[0][0]["l"], seen[0][0]["u"])
+    for p in failed:  # a step auto leaves unsolved is one ProxSuite alone does not solve either
+        prox.reset()
+        assert not prox.solve(p["g"], p["l"], p["u"])
+    C = np.array(ctrl.qp.C)
+    for p, du, _ok in seen:
+        z = np.concatenate([du, [0.0]])  # the slack is not kept by _problems: check the box rows
+        c = C[: ctrl.nU] @ z
+        assert np.all(c >= p["l"][: ctrl.nU] - 1e-9) and np.all(c <= p["u"][: ctrl.nU] + 1e-9)
+    # the feasibility test itself: a point outside a band row is refused
+    x = np.zeros(ctrl.qp.nz)
+    l, u = np.array(ctrl.qp.l), np.array(ctrl.qp.u)
+    rows = C @ x
+    bad = np.where(np.isfinite(l))[0][-2]  # a band row's lower bound
+    l[bad] = rows[bad] + 1e-6
+    assert not solver._feasible(x, l, u)
+    l[bad] = rows[bad] - 1e-6
+    u = np.maximum(u, rows + 1e-6)
+    l = np.minimum(l, rows - 1e-6)
+    assert solver._feasible(x, l, u)
