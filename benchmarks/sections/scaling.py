@@ -66,22 +66,36 @@ def _toml(v) -> str:
     return repr(v)
 
 
+# A small launcher between the benchmark and a measured process: a child forked straight from
+# the benchmark (hundreds of MB) reports the benchmark's resident size as its own peak, since
+# Linux keeps the high-water mark of the memory it replaces at exec. The launcher is small
+# when it forks, and prints its child's own peak RSS (os.wait4) as the last line of stderr.
+_LAUNCHER = """import os, sys
+pid = os.fork()
+if pid == 0:
+    os.execv(sys.argv[1], sys.argv[1:])
+_, status, ru = os.wait4(pid, 0)
+sys.stderr.write("\\nMAXRSS_KB=%d\\n" % ru.ru_maxrss)
+sys.exit(os.waitstatus_to_exitcode(status))
+"""
+
+
 def _timed_process(cmd, cwd: Path) -> dict:
-    """Run ``cmd`` to its end: wall [s], its own peak RSS [MB] (os.wait4's rusage of that
-    child alone), exit code, stdout and stderr (through files: nothing blocks on a pipe)."""
-    import os
+    """Run ``cmd`` to its end (through _LAUNCHER): wall [s], its own peak RSS [MB], exit
+    code, stdout and stderr (through files: nothing blocks on a pipe)."""
     import subprocess
+    import sys
     import tempfile
 
     with tempfile.TemporaryFile() as out, tempfile.TemporaryFile() as err:
         t0 = time.perf_counter()
-        proc = subprocess.Popen(cmd, stdout=out, stderr=err, cwd=str(cwd))
-        _, status, rusage = os.wait4(proc.pid, 0)
+        code = subprocess.call([sys.executable, "-c", _LAUNCHER, *cmd], stdout=out, stderr=err, cwd=str(cwd))
         wall = time.perf_counter() - t0
-        proc.returncode = os.waitstatus_to_exitcode(status)
         out.seek(0), err.seek(0)
-        return {"wall_s": wall, "rss_mb": rusage.ru_maxrss / 1024.0, "returncode": proc.returncode,
-                "stdout": out.read().decode(), "stderr": err.read().decode()}
+        stderr = err.read().decode()
+        head, _, rss = stderr.rpartition("\nMAXRSS_KB=")
+        return {"wall_s": wall, "rss_mb": float(rss.strip() or "nan") / 1024.0, "returncode": code,
+                "stdout": out.read().decode(), "stderr": head}
 
 
 def bench_n32(tmp: Path, quick: bool) -> dict:
