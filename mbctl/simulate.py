@@ -7,12 +7,19 @@ held (ZOH). The tracking error is e(k) = r(k) - y_true(k), on the true tip.
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
+import math
+import os
+import sys
+import threading
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from mbctl import compiled
-from mbctl.controllers import ControllerFailed, _exc_text, plugin_of
+from mbctl.controllers import ControllerFailed, _exc_text, make_controller, plugin_of
 from mbctl.errors import ConfigError, SimulationError
 from mbctl.mpc import FALLBACK, QP_SOLVED, StepLog
 from mbctl.plant import Plant, PlantConfig, SensorConfig, Sensors
@@ -149,8 +156,9 @@ def run_closed_loop(
     if plugin is None:
         ctrl.reset(sen.q_meas, sen.v_est, u_prev=u0, n_steps=n_steps, horizon_every=horizon_every)
     else:  # a plugin runs sandboxed: whatever it does is its own outcome
-        _sandboxed(plugin, "reset", ctrl.reset, sen.q_meas, sen.v_est, u_prev=u0, n_steps=n_steps,
-                   horizon_every=horizon_every)
+        threads_before = set(threading.enumerate())
+        _sandboxed(plugin, "reset", watched(plugin, "reset", ctrl.reset), sen.q_meas, sen.v_est, u_prev=u0,
+                   n_steps=n_steps, horizon_every=horizon_every)
         step = guard_step(ctrl.step, n_in, plugin)
 
     X = np.empty((n_steps, 2 * n))  # true [q; v] per step
@@ -160,6 +168,9 @@ def run_closed_loop(
     compiled = resolve_kernels(kernels, n_steps * sim.substeps) == "numba" and plant.engine == "pinocchio"
     loop = run_steps_compiled if compiled else run_steps
     done, exc = loop(ctrl, sim, sen, n_steps, X, M, U, T, progress, step=step)
+    if plugin is not None:  # threads it started and left running: mbctl does not wait for them at exit
+        _PLUGIN_THREADS.extend(t for t in threading.enumerate()
+                               if t not in threads_before and not t.daemon and t.is_alive())
     diverged = None
     if exc is not None:
         # The run ends here: keep what was simulated, and say how it ended.
@@ -209,10 +220,129 @@ def run_closed_loop(
 
 
 # ------------------------------------------------------------------------------ plugins, sandboxed
-# A plugin's step may take this long [s] before its run is failed (checked when it
-# returns); slow plugins run, with progress at least every PROGRESS_EVERY_S.
+# A plugin's step (or reset) may take this long [s] before its run is failed; slow plugins
+# run, with progress at least every PROGRESS_EVERY_S. A sweep sends its own value to the
+# workers (step_limit).
 PLUGIN_STEP_LIMIT_S = 10.0
 PROGRESS_EVERY_S = 2.0
+# a step that ignores the stop (blocked outside Python) for this long after its limit is
+# abandoned by a sweep's worker (stuck_call) [s]
+STUCK_GRACE_S = 2.0
+
+_LIMIT = threading.local()  # this thread's step limit, when a sweep's task sets one
+
+
+def step_limit() -> float:
+    """The time a plugin's step may take in this thread [s]: PLUGIN_STEP_LIMIT_S, or what
+    :func:`limited` set (a sweep's task: the value of the process that started the sweep)."""
+    return getattr(_LIMIT, "value", None) or PLUGIN_STEP_LIMIT_S
+
+
+@contextlib.contextmanager
+def limited(seconds: float):
+    """Plugin steps in this thread may take ``seconds`` while the block runs."""
+    previous = getattr(_LIMIT, "value", None)
+    _LIMIT.value = seconds
+    try:
+        yield
+    finally:
+        _LIMIT.value = previous
+
+
+def _raise_in(ident: int, exc_type) -> None:
+    """Raise ``exc_type`` in thread ``ident`` at its next Python instruction (None: take
+    back one that is still pending)."""
+    ctypes.pythonapi.PyThreadState_SetAsyncExc(ctypes.c_ulong(ident),
+                                               ctypes.py_object(exc_type) if exc_type else None)
+
+
+class _Slot:
+    """One thread's plugin call under watch: ``what`` (a step's index, or "reset") until
+    ``deadline``."""
+
+    __slots__ = ("ident", "plugin", "what", "limit", "deadline", "fired", "next_fire")
+
+    def __init__(self, ident: int, plugin: str):
+        self.ident, self.plugin, self.what, self.limit = ident, plugin, "", 0.0
+        self.deadline, self.fired, self.next_fire = math.inf, 0.0, 0.0
+
+    def arm(self, what, limit: float) -> None:
+        self.what, self.limit, self.fired, self.next_fire = what, limit, 0.0, 0.0
+        self.deadline = time.monotonic() + limit
+
+    def disarm(self) -> bool:
+        """Whether the stop had been raised into the thread (none is pending after this)."""
+        with _WATCHDOG.lock:  # the watchdog fires under this lock
+            self.deadline = math.inf
+            fired = bool(self.fired)
+            if fired:
+                self.fired = 0.0
+                _raise_in(self.ident, None)
+        return fired
+
+
+class _Watchdog:
+    """One daemon thread per process, started by the first plugin that runs outside the
+    main thread (a Dask worker's thread has no SIGALRM): a plugin call past its deadline
+    gets :class:`_StepTimeout` raised into its thread, again every second while it
+    catches it."""
+
+    POLL_S = 0.05
+
+    def __init__(self):
+        self.lock = threading.Lock()
+        self.slots: dict = {}  # thread ident -> _Slot
+        self._thread = None
+
+    def slot(self, plugin: str) -> _Slot:
+        ident = threading.get_ident()
+        with self.lock:
+            slot = self.slots[ident] = _Slot(ident, plugin)
+            if self._thread is None or not self._thread.is_alive():
+                self._thread = threading.Thread(target=self._run, name="mbctl-plugin-watchdog", daemon=True)
+                self._thread.start()
+        return slot
+
+    def stuck(self, ident: int):
+        """(the plugin, what it is doing, its limit [s], seconds past the deadline) of
+        thread ``ident``'s plugin call past its deadline, or None."""
+        slot = self.slots.get(ident)
+        if slot is None or slot.deadline == math.inf:
+            return None
+        late = time.monotonic() - slot.deadline
+        what = f"step {slot.what}" if isinstance(slot.what, int) else slot.what
+        return (slot.plugin, what, slot.limit, late) if late > 0 else None
+
+    def _run(self) -> None:
+        while True:
+            time.sleep(self.POLL_S)
+            now = time.monotonic()
+            with self.lock:
+                alive = {t.ident for t in threading.enumerate()}
+                for ident in [i for i in self.slots if i not in alive]:
+                    del self.slots[ident]
+                for slot in self.slots.values():
+                    if now >= slot.deadline and now >= slot.next_fire:
+                        slot.fired = slot.fired or now
+                        slot.next_fire = now + 1.0
+                        _raise_in(slot.ident, _StepTimeout)
+
+
+_WATCHDOG = _Watchdog()
+
+
+def stuck_call(ident: int, grace_s: float | None = None):
+    """Why thread ``ident`` is to be given up: a plugin call that has ignored the stop
+    for ``grace_s`` (STUCK_GRACE_S) past its limit (blocked outside Python: a sleep, a
+    lock, a C library), as one line naming the plugin; else None."""
+    state = _WATCHDOG.stuck(ident)
+    grace = STUCK_GRACE_S if grace_s is None else grace_s
+    if state is None or state[3] < grace:
+        return None
+    plugin, what, limit, late = state
+    return (f"{plugin}: {what} did not return within {limit:g} s, the time a step may take "
+            f"(mbctl.simulate.PLUGIN_STEP_LIMIT_S), and ignored the stop for {late:.0f} s more "
+            "(blocked outside Python)")
 
 
 class ControllerFault(SimulationError):
@@ -228,36 +358,106 @@ def _plugin_of(ctrl) -> str | None:
 
 def _sandboxed(plugin: str, what: str, call, *args, **kwargs):
     """``call(*args, **kwargs)``; anything it raises but Ctrl-C is that plugin's failure."""
+    sigints = _count_sigints()
+    seen = sigints[0] if sigints is not None else -1
     try:
         return call(*args, **kwargs)
-    except KeyboardInterrupt:
+    except ControllerFailed:
         raise
+    except KeyboardInterrupt:
+        if sigints is None or sigints[0] != seen:  # the user's Ctrl-C
+            raise
+        raise ControllerFailed(f"{plugin}: {what} raised KeyboardInterrupt (no Ctrl-C came: the plugin's "
+                               "own)") from None
     except BaseException as exc:  # noqa: BLE001 - SystemExit too: a plugin cannot end mbctl
         raise ControllerFailed(f"{plugin}: {what} raised {_exc_text(exc)}") from None
+
+
+def watched(plugin: str, what: str, call):
+    """``call`` (a plugin's reset or factory) under the step limit, stopped as a step is:
+    its failure then says ``what`` did not return in time (also when the plugin's caller,
+    make_controller, turned the stop into its own failure)."""
+    def watched(*args, **kwargs):
+        limit = step_limit()
+        alarm = _step_alarm(limit)  # the main thread's real-time alarm, else the watchdog
+        slot = None if alarm is not None else _WATCHDOG.slot(plugin)
+        fired = False
+        try:
+            if alarm is not None:
+                with alarm:
+                    return call(*args, **kwargs)
+            try:
+                slot.arm(what, limit)
+                return call(*args, **kwargs)
+            finally:
+                fired = slot.disarm()
+        except (_StepTimeout, ControllerFailed) as exc:
+            if slot is not None:
+                fired = slot.disarm() or fired
+            if isinstance(exc, ControllerFailed) and not (fired or (alarm is not None and alarm.fired)):
+                raise
+            raise ControllerFailed(f"{plugin}: {what} did not return within {limit:g} s, the time a step "
+                                   "may take (mbctl.simulate.PLUGIN_STEP_LIMIT_S)") from None
+
+    return watched
+
+
+def build_controller(name: str, ctx):
+    """:func:`mbctl.controllers.make_controller`, a plugin's factory under the step limit
+    (:func:`watched`): one that never returns is that controller's failure."""
+    plugin = plugin_of(name)
+    return (watched(plugin, "its factory", make_controller) if plugin else make_controller)(name, ctx)
 
 
 def guard_step(step, n_in: int, plugin: str, limit_s: float | None = None):
     """``step`` (a plugin's) wrapped so that a broken contract is a :class:`ControllerFault`
     naming ``plugin``: an exception, None, a command that is not ``n_in`` finite numbers,
-    or a step longer than ``limit_s`` [s] (PLUGIN_STEP_LIMIT_S). Returns a float array of
-    shape (n_in,). Built-in controllers are not wrapped (no cost in their loop)."""
+    or a step longer than ``limit_s`` [s] (:func:`step_limit`). Returns a float array of
+    shape (n_in,). Built-in controllers are not wrapped (no cost in their loop).
+
+    A step that does not return within the limit is stopped: in the main thread by a
+    real-time alarm (SIGALRM), in any other thread (a Dask worker's) by the
+    :class:`_Watchdog`, which raises the stop into the step's thread; a step blocked
+    outside Python, which neither can stop, is left to :func:`stuck_call` (a sweep's
+    worker abandons its thread and is restarted, see :func:`mbctl.sweep.run_cases`)."""
     import time as _time
 
-    limit = PLUGIN_STEP_LIMIT_S if limit_s is None else limit_s
+    limit = step_limit() if limit_s is None else limit_s
     clock = _time.perf_counter
     alarm = _step_alarm(limit)  # in the main thread: a step that never returns is stopped too
+    slot = None if alarm is not None else _WATCHDOG.slot(plugin)  # any other thread
+    sigints = _count_sigints()  # a Ctrl-C is the user's; a KeyboardInterrupt raised by the step is its own
+
+    views = [None, None, None, None]  # the sensors' buffers and read-only views of them
+
+    def read_only(q_meas, v_est):
+        """The step sees the sensors' values, not their buffers (a write is its error)."""
+        if views[0] is not q_meas or views[1] is not v_est:
+            views[:] = [q_meas, v_est, *(_frozen(a) for a in (q_meas, v_est))]
+        return views[2], views[3]
 
     def guarded(k, q_meas, v_est):
         t0 = clock()
+        seen = sigints[0] if sigints is not None else -1
+        q_meas, v_est = read_only(q_meas, v_est)
         try:
             if alarm is not None:
                 with alarm:
                     u = step(k, q_meas, v_est)
             else:
-                u = step(k, q_meas, v_est)
+                try:
+                    slot.arm(k, limit)  # the step index: no text made per step
+                    u = step(k, q_meas, v_est)
+                finally:
+                    slot.disarm()
         except KeyboardInterrupt:
-            raise
+            if sigints is None or sigints[0] != seen:  # a real Ctrl-C came during the step
+                raise
+            raise ControllerFault(f"{plugin}: step {k} raised KeyboardInterrupt (no Ctrl-C came: the plugin's "
+                                  "own)") from None
         except _StepTimeout:
+            if slot is not None:
+                slot.disarm()  # (the stop may have come in the first disarm)
             raise ControllerFault(f"{plugin}: step {k} did not return within {limit:g} s, the time a step may "
                                   "take (mbctl.simulate.PLUGIN_STEP_LIMIT_S)") from None
         except BaseException as exc:  # noqa: BLE001
@@ -269,10 +469,14 @@ def guard_step(step, n_in: int, plugin: str, limit_s: float | None = None):
         if u is None:
             raise ControllerFault(f"{plugin}: step {k} returned None; expected {n_in} torques [N m]")
         try:
-            a = np.asarray(u, dtype=float)
+            a = np.asarray(u)
         except (TypeError, ValueError):
-            raise ControllerFault(f"{plugin}: step {k} returned a {type(u).__name__}; expected {n_in} "
-                                  "torques [N m]") from None
+            a = np.empty(0, object)
+        if a.dtype.kind not in "iuf":  # text, complex, booleans, objects: not a torque
+            raise ControllerFault(f"{plugin}: step {k} returned a {type(u).__name__}"
+                                  + (f" of dtype {a.dtype}" if a.dtype.kind != "O" else "")
+                                  + f"; expected {n_in} real torques (N m, or N on a prismatic joint)")
+        a = a.astype(float, copy=False)
         if a.shape != (n_in,):
             raise ControllerFault(f"{plugin}: step {k} returned shape {a.shape}; expected ({n_in},), "
                                   f"one torque per input")
@@ -281,6 +485,15 @@ def guard_step(step, n_in: int, plugin: str, limit_s: float | None = None):
         return a
 
     return guarded
+
+
+def _frozen(a):
+    """A read-only view of array ``a`` (anything else as it is)."""
+    if not isinstance(a, np.ndarray):
+        return a
+    view = a.view()
+    view.flags.writeable = False
+    return view
 
 
 class _StepTimeout(BaseException):
@@ -297,9 +510,10 @@ class _Alarm:
 
         self.limit, self._signal = limit, signal
         self._previous = None
+        self.fired = False
 
-    @staticmethod
-    def _fire(signum, frame):
+    def _fire(self, signum, frame):
+        self.fired = True
         raise _StepTimeout
 
     def __enter__(self):
@@ -326,6 +540,84 @@ def _step_alarm(limit: float):
             signal.SIG_DFL, signal.SIG_IGN, None):
         return None  # someone else's timer: left alone
     return _Alarm(limit)
+
+
+_SIGINTS = [0]  # Ctrl-Cs this process has received (counted once a plugin runs in the main thread)
+
+
+def _counted_sigint(signum, frame):
+    _SIGINTS[0] += 1
+    import signal
+
+    signal.default_int_handler(signum, frame)  # raises KeyboardInterrupt, as Python's own does
+
+
+def _count_sigints() -> list | None:
+    """[n]: the SIGINTs received so far, counted by a handler that then does what Python's
+    default one does. Installed in the main thread over the default handler only (None
+    when another handler is there: every KeyboardInterrupt is then taken as a Ctrl-C).
+    Outside the main thread no Ctrl-C reaches the step, so a KeyboardInterrupt there is
+    the plugin's own."""
+    import signal
+
+    if threading.current_thread() is not threading.main_thread():
+        return _SIGINTS
+    handler = signal.getsignal(signal.SIGINT)
+    if handler is signal.default_int_handler:
+        signal.signal(signal.SIGINT, _counted_sigint)
+    elif handler is not _counted_sigint:
+        return None
+    return _SIGINTS
+
+
+_PLUGIN_THREADS: list = []  # threads that plugin controllers started and left running (non-daemon)
+
+
+def plugin_threads() -> list:
+    """The non-daemon threads that plugin controllers started and that still run: a
+    process waits for them at exit (mbctl's command line does not: mbctl.cli.main)."""
+    return [t for t in _PLUGIN_THREADS if t.is_alive()]
+
+
+_redirect_lock = threading.Lock()
+_redirect_depth = 0
+_redirect_saved: int | None = None
+
+
+def _flush_c_stdio() -> None:
+    with contextlib.suppress(Exception):
+        import ctypes
+
+        ctypes.CDLL(None).fflush(None)
+
+
+@contextlib.contextmanager
+def stdout_to_stderr():
+    """Point file descriptor 1 (and sys.stdout) at 2 while the block runs (thread-safe,
+    nestable): what a plugin or a C library prints never reaches mbctl's stdout (a
+    table, --json). A sweep's case runs in it, and a study's plugin controller."""
+    global _redirect_depth, _redirect_saved
+    with _redirect_lock:
+        if _redirect_depth == 0:
+            try:
+                sys.stdout.flush()
+                _redirect_saved = os.dup(1)
+                os.dup2(2, 1)
+            except (OSError, ValueError, AttributeError):  # no real fds: nothing to guard
+                _redirect_saved = None
+        _redirect_depth += 1
+    try:
+        yield
+    finally:
+        with _redirect_lock:
+            _redirect_depth -= 1
+            if _redirect_depth == 0 and _redirect_saved is not None:
+                with contextlib.suppress(OSError, ValueError, AttributeError):
+                    sys.stdout.flush()
+                _flush_c_stdio()  # C's buffered printf output leaves while fd 1 is still fd 2
+                os.dup2(_redirect_saved, 1)
+                os.close(_redirect_saved)
+                _redirect_saved = None
 
 
 def failed_run(name: str, message: str, robot: Robot, r: np.ndarray, ts: float) -> RunResult:

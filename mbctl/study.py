@@ -31,6 +31,7 @@ first two are re-exported here.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
@@ -45,7 +46,7 @@ import numpy as np
 from mbctl import limits
 from mbctl._util import atomic_write
 from mbctl.build import Prepared, check_controllers, check_work, controller_context, prepare
-from mbctl.controllers import ControllerFailed, make_controller
+from mbctl.controllers import ControllerFailed, plugin_of
 from mbctl.defaults import derive_design, refusal
 from mbctl.errors import ConfigError, MbctlError
 from mbctl.plant import plant_scheme
@@ -53,6 +54,7 @@ from mbctl.preflight import preflight
 from mbctl.recording import write_recording
 from mbctl.robot import Robot, Sidecar, default_sidecar_path, resolve_urdf
 from mbctl.rundir import RunDirectory, RunDirectoryError, interrupted
+from mbctl.simulate import build_controller, failed_run, run_closed_loop, stdout_to_stderr
 from mbctl.studyconfig import (  # noqa: F401 - re-exported: the study's config stage
     CORE_SECTIONS,
     DEFAULT_CONTROLLERS,
@@ -146,10 +148,6 @@ def simulate(config: StudyConfig, controllers: list[str] | None = None, *, horiz
     start of every run, so a reused one runs exactly as a new one. Not thread-safe: one
     dict per thread.
     """
-    # lazy: importing the module mbctl.simulate binds the package attribute mbctl.simulate to
-    # it, which would hide this function, exported as mbctl.simulate (mbctl/__init__.py)
-    from mbctl.simulate import failed_run, run_closed_loop
-
     controllers = check_controllers(config, controllers)
     entry = None
     if reuse is not None:
@@ -195,15 +193,18 @@ def simulate(config: StudyConfig, controllers: list[str] | None = None, *, horiz
         t0 = time.perf_counter()
         ctrl = built.get(name) if entry is not None else built.pop(name, None)
         progress = echo.progress(name, n_steps) if echo is not None else None
+        # what a plugin prints goes to stderr: mbctl's stdout is its table or its JSON
+        quiet = stdout_to_stderr() if plugin_of(name) else contextlib.nullcontext()
         try:
-            if ctrl is None:
-                ctrl = make_controller(name, ctx)
-                if entry is not None:
-                    built[name] = ctrl
-            res = run_closed_loop(
-                ctrl, plant_robot, prepared.r, config.ts, n_steps, prepared.q_init, plant_config, config.sensors,
-                progress=progress, horizon_every=horizon_every, kernels=config.kernels,
-            )
+            with quiet:
+                if ctrl is None:  # a plugin's factory under the step limit too
+                    ctrl = build_controller(name, ctx)
+                    if entry is not None:
+                        built[name] = ctrl
+                res = run_closed_loop(
+                    ctrl, plant_robot, prepared.r, config.ts, n_steps, prepared.q_init, plant_config,
+                    config.sensors, progress=progress, horizon_every=horizon_every, kernels=config.kernels,
+                )
         except ControllerFailed as exc:  # a plugin that broke its contract: its own outcome
             res = failed_run(name, str(exc), plant_robot, prepared.r, config.ts)
         if echo is not None:
@@ -273,6 +274,7 @@ def run_study(
 
     analysis = []
     finished: dict = {}  # name -> metrics, as each controller finishes
+    units: dict = {}  # each input's effort unit and each joint's coordinate unit (for report)
 
     def summary_of(metrics: dict, n_steps: int) -> dict:
         return {
@@ -283,9 +285,13 @@ def run_study(
             "ts": config.ts,
             "controllers": metrics,
             "analysis": analysis[0].to_dict() if analysis and analysis[0] is not None else None,
+            **units,
         }
 
     def write(name, res, plant_robot):
+        if not units:  # N m and rad on a revolute joint, N and m on a prismatic one
+            units["effort_units"] = [plant_robot.unit(int(i), "effort") for i in plant_robot.actuated]
+            units["joint_units"] = [plant_robot.unit(i, "q") for i in range(plant_robot.n)]
         _write(rundir.staging / f"{name}.npz", lambda p: save_npz(res, p))
         if record:
             _write(rundir.staging / f"{name}.rrd", lambda p: write_recording(res, p, config, plant_robot))

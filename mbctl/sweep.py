@@ -24,7 +24,6 @@ import csv
 import itertools
 import math
 import os
-import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -32,14 +31,17 @@ from pathlib import Path
 
 import numpy as np
 
+from mbctl import simulate as closed_loop
 from mbctl._localcluster import local_cluster
-from mbctl.controllers import CONTROLLERS
+from mbctl.controllers import CONTROLLERS, plugin_of
 from mbctl._util import atomic_write, tomllib
 from mbctl.errors import ConfigError, MbctlError
 from mbctl.robot import Robot
-from mbctl.simulate import METRIC_KEYS
+from mbctl.simulate import METRIC_KEYS, limited, stuck_call
+from mbctl.simulate import stdout_to_stderr as _c_stdout_to_stderr
 from mbctl.study import simulate
 from mbctl.studyconfig import controller_side_key, study_from_dict
+from mbctl.trajectories import make_trajectory
 
 METRICS = (*METRIC_KEYS, "wall_s")
 BATCH_MAX = 16  # cases per task at most (progress and load balance)
@@ -104,7 +106,53 @@ def parse_perturb(spec: str) -> tuple[str, float]:
 
 
 MAX_CASES = 2000  # a larger sweep runs only with --yes (confirm=True)
-STEP_COST_S = 2e-4  # a rough cost of one control step of one controller on one worker [s]
+CALIBRATION_STEPS = 100  # control steps of the nominal study timed for a large sweep's estimate
+
+
+def changes_controllers(key: str) -> bool:
+    """Whether a sweep key changes the controllers (each case then builds its own): every
+    key but plant.*, record.* and sensors.* other than sensors.encoder_ppr (as
+    :func:`mbctl.studyconfig.controller_side_key`)."""
+    section = key.partition(".")[0]
+    return section not in ("plant", "record", "sensors") or key == "sensors.encoder_ppr"
+
+
+def estimate_wall(config, controllers: list[str], n_cases: int, controller_side: bool,
+                  n_workers: int | None) -> str:
+    """The wall time of a sweep of ``n_cases`` cases, measured: the nominal study
+    (``config``) is built and run for CALIBRATION_STEPS steps here, twice (the second run
+    reuses what the first built, so it times the steps alone), each controller's step cost
+    and the build time scaled to the sweep. ``controller_side``: the cases change the
+    controllers (each case builds them; else each worker builds them once). Returns the
+    estimate with its basis, e.g. "about 2.1 h on 2 workers (measured here: 0.2 ms a step
+    of std, 0.9 s to build a case, load 3.1); ", or why there is none."""
+    import dataclasses
+
+    try:
+        n_steps = max(1, round((config.duration or make_trajectory(config.reference).duration) / config.ts))
+        short = dataclasses.replace(config, duration=min(n_steps, CALIBRATION_STEPS) * config.ts)
+        steps = max(1, round(short.duration / config.ts))
+        reuse: dict = {}
+        t0 = time.perf_counter()
+        with _c_stdout_to_stderr():
+            simulate(short, controllers, reuse=reuse, on_analysis=lambda a: None)  # a case's pre-flight too
+            build_s = time.perf_counter() - t0
+            timed = simulate(short, controllers, reuse=reuse).results
+        per_step = {name: res.metrics["wall_s"] / steps for name, res in timed.items()}
+        build_s = max(0.0, build_s - sum(res.metrics["wall_s"] for res in timed.values()))
+    except Exception as exc:  # noqa: BLE001 - an estimate only; the sweep's own checks come next
+        return f"no time estimate (the nominal study did not run: {_error_text(exc)}); "
+    workers = n_workers or 1
+    builds = n_cases if controller_side else workers
+    seconds = (n_cases * n_steps * sum(per_step.values()) + builds * build_s) / workers
+    when = (f"{seconds / 3600:.1f} h" if seconds >= 3600 else f"{seconds / 60:.0f} min" if seconds >= 60
+            else f"{seconds:.0f} s")
+    on = f"{workers} workers" if n_workers else "one worker (more divide it)"
+    costs = ", ".join(f"{v * 1e3:.2g} ms a step of {k}" for k, v in per_step.items())
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    return (f"{n_cases * len(controllers)} runs of {n_steps} steps, about {when} on {on} (measured here on the "
+            f"nominal study: {costs}, {build_s:.1f} s to build "
+            f"{'a case' if controller_side else 'on each worker'}, at load {load:.1f}); ")
 
 
 class NeedsConfirmation(ConfigError):
@@ -123,12 +171,13 @@ class SweepPlan:
 
 def plan_sweep(raw_study: dict, vary: list[tuple[str, list]], samples: int = 0,
                perturb: list[tuple[str, float]] | None = None, seed: int = 0, *, confirm: bool = False,
-               estimate: str = "") -> SweepPlan:
+               estimate="") -> SweepPlan:
     """The grid of ``vary`` values; with ``samples`` > 0, that many Monte Carlo draws per
     grid point, each ``perturb`` key uniform in nominal * (1 ± fraction) (an integer key
     rounded to the nearest integer, said in ``notes``). A key given twice, ``samples``
     without ``perturb`` (identical cases) and more than MAX_CASES cases without
-    ``confirm`` are errors; ``estimate`` is added to the last ("about 3 h; ")."""
+    ``confirm`` are errors; ``estimate`` (a text, or a function of the case count called
+    only then: :func:`estimate_wall`) is added to the last ("about 3 h ...; ")."""
     perturb = perturb or []
     for option, pairs in (("--vary", vary), ("--perturb", perturb)):
         seen: set = set()
@@ -137,6 +186,13 @@ def plan_sweep(raw_study: dict, vary: list[tuple[str, list]], samples: int = 0,
                 raise ConfigError(f"{option} {key} is given twice; give each key once"
                                   + (f", with all its values ({key}=V1,V2,...)" if option == "--vary" else ""))
             seen.add(key)
+    for key, values in vary:
+        seen_values: list = []
+        for v in values:
+            if any(v == w and isinstance(v, bool) == isinstance(w, bool) for w in seen_values):  # 1 and 1.0 too
+                raise ConfigError(f"--vary {key}: the value {v!r} is given twice (two identical cases); "
+                                  "give each value once")
+            seen_values.append(v)
     keys = [k for k, _ in vary] + [k for k, _ in perturb if k not in dict(vary)]
     if samples < 0:
         raise ConfigError(f"--samples {samples}; expected >= 0")
@@ -147,8 +203,9 @@ def plan_sweep(raw_study: dict, vary: list[tuple[str, list]], samples: int = 0,
                           "give --perturb section.key=±PCT")
     n_cases = math.prod(len(vals) for _, vals in vary) * max(1, samples)
     if n_cases > MAX_CASES and not confirm:
+        text = estimate(n_cases) if callable(estimate) else estimate
         raise NeedsConfirmation(
-            f"the sweep has {n_cases} cases (more than {MAX_CASES}); {estimate or ''}add --yes to run it")
+            f"the sweep has {n_cases} cases (more than {MAX_CASES}); {text or ''}add --yes to run it")
     grid = list(itertools.product(*[vals for _, vals in vary])) if vary else [()]
     rng = np.random.default_rng(seed)
     integer_keys: set = set()
@@ -158,14 +215,20 @@ def plan_sweep(raw_study: dict, vary: list[tuple[str, list]], samples: int = 0,
         if not samples:
             cases.append(base)
             continue
-        nominal = study_from_dict(raw_study, None, base)
+        nominal = study_from_dict(raw_study, None, base).to_dict()  # every key, as study files spell it
         for _ in range(samples):
             case = dict(base)
             for key, frac in perturb:
                 section, _, name = key.partition(".")
-                value = getattr(getattr(nominal, section, None), name, None)
+                table = nominal.get(section)
+                if not isinstance(table, dict) or name not in table:
+                    known = (f"{section} has {', '.join(table)}" if isinstance(table, dict)
+                             else f"the sections are {', '.join(nominal)}")
+                    raise ConfigError(f"--perturb {key}: no such study key ({known})")
+                value = table[name]
                 if not isinstance(value, (int, float)) or isinstance(value, bool):
-                    raise ConfigError(f"--perturb {key}: not a numeric study key")
+                    raise ConfigError(f"--perturb {key} = {value!r}: not a number; only a numeric key can be "
+                                      "perturbed (give its values with --vary)")
                 drawn = float(value) * (1.0 + rng.uniform(-frac, frac))
                 if isinstance(value, int):  # an integer key (mpc.Np): the nearest integer
                     integer_keys.add(key)
@@ -175,8 +238,15 @@ def plan_sweep(raw_study: dict, vary: list[tuple[str, list]], samples: int = 0,
     notes = [f"--perturb {key}: an integer key, each draw rounded to the nearest integer" for key in
              sorted(integer_keys)]
     # Validate every case now: a bad key fails before any work is sent out.
-    for case in cases:
-        study_from_dict(raw_study, None, case)
+    for i, case in enumerate(cases):
+        try:
+            study_from_dict(raw_study, None, case)
+        except ConfigError as exc:
+            if not perturb:
+                raise
+            drawn = ", ".join(f"{k}={case[k]:.6g}" for k, _ in perturb)
+            raise ConfigError(f"{exc} (case {i}, drawn by --perturb: {drawn}; a smaller percentage keeps the "
+                              "draws valid)") from None
     return SweepPlan(keys=keys, cases=cases, grid_keys=[k for k, _ in vary], notes=notes)
 
 
@@ -218,15 +288,69 @@ def _task_error_text(exc: BaseException) -> str:
     return " ".join(text.split())
 
 
-def run_case(config, case_id: int, overrides: dict, controllers: list[str]) -> list[dict]:
+def run_case(config, case_id: int, overrides: dict, controllers: list[str], *, state: dict | None = None,
+             reuse: dict | None = None) -> list[dict]:
     """One case on a worker: a row per controller, each with its own outcome. Never raises.
 
     ``config`` is the case's resolved :class:`~mbctl.study.StudyConfig` with its robot text.
     A controller that cannot be built or run fails alone: the others keep their metrics.
     Output that C libraries print on the process's stdout (LAPACK's "On entry to ...")
-    goes to stderr, so the client's stdout stays clean when workers share it."""
+    goes to stderr, so the client's stdout stays clean when workers share it.
+    ``state`` (optional) is filled as the case runs (see :func:`_case_rows`); ``reuse``
+    is what consecutive cases share (default: this thread's)."""
+    state = _new_state() if state is None else state
     with _c_stdout_to_stderr():
-        return _run_case(config, case_id, overrides, controllers)
+        _run_case(config, controllers, state, _reuse_cache() if reuse is None else reuse)
+    return _case_rows(state, case_id, overrides, controllers)
+
+
+def _new_state() -> dict:
+    """What a case has so far: results (name -> RunResult), errors (name -> text), the
+    pre-flight analysis, and when it started."""
+    return {"results": {}, "errors": {}, "analysis": [], "t0": time.perf_counter()}
+
+
+def run_case_watched(config, case_id: int, overrides: dict, controllers: list[str],
+                     limit_s: float | None = None) -> tuple[list[dict], bool]:
+    """:func:`run_case` in a helper thread that this one watches (a Dask worker's task
+    with plugin controllers): a plugin call blocked outside Python past its limit, which
+    the watchdog cannot stop (:func:`mbctl.simulate.stuck_call`), is that controller's
+    failed outcome; its thread is abandoned, the controllers after it run in a new one.
+    Returns (rows, whether a thread was abandoned: the worker is to be restarted)."""
+    state, names, abandoned = _new_state(), list(controllers), False
+    reuse = _reuse_cache()
+    limit = limit_s or None
+    while names:
+        done = threading.Event()
+
+        def target(names=names, reuse=reuse):
+            try:
+                with limited(limit) if limit else contextlib.nullcontext():
+                    run_case(config, case_id, overrides, names, state=state, reuse=reuse)
+            finally:
+                done.set()
+
+        thread = threading.Thread(target=target, name=f"mbctl-case-{case_id}", daemon=True)
+        thread.start()
+        why = None
+        while not done.wait(0.1):
+            why = stuck_call(thread.ident)
+            if why:
+                break
+        if why is None:
+            break
+        # the thread is stuck in a plugin: given up (it dies with the worker's restart)
+        abandoned = True
+        current = next((n for n in names if plugin_of(n) and why.startswith(f"{plugin_of(n)}:")), None) or \
+            next((n for n in names if n not in state["results"]), None)  # the plugin the stuck call is of
+        if current is None:
+            break
+        state["errors"][current] = (f"{why}; its thread was abandoned and the Dask worker {_worker_address()} "
+                                    "is restarted")
+        names = [n for n in names if n not in state["results"] and n != current]
+        state = {**state, "results": dict(state["results"]), "errors": dict(state["errors"])}
+        reuse = _REUSE.cache = {}  # the stuck controller may be in it
+    return _case_rows(state, case_id, overrides, controllers), abandoned
 
 
 _REUSE = threading.local()  # per worker thread: what cases of the same controller side share
@@ -243,11 +367,20 @@ def _reuse_cache() -> dict:
     return cache
 
 
-def run_cases(batch: list, controllers: list[str]) -> list[dict]:
+RESTART = "_restart_worker"  # a row key: the worker that ran it is to be restarted
+
+
+def run_cases(batch: list, controllers: list[str], limit_s: float | None = None) -> list[dict]:
     """Several cases in one task: ``batch`` is [(config, case_id, overrides), ...]; the
-    rows of every case, each case with its own outcomes (see :func:`run_case`)."""
+    rows of every case, each case with its own outcomes (see :func:`run_case`).
+
+    With plugin controllers, off the main thread (a Dask worker), each case runs watched
+    (:func:`run_case_watched`; ``limit_s``: the time a plugin step may take, the sweeping
+    process's PLUGIN_STEP_LIMIT_S); a case whose plugin had to be abandoned marks its rows
+    with RESTART (the worker's address) for the client to restart that worker."""
     missing = [c for c in controllers if c not in CONTROLLERS]
     present = [c for c in controllers if c not in missing]
+    watch = any(plugin_of(c) for c in present) and threading.current_thread() is not threading.main_thread()
     why = {}
     if missing:  # a plugin installed where the sweep started, not on this worker: its rows fail
         where = _worker_address()
@@ -256,12 +389,22 @@ def run_cases(batch: list, controllers: list[str]) -> list[dict]:
             why[name] = (f"controller {name!r} is not installed on the Dask worker {where}: install its plugin "
                          "there (as where the sweep started) and restart the worker"
                          + (f" (there, {broken})" if broken else ""))
-    rows = []
+    rows, restart = [], False
     for config, case_id, overrides in batch:
-        done = {r["controller"]: r for r in (run_case(config, case_id, overrides, present) if present else [])}
+        if not present:
+            case_rows = []
+        elif watch:
+            case_rows, abandoned = run_case_watched(config, case_id, overrides, present, limit_s)
+            restart = restart or abandoned
+        else:
+            case_rows = run_case(config, case_id, overrides, present)
+        done = {r["controller"]: r for r in case_rows}
         for name in controllers:
             rows.append(done.get(name) or {"case": case_id, **overrides, "controller": name, "status": "failed",
                                            "error": why.get(name, "no result"), **dict.fromkeys(METRICS)})
+    if restart:
+        for row in rows:
+            row[RESTART] = _worker_address()
     return rows
 
 
@@ -274,22 +417,19 @@ def _worker_address() -> str:
         return "(this process)"
 
 
-def _run_case(config, case_id, overrides, controllers):
-    t_case = time.perf_counter()
-    results: dict = {}
-    errors: dict = {}
-    analysis: list = []
+def _run_case(config, controllers, state: dict, reuse: dict) -> None:
+    results, errors, analysis = state["results"], state["errors"], state["analysis"]
 
     def keep(name, res, _plant):
         results[name] = res
 
-    reuse = _reuse_cache()
     with contextlib.suppress(Exception):  # most recently used last (a bad config fails below)
         key = controller_side_key(config)
         if key in reuse:
             reuse[key] = reuse.pop(key)
     try:
-        simulate(config, controllers, on_result=keep, on_analysis=analysis.append, reuse=reuse)
+        simulate(config, controllers, on_result=keep, on_analysis=None if analysis else analysis.append,
+                 reuse=reuse)
     except BaseException as exc:  # noqa: BLE001 - a failing case must not take the sweep down
         if isinstance(exc, KeyboardInterrupt):
             raise
@@ -302,8 +442,13 @@ def _run_case(config, case_id, overrides, controllers):
                     simulate(config, [name], on_result=keep)
                 except Exception as exc_one:  # noqa: BLE001
                     errors[name] = _error_text(exc_one)
+
+
+def _case_rows(state: dict, case_id: int, overrides: dict, controllers: list[str]) -> list[dict]:
+    """A row per controller from what the case has (:func:`_new_state`)."""
+    results, errors, analysis = state["results"], state["errors"], state["analysis"]
     base = {"case": case_id, **overrides}
-    base["case_wall_s"] = time.perf_counter() - t_case  # the whole case on its worker: set-up and every run
+    base["case_wall_s"] = time.perf_counter() - state["t0"]  # the whole case on its worker: set-up and every run
     a = analysis[0] if analysis else None  # the case's pre-flight closed-loop analysis
     base["stable"] = None if a is None else a.status == "stable"  # marginal is not stable
     base["growth_rate_per_s"] = None if a is None else _finite_or_none(a.growth_rate_per_s)
@@ -341,45 +486,6 @@ def _finite_or_none(value):
     if isinstance(value, np.integer):
         return int(value)
     return value
-
-
-_redirect_lock = threading.Lock()
-_redirect_depth = 0
-_redirect_saved: int | None = None
-
-
-def _flush_c_stdio() -> None:
-    with contextlib.suppress(Exception):
-        import ctypes
-
-        ctypes.CDLL(None).fflush(None)
-
-
-@contextlib.contextmanager
-def _c_stdout_to_stderr():
-    """Point file descriptor 1 at 2 while a case runs (thread-safe, nestable)."""
-    global _redirect_depth, _redirect_saved
-    with _redirect_lock:
-        if _redirect_depth == 0:
-            try:
-                sys.stdout.flush()
-                _redirect_saved = os.dup(1)
-                os.dup2(2, 1)
-            except (OSError, ValueError, AttributeError):  # no real fds: nothing to guard
-                _redirect_saved = None
-        _redirect_depth += 1
-    try:
-        yield
-    finally:
-        with _redirect_lock:
-            _redirect_depth -= 1
-            if _redirect_depth == 0 and _redirect_saved is not None:
-                with contextlib.suppress(OSError, ValueError, AttributeError):
-                    sys.stdout.flush()
-                _flush_c_stdio()  # C's buffered printf output leaves while fd 1 is still fd 2
-                os.dup2(_redirect_saved, 1)
-                os.close(_redirect_saved)
-                _redirect_saved = None
 
 
 @dataclass
@@ -455,6 +561,67 @@ def check_scheduler(address: str, timeout: float = 5.0) -> str:
         raise ConfigError(f"--scheduler {address}: the server there is not a Dask scheduler "
                           "(start one with `dask scheduler`)")
     return f"tcp://{rest}"
+
+
+FROZEN_MIN_S = 30.0  # a worker silent this long (or 3 --timeout, if longer) is removed [s]
+
+
+class _FrozenWorkers:
+    """Workers that stopped answering the scheduler (no heartbeat: a process stopped with
+    SIGSTOP, or a plugin's step holding the interpreter in C code).
+    Dask itself would wait its worker-ttl (5 min) for each; a worker whose ``last_seen``
+    has not moved for FROZEN_MIN_S (or 3 ``timeout``) of this process's clock is removed
+    from the scheduler, and Dask runs its cases on the other workers (a case that freezes
+    every worker it runs on fails, naming the last one)."""
+
+    def __init__(self, client, timeout: float):
+        self.client, self.timeout = client, timeout
+        self.after = max(FROZEN_MIN_S, 3 * timeout)
+        self.last: dict = {}  # address -> (last_seen as the scheduler says, when it last moved here)
+        self.removed: set = set()
+        self.next = 0.0
+
+    def check(self, now: float) -> None:
+        if now < self.next:
+            return
+        self.next = now + max(POLL_S, self.after / 10)
+        try:  # a bounded question (the scheduler answered the one before it)
+            info = self.client.sync(self.client._update_scheduler_info, n_workers=-1, callback_timeout=self.timeout)
+        except Exception:  # noqa: BLE001 - the next poll's own question names a lost scheduler
+            return
+        try:
+            workers = dict(info["workers"])  # a SchedulerInfo (a mapping)
+        except (KeyError, TypeError):
+            return
+        for address, w in workers.items():
+            seen = w.get("last_seen")
+            old = self.last.get(address)
+            if old is None or old[0] != seen:
+                self.last[address] = (seen, now)
+            elif now - old[1] > self.after and address not in self.removed:
+                self.removed.add(address)
+                self._remove(address)
+        for address in [a for a in self.last if a not in workers]:
+            del self.last[address]
+
+    def _remove(self, address: str) -> None:
+        async def remove(address, dask_scheduler=None):  # runs on the scheduler (pickled by value)
+            import inspect
+
+            out = dask_scheduler.remove_worker(address, stimulus_id="mbctl-frozen-worker", close=True)
+            return await out if inspect.isawaitable(out) else out
+
+        threading.Thread(target=lambda: self._quietly(remove, address), daemon=True,
+                         name="mbctl-dask-remove").start()
+
+    def _quietly(self, fn, address) -> None:
+        with contextlib.suppress(Exception):
+            self.client.run_on_scheduler(fn, address)
+
+
+def _restart_quietly(client, address: str, timeout: float) -> None:
+    with contextlib.suppress(Exception):
+        client.restart_workers([address], timeout=max(timeout, 30.0), raise_for_error=False)
 
 
 def _close_quietly(client) -> None:
@@ -570,10 +737,11 @@ def run_sweep(raw_study: dict, source: str, plan: SweepPlan, controllers: list[s
         # consecutive cases of the same controller side share) that shrink towards the
         # end, so that the workers finish together (batch_sizes).
         items = [(cfg, i, case) for i, (cfg, case) in enumerate(zip(configs, plan.cases))]
+        limit = closed_loop.PLUGIN_STEP_LIMIT_S  # this process's, sent with every task
         futures, j = {}, 0
         for size in batch_sizes(len(items), n_workers):
             batch = items[j : j + size]
-            futures[client.submit(run_cases, batch, controllers, pure=False)] = [it[1] for it in batch]
+            futures[client.submit(run_cases, batch, controllers, limit, pure=False)] = [it[1] for it in batch]
             j += size
         rows = []
         done = 0
@@ -585,8 +753,23 @@ def run_sweep(raw_study: dict, source: str, plan: SweepPlan, controllers: list[s
 
         finished: set = set()
 
+        restarted: set = set()
+
+        def restart(address) -> None:
+            """A worker whose task had to abandon a thread stuck in a plugin: restarted
+            (by its nanny; one without a nanny is shut down), in the background."""
+            if address in restarted:
+                return
+            restarted.add(address)
+            threading.Thread(target=lambda: _restart_quietly(client, address, timeout), daemon=True,
+                             name="mbctl-dask-restart").start()
+
         def finish(fut, fut_rows) -> None:
             nonlocal done
+            for row in fut_rows:
+                address = row.pop(RESTART, None)
+                if address:
+                    restart(address)
             finished.add(fut)
             rows.extend(fut_rows)
             done += len(futures[fut])
@@ -598,6 +781,8 @@ def run_sweep(raw_study: dict, source: str, plan: SweepPlan, controllers: list[s
         def failed_rows(fut, text):
             return [{"case": i, **plan.cases[i], "controller": c, "status": "failed", "error": text}
                     for i in futures[fut] for c in controllers]
+
+        frozen = _FrozenWorkers(client, timeout)
 
         while not pending.is_empty():
             # polled, so that a Ctrl-C stops the wait at once (a blocking wait defers it),
@@ -630,6 +815,7 @@ def run_sweep(raw_study: dict, source: str, plan: SweepPlan, controllers: list[s
             if workers:
                 seen |= set(workers)
                 alone_since = None
+                frozen.check(now)
                 continue
             alone_since = alone_since or now
             if now - alone_since < max(timeout, 2 * POLL_S):
@@ -743,9 +929,11 @@ def summarize(result: SweepResult, metric: str = "e_rms_mm") -> list[tuple]:
     return out
 
 
-def plot_sweep(result: SweepResult, path: Path, metrics=("e_max_mm", "e_rms_mm", "tau_rms_nm")) -> Path | None:
+def plot_sweep(result: SweepResult, path: Path, metrics=("e_max_mm", "e_rms_mm", "tau_rms_nm"),
+               effort: str = "N m") -> Path | None:
     """Each metric against the first varied key, one line per controller (Monte Carlo
-    draws are shown as points)."""
+    draws are shown as points). ``effort``: the inputs' unit (N m, or N for a prismatic
+    joint's force) that the torque metrics are in."""
     if not result.keys:
         return None
     from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -775,7 +963,7 @@ def plot_sweep(result: SweepResult, path: Path, metrics=("e_max_mm", "e_rms_mm",
             (line,) = ax.plot(ux, means, marker="o", label=ctrl)
             if ux.size < xs.size:
                 ax.plot(xs[order], ys[order], ".", alpha=0.35, color=line.get_color())
-        ax.set_ylabel(metric.replace("_mm", " [mm]").replace("_nm", " [N m]"))
+        ax.set_ylabel(metric.replace("_mm", " [mm]").replace("_nm", f" [{effort}]"))
         ax.grid(alpha=0.3)
         if ax.get_legend_handles_labels()[0]:  # no line when every case failed
             ax.legend()

@@ -8,6 +8,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -43,7 +44,8 @@ def _one_line_error(res, *needles):
 
 
 def _digest(d: Path) -> dict:
-    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(d.iterdir())}
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() if p.is_file() else "a folder"
+            for p in sorted(d.iterdir())}
 
 
 def _study_file(tmp: Path, controllers=("std",), duration=0.05) -> Path:
@@ -180,7 +182,9 @@ def test_a_report_that_fails_half_way_leaves_the_run_whole(finished, tmp_path, m
     assert not list(tmp_path.glob(".run.tmp-*"))
 
 
-def _damage(out: Path, summary=None, arrays=None, name="std"):
+def _damage(out: Path, summary=None, arrays=None, name="std", files=None):
+    if files is not None:
+        files(out)
     if summary is not None:
         s = json.loads((out / "summary.json").read_text())
         summary(s)
@@ -202,12 +206,37 @@ DAMAGES = [
      "of 300 characters; expected at most 200 bytes"),
     (dict(summary=lambda s: s["controllers"].update({"a\nb": s["controllers"]["std"]})), "control character"),
     (dict(summary=lambda s: s["controllers"]["std"].update(e_rms_mm=[1, 2])), "controllers.std.e_rms_mm = [1, 2]"),
-    (dict(summary=lambda s: s.update(controllers=[])), "lists no controllers"),
+    (dict(summary=lambda s: s.update(controllers={})), "lists no controllers"),
     (dict(arrays=lambda d: d.update(t=d["t"][:-5])), "std.npz r has 50 rows; t has 45"),
     (dict(arrays=lambda d: d.update(r=np.zeros((50, 1, 2)))), "std.npz r has shape (50, 1, 2)"),
     (dict(arrays=lambda d: d.update(y=np.array(["a"] * 50))), "std.npz y has shape (50,) and dtype <U1"),
     (dict(arrays=lambda d: d.update(passive=np.array([7]))), "std.npz passive [7] names joints outside"),
     (dict(arrays=lambda d: d.update(tau=np.zeros((50, 3)))), "erd.npz has 1 inputs; std.npz has 3"),
+]
+
+
+def _replace_by_a_folder(path: Path) -> None:
+    path.unlink()
+    path.mkdir()
+
+
+# Issue 20's second set: other damaged fields of the same kinds (types, shapes, names)
+DAMAGES_2 = [
+    (dict(summary=lambda s: s.update(controllers=["std", "erd"])),
+     'controllers = ["std", "erd"]; expected an object of controller name -> metrics'),
+    (dict(summary=lambda s: s["controllers"]["std"].update(status=3)), "controllers.std.status = 3; expected a string"),
+    (dict(summary=lambda s: s.update(analysis={"status": 5})), 'analysis.status = 5; expected "stable", "marginal"'),
+    (dict(summary=lambda s: s.update(study="\u202eevil")), "summary.json study = '\\u202eevil'; expected a printable"),
+    (dict(summary=lambda s: s["controllers"]["std"].update(rest_s="long")), "controllers.std.rest_s = 'long'"),
+    (dict(summary=lambda s: s["controllers"]["std"].update(passive_swing_rad="x")), "passive_swing_rad = 'x'"),
+    (dict(summary=lambda s: s.update(effort_units=["N m", "N"])), "effort_units has 2 units; the run has 1 inputs"),
+    (dict(summary=lambda s: s.update(joint_units="rad")), "summary.json joint_units = 'rad'"),
+    (dict(arrays=lambda d: d["t"].__setitem__(3, np.nan)), "std.npz t is not finite and increasing"),
+    (dict(arrays=lambda d: d.update(t=d["t"][::-1].copy())), "std.npz t is not finite and increasing"),
+    (dict(arrays=lambda d: d.update(band=np.array([np.nan, 1.0]))), "std.npz band has 2 values; expected one"),
+    (dict(arrays=lambda d: d.update(joint_names=np.array(["a"]))), "std.npz joint_names has 1 names; q has 2"),
+    (dict(files=lambda out: _replace_by_a_folder(out / "std.npz")), "std.npz is not a file"),
+    (dict(files=lambda out: _replace_by_a_folder(out / "summary.json")), "summary.json is not a file"),
 ]
 
 
@@ -219,6 +248,23 @@ def test_report_and_view_refuse_a_damaged_run_naming_the_field_before_writing(fi
     for cmd in ("report", "view"):
         _one_line_error(runner.invoke(app, [cmd, str(out)]), str(out), needle)
         assert _digest(out) == before, cmd
+
+
+@pytest.mark.parametrize("damage, needle", DAMAGES_2)
+def test_report_and_view_refuse_a_second_set_of_damages(finished, tmp_path, damage, needle):
+    test_report_and_view_refuse_a_damaged_run_naming_the_field_before_writing(finished, tmp_path, damage, needle)
+
+
+def test_a_run_with_no_step_and_a_rest_window_is_reported(finished, tmp_path):
+    """Every controller failed before its first step (t empty), yet the metrics name a
+    rest window: the report is written, no traceback (it was an IndexError)."""
+    out = _copy(finished, tmp_path)
+    for name in ("std", "erd"):
+        _damage(out, arrays=lambda d: d.update({k: d[k][:0] for k in ("t", "r", "y", "tau", "q", "y_meas", "u_cmd",
+                                                                         "q_meas", "v", "v_est")}), name=name)
+    res = runner.invoke(app, ["report", str(out)])
+    assert res.exit_code == 0 and "Traceback" not in res.output, res.output
+    assert (out / "report.md").is_file()
 
 
 json_values = st.one_of(st.none(), st.booleans(), st.integers(-3, 10**6), st.floats(allow_nan=False),
@@ -268,6 +314,30 @@ def test_a_symlink_loop_is_named(tmp_path):
     _one_line_error(runner.invoke(app, ["report", str(loop)]), "cannot read it")
     _one_line_error(runner.invoke(app, ["study", str(_study_file(tmp_path)), "--no-record",
                                         "--out", str(loop / "x")]), "symbolic link loop")
+
+
+@pytest.mark.parametrize("target", ["nowhere", "a_file", "a_run"])
+def test_an_out_that_is_a_symbolic_link_is_refused_and_left_as_it_is(finished, tmp_path, target):
+    """Issue 20's second set: --out (or report's run) a symbolic link, dangling, to a file
+    or to a run: a run replaces its directory as a whole, which would have replaced the
+    link (a dangling one was replaced by a new run without a word)."""
+    link = tmp_path / "link"
+    to = {"nowhere": tmp_path / "missing" / "x", "a_file": _study_file(tmp_path), "a_run": finished}[target]
+    link.symlink_to(to)
+    for args in (["study", str(_study_file(tmp_path)), "--no-record", "-q", "--out", str(link)],
+                 ["sweep", str(_study_file(tmp_path)), "--vary", "plant.payload_scale=1", "--out", str(link)],
+                 ["tune", str(_study_file(tmp_path)), "--out", str(link)],
+                 *([["report", str(link)]] if target == "a_run" else [])):
+        _one_line_error(runner.invoke(app, args), f"{link}: is a symbolic link (to {to}", "choose a directory")
+        assert link.is_symlink() and os.readlink(link) == str(to)
+    assert not (tmp_path / "missing").exists()
+
+
+def test_report_on_a_sweep_run_says_what_it_holds(tmp_path):
+    out = tmp_path / "sw"
+    out.mkdir()
+    (out / "sweep.json").write_text('{"kind": "sweep", "complete": true}')
+    _one_line_error(runner.invoke(app, ["report", str(out)]), "it holds a sweep run (sweep.json), not a study's")
 
 
 # ------------------------------------------------------------------ interrupted studies (issue 17)
@@ -359,6 +429,30 @@ def test_plans_that_make_no_sense_are_refused(call, needle):
     assert needle in str(info.value) and "\n" not in str(info.value)
 
 
+@pytest.mark.parametrize("call, needle", [  # issue 20's second set of plans
+    (lambda: plan_sweep(RAW, [parse_vary("plant.payload_scale=1,1.0")]),
+     "--vary plant.payload_scale: the value 1.0 is given twice (two identical cases)"),
+    (lambda: plan_sweep(RAW, [parse_vary("mpc.solver=daqp,proxsuite,daqp")]), "the value 'daqp' is given twice"),
+    (lambda: plan_sweep(RAW, [], samples=2, perturb=[parse_perturb("mpc.band=±10%")]),
+     "--perturb mpc.band: no such study key (mpc has Np, Nc, "),
+    (lambda: plan_sweep(RAW, [], samples=2, perturb=[parse_perturb("nope.x=±10%")]),
+     "--perturb nope.x: no such study key (the sections are study, "),
+    (lambda: plan_sweep(RAW, [], samples=2, perturb=[parse_perturb("mpc.solver=±10%")]),
+     "--perturb mpc.solver = 'auto': not a number"),
+    (lambda: plan_sweep(RAW, [], samples=4, perturb=[parse_perturb("study.ts=±300%")], seed=0),
+     "drawn by --perturb: study.ts="),
+])
+def test_a_second_set_of_plans_that_make_no_sense(call, needle):
+    test_plans_that_make_no_sense_are_refused(call, needle)
+
+
+def test_study_ts_can_be_perturbed():
+    """study.ts had been "not a numeric study key" (looked up as config.study.ts)."""
+    plan = plan_sweep(RAW, [], samples=3, perturb=[parse_perturb("study.ts=±20%")], seed=2)
+    assert len({c["study.ts"] for c in plan.cases}) == 3
+    assert all(0.0008 <= c["study.ts"] <= 0.0012 for c in plan.cases)
+
+
 def test_an_integer_key_perturbed_is_rounded_and_said_so():
     plan = plan_sweep(RAW, [], samples=6, perturb=[parse_perturb("mpc.Np=±10%")], seed=1)
     values = [c["mpc.Np"] for c in plan.cases]
@@ -372,8 +466,31 @@ def test_a_large_grid_asks_for_yes_with_its_size_and_an_estimate(tmp_path):
     res = runner.invoke(app, ["sweep", str(study), "--vary", "mpc.R=" + ",".join(str(1 + i) for i in range(900)),
                               "--vary", "mpc.Np=" + ",".join(str(10 + i) for i in range(900)),
                               "--out", str(tmp_path / "o")])
-    line = _one_line_error(res, "the sweep has 810000 cases", "roughly", "add --yes to run it")
-    assert time.monotonic() - t0 < 10 and not (tmp_path / "o").exists(), line
+    line = _one_line_error(res, "the sweep has 810000 cases", "about", "add --yes to run it")
+    assert time.monotonic() - t0 < 20 and not (tmp_path / "o").exists(), line
+    # the estimate is measured on the nominal study, and says its basis (issue 20)
+    m = re.search(r"(\d+) runs of (\d+) steps, about ([\d.]+) (h|min|s) on (\d+) workers \(measured here on the "
+                  r"nominal study: ([\d.e-]+) ms a step of std, .*?([\d.]+) s to build a case, at load [\d.]+\)", line)
+    assert m, line
+    assert int(m[1]) == 810000 and float(m[6]) > 0  # one controller (std)
+
+
+def test_the_estimate_scales_what_it_measured(tmp_path):
+    """estimate_wall's figure is its measured step cost and build time scaled to the
+    sweep: (cases x steps x step cost + builds x build time) / workers."""
+    from mbctl.study import study_from_dict
+    from mbctl.sweep import changes_controllers, estimate_wall
+
+    config = study_from_dict({"study": {"robot": str(TWOLINK), "duration": 0.05}}, None)
+    text = estimate_wall(config, ["std"], 10**6, False, 2)
+    m = re.search(r"1000000 runs of 50 steps, about ([\d.]+) (h|min|s) on 2 workers \(measured here on the nominal "
+                  r"study: ([\d.e-]+) ms a step of std, ([\d.]+) s to build on each worker", text)
+    assert m, text
+    seconds = float(m[1]) * {"h": 3600, "min": 60, "s": 1}[m[2]]
+    expected = (10**6 * 50 * float(m[3]) * 1e-3 + 2 * float(m[4])) / 2
+    assert abs(seconds - expected) <= 0.15 * expected + 60, (seconds, expected, text)
+    assert [changes_controllers(k) for k in ("plant.payload_scale", "sensors.encoder_ppr", "sensors.speed_filter_hz",
+                                              "mpc.Np", "study.q0")] == [False, True, False, True, True]
 
 
 @pytest.mark.parametrize("option", [["--swing-bound", "inf"], ["--swing-bound", "nan"], ["--std-ratio", "-1"]])
