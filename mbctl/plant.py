@@ -447,7 +447,7 @@ class Plant:
         W = self._W
         # per stage: (state x_i, q_i, v_i, a_i, k_i = [v_i; a_i]); all views of W
         self._stages = tuple((W[i, : 2 * n], W[i, :n], W[i, n : 2 * n], W[i, 2 * n :], W[i, n:]) for i in range(4))
-        # the numpy path: every stage one matrix product on Z (see _stage_maps)
+        # the numpy path: every stage one matrix product on Z (see mbctl.integrators.RK4.stage_maps)
         self._B[ONE] = 1.0
         self._Z = self._B[ONE : L.u + n_in]
         self._u = self._B[L.u : L.u + n_in]  # the clipped command [N m]
