@@ -224,20 +224,12 @@ class Robot:
         """The controlled outputs y(q) [m]: world coordinates of the output frames.
 
         Only the output frames are placed (not every frame); ``out`` receives the result
-        without allocation, as the control loop needs."""
-        import pinocchio as pin
-
+        without allocation (the control loop binds :meth:`output_writer` once instead)."""
         if data is None:
             data = self.new_data()
         if out is None:
             out = np.empty(self.n_out)
-        model = self.model
-        pin.forwardKinematics(model, data, q if isinstance(q, np.ndarray) else np.asarray(q, float))
-        place = pin.updateFramePlacement
-        for f, pairs in self._output_frames:
-            t = place(model, data, f).translation
-            for j, a in pairs:
-                out[j] = t[a]
+        self.output_writer(data, out)(q if isinstance(q, np.ndarray) else np.asarray(q, float))
         return out
 
     def output_writer(self, data, out: np.ndarray):
@@ -265,17 +257,12 @@ class Robot:
 
     def outputs_along(self, Q: np.ndarray) -> np.ndarray:
         """y(q) for every row of ``Q`` (steps x n) [m]: :meth:`outputs`, row by row."""
-        import pinocchio as pin
-
-        data = self.new_data()
         out = np.empty((Q.shape[0], self.n_out))
-        model, fk, place, frames = self.model, pin.forwardKinematics, pin.updateFramePlacement, self._output_frames
+        y = np.empty(self.n_out)
+        write = self.output_writer(self.new_data(), y)
         for q, row in zip(np.asarray(Q, float), out):
-            fk(model, data, q)
-            for f, pairs in frames:
-                t = place(model, data, f).translation
-                for j, a in pairs:
-                    row[j] = t[a]
+            write(q)
+            row[:] = y
         return out
 
     def frame_positions(self, Q: np.ndarray, frame_id: int) -> np.ndarray:

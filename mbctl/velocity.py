@@ -62,6 +62,7 @@ class VelocityState:
         self._Cq = lm.Cd[:, :n].copy()
         self._y0 = lm.y0
         self._robot, self._data = lm.robot, lm.robot.new_data()
+        self._write_y = None  # Robot.output_writer into y, bound at the first measurement
         self.y = self.x[2 * n : 2 * n + n_out]  # y(k) is written straight into x
         # fixed views for the step (a slice costs per call otherwise)
         self._xd_q, self._xd_v, self._x_d = self.xd[:n], self.xd[n:], self.x[: 2 * n]
@@ -94,7 +95,9 @@ class VelocityState:
         compiled loop's per-step call), the same numbers; it returns nothing."""
         if self.linear_output:
             return self.measure_output
-        return self._robot.output_writer(self._data, self.y)
+        if self._write_y is None:
+            self._write_y = self._robot.output_writer(self._data, self.y)
+        return self._write_y
 
     def measure_output(self, q_meas: np.ndarray) -> np.ndarray:
         """y(k) [m] from the joint angles, written into the state x(k)."""
@@ -103,7 +106,7 @@ class VelocityState:
             np.dot(self._Cq, self._xd_q, out=y)
             y += self._y0
         else:
-            self._robot.outputs(q_meas, self._data, y)
+            (self._write_y or self.output_writer())(q_meas)
         return y
 
 
