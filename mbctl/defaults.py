@@ -9,7 +9,8 @@
 - **Reference.** A quintic rest-to-rest move of every output, centred on the outputs at
   q0, of total travel ``TRAVEL_FRACTION`` of the arm's reach (the summed distances from
   the first joint through every joint to the first output frame), shared equally among the
-  outputs. It lasts ``MOVE_PERIODS`` periods of the slowest vibration mode (within
+  outputs, shrunk if needed so that holding either end needs at most ``HOLD_FRACTION`` of
+  the effort limit (gravity on an upright or a hanging arm). It lasts ``MOVE_PERIODS`` periods of the slowest vibration mode (within
   ``MOVE_TIME_RANGE``), and is followed by a rest of ``REST_PERIODS`` such periods (at
   least ``MIN_REST`` s, at most ``MAX_REST`` s), long enough to see a passive joint swing.
 - **The design** (:mod:`mbctl.rules`: the horizon rule, the weight scaling, the speed
@@ -19,14 +20,27 @@
   ``rules.SPEED_ESTIMATES``; the first candidate that meets every acceptance rule of
   :func:`mbctl.rules.linear_unmet` is taken (within ``FIRST_PASS_BUDGET_S`` s of wall time).
 - **When none does**, a second pass (a bounded automatic tune on the linear analysis, its
-  budget ``SECOND_PASS_BUDGET_S`` s printed): Nc in ``SECOND_NC``, a coarser rho grid
-  widened by ``R_ABSOLUTE_DECADES`` decades below it (the upright arms want R far below
-  the squared horizon sum, which their unstable pole inflates), the passive-speed weight
-  and the passive-angle weight (first on an arm with an unstable open-loop pole, which it
-  balances as LQR does, last on the others) at ``PASSIVE_FACTORS`` of their
-  arm scales (:func:`mbctl.rules.passive_weight_scale`,
-  :func:`mbctl.rules.passive_angle_weight_scale`), and the speed estimates plus a
-  low-noise Kalman filter. The first candidate meeting every rule is taken.
+  budget ``SECOND_PASS_BUDGET_S`` s printed): a coordinate search (one key at a time, in
+  the order ``SEARCH_AXES``, each key's best value kept, until a candidate meets every rule
+  or no key improves :func:`mbctl.rules.shortfall`). It starts from the nearest first-pass
+  candidate and, on an arm with an unstable open-loop pole, first from a balancing seed: the
+  longest horizon, Nc the first of :func:`mbctl.rules.control_horizons` (a fraction of that
+  pole's time constant) and the low-noise Kalman filter ``rules.BALANCE_ESTIMATE``. The
+  keys: Np of the rules' horizons; Nc 1 or :func:`mbctl.rules.control_horizons`; rho of
+  ``SECOND_RHO`` and ``R_ABSOLUTE_DECADES`` decades below it; the passive-speed weight at
+  ``PASSIVE_FACTORS`` (up to 100) of its arm scale (:func:`mbctl.rules.passive_weight_scale`);
+  the passive-angle weight at ``ANGLE_FACTORS`` of its own
+  (:func:`mbctl.rules.passive_angle_weight_scale`; in the velocity form it is fed back
+  integrated, u(k) = u(k-1) - K_o q_p - ..., and on the upright pendubot every design with
+  it grew at +1.4 to +2.1 /s, so it is searched last); every speed estimate of
+  ``rules.SPEED_ESTIMATES`` and ``rules.SECOND_ESTIMATES``.
+- **The polish.** The first candidate that meets the rules is the least aggressive one that
+  does (its decay near ``rules.MIN_DECAY``). From it, a coordinate search over
+  ``POLISH_AXES`` (within ``POLISH_BUDGET_S`` s) keeps the design that meets every rule and
+  decays fastest (each move at least ``POLISH_GAIN`` faster, its quantisation torque and
+  angle at most the start's or ``POLISH_QUANT_SHARE`` of their bounds): a loop that settles faster
+  tracks better (finger_edu: -0.62 /s and erd/std 0.30 before, -6.5 /s and 0.09 after, on
+  the plant). ``mbctl tune``, which searches that space itself, gets the design unpolished.
 - **When no candidate meets the rules**, the design returned is the one nearest to them
   (:func:`mbctl.rules.shortfall`), marked as failing: ``mbctl study`` then stops with exit
   status 1 and one message naming each unmet rule, the best value found and the command to
@@ -37,6 +51,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 import time
 from dataclasses import dataclass, field
@@ -58,6 +73,12 @@ TRAVEL_FRACTION = 0.2  # total travel of the outputs / reach [-]
 MOVE_PERIODS = 10.0  # move time in periods of the slowest vibration mode [-]
 MOVE_TIME_RANGE = (1.0, 5.0)  # [s]
 REST_PERIODS = 5.0
+# Holding either end of the move may need at most this share of the effort limit, above
+# the torque that holds q0: a fifth is the torque RMS bound of issue 17's rules, and half
+# of it stays for the move and the balance. Measured on the upright pendubot: 20 % of the
+# reach (0.6 m) needs 4.4 N m (22 % of its 20 N m) to hold each end, and every design
+# found ran at 19.5-20.6 % RMS torque.
+HOLD_FRACTION = 0.1
 MIN_REST = 0.5  # [s]
 # An open-loop mode of the driven joints (no spring: the motors hold them in closed loop)
 # can be very slow: the UR5 with three inputs (robots/ur5_3in.toml) has one at 0.068 Hz,
@@ -65,11 +86,24 @@ MIN_REST = 0.5  # [s]
 MAX_REST = 5.0  # [s]
 FIRST_PASS_BUDGET_S = 60.0  # wall-time budget of the first pass [s]
 SECOND_PASS_BUDGET_S = 90.0  # wall-time budget of the second pass [s]
-SECOND_NC = (4,)
 SECOND_RHO = (1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0)
 R_ABSOLUTE_DECADES = 6  # the second pass also tries rho down to 10^-6 of SECOND_RHO[0]
-PASSIVE_FACTORS = (0.0, 0.1, 1.0)
-SECOND_ESTIMATES = (("kalman", 5.0), ("kalman", 1.0), ("differentiator", 20.0))
+# the passive-speed weight / its arm scale: up to 100, what the UR5's stiff elbow needed
+# (Np 875, Nc 20: -0.54 /s; at 10 it decayed at 0.35 /s at best)
+PASSIVE_FACTORS = (0.0, 0.1, 1.0, 10.0, 100.0)
+ANGLE_FACTORS = (0.0, 0.1, 1.0)  # the passive-angle weight / its arm scale
+# the second pass's coordinate search: one key at a time, in this order
+SEARCH_AXES = ("Nc", "pw", "est", "rho", "Np", "pa")
+SEARCH_ORDER = ("Np", "Nc", "rho", "est", "pw", "pa")  # a candidate's keys, as trial_of takes them
+# the polish of a design that meets the rules: the keys it varies, its budget, and the
+# relative gain in decay rate a move must bring
+POLISH_AXES = ("Nc", "est", "rho", "pw")
+POLISH_BUDGET_S = 20.0
+POLISH_GAIN = 0.05
+# a move of the polish keeps the quantisation torque and angle at most the start's, or this
+# share of their bounds: faster decay bought with encoder noise tracked worse on the plant
+# (the upright pendubot: -1.36 -> -1.45 /s, quantisation 0.8 -> 2.8 %, erd/std 0.27 -> 0.37)
+POLISH_QUANT_SHARE = 0.5
 # kept for the names other modules import
 MIN_DECAY = rules.MIN_DECAY
 QUANT_PCT = rules.QUANT_PCT
@@ -110,7 +144,7 @@ def derived_reference(robot, lm) -> dict:
     lo, hi = MOVE_TIME_RANGE
     move = float(np.clip(MOVE_PERIODS * period, lo, hi))
     rest = float(np.clip(REST_PERIODS * period, MIN_REST, MAX_REST))
-    half = 0.5 * TRAVEL_FRACTION * reach(robot, lm.q0) / np.sqrt(lm.n_out)
+    half = hold_limited_half_travel(robot, lm, 0.5 * TRAVEL_FRACTION * reach(robot, lm.q0) / np.sqrt(lm.n_out))
     y0 = lm.y0
     start = [float(round(v, 6)) for v in y0 - half]
     stop = [float(round(v, 6)) for v in y0 + half]
@@ -121,6 +155,34 @@ def derived_reference(robot, lm) -> dict:
         "move_time": round(move, 3),
         "rest_time": round(rest, 3),
     }
+
+
+def hold_torque_share(robot, lm, half: float) -> float:
+    """The largest share of an effort limit [-] that holding the outputs at y0 -+ ``half``
+    (static poses, passive joints in balance) needs above the torque that holds q0."""
+    effort = np.asarray(robot.effort_limit, float)
+    u_q0, _ = robot.static_residual(lm.q0)
+    share = 0.0
+    for sign in (-1.0, 1.0):
+        q = robot.pose_for_output(lm.y0 + sign * half, lm.q0)
+        u, _ = robot.static_residual(q)
+        share = max(share, float(np.max(np.abs(u - u_q0) / effort)))
+    return share
+
+
+def hold_limited_half_travel(robot, lm, half: float) -> float:
+    """``half`` [m], shrunk (if needed) until holding either end needs at most
+    ``HOLD_FRACTION`` of the effort limit (:func:`hold_torque_share`); an end that no
+    static pose reaches is left to the study's own check."""
+    for _ in range(4):
+        try:
+            share = hold_torque_share(robot, lm, half)
+        except MbctlError:
+            return half
+        if share <= HOLD_FRACTION * (1 + 1e-3):
+            return half
+        half *= 0.98 * HOLD_FRACTION / share  # the holding torque is nearly linear in the travel
+    return half
 
 
 def derive_study(robot_spec: str, sidecar: str | None, overrides: dict | None = None) -> dict:
@@ -158,6 +220,11 @@ def derive_design(robot_spec: str, sidecar: str | None, overrides: dict | None =
     lm = linearize(robot, base.q0, base.ts, find_equilibrium=base.find_equilibrium)
     if overrides.get("reference.kind", "quintic") == "quintic":  # --set reference.* applies on top
         raw["reference"] = derived_reference(robot, lm)
+    stuck = rules.unstabilisable_poles(lm)
+    if stuck and not ("mpc.Np" in design or "mpc.R" in design):  # no design can: say so at once
+        d = Design(raw=raw, robot_spec=robot_spec, overrides=overrides, wall_s=time.perf_counter() - t0)
+        d.unmet = [rules.Unmet("stabilisable", max(p.real for p in stuck), 0.0)]
+        return d
     vf = VelocityForm(lm)
     n_sign = final_sign_step(horizon_sum(vf, int(round(2.0 / base.ts))))
     fixed_np = "mpc.Np" in design
@@ -190,8 +257,29 @@ def derive_design(robot_spec: str, sidecar: str | None, overrides: dict | None =
                 trial.setdefault(section, {}).update(table)
         return trial
 
-    def judge(trial) -> bool:
+    def judge(trial, cand=None) -> bool:
         """Analyse one candidate; True when it meets every rule."""
+        return score_of(trial, cand) == 0.0
+
+    effort = np.asarray(robot.effort_limit, float)
+    resolution = base.sensors.resolutions(robot)
+
+    def below_floor(trial) -> bool:
+        """True when every input's R is under rules.r_floor (a one-count tip error alone
+        would ask for moves above the quantisation rule): not worth an analysis."""
+        mpc = trial.get("mpc", {})
+        if fixed_r or "R" not in mpc:
+            return False
+        Np, Nc = mpc.get("Np", base.mpc.Np), mpc.get("Nc", 1)
+        floor = rules.r_floor(lm, resolution, effort, base.mpc.Q, Np, Nc)
+        return bool(np.all(np.broadcast_to(np.asarray(mpc["R"], float), floor.shape) < floor))
+
+    def score_of(trial, cand=None) -> float:
+        """The candidate's rules.shortfall (0: it meets every rule; inf: it cannot be built,
+        or its R is under the floor)."""
+        if below_floor(trial):
+            state["skipped"] = state.get("skipped", 0) + 1
+            return math.inf
         state["tried"] += 1
         try:
             config = study_from_dict(trial, None, design)
@@ -199,11 +287,15 @@ def derive_design(robot_spec: str, sidecar: str | None, overrides: dict | None =
             state["prepared"] = state["prepared"] or prepare(config)
             res = analyze_candidate(config, state["prepared"], state["ctrls"])
         except (MbctlError, np.linalg.LinAlgError):  # a candidate that cannot be built
-            return False
+            return math.inf
         score = rules.shortfall(res)
+        state["growth"] = res.growth_rate_per_s
+        state["quant"] = (max(res.quantization_torque_applied_pct, default=0.0),
+                          max(res.quantization_angle_rms_rad.values(), default=0.0))
         if state["best"] is None or score < state["best"][0]:
             state["best"] = (score, trial, rules.linear_unmet(res))
-        return score == 0.0
+            state["best_cand"] = cand
+        return score
 
     rhos = [None] if fixed_r else list(rules.RHO_CANDIDATES)
     estimates = [None] if fixed_est else list(rules.SPEED_ESTIMATES)
@@ -213,39 +305,22 @@ def derive_design(robot_spec: str, sidecar: str | None, overrides: dict | None =
         if time.perf_counter() - t0 > FIRST_PASS_BUDGET_S:
             break
         trial = trial_of(*cand)
-        if judge(trial):
+        if judge(trial, cand):
+            if result.searched and second_pass:
+                axes = _axes(lm, robot, design, horizons, fixed_r, fixed_est, has_angle)
+                trial = _polish(dict(zip(SEARCH_ORDER, cand)), axes, state, trial_of, score_of)
             result.raw, result.tried = trial, state["tried"]
             result.wall_s = time.perf_counter() - t0
             return result
-    second = []
     if result.searched and second_pass:
-        lo = SECOND_RHO[0]
-        rho2 = [None] if fixed_r else sorted({*SECOND_RHO, *(lo * 10.0**-k for k in range(1, R_ABSOLUTE_DECADES + 1))})
-        ncs = [None] if "mpc.Nc" in design else list(SECOND_NC)
-        est2 = [None] if fixed_est else list(SECOND_ESTIMATES)
-        pws = [None] if ("mpc.passive_weight" in design or len(robot.passive) == 0) else list(PASSIVE_FACTORS)
-        pas = [None] if (not has_angle or "mpc.passive_angle_weight" in design or len(robot.passive) == 0) \
-            else list(PASSIVE_FACTORS)
-        # on an arm with an unstable open-loop pole the angle weight first (what balances an
-        # upright arm, as LQR does), on the others last (what damps a hanging chain is the
-        # speed weight)
-        unstable = rules.unstable_time_constant(lm) is not None
-        second = [(Np, Nc, rho, est, pw, pa) for pa in (list(reversed(pas)) if unstable else pas) for Nc in ncs
-                  for Np in horizons for rho in rho2 for pw in pws for est in est2]
-    if second:
-        say = echo or _stderr
-        say(f"mbctl: derived design: none of {state['tried']} first-pass candidates meets the rules; "
-            f"second pass over {len(second)} candidates (Nc, wider R, passive weights, estimates), "
-            f"budget {SECOND_PASS_BUDGET_S:g} s")
-        t1 = time.perf_counter()
-        for cand in second:
-            if time.perf_counter() - t1 > SECOND_PASS_BUDGET_S:
-                break
-            trial = trial_of(*cand)
-            if judge(trial):
-                result.raw, result.tried = trial, state["tried"]
-                result.wall_s = time.perf_counter() - t0
-                return result
+        found = _second_pass(lm, robot, design, horizons, fixed_r, fixed_est, has_angle, state, trial_of,
+                             score_of, echo or _stderr)
+        if found is not None:
+            axes = _axes(lm, robot, design, horizons, fixed_r, fixed_est, has_angle)
+            found = _polish(found, axes, state, trial_of, score_of)
+            result.raw, result.tried = found, state["tried"]
+            result.wall_s = time.perf_counter() - t0
+            return result
     result.tried = state["tried"]
     result.wall_s = time.perf_counter() - t0
     if state["best"] is not None:
@@ -255,6 +330,138 @@ def derive_design(robot_spec: str, sidecar: str | None, overrides: dict | None =
         result.raw = trial_of(horizons[0], None, rhos[0], estimates[0], None, None)
         result.unmet = [rules.Unmet("stable", math.inf, 0.0)]
     return result
+
+
+def _axes(lm, robot, design, horizons, fixed_r, fixed_est, has_angle) -> dict:
+    """The values each key of the second pass and the polish takes ([None]: the user's).
+    The balancing estimate only on an arm with an unstable open-loop pole: on the 16-link
+    chain a design with it that the analysis found stable (-0.71 /s, quantisation 0.01 %)
+    diverged on the plant within 1 s, and ran with an ideal encoder: with so slow an
+    estimator the quantisation error is no longer the white noise the analysis models."""
+    lo = SECOND_RHO[0]
+    unstable = rules.unstable_time_constant(lm) is not None
+    return {
+        "Nc": [None] if "mpc.Nc" in design else [1, *rules.control_horizons(lm)],
+        "pw": [None] if ("mpc.passive_weight" in design or len(robot.passive) == 0) else list(PASSIVE_FACTORS),
+        "est": [None] if fixed_est else [e for e in dict.fromkeys([*rules.SPEED_ESTIMATES, *rules.SECOND_ESTIMATES])
+                                         if unstable or e != rules.BALANCE_ESTIMATE],
+        "rho": [None] if fixed_r else sorted({*SECOND_RHO, *(lo * 10.0**-k for k in range(1, R_ABSOLUTE_DECADES + 1))}),
+        "Np": list(horizons),
+        "pa": [None] if (not has_angle or "mpc.passive_angle_weight" in design or len(robot.passive) == 0)
+        else list(ANGLE_FACTORS),
+    }
+
+
+def _second_pass(lm, robot, design, horizons, fixed_r, fixed_est, has_angle, state, trial_of, score_of, say):
+    """The second pass (see the module docstring): a coordinate search from the nearest
+    first-pass candidate (and, on an arm with an unstable open-loop pole, from the
+    balancing seed); the first candidate meeting every rule (its keys), or None."""
+    unstable = rules.unstable_time_constant(lm) is not None
+    lo = SECOND_RHO[0]
+    axes = _axes(lm, robot, design, horizons, fixed_r, fixed_est, has_angle)
+    order = SEARCH_ORDER
+    seeds = []
+    if state.get("best_cand") is not None:
+        first = dict(zip(order, state["best_cand"]))
+        seeds.append({k: (first[k] if first[k] is not None else axes[k][0]) for k in order})
+    if unstable:  # balance first: the longest horizon, moves spanning the pole, low-noise Kalman
+        seeds.insert(0, {"Np": max(horizons), "Nc": axes["Nc"][1] if len(axes["Nc"]) > 1 else axes["Nc"][0],
+                         "rho": lo if not fixed_r else None, "est": rules.BALANCE_ESTIMATE if not fixed_est else None,
+                         "pw": axes["pw"][0], "pa": axes["pa"][0]})
+    if not seeds:
+        return None
+    size = int(np.prod([len(v) for v in axes.values()]))
+    say(f"mbctl: derived design: none of {state['tried']} first-pass candidates meets the rules; "
+        f"second pass: a coordinate search over {size} candidates (Np, Nc, R, passive weights, estimates), "
+        f"budget {SECOND_PASS_BUDGET_S:g} s")
+    t1 = time.perf_counter()
+    seen: dict = {}
+
+    def score(c) -> float:
+        key = tuple(c[k] for k in order)
+        if key not in seen:
+            seen[key] = score_of(trial_of(*key), key)
+        return seen[key]
+
+    for seed in seeds:
+        if time.perf_counter() - t1 > SECOND_PASS_BUDGET_S:
+            return None
+        current, current_score = seed, score(seed)
+        if current_score == 0.0:
+            return current
+        while time.perf_counter() - t1 <= SECOND_PASS_BUDGET_S:
+            moved = False
+            for axis in SEARCH_AXES:  # one key at a time, the best value kept
+                for v in axes[axis]:
+                    if time.perf_counter() - t1 > SECOND_PASS_BUDGET_S:
+                        return None
+                    if v == current[axis]:
+                        continue
+                    cand = {**current, axis: v}
+                    s = score(cand)
+                    if s == 0.0:
+                        return cand
+                    if s < current_score:
+                        current, current_score, moved = cand, s, True
+            if not moved:
+                break
+    # the search stalled (every neighbour as far from the rules): the rest of the grid, in
+    # the seed's order of preference, for the remaining budget (the upright acrobot: every
+    # neighbour of its seed is unstable, a design two keys away balances)
+    first = (lambda v: v in SECOND_RHO) if unstable else (lambda v: True)  # SECOND_RHO before the decades below
+    grid_order = {"Np": sorted(axes["Np"], reverse=unstable),
+                  "Nc": [*axes["Nc"][1:], *axes["Nc"][:1]] if unstable else axes["Nc"],
+                  "rho": sorted(axes["rho"], key=lambda v: v is not None and not first(v)),
+                  "est": sorted(axes["est"], key=lambda e: unstable and e != rules.BALANCE_ESTIMATE),
+                  "pw": axes["pw"], "pa": axes["pa"]}
+    for pa, Nc, Np, rho, pw, est in itertools.product(grid_order["pa"], grid_order["Nc"], grid_order["Np"],
+                                                      grid_order["rho"], grid_order["pw"], grid_order["est"]):
+        if time.perf_counter() - t1 > SECOND_PASS_BUDGET_S:
+            return None
+        cand = {"Np": Np, "Nc": Nc, "rho": rho, "est": est, "pw": pw, "pa": pa}
+        if score(cand) == 0.0:
+            return cand
+    return None
+
+
+def _polish(start: dict, axes: dict, state, trial_of, score_of) -> dict:
+    """From a candidate that meets every rule, a coordinate search for the one that meets
+    them all and decays fastest (within ``POLISH_BUDGET_S`` s): the first candidate found is
+    the least aggressive that passes (its decay near ``rules.MIN_DECAY``), and a loop that
+    settles faster tracks better (finger_edu: -0.62 /s, erd/std 0.30 on the plant; a
+    neighbour at -5.7 /s, 0.14). Returns the raw study of the design kept."""
+    t0 = time.perf_counter()
+    start = {k: (start[k] if start[k] is not None else axes[k][0]) for k in SEARCH_ORDER}
+    seen: dict = {}
+
+    limits = [math.inf, math.inf]  # the quantisation figures a move may not exceed
+
+    def decay(c) -> float:  # its decay rate [1/s] if it meets every rule and the limits, else -inf
+        key = tuple(c[k] for k in SEARCH_ORDER)
+        if key not in seen:
+            ok = score_of(trial_of(*key), key) == 0.0
+            q, a = state["quant"] if ok else (math.inf, math.inf)
+            seen[key] = -state["growth"] if ok and q <= limits[0] and a <= limits[1] else -math.inf
+        return seen[key]
+
+    current, best = start, decay(start)
+    if best > -math.inf:  # no move may raise the noise above the start's, or half its bound
+        q, a = state["quant"]
+        limits[:] = [max(q, POLISH_QUANT_SHARE * rules.QUANT_PCT), max(a, POLISH_QUANT_SHARE * rules.QUANT_ANGLE)]
+    moved = True
+    while moved and time.perf_counter() - t0 <= POLISH_BUDGET_S:
+        moved = False
+        for axis in POLISH_AXES:
+            for v in axes[axis]:
+                if time.perf_counter() - t0 > POLISH_BUDGET_S:
+                    break
+                if v == current[axis]:
+                    continue
+                cand = {**current, axis: v}
+                d = decay(cand)
+                if d > best * (1.0 + POLISH_GAIN):
+                    current, best, moved = cand, d, True
+    return trial_of(*(current[k] for k in SEARCH_ORDER))
 
 
 def analyze_candidate(config, prepared, cache: dict, name: str = "std"):
@@ -290,6 +497,8 @@ def refusal(design: Design, target: str) -> str | None:
     keys.update({f"sensors.{k}": v for k, v in design.raw.get("sensors", {}).items()})
     best = ", ".join(f"{k}={v}" for k, v in keys.items())
     unmet = "; ".join(u.text() for u in design.unmet)
+    if any(u.rule == "stabilisable" for u in design.unmet):  # decided before any search
+        return f"{target}: no derived design: {unmet}. Next: `mbctl info {target}` shows its modes"
     return (f"{target}: no derived design meets the rules ({design.tried} candidates on the linear analysis, "
             f"{design.wall_s:.0f} s); the nearest ({best}) fails: {unmet}. Next: `mbctl tune {target}` "
             f"(a search on the nonlinear plant), or `mbctl analyze {target} --set ...` to try a design by hand")

@@ -33,6 +33,15 @@ step, ``PERIOD_MULTIPLES`` periods and ``TIME_CONSTANT_MULTIPLES`` time constant
 upright pendubot, by hand: 600 ms, three time constants of its 5 /s pole), shortest
 first, at most ``NP_MAX_S`` s.
 
+**The control horizon** (:func:`control_horizons`, the second pass). An arm with an unstable
+open-loop pole needs moves that span the pole's growth: with Nc moves and the input held
+after them, the prediction of an upright arm diverges for the rest of the horizon, and the
+few moves that must undo it get gains whose quantisation torque is 8 to 80 times the
+effort limit (the upright pendubot, Nc = 4, Np 600). Nc is ``NC_TIME_CONSTANTS`` of the
+fastest unstable pole's time constant (44 and 131 samples on the upright pendubot, whose
+fastest pole is +5.7 /s), else ``NC_STABLE``. With them the upright pendubot and
+cart-pole balance, and their loops meet the linear rules (docs/arms.md).
+
 **The weights.** R is dimensionless against the tracking part of the Hessian:
 R = rho * sum_i |s(i)|^2 per input over the candidate's horizon, s(i) the tip's response to
 one held increment (:func:`r_scale`), so the same rho means the same balance on any arm, in
@@ -40,9 +49,17 @@ any units, at any Np. ``mpc.passive_weight`` is measured against the tip cost it
 with (:func:`passive_weight_scale`), ``mpc.passive_angle_weight`` likewise
 (:func:`passive_angle_weight_scale`).
 
+**R's floor** (:func:`r_floor`): explicit in the effort limit and the encoder resolution.
+Below it a tip error of one encoder count alone asks for moves above ``QUANT_PCT`` % of
+the effort limit; the searches skip such candidates (they fail the quantisation rule).
+
 **The speed estimate.** ``SPEED_ESTIMATES``: the differentiator's low-pass filter at a few
 cut-offs, then a Kalman filter at two process noises (:func:`estimate_keys` turns one into
-study keys).
+study keys). The second pass's ``SECOND_ESTIMATES`` add, on an arm with an unstable open-loop pole, ``BALANCE_ESTIMATE`` (first), a
+Kalman filter of low process noise (0.2 rad/s^2): a balancing loop's gain on the passive
+angles is high, and it is the estimator's bandwidth that decides how much of the encoder's
+noise reaches the motor (upright pendubot, Np 1000, Nc 50: 7.5 % of the effort limit with
+1 rad/s^2, 2.4 % with 0.2).
 """
 
 from __future__ import annotations
@@ -73,12 +90,19 @@ MIN_TIME_CONSTANTS = 0.5  # .. and this many time constants of the slowest unsta
 PERIOD_MULTIPLES = (0.5, 1.0, 2.0)  # further candidates [periods of the slowest mode]
 TIME_CONSTANT_MULTIPLES = (1.5, 3.0, 6.0)  # [time constants of the slowest unstable pole]
 NP_MAX_S = 2.0  # the longest horizon searched [s]
+# --- the control horizon of the second pass
+NC_STABLE = (4, 20)  # an arm without an unstable open-loop pole [samples]
+NC_TIME_CONSTANTS = (0.25, 0.75)  # an upright arm: Nc in time constants of its fastest unstable pole
 
 # --- the weights and the speed estimate
 RHO_CANDIDATES = tuple(float(f"{v:.3g}") for v in np.logspace(-3, 3, 13))  # 2 a decade [-]
 # (estimator kind, speed filter cut-off [Hz] or Kalman process noise [rad/s^2])
 SPEED_ESTIMATES = (("differentiator", 50.0), ("differentiator", 30.0), ("differentiator", 20.0),
                    ("kalman", 20.0), ("kalman", 5.0))
+# the second pass's: Kalman filters of lower process noise, and on an arm with an unstable
+# open-loop pole the balancing one (first)
+BALANCE_ESTIMATE = ("kalman", 0.2)
+SECOND_ESTIMATES = (("kalman", 5.0), ("kalman", 1.0), ("differentiator", 20.0), BALANCE_ESTIMATE)
 
 
 # ------------------------------------------------------------------------------ acceptance
@@ -100,6 +124,10 @@ class Unmet:
         if self.rule == "quant_torque":
             return (f"quantisation torque {self.value:.3g} % of the effort limit, above {self.bound:g} %"
                     if math.isfinite(self.value) else "quantisation torque unbounded")
+        if self.rule == "stabilisable":  # value: the real part of the mode's open-loop pole
+            return (f"the arm has a mode that no input moves (open-loop pole {self.value:+.3g} /s, at rest or "
+                    f"growing): no design can stabilise it (a passive joint with neither spring nor gravity? "
+                    f"give it a stiffness, or drive it)")
         if self.rule == "quant_angle":
             return f"quantisation-driven joint angle {self.value:.3g} rad RMS, above {self.bound:.3g} rad"
         return f"{self.rule} {self.value:.3g} (bound {self.bound:g})"
@@ -148,6 +176,23 @@ def shortfall(res, swing_bound: float = SWING_BOUND) -> float:
     return total
 
 
+def unstabilisable_poles(lm, tol: float = 1e-8) -> list[complex]:
+    """The open-loop poles (of Ac) with Re >= 0 that the inputs cannot move (the PBH test:
+    [Ac - p I, Bc] loses rank), e.g. the free rigid mode of a passive joint with neither
+    spring nor gravity. No feedback moves such a pole, so no design meets ``stable``."""
+    A, B = np.asarray(lm.Ac, float), np.asarray(lm.Bc, float)
+    n = A.shape[0]
+    scale = max(1.0, float(np.linalg.norm(A, 2)), float(np.linalg.norm(B, 2)))
+    out = []
+    for p in np.linalg.eigvals(A):
+        if p.real < -1e-9 * scale:
+            continue
+        sv = np.linalg.svd(np.hstack([A - p * np.eye(n), B]), compute_uv=False)
+        if sv[-1] < tol * scale:
+            out.append(complex(p))
+    return out
+
+
 # ------------------------------------------------------------------------------ the horizon
 def slowest_period(lm) -> float | None:
     """The period of the slowest vibration mode of the linear model [s], or None."""
@@ -161,6 +206,24 @@ def unstable_time_constant(lm) -> float | None:
     scale = max(1.0, float(np.abs(p).max(initial=1.0)))
     re = p.real[p.real > 1e-9 * scale]
     return 1.0 / float(re.min()) if re.size else None
+
+
+def fastest_unstable_time_constant(lm) -> float | None:
+    """The time constant 1 / Re(p) of the fastest unstable open-loop pole [s], or None."""
+    p = lm.poles()
+    scale = max(1.0, float(np.abs(p).max(initial=1.0)))
+    re = p.real[p.real > 1e-9 * scale]
+    return 1.0 / float(re.max()) if re.size else None
+
+
+def control_horizons(lm) -> list[int]:
+    """The Nc candidates of the second pass [samples] (see the module docstring): on an arm
+    with an unstable open-loop pole, ``NC_TIME_CONSTANTS`` of its fastest unstable pole's
+    time constant; on the others ``NC_STABLE``."""
+    tau = fastest_unstable_time_constant(lm)
+    if tau is None:
+        return list(NC_STABLE)
+    return sorted({max(NC_STABLE[0], int(math.ceil(f * tau / lm.ts))) for f in NC_TIME_CONSTANTS})
 
 
 def horizon_floor(lm, n_sign: int) -> int:
@@ -199,6 +262,25 @@ def r_scale(vf, Np: int) -> np.ndarray:
     H = horizon_sum(vf, Np)
     steps = np.diff(np.concatenate([np.zeros((1, *H.shape[1:])), H]), axis=0)  # s(i)
     return np.einsum("ioj,ioj->j", steps, steps)
+
+
+def tip_count(lm, resolution, Q) -> float:
+    """The tip error [m] (weighted by Q) of one encoder count on every joint at once, summed
+    in quadrature: sqrt(sum_j sum_o Q_o (dy_o/dq_j)^2 res_j^2), res_j in rad or m."""
+    res = np.broadcast_to(np.asarray(resolution, float), (lm.n,))
+    return float(np.sqrt(np.sum(tip_sensitivity2(lm, Q) * res**2)))
+
+
+def r_floor(lm, resolution, effort, Q, Np: int, Nc: int) -> np.ndarray:
+    """The smallest R worth searching, per input [1/(N m)^2 or 1/N^2]: explicit in the
+    effort limit and the encoder resolution (Bryson's rule on one count). A tip error of one
+    encoder count (:func:`tip_count`) held over the Np rows costs Np e^2; Nc moves of
+    QUANT_PCT % of the effort limit cost Nc R du^2. Below R = Np e^2 / (Nc du^2) a one-count
+    error alone is worth moves larger than the quantisation rule allows, so the search
+    skips it (a candidate with every input under its floor is not analysed)."""
+    e = tip_count(lm, resolution, Q)
+    du = QUANT_PCT / 100.0 * np.asarray(effort, float)
+    return Np * e**2 / (max(int(Nc), 1) * du**2)
 
 
 def scalar_or_list(values, digits: int = 4):
