@@ -104,6 +104,42 @@ def test_box_qp_solvers_agree_with_the_exact_solution(lm, solver):
     assert worst <= TOL_NM, f"{solver}: {worst:.2e} N m off"
 
 
+def _certified_optimum(H, g, C, l, u, tol=1e-9):
+    """The exact minimiser, certified by the KKT conditions: DAQP (primal tolerance 1e-12)
+    proposes an active set, numpy solves its equality-constrained KKT system, and the point
+    is kept only when it is feasible and every multiplier pushes from its bound's side."""
+    import daqp
+
+    x, _f, flag, _ = daqp.solve(np.array(H), g.copy(), np.array(C), u.copy(), l.copy(),
+                                np.zeros(C.shape[0], np.int32), primal_tol=1e-12)
+    assert flag > 0
+    c = C @ x
+    at_u, at_l = np.abs(c - u) <= tol, np.abs(c - l) <= tol
+    act = np.where(at_u | at_l)[0]
+    A, b = C[act], np.where(at_u[act], u[act], l[act])
+    n = H.shape[0]
+    K = np.block([[H, A.T], [A, np.zeros((act.size, act.size))]])
+    sol = np.linalg.solve(K, np.concatenate([-g, b]))
+    z, lam = sol[:n], sol[n:]  # H z + g + A' lam = 0: lam > 0 pushes down from u
+    assert np.all(C @ z >= l - 1e-12) and np.all(C @ z <= u + 1e-12)
+    assert np.all(lam[at_u[act]] >= -1e-12) and np.all(lam[at_l[act] & ~at_u[act]] <= 1e-12)
+    return z
+
+
+def test_proxsuite_warm_started_box_steps_are_the_certified_optimum(lm):
+    """The default ProxSuite setup (warm start, eps_abs 1e-10) on the box QP of erd with
+    Nc = 10 and |u| <= 0.03 N m, in its own closed loop: every solved step's du equals the
+    KKT-certified optimum to 1e-6 N m. A warm start used to stop at a wrong active set (a
+    row held at its upper bound by a negative multiplier), 2.7e-4 N m off, reported solved;
+    such a step is now solved again from no initial guess (ProxSuiteSolver._signs_ok)."""
+    ctrl, seen = _problems(lm, "erd", 2500, MPCConfig(Nc=10, u_max=0.03, solver="proxsuite"))
+    assert len(seen) > 2000
+    H, C = np.array(ctrl.qp.H), np.array(ctrl.qp.C)
+    worst = max(float(np.max(np.abs(du - _certified_optimum(H, p["g"], C, p["l"], p["u"])[: ctrl.nU])))
+                for p, du, ok in seen if ok)
+    assert worst <= TOL_NM, f"{worst:.2e} N m off the certified optimum"
+
+
 @pytest.mark.parametrize("solver", ["piqp", "daqp"])
 def test_band_qp_solvers_agree_with_proxsuite(lm, solver):
     """bench2's soft-band QP: where both solve, du agrees with ProxSuite to 1e-6 N m. PIQP
@@ -405,3 +441,41 @@ def test_a_qp_solves_before_any_reset(name):
     code = _SOLVE_BEFORE_RESET.format(urdf=str(ROOT / "robots" / "twolink.urdf"), name=name, solver="proxsuite")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0 and "solved" in proc.stdout, proc.stderr[-1500:]
+
+
+def test_auto_takes_daqp_on_the_band_and_proxsuite_where_daqp_fails_or_leaves_a_row(lm):
+    """solver = "auto" on bench2's band QP (paper_fig4's tuning: Nc = 1, band rows on
+    horizon steps 60..Np, where DAQP cycles on many steps): DAQP first, ProxSuite on every
+    step DAQP does not solve or whose point leaves a row by more than 1e-9; so every step
+    is solved and every accepted point is feasible to 1e-9."""
+    _require("daqp")
+    from mbctl.qp import AutoSolver
+
+    ctrl, seen = _problems(lm, "bench2", 800, MPCConfig(), bench2=BandConfig())
+    solver = ctrl.qp.solver
+    assert isinstance(solver, AutoSolver) and solver.chosen == "daqp" and solver.band
+    assert len(seen) == 800
+    assert solver.backup_steps > 0  # DAQP did fail here, and ProxSuite took those steps
+    failed = [p for p, _du, ok in seen if not ok]
+    assert len(failed) < 10
+    prox = SOLVERS["proxsuite"](ctrl.qp.nz, ctrl.qp.C.shape[0], SolverSettings("proxsuite", warm_start=False))
+    prox.init(ctrl.qp.H, seen[0][0]["g"], ctrl.qp.C, seen[0][0]["l"], seen[0][0]["u"])
+    for p in failed:  # a step auto leaves unsolved is one ProxSuite alone does not solve either
+        prox.reset()
+        assert not prox.solve(p["g"], p["l"], p["u"])
+    C = np.array(ctrl.qp.C)
+    for p, du, _ok in seen:
+        z = np.concatenate([du, [0.0]])  # the slack is not kept by _problems: check the box rows
+        c = C[: ctrl.nU] @ z
+        assert np.all(c >= p["l"][: ctrl.nU] - 1e-9) and np.all(c <= p["u"][: ctrl.nU] + 1e-9)
+    # the feasibility test itself: a point outside a band row is refused
+    x = np.zeros(ctrl.qp.nz)
+    l, u = np.array(ctrl.qp.l), np.array(ctrl.qp.u)
+    rows = C @ x
+    bad = np.where(np.isfinite(l))[0][-2]  # a band row's lower bound
+    l[bad] = rows[bad] + 1e-6
+    assert not solver._feasible(x, l, u)
+    l[bad] = rows[bad] - 1e-6
+    u = np.maximum(u, rows + 1e-6)
+    l = np.minimum(l, rows - 1e-6)
+    assert solver._feasible(x, l, u)

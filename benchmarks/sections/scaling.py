@@ -12,7 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from harness import ROOT, Setup, TS, dist, figure, fit_exponent, log, make_ctrl, med, no_gc, pn, replay_step, us
+from harness import (ROOT, Setup, TS, dist, figure, fit_exponent, log, make_ctrl, med, no_gc, plant_times, pn, replay_step,
+                     time_loop, us)
 from sections.sweep import bench_sweep
 
 CHAIN_NS = (2, 4, 8, 16, 32)
@@ -65,13 +66,43 @@ def _toml(v) -> str:
     return repr(v)
 
 
+# A small launcher between the benchmark and a measured process: a child forked straight from
+# the benchmark (hundreds of MB) reports the benchmark's resident size as its own peak, since
+# Linux keeps the high-water mark of the memory it replaces at exec. The launcher is small
+# when it forks, and prints its child's own peak RSS (os.wait4) as the last line of stderr.
+_LAUNCHER = """import os, sys
+pid = os.fork()
+if pid == 0:
+    os.execv(sys.argv[1], sys.argv[1:])
+_, status, ru = os.wait4(pid, 0)
+sys.stderr.write("\\nMAXRSS_KB=%d\\n" % ru.ru_maxrss)
+sys.exit(os.waitstatus_to_exitcode(status))
+"""
+
+
+def _timed_process(cmd, cwd: Path) -> dict:
+    """Run ``cmd`` to its end (through _LAUNCHER): wall [s], its own peak RSS [MB], exit
+    code, stdout and stderr (through files: nothing blocks on a pipe)."""
+    import subprocess
+    import sys
+    import tempfile
+
+    with tempfile.TemporaryFile() as out, tempfile.TemporaryFile() as err:
+        t0 = time.perf_counter()
+        code = subprocess.call([sys.executable, "-c", _LAUNCHER, *cmd], stdout=out, stderr=err, cwd=str(cwd))
+        wall = time.perf_counter() - t0
+        out.seek(0), err.seek(0)
+        stderr = err.read().decode()
+        head, _, rss = stderr.rpartition("\nMAXRSS_KB=")
+        return {"wall_s": wall, "rss_mb": float(rss.strip() or "nan") / 1024.0, "returncode": code,
+                "stdout": out.read().decode(), "stderr": head}
+
+
 def bench_n32(tmp: Path, quick: bool) -> dict:
     """The 32-link chain: linearisation [ms] (median of several), the derived defaults'
     design search [s] (once, in process), and a whole ``mbctl study`` process on it (std
     and erd, recording off, the compiled loop): simulated seconds per wall second and the
     process's peak memory."""
-    import os
-    import subprocess
     import sys
 
     from chains import write_chain
@@ -97,13 +128,14 @@ def bench_n32(tmp: Path, quick: bool) -> dict:
     out = tmp / f"run_chain{n}"
     cmd = [sys.executable, "-c", "from mbctl.cli import main; main()", "study", str(study), "--no-record",
            "-q", "--json", "-o", str(out)]
+
+    # The first process may compile numba's kernels (a fresh install, or kernels.py edited):
+    # its wall and memory are kept apart; the figures are the second's, as every later run's.
+    first = _timed_process(cmd, tmp)
+    log(f"  chain{n} study, first process: {first['wall_s']:.1f} s wall, peak RSS {first['rss_mb']:.0f} MB")
     load0 = _loadavg()
-    t0 = time.perf_counter()
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=str(tmp))
-    _, status, rusage = os.wait4(proc.pid, 0)
-    wall = time.perf_counter() - t0
-    stdout, stderr = proc.stdout.read().decode(), proc.stderr.read().decode()
-    proc.returncode = os.waitstatus_to_exitcode(status)
+    run = _timed_process(cmd, tmp)
+    wall, stdout, stderr, rss_mb = run["wall_s"], run["stdout"], run["stderr"], run["rss_mb"]
     statuses, e_max = {}, {}
     import json
 
@@ -115,9 +147,8 @@ def bench_n32(tmp: Path, quick: bool) -> dict:
     except (ValueError, AttributeError):
         summary = None
     sim_s = _simulated_seconds(out)
-    rss_mb = rusage.ru_maxrss / 1024.0  # Linux: kB
     log(f"  chain{n} study: {wall:.1f} s wall for {sim_s:.2f} simulated s, peak RSS {rss_mb:.0f} MB, "
-        f"exit {proc.returncode}")
+        f"exit {run['returncode']}")
     figs = {
         f"scaling.study_realtime_n{N_BIG}": figure(
             sim_s / wall if wall > 0 else math.nan, "x",
@@ -130,7 +161,8 @@ def bench_n32(tmp: Path, quick: bool) -> dict:
         f"scaling.derive_s_n{N_BIG}": figure(derive_s, "s", f"the derived defaults' design search on the {n}-link "
                                              "chain (mbctl.defaults.derive_study), in process", op="<=", bound=10.0),
     }
-    return {"figures": figs, "links": n, "wall_s": wall, "simulated_s": sim_s, "exit_code": proc.returncode,
+    return {"figures": figs, "links": n, "wall_s": wall, "simulated_s": sim_s, "exit_code": run["returncode"],
+            "first_process": {k: first[k] for k in ("wall_s", "rss_mb", "returncode")},
             "statuses": statuses, "e_max_mm": e_max, "derived": design, "loadavg_start": load0,
             "loadavg_end": _loadavg(), "stderr_tail": stderr[-600:]}
 
@@ -155,7 +187,7 @@ def _simulated_seconds(out: Path) -> float:
 def bench_scaling(S: Setup, quick: bool, tmp: Path) -> dict:
     from chains import write_chain
 
-    from mbctl.compiled import plant_advance, sensors_measure
+    from mbctl.compiled import sensors_measure
     from mbctl.linear import linearize
     from mbctl.mpc import FAST_PATH, MPCConfig
     from mbctl.plant import Plant, PlantConfig, SensorConfig, Sensors, auto_substeps
@@ -223,38 +255,16 @@ def bench_scaling(S: Setup, quick: bool, tmp: Path) -> dict:
     def plant_pass(plant, q0, u_seq):
         """Per period [ns]: the compiled loop's plant advance (numpy for Rosenbrock)."""
         plant.reset(q0)
-        n_k = len(u_seq)
-        U = np.empty((n_k, plant.robot.n_in))
-        T = np.empty((n_k, plant.robot.n_in))
-        advance = plant_advance(plant) if compiled else None
-        t = np.empty(n_k, np.int64)
-        for k in range(n_k):
-            u = u_seq[k]
-            t0 = pn()
-            if advance is None:
-                plant.step(u)
-            else:
-                advance(u, U, T, k)
-            t[k] = pn() - t0
-        return t
+        return plant_times(plant, u_seq, compiled)
 
     def sensor_pass(sens, plant, Qtrue):
         sens.reset(Qtrue[0])
         n_k = len(Qtrue)
-        X = np.empty((n_k, 2 * plant.n))
-        M = np.empty((n_k, 2 * plant.n))
-        measure = sensors_measure(sens) if compiled else None
-        t = np.empty(n_k, np.int64)
-        s = np.zeros(2 * plant.n)
-        for k in range(n_k):
-            q = Qtrue[k]
-            t0 = pn()
-            if measure is None:
-                sens.measure(q)
-            else:
-                measure(q, s, X, M, k)
-            t[k] = pn() - t0
-        return t
+        if not compiled:
+            return time_loop(n_k, lambda k: sens.measure(Qtrue[k]))
+        X, M = np.empty((n_k, 2 * plant.n)), np.empty((n_k, 2 * plant.n))
+        measure, s = sensors_measure(sens), np.zeros(2 * plant.n)
+        return time_loop(n_k, lambda k: measure(Qtrue[k], s, X, M, k))
 
     for nl in links:  # warm-up: compile or load the kernels, first calls
         robot, lm, ctrl, plant, sens, q0, u_seq, Qm, Ve = prepared[nl]

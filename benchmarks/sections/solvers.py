@@ -145,14 +145,16 @@ def bench_solvers(S: Setup, quick: bool) -> dict:
              for name in ("proxsuite", "daqp", "auto")}
     G, L, U = _record_qp(ctrls["proxsuite"], S, n)
     q_us = {k: [] for k in ctrls}
+    q_py = {k: [] for k in ctrls}  # the numpy step's, for the details
     t_bare = {k: [] for k in ("proxsuite", "daqp")}
 
     def rep_box():
         with no_gc():
             for name, ctrl in ctrls.items():
-                replay_step(ctrl, S.Qm, S.Ve, S.u0, n)
-                solved = ctrl.log.status[:n] == QP_SOLVED
-                q_us[name].append(np.array(ctrl.log.solve_us[:n][solved]) * 1e3)  # [ns]
+                for sink, comp in ((q_py, False), (q_us, True)) if compiled else ((q_us, False),):
+                    replay_step(ctrl, S.Qm, S.Ve, S.u0, n, compiled=comp)
+                    solved = ctrl.log.status[:n] == QP_SOLVED
+                    sink[name].append(np.array(ctrl.log.solve_us[:n][solved]) * 1e3)  # [ns]
                 if name in t_bare:
                     t, ok, _ = _bare_solver(name, ctrl, G, L, U)
                     t_bare[name].append(t)
@@ -164,8 +166,8 @@ def bench_solvers(S: Setup, quick: bool) -> dict:
     t_barec = {k: np.concatenate(v) for k, v in t_bare.items()}
     figs["box.mbctl_vs_daqp"] = figure(
         med(per_rep["daqp"]), "x",
-        "input-box QP step of erd (Nc=10, |u| <= 0.03 N m) with [mpc] solver = daqp (the timed QP part of "
-        f"ctrl.step) / bare DAQP update+solve on the same vectors; median of {steady['reps']} interleaved passes",
+        f"input-box QP step of erd (Nc=10, |u| <= 0.03 N m) with [mpc] solver = daqp (the timed QP part of "
+        f"{which}) / bare DAQP update+solve on the same vectors; median of {steady['reps']} interleaved passes",
         p99=p99(q_usc["daqp"]) / p99(t_barec["daqp"]), op="<=", bound=2.0, steady=steady)
     figs["box.mbctl_default_vs_daqp"] = figure(
         med(per_rep["auto"]), "x",
@@ -175,6 +177,7 @@ def bench_solvers(S: Setup, quick: bool) -> dict:
         med(per_rep["proxsuite"]), "x",
         "the same QP step with solver = proxsuite (the default without the [solvers] extra) / bare DAQP")
     details["box"] = {"steps": n, "qp_steps": len(G), "mbctl_qp_step": {k: dist(v) for k, v in q_usc.items()},
+                      "mbctl_qp_step_numpy": {k: dist(np.concatenate(v)) for k, v in q_py.items() if v},
                       "bare": {k: dist(v) for k, v in t_barec.items()}, "per_pass_ratios": per_rep,
                       "steady": steady}
     details["proxsuite_options"] = proxsuite_options(S, quick)
@@ -189,21 +192,13 @@ def _fastest(t_bare, ok_bare) -> str:
 # ProxSuite's own options on these QPs (issue 19 item 4): initial guess, dense backend,
 # tolerance and the duality-gap test, each against the exact optimum (DAQP, primal tolerance
 # 1e-12), timed in interleaved passes.
-PROX_OPTIONS = [
-    # (initial guess, backend, eps_abs, duality-gap check)
-    ("WARM_START_WITH_PREVIOUS_RESULT", "Automatic", 1e-10, True),
-    ("NO_INITIAL_GUESS", "Automatic", 1e-10, True),
-    ("COLD_START_WITH_PREVIOUS_RESULT", "Automatic", 1e-10, True),
-    ("EQUALITY_CONSTRAINED_INITIAL_GUESS", "Automatic", 1e-10, True),
-    ("WARM_START_WITH_PREVIOUS_RESULT", "PrimalLDLT", 1e-10, True),
-    ("NO_INITIAL_GUESS", "PrimalLDLT", 1e-10, True),
-    ("WARM_START_WITH_PREVIOUS_RESULT", "PrimalDualLDLT", 1e-10, True),
-    ("NO_INITIAL_GUESS", "PrimalDualLDLT", 1e-10, True),
-    ("WARM_START_WITH_PREVIOUS_RESULT", "Automatic", 1e-8, True),
-    ("NO_INITIAL_GUESS", "Automatic", 1e-8, True),
-    ("WARM_START_WITH_PREVIOUS_RESULT", "Automatic", 1e-10, False),
-    ("NO_INITIAL_GUESS", "Automatic", 1e-10, False),
-]
+_WARM, _NO = "WARM_START_WITH_PREVIOUS_RESULT", "NO_INITIAL_GUESS"
+PROX_OPTIONS = (  # (initial guess, backend, eps_abs, duality-gap check)
+    [(g, "Automatic", 1e-10, True) for g in (_WARM, _NO, "COLD_START_WITH_PREVIOUS_RESULT",
+                                              "EQUALITY_CONSTRAINED_INITIAL_GUESS")]
+    + [(g, backend, 1e-10, True) for backend in ("PrimalLDLT", "PrimalDualLDLT") for g in (_WARM, _NO)]
+    + [(g, "Automatic", eps, gap) for eps, gap in ((1e-8, True), (1e-10, False)) for g in (_WARM, _NO)]
+)
 
 
 def _prox_pass(H, C, G, L, U, nU, guess, backend, eps, gap):
@@ -268,6 +263,14 @@ def proxsuite_options(S: Setup, quick: bool) -> dict:
                          "median_us": med(us(np.concatenate(times[o]))), "iterations_mean": float(np.mean(it)),
                          "solved": int(ok.sum()), "steps": len(G),
                          "max_du_vs_exact_Nm": float(np.max(np.abs(Xo[both] - X[both]))) if both.any() else math.nan})
+        # mbctl's own ProxSuite setup (mbctl.qp.ProxSuiteSolver: warm start as the QP's
+        # settings say, a step whose multipliers have the wrong sign solved again cold)
+        T, ok, Xm = _bare_solver("proxsuite", ctrl, G, L, U, warm_start=ctrl.qp.settings.warm_start)
+        both = ok & okx
+        rows.append({"initial_guess": "mbctl ProxSuiteSolver", "backend": "Automatic",
+                     "eps_abs": ctrl.qp.settings.eps_abs, "duality_gap_check": True, "median_us": med(us(T)),
+                     "iterations_mean": math.nan, "solved": int(ok.sum()), "steps": len(G),
+                     "max_du_vs_exact_Nm": float(np.max(np.abs(Xm[both] - X[both]))) if both.any() else math.nan})
         rows.sort(key=lambda r: r["median_us"])
         out[label] = {"exact_solved": int(okx.sum()), "rows": rows}
     return out
