@@ -83,21 +83,11 @@ def closed_loop(fb: LinearFeedback, sensors, actuator_tau: float, plant_lm=None,
     kalman = fb.estimator
     filt = sensors.filter
     lag = actuator_tau > 0
-    if lag:  # plant state [x_d; tau - u0], input u - u0
-        Ap = np.block([[plm.Ac, plm.Bc], [np.zeros((m, 2 * n)), -np.eye(m) / actuator_tau]])
-        Bp = np.vstack([np.zeros((2 * n, m)), np.eye(m) / actuator_tau])
-        Phi, Gam = zoh(Ap, Bp, ts)
-    else:
-        Phi, Gam = plm.Ad, plm.Bd
+    Phi, Gam = plant_with_lag(plm, actuator_tau, ts)  # plant state [x_d; tau - u0], input u - u0
     nf = 0 if (kalman is not None or filt.passthrough) else filt.z.shape[0]
-    sizes = [("x_d", 2 * n), ("tau", m if lag else 0),
-             ("q_prev", n if kalman is None else 0), ("filter", nf * n),
-             ("x_hat", 2 * n if kalman is not None else 0), ("xd_prev", 2 * n), ("u_prev", m)]
-    idx, start = {}, 0
-    for name, size in sizes:
-        idx[name] = slice(start, start + size)
-        start += size
-    ns = start
+    idx, ns = state_layout([("x_d", 2 * n), ("tau", m if lag else 0),
+                            ("q_prev", n if kalman is None else 0), ("filter", nf * n),
+                            ("x_hat", 2 * n if kalman is not None else 0), ("xd_prev", 2 * n), ("u_prev", m)])
     b, a = filt.b, filt.a
     inv_ts = 1.0 / ts
 
@@ -127,6 +117,26 @@ def closed_loop(fb: LinearFeedback, sensors, actuator_tau: float, plant_lm=None,
 
     return tabulate_loop(step, ns, n, m, idx["tau"] if lag else None, ts)
 
+
+
+def plant_with_lag(plm, actuator_tau: float, ts: float) -> tuple[np.ndarray, np.ndarray]:
+    """The plant's one-period map (Phi, Gam): the model's Ad, Bd, or, with a first-order
+    actuator lag tau > 0, the zero-order hold of [x_d; tau - u0] driven by u - u0."""
+    if actuator_tau <= 0:
+        return plm.Ad, plm.Bd
+    n, m = plm.n, plm.n_in
+    Ap = np.block([[plm.Ac, plm.Bc], [np.zeros((m, 2 * n)), -np.eye(m) / actuator_tau]])
+    Bp = np.vstack([np.zeros((2 * n, m)), np.eye(m) / actuator_tau])
+    return zoh(Ap, Bp, ts)
+
+
+def state_layout(sizes: list[tuple[str, int]]) -> tuple[dict[str, slice], int]:
+    """Consecutive slices of a loop's state vector, one per named part, and its length."""
+    idx, start = {}, 0
+    for name, size in sizes:
+        idx[name] = slice(start, start + size)
+        start += size
+    return idx, start
 
 
 def filtered_difference(qm, s, nxt, idx, b, a, nf: int, inv_ts: float) -> np.ndarray:

@@ -8,8 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mbctl.analysis import filtered_difference, tabulate_loop
-from mbctl.linear import zoh
+from mbctl.analysis import filtered_difference, plant_with_lag, state_layout, tabulate_loop
 
 # [rad/s per mm of tip error]: with no passive-joint term in the cost (passive_weight and
 # passive_rest_angle_weight both 0), the largest passive-joint speed the first plan at q0
@@ -79,21 +78,11 @@ def closed_loop(ctrl, sensors, actuator_tau: float, plant_lm=None):
     kalman = ctrl.estimator
     filt = sensors.filter
     lag = actuator_tau > 0
-    if lag:
-        Ap = np.block([[plm.Ac, plm.Bc], [np.zeros((m, 2 * n)), -np.eye(m) / actuator_tau]])
-        Bp = np.vstack([np.zeros((2 * n, m)), np.eye(m) / actuator_tau])
-        Phi, Gam = zoh(Ap, Bp, ts)
-    else:
-        Phi, Gam = plm.Ad, plm.Bd
+    Phi, Gam = plant_with_lag(plm, actuator_tau, ts)
     nf = 0 if (kalman is not None or filt.passthrough) else filt.z.shape[0]
-    sizes = [("x_d", 2 * n), ("tau", m if lag else 0), ("q_prev", n if kalman is None else 0),
-             ("filter", nf * n), ("x_hat", 2 * n if kalman is not None else 0),
-             ("d_hat", m if kalman is not None else 0), ("u_prev", m)]
-    idx, start = {}, 0
-    for key, size in sizes:
-        idx[key] = slice(start, start + size)
-        start += size
-    ns = start
+    idx, ns = state_layout([("x_d", 2 * n), ("tau", m if lag else 0), ("q_prev", n if kalman is None else 0),
+                            ("filter", nf * n), ("x_hat", 2 * n if kalman is not None else 0),
+                            ("d_hat", m if kalman is not None else 0), ("u_prev", m)])
     b, a = filt.b, filt.a
 
     def step(s, w):
