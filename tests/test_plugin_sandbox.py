@@ -181,17 +181,19 @@ def test_any_step_output_is_a_command_or_a_controller_fault(n_in, value):
     assert isinstance(u, np.ndarray) and u.dtype == float and u.shape == (n_in,) and np.isfinite(u).all()
 
 
+def _stuck(k, q, v):
+    """A plugin step stuck in a loop whose own ``except Exception`` swallows errors."""
+    while True:
+        try:
+            time.sleep(0.01)
+        except Exception:
+            pass
+
+
 def test_a_step_that_never_returns_is_stopped_at_the_limit():
     """In the main thread a real-time alarm stops a step stuck in a loop (its own
     ``except Exception`` does not swallow it)."""
-    def stuck(k, q, v):
-        while True:
-            try:
-                time.sleep(0.01)
-            except Exception:
-                pass
-
-    step = guard_step(stuck, 1, "plugin controller 's' (module m)", limit_s=0.2)
+    step = guard_step(_stuck, 1, "plugin controller 's' (module m)", limit_s=0.2)
     t0 = time.monotonic()
     with pytest.raises(ControllerFault, match=r"step 0 did not return within 0\.2 s"):
         step(0, None, None)
@@ -221,14 +223,7 @@ def _in_a_thread(fn):
 def test_a_step_that_never_returns_in_a_worker_thread_is_stopped_at_the_limit():
     """No SIGALRM outside the main thread: the watchdog raises the stop into the step's
     thread, which its own ``except Exception`` does not swallow."""
-    def stuck(k, q, v):
-        while True:
-            try:
-                time.sleep(0.01)
-            except Exception:
-                pass
-
-    thread, out = _in_a_thread(lambda: guard_step(stuck, 1, "plugin controller 's' (module m)",
+    thread, out = _in_a_thread(lambda: guard_step(_stuck, 1, "plugin controller 's' (module m)",
                                                   limit_s=0.3)(2, None, None))
     t0 = time.monotonic()
     thread.join(10)
