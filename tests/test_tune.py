@@ -105,7 +105,8 @@ def test_pareto_figure_and_csv_are_consistent(tuned):
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
     assert len({r["id"] for r in rows}) == len(rows)
     for r in rows:  # linear figures for every candidate analysed, plant figures exactly for those run
-        assert r["stable"] in ("0", "1") or r["screen"] in ("budget", "failed")
+        # not analysed: out of time, failed, or left once the pass had found enough survivors
+        assert r["stable"] in ("0", "1") or r["screen"] in ("budget", "failed", "enough")
         assert (r["e_rms_mm"] != "") == (r["plant_run"] == "1")
 
 
