@@ -783,6 +783,13 @@ def run_sweep(raw_study: dict, source: str, plan: SweepPlan, controllers: list[s
                     for i in futures[fut] for c in controllers]
 
         frozen = _FrozenWorkers(client, timeout)
+        lost: dict = {}  # future -> why its result could not be fetched
+
+        def no_worker_text(alone_s) -> str:
+            gone = ", ".join(sorted(seen)) or "none had joined"
+            since = "" if alone_s is None else f" for {alone_s:.0f} s"
+            return (f"no Dask worker left at {where}{since} (the workers that went away: {gone}); "
+                    "start workers, or rerun the cases that failed")
 
         while not pending.is_empty():
             # polled, so that a Ctrl-C stops the wait at once (a blocking wait defers it),
@@ -798,6 +805,11 @@ def run_sweep(raw_study: dict, source: str, plan: SweepPlan, controllers: list[s
                     except BaseException as exc:  # noqa: BLE001 - the task died (a worker lost, cancelled, ...)
                         if fut.status == "cancelled" or client.status not in ("running", "newly-created"):
                             raise SchedulerLost(where, rows, done, len(items)) from None
+                        if isinstance(exc, TimeoutError):
+                            # the case finished, but its result sat on a worker that went away
+                            # (fetching it timed out): named below, with the workers left or not
+                            lost[fut] = " ".join(_error_text(exc).split())
+                            continue
                         fut_rows = failed_rows(fut, _task_error_text(exc))
                     finish(fut, fut_rows)
                 continue
@@ -821,15 +833,22 @@ def run_sweep(raw_study: dict, source: str, plan: SweepPlan, controllers: list[s
             if now - alone_since < max(timeout, 2 * POLL_S):
                 continue
             # no worker for the timeout: the cases left fail, naming the workers that went away
-            gone = ", ".join(sorted(seen)) or "none had joined"
-            text = (f"no Dask worker left at {where} for {now - alone_since:.0f} s (the workers that went "
-                    f"away: {gone}); start workers, or rerun the cases that failed")
             left = [f for f in futures if f not in finished]
             with contextlib.suppress(Exception):
                 client.cancel(left)
             for fut in left:
-                finish(fut, failed_rows(fut, text))
+                finish(fut, failed_rows(fut, no_worker_text(now - alone_since)))
             break
+        if any(f not in finished for f in lost):
+            # results lost with their workers, after the last case had ended
+            try:
+                alive = bool(_workers_of(client, timeout))
+            except BaseException:  # noqa: BLE001 - the scheduler gone too
+                alive = False
+            for fut, why in lost.items():
+                if fut not in finished:
+                    finish(fut, failed_rows(fut, f"its result was lost with its Dask worker ({why}); rerun the case"
+                                            if alive else no_worker_text(None)))
     rows.sort(key=lambda r: (r["case"], controllers.index(r["controller"])))
     return SweepResult(rows, plan.keys, controllers, time.perf_counter() - t0, n_workers, plan.grid_keys)
 

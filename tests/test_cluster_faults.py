@@ -158,7 +158,7 @@ def test_no_worker_left_fails_the_cases_left_naming_the_workers(cluster, tmp_pat
     assert sorted(int(r["case"]) for r in rows) == list(range(CASES))  # every case has its outcome
     failed = [r for r in rows if r["status"] == "failed"]
     assert failed and len(failed) < CASES
-    assert all("no Dask worker left" in r["error"] and "tcp://127.0.0.1:" in r["error"] for r in failed)
+    assert all("no Dask worker left" in r["error"] and "tcp://127.0.0.1:" in r["error"] for r in failed), [r["error"] for r in failed]
     assert [r for r in rows if r["status"] == "ok"]  # the cases that finished kept their metrics
 
 
