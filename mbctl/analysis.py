@@ -106,11 +106,7 @@ def closed_loop(fb: LinearFeedback, sensors, actuator_tau: float, plant_lm=None,
         u = s[idx["u_prev"]] - K @ x
         if joints:
             u = u - K_o @ xd[joints]
-        plant = np.concatenate([xd_plant, s[idx["tau"]]]) if lag else xd_plant
-        plant_next = Phi @ plant + Gam @ u
-        nxt[idx["x_d"]] = plant_next[: 2 * n]
-        if lag:
-            nxt[idx["tau"]] = plant_next[2 * n :]
+        advance_plant(s, nxt, idx, Phi, Gam, u)
         nxt[idx["xd_prev"]] = xd
         nxt[idx["u_prev"]] = u
         return nxt, u
@@ -128,6 +124,15 @@ def plant_with_lag(plm, actuator_tau: float, ts: float) -> tuple[np.ndarray, np.
     Ap = np.block([[plm.Ac, plm.Bc], [np.zeros((m, 2 * n)), -np.eye(m) / actuator_tau]])
     Bp = np.vstack([np.zeros((2 * n, m)), np.eye(m) / actuator_tau])
     return zoh(Ap, Bp, ts)
+
+
+def advance_plant(s: np.ndarray, nxt: np.ndarray, idx: dict, Phi: np.ndarray, Gam: np.ndarray, u) -> None:
+    """The plant's part of a loop map's next state: [x_d; tau] (tau only with a lag) by
+    Phi, Gam of :func:`plant_with_lag`, from the state s and the command u."""
+    lag = idx["tau"].stop > idx["tau"].start
+    plant = s[idx["x_d"].start : idx["tau"].stop] if lag else s[idx["x_d"]]
+    plant_next = Phi @ plant + Gam @ u
+    nxt[idx["x_d"].start : idx["x_d"].start + plant_next.size] = plant_next
 
 
 def state_layout(sizes: list[tuple[str, int]]) -> tuple[dict[str, slice], int]:

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mbctl.analysis import filtered_difference, plant_with_lag, state_layout, tabulate_loop
+from mbctl.analysis import advance_plant, filtered_difference, plant_with_lag, state_layout, tabulate_loop
 
 # [rad/s per mm of tip error]: with no passive-joint term in the cost (passive_weight and
 # passive_rest_angle_weight both 0), the largest passive-joint speed the first plan at q0
@@ -100,11 +100,7 @@ def closed_loop(ctrl, sensors, actuator_tau: float, plant_lm=None):
             nxt[idx["x_hat"]] = xh
             nxt[idx["d_hat"]] = d_hat
         u = K_x @ xh + K_u @ s[idx["u_prev"]] + K_d @ d_hat
-        plant = np.concatenate([xd_plant, s[idx["tau"]]]) if lag else xd_plant
-        plant_next = Phi @ plant + Gam @ u
-        nxt[idx["x_d"]] = plant_next[: 2 * n]
-        if lag:
-            nxt[idx["tau"]] = plant_next[2 * n :]
+        advance_plant(s, nxt, idx, Phi, Gam, u)
         nxt[idx["u_prev"]] = u
         return nxt, u
 
