@@ -242,6 +242,10 @@ class Analysis:
     # the unit of each input's effort: "N m" for a revolute joint's motor, "N" for a
     # prismatic one's (the *_nm figures are in it)
     effort_units: tuple = ()
+    # the slowest-decaying pole's growth rate [1/s] and frequency [Hz] with every spring
+    # off nominal (rules.ROBUST_STIFFNESS, :mod:`mbctl.robustness`); None: not checked
+    robust_growth_per_s: float | None = None
+    robust_hz: float | None = None
 
     def effort_unit(self, i: int) -> str:
         return self.effort_units[i] if i < len(self.effort_units) else "N m"
@@ -289,6 +293,8 @@ class Analysis:
             "diagnosis": list(self.diagnosis),
             "notes": list(self.notes),
             "effort_units": list(self.effort_units),
+            "robust_growth_per_s": num(self.robust_growth_per_s) if self.robust_growth_per_s is not None else None,
+            "robust_hz": self.robust_hz,
         }
 
     def warnings(self) -> list[str]:

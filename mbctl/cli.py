@@ -264,7 +264,7 @@ def analyze(
         config = load_target(target, set_, find_equilibrium, sidecar)
         if ctrl is not None:
             check_controllers(config, [ctrl])
-        res = analyze_study(config, ctrl, hint=True)
+        res = analyze_study(config, ctrl, hint=True, robust=True)
     if as_json:
         typer.echo(json.dumps(res.to_dict(), indent=2))
         return
@@ -292,6 +292,13 @@ def format_analysis(res, config) -> str:
                          f"({pct:.1f} % of the effort limit)")
         else:
             lines.append(f"  quantisation torque, input {i}: unbounded (the loop is unstable)")
+    if res.robust_growth_per_s is not None:
+        from mbctl.rules import ROBUST_STIFFNESS
+
+        g = res.robust_growth_per_s
+        lines.append(f"  springs {100 * ROBUST_STIFFNESS:g} % off nominal: "
+                     + (f"stable, slowest pole {g:+.3f} /s" if g < 0 else f"UNSTABLE, {g:+.3f} /s")
+                     + f" at {res.robust_hz:.2f} Hz")
     horizon = f"Np Ts = {1e3 * res.horizon_s:.0f} ms" if math.isfinite(res.horizon_s) else "infinite"
     lines.append(f"  horizon {horizon}; the tip step response's horizon sum "
                  f"takes its final sign at {1e3 * res.final_sign_s:.0f} ms")

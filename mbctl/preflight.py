@@ -20,12 +20,14 @@ from mbctl.simulate import build_controller
 
 
 def analyze_study(config, controller: str | None = None, prepared: Prepared | None = None, hint: bool = False,
-                  ctrl=None) -> Analysis:
+                  ctrl=None, robust: bool | None = None) -> Analysis:
     """The analysis of ``controller`` (default: the study's first controller but bench2) in
     the study ``config``, built exactly as ``mbctl study`` builds it. ``hint`` (off by
     default; ``mbctl analyze`` sets it): for a loop that fails a rule of :mod:`mbctl.rules`,
     search a concrete --set that meets them all (:func:`mbctl.analysis.suggest`). ``ctrl``: that
     controller already built from ``prepared`` (``mbctl study`` then runs the same object).
+    ``robust``: check the ``robust`` rule (:mod:`mbctl.robustness`); None (the default):
+    when the loop meets every other rule and the plant is the nominal arm.
 
     The controller must implement the linear-feedback contract
     (:class:`mbctl.feedback.LinearController`); one that does not is a ConfigError."""
@@ -51,6 +53,8 @@ def analyze_study(config, controller: str | None = None, prepared: Prepared | No
 
     res = analyze_feedback(name, fb, sensors, config.plant.actuator_tau, sensors.resolution, plant_lm,
                            plant_at)
+    if robust or (robust is None and plant_lm is None and rules.meets(res)):
+        check_robustness(res, fb, sensors, config.plant.actuator_tau, ctx.lm)
     if plant_lm is not None:
         res.notes.append("the plant part is the simulated arm (plant.* mismatch), the controller the nominal model")
     if name == "bench2":
@@ -58,6 +62,18 @@ def analyze_study(config, controller: str | None = None, prepared: Prepared | No
     if hint and not rules.meets(res):  # a hint is a --set the analysis checked, or says none was found
         res.hints.append(suggest(config, prepared, name, _trial))
     return res
+
+
+def check_robustness(res: Analysis, fb, sensors, actuator_tau: float, lm) -> None:
+    """Fill ``res.robust_growth_per_s`` and ``res.robust_hz`` (the ``robust`` rule) for a
+    stable loop of the law ``fb`` on the arm of ``lm``; nothing for an arm without springs."""
+    from mbctl.robustness import perturbed_plants, robust_growth
+
+    if res.status == "unstable":
+        return
+    worst = robust_growth(fb, sensors, actuator_tau, perturbed_plants(lm))
+    if worst is not None:
+        res.robust_growth_per_s, res.robust_hz = worst
 
 
 def _trial(config, name: str, prepared: Prepared) -> Analysis:

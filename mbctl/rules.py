@@ -78,6 +78,11 @@ SWING_BOUND = 0.05  # passive swing at rest [rad]
 QUANT_ANGLE_FRACTION = 1.0 / 6.0  # quantisation RMS joint angle / swing bound: ~6 sigma peak to peak [-]
 QUANT_ANGLE = QUANT_ANGLE_FRACTION * SWING_BOUND  # [rad]
 QUANT_WARN_PCT = 10.0  # a warning (not a rule): quantisation torque above this % of the effort limit
+# ``robust``: the loop stays stable with every spring's stiffness scaled by 1 -+ this
+# (:mod:`mbctl.robustness`). The 16-link chain's design that met every other rule was
+# stable only within 1 % of the nominal springs and diverged on the plant; every design
+# that met the rules and ran on the shelf stays stable at 1 -+ 0.1.
+ROBUST_STIFFNESS = 0.05  # [-]
 # --- acceptance on the plant (mbctl tune)
 TAU_MARGIN = 0.99  # tau_max / effort limit [-]
 STD_RATIO = 0.1  # the tuned controller's RMS error / std's, on the same tuning [-]
@@ -130,10 +135,13 @@ class Unmet:
                     f"give it a stiffness, or drive it)")
         if self.rule == "quant_angle":
             return f"quantisation-driven joint angle {self.value:.3g} rad RMS, above {self.bound:.3g} rad"
+        if self.rule == "robust":  # value: the growth rate with the springs off nominal
+            return (f"the closed loop is not robust: with every spring {100 * ROBUST_STIFFNESS:g} % off nominal it "
+                    f"grows at {self.value:+.3g} /s")
         return f"{self.rule} {self.value:.3g} (bound {self.bound:g})"
 
 
-LINEAR_RULES = ("stable", "decay", "quant_torque", "quant_angle")
+LINEAR_RULES = ("stable", "decay", "quant_torque", "quant_angle", "robust")
 
 
 def linear_unmet(res, swing_bound: float = SWING_BOUND) -> list[Unmet]:
@@ -151,7 +159,16 @@ def linear_unmet(res, swing_bound: float = SWING_BOUND) -> list[Unmet]:
     a = max(res.quantization_angle_rms_rad.values())
     if not a <= QUANT_ANGLE_FRACTION * swing_bound:
         out.append(Unmet("quant_angle", a, QUANT_ANGLE_FRACTION * swing_bound))
+    out.extend(robust_unmet(res))
     return out
+
+
+def robust_unmet(res) -> list[Unmet]:
+    """The ``robust`` rule (see ``ROBUST_STIFFNESS``) when the analysis checked it
+    (``res.robust_growth_per_s`` not None) and the loop with the springs off nominal is not
+    stable."""
+    g = getattr(res, "robust_growth_per_s", None)
+    return [Unmet("robust", g, 0.0)] if g is not None and not g < 0.0 else []
 
 
 def meets(res, swing_bound: float = SWING_BOUND) -> bool:
@@ -169,6 +186,8 @@ def shortfall(res, swing_bound: float = SWING_BOUND) -> float:
     for u in linear_unmet(res, swing_bound):
         if u.rule == "decay":
             total += (MIN_DECAY + res.growth_rate_per_s) / MIN_DECAY
+        elif u.rule == "robust":  # as a decay rule at the perturbed arms, with a bound of 0 /s
+            total += 1.0 + u.value / MIN_DECAY if math.isfinite(u.value) else 1e3
         elif math.isfinite(u.value):
             total += math.log(u.value / u.bound)
         else:
