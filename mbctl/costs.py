@@ -82,7 +82,7 @@ class Horizon:
 
     def rows(self, C: np.ndarray):
         """(F, Phi) of the output map C of the state, rows stacked by time (i = 1 .. Np)."""
-        return predict_rows(self.vf.A, self.vf.B, C, self.Np, self.Nc)
+        return predict_rows(self.vf.A, self.vf.B, C, self.Np, self.Nc, getattr(self.vf, "rows_cache", None))
 
     @cached_property
     def tip(self):

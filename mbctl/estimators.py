@@ -63,8 +63,14 @@ class KalmanEstimator:
         G = np.vstack([0.5 * ts**2 * np.eye(n), ts * np.eye(n)])
         W = config.accel_noise**2 * (G @ G.T) + 1e-18 * np.eye(2 * n)
         V = np.diag(sigma_q**2)
-        P = solve_discrete_are(Ad.T, Cq.T, W, V)
-        self.L = P @ Cq.T @ np.linalg.inv(Cq @ P @ Cq.T + V)
+        # the gain depends only on the model and the two noises: kept on the model for the
+        # next estimator on it (a design search builds hundreds, each a Riccati solve)
+        gains = lm.__dict__.setdefault("_kalman_gains", {})
+        key = (float(config.accel_noise), sigma_q.tobytes())
+        if key not in gains:
+            P = solve_discrete_are(Ad.T, Cq.T, W, V)
+            gains[key] = P @ Cq.T @ np.linalg.inv(Cq @ P @ Cq.T + V)
+        self.L = gains[key].copy()
         self.Ad, self.Bd, self.Cq = Ad, Bd, Cq
         self.x = np.zeros(2 * n)
         self._pred = np.zeros(2 * n)

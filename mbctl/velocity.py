@@ -29,6 +29,9 @@ class VelocityForm:
         self.A = np.block([[Ad, np.zeros((nx, n_out))], [Cd @ Ad, np.eye(n_out)]])
         self.B = np.vstack([Bd, Cd @ Bd])
         self.C = np.hstack([np.zeros((n_out, nx)), np.eye(n_out)])
+        # the prediction rows of its output maps, shared by every controller on this model
+        # (:func:`free_rows`): a design search builds hundreds on one arm
+        self.rows_cache = lm.__dict__.setdefault("_free_rows", {})
 
     @property
     def n_aug(self) -> int:
@@ -110,22 +113,44 @@ class VelocityState:
         return y
 
 
-def predict_rows(A: np.ndarray, B: np.ndarray, C: np.ndarray, Np: int, Nc: int):
+def predict_rows(A: np.ndarray, B: np.ndarray, C: np.ndarray, Np: int, Nc: int, cache: dict | None = None):
     """(F, Phi) with z(k+i) = C x(k+i) = F_i x(k) + Phi_i dU for i = 1 .. Np, stacked by
     time: rows (i-1) p .. i p - 1 hold step i (p = rows of C); Nc moves, then held."""
     p, n_in = C.shape[0], B.shape[1]
-    F = np.zeros((p * Np, A.shape[0]))
-    CAB = np.zeros((Np, p, n_in))  # C A^i B, i = 0 .. Np-1
-    G = np.array(C, float)  # C A^i, propagated row-wise: O(Np p n^2), not O(Np n^3)
-    for i in range(Np):
-        CAB[i] = G @ B
-        G = G @ A
-        F[i * p : (i + 1) * p] = G
+    F, CAB = free_rows(A, B, C, Np, cache)
     Phi = np.zeros((p * Np, n_in * Nc))
     cab = CAB.reshape(Np * p, n_in)
     for j in range(min(Nc, Np)):  # move j acts from step j + 1 on: block column j
         Phi[j * p :, j * n_in : (j + 1) * n_in] = cab[: (Np - j) * p]
     return F, Phi
+
+
+def free_rows(A: np.ndarray, B: np.ndarray, C: np.ndarray, Np: int, cache: dict | None = None):
+    """(F, CAB) of :func:`predict_rows`: F_i = C A^i (i = 1 .. Np, stacked by time) and
+    CAB[i] = C A^i B (i = 0 .. Np-1). ``cache`` (a dict, e.g. a velocity form's
+    ``rows_cache``): the rows of an output map C are kept there and a shorter horizon's
+    are a prefix of a longer one's (the same products in the same order, so the same
+    numbers); a longer horizon continues from where the kept rows end."""
+    p, n_in = C.shape[0], B.shape[1]
+    key = (C.shape, C.tobytes())
+    kept = cache.get(key) if cache is not None else None
+    if kept is not None and kept[0] >= Np:
+        n, F, CAB, _G = kept
+        return F[: p * Np], CAB[:Np]
+    start = kept[0] if kept is not None else 0
+    F = np.zeros((p * Np, A.shape[0]))
+    CAB = np.zeros((Np, p, n_in))  # C A^i B, i = 0 .. Np-1
+    if kept is not None:
+        F[: p * start], CAB[:start] = kept[1], kept[2]
+    G = kept[3] if kept is not None else np.array(C, float)  # C A^i, propagated row-wise: O(Np p n^2)
+    for i in range(start, Np):
+        CAB[i] = G @ B
+        G = G @ A
+        F[i * p : (i + 1) * p] = G
+    if cache is not None:
+        F.flags.writeable = CAB.flags.writeable = False  # shared: nobody may write into them
+        cache[key] = (Np, F, CAB, G)
+    return F, CAB
 
 
 
