@@ -246,6 +246,15 @@ class Analysis:
     # off nominal (rules.ROBUST_STIFFNESS, :mod:`mbctl.robustness`); None: not checked
     robust_growth_per_s: float | None = None
     robust_hz: float | None = None
+    # the passive joints' names (None: not known, every joint counts as one)
+    passive_joints: tuple | None = None
+
+    @property
+    def passive_quantization_angle_rms_rad(self) -> float:
+        """The largest RMS angle that quantisation alone causes on a passive joint [rad]
+        (what the ``quant_angle`` rule bounds; every joint when ``passive_joints`` is None)."""
+        names = self.quantization_angle_rms_rad if self.passive_joints is None else self.passive_joints
+        return max((self.quantization_angle_rms_rad[j] for j in names), default=0.0)
 
     def effort_unit(self, i: int) -> str:
         return self.effort_units[i] if i < len(self.effort_units) else "N m"
@@ -295,6 +304,7 @@ class Analysis:
             "effort_units": list(self.effort_units),
             "robust_growth_per_s": num(self.robust_growth_per_s) if self.robust_growth_per_s is not None else None,
             "robust_hz": self.robust_hz,
+            "passive_joints": None if self.passive_joints is None else list(self.passive_joints),
         }
 
     def warnings(self) -> list[str]:
@@ -374,6 +384,7 @@ def analyze_loop(name: str, fb: LinearFeedback, sensors, actuator_tau: float, re
         quantization_angle_rms_rad=dict(zip(robot.joint_names, q_noise.tolist())),
         final_sign_s=n_sign * ts, horizon_s=Np * ts if Np else np.inf,
         effort_units=tuple(robot.unit(int(i), "effort") for i in robot.actuated),
+        passive_joints=tuple(robot.joint_names[int(i)] for i in robot.passive),
     )
     result.diagnosis = _diagnosis(result, fb, n_sign)
     result.notes = [

@@ -291,7 +291,7 @@ def derive_design(robot_spec: str, sidecar: str | None, overrides: dict | None =
         score = rules.shortfall(res)
         state["growth"] = res.growth_rate_per_s
         state["quant"] = (max(res.quantization_torque_applied_pct, default=0.0),
-                          max(res.quantization_angle_rms_rad.values(), default=0.0))
+                          rules.passive_quant_angle(res))
         if state["best"] is None or score < state["best"][0]:
             state["best"] = (score, trial, rules.linear_unmet(res))
             state["best_cand"] = cand

@@ -10,13 +10,18 @@ sensors and actuator lag; std, erd and preview share it). A design is accepted w
 - ``quant_torque``: the torque that encoder quantisation alone causes, as applied (after
   the actuator lag), is at most ``QUANT_PCT`` % of every effort limit; above 100 % the input
   box would clip it, and the loop the analysis models is no longer the one that runs;
-- ``quant_angle``: the RMS joint angle that quantisation alone causes is at most
-  ``QUANT_ANGLE_FRACTION`` = 1/6 of the passive swing bound (``SWING_BOUND``): noise of RMS
-  sigma swings about 6 sigma peak to peak, the measure of the swing bound, so a loop that
-  passes the encoder's noise on as more motion cannot hold the arm still. Measured on the
-  8-link chain: a design at 0.029 rad RMS (the 0.6 of the bound used before) diverged on
+- ``quant_angle``: the RMS angle that quantisation alone causes on each passive joint is
+  at most ``QUANT_ANGLE_FRACTION`` = 1/6 of the passive swing bound (``SWING_BOUND``): noise
+  of RMS sigma swings about 6 sigma peak to peak, the measure of the swing bound, so a loop
+  that passes the encoder's noise on as more motion cannot hold the arm still. Measured on
+  the 8-link chain: a design at 0.029 rad RMS (the 0.6 of the bound used before) diverged on
   the nonlinear plant within 0.3 s, with the torque far from its limit; one at 0.008 rad
-  ran.
+  ran. On the 16-link chain a design at 0.0084 rad swung 0.054 rad at rest, one at 0.0067
+  0.038 rad. The driven joints do not count (:func:`passive_quant_angle`);
+- ``robust``: the loop stays stable with every spring's stiffness ``ROBUST_STIFFNESS`` off
+  nominal, both ways (:mod:`mbctl.robustness`): a loop stable only at the nominal springs
+  does not run on the nonlinear plant (the 16-link chain's design that met the other rules,
+  stable within 1 % of its springs, diverged in 1.5-3.8 s).
 
 **Acceptance on the plant** (``mbctl tune``'s second pass): every run "ok", the passive
 swing at rest at most ``SWING_BOUND``, the largest torque under ``TAU_MARGIN`` times the
@@ -156,11 +161,22 @@ def linear_unmet(res, swing_bound: float = SWING_BOUND) -> list[Unmet]:
     q = max(res.quantization_torque_applied_pct)
     if not q <= QUANT_PCT:
         out.append(Unmet("quant_torque", q, QUANT_PCT))
-    a = max(res.quantization_angle_rms_rad.values())
+    a = passive_quant_angle(res)
     if not a <= QUANT_ANGLE_FRACTION * swing_bound:
         out.append(Unmet("quant_angle", a, QUANT_ANGLE_FRACTION * swing_bound))
     out.extend(robust_unmet(res))
     return out
+
+
+def passive_quant_angle(res) -> float:
+    """The ``quant_angle`` rule's figure: the largest quantisation-driven RMS angle of a
+    passive joint [rad]. The driven joints' do not count: the swing bound is the passive
+    joints', and a light rotor's jitter is its torque's, which ``quant_torque`` bounds.
+    Measured on the 16-link chain (differentiator at 20 Hz, Nc 20): joint_1 (the rotor)
+    0.0104 rad RMS, the passive joints at most 0.0067: it ran on the plant, every
+    controller ok, the passive swing at rest 0.038 rad."""
+    passive = getattr(res, "passive_quantization_angle_rms_rad", None)
+    return float(passive) if passive is not None else max(res.quantization_angle_rms_rad.values(), default=0.0)
 
 
 def robust_unmet(res) -> list[Unmet]:

@@ -464,7 +464,7 @@ def linear_pass(raw: dict, config, candidates, prepared, swing_bound: float, pro
                     "growth_rate_per_s": float(res.growth_rate_per_s),
                     "dominant_hz": float(res.dominant_hz),
                     "quant_torque_pct": float(max(res.quantization_torque_applied_pct)),
-                    "quant_angle_rms_rad": float(max(res.quantization_angle_rms_rad.values())),
+                    "quant_angle_rms_rad": rules.passive_quant_angle(res),
                     "shortfall": rules.shortfall(res, swing_bound),
                 }
                 cand.unmet = rules.linear_unmet(res, swing_bound)

@@ -413,7 +413,8 @@ def test_to_dict_is_strict_json_of_every_field():
                   quantization_torque_pct=[np.inf, 5.0], quantization_torque_applied_rms_nm=[np.nan, 0.4],
                   quantization_torque_applied_pct=[np.nan, 4.0],
                   quantization_angle_rms_rad={"a": np.inf, "b": 1e-3}, hints=["h"], notes=["n"],
-                  diagnosis=["d"], effort_units=("N m", "N")).to_dict()
+                  diagnosis=["d"], effort_units=("N m", "N"), robust_growth_per_s=np.inf, robust_hz=13.5,
+                  passive_joints=("b",)).to_dict()
     assert d == {
         "controller": "std", "status": "unstable", "stable": False, "marginal": False, "unstable": True,
         "spectral_radius": 1.01,
@@ -423,7 +424,7 @@ def test_to_dict_is_strict_json_of_every_field():
         "quantization_torque_applied_rms_nm": [None, 0.4], "quantization_torque_applied_pct_effort": [None, 4.0],
         "quantization_angle_rms_rad": {"a": None, "b": 1e-3},
         "horizon_final_sign_s": 0.05, "horizon_s": 0.1, "hints": ["h"], "diagnosis": ["d"], "notes": ["n"],
-        "effort_units": ["N m", "N"],
+        "effort_units": ["N m", "N"], "robust_growth_per_s": None, "robust_hz": 13.5, "passive_joints": ["b"],
     }
     assert _analysis(growth_rate_per_s=np.inf).to_dict()["growth_rate_per_s"] is None
     d = _analysis().to_dict()
