@@ -92,6 +92,7 @@ R_ABSOLUTE_DECADES = 6  # the second pass also tries rho down to 10^-6 of SECOND
 # (Np 875, Nc 20: -0.54 /s; at 10 it decayed at 0.35 /s at best)
 PASSIVE_FACTORS = (0.0, 0.1, 1.0, 10.0, 100.0)
 ANGLE_FACTORS = (0.0, 0.1, 1.0)  # the passive-angle weight / its arm scale
+DAMPED_SEED = (1.0, 0.1)  # the damped seed's passive-speed and passive-angle factors (see _damped_seed)
 # the second pass's coordinate search: one key at a time, in this order
 SEARCH_AXES = ("Nc", "pw", "est", "rho", "Np", "pa")
 SEARCH_ORDER = ("Np", "Nc", "rho", "est", "pw", "pa")  # a candidate's keys, as trial_of takes them
@@ -364,6 +365,8 @@ def _second_pass(lm, robot, design, horizons, fixed_r, fixed_est, has_angle, sta
     if state.get("best_cand") is not None:
         first = dict(zip(order, state["best_cand"]))
         seeds.append({k: (first[k] if first[k] is not None else axes[k][0]) for k in order})
+    if seeds and not unstable and len(axes["pa"]) > 1 and len(axes["pw"]) > 1:
+        seeds.append(_damped_seed(seeds[0], axes))
     if unstable:  # balance first: the longest horizon, moves spanning the pole, low-noise Kalman
         seeds.insert(0, {"Np": max(horizons), "Nc": axes["Nc"][1] if len(axes["Nc"]) > 1 else axes["Nc"][0],
                          "rho": lo if not fixed_r else None, "est": rules.BALANCE_ESTIMATE if not fixed_est else None,
@@ -422,6 +425,20 @@ def _second_pass(lm, robot, design, horizons, fixed_r, fixed_est, has_angle, sta
         if score(cand) == 0.0:
             return cand
     return None
+
+
+def _damped_seed(nearest: dict, axes: dict) -> dict:
+    """The second pass's last seed on an arm without an unstable open-loop pole: the nearest
+    first-pass candidate with the passive joints weighted (``DAMPED_SEED``: the speed and
+    the angle weight at their arm scales' factors, the longest control horizon). The
+    coordinate search from the nearest candidate alone searches the angle weight last and
+    stalls without it on a long chain: on the 16-link chain every candidate it reached had
+    none, the nearest decaying at 0.491 /s; with Nc 20, the weights at 1 and 0.1 of their
+    scales and the 20 Hz differentiator its design meets every rule."""
+    seed = dict(nearest)
+    seed["Nc"] = max(v for v in axes["Nc"] if v is not None) if axes["Nc"][0] is not None else None
+    seed["pw"], seed["pa"] = DAMPED_SEED
+    return seed
 
 
 def _polish(start: dict, axes: dict, state, trial_of, score_of) -> dict:
