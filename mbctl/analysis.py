@@ -42,6 +42,7 @@ from mbctl.velocity import VelocityForm, final_sign_step, horizon_sum  # noqa: F
 MARGINAL = 1e-4  # 1 - MARGINAL <= |z| < 1 counts as marginal; |z| >= 1 as unstable
 MAX_FROZEN = 8  # frozen-time loops analysed for a relinearised controller
 DOUBLINGS = 64  # square-root doublings of the noise covariance: sums of up to 2^64 steps
+STOPPED = "stopped"  # noise_covariance_factor's answer when its ``enough`` test stopped it
 
 
 @dataclass
@@ -95,7 +96,7 @@ def closed_loop(fb: LinearFeedback, sensors, actuator_tau: float, plant_lm=None,
         """One control period of the loop (deviations from q0, u0, y0)."""
         xd_plant = s[idx["x_d"]]
         qm = xd_plant[:n] + w
-        nxt = np.zeros(ns)
+        nxt = np.zeros(s.shape)  # (ns,), or (ns, k): k states at once (tabulate_loop's batched)
         if kalman is None:
             xd = np.concatenate([qm, filtered_difference(qm, s, nxt, idx, b, a, nf, inv_ts)])
         else:  # x(k|k) = pred + L (q_m - Cq pred), pred = Ad x(k-1) + Bd (u(k-1) - u0)
@@ -111,7 +112,7 @@ def closed_loop(fb: LinearFeedback, sensors, actuator_tau: float, plant_lm=None,
         nxt[idx["u_prev"]] = u
         return nxt, u
 
-    return tabulate_loop(step, ns, n, m, idx["tau"] if lag else None, ts)
+    return tabulate_loop(step, ns, n, m, idx["tau"] if lag else None, ts, batched=True)
 
 
 
@@ -132,7 +133,7 @@ def advance_plant(s: np.ndarray, nxt: np.ndarray, idx: dict, Phi: np.ndarray, Ga
     lag = idx["tau"].stop > idx["tau"].start
     plant = s[idx["x_d"].start : idx["tau"].stop] if lag else s[idx["x_d"]]
     plant_next = Phi @ plant + Gam @ u
-    nxt[idx["x_d"].start : idx["x_d"].start + plant_next.size] = plant_next
+    nxt[idx["x_d"].start : idx["x_d"].start + plant_next.shape[0]] = plant_next
 
 
 def state_layout(sizes: list[tuple[str, int]]) -> tuple[dict[str, slice], int]:
@@ -152,20 +153,28 @@ def filtered_difference(qm, s, nxt, idx, b, a, nf: int, inv_ts: float) -> np.nda
     nxt[idx["q_prev"]] = qm
     if not nf:
         return diff
-    z = s[idx["filter"]].reshape(nf, -1)
+    z = s[idx["filter"]].reshape((nf, *diff.shape))  # (nf, n), or (nf, n, k) for k states at once
     v = b[0] * diff + z[0]
     zn = np.zeros_like(z)
     for i in range(nf - 1):
         zn[i] = b[i + 1] * diff - a[i + 1] * v + z[i + 1]
     zn[nf - 1] = b[nf] * diff - a[nf] * v
-    nxt[idx["filter"]] = zn.ravel()
+    nxt[idx["filter"]] = zn.reshape((-1, *diff.shape[1:]))
     return v
 
-def tabulate_loop(step, ns: int, n: int, m: int, tau_rows, ts: float) -> ClosedLoop:
+def tabulate_loop(step, ns: int, n: int, m: int, tau_rows, ts: float, batched: bool = False) -> ClosedLoop:
     """The :class:`ClosedLoop` of a linear one-period map ``step(s, w) -> (s_next, u)`` on
     ``ns`` loop states, ``n`` angle-noise inputs and ``m`` commands, read off column by
     column. ``tau_rows``: the lagged torque's rows of s (the applied torque, sampled at k),
-    or None when the command itself is applied. The angles are the first n rows."""
+    or None when the command itself is applied. The angles are the first n rows.
+    ``batched``: ``step`` takes k states and noises at once as columns, (ns, k) and (n, k),
+    and returns (ns, k) and (m, k): the matrices come from two calls instead of ns + n."""
+    if batched:
+        A, Cu = step(np.eye(ns), np.zeros((n, ns)))
+        Bw, Du = step(np.zeros((ns, n)), np.eye(n))
+        A, Cu, Bw, Du = (np.ascontiguousarray(x, dtype=float) for x in (A, Cu, Bw, Du))
+        Ct, Dt = (np.eye(ns)[tau_rows], np.zeros((m, n))) if tau_rows is not None else (Cu, Du)
+        return ClosedLoop(A=A, Bw=Bw, Cu=Cu, Du=Du, Ct=Ct, Dt=Dt, q_rows=slice(0, n), ts=ts)
     A = np.zeros((ns, ns))
     Cu = np.zeros((m, ns))
     zero_w, zero_s = np.zeros(n), np.zeros(ns)
@@ -183,7 +192,7 @@ def tabulate_loop(step, ns: int, n: int, m: int, tau_rows, ts: float) -> ClosedL
     return ClosedLoop(A=A, Bw=Bw, Cu=Cu, Du=Du, Ct=Ct, Dt=Dt, q_rows=slice(0, n), ts=ts)
 
 
-def noise_covariance_factor(A: np.ndarray, G: np.ndarray) -> np.ndarray | None:
+def noise_covariance_factor(A: np.ndarray, G: np.ndarray, enough=None) -> np.ndarray | None:
     """L with L L' = P = sum_{k>=0} A^k G G' A'^k, the stationary covariance of
     s(k+1) = A s(k) + G w(k) for unit white w; None when the sum does not converge.
 
@@ -193,7 +202,11 @@ def noise_covariance_factor(A: np.ndarray, G: np.ndarray) -> np.ndarray | None:
     (scipy's matrix_balance): the loop mixes states of very different scales (angles in
     rad, torques in N m, filter states), on which the bilinear Lyapunov solver that scipy
     uses from n = 10 on lost the accuracy of the small entries, and gave negative
-    variances."""
+    variances.
+
+    enough(L) -> bool (a design search's test): called with each partial factor (its
+    L L' a partial sum of P, so every variance from it is a lower bound that only grows);
+    True stops the doubling and returns ``STOPPED``."""
     from scipy.linalg import matrix_balance, qr
 
     n = A.shape[0]
@@ -211,6 +224,8 @@ def noise_covariance_factor(A: np.ndarray, G: np.ndarray) -> np.ndarray | None:
             done = np.linalg.norm(AL) <= 1e-9 * np.linalg.norm(L)  # the rest adds < 1e-18 of P
         if done:
             return L * scale[:, None]
+        if enough is not None and enough(L * scale[:, None]):
+            return STOPPED
         L = qr(np.hstack([L, AL]).T, mode="r", check_finite=False)[0][: min(n, 2 * L.shape[1])].T
         with np.errstate(over="ignore", invalid="ignore"):
             Ak = Ak @ Ak
@@ -248,6 +263,7 @@ class Analysis:
     robust_hz: float | None = None
     # the passive joints' names (None: not known, every joint counts as one)
     passive_joints: tuple | None = None
+    noise_skipped: bool = False  # the quantisation figures were left out (see analyze_loop's skip_noise)
 
     @property
     def passive_quantization_angle_rms_rad(self) -> float:
@@ -328,15 +344,27 @@ class Analysis:
 
 
 def analyze_loop(name: str, fb: LinearFeedback, sensors, actuator_tau: float, resolution: float, plant_lm=None,
-                 gains: Gains | None = None) -> Analysis:
+                 gains: Gains | None = None, skip_noise=None) -> Analysis:
     """Poles, dominant mode, quantisation torque and hints of one controller's loop: its
-    law ``fb`` (a :class:`mbctl.feedback.LinearFeedback`), frozen at ``gains`` if given."""
+    law ``fb`` (a :class:`mbctl.feedback.LinearFeedback`), frozen at ``gains`` if given.
+
+    skip_noise(growth_rate_per_s) -> bool (a design search's cheap necessary test): called
+    for a loop that is stable and not marginal; True leaves the quantisation figures out
+    (NaN, ``noise_skipped`` set), the noise covariance being most of the analysis' cost.
+    With it the dominant mode's shape comes from the eigenvalues and inverse iteration
+    instead of the full eigendecomposition, and only for a loop that is not stable (zeros
+    otherwise)."""
     lm = fb.lm if gains is None else gains.lm
     robot = lm.robot
     loop = closed_loop(fb, sensors, actuator_tau, plant_lm, gains)
-    lam, vec = np.linalg.eig(loop.A)
-    order = np.argsort(-np.abs(lam))
-    lam, vec = lam[order], vec[:, order]
+    if skip_noise is None:
+        lam, vec = np.linalg.eig(loop.A)
+        order = np.argsort(-np.abs(lam))
+        lam, vec = lam[order], vec[:, order]
+    else:  # the shape only matters to the diagnosis of a loop that is not stable
+        lam = np.linalg.eigvals(loop.A)
+        lam = lam[np.argsort(-np.abs(lam))]
+        vec = (_dominant_vector(loop.A, lam[0]) if abs(lam[0]) >= 1.0 - MARGINAL else np.zeros(loop.A.shape[0]))[:, None]
     rho = float(np.abs(lam[0]))
     ts = lm.ts
     growth = float(np.log(max(rho, 1e-300)) / ts)
@@ -349,8 +377,26 @@ def analyze_loop(name: str, fb: LinearFeedback, sensors, actuator_tau: float, re
 
     # white quantisation noise of variance res^2 / 12 on each joint (res per joint [rad or m])
     sigma = np.broadcast_to(np.asarray(resolution, float) / np.sqrt(12.0), (lm.n,))
-    L = noise_covariance_factor(loop.A, loop.Bw * sigma[None, :]) if stable and sigma.any() else None
-    if L is not None:  # every variance a sum of squares: >= 0 by construction, never clipped
+    skipped = (skip_noise is not None and stable and rho < 1.0 - MARGINAL and sigma.any()
+               and bool(skip_noise(growth)))
+    enough = None
+    if skip_noise is not None and not skipped:
+        effort = np.asarray(fb.u_max, float)
+        Dt2 = np.sum((loop.Dt * sigma[None, :]) ** 2, axis=1)
+        passive = list(robot.passive) if len(robot.passive) else list(range(lm.n))
+
+        def enough(Lp):  # the partial sums' figures are lower bounds of the final ones
+            pct = 100.0 * np.sqrt(np.sum((loop.Ct @ Lp) ** 2, axis=1) + Dt2) / effort
+            angle = float(np.sqrt(np.max(np.sum(Lp[loop.q_rows][passive] ** 2, axis=1))))
+            return bool(skip_noise(growth, pct, angle))
+    L = (noise_covariance_factor(loop.A, loop.Bw * sigma[None, :], enough)
+         if stable and sigma.any() and not skipped else None)
+    if isinstance(L, str):  # the search's test stopped it: this candidate cannot be the one
+        skipped, L = True, None
+    if skipped:
+        tq = tq_applied = np.full(lm.n_in, np.nan)
+        q_noise = np.full(lm.n, np.nan)
+    elif L is not None:  # every variance a sum of squares: >= 0 by construction, never clipped
         def rms(C, D):
             return np.sqrt(np.sum((C @ L) ** 2, axis=1) + np.sum((D * sigma[None, :]) ** 2, axis=1))
 
@@ -386,6 +432,7 @@ def analyze_loop(name: str, fb: LinearFeedback, sensors, actuator_tau: float, re
         effort_units=tuple(robot.unit(int(i), "effort") for i in robot.actuated),
         passive_joints=tuple(robot.joint_names[int(i)] for i in robot.passive),
     )
+    result.noise_skipped = skipped
     result.diagnosis = _diagnosis(result, fb, n_sign)
     result.notes = [
         "linear analysis about q0 with the input box inactive; saturation, bench2's output "
@@ -393,6 +440,25 @@ def analyze_loop(name: str, fb: LinearFeedback, sensors, actuator_tau: float, re
     ]
     result.notes.extend(fb.notes)
     return result
+
+
+def _dominant_vector(A: np.ndarray, lam0: complex) -> np.ndarray:
+    """An eigenvector of A for its eigenvalue ``lam0``: two steps of inverse iteration
+    from a shift just off it (the shape of the dominant mode, to a relative 1e-8 or so)."""
+    n = A.shape[0]
+    shift = lam0 + 1e-10 * max(1.0, abs(lam0))
+    M = A.astype(complex) - shift * np.eye(n)
+    x = np.ones(n, complex)
+    for _ in range(2):
+        try:
+            x = np.linalg.solve(M, x)
+        except np.linalg.LinAlgError:
+            break
+        norm = np.linalg.norm(x)
+        if not np.isfinite(norm) or norm == 0:
+            return np.ones(n, complex)
+        x = x / norm
+    return x
 
 
 DRIVABLE_SHARE = 1e-3  # a mode driven less than this share of the best-driven mode: not drivable
@@ -404,6 +470,9 @@ def controllability_shares(lm) -> list[tuple[float, float]]:
     input gain |w' B| |v_q| / |w' v| (w, v the left and right eigenvectors of Ac, v_q its
     joint part), relative to the best-driven mode's (1 for that mode, 0 for one no input
     reaches)."""
+    kept = lm.__dict__.get("_controllability_shares")  # a property of the arm alone
+    if kept is not None:
+        return list(kept)
     from scipy.linalg import eig
 
     lam, WL, V = eig(lm.Ac, left=True, right=True)  # unit-norm left (WL) and right (V) eigenvectors
@@ -416,7 +485,9 @@ def controllability_shares(lm) -> list[tuple[float, float]]:
     finite = np.isfinite(gain)
     gain = np.where(finite, gain, gain[finite].max(initial=0.0))  # a defective pair: as the best-driven
     top = float(gain.max(initial=0.0))
-    return [(float(abs(lam[i]) / (2 * np.pi)), float(g / top) if top > 0 else 0.0) for i, g in zip(modes, gain)]
+    out = [(float(abs(lam[i]) / (2 * np.pi)), float(g / top) if top > 0 else 0.0) for i, g in zip(modes, gain)]
+    lm.__dict__["_controllability_shares"] = tuple(out)
+    return out
 
 
 def _diagnosis(res: Analysis, fb: LinearFeedback, n_sign: int) -> list[str]:
@@ -562,12 +633,13 @@ def suggest(config, prepared, name: str, analyze, budget_s: float = SUGGEST_BUDG
 
 
 def analyze_feedback(name: str, fb: LinearFeedback, sensors, actuator_tau: float, resolution: float,
-                     plant_lm=None, plant_at=None) -> Analysis:
+                     plant_lm=None, plant_at=None, skip_noise=None) -> Analysis:
     """:func:`analyze_loop` of a controller's law; for a scheduled law (``fb.frozen``), the
     worst of its frozen-time loops along the plan. plant_at(lm_j): the simulated arm's
     linear model at segment j's pose when it differs from the controller's (None: the
     controller's own)."""
-    res = analyze_loop(name, fb, sensors, actuator_tau, resolution, plant_lm)
+    res = analyze_loop(name, fb, sensors, actuator_tau, resolution, plant_lm,
+                       skip_noise=skip_noise if len(fb.frozen) <= 1 else None)
     frozen = fb.frozen
     if len(frozen) > 1:  # a scheduled controller: the worst of its frozen-time loops
         chosen = set(np.linspace(0, len(frozen) - 1, MAX_FROZEN).round().astype(int).tolist())

@@ -260,7 +260,7 @@ def derive_design(robot_spec: str, sidecar: str | None, overrides: dict | None =
 
     def judge(trial, cand=None) -> bool:
         """Analyse one candidate; True when it meets every rule."""
-        return score_of(trial, cand) == 0.0
+        return score_of(trial, cand, state["best"][0] if state["best"] is not None else math.inf) == 0.0
 
     effort = np.asarray(robot.effort_limit, float)
     resolution = base.sensors.resolutions(robot)
@@ -275,9 +275,12 @@ def derive_design(robot_spec: str, sidecar: str | None, overrides: dict | None =
         floor = rules.r_floor(lm, resolution, effort, base.mpc.Q, Np, Nc)
         return bool(np.all(np.broadcast_to(np.asarray(mpc["R"], float), floor.shape) < floor))
 
-    def score_of(trial, cand=None) -> float:
+    def score_of(trial, cand=None, cutoff: float = math.inf) -> float:
         """The candidate's rules.shortfall (0: it meets every rule; inf: it cannot be built,
-        or its R is under the floor)."""
+        or its R is under the floor). ``cutoff``: the caller only needs to know whether the
+        shortfall is below it; a stable loop whose decay shortfall alone reaches it is not
+        given the noise analysis, and that lower bound is returned (never below the cutoff,
+        so no decision and no nearest design changes)."""
         if below_floor(trial):
             state["skipped"] = state.get("skipped", 0) + 1
             return math.inf
@@ -286,9 +289,12 @@ def derive_design(robot_spec: str, sidecar: str | None, overrides: dict | None =
             config = study_from_dict(trial, None, design)
             # the candidates differ only in the controller and the speed estimate
             state["prepared"] = state["prepared"] or prepare(config)
-            res = analyze_candidate(config, state["prepared"], state["ctrls"])
+            res = analyze_candidate(config, state["prepared"], state["ctrls"],
+                                    skip_noise=_decay_bound_test(cutoff) if math.isfinite(cutoff) else None)
         except (MbctlError, np.linalg.LinAlgError):  # a candidate that cannot be built
             return math.inf
+        if res.noise_skipped:  # its shortfall is at least the cutoff: say the cutoff (a lower bound)
+            return max(cutoff, _decay_shortfall(res.growth_rate_per_s))
         score = rules.shortfall(res)
         state["growth"] = res.growth_rate_per_s
         state["quant"] = (max(res.quantization_torque_applied_pct, default=0.0),
@@ -380,11 +386,15 @@ def _second_pass(lm, robot, design, horizons, fixed_r, fixed_est, has_angle, sta
     t1 = time.perf_counter()
     seen: dict = {}
 
-    def score(c) -> float:
+    def score(c, cutoff: float = math.inf) -> float:
+        """The shortfall of c, exact when below ``cutoff`` (else a bound at least the cutoff)."""
         key = tuple(c[k] for k in order)
-        if key not in seen:
-            seen[key] = score_of(trial_of(*key), key)
-        return seen[key]
+        hit = seen.get(key)
+        if hit is not None and (hit[1] or hit[0] >= cutoff):
+            return hit[0]
+        v = score_of(trial_of(*key), key, cutoff)
+        seen[key] = (v, v < cutoff or cutoff == math.inf)
+        return v
 
     for seed in seeds:
         if time.perf_counter() - t1 > SECOND_PASS_BUDGET_S:
@@ -401,7 +411,7 @@ def _second_pass(lm, robot, design, horizons, fixed_r, fixed_est, has_angle, sta
                     if v == current[axis]:
                         continue
                     cand = {**current, axis: v}
-                    s = score(cand)
+                    s = score(cand, current_score)
                     if s == 0.0:
                         return cand
                     if s < current_score:
@@ -422,7 +432,7 @@ def _second_pass(lm, robot, design, horizons, fixed_r, fixed_est, has_angle, sta
         if time.perf_counter() - t1 > SECOND_PASS_BUDGET_S:
             return None
         cand = {"Np": Np, "Nc": Nc, "rho": rho, "est": est, "pw": pw, "pa": pa}
-        if score(cand) == 0.0:
+        if score(cand, state["best"][0] if state["best"] is not None else math.inf) == 0.0:
             return cand
     return None
 
@@ -456,7 +466,7 @@ def _polish(start: dict, axes: dict, state, trial_of, score_of) -> dict:
     def decay(c) -> float:  # its decay rate [1/s] if it meets every rule and the limits, else -inf
         key = tuple(c[k] for k in SEARCH_ORDER)
         if key not in seen:
-            ok = score_of(trial_of(*key), key) == 0.0
+            ok = score_of(trial_of(*key), key, 0.0) == 0.0
             q, a = state["quant"] if ok else (math.inf, math.inf)
             seen[key] = -state["growth"] if ok and q <= limits[0] and a <= limits[1] else -math.inf
         return seen[key]
@@ -481,20 +491,41 @@ def _polish(start: dict, axes: dict, state, trial_of, score_of) -> dict:
     return trial_of(*(current[k] for k in SEARCH_ORDER))
 
 
-def analyze_candidate(config, prepared, cache: dict, name: str = "std"):
+def _decay_shortfall(growth: float) -> float:
+    """The decay rule's part of rules.shortfall for a stable loop growing at ``growth``
+    [1/s] (0 when it decays fast enough): a lower bound of the whole shortfall."""
+    return max(0.0, (rules.MIN_DECAY + growth) / rules.MIN_DECAY)
+
+
+def _decay_bound_test(cutoff: float):
+    """The cheap necessary test of a candidate (analysis.analyze_loop's skip_noise): True
+    when a lower bound of its rules.shortfall already reaches ``cutoff``: the decay rule's
+    part alone, then (called again with the noise covariance's partial sums, lower bounds
+    of the final figures) with the quantisation rules' parts added."""
+    def skip(growth: float, pct=None, angle=None) -> bool:
+        lb = _decay_shortfall(growth)
+        if pct is not None:
+            q = float(np.max(pct, initial=0.0))
+            lb += math.log(q / rules.QUANT_PCT) if q > rules.QUANT_PCT else 0.0
+            lb += math.log(angle / rules.QUANT_ANGLE) if angle > rules.QUANT_ANGLE else 0.0
+        return lb > 0.0 and lb >= cutoff  # (a cutoff of 0 asks whether it meets every rule)
+    return skip
+
+
+def analyze_candidate(config, prepared, cache: dict, name: str = "std", skip_noise=None):
     """The pre-flight analysis of std in a candidate study, its controller reused from
     ``cache`` when an earlier candidate had the same mpc and estimator sections (the
     candidates that differ only in the speed filter share their gains). Another
     controller ``name`` (nmpc's own grid) is built for each candidate."""
     if name != "std":
-        return analyze_study(config, name, prepared)
+        return analyze_study(config, name, prepared, skip_noise=skip_noise)
     key = (repr(config.mpc), repr(config.estimator))
     ctrl = cache.get(key)
     if ctrl is None:
         if len(cache) > 64:  # a bounded cache: the candidates come grouped by horizon and weight
             cache.clear()
         ctrl = cache[key] = make_controller("std", controller_context(config, prepared))
-    return analyze_study(config, "std", prepared, ctrl=ctrl)
+    return analyze_study(config, "std", prepared, ctrl=ctrl, skip_noise=skip_noise)
 
 
 def _stderr(line: str) -> None:

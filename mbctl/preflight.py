@@ -20,14 +20,15 @@ from mbctl.simulate import build_controller
 
 
 def analyze_study(config, controller: str | None = None, prepared: Prepared | None = None, hint: bool = False,
-                  ctrl=None, robust: bool | None = None) -> Analysis:
+                  ctrl=None, robust: bool | None = None, skip_noise=None) -> Analysis:
     """The analysis of ``controller`` (default: the study's first controller but bench2) in
     the study ``config``, built exactly as ``mbctl study`` builds it. ``hint`` (off by
     default; ``mbctl analyze`` sets it): for a loop that fails a rule of :mod:`mbctl.rules`,
     search a concrete --set that meets them all (:func:`mbctl.analysis.suggest`). ``ctrl``: that
     controller already built from ``prepared`` (``mbctl study`` then runs the same object).
     ``robust``: check the ``robust`` rule (:mod:`mbctl.robustness`); None (the default):
-    when the loop meets every other rule and the plant is the nominal arm.
+    when the loop meets every other rule and the plant is the nominal arm. ``skip_noise``:
+    see :func:`mbctl.analysis.analyze_loop` (a design search's cheap necessary test).
 
     The controller must implement the linear-feedback contract
     (:class:`mbctl.feedback.LinearController`); one that does not is a ConfigError."""
@@ -52,7 +53,9 @@ def analyze_study(config, controller: str | None = None, prepared: Prepared | No
             return linearize(prepared.plant_robot, lm_j.q0, config.ts, find_equilibrium=True)
 
     res = analyze_feedback(name, fb, sensors, config.plant.actuator_tau, sensors.resolution, plant_lm,
-                           plant_at)
+                           plant_at, skip_noise=skip_noise)
+    if res.noise_skipped:  # a design search's candidate that its cheap test ruled out
+        return res
     if robust or (robust is None and plant_lm is None and rules.meets(res)):
         check_robustness(res, fb, sensors, config.plant.actuator_tau, ctx.lm)
     if plant_lm is not None:
