@@ -11,9 +11,10 @@ sensors and actuator lag; std, erd and preview share it). A design is accepted w
   the actuator lag), is at most ``QUANT_PCT`` % of every effort limit; above 100 % the input
   box would clip it, and the loop the analysis models is no longer the one that runs;
 - ``quant_angle``: the RMS angle that quantisation alone causes on each passive joint is
-  at most ``QUANT_ANGLE_FRACTION`` = 1/6 of the passive swing bound (``SWING_BOUND``): noise
-  of RMS sigma swings about 6 sigma peak to peak, the measure of the swing bound, so a loop
-  that passes the encoder's noise on as more motion cannot hold the arm still. Measured on
+  at most ``QUANT_ANGLE_FRACTION`` = 1/8 of the passive swing bound (``SWING_BOUND``): noise
+  of RMS sigma swung 5.6-7.9 sigma peak to peak at rest on six arms (the measure of the
+  swing bound), so a loop that passes the encoder's noise on as more motion cannot hold the
+  arm still. Measured on
   the 8-link chain: a design at 0.029 rad RMS (the 0.6 of the bound used before) diverged on
   the nonlinear plant within 0.3 s, with the torque far from its limit; one at 0.008 rad
   ran. On the 16-link chain a design at 0.0084 rad swung 0.054 rad at rest, one at 0.0067
@@ -80,7 +81,11 @@ from mbctl.velocity import horizon_sum
 MIN_DECAY = 0.5  # the slowest closed-loop pole must decay at least this fast [1/s]
 QUANT_PCT = 3.0  # applied quantisation torque [% of the effort limit]
 SWING_BOUND = 0.05  # passive swing at rest [rad]
-QUANT_ANGLE_FRACTION = 1.0 / 6.0  # quantisation RMS joint angle / swing bound: ~6 sigma peak to peak [-]
+# quantisation RMS passive angle / swing bound [-]: the swing at rest measured over the
+# predicted RMS angle, on the derived designs (mbctl study <arm>, 4000 ppr): threelink 5.6,
+# fourlink 6.6, chain8 7.0, chain16 7.3, chain32 7.3, hanging3 7.9; 1/6 let the 32-link
+# chain swing 0.054-0.060 rad at rest (0.0082 rad RMS predicted)
+QUANT_ANGLE_FRACTION = 1.0 / 8.0
 QUANT_ANGLE = QUANT_ANGLE_FRACTION * SWING_BOUND  # [rad]
 QUANT_WARN_PCT = 10.0  # a warning (not a rule): quantisation torque above this % of the effort limit
 # ``robust``: the loop stays stable with every spring's stiffness scaled by 1 -+ this
