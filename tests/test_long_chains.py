@@ -167,16 +167,18 @@ def test_the_search_speed_ups_do_not_change_the_design(monkeypatch):
 
 def test_the_noise_covariance_stops_when_its_test_says_so_and_its_partial_sums_only_grow():
     rng = np.random.default_rng(0)
-    A = np.diag([0.999, 0.99, 0.5]) + 0.01 * rng.standard_normal((3, 3))
+    A = np.diag([0.99, 0.9, 0.5]) + 0.001 * rng.standard_normal((3, 3))
     G = rng.standard_normal((3, 2))
     full = noise_covariance_factor(A, G)
+    assert full is not None
     seen = []
 
     def record(L):
         seen.append(np.sum(L**2, axis=1))
         return False
 
-    assert np.allclose(noise_covariance_factor(A, G, record) @ noise_covariance_factor(A, G, record).T, full @ full.T)
+    again = noise_covariance_factor(A, G, record)
+    assert np.allclose(again @ again.T, full @ full.T) and len(seen) > 3
     final = np.sum(full**2, axis=1)
     for a, b in zip(seen, seen[1:]):
         assert np.all(b >= a - 1e-12)
