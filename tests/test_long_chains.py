@@ -140,6 +140,7 @@ def load_study_from_raw(raw):
     return study_from_dict(raw, None)
 
 
+@pytest.mark.slow
 def test_the_search_speed_ups_do_not_change_the_design(monkeypatch):
     """The 8-link chain's derived design, with the search's speed-ups and without them (no
     cheap necessary test, the full eigendecomposition, column-by-column loops, no kept
