@@ -23,7 +23,9 @@
   budget ``SECOND_PASS_BUDGET_S`` s printed): a coordinate search (one key at a time, in
   the order ``SEARCH_AXES``, each key's best value kept, until a candidate meets every rule
   or no key improves :func:`mbctl.rules.shortfall`). It starts from the nearest first-pass
-  candidate and, on an arm with an unstable open-loop pole, first from a balancing seed: the
+  candidate, then (on an arm without an unstable open-loop pole) from that candidate with
+  the passive joints weighted (:func:`_damped_seed`, the long chains' designs), and, on an
+  arm with an unstable open-loop pole, first from a balancing seed: the
   longest horizon, Nc the first of :func:`mbctl.rules.control_horizons` (a fraction of that
   pole's time constant) and the low-noise Kalman filter ``rules.BALANCE_ESTIMATE``. The
   keys: Np of the rules' horizons; Nc 1 or :func:`mbctl.rules.control_horizons`; rho of
