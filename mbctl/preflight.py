@@ -16,6 +16,7 @@ from mbctl.errors import ConfigError, MbctlError
 from mbctl.feedback import LinearController
 from mbctl.linear import linearize
 from mbctl.plant import Sensors
+from mbctl.robustness import perturbed_plants, robust_growth
 from mbctl.simulate import build_controller
 
 
@@ -70,8 +71,6 @@ def analyze_study(config, controller: str | None = None, prepared: Prepared | No
 def check_robustness(res: Analysis, fb, sensors, actuator_tau: float, lm) -> None:
     """Fill ``res.robust_growth_per_s`` and ``res.robust_hz`` (the ``robust`` rule) for a
     stable loop of the law ``fb`` on the arm of ``lm``; nothing for an arm without springs."""
-    from mbctl.robustness import perturbed_plants, robust_growth
-
     if res.status == "unstable":
         return
     worst = robust_growth(fb, sensors, actuator_tau, perturbed_plants(lm))

@@ -25,7 +25,9 @@ import dataclasses
 import numpy as np
 
 from mbctl import rules
+from mbctl.analysis import closed_loop
 from mbctl.errors import MbctlError
+from mbctl.linear import linearize
 
 
 def perturbed_plants(lm) -> list:
@@ -35,8 +37,6 @@ def perturbed_plants(lm) -> list:
     cache = lm.__dict__.get("_robust_plants")
     if cache is not None:
         return cache
-    from mbctl.linear import linearize
-
     out = []
     robot = lm.robot
     if np.any(np.diag(robot.K) > 0):
@@ -54,8 +54,6 @@ def robust_growth(fb, sensors, actuator_tau: float, plants) -> tuple[float, floa
     """(growth rate [1/s], frequency [Hz]) of the slowest-decaying pole of the closed loop
     of the law ``fb`` over the perturbed arms ``plants`` (:func:`perturbed_plants`); None
     when there is none to check."""
-    from mbctl.analysis import closed_loop
-
     worst = None
     for plm in plants:
         A = closed_loop(fb, sensors, actuator_tau, plm).A
