@@ -57,6 +57,7 @@ class ClosedLoop:
     Dt: np.ndarray
     q_rows: slice  # the plant's joint angles in s
     ts: float
+    idx: dict | None = None  # the named parts of s (:func:`state_layout`), when the loop's map names them
 
 
 def closed_loop(fb: LinearFeedback, sensors, actuator_tau: float, plant_lm=None,
@@ -111,7 +112,9 @@ def closed_loop(fb: LinearFeedback, sensors, actuator_tau: float, plant_lm=None,
         nxt[idx["u_prev"]] = u
         return nxt, u
 
-    return tabulate_loop(step, ns, n, m, idx["tau"] if lag else None, ts)
+    loop = tabulate_loop(step, ns, n, m, idx["tau"] if lag else None, ts)
+    loop.idx = idx
+    return loop
 
 
 

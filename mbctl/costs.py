@@ -63,7 +63,8 @@ def channel_weights(value, size: int, name: str) -> np.ndarray:
 
 
 class Horizon:
-    """What a term sees of one segment of the run: the velocity form ``vf``, Np, Nc, and
+    """What a term sees of one segment of the run: the velocity form ``vf``, Np, Nc,
+    move_steps (the samples each move is held, ``MPCConfig.move_steps``), and
 
     rest_from: the first horizon row (0-based; row i predicts step k + i + 1) that falls in
         the plan's final rest, None when no row of this segment does;
@@ -73,8 +74,9 @@ class Horizon:
     The prediction rows that several terms share are built once per segment."""
 
     def __init__(self, vf: VelocityForm, Np: int, Nc: int, rest_from: int | None = None,
-                 q_lin: np.ndarray | None = None, q_final: np.ndarray | None = None):
+                 q_lin: np.ndarray | None = None, q_final: np.ndarray | None = None, move_steps: int = 1):
         self.vf, self.Np, self.Nc, self.rest_from = vf, Np, Nc, rest_from
+        self.move_steps = move_steps
         self.q_lin, self.q_final = q_lin, q_final
         self.passive = list(vf.passive)
         self.n_p = len(self.passive)
@@ -82,7 +84,7 @@ class Horizon:
 
     def rows(self, C: np.ndarray):
         """(F, Phi) of the output map C of the state, rows stacked by time (i = 1 .. Np)."""
-        return predict_rows(self.vf.A, self.vf.B, C, self.Np, self.Nc)
+        return predict_rows(self.vf.A, self.vf.B, C, self.Np, self.Nc, self.move_steps)
 
     @cached_property
     def tip(self):
@@ -361,7 +363,8 @@ class Prediction:
     def __init__(self, vf: VelocityForm, config, rest_from: int | None = None, terms: list | None = None,
                  q_lin: np.ndarray | None = None, q_final: np.ndarray | None = None):
         terms = cost_terms(config) if terms is None else terms
-        h = Horizon(vf, config.Np, config.Nc, rest_from, vf.q0 if q_lin is None else q_lin, q_final)
+        h = Horizon(vf, config.Np, config.Nc, rest_from, vf.q0 if q_lin is None else q_lin, q_final,
+                    getattr(config, "move_steps", 1))
         H = G_x = G_r = None
         blocks, G_o, joints, refs = {}, [], [], []
         for term in terms:

@@ -50,14 +50,19 @@ WEIGHTS = schema.at_least(0.0, noun="weights")
 
 
 @dataclass(frozen=True)
-@schema.bounded("mpc", Np=schema.at_least(1), Nc=schema.at_least(1), Q=WEIGHTS, R=schema.above(0.0, noun="weights"),
+@schema.bounded("mpc", Np=schema.at_least(1), Nc=schema.at_least(1), move_steps=schema.at_least(1), Q=WEIGHTS, R=schema.above(0.0, noun="weights"),
                 S=WEIGHTS, eps_abs=schema.above(0.0), max_iter=schema.at_least(1), output=("kinematic", "linear"),
                 passive_weight=WEIGHTS, passive_rest_weight=WEIGHTS, passive_rest_angle_weight=WEIGHTS,
                 passive_angle_weight=WEIGHTS, relinearize_every=schema.at_least(0))
 class MPCConfig:
     """Tuning of the velocity-form MPC (paper Table 1 by default).
 
-    Np: prediction horizon [samples]. Nc: control horizon [samples], 1 <= Nc <= Np.
+    Np: prediction horizon [samples]. Nc: control horizon, the number of moves [-], 1 <= Nc <= Np.
+    move_steps: samples each move's input is held [samples] (move blocking; beyond the
+        paper): move j is applied at step k + j * move_steps, so the Nc moves span
+        Nc * move_steps <= Np samples, the last held to the horizon's end. 1 (the default,
+        the paper's) gives Nc consecutive moves; only the first move is ever applied, so the
+        law stays u(k) = u(k-1) + dU_0 and the closed-loop analysis is the same.
     Q, R, S: weights on the tracking error [1/m^2], the input increment [1/(N m)^2] and
         the terminal error [1/m^2]; a number, or a list with one value per output/input.
     u_max, u_min: torque bounds [N m]; default the URDF effort limit, and -u_max.
@@ -115,6 +120,7 @@ class MPCConfig:
 
     Np: int = 110
     Nc: int = 1
+    move_steps: int = 1
     Q: float | list = 1.0
     R: float | list = 1.0
     S: float | list = 1.0
@@ -135,6 +141,10 @@ class MPCConfig:
     def __post_init__(self):  # the keys' ranges: @bounded above (the schema checks them)
         if self.Nc > self.Np:
             raise ConfigError(f"mpc.Nc = {self.Nc} exceeds mpc.Np = {self.Np}; expected Nc <= Np")
+        if self.Nc * self.move_steps > self.Np:
+            raise ConfigError(f"mpc.Nc = {self.Nc} moves of mpc.move_steps = {self.move_steps} samples span "
+                              f"{self.Nc * self.move_steps} samples, beyond mpc.Np = {self.Np}; expected "
+                              f"Nc * move_steps <= Np")
         if self.solver not in SOLVERS:
             raise ConfigError(f"mpc.solver = {self.solver!r}; expected one of {', '.join(SOLVERS.names())}")
 

@@ -110,9 +110,13 @@ class VelocityState:
         return y
 
 
-def predict_rows(A: np.ndarray, B: np.ndarray, C: np.ndarray, Np: int, Nc: int):
+def predict_rows(A: np.ndarray, B: np.ndarray, C: np.ndarray, Np: int, Nc: int, move_steps: int = 1):
     """(F, Phi) with z(k+i) = C x(k+i) = F_i x(k) + Phi_i dU for i = 1 .. Np, stacked by
-    time: rows (i-1) p .. i p - 1 hold step i (p = rows of C); Nc moves, then held."""
+    time: rows (i-1) p .. i p - 1 hold step i (p = rows of C).
+
+    dU holds Nc moves (input increments); move j is applied at step k + j * move_steps and
+    the input is then held (move blocking: each move's input lasts ``move_steps`` samples,
+    the last one to the horizon's end). move_steps = 1: Nc consecutive moves, then held."""
     p, n_in = C.shape[0], B.shape[1]
     F = np.zeros((p * Np, A.shape[0]))
     CAB = np.zeros((Np, p, n_in))  # C A^i B, i = 0 .. Np-1
@@ -123,10 +127,12 @@ def predict_rows(A: np.ndarray, B: np.ndarray, C: np.ndarray, Np: int, Nc: int):
         F[i * p : (i + 1) * p] = G
     Phi = np.zeros((p * Np, n_in * Nc))
     cab = CAB.reshape(Np * p, n_in)
-    for j in range(min(Nc, Np)):  # move j acts from step j + 1 on: block column j
-        Phi[j * p :, j * n_in : (j + 1) * n_in] = cab[: (Np - j) * p]
+    for j in range(Nc):  # move j acts from step j * move_steps + 1 on: block column j
+        s = j * move_steps
+        if s >= Np:  # a move past the horizon sees nothing
+            break
+        Phi[s * p :, j * n_in : (j + 1) * n_in] = cab[: (Np - s) * p]
     return F, Phi
-
 
 
 def horizon_sum(vf, n_max: int, block: int = 32) -> np.ndarray:
