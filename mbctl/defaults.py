@@ -104,6 +104,10 @@ POLISH_GAIN = 0.05
 # share of their bounds: faster decay bought with encoder noise tracked worse on the plant
 # (the upright pendubot: -1.36 -> -1.45 /s, quantisation 0.8 -> 2.8 %, erd/std 0.27 -> 0.37)
 POLISH_QUANT_SHARE = 0.5
+# the tracking search after the polish (_track_search): the keys it varies, in this order
+# ("ms": the Nc moves consecutive or spread over the horizon), and its budget
+TRACK_AXES = ("rho", "est", "Nc", "ms", "pw", "Np")
+TRACK_BUDGET_S = 45.0
 # kept for the names other modules import
 MIN_DECAY = rules.MIN_DECAY
 QUANT_PCT = rules.QUANT_PCT
@@ -309,6 +313,7 @@ def derive_design(robot_spec: str, sidecar: str | None, overrides: dict | None =
             if result.searched and second_pass:
                 axes = _axes(lm, robot, design, horizons, fixed_r, fixed_est, has_angle)
                 trial = _polish(dict(zip(SEARCH_ORDER, cand)), axes, state, trial_of, score_of)
+                trial = _track_search(state["polished"], axes, design, state, trial_of, score_of, echo or _stderr)
             result.raw, result.tried = trial, state["tried"]
             result.wall_s = time.perf_counter() - t0
             return result
@@ -318,6 +323,7 @@ def derive_design(robot_spec: str, sidecar: str | None, overrides: dict | None =
         if found is not None:
             axes = _axes(lm, robot, design, horizons, fixed_r, fixed_est, has_angle)
             found = _polish(found, axes, state, trial_of, score_of)
+            found = _track_search(state["polished"], axes, design, state, trial_of, score_of, echo or _stderr)
             result.raw, result.tried = found, state["tried"]
             result.wall_s = time.perf_counter() - t0
             return result
@@ -461,7 +467,111 @@ def _polish(start: dict, axes: dict, state, trial_of, score_of) -> dict:
                 d = decay(cand)
                 if d > best * (1.0 + POLISH_GAIN):
                     current, best, moved = cand, d, True
+    state["polished"] = current
     return trial_of(*(current[k] for k in SEARCH_ORDER))
+
+
+def _with_blocking(trial: dict, design: dict) -> dict:
+    """The candidate ``trial`` with its Nc moves spread over its horizon (move blocking:
+    mpc.move_steps = Np // Nc); a candidate of one move is left as it is."""
+    mpc = trial.setdefault("mpc", {})
+    Np = int(mpc.get("Np", design.get("mpc.Np", MPCConfig.Np)))
+    Nc = int(mpc.get("Nc", design.get("mpc.Nc", 1)))
+    if Nc > 1:
+        mpc["move_steps"] = max(1, Np // Nc)
+    return trial
+
+
+def tracking_ratio(trial: dict, design: dict, state: dict) -> float | None:
+    """erd's RMS tip error over std's on the linear closed loop (:mod:`mbctl.tracking`) of
+    the candidate ``trial`` (the user's ``design`` keys on top), or None when the linear
+    model does not cover its law. std comes from the analysis's cache (``state``)."""
+    from mbctl.plant import Sensors
+    from mbctl.tracking import tracking_rms
+
+    config = study_from_dict(trial, None, design)
+    prepared = state["prepared"] = state["prepared"] or prepare(config)
+    ctx = controller_context(config, prepared)
+    std = state["ctrls"].get((repr(config.mpc), repr(config.estimator))) or make_controller("std", ctx)
+    lm = prepared.lm
+    sensors = Sensors(config.sensors, config.ts, lm.n, config.sensors.resolutions(lm.robot))
+    e_std = tracking_rms(std, sensors, config.plant.actuator_tau, prepared.r)
+    if e_std is None or not e_std > 0:
+        return None
+    e_erd = tracking_rms(make_controller("erd", ctx), sensors, config.plant.actuator_tau, prepared.r)
+    return None if e_erd is None else e_erd / e_std
+
+
+def _track_search(start: dict, axes: dict, design: dict, state, trial_of, score_of, say) -> dict:
+    """From the polished design ``start`` (it meets every linear rule), a coordinate search
+    over ``TRACK_AXES`` (within ``TRACK_BUDGET_S`` s) for the design that meets every rule
+    and whose erd / std tip error on the linear model is lowest, until it is at most
+    ``rules.TRACK_TARGET``; a design already there is kept as it is. Returns the raw study
+    of the design kept, and says so when it is above ``rules.TRACK_RATIO``.
+
+    The axes are the polish's and the second pass's, R down to the first pass's most
+    aggressive rho, and move blocking (the Nc moves consecutive or spread over the horizon).
+    Measured on the hanging pendubot: the polished design (Np 1116, Nc 1, R 2349, Kalman
+    5 rad/s^2; -0.83 /s) has erd/std 0.27 on the plant; R 743 and the Kalman filter at
+    1 rad/s^2, 0.18, and with Nc 20 0.12, every linear rule met."""
+    t0 = time.perf_counter()
+    blocking = "mpc.move_steps" not in design
+    rho = axes["rho"] if axes["rho"] == [None] else sorted({*axes["rho"], *rules.RHO_CANDIDATES})
+    values = {**axes, "rho": rho, "ms": [False, True] if blocking else [None]}
+    order = (*SEARCH_ORDER, "ms")
+    seen: dict = {}
+
+    def build(c) -> dict:
+        trial = trial_of(*(c[k] for k in SEARCH_ORDER))
+        return _with_blocking(trial, design) if c["ms"] else trial
+
+    def ratio(c) -> float:
+        key = tuple(c[k] for k in order)
+        if key not in seen:
+            trial = build(c)
+            r = None
+            if score_of(trial, None) == 0.0:
+                try:
+                    r = tracking_ratio(trial, design, state)
+                except (MbctlError, np.linalg.LinAlgError):
+                    r = None
+            seen[key] = math.inf if r is None else r
+        return seen[key]
+
+    def over() -> bool:
+        return best <= rules.TRACK_TARGET or time.perf_counter() - t0 > TRACK_BUDGET_S
+
+    current = {**start, "ms": False if blocking else None}
+    best = ratio(current)
+    moved = math.isfinite(best)
+    while moved and not over():
+        moved = False
+        for axis in TRACK_AXES:  # one key at a time
+            for v in values[axis]:
+                if over():
+                    break
+                if v == current[axis]:
+                    continue
+                cand = {**current, axis: v}
+                r = ratio(cand)
+                if r < best:
+                    current, best, moved = cand, r, True
+        if not moved:  # stalled: two keys at a time (a lower R needs, say, a quieter estimate)
+            for a1, a2 in itertools.combinations(TRACK_AXES, 2):
+                for v1, v2 in itertools.product(values[a1], values[a2]):
+                    if over() or moved:
+                        break
+                    if v1 == current[a1] or v2 == current[a2]:
+                        continue
+                    cand = {**current, a1: v1, a2: v2}
+                    r = ratio(cand)
+                    if r < best:
+                        current, best, moved = cand, r, True
+    state["tracking"] = best if math.isfinite(best) else None
+    if math.isfinite(best) and best > rules.TRACK_RATIO:
+        say(f"mbctl: derived design: {rules.tracking_unmet(best)[0].text()}; the lowest of {len(seen)} designs "
+            f"searched in {time.perf_counter() - t0:.0f} s that meet the linear rules")
+    return build(current)
 
 
 def analyze_candidate(config, prepared, cache: dict, name: str = "std"):

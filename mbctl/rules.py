@@ -22,6 +22,14 @@ sensors and actuator lag; std, erd and preview share it). A design is accepted w
 swing at rest at most ``SWING_BOUND``, the largest torque under ``TAU_MARGIN`` times the
 effort limit, and the tuned controller's RMS error at most ``STD_RATIO`` times std's.
 
+**Tracking on the linear model** (:mod:`mbctl.tracking`): the tip error the linear closed
+loop predicts for erd's feedforward is at most ``TRACK_RATIO`` times std's, over the
+study's own reference (issue 17's rule on the plant, "erd's RMS <= std's / 5"). The poles
+and the noise figures do not see it: a design that meets them can be so soft that erd's
+preview buys little (the hanging pendubot: Np 1116, R 2349, erd/std 0.27 on the plant and
+on the linear model). The derived design searches for it after the polish
+(:mod:`mbctl.defaults`), aiming at ``TRACK_TARGET``, under the plant's figure by a margin.
+
 **The horizon** (:func:`horizons`). With Nc = 1 the gain is proportional to the horizon sum
 of the tip's step response, which for a non-minimum-phase arm starts with the wrong sign:
 Np is at least ``NP_MARGINS[0]`` times the step at which it takes its final sign. That
@@ -78,6 +86,9 @@ SWING_BOUND = 0.05  # passive swing at rest [rad]
 QUANT_ANGLE_FRACTION = 1.0 / 6.0  # quantisation RMS joint angle / swing bound: ~6 sigma peak to peak [-]
 QUANT_ANGLE = QUANT_ANGLE_FRACTION * SWING_BOUND  # [rad]
 QUANT_WARN_PCT = 10.0  # a warning (not a rule): quantisation torque above this % of the effort limit
+# --- tracking on the linear model (mbctl.tracking)
+TRACK_RATIO = 0.2  # erd's RMS tip error / std's [-]
+TRACK_TARGET = 0.15  # what the derived design's search aims at, below TRACK_RATIO [-]
 # --- acceptance on the plant (mbctl tune)
 TAU_MARGIN = 0.99  # tau_max / effort limit [-]
 STD_RATIO = 0.1  # the tuned controller's RMS error / std's, on the same tuning [-]
@@ -128,6 +139,9 @@ class Unmet:
             return (f"the arm has a mode that no input moves (open-loop pole {self.value:+.3g} /s, at rest or "
                     f"growing): no design can stabilise it (a passive joint with neither spring nor gravity? "
                     f"give it a stiffness, or drive it)")
+        if self.rule == "tracking":
+            return (f"erd's RMS tip error on the linear model is {self.value:.3g} of std's, above "
+                    f"{self.bound:g}")
         if self.rule == "quant_angle":
             return f"quantisation-driven joint angle {self.value:.3g} rad RMS, above {self.bound:.3g} rad"
         return f"{self.rule} {self.value:.3g} (bound {self.bound:g})"
@@ -152,6 +166,14 @@ def linear_unmet(res, swing_bound: float = SWING_BOUND) -> list[Unmet]:
     if not a <= QUANT_ANGLE_FRACTION * swing_bound:
         out.append(Unmet("quant_angle", a, QUANT_ANGLE_FRACTION * swing_bound))
     return out
+
+
+def tracking_unmet(ratio: float | None) -> list[Unmet]:
+    """The tracking rule (erd's RMS / std's on the linear model, :mod:`mbctl.tracking`)
+    when ``ratio`` fails it; empty when it meets it or was not computed (None)."""
+    if ratio is None or ratio <= TRACK_RATIO:
+        return []
+    return [Unmet("tracking", ratio, TRACK_RATIO)]
 
 
 def meets(res, swing_bound: float = SWING_BOUND) -> bool:

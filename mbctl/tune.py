@@ -172,7 +172,7 @@ NMPC_MOVES_GRID = (4, 8)
 # the plant 0.014 rad peak to peak at rest (about 6 x 0.0022). The plant pass measures the
 # swing at rest itself (the swing bound), so that is where nmpc is judged on it.
 NMPC_PLANT_RULES = ("quant_angle",)
-SEARCH_KEYS = ("mpc.Np", "mpc.Nc", "mpc.R", "mpc.passive_weight", "mpc.passive_angle_weight", "estimator.kind",
+SEARCH_KEYS = ("mpc.Np", "mpc.Nc", "mpc.move_steps", "mpc.R", "mpc.passive_weight", "mpc.passive_angle_weight", "estimator.kind",
                "nmpc.R", "nmpc.passive_rest_angle_weight", "nmpc.moves",
                "sensors.speed_filter_hz", "estimator.accel_noise", "mpc.relinearize_every")
 
@@ -407,7 +407,7 @@ SCREEN_TEXT = {
 
 def gain_signature(cand: Candidate) -> tuple:
     """The controller's keys of a candidate (its speed estimate left out)."""
-    return tuple(str(cand.keys.get(k)) for k in ("mpc.Np", "mpc.Nc", "mpc.R", "mpc.passive_weight",
+    return tuple(str(cand.keys.get(k)) for k in ("mpc.Np", "mpc.Nc", "mpc.move_steps", "mpc.R", "mpc.passive_weight",
                                                   "mpc.passive_angle_weight", "mpc.relinearize_every",
                                                   "nmpc.R", "nmpc.passive_rest_angle_weight", "nmpc.moves"))
 
@@ -524,7 +524,7 @@ def select(candidates, budget: int) -> list[Candidate]:
     for c in survivors:
         if c.source == "study":
             continue
-        sig = tuple(str(c.keys.get(k)) for k in ("mpc.Np", "mpc.Nc", "mpc.R", "mpc.passive_weight",
+        sig = tuple(str(c.keys.get(k)) for k in ("mpc.Np", "mpc.Nc", "mpc.move_steps", "mpc.R", "mpc.passive_weight",
                                                   "mpc.passive_angle_weight"))
         if sig in seen:  # another speed estimate of the same weights: the faster-decaying one stays
             continue

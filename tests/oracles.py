@@ -45,3 +45,17 @@ def first_move_from_a_swing(ctrl, robot, lm, seed):
     u = ctrl.step(0, q, v).copy()
     x0 = np.concatenate([q - q_prev, v - v_prev, robot.outputs(q)])
     return u, x0, (q_prev, v_prev, q, v)
+
+
+def rolled_outputs(A, B, C, x0, dU, Np: int, Nc: int, move_steps: int):
+    """z(k+1) .. z(k+Np) by rolling x(k+1) = A x + B du one step at a time, with move j of
+    dU (n_in values each) applied at step j * move_steps and no increment at the others
+    (move blocking: each move's input held move_steps samples, the last to the end)."""
+    m = B.shape[1]
+    x, out = np.array(x0, float), []
+    for i in range(Np):
+        j, rem = divmod(i, move_steps)
+        du = dU[j * m:(j + 1) * m] if rem == 0 and j < Nc else np.zeros(m)
+        x = A @ x + B @ du
+        out.append(C @ x)
+    return np.concatenate(out)
