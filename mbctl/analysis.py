@@ -489,10 +489,7 @@ def suggestion_candidates(config, lm) -> list[dict]:
             if f_np == 1.0 and f_r == 1.0:
                 continue
             Np = int(round(f_np * mpc.Np))
-            keys = {"mpc.Np": Np, "mpc.R": scaled(f_r)}
-            if mpc.Nc > Np:
-                keys["mpc.Nc"] = Np
-            add(keys)
+            add({"mpc.Np": Np, "mpc.R": scaled(f_r), **fitted_moves(mpc, Np)})
     vf = VelocityForm(lm)
     signs = lm.__dict__.get("_final_sign_steps", {})
     n_sign = signs[max(signs)] if signs else final_sign_step(horizon_sum(vf, int(round(2.0 / lm.ts))))
@@ -500,7 +497,7 @@ def suggestion_candidates(config, lm) -> list[dict]:
     rho = float(np.mean(R0 / np.maximum(rules.r_scale(vf, mpc.Np), 1e-300)))
     for Np in rules.horizons(lm, n_sign):
         if Np != mpc.Np:
-            add({"mpc.Np": Np, "mpc.R": rules.r_value(vf, Np, rho), **({"mpc.Nc": Np} if mpc.Nc > Np else {})})
+            add({"mpc.Np": Np, "mpc.R": rules.r_value(vf, Np, rho), **fitted_moves(mpc, Np)})
     kind = config.estimator.kind
     current = (kind, float(config.estimator.accel_noise if kind == "kalman" else config.sensors.speed_filter_hz))
     for est in (*rules.SPEED_ESTIMATES, ("kalman", 1.0)):
@@ -509,7 +506,7 @@ def suggestion_candidates(config, lm) -> list[dict]:
     pw = np.atleast_1d(np.asarray(mpc.passive_weight, float))
     if len(lm.robot.passive) and not np.any(pw):
         w0 = rules.passive_weight_scale(mpc.Q, lm)
-        moves = [k for k in out if set(k) <= {"mpc.Np", "mpc.R", "mpc.Nc"}][: len(SUGGEST_NP) * len(SUGGEST_R) - 1]
+        moves = [k for k in out if set(k) <= {"mpc.Np", "mpc.R", "mpc.Nc", "mpc.move_steps"}][: len(SUGGEST_NP) * len(SUGGEST_R) - 1]
         for f in SUGGEST_PW:
             add({"mpc.passive_weight": rules.scalar_or_list(f * w0)})
         # a damping weight with a longer horizon or a larger R, then with a low-noise Kalman filter
@@ -519,6 +516,18 @@ def suggestion_candidates(config, lm) -> list[dict]:
                     add({**keys, "mpc.passive_weight": rules.scalar_or_list(f * w0),
                          **(rules.estimate_keys(est) if est else {})})
     return out
+
+
+def fitted_moves(mpc, Np: int) -> dict:
+    """The --set keys that keep the moves inside a horizon of Np samples: Nc at most Np, and
+    blocked moves (mpc.move_steps > 1) held Np // Nc samples when Nc * move_steps > Np."""
+    keys, Nc = {}, mpc.Nc
+    if Nc > Np:
+        keys["mpc.Nc"] = Nc = Np
+    steps = getattr(mpc, "move_steps", 1)
+    if Nc * steps > Np:
+        keys["mpc.move_steps"] = max(1, Np // Nc)
+    return keys
 
 
 def suggest(config, prepared, name: str, analyze, budget_s: float = SUGGEST_BUDGET_S) -> str:

@@ -271,12 +271,18 @@ def analyze(
     typer.echo(format_analysis(res, config))
 
 
+def blocking_label(mpc) -> str:
+    """The header's words for move blocking: ' (each held 35 samples)' when mpc.move_steps > 1, else ''."""
+    steps = getattr(mpc, "move_steps", 1)
+    return f" (each held {steps} samples)" if steps > 1 else ""
+
+
 def format_analysis(res, config) -> str:
     verdict = {"stable": "stable", "marginal": "marginal", "unstable": "UNSTABLE"}[res.status]
     from mbctl.nmpc_config import NMPC_CONTROLLERS
 
     design = (f"[nmpc] {config.section('nmpc').describe(config.ts)}, " if res.controller in NMPC_CONTROLLERS
-              else f"Np = {config.mpc.Np}, Nc = {config.mpc.Nc}, R = {config.mpc.R}, ")
+              else f"Np = {config.mpc.Np}, Nc = {config.mpc.Nc}{blocking_label(config.mpc)}, R = {config.mpc.R}, ")
     lines = [
         f"closed loop of {res.controller} on {Path(config.robot).name}: Ts = {config.ts * 1e3:g} ms, "
         + design + speed_estimate_label(config) + f", actuator lag {config.plant.actuator_tau * 1e3:g} ms",
@@ -404,7 +410,7 @@ def format_summary(result) -> str:
 
     nonlinear = [name for name in result.results if name in NMPC_CONTROLLERS]
     linear = [name for name in result.results if name not in NMPC_CONTROLLERS]
-    mpc_keys = f"Np = {cfg.mpc.Np}, Nc = {cfg.mpc.Nc}, R = {cfg.mpc.R}, "
+    mpc_keys = f"Np = {cfg.mpc.Np}, Nc = {cfg.mpc.Nc}{blocking_label(cfg.mpc)}, R = {cfg.mpc.R}, "
     if nonlinear:  # [mpc]'s keys are the linear rows'; the nmpc rows' design is [nmpc]'s
         mpc_keys = f"{', '.join(linear)}: {mpc_keys}" if linear else ""
     lines = [f"study {cfg.name}: {Path(cfg.robot).name}, Ts = {cfg.ts * 1e3:g} ms, "

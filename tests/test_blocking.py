@@ -106,3 +106,22 @@ def test_moves_that_span_past_the_horizon_are_one_clear_line():
     r = runner.invoke(app, ["analyze", str(PAPER), "--set", "mpc.Nc=5", "--set", "mpc.move_steps=30"])
     assert r.exit_code != 0 and "Nc * move_steps <= Np" in r.output and "Traceback" not in r.output
     assert len([ln for ln in r.output.strip().splitlines() if ln.strip()]) == 1
+
+
+def test_analyzes_hints_keep_blocked_moves_inside_a_shorter_horizon():
+    """A suggested shorter horizon comes with the moves held Np // Nc samples, so that the
+    hint can be built (Nc * move_steps <= Np)."""
+    from mbctl.analysis import fitted_moves
+
+    mpc = MPCConfig(Np=200, Nc=5, move_steps=40)
+    assert fitted_moves(mpc, 400) == {}
+    assert fitted_moves(mpc, 110) == {"mpc.move_steps": 22}
+    assert fitted_moves(mpc, 3) == {"mpc.Nc": 3, "mpc.move_steps": 1}
+    assert fitted_moves(MPCConfig(Np=200, Nc=5), 3) == {"mpc.Nc": 3}
+
+
+def test_the_headers_name_the_blocking():
+    r = runner.invoke(app, ["analyze", str(PAPER), "--set", "mpc.Nc=4", "--set", "mpc.move_steps=20"])
+    assert "Nc = 4 (each held 20 samples)" in r.output
+    r = runner.invoke(app, ["analyze", str(PAPER)])
+    assert "each held" not in r.output
