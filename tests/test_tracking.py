@@ -83,3 +83,46 @@ def test_the_hanging_pendubots_derived_design_tracks_within_the_rule():
     e = {k: results[k].metrics["e_rms_mm"] for k in ("std", "erd")}
     assert e["erd"] <= rules.TRACK_RATIO * e["std"]
     assert e["erd"] / e["std"] == pytest.approx(ratio, abs=0.02)
+
+
+def _search(monkeypatch, ratio_of, design=None, ok=lambda trial: True):
+    """defaults._track_search on a made-up design space: trial_of builds the [mpc] table,
+    every candidate meets the linear rules unless ``ok`` says not, and the linear ratio
+    is ``ratio_of(mpc table)``."""
+    design = design or {}
+    monkeypatch.setattr(defaults, "tracking_ratio", lambda trial, d, state: ratio_of(trial["mpc"]))
+
+    def trial_of(Np, Nc, rho, est, pw, pa):
+        return {"mpc": {"Np": Np, "Nc": Nc, "R": rho}, "estimator": {"accel_noise": est}}
+
+    axes = {"Np": [600, 1200], "Nc": [1, 20], "rho": [1.0, 100.0], "est": [1.0, 5.0], "pw": [0.0], "pa": [0.0]}
+    start = {"Np": 1200, "Nc": 1, "rho": 100.0, "est": 5.0, "pw": 0.0, "pa": 0.0}
+    said = []
+    out = defaults._track_search(start, axes, design, {}, trial_of, lambda trial, cand: 0.0 if ok(trial) else 1.0,
+                                 said.append)
+    return out, said
+
+
+def test_the_tracking_search_keeps_a_design_that_already_tracks(monkeypatch):
+    out, said = _search(monkeypatch, lambda mpc: 0.1)
+    assert out["mpc"] == {"Np": 1200, "Nc": 1, "R": 100.0} and said == []
+
+
+def test_the_tracking_search_spreads_the_moves_when_that_tracks_best(monkeypatch):
+    """Here only Nc 20 with its moves spread over the horizon (move_steps = Np // Nc) tracks."""
+    out, said = _search(monkeypatch, lambda mpc: 0.12 if mpc.get("move_steps") == 60 else 0.5)
+    assert out["mpc"]["Nc"] == 20 and out["mpc"]["move_steps"] == 60 and said == []
+
+
+def test_the_tracking_search_moves_two_keys_when_one_does_not_help(monkeypatch):
+    """A lower R alone fails the linear rules (say, its quantisation); with the quieter
+    estimate it meets them and tracks: the two-key stage finds it."""
+    out, _ = _search(monkeypatch, lambda mpc: 0.1 if mpc["R"] == 1.0 else 0.4,
+                     ok=lambda trial: trial["mpc"]["R"] == 100.0 or trial["estimator"]["accel_noise"] == 1.0)
+    assert out["mpc"]["R"] == 1.0 and out == {**out, "estimator": {"accel_noise": 1.0}}
+
+
+def test_the_tracking_search_says_so_when_no_design_tracks_and_keeps_the_users_blocking(monkeypatch):
+    out, said = _search(monkeypatch, lambda mpc: 0.6, design={"mpc.move_steps": 10})
+    assert "move_steps" not in out["mpc"]  # the user's key is applied on top, not searched
+    assert len(said) == 1 and "0.6 of std's, above 0.2" in said[0]
