@@ -64,9 +64,11 @@ from mbctl.controllers import make_controller
 from mbctl.errors import MbctlError
 from mbctl.linear import linearize
 from mbctl.mpc import MPCConfig
+from mbctl.plant import Sensors
 from mbctl.preflight import analyze_study
 from mbctl.robot import Robot
 from mbctl.studyconfig import study_from_dict
+from mbctl.tracking import tracking_rms
 from mbctl.velocity import VelocityForm, final_sign_step, horizon_sum
 
 TRAVEL_FRACTION = 0.2  # total travel of the outputs / reach [-]
@@ -486,9 +488,6 @@ def tracking_ratio(trial: dict, design: dict, state: dict) -> float | None:
     """erd's RMS tip error over std's on the linear closed loop (:mod:`mbctl.tracking`) of
     the candidate ``trial`` (the user's ``design`` keys on top), or None when the linear
     model does not cover its law. std comes from the analysis's cache (``state``)."""
-    from mbctl.plant import Sensors
-    from mbctl.tracking import tracking_rms
-
     config = study_from_dict(trial, None, design)
     prepared = state["prepared"] = state["prepared"] or prepare(config)
     ctx = controller_context(config, prepared)
