@@ -506,7 +506,8 @@ def suggestion_candidates(config, lm) -> list[dict]:
     pw = np.atleast_1d(np.asarray(mpc.passive_weight, float))
     if len(lm.robot.passive) and not np.any(pw):
         w0 = rules.passive_weight_scale(mpc.Q, lm)
-        moves = [k for k in out if set(k) <= {"mpc.Np", "mpc.R", "mpc.Nc", "mpc.move_steps"}][: len(SUGGEST_NP) * len(SUGGEST_R) - 1]
+        moves = [k for k in out if set(k) <= {"mpc.Np", "mpc.R", "mpc.Nc", "mpc.move_steps"}]
+        moves = moves[: len(SUGGEST_NP) * len(SUGGEST_R) - 1]
         for f in SUGGEST_PW:
             add({"mpc.passive_weight": rules.scalar_or_list(f * w0)})
         # a damping weight with a longer horizon or a larger R, then with a low-noise Kalman filter

@@ -110,6 +110,9 @@ POLISH_QUANT_SHARE = 0.5
 # ("ms": the Nc moves consecutive or spread over the horizon), and its budget
 TRACK_AXES = ("rho", "est", "Nc", "ms", "pw", "Np")
 TRACK_BUDGET_S = 45.0
+# the tracking search ends by this many seconds from the derivation's start, so that a
+# study stays within 3 minutes on 2 cores (the first and second passes use up to 150 s)
+DERIVE_BUDGET_S = 150.0
 # kept for the names other modules import
 MIN_DECAY = rules.MIN_DECAY
 QUANT_PCT = rules.QUANT_PCT
@@ -315,7 +318,8 @@ def derive_design(robot_spec: str, sidecar: str | None, overrides: dict | None =
             if result.searched and second_pass:
                 axes = _axes(lm, robot, design, horizons, fixed_r, fixed_est, has_angle)
                 trial = _polish(dict(zip(SEARCH_ORDER, cand)), axes, state, trial_of, score_of)
-                trial = _track_search(state["polished"], axes, design, state, trial_of, score_of, echo or _stderr)
+                trial = _track_search(state["polished"], axes, design, state, trial_of, score_of, echo or _stderr,
+                                      t0 + DERIVE_BUDGET_S)
             result.raw, result.tried = trial, state["tried"]
             result.wall_s = time.perf_counter() - t0
             return result
@@ -325,7 +329,8 @@ def derive_design(robot_spec: str, sidecar: str | None, overrides: dict | None =
         if found is not None:
             axes = _axes(lm, robot, design, horizons, fixed_r, fixed_est, has_angle)
             found = _polish(found, axes, state, trial_of, score_of)
-            found = _track_search(state["polished"], axes, design, state, trial_of, score_of, echo or _stderr)
+            found = _track_search(state["polished"], axes, design, state, trial_of, score_of, echo or _stderr,
+                                      t0 + DERIVE_BUDGET_S)
             result.raw, result.tried = found, state["tried"]
             result.wall_s = time.perf_counter() - t0
             return result
@@ -501,10 +506,12 @@ def tracking_ratio(trial: dict, design: dict, state: dict) -> float | None:
     return None if e_erd is None else e_erd / e_std
 
 
-def _track_search(start: dict, axes: dict, design: dict, state, trial_of, score_of, say) -> dict:
+def _track_search(start: dict, axes: dict, design: dict, state, trial_of, score_of, say,
+                  deadline: float = math.inf) -> dict:
     """From the polished design ``start`` (it meets every linear rule), a coordinate search
-    over ``TRACK_AXES`` (within ``TRACK_BUDGET_S`` s) for the design that meets every rule
-    and whose erd / std tip error on the linear model is lowest, until it is at most
+    over ``TRACK_AXES`` (within ``TRACK_BUDGET_S`` s, and before ``deadline``, a
+    ``time.perf_counter()`` value: the derivation's ``DERIVE_BUDGET_S``) for the design
+    that meets every rule and whose erd / std tip error on the linear model is lowest, until it is at most
     ``rules.TRACK_TARGET``; a design already there is kept as it is. Returns the raw study
     of the design kept, and says so when it is above ``rules.TRACK_RATIO``.
 
@@ -538,7 +545,8 @@ def _track_search(start: dict, axes: dict, design: dict, state, trial_of, score_
         return seen[key]
 
     def over() -> bool:
-        return best <= rules.TRACK_TARGET or time.perf_counter() - t0 > TRACK_BUDGET_S
+        now = time.perf_counter()
+        return best <= rules.TRACK_TARGET or now - t0 > TRACK_BUDGET_S or now > deadline
 
     current = {**start, "ms": False if blocking else None}
     best = ratio(current)

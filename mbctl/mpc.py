@@ -50,7 +50,8 @@ WEIGHTS = schema.at_least(0.0, noun="weights")
 
 
 @dataclass(frozen=True)
-@schema.bounded("mpc", Np=schema.at_least(1), Nc=schema.at_least(1), move_steps=schema.at_least(1), Q=WEIGHTS, R=schema.above(0.0, noun="weights"),
+@schema.bounded("mpc", Np=schema.at_least(1), Nc=schema.at_least(1), move_steps=schema.at_least(1),
+                Q=WEIGHTS, R=schema.above(0.0, noun="weights"),
                 S=WEIGHTS, eps_abs=schema.above(0.0), max_iter=schema.at_least(1), output=("kinematic", "linear"),
                 passive_weight=WEIGHTS, passive_rest_weight=WEIGHTS, passive_rest_angle_weight=WEIGHTS,
                 passive_angle_weight=WEIGHTS, relinearize_every=schema.at_least(0))
