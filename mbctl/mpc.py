@@ -61,9 +61,10 @@ class MPCConfig:
     Np: prediction horizon [samples]. Nc: control horizon, the number of moves [-], 1 <= Nc <= Np.
     move_steps: samples each move's input is held [samples] (move blocking; beyond the
         paper): move j is applied at step k + j * move_steps, so the Nc moves span
-        Nc * move_steps <= Np samples, the last held to the horizon's end. 1 (the default,
-        the paper's) gives Nc consecutive moves; only the first move is ever applied, so the
-        law stays u(k) = u(k-1) + dU_0 and the closed-loop analysis is the same.
+        Nc * move_steps <= Np samples, the last held to the horizon's end; R weighs each
+        move's increment, as the box bounds the input each move holds. 1 (the default, the
+        paper's) gives Nc consecutive moves; only the first move is ever applied, so the law
+        stays u(k) = u(k-1) + dU_0 and the closed-loop analysis is the same.
     Q, R, S: weights on the tracking error [1/m^2], the input increment [1/(N m)^2] and
         the terminal error [1/m^2]; a number, or a list with one value per output/input.
     u_max, u_min: torque bounds [N m]; default the URDF effort limit, and -u_max.
