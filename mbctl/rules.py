@@ -28,6 +28,14 @@ sensors and actuator lag; std, erd and preview share it). A design is accepted w
 swing at rest at most ``SWING_BOUND``, the largest torque under ``TAU_MARGIN`` times the
 effort limit, and the tuned controller's RMS error at most ``STD_RATIO`` times std's.
 
+**Tracking on the linear model** (:mod:`mbctl.tracking`): the tip error the linear closed
+loop predicts for erd's feedforward is at most ``TRACK_RATIO`` times std's, over the
+study's own reference (issue 17's rule on the plant, "erd's RMS <= std's / 5"). The poles
+and the noise figures do not see it: a design that meets them can be so soft that erd's
+preview buys little (the hanging pendubot: Np 1116, R 2349, erd/std 0.27 on the plant and
+on the linear model). The derived design searches for it after the polish
+(:mod:`mbctl.defaults`), aiming at ``TRACK_TARGET``, under the plant's figure by a margin.
+
 **The horizon** (:func:`horizons`). With Nc = 1 the gain is proportional to the horizon sum
 of the tip's step response, which for a non-minimum-phase arm starts with the wrong sign:
 Np is at least ``NP_MARGINS[0]`` times the step at which it takes its final sign. That
@@ -93,6 +101,9 @@ QUANT_WARN_PCT = 10.0  # a warning (not a rule): quantisation torque above this 
 # stable only within 1 % of the nominal springs and diverged on the plant; every design
 # that met the rules and ran on the shelf stays stable at 1 -+ 0.1.
 ROBUST_STIFFNESS = 0.05  # [-]
+# --- tracking on the linear model (mbctl.tracking)
+TRACK_RATIO = 0.2  # erd's RMS tip error / std's [-]
+TRACK_TARGET = 0.15  # what the derived design's search aims at, below TRACK_RATIO [-]
 # --- acceptance on the plant (mbctl tune)
 TAU_MARGIN = 0.99  # tau_max / effort limit [-]
 STD_RATIO = 0.1  # the tuned controller's RMS error / std's, on the same tuning [-]
@@ -143,6 +154,9 @@ class Unmet:
             return (f"the arm has a mode that no input moves (open-loop pole {self.value:+.3g} /s, at rest or "
                     f"growing): no design can stabilise it (a passive joint with neither spring nor gravity? "
                     f"give it a stiffness, or drive it)")
+        if self.rule == "tracking":
+            return (f"erd's RMS tip error on the linear model is {self.value:.3g} of std's, above "
+                    f"{self.bound:g}")
         if self.rule == "quant_angle":
             return f"quantisation-driven joint angle {self.value:.3g} rad RMS, above {self.bound:.3g} rad"
         if self.rule == "robust":  # value: the growth rate with the springs off nominal
@@ -190,6 +204,12 @@ def robust_unmet(res) -> list[Unmet]:
     stable."""
     g = getattr(res, "robust_growth_per_s", None)
     return [Unmet("robust", g, 0.0)] if g is not None and not g < 0.0 else []
+def tracking_unmet(ratio: float | None) -> list[Unmet]:
+    """The tracking rule (erd's RMS / std's on the linear model, :mod:`mbctl.tracking`)
+    when ``ratio`` fails it; empty when it meets it or was not computed (None)."""
+    if ratio is None or ratio <= TRACK_RATIO:
+        return []
+    return [Unmet("tracking", ratio, TRACK_RATIO)]
 
 
 def meets(res, swing_bound: float = SWING_BOUND) -> bool:
