@@ -102,8 +102,9 @@ def test_an_arm_without_springs_has_no_robust_figure():
 # ------------------------------------------------------------------------------ the derived designs
 def _unbudgeted(monkeypatch):
     """The search without its wall-time budgets: the same candidates on a loaded machine."""
-    for key in ("FIRST_PASS_BUDGET_S", "SECOND_PASS_BUDGET_S", "POLISH_BUDGET_S"):
-        monkeypatch.setattr(defaults, key, 1e9)
+    for key in ("FIRST_PASS_BUDGET_S", "SECOND_PASS_BUDGET_S", "POLISH_BUDGET_S", "TRACK_BUDGET_S", "DERIVE_BUDGET_S"):
+        if hasattr(defaults, key):
+            monkeypatch.setattr(defaults, key, 1e9)
 
 
 def test_the_16_link_chain_gets_a_design_that_meets_every_rule_robust_included(monkeypatch):
