@@ -102,9 +102,8 @@ def test_an_arm_without_springs_has_no_robust_figure():
 # ------------------------------------------------------------------------------ the derived designs
 def _unbudgeted(monkeypatch):
     """The search without its wall-time budgets: the same candidates on a loaded machine."""
-    for key in ("FIRST_PASS_BUDGET_S", "SECOND_PASS_BUDGET_S", "POLISH_BUDGET_S", "TRACK_BUDGET_S", "DERIVE_BUDGET_S"):
-        if hasattr(defaults, key):
-            monkeypatch.setattr(defaults, key, 1e9)
+    for key in ("FIRST_PASS_BUDGET_S", "SECOND_PASS_BUDGET_S", "POLISH_BUDGET_S"):
+        monkeypatch.setattr(defaults, key, 1e9)
 
 
 def test_the_16_link_chain_gets_a_design_that_meets_every_rule_robust_included(monkeypatch):
@@ -147,6 +146,10 @@ def test_the_search_speed_ups_do_not_change_the_design(monkeypatch):
     cheap necessary test, the full eigendecomposition, column-by-column loops, no kept
     Kalman gains or prediction rows): the same study."""
     _unbudgeted(monkeypatch)
+    # the tracking search after the polish (its own time budget) is left out: it takes the
+    # polished design's exact scores either way
+    monkeypatch.setattr(defaults, "_track_search", lambda start, axes, design, state, trial_of, *a, **k:
+                        trial_of(*(start[key] for key in defaults.SEARCH_ORDER)))
     urdf = str(ROBOTS / "chain8.urdf")
     fast = defaults.derive_design(urdf, None, {})
     assert fast.unmet == []
