@@ -158,7 +158,8 @@ def test_the_search_speed_ups_do_not_change_the_design(monkeypatch):
     tabulate = analysis.tabulate_loop
     monkeypatch.setattr(analysis, "tabulate_loop", lambda *a, batched=False, **k: tabulate(*a, **k))
     predict = costs.predict_rows
-    monkeypatch.setattr(costs, "predict_rows", lambda A, B, C, Np, Nc, cache=None: predict(A, B, C, Np, Nc))
+    monkeypatch.setattr(costs, "predict_rows", lambda A, B, C, Np, Nc, move_steps=1, cache=None:
+                        predict(A, B, C, Np, Nc, move_steps))
     init = KalmanEstimator.__init__
 
     def fresh(self, lm, config, resolution):
