@@ -78,15 +78,17 @@ def test_kalman_noise_for_a_bandwidth_scales_with_the_encoder(upright):
 
 def test_the_refinement_turns_a_quantisation_failure_into_a_design_that_meets_the_rules(upright):
     """The hand-found upright pendubot design (issue 17: Np 600, Nc 4, R 1e-3, passive
-    weight 1e-3) fails only the quantisation torque with the grid's Kalman estimate; the
-    refinement's lower process noise meets every rule at the same decay."""
+    weight 1e-3) fails only the quantisation rules (the torque, over 100 %, and since the
+    angle rule's 1/8 of the swing bound the passive angle) with the grid's Kalman estimate;
+    the refinement's lower process noise meets every rule at the same decay."""
     raw, base, prepared = upright
     gains = {"mpc.Np": 600, "mpc.Nc": 4, "mpc.R": 1e-3, "mpc.passive_weight": 1e-3}
     hand = tune.Candidate(1, {**gains, "estimator.kind": "kalman", "estimator.accel_noise": 1.0})
     unstable = tune.Candidate(2, {"mpc.Np": 20, "mpc.Nc": 1, "mpc.R": 1.0, "estimator.kind": "kalman",
                                   "estimator.accel_noise": 1.0})
     tune.linear_pass(raw, base, [hand, unstable], prepared, tune.SWING_BOUND)
-    assert [u.rule for u in hand.unmet] == ["quant_torque"] and hand.linear["quant_torque_pct"] > 100
+    assert [u.rule for u in hand.unmet][0] == "quant_torque" and hand.linear["quant_torque_pct"] > 100
+    assert {u.rule for u in hand.unmet} <= {"quant_torque", "quant_angle"}
     assert unstable.unmet and unstable.unmet[0].rule == "stable"
     refine = tune.refinement_candidates([hand, unstable], base, prepared, set(), first_id=10)
     assert len(refine) == len(tune.REFINE_BANDWIDTHS)  # the unstable one is not refined
