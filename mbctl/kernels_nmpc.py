@@ -16,6 +16,14 @@ Discretisation of interval j (length dt, linearised at the node (x_j, u_j)):
     F(x_j, u_j) = x_j + Psi_j f_j,  Ad_j = I + Psi_j A_j,  Bd_j = Psi_j B_j
 
 (the exponential-Euler step: exact for a linear arm, and second order in dt otherwise).
+
+Scaling and squaring (``squarings`` = s > 0, for an interval long against the arm's
+fastest mode): the series is summed for h = dt / 2^s, and Psi doubled s times by
+Psi(2h) = (I + e^{Ah}) Psi(h), e^{Ah} = I + Psi(h) A, exactly as the integral
+Psi(t) = int_0^t e^{A tau} d tau doubles. The truncated series alone diverges once
+|lambda| dt is well above 1 (chain8's 695 rad/s pole over 84 ms: 58); with s chosen so
+that |lambda| h <= 1/2 it is accurate to the series' truncation at h. s = 0 is the plain
+series, operation for operation.
 """
 
 from __future__ import annotations
@@ -45,8 +53,9 @@ def nmpc_torques(X, Um, blk, dhat, act, K, D, c, TAU):
 
 
 @njit(**_JIT)
-def discretise(x, acc, dq, dv, mi, act, K, D, dt, order, A, T, Psi, Ad, Bd, F):
-    """Psi, Ad, Bd and F = x + Psi f of one interval (see the module docstring); A, T work."""
+def discretise(x, acc, dq, dv, mi, act, K, D, dt, order, squarings, A, T, Psi, Ad, Bd, F):
+    """Psi, Ad, Bd and F = x + Psi f of one interval (see the module docstring: the series
+    to ``order`` over dt / 2^squarings, doubled ``squarings`` times); A, T work."""
     nx = x.shape[0]
     n = nx // 2
     n_in = act.shape[0]
@@ -63,11 +72,14 @@ def discretise(x, acc, dq, dv, mi, act, K, D, dt, order, A, T, Psi, Ad, Bd, F):
                 av -= mi[r, t] * D[t, s]
             A[n + r, s] = aq
             A[n + r, n + s] = av
-    for r in range(nx):  # Horner: T = I; T = I + (A dt / (i + 1)) T, i = order .. 1
+    h = dt
+    for _ in range(squarings):
+        h *= 0.5
+    for r in range(nx):  # Horner: T = I; T = I + (A h / (i + 1)) T, i = order .. 1
         for s in range(nx):
             Psi[r, s] = 1.0 if r == s else 0.0
     for i in range(order, 0, -1):
-        f = dt / (i + 1)
+        f = h / (i + 1)
         for r in range(nx):
             for s in range(nx):
                 a = 0.0
@@ -79,7 +91,23 @@ def discretise(x, acc, dq, dv, mi, act, K, D, dt, order, A, T, Psi, Ad, Bd, F):
                 Psi[r, s] = T[r, s]
     for r in range(nx):
         for s in range(nx):
-            Psi[r, s] *= dt
+            Psi[r, s] *= h
+    for _ in range(squarings):  # Psi(2h) = (I + E) Psi(h), E = I + Psi(h) A (Ad as E's work)
+        for r in range(nx):
+            for s in range(nx):
+                a = 1.0 if r == s else 0.0
+                for t in range(nx):
+                    a += Psi[r, t] * A[t, s]
+                Ad[r, s] = a
+        for r in range(nx):
+            for s in range(nx):
+                a = Psi[r, s]
+                for t in range(nx):
+                    a += Ad[r, t] * Psi[t, s]
+                T[r, s] = a
+        for r in range(nx):
+            for s in range(nx):
+                Psi[r, s] = T[r, s]
     for r in range(nx):  # Ad = I + Psi A, Bd = Psi[:, n:] Minv[:, act], F = x + Psi [v; acc]
         for s in range(nx):
             a = 1.0 if r == s else 0.0
@@ -113,7 +141,7 @@ def _row_term(H, g, srow, w, v0):
 
 @njit(**_JIT)
 def nmpc_condense(X, Um, blk, ACC, DQ, DV, MI, Y, CJ, Rg, Qw, pas, Wp, Wq, q_rest, Rw, u_prev,
-                  act, K, D, dt, order, Xaff, S, H, g, A, T, Psi, Ad, Bd, F, grow):
+                  act, K, D, dt, order, squarings, Xaff, S, H, g, A, T, Psi, Ad, Bd, F, grow):
     """The Gauss-Newton QP of one real-time iteration, condensed onto the moves dU, with
     its dependence on the feedback's correction of the first node and of the disturbance.
 
@@ -144,7 +172,7 @@ def nmpc_condense(X, Um, blk, ACC, DQ, DV, MI, Y, CJ, Rg, Qw, pas, Wp, Wq, q_res
         S[0, r, nU + r] = 1.0
     cd = nU + nx  # the disturbance's columns: an input on every interval
     for j in range(N):
-        discretise(X[j], ACC[j], DQ[j], DV[j], MI[j], act, K, D, dt, order, A, T, Psi, Ad, Bd, F)
+        discretise(X[j], ACC[j], DQ[j], DV[j], MI[j], act, K, D, dt, order, squarings, A, T, Psi, Ad, Bd, F)
         col = blk[j] * n_in
         for r in range(nx):
             a = F[r] - X[j + 1, r]  # the gap of interval j
@@ -307,7 +335,7 @@ def nmpc_shift(X, Um, alpha):
 
 
 @njit(**_JIT)
-def nmpc_predict(x, acc, dq, dv, mi, act, K, D, dt, order, A, T, Psi, Ad, Bd, F):
+def nmpc_predict(x, acc, dq, dv, mi, act, K, D, dt, order, squarings, A, T, Psi, Ad, Bd, F):
     """F = x + Psi f: one exponential-Euler step of the arm from x (the estimator's
     prediction); Ad, Bd are written as well."""
-    discretise(x, acc, dq, dv, mi, act, K, D, dt, order, A, T, Psi, Ad, Bd, F)
+    discretise(x, acc, dq, dv, mi, act, K, D, dt, order, squarings, A, T, Psi, Ad, Bd, F)

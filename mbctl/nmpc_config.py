@@ -20,7 +20,8 @@ class NMPCConfig:
         horizon is intervals * interval_steps periods. 0 (the default) derives it from the
         arm (:func:`derived_interval_steps`): a horizon of twice [mpc] Np (the linear
         design's, derived from the arm's slowest mode for a URDF target), at least 10
-        periods an interval, and no longer than the arm's fastest mode allows.
+        periods an interval (an interval long against the arm's fastest mode is discretised
+        by scaling and squaring, :func:`squarings`).
     moves: distinct control moves (move blocking) [-]: interval j uses move min(j, moves - 1);
         0 means one move per interval.
     Q, S: weights on the tip error per control period and on the last node [1/m^2].
@@ -36,7 +37,8 @@ class NMPCConfig:
         control period [1/rad^2].
     iterations: Gauss-Newton (SQP) iterations per control step [-]; 1 is the real-time
         iteration.
-    order: terms of the exponential-Euler series phi_1 per interval [-].
+    order: terms of the exponential-Euler series phi_1 per interval (per sub-step when
+        the interval is scaled and squared, :func:`squarings`) [-].
     disturbance_noise: random-walk intensity of the input disturbance in the Kalman filter
         [N m / sqrt(s)]; 0 estimates no disturbance (no offset-free action).
     split: the real-time iteration split into a preparation phase before the measurement
@@ -98,31 +100,86 @@ class NMPCConfig:
         its = "1 Gauss-Newton iteration" if self.iterations == 1 else f"{self.iterations} Gauss-Newton iterations"
         grid = (f"{self.intervals} intervals x {self.interval_steps * ts * 1e3:g} ms "
                 f"(horizon {self.horizon_steps * ts * 1e3:g} ms)") if self.interval_steps else \
-            f"{self.intervals} intervals of a derived length (a horizon of 2 [mpc] Np)"
+            f"{self.intervals} intervals of a derived length (a horizon of 2 [mpc] Np, within the tip's modes)"
         return (f"{grid}, "
                 f"{moves}, Q = {self.Q}, R = {self.R}, S = {self.S}, {its} per step"
                 + (", split into preparation and feedback" if self.split else ""))
 
 
 MIN_INTERVAL_STEPS = 10  # [periods]: the shortest derived interval (paper_nmpc's 10 ms)
-# [-]: the largest |lambda| dt (the fastest pole of the arm at q0 times the interval) the
-# exponential-Euler series takes (checked in mbctl.nmpc_horizon). Measured: every arm of
-# docs/results.md's tables ran at <= 1.35 (double_pendulum_simple 1.35, fourlink 1.33);
-# chain8 at 6.95 (695 rad/s, 10 ms) gave a Hessian with entries of 1e76 and nmpc never moved.
+# [-]: the largest |lambda| dt (the fastest pole of the arm at q0 times the interval) that the
+# exponential-Euler series takes alone. Measured: every arm of docs/results.md's tables ran
+# with the series alone at <= 1.90 (double_pendulum_simple 1.90, ur5 1.71); on chain8 at
+# 6.95 (695 rad/s, 10 ms) the series diverged (a Hessian with entries of 1e76). A longer
+# interval is discretised by scaling and squaring (:func:`squarings`).
 STIFFNESS_LIMIT = 2.0
+# [-]: |lambda| h of the sub-step the series is summed over when it is scaled and squared
+# (its truncation at order 4 there: (1/2)^6 / 6! = 2e-5 of the sub-step's exponential).
+SQUARING_STEP = 0.5
 
 
-def derived_interval_steps(intervals: int, Np: int, fastest: float, ts: float) -> int:
+def squarings(fastest: float, dt: float) -> int:
+    """s, the doublings of the exponential-Euler step over an interval dt [s] for an arm
+    whose fastest pole at q0 is ``fastest`` [rad/s] (:mod:`mbctl.kernels_nmpc`): 0 (the
+    series alone) when |lambda| dt <= STIFFNESS_LIMIT, else the fewest with
+    |lambda| dt / 2^s <= SQUARING_STEP."""
+    z = float(fastest) * float(dt)
+    if not z > STIFFNESS_LIMIT:
+        return 0
+    return max(1, int(np.ceil(np.log2(z / SQUARING_STEP))))
+
+
+# The tip's vibration modes that the shooting grid resolves: every oscillatory mode whose
+# share of the tip's static response to the inputs is at least RESOLVED_SHARE gets at least
+# 1 / RESOLVED_FRACTION intervals a period. Measured on chain8 (docs/results.md, "Nonlinear
+# MPC"): its second mode (9.62 Hz, 6.6 % of the tip's static response) went unstable in the
+# linearised loop with 20 intervals of 42 or 84 ms (|0.40| and |0.81| of its period; +3.9
+# and +2.1 /s) and decayed at -6.4 /s with 26 ms (a quarter period); its third mode (20.3
+# Hz) has 1.1 %, its higher modes under 0.2 %.
+RESOLVED_SHARE = 0.02
+RESOLVED_FRACTION = 0.25
+
+
+def resolved_interval(lm) -> tuple[float, float] | None:
+    """(interval [s], mode [Hz]): RESOLVED_FRACTION of the period of the fastest
+    oscillatory mode at q0 whose share of the tip's static response (the sum over the modes
+    of |residue / pole|, largest over the outputs and inputs) is at least RESOLVED_SHARE;
+    None when the arm has no such mode."""
+    lam, V = np.linalg.eig(lm.Ac)
+    W = np.linalg.inv(V)
+    modes = []
+    for k, value in enumerate(lam):
+        if value.imag <= 1e-9:
+            continue  # one of each complex pair; real poles have no period
+        residue = np.outer(lm.Cc @ V[:, k], W[k] @ lm.Bc)
+        modes.append((abs(value.imag), float(np.abs(residue / value).max())))
+    total = sum(share for _, share in modes)
+    fast = [w for w, share in modes if total > 0 and share >= RESOLVED_SHARE * total]
+    if not fast:
+        return None
+    w = max(fast)
+    return RESOLVED_FRACTION * 2 * np.pi / w, w / (2 * np.pi)
+
+
+def derived_interval_steps(intervals: int, Np: int, lm=None) -> int:
     """nmpc.interval_steps = 0 resolved: a horizon of 2 Np periods over ``intervals``, at
-    least MIN_INTERVAL_STEPS periods an interval, at most what the arm's fastest pole
-    ``fastest`` [rad/s] allows (|lambda| dt <= STIFFNESS_LIMIT), and at least 1.
+    least MIN_INTERVAL_STEPS periods an interval, and no longer than resolves the tip's
+    vibration modes (:func:`resolved_interval` of the linear model ``lm``; the horizon is
+    then shorter than 2 Np). The arm's fastest mode does not shorten it: an interval long
+    against that mode is scaled and squared (:func:`squarings`).
 
     Measured (docs/results.md, "Nonlinear MPC"): the fixed 200 ms horizon diverged on the
     hanging cart-pole and pendubot, whose slowest modes are ~1 s (derived Np 1097 and
-    1116); 20 intervals of 100 ms gave 0.90 and 3.72 mm RMS against std's 36.6 and 119."""
+    1116); 20 intervals of 100 ms gave 0.90 and 3.72 mm RMS against std's 36.6 and 119.
+    Capping the interval at |lambda| dt <= 2 instead gave chain8 (695 rad/s) 2 ms
+    intervals, a 40 ms horizon ending before its tip's step response takes its final sign
+    (209 ms): its linearised loop was unstable and nmpc diverged; 2 Np alone (84 ms
+    intervals) left its 9.62 Hz mode unresolved, and that loop was unstable too."""
     want = max(MIN_INTERVAL_STEPS, -(-2 * int(Np) // int(intervals)))
-    cap = int(STIFFNESS_LIMIT / (fastest * ts)) if fastest > 0 else want
-    return max(1, min(want, cap))
+    resolved = resolved_interval(lm) if lm is not None else None
+    if resolved is not None:
+        want = min(want, int(resolved[0] / lm.ts + 1e-9))
+    return max(1, want)
 
 
 def model_terms(robot):

@@ -23,7 +23,7 @@ import numpy as np
 
 from mbctl.errors import ConfigError
 from mbctl.mpc import FALLBACK, FAST_PATH, QP_SOLVED, MPCController, _weights
-from mbctl.nmpc_config import STIFFNESS_LIMIT, model_terms
+from mbctl.nmpc_config import model_terms, squarings
 
 PLAN_BOUND = 1e3  # [rad, rad/s, m, m/s]: a plan node beyond this has diverged (restarted)
 
@@ -55,14 +55,8 @@ class Horizon:
         nZ = nU + nx + n_in
         self.nU, self.nZ = nU, nZ
         self.dt = m * lm.ts
-        fastest = float(np.abs(np.linalg.eigvals(lm.Ac)).max())
-        if fastest * self.dt > STIFFNESS_LIMIT:
-            fit = int(STIFFNESS_LIMIT / (fastest * lm.ts))
-            raise ConfigError(
-                f"nmpc.interval_steps = {m}: an interval of {self.dt * 1e3:g} ms is {fastest * self.dt:.3g} times the "
-                f"arm's fastest time constant (a pole of {fastest:.4g} rad/s at q0), expected <= {STIFFNESS_LIMIT:g}; "
-                + (f"use nmpc.interval_steps <= {fit} (and more nmpc.intervals for the same horizon)" if fit >= 1
-                   else f"even one period ({lm.ts * 1e3:g} ms) is too long for this arm's nonlinear MPC"))
+        self.fastest = float(np.abs(np.linalg.eigvals(lm.Ac)).max())
+        self.squarings = squarings(self.fastest, self.dt)  # 0: the series alone
         self._kn = kn
         self.act, self.K, self.D, self.c = model_terms(robot)
         self.blk = np.minimum(np.arange(N), nM - 1).astype(np.int64)
@@ -176,7 +170,7 @@ class Horizon:
         A, T, Psi, Ad, Bd, F = self._work[0], self._work[1], self._work[2], self._work[3], self._work[5], self._work[6]
         kn.nmpc_condense(self.X, self.Um, self.blk, self.ACC, self.DQ, self.DV, self.MI, self.Y, self.CJ,
                          ref, self.Qw, self.pas, self.Wp, self.Wq, self.q_rest,
-                         self.Rw, self.u_prev, self.act, self.K, self.D, self.dt, self.config.order, self.Xaff,
+                         self.Rw, self.u_prev, self.act, self.K, self.D, self.dt, self.config.order, self.squarings, self.Xaff,
                          self.S, self.H, self.g, A, T, Psi, Ad, Bd, F, self._grow)
         kn.nmpc_box(self.Um, self.u_min, self.u_max, self._lo, self._hi)
         self._factored = kn.nmpc_factor(self.H, self._Lw)

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mbctl.nmpc_config import model_terms
+from mbctl.nmpc_config import model_terms, squarings
 
 ESTIMATOR_ORDER = 4  # terms of the exponential-Euler series at Ts (the estimator's step)
 
@@ -48,6 +48,7 @@ class NonlinearKalman:
         P = solve_discrete_are(A.T, C.T, W, V)
         L = P @ C.T @ np.linalg.inv(C @ P @ C.T + V)
         self.L = L
+        self.squarings = squarings(float(np.abs(np.linalg.eigvals(lm.Ac)).max()), ts)
         self.Lx = np.ascontiguousarray(L[: 2 * n])
         self.Ld = np.ascontiguousarray(L[2 * n :]) if disturbance_noise > 0 else np.zeros((n_in, n))
         self.model, self.data = robot.model, robot.model.createData()
@@ -87,7 +88,8 @@ class NonlinearKalman:
         self._cabad(self.model, self.data, self._q, self._v, tau)
         acc, dq, dv, mi = self._views
         A, T, Psi, Ad, Bd, F = self._work
-        nmpc_predict(self.x, acc, dq, dv, mi, self.act, self.K, self.D, self.ts, ESTIMATOR_ORDER, A, T, Psi, Ad, Bd, F)
+        nmpc_predict(self.x, acc, dq, dv, mi, self.act, self.K, self.D, self.ts, ESTIMATOR_ORDER, self.squarings,
+                     A, T, Psi, Ad, Bd, F)
         self.x[:] = F
         return self.x
 

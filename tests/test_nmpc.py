@@ -85,7 +85,7 @@ def _rollout_cost(c: NMPCController, x0, Um, ref, pin, psis=None):
         if psis is None:
             pin.computeABADerivatives(model, data, x[:n], x[n:], tau)
             discretise(x, data.ddq, data.ddq_dq, data.ddq_dv, data.Minv, c.act, c.K, c.D, c.dt, c.config.order,
-                       *work)
+                       c.squarings, *work)
             used.append(work[2].copy())
             x = work[5].copy()
         else:
@@ -137,7 +137,7 @@ def test_gauss_newton_gradient_matches_finite_differences(twolink):
     from mbctl.kernels_nmpc import nmpc_condense
 
     nmpc_condense(c.X, c.Um, c.blk, c.ACC, c.DQ, c.DV, c.MI, c.Y, c.CJ, ref, c.Qw, c.pas, c.Wp, c.Wq, c.q_rest,
-                  c.Rw, c.u_prev, c.act, c.K, c.D, c.dt, cfg.order, c.Xaff, c.S, c.H, c.g, A, T, Psi, Ad, Bd, F,
+                  c.Rw, c.u_prev, c.act, c.K, c.D, c.dt, cfg.order, c.squarings, c.Xaff, c.S, c.H, c.g, A, T, Psi, Ad, Bd, F,
                   c._grow)
     assert np.abs(c.Xaff).max() < 1e-12  # the plan is consistent: no gaps
     eps = 1e-6
@@ -370,12 +370,73 @@ def test_mujoco_engine_without_mujoco_is_one_clear_error(monkeypatch):
         make_plant(robot, PlantConfig(engine="mujoco"), 1e-3)
 
 
-def test_interval_longer_than_the_fastest_mode_allows_is_refused():
-    """chain8 (a 695 rad/s pole at q0): 10 ms intervals are refused in one line naming
-    nmpc.interval_steps and the longest that fits (2 periods here); 2 periods are built."""
+def _chain8():
     robot = Robot.load(ROBOTS / "chain8.urdf")
-    lm = linearize(robot, np.zeros(robot.n), 1e-3)
+    return robot, linearize(robot, np.zeros(robot.n), 1e-3)
+
+
+@pytest.mark.parametrize("dt, squarings, tol", [(0.001, 0, 1e-3), (0.026, 6, 3e-6), (0.084, 7, 1e-6)])
+def test_scaled_and_squared_step_is_the_exact_exponential(dt, squarings, tol):
+    """chain8 at q0 (a 695 rad/s pole): Psi = int_0^dt e^{A t} dt and Ad = e^{A dt} of the
+    exponential-Euler step equal scipy's expm of the augmented matrix [[A, I], [0, 0]] dt
+    (the oracle), with the squarings nmpc derives for the interval: the series alone at
+    1 ms (|lambda| dt = 0.69) to 3e-4 of the largest entry, scaled and squared at 26 and
+    84 ms to 1e-6 and 3e-7; the series alone on the long intervals is wrong by orders of
+    magnitude (it diverged)."""
+    import pinocchio as pin
+    from scipy.linalg import expm
+
+    from mbctl.kernels_nmpc import discretise
+    from mbctl.nmpc_config import model_terms, squarings as derive
+
+    robot, lm = _chain8()
+    n = robot.n
+    fastest = float(np.abs(np.linalg.eigvals(lm.Ac)).max())
+    assert derive(fastest, dt) == squarings
+    act, K, D, c = model_terms(robot)
+    data = robot.model.createData()
+    x = np.zeros(2 * n)
+    tau = c - K @ x[:n]
+    pin.computeABADerivatives(robot.model, data, x[:n], x[n:], tau)
+    A = np.zeros((2 * n, 2 * n))
+    A[:n, n:] = np.eye(n)
+    A[n:, :n] = data.ddq_dq - data.Minv @ K
+    A[n:, n:] = data.ddq_dv - data.Minv @ D
+    aug = np.zeros((4 * n, 4 * n))
+    aug[: 2 * n, : 2 * n] = A
+    aug[: 2 * n, 2 * n :] = np.eye(2 * n)
+    E = expm(aug * dt)
+    psi_exact, ad_exact = E[: 2 * n, 2 * n :], E[: 2 * n, : 2 * n]
+
+    def run(s):
+        work = [np.zeros((2 * n, 2 * n)) for _ in range(4)] + [np.zeros((2 * n, 1)), np.zeros(2 * n)]
+        discretise(x, data.ddq, data.ddq_dq, data.ddq_dv, data.Minv, act, K, D, dt, 4, s, *work)
+        return work[2], work[3]
+
+    psi, ad = run(squarings)
+    np.testing.assert_allclose(psi, psi_exact, rtol=0, atol=tol * np.abs(psi_exact).max())
+    np.testing.assert_allclose(ad, ad_exact, rtol=0, atol=tol * np.abs(ad_exact).max())
+    if squarings:
+        psi0, _ = run(0)
+        assert np.abs(psi0 - psi_exact).max() > 1e3 * np.abs(psi_exact).max()
+
+
+def test_derived_interval_resolves_the_tips_modes():
+    """chain8: 2 Np over 20 intervals asks for 84 ms, but its second mode (9.6 Hz, 6.6 %
+    of the tip's static response) gets a quarter period, 26 ms; an arm whose modes are all
+    slow keeps 2 Np / N (the hanging pendubot: 0.36 and 0.97 Hz); the floor of 10 periods
+    holds without such a mode. nmpc builds on chain8's 26 ms intervals (6 squarings)."""
+    from mbctl.nmpc_config import derived_interval_steps, resolved_interval
+
+    robot, lm = _chain8()
+    interval, hz = resolved_interval(lm)
+    assert hz == pytest.approx(9.61, abs=0.02) and interval == pytest.approx(0.026, abs=5e-4)
+    assert derived_interval_steps(20, 836, lm) == 26
+    assert derived_interval_steps(20, 836) == 84
+    pend = Robot.load(ROBOTS / "pendubot.urdf")
+    plm = linearize(pend, np.zeros(pend.n), 1e-3)
+    assert derived_interval_steps(20, 1116, plm) == 112
+    assert derived_interval_steps(20, 50, plm) == 10
     args = (-np.array([3.2]), np.array([3.2]), EstimatorConfig(kind="differentiator"), 2 * np.pi / 4000)
-    with pytest.raises(ConfigError, match=r"nmpc.interval_steps = 10: .* use nmpc.interval_steps <= 2 "):
-        NMPCController(lm, _reference(lm, "std", 200, 10), NMPCConfig(interval_steps=10), *args)
-    NMPCController(lm, _reference(lm, "std", 40, 10), NMPCConfig(interval_steps=2), *args)
+    c = NMPCController(lm, _reference(lm, "std", 520, 10), NMPCConfig(interval_steps=26), *args)
+    assert c.horizon.squarings == 6

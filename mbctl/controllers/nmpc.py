@@ -17,8 +17,7 @@ def _build(ctx: ControllerContext, reference: str, **options):
     config = ctx.section("nmpc")
     lm = ctx.lm
     if config.interval_steps == 0:  # derived from the arm: a horizon of 2 [mpc] Np
-        fastest = float(np.abs(np.linalg.eigvals(lm.Ac)).max())
-        steps = derived_interval_steps(config.intervals, ctx.mpc.Np, fastest, lm.ts)
+        steps = derived_interval_steps(config.intervals, ctx.mpc.Np, lm)
         config = dataclasses.replace(config, interval_steps=steps)
     ref = make_reference(reference, ctx.trajectory, lm.ts, config.horizon_steps, ctx.n_steps, **options)
     robot = lm.robot
