@@ -23,7 +23,7 @@ import numpy as np
 
 from mbctl.errors import ConfigError
 from mbctl.mpc import FALLBACK, FAST_PATH, QP_SOLVED, MPCController, _weights
-from mbctl.nmpc_config import model_terms, squarings
+from mbctl.nmpc_config import model_terms, passive_weights, squarings
 
 PLAN_BOUND = 1e3  # [rad, rad/s, m, m/s]: a plan node beyond this has diverged (restarted)
 
@@ -68,12 +68,12 @@ class Horizon:
         self.Qw[-1] = _weights(config.S, n_out, "S")
         self.pas = np.array(robot.passive, dtype=np.int64)
         n_p = self.pas.size
-        if n_p == 0 and (np.any(np.asarray(config.passive_weight, float) > 0)
-                         or np.any(np.asarray(config.passive_rest_angle_weight, float) > 0)):
+        if n_p == 0 and any(v is not None and np.any(np.asarray(v, float) > 0)
+                            for v in (config.passive_weight, config.passive_rest_angle_weight)):
             raise ConfigError("nmpc.passive_weight / nmpc.passive_rest_angle_weight: the arm has no passive joint")
-        self.Wp = np.tile(_weights(config.passive_weight, n_p, "passive_weight") * m if n_p else np.zeros(0), (N, 1))
-        self._wa = _weights(config.passive_rest_angle_weight, n_p, "passive_rest_angle_weight") * m if n_p \
-            else np.zeros(0)
+        speed, angle = passive_weights(config, lm)
+        self.Wp = np.tile(speed * m, (N, 1))
+        self._wa = angle * m
         self.Wq = np.zeros((N, n_p))
         self._angle_weighted = bool(np.any(self._wa > 0))
         self._rest_start = MPCController.rest_start(reference)

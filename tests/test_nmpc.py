@@ -56,7 +56,7 @@ def test_first_move_matches_linear_mpc_near_equilibrium(twolink, reference):
     lin = MPCController(lm, _reference(lm, reference, Np, 80), lin_cfg)
     nl = _nmpc(lm, _reference(lm, reference, Np, 80),
                NMPCConfig(intervals=Np, interval_steps=1, moves=Nc, Q=1.0, R=1e-3, S=2.0, order=12,
-                          passive_weight=0.0))
+                          passive_weight=0.0, passive_rest_angle_weight=0.0))
     q0, v0 = lm.q0.copy(), np.zeros(2)
     lin.reset(q0, v0, u_prev=lm.u0, n_steps=1)
     nl.reset(q0, v0, u_prev=lm.u0, n_steps=1)
@@ -239,7 +239,8 @@ def test_split_and_unsplit_steps_agree_closely_at_rest(twolink, estimator):
 def test_box_is_met_and_solved_by_proxsuite(twolink):
     """A reference far away: the first moves saturate; the QP (ProxSuite) keeps the box."""
     robot, lm = twolink
-    cfg = NMPCConfig(intervals=10, interval_steps=5, moves=4, R=1e-9, Q=1e3)
+    cfg = NMPCConfig(intervals=10, interval_steps=5, moves=4, R=1e-9, Q=1e3, passive_weight=1e-6,
+                     passive_rest_angle_weight=0.0)  # the derived ones scale with Q and slow the move
     c = NMPCController(lm, _reference(lm, "std", 50, 100, offset=0.1), cfg, np.array([-0.005]),
                        np.array([0.005]), EstimatorConfig(), 0.0)
     c.reset(lm.q0, np.zeros(2), u_prev=lm.u0, n_steps=40)
@@ -262,16 +263,19 @@ def test_config_errors():
 def test_tip_only_cost_that_swings_the_passive_joint_is_refused(twolink):
     """R = 1e-5 with no passive-joint term on the paper's arm: its first plan asks ~10 rad/s
     of joint_B per mm (measured to swing 0.09 rad at rest); refused in one line naming the
-    keys. The same R with the rest-angle term, or the defaults, are built."""
+    keys. The same R with the rest-angle term, or with the derived passive weights (the
+    defaults), is built."""
     robot, lm = twolink
     ref = _reference(lm, "std", 200, 10)
     args = (-np.array([3.2]), np.array([3.2]), EstimatorConfig(kind="kalman"), 2 * np.pi / 4000)
-    cfg = NMPCConfig(interval_steps=10, moves=8, R=1e-5, passive_weight=0.0)
+    cfg = NMPCConfig(interval_steps=10, moves=8, R=1e-5, passive_weight=0.0, passive_rest_angle_weight=0.0)
     with pytest.raises(ConfigError, match=r"nmpc.R = 1e-05 with nmpc.passive_weight = 0 .* joint_B at .* rad/s per mm"):
         NMPCController(lm, ref, cfg, *args)
     NMPCController(lm, ref, NMPCConfig(interval_steps=10, moves=8, R=1e-5, passive_weight=0.0, passive_rest_angle_weight=1e-2), *args)
-    c = NMPCController(lm, ref, NMPCConfig(interval_steps=10, moves=8, R=1e-3, passive_weight=0.0), *args)  # probed, passes
+    c = NMPCController(lm, ref, NMPCConfig(interval_steps=10, moves=8, R=1e-3, passive_weight=0.0,
+                                           passive_rest_angle_weight=0.0), *args)  # probed, passes
     assert np.all(c.horizon.X == np.concatenate([lm.q0, np.zeros(2)])) and np.all(c.horizon.z == 0.0)
+    NMPCController(lm, ref, NMPCConfig(interval_steps=10, moves=8, R=1e-5), *args)  # the derived passive weights
     with pytest.raises(ConfigError, match="nmpc.intervals"):
         NMPCConfig(intervals=0)
 

@@ -13,7 +13,6 @@ import numpy as np
 import pytest
 
 from mbctl.controllers import names
-from mbctl.errors import ConfigError
 from mbctl.recording import has_blueprint, read_entities, read_scalars
 from mbctl.study import load_study, run_study, study_from_dict
 
@@ -26,7 +25,6 @@ SHELF_STEMS = {Path(a["urdf"]).stem for a in tomllib.loads((ROOT / "robots" / "s
 ROBOTS = [pytest.param(p, marks=pytest.mark.slow) if p.stem in SHELF_STEMS else p
           for p in sorted((ROOT / "robots").glob("*.urdf")) if p.stem != "chain32"]
 EXAMPLE_PENDULUM = "example-robot-data:double_pendulum_description/urdf/double_pendulum.urdf"
-NMPC_REFUSES = {"chain16"}  # a 3874 rad/s pole: even a 1 ms interval is too long for nmpc
 STUDIES = sorted((ROOT / "studies").glob("*.toml"))
 
 
@@ -58,12 +56,6 @@ def test_every_controller_on_every_robot_gives_finite_values(urdf, ctrl, tmp_pat
          "bench2": {"first_step": 20, "band": 0.05}},
         None,
     )
-    if ctrl.startswith("nmpc") and Path(str(urdf)).stem in NMPC_REFUSES:
-        # documented: nmpc refuses an arm whose fastest mode is faster than one control
-        # period allows (docs/results.md), in one line naming the key
-        with pytest.raises(ConfigError, match=r"nmpc\.interval_steps = 1: .* fastest time constant"):
-            run_study(config, [ctrl], tmp_path, record=False)
-        return
     result = run_study(config, [ctrl], tmp_path, record=False)
     res = result.results[ctrl]
     for arr in (res.q, res.v, res.u_cmd, res.tau, res.y):
