@@ -32,13 +32,14 @@ estimate), :mod:`mbctl.nmpc_horizon` (the plan and the two phases),
 :mod:`mbctl.kernels_nmpc` (the compiled algebra), :mod:`mbctl.nmpc_linear` (the law at
 q0 and its closed loop, for the pre-flight), and this controller.
 
-Cost (the [nmpc] weights, the passive ones derived from the arm unless given:
+Cost (the [nmpc] weights, the rest ones derived from the arm unless given:
 :func:`mbctl.nmpc_config.passive_weights`; every stage weight is multiplied by
 interval_steps, so that the sum over the N nodes approximates the linear MPC's sum over its
 N interval_steps steps):
 
     sum_i Q (y_i - r_i)^2 (S on the last node) + sum_b R (u_b - u_{b-1})^2
-      + passive_weight sum_i qd_p,i^2 + passive_rest_angle_weight sum_{i in rest} (q_p,i - q_p,rest)^2
+      + passive_weight sum_i qd_p,i^2 + passive_rest_weight sum_{i in rest} qd_p,i^2
+      + passive_rest_angle_weight sum_{i in rest} (q_p,i - q_p,rest)^2
 
 with r_i the reference model's r_J at the nodes' times (the same ``std``, ``erd`` and
 ``preview`` models as the linear controllers: :mod:`mbctl.references`).
@@ -90,14 +91,15 @@ class NMPCController:
         self.horizon = hz = Horizon(lm, reference, config, u_min, u_max)
         self.n, self.n_in, self.n_out, self.N, self.m = hz.n, hz.n_in, hz.n_out, hz.N, hz.m
         self.u_max, self.u_min = hz.u_max, hz.u_min
-        tip_only = not (np.any(hz.Wp > 0) or np.any(hz._wa > 0))
+        tip_only = not (np.any(hz._wp > 0) or np.any(hz._wr > 0) or np.any(hz._wa > 0))
         speed, joint = nmpc_linear.plan_speed(hz) if tip_only else (0.0, -1)
         if speed > PLAN_SPEED_LIMIT:  # a tip-only cost leaves the passive joints' motion nearly free
             raise ConfigError(
-                f"nmpc.R = {config.R} with nmpc.passive_weight = 0 and nmpc.passive_rest_angle_weight = 0: the "
+                f"nmpc.R = {config.R} with nmpc.passive_weight = 0, nmpc.passive_rest_weight = 0 and "
+                f"nmpc.passive_rest_angle_weight = 0: the "
                 f"first plan at q0 swings {self.robot.joint_names[joint]} at {speed:.3g} rad/s per mm of tip error, "
-                f"expected <= {PLAN_SPEED_LIMIT:g} with a tip-only cost; raise nmpc.R (1e-3) or leave "
-                f"nmpc.passive_weight to its derived default")
+                f"expected <= {PLAN_SPEED_LIMIT:g} with a tip-only cost; raise nmpc.R (1e-3) or give "
+                f"nmpc.passive_weight (1e-6, the default)")
         self.estimator = None
         if estimator_config.kind == "kalman":
             self.estimator = NonlinearKalman(lm, estimator_config, resolution, config.disturbance_noise)

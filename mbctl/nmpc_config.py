@@ -27,14 +27,19 @@ class NMPCConfig:
     Q, S: weights on the tip error per control period and on the last node [1/m^2].
     R: weight on each move's increment from the move before (the first from u(k-1))
         [1/(N m)^2].
-    passive_weight: weight on the passive joints' predicted speeds per control period
-        [1/(rad/s)^2]. Default (none given): derived from the arm,
-        PASSIVE_SPEED_FACTOR times :func:`mbctl.rules.passive_weight_scale` (a passive
-        speed v costs what the tip error of a swing of amplitude v / w1 of that joint
-        costs, w1 the slowest vibration mode), as the linear design scales its own
-        (:func:`passive_weights`). With a tip-only cost and a small R the passive joints'
-        motion is nearly free: nmpc diverged on two arms (R = 1e-4, passive_weight = 0),
-        and on chain8 1e-6 (the previous default) swung 0.10 rad at rest.
+    passive_weight: weight on the passive joints' predicted speeds per control period, on
+        every node [1/(rad/s)^2]. The defaults (R = 1e-3, passive_weight = 1e-6) are the ones
+        that ran every arm of docs/results.md's table of arms nobody tuned for: with a
+        tip-only cost and a small R the passive joints' motion is nearly free, and nmpc
+        diverged on two of them (R = 1e-4, passive_weight = 0).
+    passive_rest_weight: an extra weight on the same passive speeds, on the nodes in the
+        plan's final rest, per control period [1/(rad/s)^2] (the linear MPC's
+        ``mpc.passive_rest_weight``, the same term): it asks the plan to arrive at rest with
+        the passive joints still, and leaves the move free. Default (none given): derived
+        from the arm, PASSIVE_SPEED_FACTOR times :func:`mbctl.rules.passive_weight_scale`
+        (a passive speed v costs what the tip error of a swing of amplitude v / w1 of that
+        joint costs, w1 the slowest vibration mode), as the linear design scales its
+        passive weights (:func:`passive_weights`). Without it chain8 swung 0.10 rad at rest.
     passive_rest_angle_weight: weight on the passive joints' predicted angles about their
         static balance at the plan's final pose, on the nodes in the plan's final rest, per
         control period [1/rad^2] (the linear MPC's ``mpc.passive_rest_angle_weight``, the
@@ -64,7 +69,8 @@ class NMPCConfig:
     Q: float | list = 1.0
     R: float | list = 1e-3
     S: float | list = 1.0
-    passive_weight: float | list | None = None
+    passive_weight: float | list = 1e-6
+    passive_rest_weight: float | list | None = None
     passive_rest_angle_weight: float | list | None = None
     iterations: int = 1
     order: int = 4
@@ -84,7 +90,7 @@ class NMPCConfig:
         if not isinstance(self.moves, int) or isinstance(self.moves, bool) or not 0 <= self.moves <= self.intervals:
             raise ConfigError(f"nmpc.moves = {self.moves!r}; expected an integer in 0 .. nmpc.intervals "
                               f"({self.intervals}); 0 means one move per interval")
-        for key in ("Q", "S", "passive_weight", "passive_rest_angle_weight"):
+        for key in ("Q", "S", "passive_weight", "passive_rest_weight", "passive_rest_angle_weight"):
             if getattr(self, key) is not None and np.any(np.asarray(getattr(self, key), float) < 0):
                 raise ConfigError(f"nmpc.{key} = {getattr(self, key)}; expected weights >= 0")
         if np.any(np.asarray(self.R, float) <= 0):
@@ -189,33 +195,36 @@ def derived_interval_steps(intervals: int, Np: int, lm=None) -> int:
     return max(1, want)
 
 
-# [-]: the default passive weights, as multiples of the arm's scales (mbctl.rules). Measured
-# (docs/results.md, "Nonlinear MPC"): on chain8 0.1 x the speed scale gave 0.40 / 0.15 mm
-# and a swing of 0.036 rad at rest (1 x: 0.57 / 0.25 mm, 0.024 rad; the previous 1e-6:
-# 0.77 / 0.25 mm, 0.104 rad); on the upright pendubot 0.01 x the angle scale gave a swing of
-# 0.028 rad (0.1 x: 0.035; none: 0.323).
-PASSIVE_SPEED_FACTOR = 0.1
+# [-]: the default rest weights, as multiples of the arm's scales (mbctl.rules). Measured
+# (docs/results.md, "Nonlinear MPC"): on the upright pendubot 0.01 x the angle scale gave a
+# swing of 0.028 rad at rest (0.1 x: 0.035; none: 0.323). With it, the rest-speed weight at
+# 0.1 / 0.03 / 0.01 / 0 x the speed scale: chain8 swung 0.026 / 0.037 / 0.052 / 0.071 rad
+# at rest, and the hanging acrobot tracked at 2.14 / 1.37 / 0.98 / 0.75 mm RMS (std 22.4).
+# The same weight on every node (as nmpc.passive_weight) held chain8 (0.1 x: 0.036 rad) but
+# slowed the acrobot's move (6.46 mm): its passive shoulder must move for the tip to.
+PASSIVE_SPEED_FACTOR = 0.03
 REST_ANGLE_FACTOR = 0.01
 
 
-def passive_weights(config: NMPCConfig, lm) -> tuple[np.ndarray, np.ndarray]:
-    """(speed, rest-angle) weights per passive joint per control period: the [nmpc] keys
-    given, else derived from the arm at q0 (PASSIVE_SPEED_FACTOR and REST_ANGLE_FACTOR of
-    :func:`mbctl.rules.passive_weight_scale` and :func:`mbctl.rules.passive_angle_weight_scale`
-    with nmpc.Q). An arm without a passive joint gets none (a weight given for it is the
-    caller's error)."""
+def passive_weights(config: NMPCConfig, lm) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(speed, rest speed, rest angle) weights per passive joint per control period: the
+    [nmpc] keys given, else (the rest ones) derived from the arm at q0:
+    PASSIVE_SPEED_FACTOR of :func:`mbctl.rules.passive_weight_scale` and REST_ANGLE_FACTOR
+    of :func:`mbctl.rules.passive_angle_weight_scale`, with nmpc.Q. An arm without a
+    passive joint gets none (a weight given for it is the caller's error)."""
     from mbctl import rules
     from mbctl.mpc import _weights
 
     n_p = len(lm.robot.passive)
     if n_p == 0:
-        return np.zeros(0), np.zeros(0)
-    speed = PASSIVE_SPEED_FACTOR * rules.passive_weight_scale(config.Q, lm) if config.passive_weight is None \
-        else _weights(config.passive_weight, n_p, "passive_weight")
+        return np.zeros(0), np.zeros(0), np.zeros(0)
+    speed = _weights(config.passive_weight, n_p, "passive_weight")
+    rest = PASSIVE_SPEED_FACTOR * rules.passive_weight_scale(config.Q, lm) if config.passive_rest_weight is None \
+        else _weights(config.passive_rest_weight, n_p, "passive_rest_weight")
     angle = REST_ANGLE_FACTOR * rules.passive_angle_weight_scale(config.Q, lm) \
         if config.passive_rest_angle_weight is None \
         else _weights(config.passive_rest_angle_weight, n_p, "passive_rest_angle_weight")
-    return np.asarray(speed, float), np.asarray(angle, float)
+    return np.asarray(speed, float), np.asarray(rest, float), np.asarray(angle, float)
 
 
 def model_terms(robot):

@@ -68,14 +68,15 @@ class Horizon:
         self.Qw[-1] = _weights(config.S, n_out, "S")
         self.pas = np.array(robot.passive, dtype=np.int64)
         n_p = self.pas.size
-        if n_p == 0 and any(v is not None and np.any(np.asarray(v, float) > 0)
-                            for v in (config.passive_weight, config.passive_rest_angle_weight)):
-            raise ConfigError("nmpc.passive_weight / nmpc.passive_rest_angle_weight: the arm has no passive joint")
-        speed, angle = passive_weights(config, lm)
-        self.Wp = np.tile(speed * m, (N, 1))
-        self._wa = angle * m
+        given = (config.passive_weight, config.passive_rest_weight, config.passive_rest_angle_weight)
+        if n_p == 0 and any(v is not None and np.any(np.asarray(v, float) > 0) for v in given):
+            raise ConfigError("nmpc.passive_weight / nmpc.passive_rest_weight / nmpc.passive_rest_angle_weight: "
+                              "the arm has no passive joint")
+        speed, rest, angle = passive_weights(config, lm)
+        self._wp, self._wr, self._wa = speed * m, rest * m, angle * m
+        self.Wp = np.tile(self._wp, (N, 1))
         self.Wq = np.zeros((N, n_p))
-        self._angle_weighted = bool(np.any(self._wa > 0))
+        self._rest_weighted = bool(np.any(self._wa > 0) or np.any(self._wr > 0))
         self._rest_start = MPCController.rest_start(reference)
         self.q_rest = robot.pose_for_output(reference.r[-1], lm.q0)[list(robot.passive)] if n_p else np.zeros(0)
         self.Rw = _weights(config.R, n_in, "R")
@@ -153,12 +154,16 @@ class Horizon:
                         CJ[j - 1, row] = J[a]
 
     def rest_weights(self, k: int) -> None:
-        """Wq: the rest-angle weight on the nodes at or after the plan's final rest."""
-        if not self._angle_weighted:
+        """Wq, Wp: the rest-angle weight and the rest-speed weight (on top of the speed
+        weight of every node) on the nodes at or after the plan's final rest."""
+        if not self._rest_weighted:
             return
         first = max(0, -(-(self._rest_start - k) // self.m) - 1)  # node i (1-based) at step k + i m
         self.Wq[:first] = 0.0
         self.Wq[first:] = self._wa
+        self.Wp[:first] = self._wp
+        self.Wp[first:] = self._wp
+        self.Wp[first:] += self._wr
 
     def prepare(self, k: int, reference: np.ndarray | None = None) -> bool:
         """The preparation phase of step k about the plan (X[0] the predicted state):

@@ -10,8 +10,8 @@ import numpy as np
 
 from mbctl.analysis import advance_plant, filtered_difference, plant_with_lag, state_layout, tabulate_loop
 
-# [rad/s per mm of tip error]: with no passive-joint term in the cost (passive_weight and
-# passive_rest_angle_weight both 0), the largest passive-joint speed the first plan at q0
+# [rad/s per mm of tip error]: with no passive-joint term in the cost (passive_weight,
+# passive_rest_weight and passive_rest_angle_weight all 0), the largest passive-joint speed the first plan at q0
 # may ask for. Measured (docs/results.md, "Nonlinear MPC"): above it every design diverged
 # or swung (hanging3 11.2 and fourlink 25.1 at R = 1e-4: diverged; threelink 15.3: swung
 # 0.28 rad; paper_nmpc at R = 1e-5 10.2: swung 0.092 rad at rest); the defaults ask for
@@ -24,17 +24,19 @@ def linear_law(ctrl, eps: float = 1e-6):
 
         u(k) - u0 = K_x (x_hat(k) - x0) + K_u (u(k-1) - u0) + K_d d_hat(k)
 
-    with the reference held at y0 (its part is a feedforward outside the loop) and the
-    plan at rest. Read off by central differences of the preparation and feedback phases
+    with the reference held at y0 (its part is a feedforward outside the loop), the plan at
+    rest, and no rest term (the rest-angle and rest-speed weights act once the plan's final
+    rest enters the horizon). Read off by central differences of the preparation and feedback phases
     themselves (the state and disturbance enter as the feedback's corrections, u(k-1) in
     the preparation): about an equilibrium the plan enters only at second order, so this
     is the controller's linearisation, the box inactive."""
     hz = ctrl.horizon
     lm, n, n_in, nU = ctrl.lm, hz.n, hz.n_in, hz.nU
-    saved = (hz.X.copy(), hz.Um.copy(), hz.u_prev.copy(), hz.dhat.copy(), hz.Wq.copy())
+    saved = (hz.X.copy(), hz.Um.copy(), hz.u_prev.copy(), hz.dhat.copy(), hz.Wq.copy(), hz.Wp.copy())
     x0 = np.concatenate([lm.q0, np.zeros(n)])
     ref = np.tile(lm.y0, (hz.N, 1))
-    hz.Wq[:] = 0.0
+    hz.Wq[:] = 0.0  # the law before the plan's final rest enters the horizon: no rest terms
+    hz.Wp[:] = hz._wp
 
     def u_of(dx, du, dd):
         hz.X[:] = x0
@@ -60,7 +62,7 @@ def linear_law(ctrl, eps: float = 1e-6):
             K_u[:, i] = (u_of(zx, e, zu) - u_of(zx, -e, zu)) / (2 * eps)
             K_d[:, i] = (u_of(zx, zu, e) - u_of(zx, zu, -e)) / (2 * eps)
     finally:
-        hz.X[:], hz.Um[:], hz.u_prev[:], hz.dhat[:], hz.Wq[:] = saved
+        hz.X[:], hz.Um[:], hz.u_prev[:], hz.dhat[:], hz.Wq[:], hz.Wp[:] = saved
         hz.z[:nU] = 0.0
     return K_x, K_u, K_d
 
@@ -119,6 +121,7 @@ def plan_speed(hz) -> tuple[float, int]:
     hz.u_prev[:] = lm.u0
     hz.dhat[:] = 0.0
     hz.Wq[:] = 0.0
+    hz.Wp[:] = hz._wp
     hz.iterate(0, np.tile(lm.y0 + 1e-3, (hz.N, 1)))
     speeds = np.abs(hz.X[:, n + hz.pas]).max(axis=0)
     hz.X[:] = np.concatenate([lm.q0, np.zeros(n)])

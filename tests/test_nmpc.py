@@ -56,7 +56,7 @@ def test_first_move_matches_linear_mpc_near_equilibrium(twolink, reference):
     lin = MPCController(lm, _reference(lm, reference, Np, 80), lin_cfg)
     nl = _nmpc(lm, _reference(lm, reference, Np, 80),
                NMPCConfig(intervals=Np, interval_steps=1, moves=Nc, Q=1.0, R=1e-3, S=2.0, order=12,
-                          passive_weight=0.0, passive_rest_angle_weight=0.0))
+                          passive_weight=0.0, passive_rest_weight=0.0, passive_rest_angle_weight=0.0))
     q0, v0 = lm.q0.copy(), np.zeros(2)
     lin.reset(q0, v0, u_prev=lm.u0, n_steps=1)
     nl.reset(q0, v0, u_prev=lm.u0, n_steps=1)
@@ -113,11 +113,12 @@ def test_gauss_newton_gradient_matches_finite_differences(twolink):
 
     robot, lm = twolink
     cfg = NMPCConfig(intervals=8, interval_steps=5, moves=3, Q=3.0, R=2e-3, S=5.0, passive_weight=1e-4,
-                     passive_rest_angle_weight=1e-2)
+                     passive_rest_weight=3e-4, passive_rest_angle_weight=1e-2)
     c = _nmpc(lm, _reference(lm, "preview", 40, 200, offset=0.05, move=0.1), cfg)
     c.reset(np.array([0.2, -0.05]), np.zeros(2), u_prev=np.array([0.01]), n_steps=1)
     c = c.horizon
-    c.Wq[4:] = c._wa  # the rest-angle term on the last nodes
+    c.Wq[4:] = c._wa  # the rest-angle and rest-speed terms on the last nodes
+    c.Wp[4:] = c._wp + c._wr
     x0 = np.array([0.2, -0.05, 0.4, -0.7])
     Um = np.array([[0.02], [-0.01], [0.03]])
     ref = np.full((c.N, 1), float(lm.y0[0]) + 0.02)
@@ -239,7 +240,7 @@ def test_split_and_unsplit_steps_agree_closely_at_rest(twolink, estimator):
 def test_box_is_met_and_solved_by_proxsuite(twolink):
     """A reference far away: the first moves saturate; the QP (ProxSuite) keeps the box."""
     robot, lm = twolink
-    cfg = NMPCConfig(intervals=10, interval_steps=5, moves=4, R=1e-9, Q=1e3, passive_weight=1e-6,
+    cfg = NMPCConfig(intervals=10, interval_steps=5, moves=4, R=1e-9, Q=1e3, passive_rest_weight=0.0,
                      passive_rest_angle_weight=0.0)  # the derived ones scale with Q and slow the move
     c = NMPCController(lm, _reference(lm, "std", 50, 100, offset=0.1), cfg, np.array([-0.005]),
                        np.array([0.005]), EstimatorConfig(), 0.0)
@@ -268,11 +269,13 @@ def test_tip_only_cost_that_swings_the_passive_joint_is_refused(twolink):
     robot, lm = twolink
     ref = _reference(lm, "std", 200, 10)
     args = (-np.array([3.2]), np.array([3.2]), EstimatorConfig(kind="kalman"), 2 * np.pi / 4000)
-    cfg = NMPCConfig(interval_steps=10, moves=8, R=1e-5, passive_weight=0.0, passive_rest_angle_weight=0.0)
-    with pytest.raises(ConfigError, match=r"nmpc.R = 1e-05 with nmpc.passive_weight = 0 .* joint_B at .* rad/s per mm"):
+    cfg = NMPCConfig(interval_steps=10, moves=8, R=1e-5, passive_weight=0.0, passive_rest_weight=0.0,
+                     passive_rest_angle_weight=0.0)
+    with pytest.raises(ConfigError, match=r"nmpc.R = 1e-05 with nmpc.passive_weight = 0, .* joint_B at .* rad/s per mm"):
         NMPCController(lm, ref, cfg, *args)
-    NMPCController(lm, ref, NMPCConfig(interval_steps=10, moves=8, R=1e-5, passive_weight=0.0, passive_rest_angle_weight=1e-2), *args)
-    c = NMPCController(lm, ref, NMPCConfig(interval_steps=10, moves=8, R=1e-3, passive_weight=0.0,
+    NMPCController(lm, ref, NMPCConfig(interval_steps=10, moves=8, R=1e-5, passive_weight=0.0, passive_rest_weight=0.0,
+                                       passive_rest_angle_weight=1e-2), *args)
+    c = NMPCController(lm, ref, NMPCConfig(interval_steps=10, moves=8, R=1e-3, passive_weight=0.0, passive_rest_weight=0.0,
                                            passive_rest_angle_weight=0.0), *args)  # probed, passes
     assert np.all(c.horizon.X == np.concatenate([lm.q0, np.zeros(2)])) and np.all(c.horizon.z == 0.0)
     NMPCController(lm, ref, NMPCConfig(interval_steps=10, moves=8, R=1e-5), *args)  # the derived passive weights
