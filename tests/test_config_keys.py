@@ -101,6 +101,7 @@ PERTURB = {
     "nmpc.R": 3e-3,
     "nmpc.S": 5.0,
     "nmpc.passive_weight": 1e-4,  # the default is 1e-6
+    "nmpc.passive_rest_weight": 1e-1,  # the default is derived from the arm
     "nmpc.passive_rest_angle_weight": 1e-1,
     "nmpc.iterations": 2,
     "nmpc.order": 2,

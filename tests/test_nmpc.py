@@ -447,3 +447,20 @@ def test_derived_interval_resolves_the_tips_modes():
     args = (-np.array([3.2]), np.array([3.2]), EstimatorConfig(kind="differentiator"), 2 * np.pi / 4000)
     c = NMPCController(lm, _reference(lm, "std", 520, 10), NMPCConfig(interval_steps=26), *args)
     assert c.horizon.squarings == 6
+
+
+@pytest.mark.parametrize("steps, stable", [(2, False), (84, False), (26, True)])
+def test_chain8_loop_at_q0_needs_the_tips_modes_resolved(steps, stable):
+    """chain8's nmpc (the defaults, 20 intervals) linearised at q0 with its study's sensors
+    (4000 ppr, a 20 Hz speed filter, 0.5 ms lag): 2 ms intervals (the former cap from its
+    695 rad/s pole; a 40 ms horizon, shorter than the 209 ms its tip's step response takes
+    to its final sign) and 84 ms (2 Np; its 9.6 Hz mode unresolved) are unstable; 26 ms
+    (the derived quarter period of that mode) is stable."""
+    from mbctl.plant import SensorConfig, Sensors
+
+    robot, lm = _chain8()
+    args = (-np.array([3.2]), np.array([3.2]), EstimatorConfig(kind="differentiator"), 2 * np.pi / 4000)
+    c = NMPCController(lm, _reference(lm, "std", 20 * steps, 10), NMPCConfig(interval_steps=steps), *args)
+    loop = c.closed_loop(Sensors(SensorConfig(encoder_ppr=4000, speed_filter_hz=20.0), lm.ts, lm.n), 5e-4)
+    radius = float(np.abs(np.linalg.eigvals(loop.A)).max())
+    assert (radius < 0.999) if stable else (radius > 1.0002), radius
