@@ -464,3 +464,31 @@ def test_chain8_loop_at_q0_needs_the_tips_modes_resolved(steps, stable):
     loop = c.closed_loop(Sensors(SensorConfig(encoder_ppr=4000, speed_filter_hz=20.0), lm.ts, lm.n), 5e-4)
     radius = float(np.abs(np.linalg.eigvals(loop.A)).max())
     assert (radius < 0.999) if stable else (radius > 1.0002), radius
+
+
+def test_rest_weights_are_derived_from_the_arm_and_only_on_the_rest_nodes(twolink):
+    """The defaults: nmpc.passive_rest_weight = 0.03 x rules.passive_weight_scale and
+    nmpc.passive_rest_angle_weight = 0.01 x rules.passive_angle_weight_scale (with nmpc.Q),
+    per control period (x interval_steps a node); on the nodes in the plan's final rest
+    only, the speed weight of every node (passive_weight) kept before them. Given keys win,
+    and 0 turns a term off."""
+    from mbctl import rules
+    from mbctl.nmpc_config import PASSIVE_SPEED_FACTOR, REST_ANGLE_FACTOR
+
+    robot, lm = twolink
+    m, Q = 5, 2.0
+    ref = _reference(lm, "std", 10 * m, 200, offset=1e-3, move=0.05)  # the rest from step 50
+    c = _nmpc(lm, ref, NMPCConfig(intervals=10, interval_steps=m, Q=Q)).horizon
+    assert PASSIVE_SPEED_FACTOR == 0.03 and REST_ANGLE_FACTOR == 0.01
+    np.testing.assert_allclose(c._wr, 0.03 * rules.passive_weight_scale(Q, lm) * m, rtol=1e-12)
+    np.testing.assert_allclose(c._wa, 0.01 * rules.passive_angle_weight_scale(Q, lm) * m, rtol=1e-12)
+    np.testing.assert_allclose(c._wp, 1e-6 * m)
+    assert np.all(c._wr > 0) and np.all(c._wa > 0)
+    c.rest_weights(30)  # node i at step 30 + 5 i: nodes 4.. (steps >= 50) are in the rest
+    np.testing.assert_allclose(c.Wp[:3], np.tile(c._wp, (3, 1)))
+    np.testing.assert_allclose(c.Wq[:3], 0.0)
+    np.testing.assert_allclose(c.Wp[3:], np.tile(c._wp + c._wr, (7, 1)))
+    np.testing.assert_allclose(c.Wq[3:], np.tile(c._wa, (7, 1)))
+    given = _nmpc(lm, ref, NMPCConfig(intervals=10, interval_steps=m, passive_rest_weight=0.0,
+                                      passive_rest_angle_weight=2e-3)).horizon
+    assert np.all(given._wr == 0.0) and np.allclose(given._wa, 2e-3 * m)
