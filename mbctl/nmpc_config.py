@@ -7,6 +7,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mbctl import rules
+from mbctl.costs import channel_weights
 from mbctl.errors import ConfigError
 
 NMPC_CONTROLLERS = ("nmpc", "nmpc_std", "nmpc_preview")  # the controllers that read [nmpc]
@@ -212,18 +214,15 @@ def passive_weights(config: NMPCConfig, lm) -> tuple[np.ndarray, np.ndarray, np.
     PASSIVE_SPEED_FACTOR of :func:`mbctl.rules.passive_weight_scale` and REST_ANGLE_FACTOR
     of :func:`mbctl.rules.passive_angle_weight_scale`, with nmpc.Q. An arm without a
     passive joint gets none (a weight given for it is the caller's error)."""
-    from mbctl import rules
-    from mbctl.mpc import _weights
-
     n_p = len(lm.robot.passive)
     if n_p == 0:
         return np.zeros(0), np.zeros(0), np.zeros(0)
-    speed = _weights(config.passive_weight, n_p, "passive_weight")
+    speed = channel_weights(config.passive_weight, n_p, "passive_weight")
     rest = PASSIVE_SPEED_FACTOR * rules.passive_weight_scale(config.Q, lm) if config.passive_rest_weight is None \
-        else _weights(config.passive_rest_weight, n_p, "passive_rest_weight")
+        else channel_weights(config.passive_rest_weight, n_p, "passive_rest_weight")
     angle = REST_ANGLE_FACTOR * rules.passive_angle_weight_scale(config.Q, lm) \
         if config.passive_rest_angle_weight is None \
-        else _weights(config.passive_rest_angle_weight, n_p, "passive_rest_angle_weight")
+        else channel_weights(config.passive_rest_angle_weight, n_p, "passive_rest_angle_weight")
     return np.asarray(speed, float), np.asarray(rest, float), np.asarray(angle, float)
 
 
