@@ -148,7 +148,7 @@ def squarings(fastest: float, dt: float) -> int:
 # share of the tip's static response to the inputs is at least RESOLVED_SHARE gets at least
 # 1 / RESOLVED_FRACTION intervals a period. Measured on chain8 (docs/results.md, "Nonlinear
 # MPC"): its second mode (9.62 Hz, 6.6 % of the tip's static response) went unstable in the
-# linearised loop with 20 intervals of 42 or 84 ms (|0.40| and |0.81| of its period; +3.9
+# linearised loop with 20 intervals of 42 or 84 ms (0.40 and 0.81 of its period; +3.9
 # and +2.1 /s) and decayed at -6.4 /s with 26 ms (a quarter period); its third mode (20.3
 # Hz) has 1.1 %, its higher modes under 0.2 %.
 RESOLVED_SHARE = 0.02
