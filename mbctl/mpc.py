@@ -63,8 +63,9 @@ class MPCConfig:
     u_max, u_min: torque bounds [N m]; default the URDF effort limit, and -u_max.
     fast_path: skip the QP when the unconstrained optimum already meets the input box.
     warm_start: start each ProxSuite solve from the previous step's solution
-        (WARM_START_WITH_PREVIOUS_RESULT); false solves each step from scratch. Measured
-        on the saturating input-box QP (Nc = 3): 4.1 iterations against 9.5. The band QP
+        (WARM_START_WITH_PREVIOUS_RESULT, its proximal parameter set back: see
+        :class:`mbctl.qp.ProxSuiteSolver`); false solves each step from scratch. Measured
+        on the saturating input-box QP (Nc = 3): 3.9 iterations against 10.1. The band QP
         of bench2 has its own setting (bench2.warm_start).
     eps_abs: the QP solver's absolute tolerance on the scaled problem (H normalised to 1).
     max_iter: the QP solver's iteration limit per solve.
@@ -157,9 +158,14 @@ class BandConfig:
         normalised by max diag(H), and a penalty above the largest band multiplier makes
         the soft band exact whenever it is feasible.
     slack_weight: small quadratic weight on the slacks, which keeps the QP strictly convex.
-    warm_start: start each solve from the previous result. Off by default: on this QP it
-        was measured to need more iterations (mean 57 against 19 over 1 s of the paper's
-        study) and to fail more often (26 fallbacks against 2) than a start from scratch.
+    warm_start: start each solve from the previous result (ProxSuite: its proximal
+        parameter mu_in set back at each step, and a solve that has not converged after 20
+        iterations solved again from no initial guess, :class:`mbctl.qp.ProxSuiteSolver`;
+        DAQP: the previous active set). Measured with ProxSuite against a start from scratch
+        on the same QPs (mean iterations): 0.68 with the band on every horizon step (Nc = 10,
+        220 rows, its own closed loop; benchmarks/run.py, bench2.warm_vs_cold_iterations, on
+        erd's states), 0.89 over paper_fig4's 2500 steps (Nc = 1), du within 7.5e-9 N m.
+        With ProxSuite's mu carried from the previous solve (before) it took 4 times as many.
 
     The defaults are the tuning that reproduces the paper's Figure 4 qualitatively (less
     error than std at a far higher torque); the literal reading (reference = "held",
@@ -174,7 +180,7 @@ class BandConfig:
     slack: str = "single"
     penalty: float = 100.0
     slack_weight: float = 1e-6
-    warm_start: bool = False
+    warm_start: bool = True
 
 
 _weights = channel_weights

@@ -283,13 +283,28 @@ class ProxSuiteSolver:
     the band rows.
     """
 
+    # A warm start (WARM_START_WITH_PREVIOUS_RESULT) keeps ProxSuite's proximal parameter
+    # mu_in from the previous solve, which ends at its floor (mu_min_in = 1e-8): the next
+    # step starts from the old active set under a near-exact penalty. On the box QP that
+    # is what makes the warm start fast; on bench2's band QP, whose rows' bounds move with
+    # the reference every step, it took 71 iterations a step (one step 3423) against 17.9
+    # from no initial guess. So a band QP's warm-started update sets mu_in to
+    # BAND_WARM_MU_IN, and every warm-started solve stops after WARM_CAP iterations and is
+    # solved again from no initial guess (at most WARM_CAP iterations lost on a step where
+    # the previous result is a poor start). Measured on four QPs of their closed loops
+    # (docs/performance.md: mean iterations, warm / no initial guess): band Nc = 10 on
+    # every step 10.5 -> 0.67, paper_fig4's band (Nc = 1) 2.90 -> 0.86, box Nc = 3 0.44,
+    # box Nc = 10 0.52 (the box's mu carried, as before).
+    BAND_WARM_MU_IN = 1e-2
+    WARM_CAP = 20
+
     def __init__(self, nz: int, n_rows: int, settings: SolverSettings):
         import proxsuite
 
         qp = proxsuite.proxqp.dense.QP(nz, 0, n_rows)
         qp.settings.eps_abs = settings.eps_abs
         qp.settings.eps_rel = 0.0
-        qp.settings.max_iter = settings.max_iter
+        qp.settings.max_iter = self._max_iter = settings.max_iter
         qp.settings.eps_primal_inf = 1e-14
         qp.settings.eps_dual_inf = 1e-14
         # ProxSuite stops on its primal and dual residuals; after an update it can stop
@@ -302,6 +317,8 @@ class ProxSuiteSolver:
         guess = proxsuite.proxqp.InitialGuess
         self._initial_guess = guess.WARM_START_WITH_PREVIOUS_RESULT if settings.warm_start else guess.NO_INITIAL_GUESS
         self._no_guess, self._warm = guess.NO_INITIAL_GUESS, settings.warm_start
+        # the proximal parameter a warm-started update sets (None: ProxSuite's, carried)
+        self._mu_in = self.BAND_WARM_MU_IN if settings.warm_start and n_rows > nz else None
         qp.settings.initial_guess = self._initial_guess
         self._Cx, self._d = np.zeros(n_rows), np.zeros(n_rows)
         self.resolved = 0  # warm-started steps solved again from no initial guess (_signs_ok)
@@ -327,12 +344,31 @@ class ProxSuiteSolver:
 
     def solve(self, g, l, u) -> bool:
         qp = self.qp
-        qp.update(g=g, l=l, u=u, update_preconditioner=False)
-        qp.solve()
+        warm = self._warm
+        if self._mu_in is not None:
+            qp.update(g=g, l=l, u=u, update_preconditioner=False, mu_in=self._mu_in)
+        else:
+            qp.update(g=g, l=l, u=u, update_preconditioner=False)
+        cap = self.WARM_CAP if warm and self.WARM_CAP < self._max_iter else 0
+        if cap:
+            qp.settings.max_iter = cap
+            qp.solve()
+            qp.settings.max_iter = self._max_iter
+        else:
+            qp.solve()
         res = qp.results
         ok = res.info.status == self._solved
         iters = int(res.info.iter)
-        if ok and self._warm and not self._signs_ok(res.x, res.z, l, u):
+        if cap and not ok:  # a poor start (see WARM_CAP): solved again from no initial guess
+            guess = qp.settings.initial_guess
+            qp.settings.initial_guess = self._no_guess
+            qp.solve()
+            qp.settings.initial_guess = guess
+            res = qp.results
+            ok = res.info.status == self._solved
+            iters += int(res.info.iter)
+            self.resolved += 1
+        elif ok and warm and not self._signs_ok(res.x, res.z, l, u):
             # A warm start can stop at a wrong active set that meets every residual and the
             # duality gap (measured: box QP of erd, Nc = 10, |u| <= 0.03 N m, 1 step in
             # 1442 at 3.2e-4 N m off the exact optimum, a row held at its upper bound by a

@@ -140,6 +140,35 @@ def test_proxsuite_warm_started_box_steps_are_the_certified_optimum(lm):
     assert worst <= TOL_NM, f"{worst:.2e} N m off the certified optimum"
 
 
+def test_proxsuite_warm_started_band_steps_are_the_cold_solution_in_fewer_iterations(lm):
+    """bench2's band QP with rows on every horizon step (Nc = 10, 220 rows), as its own
+    closed loop builds it, solved in order warm (the previous result, ProxSuite's mu_in set
+    back at each update: ProxSuiteSolver.WARM_MU_IN) and from no initial guess: every step
+    solved both ways, du the same to 1e-9 N m, and fewer iterations warm. With ProxSuite's
+    mu carried from the previous solve (its own WARM_START_WITH_PREVIOUS_RESULT) a warm start
+    took 4 times the iterations of a cold one, one step 3000."""
+    import dataclasses
+
+    band = BandConfig(first_step=1, warm_start=False)
+    ctrl, seen = _problems(lm, "bench2", 150, MPCConfig(Nc=10, solver="proxsuite"), bench2=band)
+    assert len(seen) == 150
+    H, C = np.array(ctrl.qp.H), np.array(ctrl.qp.C)
+    out = {}
+    for warm in (True, False):
+        s = SOLVERS["proxsuite"](ctrl.qp.nz, C.shape[0], dataclasses.replace(ctrl.qp.settings, warm_start=warm))
+        s.init(H, seen[0][0]["g"], C, seen[0][0]["l"], seen[0][0]["u"])
+        oks, its, xs = [], [], []
+        for prob, _du, _ok in seen:
+            oks.append(s.solve(prob["g"], prob["l"], prob["u"]))
+            its.append(s.iterations)
+            xs.append(np.array(s.x[: ctrl.nU]))
+        out[warm] = (np.array(oks), np.array(its), np.array(xs))
+    assert out[True][0].all() and out[False][0].all()
+    worst = float(np.max(np.abs(out[True][2] - out[False][2])))
+    assert worst <= 1e-9, f"warm and cold du differ by {worst:.2e} N m"
+    assert out[True][1].mean() < out[False][1].mean(), (out[True][1].mean(), out[False][1].mean())
+
+
 @pytest.mark.parametrize("solver", ["piqp", "daqp"])
 def test_band_qp_solvers_agree_with_proxsuite(lm, solver):
     """bench2's soft-band QP: where both solve, du agrees with ProxSuite to 1e-6 N m. PIQP

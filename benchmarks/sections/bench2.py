@@ -106,6 +106,59 @@ def _paired_pass(ctrl, H, C, init, S, W):
     return np.array(tm, float), np.array(tb, float)
 
 
+def _solver_pass(settings, H, C, init, G, L, U, nU, warm: bool):
+    """mbctl's own ProxSuite solver (mbctl.qp.ProxSuiteSolver, as MPCQP sets it up) on the
+    recorded QPs: warm (the previous result, mu_in set back to BAND_WARM_MU_IN at each
+    update, WARM_CAP) or from no initial guess. (times [ns], iterations, solved, du) per step."""
+    import dataclasses
+
+    from mbctl.qp import ProxSuiteSolver
+
+    sol = ProxSuiteSolver(H.shape[0], C.shape[0], dataclasses.replace(settings, name="proxsuite", warm_start=warm))
+    g0, l0, u0 = init
+    sol.init(H, g0, C, l0, u0)
+    W = len(G)
+    t, it, ok, x = np.empty(W, np.int64), np.empty(W, np.int64), np.empty(W, bool), np.empty((W, nU))
+    for k in range(W):
+        t0 = pn()
+        ok[k] = sol.solve(G[k], L[k], U[k])
+        t[k] = pn() - t0
+        it[k] = sol.iterations
+        x[k] = sol.x[:nU]
+    return t, it, ok, x
+
+
+def _shifted_pass(ctrl, H, C, init, G, L, U, nU, m, n_slack):
+    """Bare ProxSuite from the previous plan shifted by one step (the usual MPC warm start:
+    dU_{k+1|k} as the guess for dU_{k|k+1}, the last move zero; the box and band rows'
+    multipliers shifted by one horizon step too, the last zero), passed as WARM_START.
+    Mean iterations and solved steps."""
+    import proxsuite
+
+    IG = proxsuite.proxqp.InitialGuess
+    qp = _bare_qp(ctrl, H, C, init, IG.NO_INITIAL_GUESS)
+    n_in, n_out = ctrl.n_in, ctrl.n_out
+    it, ok = [], []
+    solved = proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
+    x = z = None
+    for k in range(len(G)):
+        qp.update(g=G[k], l=L[k], u=U[k], update_preconditioner=False)
+        if x is None:
+            qp.solve()
+        else:
+            xs, zs = np.zeros_like(x), np.zeros_like(z)
+            xs[: nU - n_in], xs[nU:] = x[n_in:nU], x[nU:]
+            zs[: nU - n_in] = z[n_in:nU]
+            for off in (nU, nU + m):  # band rows: horizon step i + 1 at k is step i at k + 1
+                zs[off : off + m - n_out] = z[off + n_out : off + m]
+            zs[nU + 2 * m :] = z[nU + 2 * m :]
+            qp.solve(xs, None, zs)
+        it.append(qp.results.info.iter)
+        ok.append(qp.results.info.status == solved)
+        x, z = np.array(qp.results.x), np.array(qp.results.z)
+    return float(np.mean(it)), int(np.sum(ok))
+
+
 def _box_iterations(S: Setup, warm: bool, quick: bool) -> float:
     """Mean ProxSuite iterations of erd with a saturating box, Nc = 3, closed loop."""
     from mbctl.mpc import QP_SOLVED, MPCConfig
@@ -194,6 +247,15 @@ def bench_band(S: Setup, quick: bool) -> dict:
         t_as, it_as, ok_as, x_as = _bare_pass(qp, G, L, U, nU, W)
         qp = _bare_qp(ctrl, H, C, init, cold)
         tc, it_c, ok_c, x_c = _bare_pass(qp, G, L, U, nU, W)
+        # mbctl's ProxSuite solver warm (bench2.warm_start = true) and cold (the default
+        # false), alternated: the figure bench2.warm_vs_cold_iterations
+        sw, sc = {"t": [], "it": None}, {"t": [], "it": None}
+        for rep in range(reps):
+            for warm_start, acc in ((True, sw), (False, sc)):
+                t_s, it_s, ok_s, x_s = _solver_pass(ctrl.qp.settings, H, C, init, G, L, U, nU, warm_start)
+                acc["t"].append(t_s)
+                acc["it"], acc["ok"], acc["x"] = it_s, ok_s, x_s
+        shifted_it, shifted_ok = _shifted_pass(ctrl, H, C, init, G, L, U, nU, m, n_slack)
         # what-if: band rows scaled to unit norm (same feasible set, same solution)
         d = np.ones(C.shape[0])
         rows = slice(nU, nU + 2 * m)
@@ -311,9 +373,25 @@ def bench_band(S: Setup, quick: bool) -> dict:
             "input-box QP (erd, Nc=3, |u| <= 0.03 N m): mean iterations, warm / no initial guess",
             op="<", bound=1.0),
         "bench2.warm_vs_cold_iterations": figure(
+            float(np.mean(sw["it"])) / max(float(np.mean(sc["it"])), 1e-12), "x",
+            "mean iterations of mbctl's ProxSuite solver on the band QP, warm (bench2.warm_start = true, the "
+            "default: the previous result, mu_in set back, a capped solve) / no initial guess", op="<", bound=1.0),
+        "bench2.warm_vs_cold_solver_time": figure(
+            med(np.concatenate(sw["t"])) / med(np.concatenate(sc["t"])), "x",
+            "mbctl's ProxSuite solver on the band QP, time warm / no initial guess, alternated passes",
+            p99=p99(np.concatenate(sw["t"])) / p99(np.concatenate(sc["t"]))),
+        "bench2.bare_carried_warm_vs_cold_iterations": figure(
             float(np.mean(it_w)) / max(float(np.mean(it_c)), 1e-12), "x",
-            "mean ProxSuite iterations, WARM_START_WITH_PREVIOUS_RESULT / NO_INITIAL_GUESS",
-            op="<", bound=1.0),
+            "mean iterations of bare ProxSuite, WARM_START_WITH_PREVIOUS_RESULT (its mu carried from the last "
+            "solve) / NO_INITIAL_GUESS (the old definition of warm_vs_cold_iterations)"),
+        "bench2.shifted_warm_vs_cold_iterations": figure(
+            shifted_it / max(float(np.mean(it_c)), 1e-12), "x",
+            "mean iterations of bare ProxSuite from the previous plan shifted one step (x and multipliers, "
+            "WARM_START) / NO_INITIAL_GUESS"),
+        "bench2.du_max_diff_warm_vs_cold": figure(
+            float(np.max(np.abs(sw["x"][sw["ok"] & sc["ok"]] - sc["x"][sw["ok"] & sc["ok"]])))
+            if (sw["ok"] & sc["ok"]).any() else math.nan, "N m",
+            "max |du warm - du cold| of mbctl's ProxSuite solver where both solved", op="<=", bound=1e-9),
         "bench2.mbctl_vs_warm_iterations": figure(
             float(np.mean(iters_mbctl)) / max(float(np.mean(it_w)), 1e-12), "x",
             "mean iterations, mbctl as it runs / bare ProxSuite warm-started from the previous result"),
@@ -352,6 +430,12 @@ def bench_band(S: Setup, quick: bool) -> dict:
         "mbctl_iterations_equal_bare_started_like_mbctl": bool(np.array_equal(iters_mbctl, it_as)),
         "paired": {"mbctl": dist(tp_m), "bare": dist(tp_b)},
         "box_iterations_mean": {"warm": it_box[True], "cold": it_box[False]},
+        "solver_warm_cold": {"iterations_mean": {"warm": float(np.mean(sw["it"])), "cold": float(np.mean(sc["it"])),
+                                                 "shifted_bare": shifted_it},
+                             "iterations_max": {"warm": int(np.max(sw["it"])), "cold": int(np.max(sc["it"]))},
+                             "solved": {"warm": int(sw["ok"].sum()), "cold": int(sc["ok"].sum()),
+                                        "shifted_bare": shifted_ok},
+                             "time": {"warm": dist(np.concatenate(sw["t"])), "cold": dist(np.concatenate(sc["t"]))}},
         "iterations_median": {"warm": med(it_w), "cold": med(it_c), "like_mbctl": med(it_as),
                               "warm_row_scaled": med(it_sc)},
         "cvxpy_du_median_diff_Nm": float(np.median(dc[both_c])) if both_c.any() else math.nan,
