@@ -9,8 +9,9 @@ tuning (``mbctl.defaults.derive_study``), ideal encoders (with 4000 ppr the deri
 quantisation torque is 10 % of the effort limit and the loop diverges: issue 19) and white
 angle noise of ``ANGLE_NOISE`` rad, so that the seeds differ. The cases: ``--seeds`` sensor
 seeds x ``--draws`` payload draws within +-20 %. The cluster is a Dask LocalCluster started
-here (one thread per worker process), so that its workers' peak memory can be read after
-the sweep (``resource.getrusage`` in each worker).
+by ``mbctl sweep --workers`` (one single-threaded worker process each); each row of
+sweep.csv carries its case's wall time and its worker's peak memory, and sweep.json the
+peak per worker.
 """
 
 from __future__ import annotations
@@ -18,7 +19,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import resource
 import subprocess
 import sys
 import time
@@ -54,38 +54,29 @@ def study_toml(out: Path) -> Path:
     return path
 
 
-def _peak_rss_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default="runs/chain16-mc")
+    ap.add_argument("--study", default="", help="a study file to use instead of deriving the design (the "
+                    "derived design's search has a time budget, so it may differ between runs)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--draws", type=int, default=10)
     args = ap.parse_args(argv)
     out = Path(args.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
-    study = study_toml(out)
-    from dask.distributed import Client, LocalCluster
-
-    cluster = LocalCluster(n_workers=args.workers, threads_per_worker=1, processes=True, dashboard_address=None)
-    client = Client(cluster)
-    try:
-        base = client.run(_peak_rss_mb)
-        cmd = [sys.executable, "-c", "from mbctl.cli import main; main()", "sweep", str(study),
-               "--vary", "sensors.seed=" + ",".join(str(i) for i in range(args.seeds)),
-               "--samples", str(args.draws), "--perturb", "plant.payload_scale=±0.2", "--seed", "1",
-               "--scheduler", cluster.scheduler_address, "-o", str(out / "sweep")]
-        load0 = os.getloadavg()
-        t0 = time.perf_counter()
-        proc = subprocess.run(cmd)  # its progress bar on this terminal
-        wall = time.perf_counter() - t0
-        peak = client.run(_peak_rss_mb)
-    finally:
-        client.close()
-        cluster.close()
+    study = Path(args.study).resolve() if args.study else study_toml(out)
+    # mbctl sweep as a user runs it: its own local cluster of --workers processes, its
+    # progress bar on this terminal; case_wall_s and each worker's peak memory (VmHWM of
+    # the worker process, mbctl.sweep.peak_rss_mb) come back in sweep.csv and sweep.json
+    cmd = [sys.executable, "-c", "from mbctl.cli import main; main()", "sweep", str(study),
+           "--vary", "sensors.seed=" + ",".join(str(i) for i in range(args.seeds)),
+           "--samples", str(args.draws), "--perturb", "plant.payload_scale=±0.2", "--seed", "1",
+           "--workers", str(args.workers), "-o", str(out / "sweep")]
+    load0 = os.getloadavg()
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd)
+    wall = time.perf_counter() - t0
     import csv
 
     csv_path = out / "sweep" / "sweep.csv"
@@ -93,18 +84,20 @@ def main(argv=None) -> int:
         print(f"mbctl sweep wrote no {csv_path} (exit {proc.returncode})", file=sys.stderr)
         return 1
     rows = list(csv.DictReader(open(csv_path)))
+    meta = json.loads((out / "sweep" / "sweep.json").read_text())
     walls = sorted(float(r["case_wall_s"]) for r in rows if r.get("case_wall_s"))
     statuses = {}
     for r in rows:
         statuses[r["status"]] = statuses.get(r["status"], 0) + 1
     report = {
-        "cases": len(rows), "workers": args.workers, "wall_s": wall, "exit_code": proc.returncode,
-        "statuses": statuses, "loadavg_start": load0, "loadavg_end": os.getloadavg(),
-        "case_wall_s": {"median": walls[len(walls) // 2] if walls else None, "min": walls[0] if walls else None,
+        "command": " ".join(cmd[3:]), "study": str(study),
+        "cases": len(rows), "workers": args.workers, "wall_s": wall, "sweep_wall_s": meta.get("wall_s"),
+        "exit_code": proc.returncode, "statuses": statuses, "loadavg_start": load0, "loadavg_end": os.getloadavg(),
+        "case_wall_s": {"mean": sum(walls) / len(walls) if walls else None,
+                        "median": walls[len(walls) // 2] if walls else None, "min": walls[0] if walls else None,
                         "max": walls[-1] if walls else None},
-        "worker_peak_rss_mb": {str(k): v for k, v in peak.items()},
-        "worker_rss_mb_before": {str(k): v for k, v in base.items()},
-        "csv": str(out / "sweep" / "sweep.csv"),
+        "worker_peak_rss_mb": meta.get("worker_peak_rss_mb"),
+        "csv": str(csv_path),
     }
     (out / "report.json").write_text(json.dumps(report, indent=2))
     print(json.dumps(report, indent=2))

@@ -582,6 +582,11 @@ def format_sweep(result, plan, controllers, samples, csv_path, fig) -> str:
 
     lines = [f"{len(plan.cases)} cases, {len(controllers)} controllers, {result.workers} workers, "
              f"wall {result.wall_s:.1f} s"]
+    walls, memory = result.case_walls(), result.worker_memory()
+    if walls:
+        lines[0] += f", a case {sum(walls) / len(walls):.2f} s on its worker (mean; case_wall_s in the CSV)"
+    if memory:
+        lines.append("peak memory per worker: " + ", ".join(f"{w} {mb:.0f} MB" for w, mb in memory.items()))
     header = (*plan.grid_keys, "controller", "n", "e_max_mm", "e_rms_mm", "tau_rms_nm")
     tables = {m: {(p, c): mean for p, c, _n, mean, *_ in summarize(result, m)}
               for m in ("e_max_mm", "e_rms_mm", "tau_rms_nm")}

@@ -449,6 +449,8 @@ def _case_rows(state: dict, case_id: int, overrides: dict, controllers: list[str
     results, errors, analysis = state["results"], state["errors"], state["analysis"]
     base = {"case": case_id, **overrides}
     base["case_wall_s"] = time.perf_counter() - state["t0"]  # the whole case on its worker: set-up and every run
+    base["worker"] = _worker_address()
+    base["worker_peak_rss_mb"] = peak_rss_mb()  # the worker process's peak memory so far
     a = analysis[0] if analysis else None  # the case's pre-flight closed-loop analysis
     base["stable"] = None if a is None else a.status == "stable"  # marginal is not stable
     base["growth_rate_per_s"] = None if a is None else _finite_or_none(a.growth_rate_per_s)
@@ -463,6 +465,27 @@ def _case_rows(state: dict, case_id: int, overrides: dict, controllers: list[str
                    **dict.fromkeys(METRICS)}
         rows.append(row)
     return rows
+
+
+def peak_rss_mb() -> float | None:
+    """This process's peak resident memory [MB]: VmHWM of /proc/self/status on Linux (the
+    process's own; ``ru_maxrss`` keeps the high-water mark of the process a worker was
+    exec'd from), else ``resource.getrusage``; None where neither exists."""
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    try:
+        import resource
+        import sys
+
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        return peak / (1024.0 * 1024.0) if sys.platform == "darwin" else peak / 1024.0
+    except (ImportError, OSError):
+        return None
 
 
 def strict_json(rows) -> str:
@@ -503,6 +526,32 @@ class SweepResult:
     def failed(self) -> list[dict]:
         """The (case, controller) rows that did not end "ok" (failed or diverged)."""
         return [row for row in self.rows if row["status"] != "ok"]
+
+    def worker_memory(self) -> dict[str, float]:
+        """Worker -> its process's peak resident memory [MB] over the cases it ran."""
+        return worker_memory(self.rows)
+
+    def case_walls(self) -> list[float]:
+        """The wall time of each case on its worker [s] (set-up and every controller)."""
+        return case_walls(self.rows)
+
+
+def worker_memory(rows) -> dict[str, float]:
+    peaks: dict[str, float] = {}
+    for row in rows:
+        mb, who = row.get("worker_peak_rss_mb"), row.get("worker")
+        if who and isinstance(mb, (int, float)):
+            peaks[who] = max(peaks.get(who, 0.0), float(mb))
+    return dict(sorted(peaks.items()))
+
+
+def case_walls(rows) -> list[float]:
+    walls = {}
+    for row in rows:
+        w = row.get("case_wall_s")
+        if isinstance(w, (int, float)):
+            walls[row["case"]] = float(w)
+    return [walls[c] for c in sorted(walls)]
 
 
 SCHEDULER_SCHEMES = ("tcp", "tls", "ws", "wss", "ucx", "inproc")
@@ -854,7 +903,8 @@ def run_sweep(raw_study: dict, source: str, plan: SweepPlan, controllers: list[s
 
 
 def csv_columns(keys) -> list[str]:
-    return ["case", *keys, "controller", "status", "stable", "growth_rate_per_s", *METRICS, "case_wall_s", "error"]
+    return ["case", *keys, "controller", "status", "stable", "growth_rate_per_s", *METRICS, "case_wall_s", "worker",
+            "worker_peak_rss_mb", "error"]
 
 
 def _csv_cell(value):
@@ -924,8 +974,10 @@ class SweepWriter:
         """The complete sweep: sweep.csv in case order, and the marker says complete."""
         self.close()
         path = write_csv(result, self.directory / "sweep.csv")
+        walls = result.case_walls()
         self.meta.update(complete=True, cases_done=self.meta["cases"], workers=result.workers,
-                         wall_s=result.wall_s)
+                         wall_s=result.wall_s, case_wall_s_mean=float(np.mean(walls)) if walls else None,
+                         worker_peak_rss_mb=result.worker_memory())
         self._marker()
         return path
 

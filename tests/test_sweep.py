@@ -82,6 +82,23 @@ def test_sweep_cli_writes_csv_and_figure(tmp_path):
     rows = list(csv.DictReader(open(tmp_path / "o" / "sweep.csv")))
     assert [r["mpc.Np"] for r in rows] == ["30", "40"] and all(r["status"] == "ok" for r in rows)
     assert (tmp_path / "o" / "sweep.png").stat().st_size > 10_000
+    # each case's wall time and its worker's peak memory (a process with pinocchio, numpy
+    # and Dask loaded is over 50 MB), summed up per worker in sweep.json and the printout
+    assert all(float(r["case_wall_s"]) > 0 for r in rows)
+    assert all(r["worker"].startswith("tcp://") and float(r["worker_peak_rss_mb"]) > 50 for r in rows)
+    meta = json.loads((tmp_path / "o" / "sweep.json").read_text())
+    peaks = {r["worker"]: float(r["worker_peak_rss_mb"]) for r in rows}
+    assert set(meta["worker_peak_rss_mb"]) == set(peaks) and meta["case_wall_s_mean"] > 0
+    assert "peak memory per worker: " in res.output and " MB" in res.output
+
+
+def test_peak_memory_is_this_process_own_high_water_mark():
+    """VmHWM, not ru_maxrss: 80 MB allocated and touched here raise it by about 80 MB."""
+    code = ("import numpy as np\nfrom mbctl.sweep import peak_rss_mb\nbefore = peak_rss_mb()\n"
+            "block = np.ones(10_000_000)\nprint(before, peak_rss_mb(), block.sum())")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    before, after = float(out[0]), float(out[1])
+    assert 20 < before < after and after - before > 60, (before, after)
 
 
 @pytest.mark.slow
