@@ -80,11 +80,13 @@ def render(report: dict) -> str:
             a, b = fmt_ratio(f)
             met = "-" if f["met"] is None else ("yes" if f["met"] else "NO")
             if f.get("status") == "not measurable":
-                a, met = "n/m", "n/m"
+                a, met = "not measurable", "n/m"
             extra = ""
             if f.get("reps"):
                 extra = (f"   [{f['reps']} passes, spread {f['spread']:.2f}, load {f['load1'][0]:.1f}-"
                          f"{f['load1'][1]:.1f}]")
+            if f.get("status") == "not measurable":
+                extra = f"   [{f['reason']}]"
             lines.append(f"  {k.split('.', 1)[1]:<44s}{a:>11s}{b:>11s}{(f['target'] or '-'):>11s}{met:>6s}{extra}")
         lines += _section_notes(key, report["details"])
         lines.append("")
@@ -178,7 +180,7 @@ def _section_notes(key: str, D: dict) -> list[str]:
         for nm, v in sp["parts"].items():
             out.append(f"    {nm:<30s} mean {v['mean_us']:7.2f} us  median {v['median_us']:7.2f}  "
                        f"p99 {v['p99_us']:7.2f}  ({100 * v['share_of_sum']:.0f} %)")
-    elif key == "scaling":
+    elif key == "scaling" and "Np" in D["scaling"]:
         d = D["scaling"]
         out.append("  Np    step median us   p99 us   vs first   fast path: share, median us   build s")
         for r in d["Np"]:

@@ -104,6 +104,9 @@ def test_quick_run_reports_every_figure_finite(report):
     missing = [k for k in expected if k not in figures]
     assert not missing, f"figures missing from the JSON: {missing}"
     for key, fig in figures.items():
+        if fig.get("status") == "not measurable":  # (sweep.2w_vs_1w without two free cores)
+            assert fig["value"] is None and fig["met"] is None and fig["reason"], fig
+            continue
         assert _finite(fig["value"]), f"{key} = {fig['value']!r} is not finite"
         assert fig["p99"] is None or _finite(fig["p99"]), f"{key} p99 = {fig['p99']!r}"
         assert isinstance(fig["unit"], str) and isinstance(fig["what"], str) and fig["what"]
@@ -127,3 +130,23 @@ def test_quick_run_reports_the_machine_and_the_profile(report):
         d = details["step"][key]
         assert _finite(d["median_us"]) and _finite(d["p99_us"]) and d["n"] > 0
     assert [r["Np"] for r in details["scaling"]["Np"]] and [r["links"] for r in details["scaling"]["links"]]
+
+
+def test_a_figure_that_cannot_be_measured_says_so_in_the_json_and_the_table():
+    """sweep.2w_vs_1w without two free cores: value null (not a bare NaN, which strict JSON
+    parsers refuse), neither met nor failed, the reason given, "not measurable" printed."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from harness import figure
+    from render import render
+    from sections.sweep import not_measurable
+
+    fig = not_measurable(figure(math.nan, "x", "2 workers / 1", op="<=", bound=0.6), "1.0 free cores")
+    text = json.dumps({"sweep.2w_vs_1w": fig}, allow_nan=False)
+    assert json.loads(text)["sweep.2w_vs_1w"]["status"] == "not measurable"
+    assert fig["value"] is None and fig["met"] is None and fig["target"] == "<= 0.6"
+    machine = {k: "?" for k in ("loadavg_start", "loadavg_end", "python", "numpy", "pinocchio", "proxsuite",
+                                "cvxpy", "osqp")}
+    report = {"quick": False, "machine": {**machine, "cpu_count": 2}, "wall_s": 1.0,
+              "figures": {"sweep.2w_vs_1w": fig}, "details": {"scaling": {}}}
+    row = next(line for line in render(report).splitlines() if "2w_vs_1w" in line)
+    assert "not measurable" in row and "1.0 free cores" in row and "nan" not in row.lower()

@@ -77,9 +77,8 @@ def bench_monte_carlo(quick: bool, raw: dict) -> dict:
             "cases": len(plan.cases), "loadavg": os.getloadavg()[0]}
     if free < MIN_FREE_CORES and not quick:
         log(f"  Monte Carlo: not measurable ({free:.1f} free cores, fewer than 2); skipped")
-        fig = figure(math.nan, "x", what + f"; NOT MEASURABLE: {free:.1f} free cores (< 2) when it was to run",
-                     op="<=", bound=0.6)
-        fig["status"] = "not measurable"
+        fig = not_measurable(figure(math.nan, "x", what, op="<=", bound=0.6),
+                             f"{free:.1f} free cores when it was to run (two workers need 2)")
         return {"figures": {"sweep.2w_vs_1w": fig}, **note, "measured": False}
     walls, oks = {1: [], 2: []}, {1: [], 2: []}
     for rep in range(reps):
@@ -97,6 +96,12 @@ def bench_monte_carlo(quick: bool, raw: dict) -> dict:
         "measured": True, "wall_s": {str(k): v for k, v in walls.items()},
         "ok_rows": {str(k): v for k, v in oks.items()},
     }
+
+
+def not_measurable(fig: dict, reason: str) -> dict:
+    """A figure that could not be measured: no value, neither met nor failed, and why
+    (the JSON says "not measurable", not a bare NaN)."""
+    return {**fig, "value": None, "p99": None, "met": None, "status": "not measurable", "reason": reason}
 
 
 MIN_FREE_CORES = 1.8  # about two free cores (the probe's noise is about 0.1)
