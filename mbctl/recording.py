@@ -167,18 +167,20 @@ def _log_horizon(rec, res, config) -> None:
             "reference": log.horizon_ref[:, j::n_out],
             "predicted": log.horizon_pred[:, j::n_out],
         }
-        if future is not None:
-            series["true_future"] = np.stack([future[k + 1 : k + Np + 1, j] for k in ks])
+        if future is not None:  # rows k + 1 .. k + Np of the sampled reference, for each snapshot k
+            series["true_future"] = future[ks[:, None] + np.arange(1, Np + 1)[None, :], j]
         for name, values in series.items():
             path = f"horizon/{label}/{name}"
             # relative to the reference now, in mm, and negated: 2D views point y down
             rel = -1e3 * (values - res.r[ks, j][:, None])
-            strips = np.stack([np.broadcast_to(ahead_ms, values.shape), rel], axis=-1)
+            strips = np.stack([np.broadcast_to(ahead_ms, values.shape), rel], axis=-1)  # (snapshots, Np, 2)
             rec.log(path, rr.LineStrips2D.from_fields(colors=[colors[name]], radii=0.4), static=True)
+            # one strip per snapshot; the array as a whole takes rerun's numpy path (a list
+            # of strips is converted strip by strip)
             rec.send_columns(
                 path,
                 indexes=[rr.TimeColumn("time", duration=res.t[ks])],
-                columns=rr.LineStrips2D.columns(strips=list(strips)),
+                columns=rr.LineStrips2D.columns(strips=np.ascontiguousarray(strips)),
             )
 
 

@@ -218,11 +218,13 @@ def bench_study(S: Setup, quick: bool, tmp: Path) -> dict:
     sim_s = warm.results["erd"].t.size * cfg.ts
     run_study(cfg, ["erd"], tmp / "warm_on", record=True)
     off, on, loop_off, loop_on = [], [], [], []
+    cpu = {False: [], True: []}  # CPU time of the process, every thread (rerun's writers too)
     for i in range(reps):
         for record, walls, loops in ((False, off, loop_off), (True, on, loop_on)):
-            t0 = time.perf_counter()
+            c0, t0 = time.process_time(), time.perf_counter()
             res = run_study(cfg, ["erd"], tmp / f"study_{record}_{i}", record=record)
             walls.append(time.perf_counter() - t0)
+            cpu[record].append(time.process_time() - c0)
             loops.append(res.results["erd"].metrics["wall_s"])
         log(f"  study rep {i + 1}/{reps}: off {off[-1]:.2f} s, on {on[-1]:.2f} s")
     rt_off = [sim_s / w for w in off]
@@ -243,6 +245,13 @@ def bench_study(S: Setup, quick: bool, tmp: Path) -> dict:
         "study.recording_overhead": figure(
             med(on) / med(off) - 1.0, "fraction", "wall(record on) / wall(record off) - 1",
             op="<=", bound=0.25),
+        "study.recording_overhead_cpu": figure(
+            med(cpu[True]) / med(cpu[False]) - 1.0, "fraction",
+            "CPU time (every thread of the process) of run_study, record on / record off - 1: the "
+            "recording's own work, which a load on the machine does not change (its wall does: rerun's "
+            "writer threads wait for a core)"),
+        "study.realtime_record_on_cpu": figure(
+            sim_s / med(cpu[True]), "x real time", "simulated s / CPU s of run_study(record=True)"),
         "study.closed_loop_realtime": figure(
             sim_s / med(loop_off + loop_on), "x real time",
             "simulated s / wall s of make_controller + run_closed_loop alone"),
@@ -254,7 +263,8 @@ def bench_study(S: Setup, quick: bool, tmp: Path) -> dict:
     log("  study: profiling one recorded run (pyinstrument)")
     prof = profile_study(cfg, tmp / "study_profiled", S)
     details = {
-        "sim_s": sim_s, "reps": reps, "wall_off_s": off, "wall_on_s": on,
+        "sim_s": sim_s, "reps": reps, "wall_off_s": off, "wall_on_s": on, "cpu_off_s": cpu[False],
+        "cpu_on_s": cpu[True], "load1": os.getloadavg()[0],
         "closed_loop_s": loop_off + loop_on, "profile": prof, "loop_split": split, "recording_split": rec_split,
         "note": "p99 of a real-time factor is its 1st percentile (the slow tail)",
     }
