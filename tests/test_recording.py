@@ -90,3 +90,32 @@ def test_rerun_verifies_the_recording(recorded):
     proc = subprocess.run([sys.executable, "-m", "rerun", "rrd", "verify", str(path)],
                           capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
+
+
+def test_the_recorded_true_future_strips_are_the_quintic_ahead_of_each_snapshot(recorded):
+    """horizon/<output>/true_future: at each snapshot k (every record.horizon_every steps)
+    one strip of Np points, x the time ahead (1 .. Np) Ts [ms], y -(r(t_k + i Ts) - r(t_k))
+    [mm] (2D views point y down), read back with Rerun's own chunk reader, against the
+    quintic by hand."""
+    from rerun.chunk import RrdReader
+
+    config, path, res = recorded
+    Np, ts = config.mpc.Np, config.ts
+    rows = []
+    for chunk in RrdReader(str(path)).stream():
+        if chunk.entity_path == "/horizon/tip.x/true_future" and not chunk.is_static:
+            batch = chunk.to_record_batch()
+            t = np.asarray(batch.column(batch.schema.names.index("time")).cast("int64")) * 1e-9
+            strips = batch.column(batch.schema.names.index("LineStrips2D:strips")).to_pylist()
+            rows += list(zip(t, strips))
+    every = config.record.horizon_every
+    assert [round(t / ts) for t, _ in sorted(rows)] == list(range(0, res.t.size, every))
+    for t, strip in rows:
+        (points,) = strip  # one strip per snapshot
+        xy = np.array(points)
+        assert xy.shape == (Np, 2)
+        ahead = np.arange(1, Np + 1) * ts
+        np.testing.assert_allclose(xy[:, 0], ahead * 1e3, rtol=1e-6)
+        r_now = quintic(t, REF["start"], REF["stop"], REF["move_time"])
+        expected = -1e3 * (quintic(t + ahead, REF["start"], REF["stop"], REF["move_time"]) - r_now)
+        np.testing.assert_allclose(xy[:, 1], expected, rtol=0, atol=1e-4)  # float32 points [mm]
