@@ -11,6 +11,9 @@
 2. Four QPs as their own closed loops build them (recorded cold), solved in order by
    mbctl's ProxSuite solver warm, before (mu carried, no cap) and now
    (``ProxSuiteSolver.BAND_WARM_MU_IN``, ``WARM_CAP``), against the same solver cold.
+3. solver = "auto" (DAQP, ProxSuite on the steps it does not solve) warm and cold on
+   bench2's window and on paper_fig4's band over erd's states: the steps handed to
+   ProxSuite, and the solve time (this part depends on the load).
 Mean iterations (and the max) per step; iteration counts do not depend on the load.
 """
 
@@ -141,11 +144,43 @@ def closed_loops(S) -> None:
               f"(max {before.max()})  now {after.mean() / cold.mean():5.2f} (max {after.max()})")
 
 
+def auto_warm_cold(S) -> None:
+    import time
+
+    from mbctl.mpc import BandConfig, MPCConfig
+    from mbctl.qp import AutoSolver, SolverSettings
+
+    print("3. solver = auto (DAQP first), warm and cold, the same QPs")
+    for first, Nc, W in ((1, 10, 150), (60, 1, 2500)):
+        band = dataclasses.replace(BandConfig(), first_step=first, warm_start=False)
+        ctrl = make_ctrl("bench2", S.lm, S.traj, S.n_steps, MPCConfig(Nc=Nc, solver="proxsuite"), bench2=band)
+        C, H = np.array(ctrl.qp.C), np.array(ctrl.qp.H)
+        ctrl.reset(S.Qm[0], S.Ve[0], u_prev=S.u0, n_steps=S.n_steps)
+        G, L, U = [], [], []
+        for k in range(min(W, S.n_steps)):
+            ctrl.step(k, S.Qm[k], S.Ve[k])
+            G.append(np.array(ctrl.qp.g))
+            L.append(np.array(ctrl.qp.l))
+            U.append(np.array(ctrl.qp.u))
+        for warm in (True, False):
+            s = AutoSolver(H.shape[0], C.shape[0], SolverSettings("auto", warm_start=warm))
+            s.init(H, G[0], C, L[0], U[0])
+            t, ok = [], 0
+            for g, l, u in zip(G, L, U):
+                t0 = time.perf_counter_ns()
+                ok += s.solve(g, l, u)
+                t.append(time.perf_counter_ns() - t0)
+            print(f"   band from step {first}, Nc = {Nc}, {len(G)} steps, {'warm' if warm else 'cold'}: "
+                  f"{s.backup_steps} steps to ProxSuite, {ok} solved, solve median {np.median(t) / 1e3:.1f} us, "
+                  f"mean {np.mean(t) / 1e3:.1f} us")
+
+
 def main() -> None:
     print(f"load {'/'.join(f'{x:.2f}' for x in os.getloadavg())}")
     S = Setup(False)
     bench2_window(S)
     closed_loops(S)
+    auto_warm_cold(S)
 
 
 if __name__ == "__main__":

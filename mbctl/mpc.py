@@ -161,11 +161,14 @@ class BandConfig:
     warm_start: start each solve from the previous result (ProxSuite: its proximal
         parameter mu_in set back at each step, and a solve that has not converged after 20
         iterations solved again from no initial guess, :class:`mbctl.qp.ProxSuiteSolver`;
-        DAQP: the previous active set). Measured with ProxSuite against a start from scratch
-        on the same QPs (mean iterations): 0.68 with the band on every horizon step (Nc = 10,
-        220 rows, its own closed loop; benchmarks/run.py, bench2.warm_vs_cold_iterations, on
-        erd's states), 0.89 over paper_fig4's 2500 steps (Nc = 1), du within 7.5e-9 N m.
-        With ProxSuite's mu carried from the previous solve (before) it took 4 times as many.
+        DAQP: the previous active set). Off by default: with DAQP (solver "auto" with the
+        extra) a warm start costs on this QP (measured on bench2's window: 44 steps of 150
+        handed to ProxSuite against 30, a mean solve of 4.0 ms against 2.9). With solver =
+        "proxsuite" it pays: 0.68 of the mean iterations of a start from scratch with the
+        band on every horizon step (Nc = 10, its own closed loop), 0.81 on erd's states
+        (benchmarks/run.py, bench2.warm_vs_cold_iterations), 0.89 over paper_fig4's 2500
+        steps, du within 7.5e-9 N m; with ProxSuite's mu carried from the previous solve (before)
+        it took 4 times as many.
 
     The defaults are the tuning that reproduces the paper's Figure 4 qualitatively (less
     error than std at a far higher torque); the literal reading (reference = "held",
@@ -180,7 +183,7 @@ class BandConfig:
     slack: str = "single"
     penalty: float = 100.0
     slack_weight: float = 1e-6
-    warm_start: bool = True
+    warm_start: bool = False
 
 
 _weights = channel_weights

@@ -374,8 +374,8 @@ def bench_band(S: Setup, quick: bool) -> dict:
             op="<", bound=1.0),
         "bench2.warm_vs_cold_iterations": figure(
             float(np.mean(sw["it"])) / max(float(np.mean(sc["it"])), 1e-12), "x",
-            "mean iterations of mbctl's ProxSuite solver on the band QP, warm (bench2.warm_start = true, the "
-            "default: the previous result, mu_in set back, a capped solve) / no initial guess", op="<", bound=1.0),
+            "mean iterations of mbctl's ProxSuite solver on the band QP, warm (bench2.warm_start = true: the "
+            "previous result, mu_in set back, a capped solve) / no initial guess", op="<", bound=1.0),
         "bench2.warm_vs_cold_solver_time": figure(
             med(np.concatenate(sw["t"])) / med(np.concatenate(sc["t"])), "x",
             "mbctl's ProxSuite solver on the band QP, time warm / no initial guess, alternated passes",
