@@ -293,7 +293,7 @@ class ProxSuiteSolver:
     # solved again from no initial guess (at most WARM_CAP iterations lost on a step where
     # the previous result is a poor start). Measured on four QPs of their closed loops
     # (docs/performance.md: mean iterations, warm / no initial guess): band Nc = 10 on
-    # every step 10.5 -> 0.67, paper_fig4's band (Nc = 1) 2.90 -> 0.86, box Nc = 3 0.44,
+    # every step 10.6 -> 0.68, paper_fig4's band (Nc = 1) 2.90 -> 0.86, box Nc = 3 0.44,
     # box Nc = 10 0.52 (the box's mu carried, as before).
     BAND_WARM_MU_IN = 1e-2
     WARM_CAP = 20
