@@ -56,7 +56,7 @@ def test_first_move_matches_linear_mpc_near_equilibrium(twolink, reference):
     lin = MPCController(lm, _reference(lm, reference, Np, 80), lin_cfg)
     nl = _nmpc(lm, _reference(lm, reference, Np, 80),
                NMPCConfig(intervals=Np, interval_steps=1, moves=Nc, Q=1.0, R=1e-3, S=2.0, order=12,
-                          passive_weight=0.0))
+                          passive_weight=0.0, passive_rest_weight=0.0, passive_rest_angle_weight=0.0))
     q0, v0 = lm.q0.copy(), np.zeros(2)
     lin.reset(q0, v0, u_prev=lm.u0, n_steps=1)
     nl.reset(q0, v0, u_prev=lm.u0, n_steps=1)
@@ -85,7 +85,7 @@ def _rollout_cost(c: NMPCController, x0, Um, ref, pin, psis=None):
         if psis is None:
             pin.computeABADerivatives(model, data, x[:n], x[n:], tau)
             discretise(x, data.ddq, data.ddq_dq, data.ddq_dv, data.Minv, c.act, c.K, c.D, c.dt, c.config.order,
-                       *work)
+                       c.squarings, *work)
             used.append(work[2].copy())
             x = work[5].copy()
         else:
@@ -113,11 +113,12 @@ def test_gauss_newton_gradient_matches_finite_differences(twolink):
 
     robot, lm = twolink
     cfg = NMPCConfig(intervals=8, interval_steps=5, moves=3, Q=3.0, R=2e-3, S=5.0, passive_weight=1e-4,
-                     passive_rest_angle_weight=1e-2)
+                     passive_rest_weight=3e-4, passive_rest_angle_weight=1e-2)
     c = _nmpc(lm, _reference(lm, "preview", 40, 200, offset=0.05, move=0.1), cfg)
     c.reset(np.array([0.2, -0.05]), np.zeros(2), u_prev=np.array([0.01]), n_steps=1)
     c = c.horizon
-    c.Wq[4:] = c._wa  # the rest-angle term on the last nodes
+    c.Wq[4:] = c._wa  # the rest-angle and rest-speed terms on the last nodes
+    c.Wp[4:] = c._wp + c._wr
     x0 = np.array([0.2, -0.05, 0.4, -0.7])
     Um = np.array([[0.02], [-0.01], [0.03]])
     ref = np.full((c.N, 1), float(lm.y0[0]) + 0.02)
@@ -137,7 +138,7 @@ def test_gauss_newton_gradient_matches_finite_differences(twolink):
     from mbctl.kernels_nmpc import nmpc_condense
 
     nmpc_condense(c.X, c.Um, c.blk, c.ACC, c.DQ, c.DV, c.MI, c.Y, c.CJ, ref, c.Qw, c.pas, c.Wp, c.Wq, c.q_rest,
-                  c.Rw, c.u_prev, c.act, c.K, c.D, c.dt, cfg.order, c.Xaff, c.S, c.H, c.g, A, T, Psi, Ad, Bd, F,
+                  c.Rw, c.u_prev, c.act, c.K, c.D, c.dt, cfg.order, c.squarings, c.Xaff, c.S, c.H, c.g, A, T, Psi, Ad, Bd, F,
                   c._grow)
     assert np.abs(c.Xaff).max() < 1e-12  # the plan is consistent: no gaps
     eps = 1e-6
@@ -239,7 +240,8 @@ def test_split_and_unsplit_steps_agree_closely_at_rest(twolink, estimator):
 def test_box_is_met_and_solved_by_proxsuite(twolink):
     """A reference far away: the first moves saturate; the QP (ProxSuite) keeps the box."""
     robot, lm = twolink
-    cfg = NMPCConfig(intervals=10, interval_steps=5, moves=4, R=1e-9, Q=1e3)
+    cfg = NMPCConfig(intervals=10, interval_steps=5, moves=4, R=1e-9, Q=1e3, passive_rest_weight=0.0,
+                     passive_rest_angle_weight=0.0)  # the derived ones scale with Q and slow the move
     c = NMPCController(lm, _reference(lm, "std", 50, 100, offset=0.1), cfg, np.array([-0.005]),
                        np.array([0.005]), EstimatorConfig(), 0.0)
     c.reset(lm.q0, np.zeros(2), u_prev=lm.u0, n_steps=40)
@@ -262,16 +264,21 @@ def test_config_errors():
 def test_tip_only_cost_that_swings_the_passive_joint_is_refused(twolink):
     """R = 1e-5 with no passive-joint term on the paper's arm: its first plan asks ~10 rad/s
     of joint_B per mm (measured to swing 0.09 rad at rest); refused in one line naming the
-    keys. The same R with the rest-angle term, or the defaults, are built."""
+    keys. The same R with the rest-angle term, or with the derived passive weights (the
+    defaults), is built."""
     robot, lm = twolink
     ref = _reference(lm, "std", 200, 10)
     args = (-np.array([3.2]), np.array([3.2]), EstimatorConfig(kind="kalman"), 2 * np.pi / 4000)
-    cfg = NMPCConfig(interval_steps=10, moves=8, R=1e-5, passive_weight=0.0)
-    with pytest.raises(ConfigError, match=r"nmpc.R = 1e-05 with nmpc.passive_weight = 0 .* joint_B at .* rad/s per mm"):
+    cfg = NMPCConfig(interval_steps=10, moves=8, R=1e-5, passive_weight=0.0, passive_rest_weight=0.0,
+                     passive_rest_angle_weight=0.0)
+    with pytest.raises(ConfigError, match=r"nmpc.R = 1e-05 with nmpc.passive_weight = 0, .* joint_B at .* rad/s per mm"):
         NMPCController(lm, ref, cfg, *args)
-    NMPCController(lm, ref, NMPCConfig(interval_steps=10, moves=8, R=1e-5, passive_weight=0.0, passive_rest_angle_weight=1e-2), *args)
-    c = NMPCController(lm, ref, NMPCConfig(interval_steps=10, moves=8, R=1e-3, passive_weight=0.0), *args)  # probed, passes
+    NMPCController(lm, ref, NMPCConfig(interval_steps=10, moves=8, R=1e-5, passive_weight=0.0, passive_rest_weight=0.0,
+                                       passive_rest_angle_weight=1e-2), *args)
+    c = NMPCController(lm, ref, NMPCConfig(interval_steps=10, moves=8, R=1e-3, passive_weight=0.0, passive_rest_weight=0.0,
+                                           passive_rest_angle_weight=0.0), *args)  # probed, passes
     assert np.all(c.horizon.X == np.concatenate([lm.q0, np.zeros(2)])) and np.all(c.horizon.z == 0.0)
+    NMPCController(lm, ref, NMPCConfig(interval_steps=10, moves=8, R=1e-5), *args)  # the derived passive weights
     with pytest.raises(ConfigError, match="nmpc.intervals"):
         NMPCConfig(intervals=0)
 
@@ -370,12 +377,118 @@ def test_mujoco_engine_without_mujoco_is_one_clear_error(monkeypatch):
         make_plant(robot, PlantConfig(engine="mujoco"), 1e-3)
 
 
-def test_interval_longer_than_the_fastest_mode_allows_is_refused():
-    """chain8 (a 695 rad/s pole at q0): 10 ms intervals are refused in one line naming
-    nmpc.interval_steps and the longest that fits (2 periods here); 2 periods are built."""
+def _chain8():
     robot = Robot.load(ROBOTS / "chain8.urdf")
-    lm = linearize(robot, np.zeros(robot.n), 1e-3)
+    return robot, linearize(robot, np.zeros(robot.n), 1e-3)
+
+
+@pytest.mark.parametrize("dt, squarings, tol", [(0.001, 0, 1e-3), (0.026, 6, 3e-6), (0.084, 7, 1e-6)])
+def test_scaled_and_squared_step_is_the_exact_exponential(dt, squarings, tol):
+    """chain8 at q0 (a 695 rad/s pole): Psi = int_0^dt e^{A t} dt and Ad = e^{A dt} of the
+    exponential-Euler step equal scipy's expm of the augmented matrix [[A, I], [0, 0]] dt
+    (the oracle), with the squarings nmpc derives for the interval: the series alone at
+    1 ms (|lambda| dt = 0.69) to 3e-4 of the largest entry, scaled and squared at 26 and
+    84 ms to 1e-6 and 3e-7; the series alone on the long intervals is wrong by orders of
+    magnitude (it diverged)."""
+    import pinocchio as pin
+    from scipy.linalg import expm
+
+    from mbctl.kernels_nmpc import discretise
+    from mbctl.nmpc_config import model_terms, squarings as derive
+
+    robot, lm = _chain8()
+    n = robot.n
+    fastest = float(np.abs(np.linalg.eigvals(lm.Ac)).max())
+    assert derive(fastest, dt) == squarings
+    act, K, D, c = model_terms(robot)
+    data = robot.model.createData()
+    x = np.zeros(2 * n)
+    tau = c - K @ x[:n]
+    pin.computeABADerivatives(robot.model, data, x[:n], x[n:], tau)
+    A = np.zeros((2 * n, 2 * n))
+    A[:n, n:] = np.eye(n)
+    A[n:, :n] = data.ddq_dq - data.Minv @ K
+    A[n:, n:] = data.ddq_dv - data.Minv @ D
+    aug = np.zeros((4 * n, 4 * n))
+    aug[: 2 * n, : 2 * n] = A
+    aug[: 2 * n, 2 * n :] = np.eye(2 * n)
+    E = expm(aug * dt)
+    psi_exact, ad_exact = E[: 2 * n, 2 * n :], E[: 2 * n, : 2 * n]
+
+    def run(s):
+        work = [np.zeros((2 * n, 2 * n)) for _ in range(4)] + [np.zeros((2 * n, 1)), np.zeros(2 * n)]
+        discretise(x, data.ddq, data.ddq_dq, data.ddq_dv, data.Minv, act, K, D, dt, 4, s, *work)
+        return work[2], work[3]
+
+    psi, ad = run(squarings)
+    np.testing.assert_allclose(psi, psi_exact, rtol=0, atol=tol * np.abs(psi_exact).max())
+    np.testing.assert_allclose(ad, ad_exact, rtol=0, atol=tol * np.abs(ad_exact).max())
+    if squarings:
+        psi0, _ = run(0)
+        assert np.abs(psi0 - psi_exact).max() > 1e3 * np.abs(psi_exact).max()
+
+
+def test_derived_interval_resolves_the_tips_modes():
+    """chain8: 2 Np over 20 intervals asks for 84 ms, but its second mode (9.6 Hz, 6.6 %
+    of the tip's static response) gets a quarter period, 26 ms; an arm whose modes are all
+    slow keeps 2 Np / N (the hanging pendubot: 0.36 and 0.97 Hz); the floor of 10 periods
+    holds without such a mode. nmpc builds on chain8's 26 ms intervals (6 squarings)."""
+    from mbctl.nmpc_config import derived_interval_steps, resolved_interval
+
+    robot, lm = _chain8()
+    interval, hz = resolved_interval(lm)
+    assert hz == pytest.approx(9.61, abs=0.02) and interval == pytest.approx(0.026, abs=5e-4)
+    assert derived_interval_steps(20, 836, lm) == 26
+    assert derived_interval_steps(20, 836) == 84
+    pend = Robot.load(ROBOTS / "pendubot.urdf")
+    plm = linearize(pend, np.zeros(pend.n), 1e-3)
+    assert derived_interval_steps(20, 1116, plm) == 112
+    assert derived_interval_steps(20, 50, plm) == 10
     args = (-np.array([3.2]), np.array([3.2]), EstimatorConfig(kind="differentiator"), 2 * np.pi / 4000)
-    with pytest.raises(ConfigError, match=r"nmpc.interval_steps = 10: .* use nmpc.interval_steps <= 2 "):
-        NMPCController(lm, _reference(lm, "std", 200, 10), NMPCConfig(interval_steps=10), *args)
-    NMPCController(lm, _reference(lm, "std", 40, 10), NMPCConfig(interval_steps=2), *args)
+    c = NMPCController(lm, _reference(lm, "std", 520, 10), NMPCConfig(interval_steps=26), *args)
+    assert c.horizon.squarings == 6
+
+
+@pytest.mark.parametrize("steps, stable", [(2, False), (84, False), (26, True)])
+def test_chain8_loop_at_q0_needs_the_tips_modes_resolved(steps, stable):
+    """chain8's nmpc (the defaults, 20 intervals) linearised at q0 with its study's sensors
+    (4000 ppr, a 20 Hz speed filter, 0.5 ms lag): 2 ms intervals (the former cap from its
+    695 rad/s pole; a 40 ms horizon, shorter than the 209 ms its tip's step response takes
+    to its final sign) and 84 ms (2 Np; its 9.6 Hz mode unresolved) are unstable; 26 ms
+    (the derived quarter period of that mode) is stable."""
+    from mbctl.plant import SensorConfig, Sensors
+
+    robot, lm = _chain8()
+    args = (-np.array([3.2]), np.array([3.2]), EstimatorConfig(kind="differentiator"), 2 * np.pi / 4000)
+    c = NMPCController(lm, _reference(lm, "std", 20 * steps, 10), NMPCConfig(interval_steps=steps), *args)
+    loop = c.closed_loop(Sensors(SensorConfig(encoder_ppr=4000, speed_filter_hz=20.0), lm.ts, lm.n), 5e-4)
+    radius = float(np.abs(np.linalg.eigvals(loop.A)).max())
+    assert (radius < 0.999) if stable else (radius > 1.0002), radius
+
+
+def test_rest_weights_are_derived_from_the_arm_and_only_on_the_rest_nodes(twolink):
+    """The defaults: nmpc.passive_rest_weight = 0.03 x rules.passive_weight_scale and
+    nmpc.passive_rest_angle_weight = 0.01 x rules.passive_angle_weight_scale (with nmpc.Q),
+    per control period (x interval_steps a node); on the nodes in the plan's final rest
+    only, the speed weight of every node (passive_weight) kept before them. Given keys win,
+    and 0 turns a term off."""
+    from mbctl import rules
+    from mbctl.nmpc_config import PASSIVE_SPEED_FACTOR, REST_ANGLE_FACTOR
+
+    robot, lm = twolink
+    m, Q = 5, 2.0
+    ref = _reference(lm, "std", 10 * m, 200, offset=1e-3, move=0.05)  # the rest from step 50
+    c = _nmpc(lm, ref, NMPCConfig(intervals=10, interval_steps=m, Q=Q)).horizon
+    assert PASSIVE_SPEED_FACTOR == 0.03 and REST_ANGLE_FACTOR == 0.01
+    np.testing.assert_allclose(c._wr, 0.03 * rules.passive_weight_scale(Q, lm) * m, rtol=1e-12)
+    np.testing.assert_allclose(c._wa, 0.01 * rules.passive_angle_weight_scale(Q, lm) * m, rtol=1e-12)
+    np.testing.assert_allclose(c._wp, 1e-6 * m)
+    assert np.all(c._wr > 0) and np.all(c._wa > 0)
+    c.rest_weights(30)  # node i at step 30 + 5 i: nodes 4.. (steps >= 50) are in the rest
+    np.testing.assert_allclose(c.Wp[:3], np.tile(c._wp, (3, 1)))
+    np.testing.assert_allclose(c.Wq[:3], 0.0)
+    np.testing.assert_allclose(c.Wp[3:], np.tile(c._wp + c._wr, (7, 1)))
+    np.testing.assert_allclose(c.Wq[3:], np.tile(c._wa, (7, 1)))
+    given = _nmpc(lm, ref, NMPCConfig(intervals=10, interval_steps=m, passive_rest_weight=0.0,
+                                      passive_rest_angle_weight=2e-3)).horizon
+    assert np.all(given._wr == 0.0) and np.allclose(given._wa, 2e-3 * m)
