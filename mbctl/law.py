@@ -47,6 +47,41 @@ class Segment:
     o_ref: np.ndarray
 
 
+def regulator_plan(vf: VelocityForm, A_z: np.ndarray, C_z: np.ndarray, Nc: int, move_steps: int = 1):
+    """(Pi, Gamma, P): the regulator (Francis) equations of the velocity-form model
+    x+ = A x + B du, y = C x and the reference model z+ = A_z z, r = C_z z,
+
+        Pi A_z = A Pi + B Gamma,   C Pi = C_z,
+
+    solved as one Kronecker system (column-major vec), and the moves' plan dU_plan = P z:
+    move 0 plans Gamma z(k), move j >= 1 the sum of Gamma A_z^i z(k) over the samples
+    i = (j-1) m + 1 .. j m it is the increment of (m = move_steps). Along x = Pi z, du =
+    Gamma z the model's output is C_z z exactly. A ConfigError when the equations have no
+    solution (an eigenvalue of A_z at a transmission zero of the velocity form)."""
+    A, B, C = vf.A, vf.B, vf.C
+    na, m, p, nz = A.shape[0], B.shape[1], C.shape[0], A_z.shape[0]
+    Iz = np.eye(nz)
+    M = np.block([[np.kron(A_z.T, np.eye(na)) - np.kron(Iz, A), -np.kron(Iz, B)],
+                  [np.kron(Iz, C), np.zeros((p * nz, m * nz))]])
+    rhs = np.concatenate([np.zeros(na * nz), np.asarray(C_z, float).ravel(order="F")])
+    sol, *_ = np.linalg.lstsq(M, rhs, rcond=None)
+    if np.linalg.norm(M @ sol - rhs) > 1e-8 * max(1.0, np.linalg.norm(rhs)):
+        raise ConfigError("mpc.feedforward = \"regulator\": the regulator equations have no solution for this "
+                          "reference model (one of its modes is a transmission zero of the arm); use \"none\"")
+    Pi = sol[: na * nz].reshape((na, nz), order="F")
+    Gamma = sol[na * nz :].reshape((m, nz), order="F")
+    P = np.zeros((m * Nc, nz))
+    Az_i = Iz.copy()  # A_z^i
+    P[:m] = Gamma
+    for j in range(1, Nc):
+        acc = np.zeros((m, nz))
+        for _ in range(move_steps):
+            Az_i = A_z @ Az_i
+            acc += Gamma @ Az_i
+        P[j * m : (j + 1) * m] = acc
+    return Pi, Gamma, P
+
+
 def rest_start(reference: ReferenceModel) -> int:
     """The first step of the plan's final rest: r(k) equals the final value for every
     k >= it (the plan is sampled past the run's end, so the rest is always seen)."""
@@ -72,7 +107,8 @@ class MPCLaw:
         self.vf = VelocityForm(lm)
         self.pred = pred = Prediction(self.vf, config, terms=self.terms)
         self.nU = lm.n_in * config.Nc
-        self.G_z = pred.G_r @ reference.N  # g = -(G_z z - G_x x), G_r = Phi' W_y
+        self.reference = reference
+        self.G_z = self._G_z(pred, self.vf, reference, config)  # g = -(G_z z - G_x x)
         self.G_x = pred.HxF  # the terms' sum: Phi' W_y F (+ the passive terms')
         Hinv = np.linalg.inv(pred.H)
         self.K_z = Hinv @ self.G_z  # unconstrained optimum dU* = K_z z - K_x x
@@ -105,6 +141,22 @@ class MPCLaw:
             self.G_o_views = (np.ascontiguousarray(pred.G_o),)
             self.o_ref_views = (np.ascontiguousarray(pred.offset_ref),)
 
+    @staticmethod
+    def _G_z(pred: Prediction, vf: VelocityForm, reference: ReferenceModel, config) -> np.ndarray:
+        """The gradient's gain on z: G_r N (G_r = Phi' W_y, the paper's), or with
+        ``mpc.feedforward = "regulator"`` and a reference model that has dynamics,
+        G_x Pi + H P (:func:`regulator_plan`; see ``MPCConfig.feedforward``)."""
+        G_z = pred.G_r @ reference.N
+        mode = getattr(config, "feedforward", "none")
+        model = reference.dynamics() if mode != "none" else None
+        if model is None:
+            return G_z
+        Pi, _Gamma, P = regulator_plan(vf, model[0], model[1], config.Nc, getattr(config, "move_steps", 1))
+        # every term measured from the reference's own motion x = Pi z, dU = P z (the tip's
+        # target F Pi z + Phi P z, R's dU - P z, the passive speeds' along it), so
+        # G_z = G_x Pi + H P and the optimum is dU* = P z - K_x (x - Pi z)
+        return pred.HxF @ Pi + pred.H @ P
+
     def _tabulate(self, reference: ReferenceModel, config) -> np.ndarray:
         """Gains of every segment of ``every`` steps (see MPCConfig); fills the per-step
         feedforward table and returns the QP's per-step -G_z z(k) (unscaled)."""
@@ -129,9 +181,10 @@ class MPCLaw:
                     lm_j = linearize(robot, q, lm.ts)
                 else:
                     lm_j = lm
-                pred_j = Prediction(VelocityForm(lm_j), config, rest_from, terms=self.terms, q_lin=lm_j.q0,
+                vf_j = VelocityForm(lm_j)
+                pred_j = Prediction(vf_j, config, rest_from, terms=self.terms, q_lin=lm_j.q0,
                                     q_final=self.q_final)
-                G_z = pred_j.G_r @ reference.N
+                G_z = self._G_z(pred_j, vf_j, reference, config)
                 Hinv = np.linalg.inv(pred_j.H)
                 by_target[key] = len(self.schedule)
                 self.schedule.append(Segment(lm_j, Hinv @ pred_j.HxF, Hinv @ G_z, pred_j.H, pred_j.HxF, G_z,

@@ -54,7 +54,8 @@ WEIGHTS = schema.at_least(0.0, noun="weights")
                 Q=WEIGHTS, R=schema.above(0.0, noun="weights"),
                 S=WEIGHTS, eps_abs=schema.above(0.0), max_iter=schema.at_least(1), output=("kinematic", "linear"),
                 passive_weight=WEIGHTS, passive_rest_weight=WEIGHTS, passive_rest_angle_weight=WEIGHTS,
-                passive_angle_weight=WEIGHTS, relinearize_every=schema.at_least(0))
+                passive_angle_weight=WEIGHTS, relinearize_every=schema.at_least(0),
+                feedforward=("none", "regulator"))
 class MPCConfig:
     """Tuning of the velocity-form MPC (paper Table 1 by default).
 
@@ -118,6 +119,22 @@ class MPCConfig:
         gains and QP matrices are tabulated before the run, so a step only looks them up.
         The velocity-form state (increments and the measured output) needs no change of
         operating point.
+    feedforward: the reference's part of the law (beyond the paper): "none" (the default,
+        the paper's) or "regulator". With "regulator", every cost term is measured from the
+        reference's own motion instead of from rest: the regulator (Francis) equations of
+        the velocity-form model and the reference model z(k+1) = A_z z(k), r(k) = C_z z(k)
+        (erd's DMD model), Pi A_z = A Pi + B Gamma, C Pi = C_z, give the state x = Pi z
+        and the increments du = Gamma z along which the model's output is the reference
+        exactly; the moves' plan is dU_plan = P z (move j: the increments Gamma A_z^i z of
+        the samples it holds, :func:`mbctl.law.regulator_plan`). The tip's target becomes
+        F Pi z + Phi P z, R weighs dU - P z and the passive speeds are weighed about the
+        reference's, so the optimum is dU* = P z - K_x (x - Pi z): H and K_x, and so the
+        poles, the decay and the quantisation, are those of "none"; only the gain on z
+        changes (G_z = G_x Pi + H P). The angle terms keep their fixed pose. The held
+        reference (std: Gamma = 0) and the preview's window (no autonomous model) keep the
+        paper's law. Measured on the hanging acrobot and the UR5, whose tips have lightly
+        damped zeros: erd's RMS tip error 18.45 -> 1.84 mm and 5.95 -> 1.33 mm on the
+        plant, the same designs (docs/arms.md).
     """
 
     Np: int = 110
@@ -139,6 +156,7 @@ class MPCConfig:
     passive_angle_weight: float | list = 0.0
     relinearize_every: int = 0
     solver: str = "auto"
+    feedforward: str = "none"
 
     def __post_init__(self):  # the keys' ranges: @bounded above (the schema checks them)
         if self.Nc > self.Np:

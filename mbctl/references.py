@@ -96,6 +96,13 @@ class ReferenceModel(ABC):
         """r_J(k) = N z(k): the reference this model assumes over the horizon."""
         return self.N @ self.Z[k]
 
+    def dynamics(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(A_z, C_z) of an autonomous reference model z(k+1) = A_z z(k), r(k) = C_z z(k),
+        which ``mpc.feedforward = "regulator"`` solves the regulator equations with; None
+        for a model whose plan needs no input increment (the held reference) or that has no
+        such model (the preview's window)."""
+        return None
+
 
 @register_reference("std")
 class HeldReference(ReferenceModel):
@@ -141,6 +148,9 @@ class EmbeddedReference(ReferenceModel):
         n_out = trajectory.n_out
         C_r = np.hstack([np.eye(n_out), np.zeros((n_out, 2 * n_out))])
         return A_r, C_r
+
+    def dynamics(self):
+        return self.A_r, self.C_r
 
     def _lift(self):
         rows, Ak = [], np.eye(self.A_r.shape[0])

@@ -59,3 +59,15 @@ def rolled_outputs(A, B, C, x0, dU, Np: int, Nc: int, move_steps: int):
         x = A @ x + B @ du
         out.append(C @ x)
     return np.concatenate(out)
+
+
+def rolled_reference_motion(A, B, C, A_z, C_z, Pi, Gamma, z0, steps: int):
+    """The largest output error max_i |C x_i - C_z z_i| over ``steps`` steps of the model
+    x+ = A x + B Gamma z from x_0 = Pi z0, z+ = A_z z, rolled one step at a time: zero (up
+    to rounding) exactly when (Pi, Gamma) solve the regulator equations."""
+    x, z, worst = Pi @ z0, np.array(z0, float), 0.0
+    for _ in range(steps):
+        worst = max(worst, float(np.max(np.abs(C @ x - C_z @ z))))
+        x = A @ x + B @ (Gamma @ z)
+        z = A_z @ z
+    return worst

@@ -277,6 +277,15 @@ def test_changing_a_key_changes_the_numbers(key):
     assert _differ(base, changed) > 1e-12, f"{key} = {PERTURB[key]!r} changed no number of the run: is it ignored?"
 
 
+def test_the_feedforward_is_heard_by_erd_and_not_by_std():
+    """mpc.feedforward (a choice, not a number, so not in PERTURB): "regulator" changes erd's
+    run and leaves std's (the held reference plans no increment) bit for bit."""
+    context = {"study.controllers": ["std"]}
+    assert _differ(_base(context), fingerprint({**context, "mpc.feedforward": "regulator"}, metrics=False)) == 0.0
+    context = {"study.controllers": ["erd"]}
+    assert _differ(_base(context), fingerprint({**context, "mpc.feedforward": "regulator"}, metrics=False)) > 1e-12
+
+
 # ------------------------------------------------------------------------------ the sidecar
 SIDECAR = (ROOT / "robots" / "twolink.toml").read_text()
 # sidecar key -> (the TOML line in robots/twolink.toml, its replacement)
