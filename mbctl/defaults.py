@@ -519,17 +519,28 @@ def _track_search(start: dict, axes: dict, design: dict, state, trial_of, score_
     aggressive rho, and move blocking (the Nc moves consecutive or spread over the horizon).
     Measured on the hanging pendubot: the polished design (Np 1116, Nc 1, R 2349, Kalman
     5 rad/s^2; -0.83 /s) has erd/std 0.27 on the plant; R 743 and the Kalman filter at
-    1 rad/s^2, 0.18, and with Nc 20 0.12, every linear rule met."""
+    1 rad/s^2, 0.18, and with Nc 20 0.12, every linear rule met.
+
+    When that search ends above ``rules.TRACK_RATIO`` (and the user did not set
+    mpc.feedforward), it goes on with ``mpc.feedforward = "regulator"`` (R weighs the
+    moves against the reference's own increments; the same H and K_x), from the design it
+    reached and from ``start``: a design that meets the ratio without it is kept as it was.
+    Measured on the hanging acrobot (its tip's zeros -0.043 +- 2.898j rad/s): 0.765 ->
+    0.09 on the linear model, the same poles."""
     t0 = time.perf_counter()
     blocking = "mpc.move_steps" not in design
     rho = axes["rho"] if axes["rho"] == [None] else sorted({*axes["rho"], *rules.RHO_CANDIDATES})
-    values = {**axes, "rho": rho, "ms": [False, True] if blocking else [None]}
-    order = (*SEARCH_ORDER, "ms")
+    regulator = "mpc.feedforward" not in design
+    values = {**axes, "rho": rho, "ms": [False, True] if blocking else [None], "ff": [None]}
+    order = (*SEARCH_ORDER, "ms", "ff")
     seen: dict = {}
 
     def build(c) -> dict:
         trial = trial_of(*(c[k] for k in SEARCH_ORDER))
-        return _with_blocking(trial, design) if c["ms"] else trial
+        trial = _with_blocking(trial, design) if c["ms"] else trial
+        if c["ff"]:
+            trial.setdefault("mpc", {})["feedforward"] = "regulator"
+        return trial
 
     def ratio(c) -> float:
         key = tuple(c[k] for k in order)
@@ -548,32 +559,47 @@ def _track_search(start: dict, axes: dict, design: dict, state, trial_of, score_
         now = time.perf_counter()
         return best <= rules.TRACK_TARGET or now - t0 > TRACK_BUDGET_S or now > deadline
 
-    current = {**start, "ms": False if blocking else None}
-    best = ratio(current)
-    moved = math.isfinite(best)
-    while moved and not over():
-        moved = False
-        for axis in TRACK_AXES:  # one key at a time
-            for v in values[axis]:
-                if over():
-                    break
-                if v == current[axis]:
-                    continue
-                cand = {**current, axis: v}
-                r = ratio(cand)
-                if r < best:
-                    current, best, moved = cand, r, True
-        if not moved:  # stalled: two keys at a time (a lower R needs, say, a quieter estimate)
-            for a1, a2 in itertools.combinations(TRACK_AXES, 2):
-                for v1, v2 in itertools.product(values[a1], values[a2]):
-                    if over() or moved:
+    def coordinate() -> None:
+        nonlocal current, best
+        moved = math.isfinite(best)
+        while moved and not over():
+            moved = False
+            for axis in TRACK_AXES:  # one key at a time
+                for v in values[axis]:
+                    if over():
                         break
-                    if v1 == current[a1] or v2 == current[a2]:
+                    if v == current[axis]:
                         continue
-                    cand = {**current, a1: v1, a2: v2}
+                    cand = {**current, axis: v}
                     r = ratio(cand)
                     if r < best:
                         current, best, moved = cand, r, True
+            if not moved:  # stalled: two keys at a time (a lower R needs, say, a quieter estimate)
+                for a1, a2 in itertools.combinations(TRACK_AXES, 2):
+                    for v1, v2 in itertools.product(values[a1], values[a2]):
+                        if over() or moved:
+                            break
+                        if v1 == current[a1] or v2 == current[a2]:
+                            continue
+                        cand = {**current, a1: v1, a2: v2}
+                        r = ratio(cand)
+                        if r < best:
+                            current, best, moved = cand, r, True
+
+    current = {**start, "ms": False if blocking else None, "ff": None}
+    best = ratio(current)
+    coordinate()
+    if regulator and best > rules.TRACK_RATIO and not over():
+        # the paper's feedforward cannot reach the rule: R weighs the moves against the
+        # reference's own increments instead (mpc.feedforward = "regulator": the same H and
+        # K_x, so the same poles, decay and quantisation; only the gain on z changes)
+        values["ff"] = [True]
+        tries = [{**current, "ff": True}, {**start, "ms": False if blocking else None, "ff": True}]
+        for cand in tries:
+            r = ratio(cand)
+            if r < best:
+                current, best = cand, r
+        coordinate()
     state["tracking"] = best if math.isfinite(best) else None
     if math.isfinite(best) and best > rules.TRACK_RATIO:
         say(f"mbctl: derived design: {rules.tracking_unmet(best)[0].text()}; the lowest of {len(seen)} designs "
