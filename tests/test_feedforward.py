@@ -107,3 +107,20 @@ def test_the_hanging_acrobot_tracks_with_it():
         ratios[mode] = e[1] / e[0]
     assert ratios["none"] > 0.5
     assert ratios["regulator"] < 0.2
+
+
+def test_a_relinearised_law_takes_each_segments_regulator_plan():
+    """relinearize_every > 0: every segment's gains are its own model's regulator law, so at
+    x = Pi_j z each segment's optimum is its plan P_j z, with its K_x the default's."""
+    keys = {**SHORT, "mpc.relinearize_every": 200}
+    _, _, base = _ctrls(keys)
+    _, _, reg = _ctrls({**keys, "mpc.feedforward": "regulator"})
+    erd = reg["erd"]
+    A_z, C_z = erd.reference.dynamics()
+    z = erd.reference.Z[150]
+    assert len(erd.schedule) > 1
+    for seg, seg0 in zip(erd.schedule, base["erd"].schedule):
+        Pi, _, P = regulator_plan(VelocityForm(seg.lm), A_z, C_z, 3, 4)
+        np.testing.assert_allclose(seg.K_z @ z - seg.K_x @ (Pi @ z), P @ z, rtol=1e-8,
+                                   atol=1e-12 * np.abs(P @ z).max())
+        assert np.array_equal(seg.K_x, seg0.K_x)
