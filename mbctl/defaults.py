@@ -526,7 +526,7 @@ def _track_search(start: dict, axes: dict, design: dict, state, trial_of, score_
     moves against the reference's own increments; the same H and K_x), from the design it
     reached and from ``start``: a design that meets the ratio without it is kept as it was.
     Measured on the hanging acrobot (its tip's zeros -0.043 +- 2.898j rad/s): 0.765 ->
-    0.09 on the linear model, the same poles."""
+    0.055 on the linear model, the same poles."""
     t0 = time.perf_counter()
     blocking = "mpc.move_steps" not in design
     rho = axes["rho"] if axes["rho"] == [None] else sorted({*axes["rho"], *rules.RHO_CANDIDATES})

@@ -133,7 +133,7 @@ class MPCConfig:
         changes (G_z = G_x Pi + H P). The angle terms keep their fixed pose. The held
         reference (std: Gamma = 0) and the preview's window (no autonomous model) keep the
         paper's law. Measured on the hanging acrobot and the UR5, whose tips have lightly
-        damped zeros: erd's RMS tip error 18.45 -> 1.84 mm and 5.95 -> 1.33 mm on the
+        damped zeros: erd's RMS tip error 18.45 -> 1.84 mm and 5.95 -> 1.73 mm on the
         plant, the same designs (docs/arms.md).
     """
 
