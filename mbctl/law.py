@@ -47,7 +47,21 @@ class Segment:
     o_ref: np.ndarray
 
 
-def regulator_plan(vf: VelocityForm, A_z: np.ndarray, C_z: np.ndarray, Nc: int, move_steps: int = 1):
+def _francis(A, B, C, A_z, C_z):
+    """(Pi, Gamma) of Pi A_z = A Pi + B Gamma, C Pi = C_z (a Kronecker solve), or None."""
+    na, m, p, nz = A.shape[0], B.shape[1], C.shape[0], A_z.shape[0]
+    Iz = np.eye(nz)
+    M = np.block([[np.kron(A_z.T, np.eye(na)) - np.kron(Iz, A), -np.kron(Iz, B)],
+                  [np.kron(Iz, C), np.zeros((p * nz, m * nz))]])
+    rhs = np.concatenate([np.zeros(na * nz), np.asarray(C_z, float).ravel(order="F")])
+    sol, *_ = np.linalg.lstsq(M, rhs, rcond=None)
+    if np.linalg.norm(M @ sol - rhs) > 1e-8 * max(1.0, np.linalg.norm(rhs)):
+        return None
+    return sol[: na * nz].reshape((na, nz), order="F"), sol[na * nz :].reshape((m, nz), order="F")
+
+
+def regulator_plan(vf: VelocityForm, A_z: np.ndarray, C_z: np.ndarray, Nc: int, move_steps: int = 1,
+                   Z: np.ndarray | None = None):
     """(Pi, Gamma, P): the regulator (Francis) equations of the velocity-form model
     x+ = A x + B du, y = C x and the reference model z+ = A_z z, r = C_z z,
 
@@ -57,19 +71,25 @@ def regulator_plan(vf: VelocityForm, A_z: np.ndarray, C_z: np.ndarray, Nc: int, 
     move 0 plans Gamma z(k), move j >= 1 the sum of Gamma A_z^i z(k) over the samples
     i = (j-1) m + 1 .. j m it is the increment of (m = move_steps). Along x = Pi z, du =
     Gamma z the model's output is C_z z exactly. A ConfigError when the equations have no
-    solution (an eigenvalue of A_z at a transmission zero of the velocity form)."""
+    solution (an eigenvalue of A_z at a transmission zero of the velocity form), also on
+    the subspace that the reference states ``Z`` (rows) span, when they are given."""
     A, B, C = vf.A, vf.B, vf.C
-    na, m, p, nz = A.shape[0], B.shape[1], C.shape[0], A_z.shape[0]
+    m, nz = B.shape[1], A_z.shape[0]
     Iz = np.eye(nz)
-    M = np.block([[np.kron(A_z.T, np.eye(na)) - np.kron(Iz, A), -np.kron(Iz, B)],
-                  [np.kron(Iz, C), np.zeros((p * nz, m * nz))]])
-    rhs = np.concatenate([np.zeros(na * nz), np.asarray(C_z, float).ravel(order="F")])
-    sol, *_ = np.linalg.lstsq(M, rhs, rcond=None)
-    if np.linalg.norm(M @ sol - rhs) > 1e-8 * max(1.0, np.linalg.norm(rhs)):
+    found = _francis(A, B, C, A_z, C_z)
+    if found is None and Z is not None:
+        # a DMD model maps the directions its data never visits (a channel that does not
+        # move: its speed and acceleration always 0) to 0, an eigenvalue at the velocity
+        # form's zero at z = 0: solve on the visited subspace z = V w, and plan nothing
+        # off it (Pi, Gamma zero there)
+        U, sv, _ = np.linalg.svd(np.asarray(Z, float).T, full_matrices=False)
+        V = U[:, sv > 1e-9 * sv[0]] if sv.size and sv[0] > 0 else U[:, :0]
+        sub = _francis(A, B, C, V.T @ A_z @ V, C_z @ V) if V.shape[1] else None
+        found = None if sub is None else (sub[0] @ V.T, sub[1] @ V.T)
+    if found is None:
         raise ConfigError("mpc.feedforward = \"regulator\": the regulator equations have no solution for this "
                           "reference model (one of its modes is a transmission zero of the arm); use \"none\"")
-    Pi = sol[: na * nz].reshape((na, nz), order="F")
-    Gamma = sol[na * nz :].reshape((m, nz), order="F")
+    Pi, Gamma = found
     P = np.zeros((m * Nc, nz))
     Az_i = Iz.copy()  # A_z^i
     P[:m] = Gamma
@@ -151,7 +171,8 @@ class MPCLaw:
         model = reference.dynamics() if mode != "none" else None
         if model is None:
             return G_z
-        Pi, _Gamma, P = regulator_plan(vf, model[0], model[1], config.Nc, getattr(config, "move_steps", 1))
+        Pi, _Gamma, P = regulator_plan(vf, model[0], model[1], config.Nc, getattr(config, "move_steps", 1),
+                                        Z=reference.Z)
         # every term measured from the reference's own motion x = Pi z, dU = P z (the tip's
         # target F Pi z + Phi P z, R's dU - P z, the passive speeds' along it), so
         # G_z = G_x Pi + H P and the optimum is dU* = P z - K_x (x - Pi z)

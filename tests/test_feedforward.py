@@ -124,3 +124,25 @@ def test_a_relinearised_law_takes_each_segments_regulator_plan():
         np.testing.assert_allclose(seg.K_z @ z - seg.K_x @ (Pi @ z), P @ z, rtol=1e-8,
                                    atol=1e-12 * np.abs(P @ z).max())
         assert np.array_equal(seg.K_x, seg0.K_x)
+
+
+def test_a_direction_the_reference_never_visits_is_planned_nothing():
+    """A DMD model maps a direction its data never visits to 0 (a channel that does not
+    move), an eigenvalue at the velocity form's zero at z = 0: the equations have no solution
+    on the whole space (a clear error), and on the subspace the reference states span they
+    give the same Pi, Gamma as the model without that direction, zero along it."""
+    _, prepared, ctrls = _ctrls(SHORT)
+    vf, ref = VelocityForm(prepared.lm), ctrls["erd"].reference
+    A_z, C_z = ref.dynamics()
+    nz = A_z.shape[0]
+    A_big = np.zeros((nz + 1, nz + 1))
+    A_big[:nz, :nz] = A_z
+    C_big = np.hstack([C_z, np.ones((C_z.shape[0], 1))])  # seen by the output, mapped to 0
+    Z_big = np.hstack([ref.Z, np.zeros((ref.Z.shape[0], 1))])
+    with pytest.raises(ConfigError, match="no solution"):
+        regulator_plan(vf, A_big, C_big, 3, 4)
+    Pi, Gamma, _ = regulator_plan(vf, A_z, C_z, 3, 4)
+    Pi_b, Gamma_b, _ = regulator_plan(vf, A_big, C_big, 3, 4, Z=Z_big)
+    np.testing.assert_allclose(Pi_b[:, :nz] @ ref.Z[100], Pi @ ref.Z[100], rtol=1e-7, atol=1e-12)
+    np.testing.assert_allclose(Gamma_b[:, :nz] @ ref.Z[100], Gamma @ ref.Z[100], rtol=1e-7, atol=1e-15)
+    assert np.all(Pi_b[:, nz] == 0.0) or np.allclose(Pi_b[:, nz], 0.0, atol=1e-14)
