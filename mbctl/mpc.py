@@ -71,8 +71,9 @@ class MPCConfig:
     u_max, u_min: torque bounds [N m]; default the URDF effort limit, and -u_max.
     fast_path: skip the QP when the unconstrained optimum already meets the input box.
     warm_start: start each ProxSuite solve from the previous step's solution
-        (WARM_START_WITH_PREVIOUS_RESULT); false solves each step from scratch. Measured
-        on the saturating input-box QP (Nc = 3): 4.1 iterations against 9.5. The band QP
+        (WARM_START_WITH_PREVIOUS_RESULT, its proximal parameter set back: see
+        :class:`mbctl.qp.ProxSuiteSolver`); false solves each step from scratch. Measured
+        on the saturating input-box QP (Nc = 3): 3.9 iterations against 10.1. The band QP
         of bench2 has its own setting (bench2.warm_start).
     eps_abs: the QP solver's absolute tolerance on the scaled problem (H normalised to 1).
     max_iter: the QP solver's iteration limit per solve.
@@ -187,9 +188,17 @@ class BandConfig:
         normalised by max diag(H), and a penalty above the largest band multiplier makes
         the soft band exact whenever it is feasible.
     slack_weight: small quadratic weight on the slacks, which keeps the QP strictly convex.
-    warm_start: start each solve from the previous result. Off by default: on this QP it
-        was measured to need more iterations (mean 57 against 19 over 1 s of the paper's
-        study) and to fail more often (26 fallbacks against 2) than a start from scratch.
+    warm_start: start each solve from the previous result (ProxSuite: its proximal
+        parameter mu_in set back at each step, and a solve that has not converged after 20
+        iterations solved again from no initial guess, :class:`mbctl.qp.ProxSuiteSolver`;
+        DAQP: the previous active set). Off by default: with DAQP (solver "auto" with the
+        extra) a warm start costs on this QP (measured on bench2's window: 44 steps of 150
+        handed to ProxSuite against 30, a mean solve of 4.0 ms against 2.9). With solver =
+        "proxsuite" it pays: 0.68 of the mean iterations of a start from scratch with the
+        band on every horizon step (Nc = 10, its own closed loop), 0.81 on erd's states
+        (benchmarks/run.py, bench2.warm_vs_cold_iterations), 0.89 over paper_fig4's 2500
+        steps, du within 7.5e-9 N m; with ProxSuite's mu carried from the previous solve (before)
+        it took 4 times as many.
 
     The defaults are the tuning that reproduces the paper's Figure 4 qualitatively (less
     error than std at a far higher torque); the literal reading (reference = "held",
