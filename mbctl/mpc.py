@@ -54,7 +54,8 @@ WEIGHTS = schema.at_least(0.0, noun="weights")
                 Q=WEIGHTS, R=schema.above(0.0, noun="weights"),
                 S=WEIGHTS, eps_abs=schema.above(0.0), max_iter=schema.at_least(1), output=("kinematic", "linear"),
                 passive_weight=WEIGHTS, passive_rest_weight=WEIGHTS, passive_rest_angle_weight=WEIGHTS,
-                passive_angle_weight=WEIGHTS, relinearize_every=schema.at_least(0))
+                passive_angle_weight=WEIGHTS, relinearize_every=schema.at_least(0),
+                feedforward=("none", "regulator"))
 class MPCConfig:
     """Tuning of the velocity-form MPC (paper Table 1 by default).
 
@@ -70,8 +71,9 @@ class MPCConfig:
     u_max, u_min: torque bounds [N m]; default the URDF effort limit, and -u_max.
     fast_path: skip the QP when the unconstrained optimum already meets the input box.
     warm_start: start each ProxSuite solve from the previous step's solution
-        (WARM_START_WITH_PREVIOUS_RESULT); false solves each step from scratch. Measured
-        on the saturating input-box QP (Nc = 3): 4.1 iterations against 9.5. The band QP
+        (WARM_START_WITH_PREVIOUS_RESULT, its proximal parameter set back: see
+        :class:`mbctl.qp.ProxSuiteSolver`); false solves each step from scratch. Measured
+        on the saturating input-box QP (Nc = 3): 3.9 iterations against 10.1. The band QP
         of bench2 has its own setting (bench2.warm_start).
     eps_abs: the QP solver's absolute tolerance on the scaled problem (H normalised to 1).
     max_iter: the QP solver's iteration limit per solve.
@@ -118,6 +120,22 @@ class MPCConfig:
         gains and QP matrices are tabulated before the run, so a step only looks them up.
         The velocity-form state (increments and the measured output) needs no change of
         operating point.
+    feedforward: the reference's part of the law (beyond the paper): "none" (the default,
+        the paper's) or "regulator". With "regulator", every cost term is measured from the
+        reference's own motion instead of from rest: the regulator (Francis) equations of
+        the velocity-form model and the reference model z(k+1) = A_z z(k), r(k) = C_z z(k)
+        (erd's DMD model), Pi A_z = A Pi + B Gamma, C Pi = C_z, give the state x = Pi z
+        and the increments du = Gamma z along which the model's output is the reference
+        exactly; the moves' plan is dU_plan = P z (move j: the increments Gamma A_z^i z of
+        the samples it holds, :func:`mbctl.law.regulator_plan`). The tip's target becomes
+        F Pi z + Phi P z, R weighs dU - P z and the passive speeds are weighed about the
+        reference's, so the optimum is dU* = P z - K_x (x - Pi z): H and K_x, and so the
+        poles, the decay and the quantisation, are those of "none"; only the gain on z
+        changes (G_z = G_x Pi + H P). The angle terms keep their fixed pose. The held
+        reference (std: Gamma = 0) and the preview's window (no autonomous model) keep the
+        paper's law. Measured on the hanging acrobot and the UR5, whose tips have lightly
+        damped zeros: erd's RMS tip error 18.45 -> 1.84 mm and 5.95 -> 1.73 mm on the
+        plant, the same designs (docs/arms.md).
     """
 
     Np: int = 110
@@ -139,6 +157,7 @@ class MPCConfig:
     passive_angle_weight: float | list = 0.0
     relinearize_every: int = 0
     solver: str = "auto"
+    feedforward: str = "none"
 
     def __post_init__(self):  # the keys' ranges: @bounded above (the schema checks them)
         if self.Nc > self.Np:
@@ -169,9 +188,17 @@ class BandConfig:
         normalised by max diag(H), and a penalty above the largest band multiplier makes
         the soft band exact whenever it is feasible.
     slack_weight: small quadratic weight on the slacks, which keeps the QP strictly convex.
-    warm_start: start each solve from the previous result. Off by default: on this QP it
-        was measured to need more iterations (mean 57 against 19 over 1 s of the paper's
-        study) and to fail more often (26 fallbacks against 2) than a start from scratch.
+    warm_start: start each solve from the previous result (ProxSuite: its proximal
+        parameter mu_in set back at each step, and a solve that has not converged after 20
+        iterations solved again from no initial guess, :class:`mbctl.qp.ProxSuiteSolver`;
+        DAQP: the previous active set). Off by default: with DAQP (solver "auto" with the
+        extra) a warm start costs on this QP (measured on bench2's window: 44 steps of 150
+        handed to ProxSuite against 30, a mean solve of 4.0 ms against 2.9). With solver =
+        "proxsuite" it pays: 0.68 of the mean iterations of a start from scratch with the
+        band on every horizon step (Nc = 10, its own closed loop), 0.81 on erd's states
+        (benchmarks/run.py, bench2.warm_vs_cold_iterations), 0.89 over paper_fig4's 2500
+        steps, du within 7.5e-9 N m; with ProxSuite's mu carried from the previous solve (before)
+        it took 4 times as many.
 
     The defaults are the tuning that reproduces the paper's Figure 4 qualitatively (less
     error than std at a far higher torque); the literal reading (reference = "held",

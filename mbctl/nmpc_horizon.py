@@ -23,7 +23,7 @@ import numpy as np
 
 from mbctl.errors import ConfigError
 from mbctl.mpc import FALLBACK, FAST_PATH, QP_SOLVED, MPCController, _weights
-from mbctl.nmpc_config import STIFFNESS_LIMIT, model_terms
+from mbctl.nmpc_config import model_terms, passive_weights, squarings
 
 PLAN_BOUND = 1e3  # [rad, rad/s, m, m/s]: a plan node beyond this has diverged (restarted)
 
@@ -55,14 +55,8 @@ class Horizon:
         nZ = nU + nx + n_in
         self.nU, self.nZ = nU, nZ
         self.dt = m * lm.ts
-        fastest = float(np.abs(np.linalg.eigvals(lm.Ac)).max())
-        if fastest * self.dt > STIFFNESS_LIMIT:
-            fit = int(STIFFNESS_LIMIT / (fastest * lm.ts))
-            raise ConfigError(
-                f"nmpc.interval_steps = {m}: an interval of {self.dt * 1e3:g} ms is {fastest * self.dt:.3g} times the "
-                f"arm's fastest time constant (a pole of {fastest:.4g} rad/s at q0), expected <= {STIFFNESS_LIMIT:g}; "
-                + (f"use nmpc.interval_steps <= {fit} (and more nmpc.intervals for the same horizon)" if fit >= 1
-                   else f"even one period ({lm.ts * 1e3:g} ms) is too long for this arm's nonlinear MPC"))
+        self.fastest = float(np.abs(np.linalg.eigvals(lm.Ac)).max())
+        self.squarings = squarings(self.fastest, self.dt)  # 0: the series alone
         self._kn = kn
         self.act, self.K, self.D, self.c = model_terms(robot)
         self.blk = np.minimum(np.arange(N), nM - 1).astype(np.int64)
@@ -74,14 +68,15 @@ class Horizon:
         self.Qw[-1] = _weights(config.S, n_out, "S")
         self.pas = np.array(robot.passive, dtype=np.int64)
         n_p = self.pas.size
-        if n_p == 0 and (np.any(np.asarray(config.passive_weight, float) > 0)
-                         or np.any(np.asarray(config.passive_rest_angle_weight, float) > 0)):
-            raise ConfigError("nmpc.passive_weight / nmpc.passive_rest_angle_weight: the arm has no passive joint")
-        self.Wp = np.tile(_weights(config.passive_weight, n_p, "passive_weight") * m if n_p else np.zeros(0), (N, 1))
-        self._wa = _weights(config.passive_rest_angle_weight, n_p, "passive_rest_angle_weight") * m if n_p \
-            else np.zeros(0)
+        given = (config.passive_weight, config.passive_rest_weight, config.passive_rest_angle_weight)
+        if n_p == 0 and any(v is not None and np.any(np.asarray(v, float) > 0) for v in given):
+            raise ConfigError("nmpc.passive_weight / nmpc.passive_rest_weight / nmpc.passive_rest_angle_weight: "
+                              "the arm has no passive joint")
+        speed, rest, angle = passive_weights(config, lm)
+        self._wp, self._wr, self._wa = speed * m, rest * m, angle * m
+        self.Wp = np.tile(self._wp, (N, 1))
         self.Wq = np.zeros((N, n_p))
-        self._angle_weighted = bool(np.any(self._wa > 0))
+        self._rest_weighted = bool(np.any(self._wa > 0) or np.any(self._wr > 0))
         self._rest_start = MPCController.rest_start(reference)
         self.q_rest = robot.pose_for_output(reference.r[-1], lm.q0)[list(robot.passive)] if n_p else np.zeros(0)
         self.Rw = _weights(config.R, n_in, "R")
@@ -159,12 +154,16 @@ class Horizon:
                         CJ[j - 1, row] = J[a]
 
     def rest_weights(self, k: int) -> None:
-        """Wq: the rest-angle weight on the nodes at or after the plan's final rest."""
-        if not self._angle_weighted:
+        """Wq, Wp: the rest-angle weight and the rest-speed weight (on top of the speed
+        weight of every node) on the nodes at or after the plan's final rest."""
+        if not self._rest_weighted:
             return
         first = max(0, -(-(self._rest_start - k) // self.m) - 1)  # node i (1-based) at step k + i m
         self.Wq[:first] = 0.0
         self.Wq[first:] = self._wa
+        self.Wp[:first] = self._wp
+        self.Wp[first:] = self._wp
+        self.Wp[first:] += self._wr
 
     def prepare(self, k: int, reference: np.ndarray | None = None) -> bool:
         """The preparation phase of step k about the plan (X[0] the predicted state):
@@ -176,7 +175,7 @@ class Horizon:
         A, T, Psi, Ad, Bd, F = self._work[0], self._work[1], self._work[2], self._work[3], self._work[5], self._work[6]
         kn.nmpc_condense(self.X, self.Um, self.blk, self.ACC, self.DQ, self.DV, self.MI, self.Y, self.CJ,
                          ref, self.Qw, self.pas, self.Wp, self.Wq, self.q_rest,
-                         self.Rw, self.u_prev, self.act, self.K, self.D, self.dt, self.config.order, self.Xaff,
+                         self.Rw, self.u_prev, self.act, self.K, self.D, self.dt, self.config.order, self.squarings, self.Xaff,
                          self.S, self.H, self.g, A, T, Psi, Ad, Bd, F, self._grow)
         kn.nmpc_box(self.Um, self.u_min, self.u_max, self._lo, self._hi)
         self._factored = kn.nmpc_factor(self.H, self._Lw)

@@ -102,6 +102,7 @@ PERTURB = {
     "nmpc.R": 3e-3,
     "nmpc.S": 5.0,
     "nmpc.passive_weight": 1e-4,  # the default is 1e-6
+    "nmpc.passive_rest_weight": 1e-1,  # the default is derived from the arm
     "nmpc.passive_rest_angle_weight": 1e-1,
     "nmpc.iterations": 2,
     "nmpc.order": 2,
@@ -275,6 +276,15 @@ def test_changing_a_key_changes_the_numbers(key):
     base = _base(context)
     changed = fingerprint({**context, key: PERTURB[key]}, metrics=False)  # the run itself, not only its metrics
     assert _differ(base, changed) > 1e-12, f"{key} = {PERTURB[key]!r} changed no number of the run: is it ignored?"
+
+
+def test_the_feedforward_is_heard_by_erd_and_not_by_std():
+    """mpc.feedforward (a choice, not a number, so not in PERTURB): "regulator" changes erd's
+    run and leaves std's (the held reference plans no increment) bit for bit."""
+    context = {"study.controllers": ["std"]}
+    assert _differ(_base(context), fingerprint({**context, "mpc.feedforward": "regulator"}, metrics=False)) == 0.0
+    context = {"study.controllers": ["erd"]}
+    assert _differ(_base(context), fingerprint({**context, "mpc.feedforward": "regulator"}, metrics=False)) > 1e-12
 
 
 # ------------------------------------------------------------------------------ the sidecar
