@@ -10,13 +10,19 @@ sensors and actuator lag; std, erd and preview share it). A design is accepted w
 - ``quant_torque``: the torque that encoder quantisation alone causes, as applied (after
   the actuator lag), is at most ``QUANT_PCT`` % of every effort limit; above 100 % the input
   box would clip it, and the loop the analysis models is no longer the one that runs;
-- ``quant_angle``: the RMS joint angle that quantisation alone causes is at most
-  ``QUANT_ANGLE_FRACTION`` = 1/6 of the passive swing bound (``SWING_BOUND``): noise of RMS
-  sigma swings about 6 sigma peak to peak, the measure of the swing bound, so a loop that
-  passes the encoder's noise on as more motion cannot hold the arm still. Measured on the
-  8-link chain: a design at 0.029 rad RMS (the 0.6 of the bound used before) diverged on
+- ``quant_angle``: the RMS angle that quantisation alone causes on each passive joint is
+  at most ``QUANT_ANGLE_FRACTION`` = 1/8 of the passive swing bound (``SWING_BOUND``): noise
+  of RMS sigma swung 5.6-7.9 sigma peak to peak at rest on six arms (the measure of the
+  swing bound), so a loop that passes the encoder's noise on as more motion cannot hold the
+  arm still. Measured on
+  the 8-link chain: a design at 0.029 rad RMS (the 0.6 of the bound used before) diverged on
   the nonlinear plant within 0.3 s, with the torque far from its limit; one at 0.008 rad
-  ran.
+  ran. On the 16-link chain a design at 0.0084 rad swung 0.054 rad at rest, one at 0.0067
+  0.038 rad. The driven joints do not count (:func:`passive_quant_angle`);
+- ``robust``: the loop stays stable with every spring's stiffness ``ROBUST_STIFFNESS`` off
+  nominal, both ways (:mod:`mbctl.robustness`): a loop stable only at the nominal springs
+  does not run on the nonlinear plant (the 16-link chain's design that met the other rules,
+  stable within 1 % of its springs, diverged in 1.5-3.8 s).
 
 **Acceptance on the plant** (``mbctl tune``'s second pass): every run "ok", the passive
 swing at rest at most ``SWING_BOUND``, the largest torque under ``TAU_MARGIN`` times the
@@ -83,9 +89,18 @@ from mbctl.velocity import horizon_sum
 MIN_DECAY = 0.5  # the slowest closed-loop pole must decay at least this fast [1/s]
 QUANT_PCT = 3.0  # applied quantisation torque [% of the effort limit]
 SWING_BOUND = 0.05  # passive swing at rest [rad]
-QUANT_ANGLE_FRACTION = 1.0 / 6.0  # quantisation RMS joint angle / swing bound: ~6 sigma peak to peak [-]
+# quantisation RMS passive angle / swing bound [-]: the swing at rest measured over the
+# predicted RMS angle, on the derived designs (mbctl study <arm>, 4000 ppr): threelink 5.6,
+# fourlink 6.6, chain8 7.0, chain16 7.3, chain32 7.3, hanging3 7.9; 1/6 let the 32-link
+# chain swing 0.054-0.060 rad at rest (0.0082 rad RMS predicted)
+QUANT_ANGLE_FRACTION = 1.0 / 8.0
 QUANT_ANGLE = QUANT_ANGLE_FRACTION * SWING_BOUND  # [rad]
 QUANT_WARN_PCT = 10.0  # a warning (not a rule): quantisation torque above this % of the effort limit
+# ``robust``: the loop stays stable with every spring's stiffness scaled by 1 -+ this
+# (:mod:`mbctl.robustness`). The 16-link chain's design that met every other rule was
+# stable only within 1 % of the nominal springs and diverged on the plant; every design
+# that met the rules and ran on the shelf stays stable at 1 -+ 0.1.
+ROBUST_STIFFNESS = 0.05  # [-]
 # --- tracking on the linear model (mbctl.tracking)
 TRACK_RATIO = 0.2  # erd's RMS tip error / std's [-]
 TRACK_TARGET = 0.15  # what the derived design's search aims at, below TRACK_RATIO [-]
@@ -144,10 +159,13 @@ class Unmet:
                     f"{self.bound:g}")
         if self.rule == "quant_angle":
             return f"quantisation-driven joint angle {self.value:.3g} rad RMS, above {self.bound:.3g} rad"
+        if self.rule == "robust":  # value: the growth rate with the springs off nominal
+            return (f"the closed loop is not robust: with every spring {100 * ROBUST_STIFFNESS:g} % off nominal it "
+                    f"grows at {self.value:+.3g} /s")
         return f"{self.rule} {self.value:.3g} (bound {self.bound:g})"
 
 
-LINEAR_RULES = ("stable", "decay", "quant_torque", "quant_angle")
+LINEAR_RULES = ("stable", "decay", "quant_torque", "quant_angle", "robust")
 
 
 def linear_unmet(res, swing_bound: float = SWING_BOUND) -> list[Unmet]:
@@ -162,12 +180,30 @@ def linear_unmet(res, swing_bound: float = SWING_BOUND) -> list[Unmet]:
     q = max(res.quantization_torque_applied_pct)
     if not q <= QUANT_PCT:
         out.append(Unmet("quant_torque", q, QUANT_PCT))
-    a = max(res.quantization_angle_rms_rad.values())
+    a = passive_quant_angle(res)
     if not a <= QUANT_ANGLE_FRACTION * swing_bound:
         out.append(Unmet("quant_angle", a, QUANT_ANGLE_FRACTION * swing_bound))
+    out.extend(robust_unmet(res))
     return out
 
 
+def passive_quant_angle(res) -> float:
+    """The ``quant_angle`` rule's figure: the largest quantisation-driven RMS angle of a
+    passive joint [rad]. The driven joints' do not count: the swing bound is the passive
+    joints', and a light rotor's jitter is its torque's, which ``quant_torque`` bounds.
+    Measured on the 16-link chain (differentiator at 20 Hz, Nc 20): joint_1 (the rotor)
+    0.0104 rad RMS, the passive joints at most 0.0067: it ran on the plant, every
+    controller ok, the passive swing at rest 0.038 rad."""
+    passive = getattr(res, "passive_quantization_angle_rms_rad", None)
+    return float(passive) if passive is not None else max(res.quantization_angle_rms_rad.values(), default=0.0)
+
+
+def robust_unmet(res) -> list[Unmet]:
+    """The ``robust`` rule (see ``ROBUST_STIFFNESS``) when the analysis checked it
+    (``res.robust_growth_per_s`` not None) and the loop with the springs off nominal is not
+    stable."""
+    g = getattr(res, "robust_growth_per_s", None)
+    return [Unmet("robust", g, 0.0)] if g is not None and not g < 0.0 else []
 def tracking_unmet(ratio: float | None) -> list[Unmet]:
     """The tracking rule (erd's RMS / std's on the linear model, :mod:`mbctl.tracking`)
     when ``ratio`` fails it; empty when it meets it or was not computed (None)."""
@@ -191,6 +227,8 @@ def shortfall(res, swing_bound: float = SWING_BOUND) -> float:
     for u in linear_unmet(res, swing_bound):
         if u.rule == "decay":
             total += (MIN_DECAY + res.growth_rate_per_s) / MIN_DECAY
+        elif u.rule == "robust":  # as a decay rule at the perturbed arms, with a bound of 0 /s
+            total += 1.0 + u.value / MIN_DECAY if math.isfinite(u.value) else 1e3
         elif math.isfinite(u.value):
             total += math.log(u.value / u.bound)
         else:

@@ -398,7 +398,8 @@ SCREEN_TEXT = {
     "unstable": "an unstable (or marginal) linear closed loop",
     "decay": f"a closed loop decaying slower than {MIN_DECAY} /s",
     "quant_torque": f"applied quantisation torque above {QUANT_PCT:g} % of the effort limit",
-    "quant_angle": "quantisation-driven joint angle above {:.3g} rad RMS",
+    "quant_angle": "quantisation-driven passive joint angle above {:.3g} rad RMS",
+    "robust": f"a closed loop unstable with every spring {100 * rules.ROBUST_STIFFNESS:g} % off nominal",
     "failed": "a controller that cannot be built",
     "budget": "left out by the linear pass's time budget",
     "enough": "not analysed: the linear pass had found enough survivors",
@@ -464,7 +465,7 @@ def linear_pass(raw: dict, config, candidates, prepared, swing_bound: float, pro
                     "growth_rate_per_s": float(res.growth_rate_per_s),
                     "dominant_hz": float(res.dominant_hz),
                     "quant_torque_pct": float(max(res.quantization_torque_applied_pct)),
-                    "quant_angle_rms_rad": float(max(res.quantization_angle_rms_rad.values())),
+                    "quant_angle_rms_rad": rules.passive_quant_angle(res),
                     "shortfall": rules.shortfall(res, swing_bound),
                 }
                 cand.unmet = rules.linear_unmet(res, swing_bound)
