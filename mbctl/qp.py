@@ -359,20 +359,11 @@ class ProxSuiteSolver:
         res = qp.results
         ok = res.info.status == self._solved
         iters = int(res.info.iter)
-        if cap and not ok:  # a poor start (see WARM_CAP): solved again from no initial guess
-            guess = qp.settings.initial_guess
-            qp.settings.initial_guess = self._no_guess
-            qp.solve()
-            qp.settings.initial_guess = guess
-            res = qp.results
-            ok = res.info.status == self._solved
-            iters += int(res.info.iter)
-            self.resolved += 1
-        elif ok and warm and not self._signs_ok(res.x, res.z, l, u):
-            # A warm start can stop at a wrong active set that meets every residual and the
-            # duality gap (measured: box QP of erd, Nc = 10, |u| <= 0.03 N m, 1 step in
-            # 1442 at 3.2e-4 N m off the exact optimum, a row held at its upper bound by a
-            # negative multiplier). That step is solved again from no initial guess.
+        # Solved again from no initial guess: a poor start (see WARM_CAP), or a warm start
+        # that stopped at a wrong active set meeting every residual and the duality gap
+        # (measured: box QP of erd, Nc = 10, |u| <= 0.03 N m, 1 step in 1442 at 3.2e-4 N m
+        # off the exact optimum, a row held at its upper bound by a negative multiplier).
+        if (cap and not ok) or (ok and warm and not self._signs_ok(res.x, res.z, l, u)):
             guess = qp.settings.initial_guess
             qp.settings.initial_guess = self._no_guess
             qp.solve()
