@@ -181,7 +181,7 @@ SEARCH_KEYS = ("mpc.Np", "mpc.Nc", "mpc.move_steps", "mpc.R", "mpc.passive_weigh
 class Candidate:
     id: int
     keys: dict  # section.key -> value: the overrides of the study
-    source: str = "grid"  # "grid", "study" (the study's own tuning) or "relin" (a relinearised twin)
+    source: str = "grid"  # "grid", "study" (the study's own tuning), "refine", "relin" (a relinearised twin) or "angle" (angle_tier)
     rho: float | None = None  # R / sum s(i)^2 of a grid candidate
     pw_factor: float | None = None  # passive_weight / w0 of a grid candidate
     pa_factor: float | None = None  # passive_angle_weight / a0 of a grid candidate
@@ -715,6 +715,19 @@ def tune(config, controller: str = "erd", *, budget: int = DEFAULT_BUDGET, seeds
                            scheduler=scheduler, workers=workers, progress=progress_plant)
                 kept.extend(passed)
                 feasible = [c for c in passed if not c.verdict and math.isfinite(c.objective)]
+    if not feasible and not nonlinear:
+        tier = angle_tier(candidates, budget)
+        if tier:
+            if echo:
+                echo(f"tune: no candidate met every constraint; plant pass, {len(tier)} designs that failed only "
+                     f"the quantisation-angle rule (the lowest predicted angle first) x {seeds} seeds, judged "
+                     "by the swing at rest measured on the plant")
+            for c in tier:
+                c.screen, c.unmet, c.source = "", [], "angle"
+            plant_pass(raw, tier, controller, seeds, swing_bound, effort, std_ratio=std_ratio,
+                       scheduler=scheduler, workers=workers, progress=progress_plant)
+            kept.extend(tier)
+            feasible = [c for c in tier if not c.verdict and math.isfinite(c.objective)]
     if feasible:
         best = min(feasible, key=lambda c: c.objective)
         best.chosen = True
@@ -724,6 +737,28 @@ def tune(config, controller: str = "erd", *, budget: int = DEFAULT_BUDGET, seeds
         result.tuned = study_from_dict(raw, None, result.best.keys)
     result.wall_s = time.perf_counter() - t0
     return result
+
+
+def angle_tier(candidates, budget: int) -> list[Candidate]:
+    """The plant pass's last tier: when no design that met every linear rule met every
+    plant constraint, the ``budget`` designs (distinct gain sets) whose only unmet linear
+    rule is ``quant_angle``, the lowest predicted angle first. That rule predicts the swing
+    at rest from the loop's quantisation noise by a fixed ratio (rules.QUANT_ANGLE_FRACTION,
+    1/8: the largest swing over RMS angle measured on six arms), which the derived defaults
+    need because they never run the plant; the plant pass measures that swing against the
+    same bound. Measured: at 1/8 the linear pass eliminated the design tune chose on
+    robots/twolink.urdf at 1/6 (0.0075 rad RMS predicted, 0.041 rad swing on the plant)."""
+    only = [c for c in candidates if c.unmet and all(u.rule == "quant_angle" for u in c.unmet)]
+    only.sort(key=lambda c: c.linear.get("quant_angle_rms_rad", math.inf))
+    out, seen = [], set()
+    for c in only:
+        sig = gain_signature(c)
+        if sig not in seen:
+            seen.add(sig)
+            out.append(c)
+        if len(out) == budget:
+            break
+    return out
 
 
 def best_candidate(result: TuneResult) -> Candidate | None:

@@ -13,7 +13,7 @@ from typer.testing import CliRunner
 
 from mbctl._util import tomllib
 from mbctl.cli import app
-from mbctl.tune import MAX_WEIGHT, MIN_DECAY
+from mbctl.tune import MAX_WEIGHT, MIN_DECAY, RELIN_TWINS
 
 ROBOTS = Path(__file__).resolve().parent.parent / "robots"
 # A short study (the move and 0.9 s of rest) and a grid narrowed by --set (the fixed keys
@@ -86,7 +86,12 @@ def test_the_chosen_candidate_meets_the_constraints_and_is_the_best_feasible(tun
     assert float(c["tau_max_nm"]) <= 0.99 * 3.2  # fourlink.urdf's effort limit [N m]
     assert float(c["std_ratio"]) <= 0.1
     run = [r for r in rows if r["plant_run"] == "1"]
-    assert 2 <= len(run) <= 4  # the budget of 3, and the study's own tuning if it survived
+    first = [r for r in run if r["source"] not in ("relin", "angle")]
+    assert 2 <= len(first) <= 4  # the budget of 3, and the study's own tuning if it survived
+    # the fallback tiers (relinearised twins, then the quantisation-angle-only failures)
+    # run only when the first plant pass found nothing, at most RELIN_TWINS + the budget
+    if len(run) > len(first):
+        assert all(r["verdict"] != "ok" for r in first) and len(run) <= len(first) + RELIN_TWINS + 3
     for r in run:  # the objective as documented, from the CSV's own columns
         assert math.isclose(float(r["objective"]), float(r["e_rms_mm"]) + MAX_WEIGHT * float(r["e_max_mm"]),
                             rel_tol=1e-5)
